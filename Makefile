@@ -1,0 +1,30 @@
+# `make test` and `make demo` do all set-up themselves on a fresh machine.
+PYTHON ?= python3
+TEST_VENV := .venv
+DEMO_VENV := .venv-demo
+DEMO_OUT ?= demo_out
+
+.PHONY: test demo clean
+
+# the test path pins the CPU build of torch (a range would pull a multi-GB CUDA build)
+$(TEST_VENV)/.stamp: pyproject.toml
+	test -x $(TEST_VENV)/bin/python || $(PYTHON) -m venv $(TEST_VENV)
+	$(TEST_VENV)/bin/pip install -q --upgrade pip
+	$(TEST_VENV)/bin/pip install -q "torch==2.13.0" -e ".[train,serve,dev]"
+	touch $@
+
+# the demo path installs the runtime dependencies only: no torch
+$(DEMO_VENV)/.stamp: pyproject.toml
+	test -x $(DEMO_VENV)/bin/python || $(PYTHON) -m venv $(DEMO_VENV)
+	$(DEMO_VENV)/bin/pip install -q --upgrade pip
+	$(DEMO_VENV)/bin/pip install -q -e .
+	touch $@
+
+test: $(TEST_VENV)/.stamp
+	$(TEST_VENV)/bin/python -m pytest -q
+
+demo: $(DEMO_VENV)/.stamp
+	$(DEMO_VENV)/bin/superfusion demo --out $(DEMO_OUT)
+
+clean:
+	rm -rf $(TEST_VENV) $(DEMO_VENV) $(DEMO_OUT) .pytest_cache

@@ -1,0 +1,1 @@
+"""Synthetic world, nuScenes-format writer and reader, ground-truth rasters, depth completion."""

@@ -1,0 +1,1 @@
+"""IoU / AP per distance interval, planning success, report tables."""

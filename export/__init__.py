@@ -1,0 +1,1 @@
+"""torch: the SuperFusion network, losses, training loop, ONNX export, quantisation."""

@@ -1,0 +1,1 @@
+"""BEV head rasters -> vector map elements; JSON / GeoJSON output."""

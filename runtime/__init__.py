@@ -1,0 +1,1 @@
+"""Torch-free core: conventions, types, geometry, preprocessing and the ONNX engine."""

@@ -1,0 +1,77 @@
+"""The BEV grid (DESIGN.md conventions).
+
+x forward in [0, 90) m, y left in [-15, 15) m, square cells of ``resolution`` metres.
+Rasters are (C, H, W): row i covers y = ymin + (i + 0.5) r, column j covers
+x = xmin + (j + 0.5) r. "Pixel coordinates" (u, v) are continuous with pixel (j, i)'s
+centre at (u, v) = (j, i) -- the convention OpenCV drawing functions use.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Distance interval edges along x (metres): [0, 30), [30, 60), [60, 90).
+INTERVALS_M = (0.0, 30.0, 60.0, 90.0)
+
+
+@dataclass(frozen=True)
+class BEVGrid:
+    resolution: float = 0.15
+    xmin: float = 0.0
+    xmax: float = 90.0
+    ymin: float = -15.0
+    ymax: float = 15.0
+
+    @property
+    def W(self) -> int:
+        """Number of columns (along x)."""
+        return int(round((self.xmax - self.xmin) / self.resolution))
+
+    @property
+    def H(self) -> int:
+        """Number of rows (along y)."""
+        return int(round((self.ymax - self.ymin) / self.resolution))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.H, self.W)
+
+    def ego_to_pixel(self, xy) -> np.ndarray:
+        """Ego metres (N, 2) [x, y] -> continuous pixel coords (N, 2) [u=col, v=row]."""
+        xy = np.asarray(xy, dtype=np.float64)
+        u = (xy[..., 0] - self.xmin) / self.resolution - 0.5
+        v = (xy[..., 1] - self.ymin) / self.resolution - 0.5
+        return np.stack([u, v], axis=-1)
+
+    def pixel_to_ego(self, uv) -> np.ndarray:
+        """Continuous pixel coords (N, 2) [u=col, v=row] -> ego metres (N, 2) [x, y]."""
+        uv = np.asarray(uv, dtype=np.float64)
+        x = self.xmin + (uv[..., 0] + 0.5) * self.resolution
+        y = self.ymin + (uv[..., 1] + 0.5) * self.resolution
+        return np.stack([x, y], axis=-1)
+
+    def cell_index(self, xy) -> tuple[np.ndarray, np.ndarray]:
+        """Integer (row, col) of the cells holding ego points (N, 2); -1 where outside."""
+        xy = np.asarray(xy, dtype=np.float64)
+        col = np.floor((xy[..., 0] - self.xmin) / self.resolution).astype(np.int64)
+        row = np.floor((xy[..., 1] - self.ymin) / self.resolution).astype(np.int64)
+        bad = (col < 0) | (col >= self.W) | (row < 0) | (row >= self.H)
+        col[bad] = -1
+        row[bad] = -1
+        return row, col
+
+    def interval_slices(self, edges=INTERVALS_M) -> list[slice]:
+        """Column slices of the distance intervals (default thirds of 0-90 m)."""
+        cols = [int(round((e - self.xmin) / self.resolution)) for e in edges]
+        return [slice(a, b) for a, b in zip(cols[:-1], cols[1:])]
+
+    def pixels(self, metres: float) -> float:
+        """A length in metres expressed in pixels."""
+        return metres / self.resolution
+
+
+def to_picture(raster: np.ndarray) -> np.ndarray:
+    """A (H, W[, C]) BEV raster turned for people: forward (x) up, left (y) to the left."""
+    r = np.asarray(raster)
+    return np.ascontiguousarray(np.swapaxes(r, 0, 1)[::-1, ::-1])

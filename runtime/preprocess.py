@@ -1,0 +1,100 @@
+"""Preprocessing shared by training and inference (one code path: parity by construction).
+
+Everything here is numpy/opencv; the network (export/) and the ONNX engine (runtime/)
+both call these functions on a ``Frame``.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .geometry import invert_transform, transform_points
+from .types import Calibration, Frame
+
+IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
+IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
+
+
+def resize_intrinsics(K: np.ndarray, src_size: tuple[int, int], dst_size: tuple[int, int]) -> np.ndarray:
+    """Intrinsics (3, 3) of an image resized (no crop) from src (w, h) to dst (w, h) pixels.
+
+    Pixel centres are kept aligned: u' = (u + 0.5) * sx - 0.5, as ``cv2.resize`` samples.
+    """
+    sx = dst_size[0] / src_size[0]
+    sy = dst_size[1] / src_size[1]
+    S = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
+    return S @ np.asarray(K, dtype=np.float64)
+
+
+def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """RGB uint8 image resized to ``size`` = (width, height) pixels (area filter when shrinking)."""
+    if image.shape[1] == size[0] and image.shape[0] == size[1]:
+        return image
+    shrink = size[0] < image.shape[1]
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
+def normalize_image(image: np.ndarray) -> np.ndarray:
+    """uint8 (H, W, 3) RGB -> float32 (3, H, W), ImageNet mean/std."""
+    x = image.astype(np.float32) / 255.0
+    x = (x - IMAGENET_MEAN) / IMAGENET_STD
+    return np.ascontiguousarray(x.transpose(2, 0, 1))
+
+
+def points_in_ego(frame: Frame) -> np.ndarray:
+    """The frame's points (N, 5) float32 with xyz in the ego frame."""
+    pts = np.asarray(frame.points, dtype=np.float32)
+    if frame.points_frame == "ego" or len(pts) == 0:
+        return pts
+    return transform_points(frame.calibration.lidar_to_ego, pts).astype(np.float32)
+
+
+def project_to_image(points_ego: np.ndarray, K: np.ndarray, cam_to_ego: np.ndarray):
+    """Project ego points (N, >=3) through a camera.
+
+    Returns (uv (N, 2) float pixels, depth (N,) metres along the optical axis)."""
+    cam = transform_points(invert_transform(cam_to_ego), np.asarray(points_ego, dtype=np.float64)[:, :3])
+    depth = cam[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uvw = cam @ np.asarray(K, dtype=np.float64).T
+        uv = uvw[:, :2] / uvw[:, 2:3]
+    return uv, depth
+
+
+def sparse_depth_image(
+    points_ego: np.ndarray,
+    K: np.ndarray,
+    cam_to_ego: np.ndarray,
+    size: tuple[int, int],
+    min_depth: float = 0.5,
+    max_depth: float = 200.0,
+) -> np.ndarray:
+    """Sparse depth (H, W) float32 metres, 0 where no point: LiDAR projected into an image
+    of ``size`` = (w, h) with intrinsics ``K`` (for that size); the nearest point wins."""
+    w, h = size
+    out = np.zeros((h, w), dtype=np.float32)
+    if len(points_ego) == 0:
+        return out
+    uv, depth = project_to_image(points_ego, K, cam_to_ego)
+    ok = (depth > min_depth) & (depth < max_depth) & np.isfinite(uv).all(axis=1)
+    u = np.floor(uv[ok, 0] + 0.5).astype(np.int64)
+    v = np.floor(uv[ok, 1] + 0.5).astype(np.int64)
+    d = depth[ok]
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    u, v, d = u[inside], v[inside], d[inside]
+    # nearest wins: write far-to-near so the last write per pixel is the nearest
+    order = np.argsort(-d, kind="stable")
+    out[v[order], u[order]] = d[order]
+    return out
+
+
+def camera_inputs(frame: Frame, size: tuple[int, int]):
+    """Resized image, its intrinsics and the sparse depth of a frame at ``size`` = (w, h).
+
+    Returns (image uint8 (h, w, 3), K (3, 3), sparse depth (h, w) metres)."""
+    calib: Calibration = frame.calibration
+    src = (frame.image.shape[1], frame.image.shape[0])
+    K = resize_intrinsics(calib.intrinsics, src, size)
+    img = resize_image(frame.image, size)
+    depth = sparse_depth_image(points_in_ego(frame), K, calib.cam_to_ego, size)
+    return img, K, depth
