@@ -1,0 +1,179 @@
+"""Decoding and validation of what clients send: image bytes, LiDAR buffers, calibration.
+
+Every failure raises ``InputError`` naming the field and what was expected; the service
+turns it into a 4xx. Nothing here imports fastapi, so batch jobs can reuse it.
+"""
+from __future__ import annotations
+
+import io
+import json
+
+import cv2
+import numpy as np
+
+from superfusion.runtime.errors import CalibrationError, InputError
+from superfusion.runtime.geometry import invert_transform, make_transform, transform_points
+from superfusion.runtime.types import Calibration, Frame
+
+#: Default cap on the points of one request (key frame + sweeps).
+MAX_POINTS = 1_000_000
+_PCD_RECORD = 5 * 4  # nuScenes .pcd.bin: float32 x, y, z, intensity, ring
+
+
+def decode_image(data: bytes, field: str = "image") -> np.ndarray:
+    """JPEG/PNG bytes -> (H, W, 3) uint8 RGB."""
+    if not data:
+        raise InputError(field, "a JPEG or PNG image", "an empty body")
+    buf = np.frombuffer(data, dtype=np.uint8)
+    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError(field, "a JPEG or PNG image", "bytes that do not decode as one")
+    if img.dtype != np.uint8:
+        raise InputError(field, "an 8-bit image", f"{img.dtype} pixels")
+    if img.ndim == 2 or img.shape[2] not in (3, 4):
+        ch = 1 if img.ndim == 2 else img.shape[2]
+        raise InputError(field, "an RGB (3-channel) image", f"{ch} channel(s)")
+    if img.shape[0] < 8 or img.shape[1] < 8:
+        raise InputError(field, "at least 8x8 pixels", f"{img.shape[1]}x{img.shape[0]}")
+    img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+    return img
+
+
+def decode_points(data: bytes, filename: str | None = None, field: str = "points",
+                  max_points: int = MAX_POINTS) -> np.ndarray:
+    """A LiDAR buffer -> (N, 5) float32 [x, y, z, intensity, dt] with dt = 0.
+
+    ``.npy`` (N, 4) or (N, 5) float arrays: column 5, when present, is the time lag dt (s).
+    Anything else is read as nuScenes ``.pcd.bin``: whole float32 x5 records, the fifth
+    (ring index) dropped."""
+    if data[:6] == b"\x93NUMPY" or (filename or "").lower().endswith(".npy"):
+        try:
+            arr = np.load(io.BytesIO(data), allow_pickle=False)
+        except Exception:
+            raise InputError(field, "a .npy array of shape (N, 4) or (N, 5)", "an unreadable .npy file") from None
+        if arr.ndim != 2 or arr.shape[1] not in (4, 5) or arr.dtype.kind not in "fiu":
+            raise InputError(field, "a numeric .npy array of shape (N, 4) or (N, 5)", f"{arr.dtype} {arr.shape}")
+        arr = arr.astype(np.float32)
+        if arr.shape[1] == 4:
+            arr = np.concatenate([arr, np.zeros((len(arr), 1), np.float32)], axis=1)
+    else:
+        if len(data) % _PCD_RECORD:
+            raise InputError(field, "whole float32 x5 records (a multiple of 20 bytes, nuScenes .pcd.bin)",
+                             f"{len(data)} bytes")
+        arr = np.frombuffer(data, dtype="<f4").reshape(-1, 5).copy()
+        arr[:, 4] = 0.0
+    if len(arr) > max_points:
+        raise InputError(field, f"at most {max_points} points", f"{len(arr)}")
+    if not np.all(np.isfinite(arr)):
+        raise InputError(field, "finite values", "NaN or inf")
+    return arr
+
+
+def parse_pose(value, field: str) -> np.ndarray:
+    """A 4x4 matrix (nested lists) or {"rotation": [w, x, y, z], "translation": [x, y, z]}."""
+    try:
+        if isinstance(value, dict):
+            if "rotation" not in value or "translation" not in value:
+                raise CalibrationError(field, '{"rotation": [w, x, y, z], "translation": [x, y, z]} or a 4x4 matrix')
+            q = np.asarray(value["rotation"], dtype=np.float64)
+            t = np.asarray(value["translation"], dtype=np.float64)
+            if q.shape != (4,) or t.shape != (3,) or not np.all(np.isfinite(q)) or not np.isfinite(t).all():
+                raise CalibrationError(field, "rotation of 4 and translation of 3 finite numbers")
+            if np.linalg.norm(q) < 1e-6:
+                raise CalibrationError(field, "a non-zero rotation quaternion")
+            return make_transform(q, t)
+        T = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        if isinstance(e, InputError):
+            raise
+        raise CalibrationError(field, "a 4x4 matrix or a rotation/translation pair", "non-numeric values") from None
+    if T.shape != (4, 4):
+        raise CalibrationError(field, "a 4x4 matrix or a rotation/translation pair", f"shape {T.shape}")
+    return T
+
+
+def parse_calibration(text: str | bytes | dict, image_size: tuple[int, int]) -> dict:
+    """The request's calibration JSON -> {calibration, ego_pose, points_frame, token, sweeps}.
+
+    Fields: intrinsics (3x3, for the uploaded image), cam_to_ego, lidar_to_ego (4x4 or
+    rotation+translation), optional image_size [w, h] the intrinsics refer to (default: the
+    uploaded image's), ego_pose (ego -> global), points_frame ("lidar" | "ego"), token,
+    sweeps: [{"dt": seconds, "sensor_to_key_ego": pose} | {"dt", "ego_pose": pose}]."""
+    if isinstance(text, (str, bytes)):
+        try:
+            d = json.loads(text)
+        except (ValueError, UnicodeDecodeError):
+            raise InputError("calibration", "a JSON object", "text that is not JSON") from None
+    else:
+        d = text
+    if not isinstance(d, dict):
+        raise InputError("calibration", "a JSON object", type(d).__name__)
+    for key in ("intrinsics", "cam_to_ego", "lidar_to_ego"):
+        if key not in d:
+            raise CalibrationError(f"calibration.{key}", "a required field", "nothing")
+    try:
+        K = np.asarray(d["intrinsics"], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise CalibrationError("calibration.intrinsics", "a 3x3 numeric matrix", "non-numeric values") from None
+    size = d.get("image_size", list(image_size))
+    if not (isinstance(size, (list, tuple)) and len(size) == 2 and all(isinstance(v, (int, float)) for v in size)):
+        raise CalibrationError("calibration.image_size", "[width, height]", repr(size))
+    calib = Calibration(K, parse_pose(d["cam_to_ego"], "calibration.cam_to_ego"),
+                        parse_pose(d["lidar_to_ego"], "calibration.lidar_to_ego"), tuple(size))
+    try:
+        calib.validate()
+    except CalibrationError as e:
+        raise CalibrationError(f"calibration.{e.field}", e.expected, e.got) from None
+    if tuple(calib.image_size) != tuple(image_size):
+        # intrinsics given for another resolution of the same camera: rescale them
+        from superfusion.runtime.preprocess import resize_intrinsics
+
+        calib = Calibration(resize_intrinsics(K, calib.image_size, image_size), calib.cam_to_ego,
+                            calib.lidar_to_ego, image_size)
+    ego_pose = parse_pose(d["ego_pose"], "calibration.ego_pose") if d.get("ego_pose") is not None else None
+    frame = d.get("points_frame", "lidar")
+    if frame not in ("lidar", "ego"):
+        raise InputError("calibration.points_frame", '"lidar" or "ego"', repr(frame))
+    sweeps = d.get("sweeps", [])
+    if not isinstance(sweeps, list):
+        raise InputError("calibration.sweeps", "a list of {dt, sensor_to_key_ego | ego_pose}", type(sweeps).__name__)
+    parsed = []
+    for i, s in enumerate(sweeps):
+        f = f"calibration.sweeps[{i}]"
+        if not isinstance(s, dict) or not isinstance(s.get("dt"), (int, float)) or not np.isfinite(s["dt"]) or s["dt"] < 0:
+            raise InputError(f"{f}.dt", "a time lag in seconds >= 0")
+        if "sensor_to_key_ego" in s:
+            T = parse_pose(s["sensor_to_key_ego"], f"{f}.sensor_to_key_ego")
+        elif "ego_pose" in s:
+            if ego_pose is None:
+                raise InputError("calibration.ego_pose", "the key frame's ego pose when sweeps give ego poses")
+            T = invert_transform(ego_pose) @ parse_pose(s["ego_pose"], f"{f}.ego_pose") @ calib.lidar_to_ego
+        else:
+            raise InputError(f, "a sensor_to_key_ego or ego_pose field")
+        parsed.append((float(s["dt"]), T))
+    token = d.get("token", "")
+    if not isinstance(token, str):
+        raise InputError("calibration.token", "a string", type(token).__name__)
+    return {"calibration": calib, "ego_pose": ego_pose, "points_frame": frame, "token": token, "sweeps": parsed}
+
+
+def build_frame(image: np.ndarray, points: np.ndarray, meta: dict, sweep_points: list[np.ndarray] = (),
+                max_points: int = MAX_POINTS) -> Frame:
+    """A ``Frame`` from decoded parts; sweeps are moved into the key frame's ego frame."""
+    calib: Calibration = meta["calibration"]
+    if len(sweep_points) != len(meta["sweeps"]):
+        raise InputError("sweeps", f"{len(meta['sweeps'])} sweep file(s) as listed in calibration.sweeps",
+                         f"{len(sweep_points)}")
+    frame_name = meta["points_frame"]
+    if meta["sweeps"]:
+        key = points if frame_name == "ego" else transform_points(calib.lidar_to_ego, points)
+        parts = [key]
+        for (dt, T), pts in zip(meta["sweeps"], sweep_points):
+            moved = transform_points(T, pts)
+            moved[:, 4] = dt
+            parts.append(moved)
+        points, frame_name = np.concatenate(parts).astype(np.float32), "ego"
+        if len(points) > max_points:
+            raise InputError("points", f"at most {max_points} points with sweeps", f"{len(points)}")
+    return Frame(image=image, points=np.ascontiguousarray(points, dtype=np.float32), calibration=calib,
+                 points_frame=frame_name, ego_pose=meta["ego_pose"], token=meta["token"]).validate()

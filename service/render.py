@@ -1,0 +1,79 @@
+"""Pictures of a vector map for people: BEV with forward up, and the camera overlay."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from superfusion.runtime.grid import BEVGrid
+from superfusion.runtime.preprocess import points_in_ego, project_to_image
+from superfusion.runtime.types import Frame, MapElement
+
+#: BGR colours per class (divider, ped_crossing, boundary).
+COLORS_BGR = {1: (60, 200, 255), 2: (255, 120, 40), 3: (80, 80, 255)}
+
+
+def render_bev(elements: list[MapElement], grid: BEVGrid, scale: int = 4, frame: Frame | None = None,
+               gt: list[MapElement] | None = None) -> np.ndarray:
+    """BGR picture of the map, forward up, ``scale`` pixels per metre; LiDAR points in grey
+    when ``frame`` is given, GT elements as thin white lines under the prediction."""
+    W, H = int(round((grid.ymax - grid.ymin) * scale)), int(round((grid.xmax - grid.xmin) * scale))
+    img = np.full((H, W, 3), 24, np.uint8)
+
+    def to_px(xy):
+        xy = np.asarray(xy, dtype=np.float64)
+        u = (grid.ymax - xy[:, 1]) * scale
+        v = (grid.xmax - xy[:, 0]) * scale
+        return np.round(np.stack([u, v], 1) * 16).astype(np.int32)
+
+    for x in range(10, int(grid.xmax), 10):  # 10 m range rings
+        v = int((grid.xmax - x) * scale)
+        cv2.line(img, (0, v), (W, v), (50, 50, 50), 1)
+        cv2.putText(img, f"{x} m", (2, v - 2), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (110, 110, 110), 1, cv2.LINE_AA)
+    if frame is not None and len(frame.points):
+        p = points_in_ego(frame)
+        uv = to_px(p[:, :2]) // 16
+        ok = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+        img[uv[ok, 1], uv[ok, 0]] = (120, 120, 120)
+    for e in gt or []:
+        cv2.polylines(img, [to_px(e.points)], False, (235, 235, 235), 1, cv2.LINE_AA, 4)
+    for e in elements:
+        if len(e.points) >= 2:
+            cv2.polylines(img, [to_px(e.points)], False, COLORS_BGR.get(e.cls, (200, 200, 200)), 2, cv2.LINE_AA, 4)
+    return img
+
+
+def render_camera(frame: Frame, elements: list[MapElement], width: int = 800) -> np.ndarray:
+    """BGR camera image with the map elements drawn on the ground plane (z = 0)."""
+    img = cv2.cvtColor(frame.image, cv2.COLOR_RGB2BGR)
+    s = width / img.shape[1]
+    img = cv2.resize(img, (width, int(round(img.shape[0] * s))), interpolation=cv2.INTER_AREA)
+    calib = frame.calibration
+    for e in elements:
+        pts = np.asarray(e.points, dtype=np.float64)
+        if len(pts) < 2:
+            continue
+        dense = _densify(pts, 0.5)
+        xyz = np.concatenate([dense, np.zeros((len(dense), 1))], 1)
+        uv, depth = project_to_image(xyz, calib.intrinsics, calib.cam_to_ego)
+        ok = depth > 1.0
+        # draw runs of visible points only
+        runs = np.split(np.arange(len(uv)), np.flatnonzero(np.diff(ok.astype(int)) != 0) + 1)
+        for r in runs:
+            if len(r) >= 2 and ok[r[0]]:
+                cv2.polylines(img, [np.round(uv[r] * s * 16).astype(np.int32)], False,
+                              COLORS_BGR.get(e.cls, (200, 200, 200)), 2, cv2.LINE_AA, 4)
+    return img
+
+
+def _densify(pts: np.ndarray, step: float) -> np.ndarray:
+    seg = np.hypot(*np.diff(pts, axis=0).T)
+    s = np.concatenate([[0], np.cumsum(seg)])
+    if s[-1] <= 0:
+        return pts
+    t = np.linspace(0, s[-1], max(2, int(s[-1] / step) + 1))
+    return np.stack([np.interp(t, s, pts[:, 0]), np.interp(t, s, pts[:, 1])], 1)
+
+
+def encode_png(img_bgr: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", img_bgr)
+    return buf.tobytes()

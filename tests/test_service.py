@@ -1,0 +1,172 @@
+"""REST service: inputs, errors, auth, metrics (with a stand-in pipeline; the real model's
+round trip is in test_service_model.py)."""
+import base64
+import io
+import json
+import time
+
+import cv2
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from superfusion.runtime.grid import BEVGrid
+from superfusion.runtime.types import MapElement, MapPrediction
+from superfusion.service.app import EXAMPLE_CALIBRATION, create_app
+from superfusion.service.settings import Settings
+
+
+class FakeEngine:
+    sha256 = "0" * 64
+
+
+class FakePipeline:
+    """Echoes the point count back in the element's confidence."""
+
+    grid = BEVGrid(0.3)
+    engine = FakeEngine()
+
+    def predict(self, frame, keep_rasters=False):
+        e = MapElement(1, [[5.0, 1.0], [40.0, 1.5]], confidence=min(1.0, len(frame.points) / 1e6))
+        return MapPrediction(frame.token, [e], frame.ego_pose, {"inference": 1.0, "vectorize": 0.5}), None
+
+
+def _jpeg(w=320, h=180, channels=3):
+    img = np.random.default_rng(0).integers(0, 255, (h, w, channels), dtype=np.uint8)
+    return cv2.imencode(".png" if channels != 3 else ".jpg", img)[1].tobytes()
+
+
+def _pcd(n=1000):
+    pts = np.random.default_rng(1).normal(size=(n, 5)).astype(np.float32)
+    return pts.tobytes()
+
+
+@pytest.fixture
+def client():
+    app = create_app(lambda: FakePipeline(), Settings(max_body_bytes=4 * 2**20, max_points=200_000),
+                     model_info=lambda: {"preset": "fake"})
+    with TestClient(app) as c:
+        for _ in range(100):
+            if c.get("/readyz").status_code == 200:
+                break
+            time.sleep(0.02)
+        yield c
+
+
+def _post(client, image=None, points=None, calib=None, **params):
+    files = {"image": ("cam.jpg", _jpeg() if image is None else image, "image/jpeg"),
+             "points": ("lidar.pcd.bin", _pcd() if points is None else points, "application/octet-stream")}
+    data = {"calibration": json.dumps(EXAMPLE_CALIBRATION) if calib is None else calib}
+    return client.post("/v1/map", files=files, data=data, params=params)
+
+
+def test_round_trip_multipart_and_json(client):
+    r = _post(client)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["token"] == "my-frame-0001" and body["elements"][0]["type"] == "divider"
+    assert np.isclose(body["elements"][0]["confidence_level"], 1000 / 1e6)
+    assert body["elements"][0]["pts_global"][0] == [605.0, 1601.0]  # identity rotation + translation
+    assert set(body["timings_ms"]) >= {"inference", "vectorize"}
+    j = {"image_b64": base64.b64encode(_jpeg()).decode(), "points_b64": base64.b64encode(_pcd(10)).decode(),
+         "calibration": EXAMPLE_CALIBRATION}
+    r = client.post("/v1/map/json", json=j, params={"render": "true"})
+    assert r.status_code == 200 and r.json()["rendering_png_b64"]
+    png = base64.b64decode(r.json()["rendering_png_b64"])
+    assert cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR) is not None
+    r = _post(client, format="png")
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+
+
+def test_npy_points_and_zero_points(client):
+    buf = io.BytesIO()
+    np.save(buf, np.zeros((7, 4), np.float32))
+    assert _post(client, points=buf.getvalue()).status_code == 200
+    assert _post(client, points=b"").status_code == 200  # an empty sweep is valid
+
+
+@pytest.mark.parametrize("kind,field", [
+    ("empty_image", "image"), ("corrupt_image", "image"), ("gray_image", "image"),
+    ("ragged_points", "points"), ("nan_points", "points"), ("too_many_points", "points"),
+    ("bad_json", "calibration"), ("missing_intrinsics", "calibration.intrinsics"),
+    ("singular_intrinsics", "calibration.intrinsics"), ("non_rigid", "calibration.cam_to_ego"),
+])
+def test_bad_input_is_4xx_naming_the_field(client, kind, field):
+    calib = dict(EXAMPLE_CALIBRATION)
+    kw = {}
+    if kind == "empty_image":
+        kw["image"] = b""
+    elif kind == "corrupt_image":
+        kw["image"] = b"\xff\xd8not a jpeg at all"
+    elif kind == "gray_image":
+        kw["image"] = cv2.imencode(".png", np.zeros((50, 50), np.uint8))[1].tobytes()
+    elif kind == "ragged_points":
+        kw["points"] = _pcd(10)[:-3]
+    elif kind == "nan_points":
+        kw["points"] = np.full((4, 5), np.nan, np.float32).tobytes()
+    elif kind == "too_many_points":
+        kw["points"] = np.zeros((200_001, 5), np.float32).tobytes()
+    elif kind == "bad_json":
+        kw["calib"] = "{not json"
+    elif kind == "missing_intrinsics":
+        calib.pop("intrinsics")
+    elif kind == "singular_intrinsics":
+        calib["intrinsics"] = [[0, 0, 0], [0, 0, 0], [0, 0, 1]]
+    elif kind == "non_rigid":
+        calib["cam_to_ego"] = [[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]
+    if "calib" not in kw:
+        kw["calib"] = json.dumps(calib)
+    r = _post(client, **kw)
+    assert 400 <= r.status_code < 500, r.text
+    err = r.json()["error"]
+    assert err["field"] == field and err["expected"]
+
+
+def test_missing_part_and_bad_base64_are_4xx(client):
+    r = client.post("/v1/map", files={"image": ("a.jpg", _jpeg(), "image/jpeg")},
+                    data={"calibration": json.dumps(EXAMPLE_CALIBRATION)})
+    assert r.status_code == 422 and r.json()["error"]["field"] == "points"
+    r = client.post("/v1/map/json", json={"image_b64": "***", "points_b64": "", "calibration": {}})
+    assert r.status_code == 400 and r.json()["error"]["field"] == "image_b64"
+
+
+def test_body_over_the_limit_is_413(client):
+    r = _post(client, points=np.zeros((300_000, 5), np.float32).tobytes())  # 6 MB > 4 MiB
+    assert r.status_code == 413 and r.json()["error"]["field"] == "body"
+
+
+def test_health_ready_model_metrics(client):
+    assert client.get("/healthz").json() == {"status": "ok"}
+    assert client.get("/readyz").status_code == 200
+    assert client.get("/v1/model").json() == {"preset": "fake"}
+    _post(client)
+    _post(client, image=b"")
+    text = client.get("/metrics").text
+    assert 'superfusion_requests_total{endpoint="/v1/map",status="200"}' in text
+    assert 'status="400"' in text and "superfusion_stage_seconds_bucket" in text
+
+
+def test_bearer_auth_when_token_set(monkeypatch):
+    monkeypatch.setenv("SUPERFUSION_API_TOKEN", "s3cret")
+    app = create_app(lambda: FakePipeline(), Settings())
+    with TestClient(app) as c:
+        time.sleep(0.05)
+        assert _post(c).status_code == 401
+        assert c.get("/healthz").status_code == 200
+        files = {"image": ("cam.jpg", _jpeg(), "image/jpeg"), "points": ("l.pcd.bin", _pcd(), "x")}
+        r = c.post("/v1/map", files=files, data={"calibration": json.dumps(EXAMPLE_CALIBRATION)},
+                   headers={"Authorization": "Bearer s3cret"})
+        assert r.status_code == 200
+
+
+def test_not_ready_is_503_and_openapi_lists_both_endpoints():
+    import threading
+
+    gate = threading.Event()
+    app = create_app(lambda: (gate.wait(5), FakePipeline())[1], Settings())
+    with TestClient(app) as c:
+        assert c.get("/readyz").status_code == 503
+        assert _post(c).status_code == 503
+        gate.set()
+        paths = c.get("/openapi.json").json()["paths"]
+        assert "/v1/map" in paths and "/v1/map/json" in paths
