@@ -1,0 +1,27 @@
+# The serving image: runtime + postprocess + service, no torch.
+#   docker build -t superfusion .
+#   docker run -p 8000:8000 superfusion
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1
+
+WORKDIR /app
+COPY pyproject.toml README.md ./
+COPY runtime runtime
+COPY postprocess postprocess
+COPY datasets datasets
+COPY evaluation evaluation
+COPY export export
+COPY service service
+COPY cli cli
+RUN pip install ".[serve]" && pip check && python -c "import sys, superfusion.service.main; assert 'torch' not in sys.modules"
+
+COPY models models
+RUN useradd --create-home --uid 10001 superfusion && chown -R superfusion /app
+USER superfusion
+
+ENV SUPERFUSION_MODEL=/app/models/superfusion-small.onnx
+EXPOSE 8000
+HEALTHCHECK --interval=30s --timeout=5s --start-period=30s --retries=3 \
+  CMD python -c "import urllib.request, sys; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=4).status == 200 else 1)"
+CMD ["sh", "-c", "superfusion serve --model \"$SUPERFUSION_MODEL\" --host 0.0.0.0 --port 8000 --workers ${WORKERS:-1} --threads ${THREADS:-2}"]

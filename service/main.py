@@ -1,0 +1,38 @@
+"""The app as uvicorn builds it in each worker process (settings from the environment,
+which ``superfusion serve`` sets from its flags)."""
+from __future__ import annotations
+
+import os
+
+from .app import create_app
+from .pipeline import MapPipeline
+from .settings import Settings
+
+
+def settings_from_env() -> Settings:
+    s = Settings()
+    s.model_path = os.environ.get("SUPERFUSION_MODEL", "")
+    s.threads = int(os.environ.get("SUPERFUSION_THREADS", "1"))
+    s.max_concurrency = int(os.environ.get("SUPERFUSION_MAX_CONCURRENCY", "2"))
+    s.max_queue = int(os.environ.get("SUPERFUSION_MAX_QUEUE", "32"))
+    return s
+
+
+def app_from_env():
+    """uvicorn factory: ``uvicorn --factory superfusion.service.main:app_from_env``."""
+    settings = settings_from_env()
+    holder = {}
+
+    def load() -> MapPipeline:
+        from superfusion.runtime.engine import Engine
+
+        engine = Engine(settings.model_path, threads=settings.threads)
+        engine.warmup()
+        holder["engine"] = engine
+        return MapPipeline(engine)
+
+    def info() -> dict:
+        e = holder.get("engine")
+        return {} if e is None else {"path": settings.model_path, "sha256": e.sha256, "metadata": e.metadata}
+
+    return create_app(load, settings, model_info=info)
