@@ -1,0 +1,334 @@
+"""The nuScenes-format reader: every consumer reads real nuScenes and the simulator's
+output through this one class (format: REFERENCE.md section 2).
+
+Only the format is assumed, not the devkit. Tables are loaded lazily from
+``<dataroot>/<version>/<table>.json``; sensor files are read on demand.
+
+Frames returned by ``NuScenesReader.frame``:
+- image: CAM_FRONT key frame, RGB uint8 at its native size;
+- points: LIDAR_TOP key frame plus up to ``sweeps`` previous sweeps, all moved into the
+  KEY frame's ego frame (``points_frame="ego"``): sweep -> its ego -> global -> key ego.
+  Columns x, y, z (metres), intensity, dt (seconds the sweep is older than the key frame);
+- calibration: CAM_FRONT intrinsics; ``cam_to_ego`` maps the camera into the key LiDAR
+  frame's ego frame (the ego motion between the camera and LiDAR timestamps folded in,
+  as the devkit does when it projects points); ``lidar_to_ego`` from calibrated_sensor;
+- ego_pose: 4x4 ego -> global of the LIDAR_TOP key frame; timestamp: the sample's (us).
+"""
+from __future__ import annotations
+
+import json
+from functools import cached_property
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from superfusion.runtime.errors import DatasetError
+from superfusion.runtime.geometry import invert_transform, make_transform, transform_points
+from superfusion.runtime.types import Calibration, Frame, MapElement
+
+from .map_expansion import DEFAULT_PATCH, MapExpansion, map_path
+from .splits import load_split_file, split_scenes
+
+TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor",
+          "ego_pose", "log", "scene", "sample", "sample_data", "sample_annotation", "map")
+
+#: (table, field) -> referenced table, for ``check_integrity``; "" means "no reference".
+REFERENCES = {
+    ("calibrated_sensor", "sensor_token"): "sensor",
+    ("scene", "log_token"): "log",
+    ("scene", "first_sample_token"): "sample",
+    ("scene", "last_sample_token"): "sample",
+    ("sample", "scene_token"): "scene",
+    ("sample", "prev"): "sample",
+    ("sample", "next"): "sample",
+    ("sample_data", "sample_token"): "sample",
+    ("sample_data", "ego_pose_token"): "ego_pose",
+    ("sample_data", "calibrated_sensor_token"): "calibrated_sensor",
+    ("sample_data", "prev"): "sample_data",
+    ("sample_data", "next"): "sample_data",
+    ("sample_annotation", "sample_token"): "sample",
+    ("sample_annotation", "instance_token"): "instance",
+    ("sample_annotation", "visibility_token"): "visibility",
+    ("sample_annotation", "attribute_tokens"): "attribute",
+    ("sample_annotation", "prev"): "sample_annotation",
+    ("sample_annotation", "next"): "sample_annotation",
+    ("instance", "category_token"): "category",
+    ("instance", "first_annotation_token"): "sample_annotation",
+    ("instance", "last_annotation_token"): "sample_annotation",
+    ("map", "log_tokens"): "log",
+}
+
+CAMERA = "CAM_FRONT"
+LIDAR = "LIDAR_TOP"
+
+
+def pose_matrix(record: dict) -> np.ndarray:
+    """4x4 transform of a calibrated_sensor (sensor -> ego) or ego_pose (ego -> global) record."""
+    return make_transform(np.asarray(record["rotation"], dtype=np.float64), record["translation"])
+
+
+def load_pcd_bin(path: str | Path, columns: int = 5) -> np.ndarray:
+    """A nuScenes ``.pcd.bin``: float32 (N, 5) [x, y, z, intensity, ring], sensor frame."""
+    p = Path(path)
+    if not p.is_file():
+        raise DatasetError(f"LiDAR file not found: {p}")
+    raw = np.fromfile(p, dtype=np.float32)
+    if raw.size % columns:
+        raise DatasetError(f"LiDAR file {p}: {raw.size} floats is not a multiple of {columns} columns")
+    return raw.reshape(-1, columns)
+
+
+def load_image(path: str | Path) -> np.ndarray:
+    """An image file as RGB uint8 (H, W, 3)."""
+    p = Path(path)
+    if not p.is_file():
+        raise DatasetError(f"camera image not found: {p}")
+    bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise DatasetError(f"camera image {p} could not be decoded")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+class NuScenesReader:
+    """Reads a nuScenes-format ``dataroot`` (with ``<dataroot>/<version>/*.json``)."""
+
+    def __init__(self, dataroot: str | Path, version: str = "v1.0-mini"):
+        self.dataroot = Path(dataroot)
+        self.version = version
+        if not self.dataroot.is_dir():
+            raise DatasetError(f"dataroot not found: {self.dataroot}")
+        self.table_dir = self.dataroot / version
+        if not self.table_dir.is_dir():
+            found = sorted(p.name for p in self.dataroot.iterdir() if p.is_dir() and p.name.startswith("v1.0"))
+            raise DatasetError(f"version folder not found: {self.table_dir} (versions here: {found or 'none'})")
+        self._tables: dict[str, list[dict]] = {}
+        self._index: dict[str, dict[str, dict]] = {}
+        self._maps: dict[str, MapExpansion] = {}
+
+    # -- tables ---------------------------------------------------------------------
+    def table(self, name: str) -> list[dict]:
+        """All records of a table (loaded once)."""
+        if name not in self._tables:
+            path = self.table_dir / f"{name}.json"
+            if not path.is_file():
+                raise DatasetError(f"table file not found: {path}")
+            try:
+                with open(path) as f:
+                    recs = json.load(f)
+            except (OSError, json.JSONDecodeError) as e:
+                raise DatasetError(f"table file {path} is not readable JSON: {e}") from None
+            if not isinstance(recs, list):
+                raise DatasetError(f"table file {path}: expected a JSON list of records")
+            self._tables[name] = recs
+        return self._tables[name]
+
+    def get(self, name: str, token: str) -> dict:
+        """The record of ``token`` in table ``name``; DatasetError naming the token if unknown."""
+        if name not in self._index:
+            self._index[name] = {r["token"]: r for r in self.table(name)}
+        rec = self._index[name].get(token)
+        if rec is None:
+            raise DatasetError(f"unknown {name} token '{token}' in {self.table_dir / (name + '.json')}")
+        return rec
+
+    @cached_property
+    def _channel_of_calib(self) -> dict[str, str]:
+        sensors = {s["token"]: s["channel"] for s in self.table("sensor")}
+        return {c["token"]: sensors.get(c["sensor_token"], "") for c in self.table("calibrated_sensor")}
+
+    @cached_property
+    def _key_data(self) -> dict[str, dict[str, str]]:
+        """sample token -> {channel: key-frame sample_data token}."""
+        out: dict[str, dict[str, str]] = {}
+        chan = self._channel_of_calib
+        for sd in self.table("sample_data"):
+            if sd.get("is_key_frame", False):
+                out.setdefault(sd["sample_token"], {})[chan.get(sd["calibrated_sensor_token"], "")] = sd["token"]
+        return out
+
+    def channel(self, sample_data_token: str) -> str:
+        """Sensor channel (e.g. LIDAR_TOP) of a sample_data record."""
+        sd = self.get("sample_data", sample_data_token)
+        return self._channel_of_calib.get(sd["calibrated_sensor_token"], "")
+
+    def key_sample_data(self, sample_token: str, channel: str) -> dict:
+        """The key-frame sample_data record of ``channel`` in a sample."""
+        self.get("sample", sample_token)
+        token = self._key_data.get(sample_token, {}).get(channel)
+        if token is None:
+            raise DatasetError(f"sample '{sample_token}' has no key-frame {channel} sample_data")
+        return self.get("sample_data", token)
+
+    def path(self, sample_data: dict) -> Path:
+        """Absolute path of a sample_data record's file."""
+        return self.dataroot / sample_data["filename"]
+
+    # -- scenes and samples ----------------------------------------------------------------
+    def scenes(self) -> list[str]:
+        """Scene names in table order."""
+        return [s["name"] for s in self.table("scene")]
+
+    @cached_property
+    def _scene_by_name(self) -> dict[str, dict]:
+        return {s["name"]: s for s in self.table("scene")}
+
+    def scene_samples(self, scene: str) -> list[str]:
+        """Sample tokens of a scene, in time order (following ``first_sample_token``/``next``)."""
+        rec = self._scene_by_name.get(scene)
+        if rec is None:
+            raise DatasetError(f"unknown scene '{scene}' in {self.table_dir} (scenes: {', '.join(self.scenes()[:10])}...)")
+        out, tok = [], rec["first_sample_token"]
+        seen = set()
+        while tok and tok not in seen:
+            seen.add(tok)
+            out.append(tok)
+            tok = self.get("sample", tok).get("next", "")
+        return out
+
+    def sample_tokens(self, scene: str | None = None, split: str | None = None,
+                      scenes: list[str] | None = None) -> list[str]:
+        """Sample tokens in scene order, then time order.
+
+        ``scene``: one scene name; ``split``: an official split name (see datasets.splits)
+        or a path to a text file of scene names; ``scenes``: a custom list of scene names.
+        With none of them, every sample of every scene. Split scenes absent from this
+        dataset are skipped (a split with none of its scenes here is an error)."""
+        if sum(x is not None for x in (scene, split, scenes)) > 1:
+            raise DatasetError("sample_tokens: give at most one of scene, split, scenes")
+        if scene is not None:
+            names = [scene]
+        elif scenes is not None:
+            names = list(scenes)
+        elif split is not None:
+            wanted = load_split_file(split) if Path(split).suffix in (".txt", ".lst") else split_scenes(split)
+            names = [n for n in wanted if n in self._scene_by_name]
+            if not names:
+                raise DatasetError(f"split '{split}': none of its {len(wanted)} scenes is in {self.table_dir}")
+        else:
+            names = self.scenes()
+        return [t for n in names for t in self.scene_samples(n)]
+
+    def scene_of(self, sample_token: str) -> dict:
+        return self.get("scene", self.get("sample", sample_token)["scene_token"])
+
+    def location(self, sample_token: str) -> str:
+        """Map location (e.g. 'boston-seaport') of a sample's log."""
+        return self.get("log", self.scene_of(sample_token)["log_token"])["location"]
+
+    # -- sensors ------------------------------------------------------------------------
+    def ego_pose(self, sample_data: dict) -> np.ndarray:
+        """4x4 ego -> global at a sample_data record's timestamp."""
+        return pose_matrix(self.get("ego_pose", sample_data["ego_pose_token"]))
+
+    def sensor_to_ego(self, sample_data: dict) -> np.ndarray:
+        """4x4 sensor -> ego of a sample_data record (its calibrated_sensor)."""
+        return pose_matrix(self.get("calibrated_sensor", sample_data["calibrated_sensor_token"]))
+
+    def lidar_sweeps(self, sample_token: str, sweeps: int = 0) -> list[dict]:
+        """The key LIDAR_TOP sample_data and up to ``sweeps`` previous ones, newest first."""
+        if sweeps < 0:
+            raise DatasetError(f"sweeps: expected >= 0, got {sweeps}")
+        sd = self.key_sample_data(sample_token, LIDAR)
+        out = [sd]
+        while len(out) <= sweeps and out[-1].get("prev"):
+            out.append(self.get("sample_data", out[-1]["prev"]))
+        return out
+
+    def points(self, sample_token: str, sweeps: int = 0) -> np.ndarray:
+        """LiDAR points (N, 5) float32 [x, y, z, intensity, dt] in the KEY frame's ego frame."""
+        records = self.lidar_sweeps(sample_token, sweeps)
+        key = records[0]
+        global_to_key = invert_transform(self.ego_pose(key))
+        chunks = []
+        for sd in records:
+            raw = load_pcd_bin(self.path(sd))
+            T = global_to_key @ self.ego_pose(sd) @ self.sensor_to_ego(sd)
+            pts = np.empty((len(raw), 5), np.float32)
+            pts[:, :3] = transform_points(T, raw[:, :3].astype(np.float64))
+            pts[:, 3] = raw[:, 3]
+            pts[:, 4] = (key["timestamp"] - sd["timestamp"]) * 1e-6
+            chunks.append(pts)
+        return np.concatenate(chunks, axis=0)
+
+    def calibration(self, sample_token: str) -> Calibration:
+        """CAM_FRONT intrinsics and camera/LiDAR -> key-LiDAR-ego transforms of a sample."""
+        cam = self.key_sample_data(sample_token, CAMERA)
+        lidar = self.key_sample_data(sample_token, LIDAR)
+        calib = self.get("calibrated_sensor", cam["calibrated_sensor_token"])
+        K = np.asarray(calib.get("camera_intrinsic") or [], dtype=np.float64)
+        if K.shape != (3, 3):
+            raise DatasetError(f"calibrated_sensor '{calib['token']}' ({CAMERA}) has no 3x3 camera_intrinsic")
+        cam_to_ego = invert_transform(self.ego_pose(lidar)) @ self.ego_pose(cam) @ pose_matrix(calib)
+        size = (int(cam.get("width") or 0), int(cam.get("height") or 0))
+        return Calibration(K, cam_to_ego, self.sensor_to_ego(lidar), size)
+
+    def frame(self, sample_token: str, sweeps: int = 0) -> Frame:
+        """One sample as a ``Frame`` (see the module docstring for frames and units)."""
+        sample = self.get("sample", sample_token)
+        cam = self.key_sample_data(sample_token, CAMERA)
+        image = load_image(self.path(cam))
+        calib = self.calibration(sample_token)
+        calib.image_size = (image.shape[1], image.shape[0])
+        lidar = self.key_sample_data(sample_token, LIDAR)
+        return Frame(
+            image=image,
+            points=self.points(sample_token, sweeps),
+            calibration=calib,
+            points_frame="ego",
+            ego_pose=self.ego_pose(lidar),
+            token=sample_token,
+            timestamp=int(sample["timestamp"]),
+            scene=self.scene_of(sample_token)["name"],
+        )
+
+    # -- map ----------------------------------------------------------------------------
+    def map_expansion(self, location: str) -> MapExpansion:
+        """The map expansion of a location (loaded once)."""
+        if location not in self._maps:
+            self._maps[location] = MapExpansion(map_path(self.dataroot, location))
+        return self._maps[location]
+
+    def map_elements(self, sample_token: str, patch=DEFAULT_PATCH) -> list[MapElement]:
+        """Vector map elements in EGO metres around the sample's LIDAR_TOP ego pose."""
+        lidar = self.key_sample_data(sample_token, LIDAR)
+        return self.map_expansion(self.location(sample_token)).elements_in_patch(self.ego_pose(lidar), patch)
+
+    # -- checks ---------------------------------------------------------------------------
+    def check_integrity(self, files: bool = True) -> list[str]:
+        """Problems found (empty list = consistent): missing tables, dangling tokens, logs
+        in no map record, missing map PNGs and (``files``) missing sensor files."""
+        problems = []
+        for name in TABLES:
+            try:
+                self.table(name)
+            except DatasetError as e:
+                problems.append(str(e))
+        if problems:
+            return problems
+        tokens = {name: {r["token"] for r in self.table(name)} for name in TABLES}
+        for (name, fld), target in REFERENCES.items():
+            for r in self.table(name):
+                v = r.get(fld, "")
+                for t in (v if isinstance(v, list) else [v]):
+                    if t and t not in tokens[target]:
+                        problems.append(f"{name} '{r['token']}': {fld} '{t}' is not in {target}")
+        if not self.table("map"):
+            problems.append("map table is empty")
+        mapped = {t for m in self.table("map") for t in m.get("log_tokens", [])}
+        for lg in self.table("log"):
+            if lg["token"] not in mapped:
+                problems.append(f"log '{lg['token']}' is in no map record's log_tokens")
+        for m in self.table("map"):
+            if not (self.dataroot / m.get("filename", "")).is_file():
+                problems.append(f"map '{m['token']}': file {self.dataroot / m.get('filename', '')} not found")
+        for s in self.table("sample"):
+            if s["token"] in self._key_data and LIDAR in self._key_data[s["token"]]:
+                sd = self.get("sample_data", self._key_data[s["token"]][LIDAR])
+                if sd["timestamp"] != s["timestamp"]:
+                    problems.append(f"sample '{s['token']}': timestamp differs from its LIDAR_TOP key frame")
+        if files:
+            for sd in self.table("sample_data"):
+                if not self.path(sd).is_file():
+                    problems.append(f"sample_data '{sd['token']}': file {self.path(sd)} not found")
+        return problems
