@@ -1,0 +1,514 @@
+"""Procedural driving world of one simulated scene (scene-local frame, metres).
+
+The world lives in a scene-local 2D frame (x east, y north, z up, ground at z = 0); the
+writer adds ``World.origin`` to put it into the location's global map frame. A world is
+a main road (the ego's route: straights and arcs) plus perpendicular cross roads that
+make T and 4-way intersections, with everything derived from those centrelines:
+drivable area, lanes, medians, sidewalks, painted markings (as quads), ped crossings,
+stop lines, and the static (buildings, trees, poles) and dynamic (vehicles) objects.
+Traffic drives on the right. Everything is drawn from ``numpy.random.Generator`` only,
+so a world is deterministic for its seed.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import shapely
+from shapely.geometry import LineString, MultiPolygon, Polygon
+from shapely.ops import unary_union
+
+#: Sampling step of centrelines (metres).
+STEP = 0.5
+#: Dash pattern of lane dividers: painted length, gap (metres).
+DASH_ON, DASH_OFF = 3.0, 6.0
+LINE_W = 0.15  # painted line width (m)
+
+# paint colour ids
+WHITE, YELLOW = 0, 1
+
+
+@dataclass
+class Road:
+    """A road: dense centreline (N, 2) with heading (N,) and arclength (N,), and its
+    cross-section. Offsets are metres to the LEFT of the centreline direction; the
+    ``n_fwd`` lanes driving along the centreline are on the right (negative offsets)."""
+
+    center: np.ndarray
+    heading: np.ndarray
+    s: np.ndarray
+    n_fwd: int
+    n_bwd: int
+    lane_w: float
+    divider: str  # "double_yellow" | "solid_yellow" | "median"
+    median_w: float
+    parking_w: float
+    sidewalk_w: float
+    straights: list = field(default_factory=list)  # (s0, s1) straight intervals
+
+    @property
+    def half_median(self) -> float:
+        return self.median_w / 2 if self.divider == "median" else 0.0
+
+    @property
+    def right_edge(self) -> float:
+        return -(self.half_median + self.n_fwd * self.lane_w + self.parking_w)
+
+    @property
+    def left_edge(self) -> float:
+        return self.half_median + self.n_bwd * self.lane_w + self.parking_w
+
+    def lane_offset(self, lane: int) -> float:
+        """Centre offset of lane ``lane``: 0..n_fwd-1 forward (right), -1..-n_bwd backward."""
+        if lane >= 0:
+            return -(self.half_median + (lane + 0.5) * self.lane_w)
+        return self.half_median + (-lane - 0.5) * self.lane_w
+
+    def offset_line(self, d: float, s0: float | None = None, s1: float | None = None) -> np.ndarray:
+        """Points (K, 2) of the line ``d`` metres left of the centreline, s in [s0, s1]."""
+        if s0 is None and s1 is None:
+            h = self.heading
+            return self.center + d * np.stack([-np.sin(h), np.cos(h)], 1)
+        s0 = self.s[0] if s0 is None else max(float(s0), self.s[0])
+        s1 = self.s[-1] if s1 is None else min(float(s1), self.s[-1])
+        inner = self.s[(self.s > s0) & (self.s < s1)]
+        return self.pose_at(np.concatenate([[s0], inner, [s1]]), d)[:, :2]
+
+    def pose_at(self, s, d: float = 0.0) -> np.ndarray:
+        """(x, y, heading) at arclength(s) ``s`` (scalar or array), offset ``d`` left."""
+        s = np.clip(np.asarray(s, dtype=np.float64), self.s[0], self.s[-1])
+        x = np.interp(s, self.s, self.center[:, 0])
+        y = np.interp(s, self.s, self.center[:, 1])
+        h = np.interp(s, self.s, np.unwrap(self.heading))
+        return np.stack([x - d * np.sin(h), y + d * np.cos(h), h], -1)
+
+    def strip(self, d0: float, d1: float, s0=None, s1=None) -> Polygon:
+        a = self.offset_line(d0, s0, s1)
+        b = self.offset_line(d1, s0, s1)
+        return Polygon(np.vstack([a, b[::-1]])).buffer(0)
+
+
+def _dense_path(start: np.ndarray, heading0: float, pieces: list[tuple[float, float]]):
+    """Integrate (length, curvature) pieces into a dense centreline sampled every STEP m."""
+    ks = np.concatenate([np.full(max(int(round(L / STEP)), 1), k) for L, k in pieces])
+    h = heading0 + np.concatenate([[0.0], np.cumsum(ks * STEP)])
+    hm = (h[:-1] + h[1:]) / 2
+    steps = STEP * np.stack([np.cos(hm), np.sin(hm)], 1)
+    pts = start + np.vstack([[0, 0], np.cumsum(steps, 0)])
+    return pts, h, np.arange(len(pts)) * STEP
+
+
+def _quads_along(pts: np.ndarray, width: float, keep: np.ndarray | None = None) -> np.ndarray:
+    """Quads (Q, 4, 2) painting a line of ``width`` along polyline ``pts``; ``keep`` (N-1,)
+    selects the segments painted."""
+    if len(pts) < 2:
+        return np.zeros((0, 4, 2))
+    d = np.diff(pts, axis=0)
+    n = np.stack([-d[:, 1], d[:, 0]], 1) / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    # extend each segment slightly so curved lines have no cracks
+    a = pts[:-1] - d * 0.02
+    b = pts[1:] + d * 0.02
+    w = width / 2
+    q = np.stack([a + w * n, b + w * n, b - w * n, a - w * n], 1)
+    return q if keep is None else q[keep]
+
+
+@dataclass
+class Vehicle:
+    """A vehicle on ``road`` lane ``lane``: moving at arclength s(t) = s0 + v t (forward lanes)
+    or s0 - v t (backward lanes), or following the ego at a fixed gap; static if v == 0."""
+
+    road: int
+    offset: float
+    s0: float
+    v: float
+    yaw_sign: int  # +1 along the centreline, -1 against
+    size: tuple  # (length, width, height)
+    color: tuple  # RGB 0-255
+    follow_gap: float | None = None
+
+
+@dataclass
+class World:
+    """All geometry of one scene in the scene-local frame (see module doc)."""
+
+    seed: int
+    roads: list
+    curb_h: float
+    drivable: object
+    medians: list
+    sidewalks: object
+    boxes: list  # intersection boxes (Polygon)
+    clip_zone: object  # where dividers are not painted (boxes + crossings)
+    road_segments: list  # (Polygon, is_intersection)
+    lanes: list  # dicts: polygon, road, lane, center (K, 2) along driving direction
+    lane_dividers: list  # LineString
+    road_dividers: list  # LineString
+    ped_crossings: list  # Polygon
+    stop_lines: list  # Polygon
+    paint: list  # (quads (Q, 4, 2), colour id)
+    buildings: np.ndarray  # (B, 6) cx, cy, yaw, length, width, height
+    building_colors: np.ndarray  # (B, 3)
+    trees: np.ndarray  # (T, 5) x, y, trunk radius, trunk height, canopy radius
+    poles: np.ndarray  # (P, 4) x, y, radius, height
+    vehicles: list
+    ego_lane: int
+    ego_speed: np.ndarray  # (2,) base speed m/s, variation amplitude m/s
+    ego_s0: float
+    bounds: tuple  # (xmin, ymin, xmax, ymax) of everything
+    origin: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    median_grass: bool = True
+
+    # --- ego and traffic motion -------------------------------------------------
+    def ego_s(self, t) -> np.ndarray:
+        """Arclength of the ego along the main road at time ``t`` seconds (array ok)."""
+        v0, amp = self.ego_speed
+        t = np.asarray(t, dtype=np.float64)
+        w = 2 * np.pi / 23.0
+        return self.ego_s0 + v0 * t + amp / w * (1 - np.cos(w * t))
+
+    def ego_pose(self, t) -> np.ndarray:
+        """(x, y, yaw) of the ego (scene-local) at time ``t`` s; yaw along its lane."""
+        road = self.roads[0]
+        return road.pose_at(self.ego_s(t), road.lane_offset(self.ego_lane))
+
+    def vehicle_boxes(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Boxes (V, 7) [x, y, z_bottom, yaw, length, width, height] at time ``t`` s, and
+        their colours (V, 3)."""
+        out, cols = [], []
+        for v in self.vehicles:
+            road = self.roads[v.road]
+            if v.follow_gap is not None:
+                s = self.ego_s(t) + v.follow_gap
+            else:
+                s = v.s0 + v.yaw_sign * v.v * t
+            if s < road.s[0] + 2 or s > road.s[-1] - 2:
+                continue
+            x, y, h = road.pose_at(s, v.offset)
+            yaw = h if v.yaw_sign > 0 else h + np.pi
+            out.append([x, y, 0.0, yaw, *v.size])
+            cols.append(v.color)
+        if not out:
+            return np.zeros((0, 7)), np.zeros((0, 3))
+        return np.asarray(out), np.asarray(cols, dtype=np.float64)
+
+
+def _pieces(rng: np.random.Generator, length: float) -> list[tuple[float, float]]:
+    """Random (length, curvature) pieces: straights and arcs, heading kept within +-60 deg."""
+    pieces = [(float(rng.uniform(70, 110)), 0.0)]
+    total, heading = pieces[0][0], 0.0
+    while total < length:
+        if pieces[-1][1] == 0.0 and rng.random() < 0.6:
+            R = float(rng.uniform(70, 400))
+            ang = np.deg2rad(rng.uniform(12, 45))
+            sign = -np.sign(heading) if abs(heading) > np.deg2rad(25) else rng.choice([-1.0, 1.0])
+            heading += sign * ang
+            pieces.append((R * ang, sign / R))
+            total += R * ang
+        else:
+            L = float(rng.uniform(60, 160))
+            pieces.append((L, 0.0))
+            total += L
+    return pieces
+
+
+def _road(rng, center, heading, s, straights=(), **override) -> Road:
+    n_fwd = int(override.get("n_fwd", rng.choice([1, 1, 2, 2, 2, 3, 3, 4])))
+    n_bwd = int(override.get("n_bwd", max(1, min(4, n_fwd + rng.integers(-1, 2)))))
+    div = override.get("divider", rng.choice(["double_yellow", "solid_yellow", "median"], p=[0.45, 0.25, 0.3]))
+    return Road(
+        center=center, heading=heading, s=s, n_fwd=n_fwd, n_bwd=n_bwd,
+        lane_w=float(override.get("lane_w", rng.uniform(3.0, 3.75))), divider=str(div),
+        median_w=float(rng.uniform(1.5, 4.0)),
+        parking_w=float(override.get("parking_w", rng.choice([0.0, 0.0, 2.4]))),
+        sidewalk_w=float(rng.uniform(2.0, 4.0)), straights=list(straights),
+    )
+
+
+def _zebra(road: Road, s_mid: float, width: float, d0: float, d1: float):
+    """Ped crossing polygon across ``road`` centred at s_mid (``width`` m along the road,
+    from offset d0 to d1) and its zebra bar quads (bars parallel to the traffic)."""
+    poly = road.strip(d0, d1, s_mid - width / 2, s_mid + width / 2)
+    x, y, h = road.pose_at(s_mid)
+    t = np.array([np.cos(h), np.sin(h)])
+    n = np.array([-np.sin(h), np.cos(h)])
+    ds = np.arange(d0 + 0.45, d1 - 0.25, 1.0)
+    c = np.array([x, y]) + ds[:, None] * n
+    hw, hl = 0.25, width / 2 - 0.15
+    bars = np.stack([c + hl * t + hw * n, c - hl * t + hw * n, c - hl * t - hw * n, c + hl * t - hw * n], 1)
+    return poly, bars
+
+
+def generate_world(seed: int, drive_length: float) -> World:
+    """A random world whose main road is long enough for ``drive_length`` metres of ego
+    travel plus 90+ m of look-ahead and 50 m behind. Deterministic for ``seed``."""
+    rng = np.random.default_rng(seed)
+    ego_s0 = 55.0
+    total = ego_s0 + drive_length + 140.0
+    pieces = _pieces(rng, total)
+    heading0 = float(rng.uniform(-np.pi, np.pi))
+    center, heading, s = _dense_path(np.zeros(2), heading0, pieces)
+    straights, acc = [], 0.0
+    for L, k in pieces:
+        if k == 0.0:
+            straights.append((acc, acc + L))
+        acc += L
+    main = _road(rng, center, heading, s, straights)
+    curb_h = float(rng.uniform(0.10, 0.20))
+    roads = [main]
+
+    # --- intersections on straights --------------------------------------------
+    boxes, crossings, stop_lines, crossing_polys = [], [], [], []
+    zebra_quads = []
+    inter_s = []
+    for s0, s1 in straights:
+        if s1 - s0 < 60:
+            continue
+        sc = float(rng.uniform(s0 + 28, s1 - 28))
+        if inter_s and sc - inter_s[-1] < 70:
+            continue
+        if rng.random() < 0.75:
+            inter_s.append(sc)
+    for sc in inter_s:
+        kind = rng.choice(["T_left", "T_right", "4way"], p=[0.3, 0.3, 0.4])
+        x, y, h = main.pose_at(sc)
+        n = np.array([-np.sin(h), np.cos(h)])
+        arm = float(rng.uniform(55, 85))
+        a, b = {"4way": (-arm, arm), "T_left": (0.0, arm), "T_right": (-arm, 0.0)}[str(kind)]
+        p0 = np.array([x, y]) + a * n
+        length = b - a
+        c_center, c_head, c_s = _dense_path(p0, h + np.pi / 2, [(length, 0.0)])
+        cross = _road(rng, c_center, c_head, c_s, [(0.0, length)],
+                      n_fwd=int(rng.choice([1, 1, 2])), divider=rng.choice(["double_yellow", "solid_yellow"]),
+                      parking_w=0.0)
+        cross.n_bwd = cross.n_fwd
+        roads.append(cross)
+        hw = max(cross.left_edge, -cross.right_edge)
+        box = main.strip(main.right_edge, main.left_edge, sc - hw, sc + hw)
+        boxes.append(box)
+        cw = float(rng.uniform(3.0, 4.0))
+        # crossings over the main road on both sides of the box
+        for sgn in (-1, 1):
+            sm = sc + sgn * (hw + 1.0 + cw / 2)
+            poly, bars = _zebra(main, sm, cw, main.right_edge, main.left_edge)
+            crossings.append(poly)
+            zebra_quads.append(bars)
+            crossing_polys.append(poly.buffer(0.6))
+            # stop line of the lanes approaching this side of the intersection
+            s_stop = sm + sgn * (cw / 2 + 1.2)
+            if sgn < 0:  # forward lanes approach from low s
+                sl = main.strip(main.right_edge + main.parking_w, -main.half_median, s_stop - 0.2, s_stop + 0.2)
+            else:
+                sl = main.strip(main.half_median, main.left_edge - main.parking_w, s_stop - 0.2, s_stop + 0.2)
+            stop_lines.append(sl)
+        # crossings over each arm of the cross road, just outside the main road
+        for s_edge, sgn in ((-a + main.right_edge, -1), (-a + main.left_edge, 1)):
+            sm = s_edge + sgn * (1.0 + cw / 2)
+            if cross.s[0] + 5 < sm < cross.s[-1] - 5:
+                poly, bars = _zebra(cross, sm, cw, cross.right_edge, cross.left_edge)
+                crossings.append(poly)
+                zebra_quads.append(bars)
+                crossing_polys.append(poly.buffer(0.6))
+    # mid-block crossings
+    for s0, s1 in straights:
+        if rng.random() < 0.45:
+            sm = float(rng.uniform(s0 + 15, s1 - 15))
+            if all(abs(sm - sc) > 45 for sc in inter_s) and ego_s0 + 10 < sm:
+                cw = float(rng.uniform(3.0, 4.0))
+                poly, bars = _zebra(main, sm, cw, main.right_edge, main.left_edge)
+                crossings.append(poly)
+                zebra_quads.append(bars)
+                crossing_polys.append(poly.buffer(0.6))
+
+    box_union = unary_union(boxes) if boxes else Polygon()
+    clip_zone = unary_union([box_union.buffer(0.8, join_style="mitre"), *crossing_polys])
+
+    # --- surfaces ------------------------------------------------------------
+    road_polys = [r.strip(r.right_edge, r.left_edge) for r in roads]
+    medians = []
+    for r in roads:
+        if r.divider == "median":
+            m = r.strip(-r.half_median, r.half_median).difference(clip_zone.buffer(2.0))
+            medians += [g for g in getattr(m, "geoms", [m]) if g.area > 1.0]
+    median_union = unary_union(medians) if medians else Polygon()
+    surface = unary_union(road_polys)
+    surface = surface.buffer(4.0, join_style="round").buffer(-4.0, join_style="round")  # round corners
+    drivable = surface.difference(median_union)
+    sw = max(r.sidewalk_w for r in roads)
+    sidewalks = surface.buffer(sw, join_style="mitre").difference(surface)
+
+    # road segments: road pieces outside the boxes, and the boxes (intersections)
+    road_segments = []
+    for rp in road_polys:
+        g = rp.difference(box_union).difference(median_union).intersection(drivable)
+        road_segments += [(p, False) for p in getattr(g, "geoms", [g]) if p.area > 5.0]
+    for b in boxes:
+        g = b.intersection(drivable)
+        road_segments += [(p, True) for p in getattr(g, "geoms", [g]) if p.area > 5.0]
+
+    # lanes, dividers, paint
+    lanes, lane_divs, road_divs, paint_w, paint_y = [], [], [], [], []
+    for ri, r in enumerate(roads):
+        for lane in list(range(r.n_fwd)) + [-(k + 1) for k in range(r.n_bwd)]:
+            d = r.lane_offset(lane)
+            g = r.strip(d - r.lane_w / 2, d + r.lane_w / 2).difference(box_union)
+            for p in getattr(g, "geoms", [g]):
+                if p.area < 10.0:
+                    continue
+                c = r.offset_line(d)
+                inside = shapely.contains_xy(p.buffer(0.05), c[:, 0], c[:, 1])
+                c = c[inside]
+                if len(c) < 3:
+                    continue
+                lanes.append({"polygon": p, "road": ri, "lane": lane, "center": c if lane >= 0 else c[::-1],
+                              "offset": d})
+        # lane dividers between same-direction lanes (dashed white)
+        offs = [-(r.half_median + k * r.lane_w) for k in range(1, r.n_fwd)]
+        offs += [r.half_median + k * r.lane_w for k in range(1, r.n_bwd)]
+        for d in offs:
+            pts = r.offset_line(d)
+            g = LineString(pts).difference(clip_zone)
+            lane_divs += [ln for ln in getattr(g, "geoms", [g]) if ln.length > 2.0]
+            mid = (pts[:-1] + pts[1:]) / 2
+            phase = np.mod(r.s[:-1] + 0.25 + seed * 1.7, DASH_ON + DASH_OFF) < DASH_ON
+            keep = phase & ~shapely.contains_xy(clip_zone, mid[:, 0], mid[:, 1])
+            paint_w.append(_quads_along(pts, LINE_W, keep))
+        # road divider (centre, yellow) when there is no median
+        if r.divider != "median":
+            pts = r.offset_line(0.0)
+            g = LineString(pts).difference(clip_zone)
+            road_divs += [ln for ln in getattr(g, "geoms", [g]) if ln.length > 2.0]
+            mid = (pts[:-1] + pts[1:]) / 2
+            keep = ~shapely.contains_xy(clip_zone, mid[:, 0], mid[:, 1])
+            if r.divider == "double_yellow":
+                for dd in (-0.12, 0.12):
+                    paint_y.append(_quads_along(r.offset_line(dd), LINE_W * 0.8, keep))
+            else:
+                paint_y.append(_quads_along(pts, LINE_W * 1.2, keep))
+        # edge line between the traffic lanes and a parking strip
+        if r.parking_w > 0:
+            for d in (r.right_edge + r.parking_w, r.left_edge - r.parking_w):
+                pts = r.offset_line(d)
+                mid = (pts[:-1] + pts[1:]) / 2
+                paint_w.append(_quads_along(pts, LINE_W, ~shapely.contains_xy(clip_zone, mid[:, 0], mid[:, 1])))
+    for sl in stop_lines:
+        rect = np.asarray(sl.minimum_rotated_rectangle.exterior.coords)[:4]
+        paint_w.append(rect[None])
+    paint = [(np.concatenate(paint_w + zebra_quads), WHITE)]
+    if paint_y:
+        paint.append((np.concatenate(paint_y), YELLOW))
+
+    # --- static objects ----------------------------------------------------------
+    keep_out = unary_union([surface.buffer(sw + 0.3), median_union])
+    shapely.prepare(keep_out)
+    blds, bcols, trees, poles = [], [], [], []
+    palette = np.array([[180, 170, 160], [150, 140, 130], [200, 195, 185], [120, 110, 105], [170, 150, 120],
+                        [140, 150, 160], [210, 200, 170], [100, 100, 110]], float)
+    occupied = []
+    for r in roads:
+        for side in (-1, 1):
+            edge = r.right_edge if side < 0 else r.left_edge
+            s_cur = float(r.s[0]) + rng.uniform(0, 10)
+            while s_cur < r.s[-1]:
+                front = float(rng.uniform(8, 30))
+                depth = float(rng.uniform(10, 25))
+                setback = float(rng.uniform(1.0, 8.0))
+                d = edge + side * (r.sidewalk_w + setback + depth / 2)
+                x, y, h = r.pose_at(s_cur + front / 2, d)
+                if rng.random() < 0.8:
+                    hgt = float(rng.choice([rng.uniform(4, 12), rng.uniform(12, 40)], p=[0.7, 0.3]))
+                    c, sn = np.cos(h), np.sin(h)
+                    corners = np.array([[front / 2, depth / 2], [-front / 2, depth / 2], [-front / 2, -depth / 2],
+                                        [front / 2, -depth / 2]]) @ np.array([[c, sn], [-sn, c]]) + [x, y]
+                    fp = Polygon(corners)
+                    if not fp.intersects(keep_out) and not any(fp.intersects(o) for o in occupied[-40:]):
+                        blds.append([x, y, h, front, depth, hgt])
+                        bcols.append(palette[rng.integers(len(palette))] * rng.uniform(0.8, 1.1))
+                        occupied.append(fp.buffer(0.5))
+                s_cur += front + float(rng.uniform(2, 15))
+            # trees and poles on the sidewalk's outer / inner part
+            for s_t in np.arange(r.s[0] + rng.uniform(0, 8), r.s[-1], rng.uniform(8, 16)):
+                if rng.random() < 0.6:
+                    x, y, _ = r.pose_at(s_t, edge + side * r.sidewalk_w * 0.75)
+                    trees.append([x, y, rng.uniform(0.12, 0.25), rng.uniform(1.8, 3.5), rng.uniform(1.5, 3.5)])
+            for s_p in np.arange(r.s[0] + rng.uniform(0, 20), r.s[-1], rng.uniform(25, 40)):
+                x, y, _ = r.pose_at(s_p, edge + side * 0.5)
+                poles.append([x, y, rng.uniform(0.08, 0.15), rng.uniform(5, 9)])
+    trees = np.asarray(trees).reshape(-1, 5)
+    poles = np.asarray(poles).reshape(-1, 4)
+    if len(trees):  # no trees on the road (e.g. where a cross road meets the sidewalk)
+        ok = ~shapely.contains_xy(surface.buffer(1.0), trees[:, 0], trees[:, 1])
+        ok &= ~shapely.contains_xy(clip_zone.buffer(1.0), trees[:, 0], trees[:, 1])
+        trees = trees[ok]
+    if len(poles):
+        poles = poles[~shapely.contains_xy(surface.buffer(0.2), poles[:, 0], poles[:, 1])]
+
+    # --- vehicles --------------------------------------------------------------
+    ego_lane = int(rng.integers(main.n_fwd))
+    ego_speed = np.array([rng.uniform(6.0, 12.0), 0.0])
+    ego_speed[1] = min(ego_speed[0] - 5.0, 15.0 - ego_speed[0], 2.0) * rng.uniform(-1, 1)
+    vehicles = []
+
+    def vsize():
+        if rng.random() < 0.12:
+            return (float(rng.uniform(7, 11)), float(rng.uniform(2.4, 2.6)), float(rng.uniform(2.8, 3.6)))
+        return (float(rng.uniform(4.0, 5.2)), float(rng.uniform(1.75, 2.0)), float(rng.uniform(1.4, 1.9)))
+
+    def vcolor():
+        base = [[220, 220, 225], [30, 30, 35], [120, 120, 125], [160, 20, 25], [20, 40, 120], [190, 190, 180]]
+        return tuple(np.asarray(base[rng.integers(len(base))], float) * rng.uniform(0.85, 1.1))
+
+    for lane in range(main.n_fwd):
+        if lane == ego_lane:
+            if rng.random() < 0.6:
+                vehicles.append(Vehicle(0, main.lane_offset(lane), 0, 0, 1, vsize(), vcolor(),
+                                        follow_gap=float(rng.uniform(14, 45))))
+            continue
+        for _ in range(int(rng.integers(1, 4))):
+            vehicles.append(Vehicle(0, main.lane_offset(lane), float(rng.uniform(ego_s0 - 30, total - 20)),
+                                    float(rng.uniform(5, 14)), 1, vsize(), vcolor()))
+    for k in range(main.n_bwd):
+        for _ in range(int(rng.integers(1, 5))):
+            vehicles.append(Vehicle(0, main.lane_offset(-(k + 1)), float(rng.uniform(ego_s0, total + 100)),
+                                    float(rng.uniform(5, 14)), -1, vsize(), vcolor()))
+    for ri, r in enumerate(roads):
+        if r.parking_w > 0:
+            for d in (r.right_edge + r.parking_w / 2, r.left_edge - r.parking_w / 2):
+                s_cur = float(r.s[0]) + rng.uniform(0, 15)
+                while s_cur < r.s[-1]:
+                    x, y, _ = r.pose_at(s_cur, d)
+                    if rng.random() < 0.5 and not clip_zone.buffer(3.0).contains(shapely.Point(x, y)):
+                        vehicles.append(Vehicle(ri, d, s_cur, 0.0, 1 if d < 0 else -1, vsize()[:1] + (1.85, 1.6),
+                                                vcolor()))
+                    s_cur += float(rng.uniform(6.5, 20))
+        elif ri > 0 and rng.random() < 0.5:  # a car or two waiting on a cross road
+            s_w = float(rng.uniform(r.s[0] + 5, r.s[-1] - 5))
+            x, y, _ = r.pose_at(s_w)
+            if not box_union.buffer(8.0).contains(shapely.Point(x, y)):
+                vehicles.append(Vehicle(ri, r.lane_offset(0), s_w, 0.0, 1, vsize(), vcolor()))
+
+    xmin, ymin, xmax, ymax = sidewalks.bounds
+    if len(blds):
+        b = np.asarray(blds)
+        r_b = np.hypot(b[:, 3], b[:, 4]) / 2
+        xmin, ymin = min(xmin, (b[:, 0] - r_b).min()), min(ymin, (b[:, 1] - r_b).min())
+        xmax, ymax = max(xmax, (b[:, 0] + r_b).max()), max(ymax, (b[:, 1] + r_b).max())
+    return World(
+        seed=seed, roads=roads, curb_h=curb_h, drivable=drivable, medians=medians, sidewalks=sidewalks,
+        boxes=boxes, clip_zone=clip_zone, road_segments=road_segments, lanes=lanes, lane_dividers=lane_divs,
+        road_dividers=road_divs, ped_crossings=crossings, stop_lines=stop_lines, paint=paint,
+        buildings=np.asarray(blds).reshape(-1, 6), building_colors=np.asarray(bcols).reshape(-1, 3),
+        trees=trees, poles=poles, vehicles=vehicles, ego_lane=ego_lane, ego_speed=ego_speed, ego_s0=ego_s0,
+        bounds=(float(xmin), float(ymin), float(xmax), float(ymax)), median_grass=bool(rng.random() < 0.6),
+    )
+
+
+def as_polygons(geom) -> list[Polygon]:
+    """The polygons of a (Multi)Polygon / GeometryCollection."""
+    if geom.is_empty:
+        return []
+    if isinstance(geom, Polygon):
+        return [geom]
+    if isinstance(geom, MultiPolygon):
+        return list(geom.geoms)
+    return [g for g in getattr(geom, "geoms", []) if isinstance(g, Polygon)]
