@@ -1,0 +1,107 @@
+"""Plain-torch ResNet trunks and a DeepLabV3-style ASPP head (torchvision is not usable here).
+
+All convolutions use "same" padding, so a stride-s stage maps a size n to ceil(n / s).
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+def conv_bn_relu(cin: int, cout: int, k: int = 3, stride: int = 1, dilation: int = 1, relu: bool = True) -> nn.Sequential:
+    """k x k conv (same padding, no bias) + BatchNorm (+ ReLU)."""
+    layers = [nn.Conv2d(cin, cout, k, stride, padding=dilation * (k // 2), dilation=dilation, bias=False),
+              nn.BatchNorm2d(cout)]
+    if relu:
+        layers.append(nn.ReLU(inplace=True))
+    return nn.Sequential(*layers)
+
+
+class BasicBlock(nn.Module):
+    expansion = 1
+
+    def __init__(self, cin: int, width: int, stride: int = 1, dilation: int = 1):
+        super().__init__()
+        cout = width * self.expansion
+        self.body = nn.Sequential(conv_bn_relu(cin, width, 3, stride, dilation),
+                                  conv_bn_relu(width, cout, 3, 1, dilation, relu=False))
+        self.skip = (conv_bn_relu(cin, cout, 1, stride, relu=False)
+                     if stride != 1 or cin != cout else nn.Identity())
+
+    def forward(self, x: Tensor) -> Tensor:
+        return F.relu(self.body(x) + self.skip(x))
+
+
+class Bottleneck(nn.Module):
+    expansion = 4
+
+    def __init__(self, cin: int, width: int, stride: int = 1, dilation: int = 1):
+        super().__init__()
+        cout = width * self.expansion
+        self.body = nn.Sequential(conv_bn_relu(cin, width, 1), conv_bn_relu(width, width, 3, stride, dilation),
+                                  conv_bn_relu(width, cout, 1, relu=False))
+        self.skip = (conv_bn_relu(cin, cout, 1, stride, relu=False)
+                     if stride != 1 or cin != cout else nn.Identity())
+
+    def forward(self, x: Tensor) -> Tensor:
+        return F.relu(self.body(x) + self.skip(x))
+
+
+RESNETS = {
+    "resnet18": (BasicBlock, (2, 2, 2, 2)),
+    "resnet34": (BasicBlock, (3, 4, 6, 3)),
+    "resnet50": (Bottleneck, (3, 4, 6, 3)),
+    "resnet101": (Bottleneck, (3, 4, 23, 3)),
+}
+
+
+def make_stage(block, cin: int, width: int, blocks: int, stride: int, dilation: int = 1) -> tuple[nn.Sequential, int]:
+    layers = [block(cin, width, stride, dilation)]
+    cout = width * block.expansion
+    layers += [block(cout, width, 1, dilation) for _ in range(blocks - 1)]
+    return nn.Sequential(*layers), cout
+
+
+class ResNet(nn.Module):
+    """ResNet trunk returning the four stage outputs (strides 4, 8, 16, 32; with
+    ``dilated`` the last two keep stride 8 and dilate by 2 and 4, as DeepLabV3)."""
+
+    def __init__(self, name: str = "resnet18", in_channels: int = 3, width: int = 64, dilated: bool = False):
+        super().__init__()
+        block, counts = RESNETS[name]
+        self.stem = nn.Sequential(conv_bn_relu(in_channels, width, 7, 2), nn.MaxPool2d(3, 2, 1))
+        strides = (1, 2, 1, 1) if dilated else (1, 2, 2, 2)
+        dilations = (1, 1, 2, 4) if dilated else (1, 1, 1, 1)
+        stages, cin, self.channels, self.strides = [], width, [], []
+        total = 4
+        for i, (n, s, d) in enumerate(zip(counts, strides, dilations)):
+            stage, cin = make_stage(block, cin, width * 2 ** i, n, s, d)
+            stages.append(stage)
+            total *= s
+            self.channels.append(cin)
+            self.strides.append(total)
+        self.stages = nn.ModuleList(stages)
+
+    def forward(self, x: Tensor) -> list[Tensor]:
+        x = self.stem(x)
+        outs = []
+        for stage in self.stages:
+            x = stage(x)
+            outs.append(x)
+        return outs
+
+
+class ASPP(nn.Module):
+    """DeepLabV3 atrous spatial pyramid pooling (1x1, three 3x3 atrous, image pooling)."""
+
+    def __init__(self, cin: int, cout: int = 256, rates: tuple[int, ...] = (12, 24, 36)):
+        super().__init__()
+        self.branches = nn.ModuleList([conv_bn_relu(cin, cout, 1)] + [conv_bn_relu(cin, cout, 3, 1, r) for r in rates])
+        self.pool = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Conv2d(cin, cout, 1, bias=False), nn.ReLU(inplace=True))
+        self.project = conv_bn_relu(cout * (len(rates) + 2), cout, 1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        outs = [b(x) for b in self.branches]
+        outs.append(self.pool(x).expand(-1, -1, x.shape[2], x.shape[3]))
+        return self.project(torch.cat(outs, dim=1))

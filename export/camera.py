@@ -1,0 +1,63 @@
+"""Camera branch: RGB (+ sparse LiDAR depth) -> context, depth distribution, LSS lift into BEV.
+
+Data-level fusion: with ``config.depth_prior`` the trunk's first conv takes a 4th
+channel, the sparse LiDAR depth scaled to clip(depth_m / depth_prior_scale, 0, 1)
+(0 = no LiDAR return; the network input is metres, the scaling happens in the graph).
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from superfusion.runtime.config import ModelConfig
+from superfusion.runtime.errors import ConfigError
+
+from .backbones import ASPP, ResNet, conv_bn_relu
+from .pooling import lift_splat
+
+
+class CameraBranch(nn.Module):
+    """image (B, 3, h, w) normalised, sparse depth (B, 1, h, w) metres ->
+    (camera BEV (B, C_F, H, W), depth logits (B, D + 1, h_f, w_f), image tokens or None).
+
+    Context F comes from the trunk stage at ``feature_stride`` (1x1 conv to C_F); the
+    depth head (ASPP or a 3x3 conv on the last stage, upsampled and joined with that
+    stage) predicts D bins + 1 invalid class; softmax over D + 1, invalid dropped,
+    outer product D x F sum-pooled into the BEV cells (``pooling.lift_splat``)."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.depth_prior = cfg.depth_prior
+        self.scale = float(cfg.depth_prior_scale)
+        self.trunk = ResNet(cfg.camera_backbone, 4 if cfg.depth_prior else 3, cfg.camera_width, cfg.camera_dilated)
+        if cfg.feature_stride not in self.trunk.strides:
+            raise ConfigError(f"feature_stride: expected one of the trunk's strides {self.trunk.strides}, got {cfg.feature_stride}")
+        self.feature_stage = self.trunk.strides.index(cfg.feature_stride)
+        c_feat, c_deep = self.trunk.channels[self.feature_stage], self.trunk.channels[-1]
+        self.context = nn.Conv2d(c_feat, cfg.context_channels, 1)
+        a = cfg.aspp_channels
+        self.depth_deep = ASPP(c_deep, a) if cfg.depth_head == "aspp" else conv_bn_relu(c_deep, a, 3)
+        self.depth_out = nn.Sequential(conv_bn_relu(a + c_feat, a, 3), nn.Conv2d(a, cfg.depth_classes, 1))
+        self.tokens = (nn.Conv2d(c_deep, cfg.pred_channels, 1)
+                       if cfg.lidar_prediction and cfg.cross_attention else None)
+        self.H, self.W = cfg.bev_shape
+        self.D = cfg.n_depth_bins
+
+    def forward(self, image: Tensor, sparse_depth: Tensor, depth_index: Tensor, feature_index: Tensor,
+                bounds: Tensor, cell_map: Tensor):
+        x = image
+        if self.depth_prior:
+            x = torch.cat([image, (sparse_depth / self.scale).clamp(0.0, 1.0)], dim=1)
+        feats = self.trunk(x)
+        f, deep = feats[self.feature_stage], feats[-1]
+        ctx = self.context(f)
+        d = self.depth_deep(deep)
+        if d.shape[-2:] != f.shape[-2:]:
+            d = F.interpolate(d, size=f.shape[-2:], mode="bilinear", align_corners=False)
+        depth_logits = self.depth_out(torch.cat([d, f], dim=1))
+        prob = depth_logits.softmax(dim=1)[:, : self.D]
+        bev = lift_splat(prob, ctx, depth_index, feature_index, bounds, cell_map, self.H, self.W)
+        tokens = self.tokens(deep) if self.tokens is not None else None
+        return bev, depth_logits, tokens

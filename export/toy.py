@@ -1,0 +1,126 @@
+"""Toy scenes for tests and smoke runs (numpy only): a flat road with straight or gently
+curved dividers, boundaries and a ped crossing, seen by a front camera and a LiDAR.
+
+Not the project's simulator (``datasets/``): just enough signal, in every modality, for
+a network to learn from in seconds. Everything is in the ego frame (metres).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from superfusion.datasets.rasterize import GTRasters, rasterize
+from superfusion.runtime.config import ModelConfig
+from superfusion.runtime.geometry import euler_to_rot, make_transform
+from superfusion.runtime.types import MapElement
+
+#: camera OpenCV axes (x right, y down, z forward) -> ego axes (x forward, y left, z up)
+CAM_AXES = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+_COLOURS = {1: (255, 255, 255), 2: (255, 230, 0), 3: (200, 60, 60)}
+_INTENSITY = {1: 0.9, 2: 0.7, 3: 0.5}
+
+
+@dataclass
+class ToySample:
+    image: np.ndarray  # (h, w, 3) uint8 at config.image_size
+    K: np.ndarray  # (3, 3) intrinsics of that image
+    cam_to_ego: np.ndarray  # (4, 4)
+    points: np.ndarray  # (N, 5) ego frame [x, y, z, intensity, dt]
+    gt: GTRasters
+    depth_target: np.ndarray  # (h_f, w_f) int64 depth class, n_depth_bins = invalid
+    elements: list
+
+
+def toy_camera(config: ModelConfig, rng: np.random.Generator | None = None, hfov_deg: float = 70.0):
+    """(K, cam_to_ego) of a front camera ~1.6 m high; with ``rng`` its pose is jittered."""
+    w, h = config.image_size
+    f = 0.5 * w / np.tan(np.radians(hfov_deg) / 2)
+    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+    roll = pitch = yaw = 0.0
+    t = np.array([1.5, 0.0, 1.6])
+    if rng is not None:
+        roll, pitch, yaw = rng.normal(0, [0.01, 0.02, 0.03])
+        t = t + rng.normal(0, [0.1, 0.1, 0.05])
+    R = euler_to_rot(roll, pitch, yaw) @ CAM_AXES
+    return K, make_transform(R, t)
+
+
+def toy_elements(rng: np.random.Generator) -> list[MapElement]:
+    """Two road boundaries, one or two dividers, sometimes a ped crossing."""
+    x = np.linspace(0.0, 90.0, 46)
+    bend = rng.uniform(-0.002, 0.002)
+    off = rng.uniform(-3, 3)
+    half = rng.uniform(5.5, 9.0)
+    centre = off + bend * x ** 2
+    els = [MapElement(3, np.c_[x, centre - half]), MapElement(3, np.c_[x, centre + half])]
+    for k in range(rng.integers(1, 3)):
+        y = centre + (0.0 if k == 0 else rng.choice([-1, 1]) * half / 2)
+        els.append(MapElement(1, np.c_[x, y]))
+    if rng.random() < 0.6:
+        xc = rng.uniform(15, 75)
+        c = off + bend * xc ** 2
+        for dx in (0.0, 3.0):
+            els.append(MapElement(2, [[xc + dx, c - half], [xc + dx, c + half]]))
+    return els
+
+
+def _texture(elements, res: float = 0.1):
+    """A (300, 900, 3) ego-frame ground texture at ``res`` m and a class-id map."""
+    H, W = int(30 / res), int(90 / res)
+    tex = np.full((H, W, 3), 60, np.uint8)
+    cls = np.zeros((H, W), np.uint8)
+    for cid in (1, 2, 3):
+        for e in elements:
+            if e.cls != cid:
+                continue
+            uv = np.round(np.c_[e.points[:, 0] / res, (e.points[:, 1] + 15) / res]).astype(np.int32)
+            cv2.polylines(tex, [uv], False, _COLOURS[cid], 4)
+            cv2.polylines(cls, [uv], False, cid, 4)
+    return tex, cls, res
+
+
+def toy_sample(config: ModelConfig, seed: int, n_points: int = 20000, jitter_camera: bool = True) -> ToySample:
+    """One toy frame: camera image, LiDAR points, GT rasters and the depth target."""
+    rng = np.random.default_rng(seed)
+    els = toy_elements(rng)
+    K, T = toy_camera(config, rng if jitter_camera else None)
+    tex, cls, res = _texture(els)
+    # LiDAR: ground points denser near the car, intensity / height by the class below
+    x = 90.0 * rng.random(n_points) ** 1.5
+    y = rng.uniform(-15, 15, n_points)
+    j = np.clip((x / res).astype(int), 0, tex.shape[1] - 1)
+    i = np.clip(((y + 15) / res).astype(int), 0, tex.shape[0] - 1)
+    c = cls[i, j]
+    inten = np.choose(c, [0.1, _INTENSITY[1], _INTENSITY[2], _INTENSITY[3]]) + rng.normal(0, 0.02, n_points)
+    z = np.where(c == 3, 0.15, 0.0) + rng.normal(0, 0.02, n_points)
+    points = np.c_[x, y, z, inten, np.zeros(n_points)].astype(np.float32)
+    # camera: ray-cast every pixel onto the ground plane z = 0
+    w, h = config.image_size
+    uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    rays_cam = np.stack([uu, vv, np.ones_like(uu)], -1) @ np.linalg.inv(K).T
+    rays = rays_cam @ T[:3, :3].T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = -T[2, 3] / rays[..., 2]
+    ground = (rays[..., 2] < -1e-6) & (s > 0)
+    gx = T[0, 3] + s * rays[..., 0]
+    gy = T[1, 3] + s * rays[..., 1]
+    inside = ground & (gx >= 0) & (gx < 90) & (gy >= -15) & (gy < 15)
+    img = np.empty((h, w, 3), np.uint8)
+    img[:] = (120, 170, 230)  # sky
+    img[ground] = (90, 90, 90)
+    ti = np.clip(np.nan_to_num((gy + 15) / res).astype(int), 0, tex.shape[0] - 1)
+    tj = np.clip(np.nan_to_num(gx / res).astype(int), 0, tex.shape[1] - 1)
+    img[inside] = tex[ti[inside], tj[inside]]
+    img = np.clip(img.astype(np.int16) + rng.integers(-8, 9, img.shape), 0, 255).astype(np.uint8)
+    # depth target at the feature resolution: depth along the optical axis of the ground hit
+    st = config.feature_stride
+    hf, wf = config.feature_size
+    cy = np.arange(hf) * st + (st - 1) // 2
+    cx = np.arange(wf) * st + (st - 1) // 2
+    depth = np.where(ground, s * rays_cam[..., 2], np.inf)[np.ix_(cy, cx)]
+    k = np.floor((depth - config.depth_min) / config.depth_step)
+    valid = np.isfinite(k) & (k >= 0) & (k < config.n_depth_bins)
+    depth_target = np.where(valid, np.nan_to_num(k), config.n_depth_bins).astype(np.int64)
+    return ToySample(img, K, T, points, rasterize(els, config.grid), depth_target, els)

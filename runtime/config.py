@@ -1,0 +1,255 @@
+"""The network's configuration: one dataclass, three presets, and the ablation switches.
+
+``ModelConfig`` is plain data (no torch) so that the ONNX runtime can rebuild it from the
+model file's metadata alone (``to_json`` / ``from_json``). Sizes of every layer follow
+from it; nothing in the network is tied to one input size.
+
+Presets:
+- ``paper``: as published (ResNet-101 dilated + ASPP, 704x256 input, 0.15 m, 600x200 BEV).
+- ``small``: the bundled CPU model (ResNet-18-style trunk at reduced width, 352x128 input,
+  0.5 m, 180x60 BEV).
+- ``tiny``: for tests (a training step well under a second).
+
+Variants (baselines and the paper's Table IV ablations), applied with ``with_variant``:
+``superfusion`` (everything on), ``camera_only`` (LSS), ``lidar_only`` (PointPillars),
+``concat`` (HDMapNet / BEVFusion-style concatenation: no depth prior, no depth
+supervision, no LiDAR prediction, no alignment), ``no_depth_supervision``,
+``no_depth_prior``, ``no_lidar_prediction``, ``no_cross_attention``, ``no_bev_alignment``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+
+from .errors import ConfigError
+from .grid import BEVGrid
+
+CONFIG_VERSION = 1
+
+#: Columns of the per-point LiDAR features built by ``runtime.pillars`` (15).
+POINT_FEATURES = (
+    "x", "y", "z", "intensity", "dt", "count",
+    "dx_mean", "dy_mean", "dz_mean", "x_mean", "y_mean", "z_mean",
+    "dx_centre", "dy_centre", "dz_centre",
+)
+
+VARIANTS = (
+    "superfusion", "camera_only", "lidar_only", "concat", "no_depth_supervision",
+    "no_depth_prior", "no_lidar_prediction", "no_cross_attention", "no_bev_alignment",
+)
+
+_BACKBONES = {"resnet18", "resnet34", "resnet50", "resnet101"}
+
+
+@dataclass
+class ModelConfig:
+    """Everything that fixes the network's shapes and behaviour.
+
+    Units: metres for the grid and depths, pixels for image sizes. ``image_size`` is
+    (width, height) of the network input; the camera features are at ``feature_stride``.
+    """
+
+    preset: str = "small"
+    variant: str = "superfusion"
+    # BEV grid (ego frame, DESIGN.md): x forward, y left, one z bin over z_range
+    resolution: float = 0.5
+    x_range: tuple[float, float] = (0.0, 90.0)
+    y_range: tuple[float, float] = (-15.0, 15.0)
+    z_range: tuple[float, float] = (-10.0, 10.0)
+    # camera branch
+    image_size: tuple[int, int] = (352, 128)
+    feature_stride: int = 8
+    camera_backbone: str = "resnet18"
+    camera_width: int = 32  # channels of the trunk's first stage (64 in a standard ResNet)
+    camera_dilated: bool = False  # dilate the last two stages (output stride 8, DeepLabV3)
+    depth_head: str = "conv"  # "aspp" (DeepLabV3 head) or "conv"
+    aspp_channels: int = 256
+    context_channels: int = 64
+    depth_min: float = 2.0
+    depth_max: float = 90.0
+    depth_step: float = 1.0
+    depth_prior_scale: float = 90.0  # 4th image channel = clip(depth_m / scale, 0, 1); 0 = no return
+    # LiDAR branch
+    lidar_sweeps: int = 3
+    lidar_min_distance: float = 2.2  # points closer than this (xy, ego) are dropped
+    pillar_channels: int = 64
+    lidar_channels: tuple[int, int, int] = (32, 64, 128)
+    lidar_out_channels: int = 64
+    # image-guided BEV prediction module
+    pred_channels: int = 128
+    attention_heads: int = 4
+    # BEV decoder (ResNet-18-style trunk) and heads
+    decoder_channels: tuple[int, int, int] = (32, 64, 128)
+    decoder_stem_kernel: int = 3
+    head_up_channels: int = 64  # each head's first up-block (1/2 resolution)
+    head_channels: int = 32  # each head's second up-block (full resolution)
+    num_classes: int = 4
+    embedding_dim: int = 16
+    direction_bins: int = 37
+    # switches
+    use_camera: bool = True
+    use_lidar: bool = True
+    depth_prior: bool = True
+    depth_supervision: bool = True
+    lidar_prediction: bool = True
+    cross_attention: bool = True
+    bev_alignment: bool = True
+    config_version: int = CONFIG_VERSION
+    extra: dict = field(default_factory=dict)  # free-form provenance (training data, commit, ...)
+
+    # ---- derived sizes -------------------------------------------------------------
+    @property
+    def grid(self) -> BEVGrid:
+        return BEVGrid(self.resolution, self.x_range[0], self.x_range[1], self.y_range[0], self.y_range[1])
+
+    @property
+    def bev_shape(self) -> tuple[int, int]:
+        """(H, W) of the BEV rasters: H along y, W along x."""
+        return self.grid.shape
+
+    @property
+    def n_depth_bins(self) -> int:
+        """Depth bins [depth_min + k step, depth_min + (k+1) step); class n_depth_bins = invalid."""
+        return int(round((self.depth_max - self.depth_min) / self.depth_step))
+
+    @property
+    def depth_classes(self) -> int:
+        return self.n_depth_bins + 1
+
+    @property
+    def feature_size(self) -> tuple[int, int]:
+        """(h_f, w_f) of the camera context / depth maps."""
+        w, h = self.image_size
+        return h // self.feature_stride, w // self.feature_stride
+
+    @property
+    def trunk_stride(self) -> int:
+        """Output stride of the camera trunk's last stage."""
+        return 8 if self.camera_dilated else 32
+
+    @property
+    def token_size(self) -> tuple[int, int]:
+        """(h, w) of the image token map (the trunk's last stage) used as attention K/V."""
+        w, h = self.image_size
+        s = self.trunk_stride
+        return -(-h // s), -(-w // s)
+
+    @property
+    def point_features(self) -> int:
+        return len(POINT_FEATURES)
+
+    # ---- checks and (de)serialisation -----------------------------------------------
+    def validate(self) -> "ModelConfig":
+        """Raise ``ConfigError`` naming the first inconsistent field."""
+        if self.variant not in VARIANTS:
+            raise ConfigError(f"variant: expected one of {VARIANTS}, got {self.variant!r}")
+        if self.camera_backbone not in _BACKBONES:
+            raise ConfigError(f"camera_backbone: expected one of {sorted(_BACKBONES)}, got {self.camera_backbone!r}")
+        if self.depth_head not in ("aspp", "conv"):
+            raise ConfigError(f"depth_head: expected 'aspp' or 'conv', got {self.depth_head!r}")
+        if self.feature_stride not in (4, 8, 16):
+            raise ConfigError(f"feature_stride: expected 4, 8 or 16, got {self.feature_stride}")
+        w, h = self.image_size
+        s = max(self.feature_stride, self.trunk_stride)
+        if w <= 0 or h <= 0 or w % s or h % s:
+            raise ConfigError(f"image_size: expected (width, height) divisible by {s}, got {self.image_size}")
+        H, W = self.bev_shape
+        if H < 8 or W < 8 or abs(H * self.resolution - (self.y_range[1] - self.y_range[0])) > 1e-6 \
+                or abs(W * self.resolution - (self.x_range[1] - self.x_range[0])) > 1e-6:
+            raise ConfigError(f"resolution: expected a divisor of the grid extent giving >= 8x8 cells, got {self.resolution}")
+        if self.n_depth_bins < 1 or self.depth_min <= 0:
+            raise ConfigError(f"depth bins: expected 0 < depth_min < depth_max, got {self.depth_min}..{self.depth_max}")
+        if not (self.use_camera or self.use_lidar):
+            raise ConfigError("use_camera / use_lidar: expected at least one sensor")
+        both = self.use_camera and self.use_lidar
+        for name in ("depth_prior", "lidar_prediction", "bev_alignment"):
+            if getattr(self, name) and not both:
+                raise ConfigError(f"{name}: needs both use_camera and use_lidar")
+        if self.depth_supervision and not self.use_camera:
+            raise ConfigError("depth_supervision: needs use_camera")
+        if self.pred_channels % self.attention_heads or self.pred_channels % 4:
+            raise ConfigError(f"pred_channels: expected a multiple of 4 and of attention_heads, got {self.pred_channels}")
+        return self
+
+    def with_variant(self, variant: str) -> "ModelConfig":
+        """A copy with the switches of one baseline / ablation (see module docstring)."""
+        if variant not in VARIANTS:
+            raise ConfigError(f"variant: expected one of {VARIANTS}, got {variant!r}")
+        on = dict(use_camera=True, use_lidar=True, depth_prior=True, depth_supervision=True,
+                  lidar_prediction=True, cross_attention=True, bev_alignment=True)
+        off = {
+            "superfusion": {},
+            "camera_only": dict(use_lidar=False, depth_prior=False, depth_supervision=False,
+                                lidar_prediction=False, bev_alignment=False, cross_attention=False),
+            "lidar_only": dict(use_camera=False, depth_prior=False, depth_supervision=False,
+                               lidar_prediction=False, bev_alignment=False, cross_attention=False),
+            "concat": dict(depth_prior=False, depth_supervision=False, lidar_prediction=False,
+                           bev_alignment=False, cross_attention=False),
+            "no_depth_supervision": dict(depth_supervision=False),
+            "no_depth_prior": dict(depth_prior=False),
+            "no_lidar_prediction": dict(lidar_prediction=False, cross_attention=False),
+            "no_cross_attention": dict(cross_attention=False),
+            "no_bev_alignment": dict(bev_alignment=False),
+        }[variant]
+        on.update(off)
+        return dataclasses.replace(self, variant=variant, **on).validate()
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        names = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - set(names))
+        if unknown:
+            raise ConfigError(f"model config: unknown field(s) {unknown}")
+        if int(d.get("config_version", CONFIG_VERSION)) > CONFIG_VERSION:
+            raise ConfigError(f"config_version: expected <= {CONFIG_VERSION}, got {d['config_version']}")
+        kw = {}
+        for k, v in d.items():
+            default = getattr(cls, k, None) if k != "extra" else None
+            kw[k] = tuple(v) if isinstance(default, tuple) and isinstance(v, (list, tuple)) else v
+        return cls(**kw).validate()
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> "ModelConfig":
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"model config: expected JSON, got {e}") from None
+        if not isinstance(d, dict):
+            raise ConfigError("model config: expected a JSON object")
+        return cls.from_dict(d)
+
+
+def preset(name: str, variant: str = "superfusion", **overrides) -> ModelConfig:
+    """The named preset (``paper``, ``small``, ``tiny``), with a variant and field overrides."""
+    if name == "paper":
+        cfg = ModelConfig(
+            preset="paper", resolution=0.15, image_size=(704, 256), feature_stride=4,
+            camera_backbone="resnet101", camera_width=64, camera_dilated=True, depth_head="aspp",
+            context_channels=64, pillar_channels=64, lidar_channels=(64, 128, 256),
+            lidar_out_channels=128, pred_channels=256, decoder_channels=(64, 128, 256),
+            decoder_stem_kernel=7, head_up_channels=256, head_channels=128,
+        )
+    elif name == "small":
+        cfg = ModelConfig(preset="small")
+    elif name == "tiny":
+        cfg = ModelConfig(
+            preset="tiny", resolution=1.0, image_size=(128, 64), feature_stride=8,
+            camera_backbone="resnet18", camera_width=8, depth_head="conv", aspp_channels=32,
+            context_channels=16, pillar_channels=16, lidar_channels=(16, 16, 32),
+            lidar_out_channels=16, pred_channels=32, decoder_channels=(16, 32, 32),
+            decoder_stem_kernel=3, head_up_channels=16, head_channels=16,
+        )
+    else:
+        raise ConfigError(f"preset: expected 'paper', 'small' or 'tiny', got {name!r}")
+    cfg = cfg.with_variant(variant)
+    if overrides:
+        cfg = ModelConfig.from_dict({**cfg.to_dict(), **overrides})
+    return cfg

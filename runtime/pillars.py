@@ -1,0 +1,103 @@
+"""LiDAR points -> pillars (dynamic voxelisation, no cap per pillar) and the 15 point
+features, per frame, in numpy.
+
+Points are (N, 5) [x, y, z, intensity, dt] in the EGO frame (metres, seconds). Kept
+points (inside the BEV grid and ``z_range``, at least ``lidar_min_distance`` from the
+ego origin in xy) are SORTED by pillar (BEV cell, row-major), so the network's mean per
+pillar is a segment reduction (``export/pooling.py``) with no scatter:
+
+- ``features`` (N', 15) float32, columns ``runtime.config.POINT_FEATURES``: the point,
+  the number of points in its pillar, offsets to the pillar's centroid, the centroid,
+  offsets to the pillar's centre (x, y cell centre; z centre of ``z_range``);
+- ``bounds`` (P + 1,): pillar k holds rows bounds[k]:bounds[k+1];
+- ``cell_map`` (B * H * W,): each BEV cell's pillar, or P where the cell is empty.
+
+N = 0 is fine: zero rows, ``bounds == [0]``, every cell maps to the zero row.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import POINT_FEATURES, ModelConfig
+from .errors import InputError
+
+
+@dataclass
+class PillarIndex:
+    features: np.ndarray
+    bounds: np.ndarray
+    cell_map: np.ndarray
+    batch: int = 1
+
+    @property
+    def n_points(self) -> int:
+        return int(len(self.features))
+
+    @property
+    def n_pillars(self) -> int:
+        return int(len(self.bounds) - 1)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The network inputs, named as the model's forward arguments."""
+        return {"point_features": self.features, "pillar_bounds": self.bounds, "pillar_cell_map": self.cell_map}
+
+
+def pillarize(points_ego: np.ndarray, config: ModelConfig) -> PillarIndex:
+    """Assign ego-frame points (N, 5) to pillars and build their features (see module doc)."""
+    pts = np.asarray(points_ego)
+    if pts.ndim != 2 or pts.shape[1] != 5:
+        raise InputError("points", "an (N, 5) array [x, y, z, intensity, dt] in the ego frame", f"shape {pts.shape}")
+    pts = pts.astype(np.float64)
+    grid = config.grid
+    H, W = grid.shape
+    ok = np.isfinite(pts).all(axis=1)
+    ok &= (pts[:, 2] >= config.z_range[0]) & (pts[:, 2] < config.z_range[1])
+    ok &= np.hypot(pts[:, 0], pts[:, 1]) >= config.lidar_min_distance
+    row, col = grid.cell_index(pts[:, :2])
+    ok &= row >= 0
+    pts, row, col = pts[ok], row[ok], col[ok]
+    cell = (row * W + col).astype(np.int64)
+    order = np.argsort(cell, kind="stable")
+    pts, cell, row, col = pts[order], cell[order], row[order], col[order]
+    n = len(pts)
+    feats = np.zeros((n, len(POINT_FEATURES)), dtype=np.float32)
+    cell_map = np.zeros(H * W, dtype=np.int64)
+    if n == 0:
+        return PillarIndex(feats, np.zeros(1, np.int64), cell_map)
+    starts = np.flatnonzero(np.r_[True, cell[1:] != cell[:-1]])
+    bounds = np.r_[starts, n].astype(np.int64)
+    counts = np.diff(bounds)
+    pillar = np.repeat(np.arange(len(starts)), counts)
+    mean = np.add.reduceat(pts[:, :3], starts, axis=0) / counts[:, None]
+    centre = np.stack([
+        grid.xmin + (col + 0.5) * grid.resolution,
+        grid.ymin + (row + 0.5) * grid.resolution,
+        np.full(n, 0.5 * (config.z_range[0] + config.z_range[1])),
+    ], axis=1)
+    out = np.concatenate([
+        pts[:, :5], counts[pillar, None].astype(np.float64), pts[:, :3] - mean[pillar], mean[pillar],
+        pts[:, :3] - centre,
+    ], axis=1)
+    feats[:] = out
+    cell_map[:] = len(starts)
+    cell_map[cell[starts]] = np.arange(len(starts))
+    return PillarIndex(feats, bounds, cell_map)
+
+
+def batch_pillars(items: list[PillarIndex]) -> PillarIndex:
+    """Concatenate per-sample pillars into one batch; empty cells share the zero row P_total."""
+    if not items:
+        raise InputError("pillar batch", "at least one frame", "an empty list")
+    total_p = sum(it.n_pillars for it in items)
+    bnd, cmap = [np.zeros(1, np.int64)], []
+    n_off = p_off = 0
+    for it in items:
+        bnd.append(it.bounds[1:] + n_off)
+        p = it.n_pillars
+        cmap.append(np.where(it.cell_map < p, it.cell_map + p_off, total_p))
+        n_off += it.n_points
+        p_off += p
+    return PillarIndex(np.concatenate([it.features for it in items]), np.concatenate(bnd),
+                       np.concatenate(cmap), batch=len(items))
