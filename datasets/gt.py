@@ -1,0 +1,57 @@
+"""A sample's training targets in one call (a thin convenience over the reader, the shared
+preprocessing in runtime/, the rasteriser and the depth completion).
+
+SuperFusion's recipe: the network sees the key frame plus 2 earlier sweeps (3 in all) as
+LiDAR input and as the sparse-depth 4th image channel; the depth head is supervised with
+the key frame plus 9 earlier sweeps (10 in all), projected into the resized image,
+completed IP-Basic style and binned at the feature resolution.
+"""
+from __future__ import annotations
+
+from superfusion.runtime.grid import BEVGrid
+from superfusion.runtime.preprocess import camera_inputs, sparse_depth_image
+
+from .depth import complete_depth, depth_bin_target
+from .rasterize import DEFAULT_LINE_WIDTH_M, rasterize
+
+
+def sample_targets(reader, sample_token: str, grid: BEVGrid = BEVGrid(0.15),
+                   image_size: tuple[int, int] = (704, 256), feature_stride: int = 4,
+                   sweeps: int = 2, depth_sweeps: int = 9, complete: bool = True,
+                   dmin: float = 2.0, dmax: float = 90.0, step: float = 1.0,
+                   line_width_m: float = DEFAULT_LINE_WIDTH_M) -> dict:
+    """Inputs and targets of one sample.
+
+    ``reader``: a ``NuScenesReader``; ``image_size`` = (w, h) network input pixels;
+    ``sweeps`` / ``depth_sweeps``: earlier LiDAR sweeps added for the input / the depth target.
+    Returns a dict:
+      frame         runtime.types.Frame (points in the key ego frame, ``sweeps`` sweeps)
+      elements      list[MapElement] in ego metres inside the grid
+      gt            GTRasters on ``grid`` (semantic, instance, direction)
+      image         (h, w, 3) uint8 resized RGB;  intrinsics  (3, 3) for that size
+      sparse_depth  (h, w) float32 metres from the input points (the 4th channel)
+      dense_depth   (h, w) float32 metres, completed from ``depth_sweeps`` sweeps (0 = none)
+      depth_target  (h / stride, w / stride) int64 bins, n_bins = invalid
+    """
+    frame = reader.frame(sample_token, sweeps=sweeps)
+    elements = reader.map_elements(sample_token, patch=(grid.xmin, grid.xmax, grid.ymin, grid.ymax))
+    gt = rasterize(elements, grid, line_width_m)
+    image, K, sparse = camera_inputs(frame, image_size)
+    if depth_sweeps == sweeps:
+        target_sparse = sparse
+    else:
+        pts = reader.points(sample_token, depth_sweeps)
+        target_sparse = sparse_depth_image(pts, K, frame.calibration.cam_to_ego, image_size)
+    dense = complete_depth(target_sparse) if complete else target_sparse
+    w, h = image_size
+    out_size = (w // feature_stride, h // feature_stride)
+    return {
+        "frame": frame,
+        "elements": elements,
+        "gt": gt,
+        "image": image,
+        "intrinsics": K,
+        "sparse_depth": sparse,
+        "dense_depth": dense,
+        "depth_target": depth_bin_target(dense, out_size, dmin, dmax, step),
+    }
