@@ -1,0 +1,204 @@
+"""Velodyne HDL-32E ray casting in a simulated world (vectorised numpy).
+
+32 beams from -30.67 to +10.67 deg (1.333 deg apart), ``N_AZIMUTH`` azimuth steps per
+revolution. Rays are cast from the sensor pose against the ground (asphalt at z = 0,
+everything off the road raised by the curb height, with the curb face in between),
+vehicles and buildings (boxes), poles and tree trunks (vertical cylinders) and tree
+canopies (spheres). Ground returns thin out at grazing incidence (as on the real sensor,
+dense ground coverage ends near 30 m), intensity depends on the material (paint is
+brighter than asphalt), ranges get Gaussian noise. Points come back in the SENSOR frame
+(nuScenes LIDAR_TOP axes: x right, y forward, z up).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .sim_ground import ASPHALT, BUILDING, CURB, GRASS, MEDIAN, SIDEWALK, GroundMap
+from .sim_world import World
+
+N_BEAMS = 32
+N_AZIMUTH = 1080
+ELEVATIONS_DEG = np.linspace(-30.67, 10.67, N_BEAMS)
+MAX_RANGE = 100.0
+MIN_RANGE = 1.0
+RANGE_SIGMA = 0.02
+
+# object material ids (after the ground ones)
+VEHICLE, WALL, POLE, TRUNK, CANOPY = 10, 11, 12, 13, 14
+#: mean intensity (0-255 scale, as nuScenes) and spread per material
+_INTENSITY = {GRASS: (10, 4), ASPHALT: (6, 2.5), SIDEWALK: (22, 6), MEDIAN: (12, 4), CURB: (28, 8),
+              BUILDING: (20, 8), VEHICLE: (18, 12), WALL: (22, 10), POLE: (35, 10), TRUNK: (12, 4),
+              CANOPY: (9, 4)}
+_PAINT_INTENSITY = 60.0
+
+
+def sensor_directions() -> np.ndarray:
+    """Unit ray directions (N_BEAMS, N_AZIMUTH, 3) in the sensor frame; beam 0 lowest."""
+    el = np.deg2rad(ELEVATIONS_DEG)[:, None]
+    az = np.linspace(0, 2 * np.pi, N_AZIMUTH, endpoint=False)[None, :]
+    return np.stack([np.cos(el) * np.cos(az) * np.ones_like(az), np.cos(el) * np.sin(az),
+                     np.sin(el) * np.ones_like(az)], -1)
+
+
+_DIRS = sensor_directions()
+
+
+def _col_window(az_col0: float, a_lo: float, a_hi: float) -> np.ndarray:
+    """Column indices whose world azimuth lies in [a_lo, a_hi] (radians, a_hi - a_lo < pi)."""
+    step = 2 * np.pi / N_AZIMUTH
+    c0 = int(np.floor((a_lo - az_col0) / step)) - 2
+    c1 = int(np.ceil((a_hi - az_col0) / step)) + 2
+    return np.arange(c0, c1 + 1) % N_AZIMUTH
+
+
+def _az_span(o: np.ndarray, pts: np.ndarray) -> tuple[float, float] | None:
+    """Azimuth interval (radians) of points (K, 2) seen from o; None if it contains o."""
+    a = np.arctan2(pts[:, 1] - o[1], pts[:, 0] - o[0])
+    ref = a[0]
+    d = np.angle(np.exp(1j * (a - ref)))
+    if d.max() - d.min() > np.pi * 0.95:
+        return None
+    return ref + d.min(), ref + d.max()
+
+
+def _ray_box(O, D, box):
+    """Entry distances (R,) of rays from O (3,) along D (R, 3) into box [x, y, z0, yaw, l, w, h]."""
+    x, y, z0, yaw, l, w, h = box
+    c, s = np.cos(yaw), np.sin(yaw)
+    ox, oy = O[0] - x, O[1] - y
+    lo = np.array([c * ox + s * oy, -s * ox + c * oy, O[2] - z0])
+    ld = np.stack([c * D[:, 0] + s * D[:, 1], -s * D[:, 0] + c * D[:, 1], D[:, 2]], 1)
+    half = np.array([l / 2, w / 2, h / 2])
+    lo[2] -= h / 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / ld
+        t1 = (-half - lo) * inv
+        t2 = (half - lo) * inv
+    tmin = np.nanmax(np.minimum(t1, t2), axis=1)
+    tmax = np.nanmin(np.maximum(t1, t2), axis=1)
+    hit = (tmax >= tmin) & (tmin > 0)
+    return np.where(hit, tmin, np.inf)
+
+
+def _ray_cylinder(O, D, x, y, r, z0, z1):
+    dx, dy = O[0] - x, O[1] - y
+    a = D[:, 0] ** 2 + D[:, 1] ** 2
+    b = 2 * (dx * D[:, 0] + dy * D[:, 1])
+    c = dx * dx + dy * dy - r * r
+    disc = b * b - 4 * a * c
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = (-b - np.sqrt(disc)) / (2 * a)
+    z = O[2] + t * D[:, 2]
+    ok = (disc >= 0) & (t > 0) & (z >= z0) & (z <= z1)
+    return np.where(ok, t, np.inf)
+
+
+def _ray_sphere(O, D, c3, r):
+    oc = O - c3
+    b = D @ oc
+    c = oc @ oc - r * r
+    disc = b * b - c
+    with np.errstate(invalid="ignore"):
+        t = -b - np.sqrt(disc)
+    return np.where((disc >= 0) & (t > 0), t, np.inf)
+
+
+def cast_sweep(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: float,
+               rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+    """One revolution from the sensor pose ``T_world_sensor`` (4, 4, scene-local) at scene
+    time ``t`` s. Returns points (N, 5) float32 [x, y, z, intensity, ring] in the sensor
+    frame, and stats {"ground": bool mask (N,) of ground returns}."""
+    R, O = T_world_sensor[:3, :3], T_world_sensor[:3, 3]
+    D = _DIRS @ R.T  # (B, A, 3) world directions
+    tbest = np.full((N_BEAMS, N_AZIMUTH), np.inf)
+    mat = np.full((N_BEAMS, N_AZIMUTH), -1, np.int16)
+    paint = np.zeros((N_BEAMS, N_AZIMUTH))
+
+    # --- ground with the curb step ---
+    h = world.curb_h
+    dz = D[..., 2]
+    down = dz < -1e-3
+    with np.errstate(divide="ignore"):
+        t0 = np.where(down, O[2] / -dz, np.inf)
+        t1 = np.where(down, (O[2] - h) / -dz, np.inf)
+    g = down & (t1 < MAX_RANGE + 5)
+    p0 = O[:2] + t0[g][:, None] * D[g][:, :2]
+    p1 = O[:2] + t1[g][:, None] * D[g][:, :2]
+    m0, c0 = ground.lookup(p0[:, 0], p0[:, 1])
+    m1, c1 = ground.lookup(p1[:, 0], p1[:, 1])
+    raised1 = m1 != ASPHALT
+    raised0 = m0 != ASPHALT
+    tg = np.where(raised1, t1[g], np.where(raised0, 0.5 * (t0[g] + t1[g]), t0[g]))
+    mg = np.where(raised1, m1, np.where(raised0, CURB, m0))
+    cg = np.where(raised1 | raised0, 0, c0).astype(np.float64)
+    tbest[g], mat[g], paint[g] = tg, mg, cg
+
+    # --- objects, each tested on the azimuth columns it spans ---
+    az_col0 = float(np.arctan2(D[N_BEAMS // 2, 0, 1], D[N_BEAMS // 2, 0, 0]))
+    boxes, _ = world.vehicle_boxes(t)
+    objs = []
+    if len(world.buildings):
+        b = world.buildings
+        bb = np.column_stack([b[:, 0], b[:, 1], np.full(len(b), h), b[:, 2], b[:, 3], b[:, 4], b[:, 5]])
+        objs += [("box", row, WALL) for row in bb]
+    objs += [("box", row, VEHICLE) for row in boxes]
+    for tr in world.trees:
+        objs.append(("cyl", (tr[0], tr[1], tr[2], h, h + tr[3]), TRUNK))
+        objs.append(("sph", (tr[0], tr[1], h + tr[3] + tr[4] * 0.7, tr[4]), CANOPY))
+    for p in world.poles:
+        objs.append(("cyl", (p[0], p[1], p[2], h, h + p[3]), POLE))
+    for kind, prm, m in objs:
+        if kind == "box":
+            x, y, _, yaw, l, w, _ = prm
+            rad = np.hypot(l, w) / 2
+        else:
+            x, y, rad = prm[0], prm[1], (prm[2] if kind == "cyl" else prm[3])
+        dist = np.hypot(x - O[0], y - O[1])
+        if dist - rad > MAX_RANGE:
+            continue
+        if kind == "box":
+            c, s = np.cos(yaw), np.sin(yaw)
+            corners = np.array([[l, w], [-l, w], [-l, -w], [l, -w]]) / 2 @ np.array([[c, s], [-s, c]]) + [x, y]
+        else:
+            ang = np.arctan2(y - O[1], x - O[0]) + np.pi / 2
+            off = rad * np.array([np.cos(ang), np.sin(ang)])
+            corners = np.array([[x, y] + off, [x, y] - off])
+        span = _az_span(O, corners)
+        cols = np.arange(N_AZIMUTH) if span is None else _col_window(az_col0, *span)
+        Dsub = D[:, cols].reshape(-1, 3)
+        if kind == "box":
+            tt = _ray_box(O, Dsub, prm)
+        elif kind == "cyl":
+            tt = _ray_cylinder(O, Dsub, *prm)
+        else:
+            tt = _ray_sphere(O, Dsub, np.array(prm[:3]), prm[3])
+        tt = tt.reshape(N_BEAMS, -1)
+        cur = tbest[:, cols]
+        better = tt < cur
+        if better.any():
+            bi, ci = np.nonzero(better)
+            tbest[bi, cols[ci]] = tt[bi, ci]
+            mat[bi, cols[ci]] = m
+            paint[bi, cols[ci]] = 0
+
+    # --- returns: range limits, grazing-angle dropout, intensity, noise ---
+    valid = np.isfinite(tbest) & (tbest < MAX_RANGE) & (tbest > MIN_RANGE)
+    ground = (mat >= 0) & (mat < VEHICLE)
+    graze = np.rad2deg(np.arcsin(np.clip(-dz, 0, 1)))  # elevation below the horizon
+    graze = graze + np.where(paint > 128, 0.8, 0.0)  # retro-reflective paint returns from further
+    p_keep = np.where(ground, 1.0 / (1.0 + np.exp(-(graze - 2.8) / 0.35)), 0.97)
+    valid &= rng.random(valid.shape) < p_keep
+    bi, ai = np.nonzero(valid)
+    r = tbest[bi, ai] + rng.normal(0, RANGE_SIGMA, len(bi))
+    m = mat[bi, ai]
+    mean = np.zeros(len(m))
+    sd = np.zeros(len(m))
+    for k, (mu, sig) in _INTENSITY.items():
+        sel = m == k
+        mean[sel], sd[sel] = mu, sig
+    pc = paint[bi, ai] / 255.0
+    mean = mean * (1 - pc) + _PAINT_INTENSITY * pc
+    inten = np.clip(mean + sd * rng.standard_normal(len(m)) * 0.5, 0, 255)
+    xyz = r[:, None] * _DIRS[bi, ai]
+    pts = np.column_stack([xyz, inten, bi]).astype(np.float32)
+    return pts, {"ground": ground[bi, ai]}
