@@ -235,14 +235,19 @@ class NuScenesReader:
             out.append(self.get("sample_data", out[-1]["prev"]))
         return out
 
-    def points(self, sample_token: str, sweeps: int = 0) -> np.ndarray:
-        """LiDAR points (N, 5) float32 [x, y, z, intensity, dt] in the KEY frame's ego frame."""
+    def points(self, sample_token: str, sweeps: int = 0, min_distance: float = 1.0) -> np.ndarray:
+        """LiDAR points (N, 5) float32 [x, y, z, intensity, dt] in the KEY frame's ego frame.
+
+        Points with |x| and |y| both under ``min_distance`` metres in their own sensor frame
+        (returns from the car itself) are dropped, as the devkit does (its default 1 m)."""
         records = self.lidar_sweeps(sample_token, sweeps)
         key = records[0]
         global_to_key = invert_transform(self.ego_pose(key))
         chunks = []
         for sd in records:
             raw = load_pcd_bin(self.path(sd))
+            if min_distance > 0:
+                raw = raw[~((np.abs(raw[:, 0]) < min_distance) & (np.abs(raw[:, 1]) < min_distance))]
             T = global_to_key @ self.ego_pose(sd) @ self.sensor_to_ego(sd)
             pts = np.empty((len(raw), 5), np.float32)
             pts[:, :3] = transform_points(T, raw[:, :3].astype(np.float64))
@@ -263,8 +268,9 @@ class NuScenesReader:
         size = (int(cam.get("width") or 0), int(cam.get("height") or 0))
         return Calibration(K, cam_to_ego, self.sensor_to_ego(lidar), size)
 
-    def frame(self, sample_token: str, sweeps: int = 0) -> Frame:
-        """One sample as a ``Frame`` (see the module docstring for frames and units)."""
+    def frame(self, sample_token: str, sweeps: int = 0, min_distance: float = 1.0) -> Frame:
+        """One sample as a ``Frame`` (see the module docstring for frames and units);
+        ``sweeps`` earlier LiDAR sweeps are added, ``min_distance``: see ``points``."""
         sample = self.get("sample", sample_token)
         cam = self.key_sample_data(sample_token, CAMERA)
         image = load_image(self.path(cam))
@@ -273,7 +279,7 @@ class NuScenesReader:
         lidar = self.key_sample_data(sample_token, LIDAR)
         return Frame(
             image=image,
-            points=self.points(sample_token, sweeps),
+            points=self.points(sample_token, sweeps, min_distance),
             calibration=calib,
             points_frame="ego",
             ego_pose=self.ego_pose(lidar),

@@ -27,7 +27,7 @@ def test_sample_targets_shapes_and_values(data):
     assert t["sparse_depth"].shape == (256, 704) and t["dense_depth"].shape == (256, 704)
     assert t["depth_target"].shape == (64, 176) and t["depth_target"].dtype == np.int64
     assert t["gt"].semantic.shape == g.shape
-    assert len(t["frame"].points) == 2 * len(world.ground_points())
+    assert np.allclose(np.unique(t["frame"].points[:, 4]), [0.0, 0.1])  # key frame + 1 sweep
     # dividers rasterised at their ego offsets (the ego sits on its lane at t = 0)
     for off in world.divider_offsets():
         row = int(g.cell_index(np.array([[45.0, off - world.ego_lateral]]))[0][0])

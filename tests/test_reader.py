@@ -61,7 +61,7 @@ def test_frame_image_calibration_and_pose(data):
 
 def test_key_frame_points_are_the_world_in_the_ego_frame(data):
     _, world, r = data
-    fr = r.frame("sample_0_2", sweeps=0)
+    fr = r.frame("sample_0_2", sweeps=0, min_distance=0)
     pw = world.ground_points()
     want = transform_points(invert_transform(world.pose(1.0)), pw[:, :3])
     assert fr.points.shape == (len(pw), 5) and fr.points.dtype == np.float32
@@ -74,7 +74,7 @@ def test_key_frame_points_are_the_world_in_the_ego_frame(data):
 def test_sweeps_move_into_the_key_frame_ego_frame(data):
     _, world, r = data
     n = len(world.ground_points())
-    fr = r.frame("sample_0_2", sweeps=3)
+    fr = r.frame("sample_0_2", sweeps=3, min_distance=0)
     dts = np.unique(fr.points[:, 4])
     assert np.allclose(dts, [0.0, 0.1, 0.2, 0.3], atol=1e-6)
     assert len(fr.points) == 4 * n
@@ -82,7 +82,7 @@ def test_sweeps_move_into_the_key_frame_ego_frame(data):
     per_sweep = fr.points[:, :3].reshape(4, n, 3)
     assert np.abs(per_sweep - per_sweep[0]).max() < 1e-3
     # asking for more sweeps than exist stops at the first sweep of the scene
-    assert len(r.frame("sample_0_0", sweeps=5).points) == n
+    assert len(r.frame("sample_0_0", sweeps=5, min_distance=0).points) == n
 
 
 def test_lidar_ground_points_project_onto_the_road_in_the_camera(data):
@@ -137,3 +137,14 @@ def test_points_of_a_bad_pcd_file_are_refused(tmp_path):
     np.zeros(7, np.float32).tofile(tmp_path / sd["filename"])
     with pytest.raises(DatasetError, match="multiple of 5"):
         r.frame("sample_0_0")
+
+
+def test_returns_from_the_car_itself_are_dropped_like_the_devkit(tmp_path):
+    write_dataset(tmp_path, samples_per_scene=2, sweeps_between=1)
+    r = NuScenesReader(tmp_path)
+    sd = r.key_sample_data("sample_0_0", "LIDAR_TOP")
+    raw = np.fromfile(tmp_path / sd["filename"], np.float32).reshape(-1, 5)
+    roof = np.array([[0.3, -0.5, -0.2, 1.0, 0.0]], np.float32)  # on the roof, in the sensor frame
+    np.concatenate([raw, roof]).tofile(tmp_path / sd["filename"])
+    assert len(r.frame("sample_0_0").points) == len(raw)
+    assert len(r.frame("sample_0_0", min_distance=0).points) == len(raw) + 1
