@@ -430,7 +430,7 @@ def generate_world(seed: int, drive_length: float) -> World:
             for s_t in np.arange(r.s[0] + rng.uniform(0, 8), r.s[-1], rng.uniform(8, 16)):
                 if rng.random() < 0.6:
                     x, y, _ = r.pose_at(s_t, edge + side * r.sidewalk_w * 0.75)
-                    trees.append([x, y, rng.uniform(0.12, 0.25), rng.uniform(1.8, 3.5), rng.uniform(1.5, 3.5)])
+                    trees.append([x, y, rng.uniform(0.12, 0.22), rng.uniform(1.8, 3.2), rng.uniform(1.2, 2.4)])
             for s_p in np.arange(r.s[0] + rng.uniform(0, 20), r.s[-1], rng.uniform(25, 40)):
                 x, y, _ = r.pose_at(s_p, edge + side * 0.5)
                 poles.append([x, y, rng.uniform(0.08, 0.15), rng.uniform(5, 9)])

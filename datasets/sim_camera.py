@@ -1,0 +1,300 @@
+"""Camera rendering of a simulated world (pinhole, OpenCV axes, RGB uint8).
+
+The ground is drawn by warping top-down rasters (near / mid / far tiers, finer near the
+camera) through the ground-plane homography with 3x vertical supersampling; vertical
+objects (buildings, vehicles, poles, trees) are drawn as shaded polygons in depth order
+(painter's algorithm) after clipping at the near plane; then sky, haze that lowers far
+contrast, exposure, optical blur and sensor noise. Markings stay faintly visible to 90 m.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .sim_ground import ASPHALT, BUILDING, CURB, GRASS, MEDIAN, SIDEWALK, building_corners, draw_ground
+from .sim_world import World
+
+_SS = 2  # vertical supersampling of the ground
+#: ground tiers: (forward from, forward to, half width, metres per pixel)
+_TIERS = ((0.5, 24.0, 16.0, 0.02), (20.0, 62.0, 42.0, 0.045), (58.0, 175.0, 115.0, 0.12))
+
+
+@dataclass
+class Look:
+    """Lighting / weather of a scene (colours linear RGB in [0, 1])."""
+
+    name: str
+    sky_top: np.ndarray
+    sky_horizon: np.ndarray
+    haze: np.ndarray
+    visibility: float  # metres: haze factor 1 - exp(-d / visibility)
+    sun_dir: np.ndarray  # unit vector towards the sun (scene-local)
+    sun: float  # direct light strength
+    ambient: float
+    exposure: float
+    noise: float  # sensor noise sigma (0-255 units)
+
+
+def make_look(weather: str, rng: np.random.Generator) -> Look:
+    """A lighting preset ("clear", "overcast", "dusk") with random variation."""
+    az = rng.uniform(-np.pi, np.pi)
+    el = {"clear": rng.uniform(25, 65), "overcast": 50.0, "dusk": rng.uniform(3, 12)}[weather]
+    el = np.deg2rad(el)
+    sun_dir = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    j = lambda: rng.uniform(0.92, 1.08, 3)  # noqa: E731
+    if weather == "clear":
+        return Look("clear", np.array([0.30, 0.50, 0.85]) * j(), np.array([0.72, 0.80, 0.90]) * j(),
+                    np.array([0.75, 0.80, 0.86]), rng.uniform(350, 700), sun_dir, 0.65, 0.55,
+                    rng.uniform(0.9, 1.1), rng.uniform(1.5, 3.0))
+    if weather == "overcast":
+        return Look("overcast", np.array([0.62, 0.64, 0.67]) * j(), np.array([0.78, 0.79, 0.80]) * j(),
+                    np.array([0.74, 0.75, 0.77]), rng.uniform(220, 400), sun_dir, 0.15, 0.85,
+                    rng.uniform(0.85, 1.0), rng.uniform(2.0, 3.5))
+    if weather == "dusk":
+        return Look("dusk", np.array([0.20, 0.22, 0.42]) * j(), np.array([0.95, 0.60, 0.38]) * j(),
+                    np.array([0.62, 0.50, 0.45]), rng.uniform(260, 500), sun_dir, 0.45, 0.40,
+                    rng.uniform(0.6, 0.8), rng.uniform(3.0, 5.0))
+    raise ValueError(weather)
+
+
+# albedo (RGB) of the ground materials
+_ALBEDO = np.zeros((8, 3), np.float32)
+_ALBEDO[GRASS] = (0.20, 0.30, 0.12)
+_ALBEDO[ASPHALT] = (0.25, 0.25, 0.26)
+_ALBEDO[SIDEWALK] = (0.55, 0.54, 0.51)
+_ALBEDO[MEDIAN] = (0.24, 0.34, 0.14)
+_ALBEDO[CURB] = (0.66, 0.66, 0.63)
+_ALBEDO[BUILDING] = (0.4, 0.4, 0.4)
+_WHITE = np.array([0.86, 0.86, 0.84], np.float32)
+_YELLOW = np.array([0.86, 0.66, 0.16], np.float32)
+
+
+class TextureMap:
+    """Scene-wide low-frequency albedo variation and paint wear, in scene-local metres
+    (so the texture stays put on the ground from frame to frame)."""
+
+    def __init__(self, world: World, rng: np.random.Generator, res: float = 0.25):
+        x0, y0, x1, y1 = world.bounds
+        m = 20.0
+        self.x0, self.y1, self.res = x0 - m, y1 + m, res
+        W = int(np.ceil((x1 - x0 + 2 * m) / res))
+        H = int(np.ceil((y1 - y0 + 2 * m) / res))
+        coarse = cv2.GaussianBlur(rng.standard_normal((H, W)).astype(np.float32), (0, 0), 10)
+        mid = cv2.GaussianBlur(rng.standard_normal((H, W)).astype(np.float32), (0, 0), 2)
+        fine = cv2.GaussianBlur(rng.standard_normal((H, W)).astype(np.float32), (0, 0), 0.8)
+        albedo = 1.0 + 2.2 * coarse / (coarse.std() + 1e-6) * 0.06 + mid / (mid.std() + 1e-6) * 0.05
+        wear = np.clip(0.35 + 0.9 * (fine / (fine.std() + 1e-6) * 0.35 + mid / (mid.std() + 1e-6) * 0.4), 0.05, 1.0)
+        self.img = np.dstack([albedo, wear]).astype(np.float32)
+        self.A = np.array([[1 / res, 0, -self.x0 / res], [0, -1 / res, self.y1 / res]])
+
+
+def _ground_homography(K: np.ndarray, T_cam_world: np.ndarray) -> np.ndarray:
+    """3x3 map from scene-local ground points (x, y, 1) at z = 0 to image pixels."""
+    R, t = T_cam_world[:3, :3], T_cam_world[:3, 3]
+    return K @ np.column_stack([R[:, 0], R[:, 1], t])
+
+
+def _clip_near(P: np.ndarray, z0: float = 0.3) -> np.ndarray:
+    """Clip a convex polygon (K, 3) in camera coordinates to z >= z0."""
+    out = []
+    n = len(P)
+    for i in range(n):
+        a, b = P[i], P[(i + 1) % n]
+        ina, inb = a[2] >= z0, b[2] >= z0
+        if ina:
+            out.append(a)
+        if ina != inb:
+            s = (z0 - a[2]) / (b[2] - a[2])
+            out.append(a + s * (b - a))
+    return np.asarray(out)
+
+
+_BOX_FACES = ((0, 1, 2, 3), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7))
+
+
+def _box_corners3(b: np.ndarray) -> np.ndarray:
+    """Corners (8, 3) of a box [x, y, z0, yaw, l, w, h]: bottom 0-3, top 4-7."""
+    xy = building_corners(np.array([[b[0], b[1], b[3], b[4], b[5]]]))[0]
+    bot = np.column_stack([xy, np.full(4, b[2])])
+    top = np.column_stack([xy, np.full(4, b[2] + b[6])])
+    return np.vstack([bot, top])
+
+
+def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarray, t: float,
+                  rng: np.random.Generator, tex: TextureMap, size: tuple[int, int] = (1600, 900)) -> np.ndarray:
+    """Render the camera with pose ``T_world_cam`` (camera OpenCV axes -> scene-local) at
+    scene time ``t`` s. Returns an (H, W, 3) uint8 RGB image."""
+    W, H = size
+    T_cw = np.linalg.inv(T_world_cam)
+    cam = T_world_cam[:3, 3]
+    Rwc = T_world_cam[:3, :3]
+    Kinv = np.linalg.inv(K)
+
+    # per-pixel ray directions (world) are linear in (u, v): d = M @ (u, v, 1)
+    M = (Rwc @ Kinv).astype(np.float32)
+    us = np.arange(W, dtype=np.float32) + 0.5
+
+    def rays(vs):
+        d = [M[i, 0] * us[None, :] + M[i, 1] * vs[:, None] + M[i, 2] for i in range(3)]
+        return d[0], d[1], d[2]
+
+    # sky at 1x over the whole image
+    dx1, dy1, dz1 = rays(np.arange(H, dtype=np.float32) + 0.5)
+    el = dz1 / np.sqrt(dx1 * dx1 + dy1 * dy1 + dz1 * dz1)  # > 0 looking up
+    sk = (np.clip(el / 0.35, 0, 1) ** 0.7)[..., None]
+    img = (look.sky_horizon * (1 - sk) + look.sky_top * sk).astype(np.float32)
+    rows_ground = np.nonzero((dz1 < -1e-4).any(1))[0]
+    if len(rows_ground):
+        v0 = int(rows_ground[0])
+        vs = v0 + (np.arange((H - v0) * _SS, dtype=np.float32) + 0.5) / _SS
+        dx, dy, dz = rays(vs)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tg = np.where(dz < -1e-6, np.float32(cam[2]) / -dz, np.inf).astype(np.float32)
+        dist = tg * np.sqrt(dx * dx + dy * dy + dz * dz)
+        fwd = Rwc[:, 2].copy()
+        fwd[2] = 0
+        fwd /= np.linalg.norm(fwd) + 1e-12
+        left = np.array([-fwd[1], fwd[0], 0.0])
+        # forward ground distance of each supersampled row (centre column)
+        c = W // 2
+        f_row = tg[:, c] * (dx[:, c] * fwd[0] + dy[:, c] * fwd[1])
+        Hg = _ground_homography(K, T_cw)
+        S = np.array([[1.0, 0, 0], [0, _SS, -v0 * _SS], [0, 0, 1]])  # image px -> band px
+        Hs = len(vs)
+        mat = np.full((Hs, W), GRASS, np.uint8)
+        paint = np.zeros((Hs, W, 2), np.uint8)
+        lo_f = _TIERS[0][0]
+        for k, (f0, f1, hw, res) in enumerate(_TIERS):
+            hi_f = f1 - 2.0 if k < len(_TIERS) - 1 else f1
+            band = np.nonzero(np.isfinite(f_row) & (f_row >= lo_f) & (f_row < hi_f))[0]
+            lo_f = hi_f
+            if not len(band):
+                continue
+            r0, r1 = int(band[0]), int(band[-1]) + 1
+            A = np.zeros((2, 3))
+            A[0, :2] = -left[:2] / res
+            A[1, :2] = -fwd[:2] / res
+            A[0, 2] = hw / res - A[0, :2] @ cam[:2]
+            A[1, 2] = f1 / res - A[1, :2] @ cam[:2]
+            m_r, w_r, y_r = draw_ground(world, A, (int(round((f1 - f0) / res)), int(round(2 * hw / res))))
+            Hk = np.array([[1.0, 0, 0], [0, 1, -r0], [0, 0, 1]]) @ S @ Hg @ np.linalg.inv(np.vstack([A, [0, 0, 1]]))
+            mat[r0:r1] = cv2.warpPerspective(m_r, Hk, (W, r1 - r0), flags=cv2.INTER_NEAREST, borderValue=GRASS)
+            paint[r0:r1] = cv2.warpPerspective(np.dstack([w_r, y_r]), Hk, (W, r1 - r0), flags=cv2.INTER_LINEAR)
+        Ht = S @ Hg @ np.linalg.inv(np.vstack([tex.A, [0, 0, 1]]))
+        tw = cv2.warpPerspective(tex.img, Ht, (W, Hs), flags=cv2.INTER_LINEAR, borderValue=(1.0, 1.0, 0))
+        lut = _ALBEDO.copy()
+        if not world.median_grass:
+            lut[MEDIAN] = _ALBEDO[SIDEWALK] * 0.9
+        light = look.ambient + look.sun * max(look.sun_dir[2], 0.0)
+        col = lut[np.minimum(mat, 7)] * (tw[..., :1] * np.float32(light))
+        pw = paint.astype(np.float32) * (tw[..., 1:2] / 255.0)
+        pwht, pyel = pw[..., :1], pw[..., 1:2]
+        col += (_WHITE * np.float32(light) - col) * pwht
+        col += (_YELLOW * np.float32(light) - col) * pyel
+        hz = (1.0 - np.exp(-np.minimum(dist, 1e6) / np.float32(look.visibility)))[..., None]
+        col += (look.haze.astype(np.float32) - col) * hz
+        col = col.reshape(H - v0, _SS, W, 3).mean(1)
+        isg = np.isfinite(tg).reshape(H - v0, _SS, W).mean(1)[..., None]
+        img[v0:] = col * isg + img[v0:] * (1 - isg)
+
+    # --- vertical objects, far to near ---
+    prims = []  # (depth, polygon (K, 3) camera coords, colour)
+    sun_cam = T_cw[:3, :3] @ look.sun_dir
+
+    def add_box(b, color, glass=None):
+        C = _box_corners3(b)
+        Cc = C @ T_cw[:3, :3].T + T_cw[:3, 3]
+        if (Cc[:, 2] < 0.3).all() or np.linalg.norm(C.mean(0)[:2] - cam[:2]) > 220:
+            return
+        ctr = Cc.mean(0)
+        for f in _BOX_FACES:
+            P = Cc[list(f)]
+            n = np.cross(P[1] - P[0], P[2] - P[0])
+            n /= np.linalg.norm(n) + 1e-12
+            if n @ (P.mean(0) - ctr) < 0:
+                n = -n
+            if n @ P.mean(0) >= 0:  # back face
+                continue
+            shade = look.ambient + look.sun * max(float(n @ sun_cam), 0.0) * 0.9
+            prims.append((float(np.linalg.norm(P.mean(0))), P, np.asarray(color) / 255.0 * shade))
+
+    for b, c in zip(world.buildings, world.building_colors):
+        add_box(np.array([b[0], b[1], world.curb_h, b[2], b[3], b[4], b[5]]), c)
+    vb, vc = world.vehicle_boxes(t)
+    for b, c in zip(vb, vc):
+        lower = b.copy()
+        lower[6] = b[6] * 0.55
+        add_box(lower, c)
+        cab = b.copy()
+        cab[2] = b[2] + b[6] * 0.55
+        cab[6] = b[6] * 0.45
+        cab[4] = b[4] * 0.62
+        cab[5] = b[5] * 0.9
+        add_box(cab, np.asarray(c) * 0.35 + 15)
+    for p in world.poles:
+        add_box(np.array([p[0], p[1], world.curb_h, 0.0, 2 * p[2], 2 * p[2], p[3]]), (120, 120, 118))
+    canopies = []
+    for tr in world.trees:
+        add_box(np.array([tr[0], tr[1], world.curb_h, 0.0, 2 * tr[2], 2 * tr[2], tr[3] + tr[4] * 0.5]), (80, 60, 45))
+        c3 = np.array([tr[0], tr[1], world.curb_h + tr[3] + tr[4] * 0.7])
+        cc = T_cw[:3, :3] @ c3 + T_cw[:3, 3]
+        if cc[2] > tr[4] + 0.3:
+            canopies.append((float(np.linalg.norm(cc)), cc, tr[4]))
+    order = sorted([(d, 0, i) for i, (d, _, _) in enumerate(prims)] + [(d, 1, i) for i, (d, _, _) in
+                                                                       enumerate(canopies)], reverse=True)
+    sh = 3
+    for d, kind, i in order:
+        hz = 1.0 - np.exp(-d / look.visibility)
+        if kind == 0:
+            _, P, color = prims[i]
+            P = _clip_near(P)
+            if len(P) < 3:
+                continue
+            uv = (P @ K.T)
+            uv = uv[:, :2] / uv[:, 2:3]
+            if np.abs(uv).max() > 1e5:
+                continue
+            color = color * (1 - hz) + look.haze * hz
+            cv2.fillPoly(img, [np.round(uv * (1 << sh)).astype(np.int32)], color.tolist(), cv2.LINE_AA, sh)
+        else:
+            _, cc, r = canopies[i]
+            uv = K @ cc
+            u, v = uv[0] / uv[2], uv[1] / uv[2]
+            rad = K[0, 0] * r / cc[2]
+            if -rad < u < W + rad and -rad < v < H + rad:
+                g = np.array([0.12, 0.24, 0.08]) * (look.ambient + 0.6 * look.sun) * rng.uniform(0.85, 1.15)
+                g = g * (1 - hz) + look.haze * hz
+                cv2.ellipse(img, (int(u * 8), int(v * 8)), (int(rad * 8), int(rad * 8 * 0.9)), 0, 0, 360,
+                            g.tolist(), -1, cv2.LINE_AA, 3)
+
+    # --- exposure, optics, noise ---
+    img = img * (look.exposure * _vignette(W, H))[..., None]
+    img = np.clip(img, 0, 1) ** (1 / 1.15) * 255.0
+    img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7)
+    bank = _noise_bank()
+    oy, ox = rng.integers(0, 64, 2)
+    img += bank[oy:oy + H, ox:ox + W] * np.float32(look.noise)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+_CACHE: dict = {}
+
+
+def _vignette(W: int, H: int) -> np.ndarray:
+    key = ("vign", W, H)
+    if key not in _CACHE:
+        yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+        _CACHE[key] = 1.0 - 0.09 * (((xx - W / 2) / (W / 2)) ** 2 + ((yy - H / 2) / (H / 2)) ** 2)
+    return _CACHE[key]
+
+
+def _noise_bank() -> np.ndarray:
+    """Fixed sensor-noise pattern pool (unit sigma), cropped at a random offset per frame."""
+    if "noise" not in _CACHE:
+        g = np.random.default_rng(12345)
+        lum = g.standard_normal((1600 + 64, 1600 + 64, 1), dtype=np.float32)
+        chroma = g.standard_normal((1600 + 64, 1600 + 64, 3), dtype=np.float32) * 0.6
+        _CACHE["noise"] = lum + chroma
+    return _CACHE["noise"]
