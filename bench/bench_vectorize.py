@@ -1,0 +1,80 @@
+"""Vectorisation time per frame (median, p95), per stage, at 0.15 m and 0.3 m.
+
+Frames are the synthetic layouts (evaluation.synthetic) with "perfect" and noisy head
+outputs. Run on one core: ``OMP_NUM_THREADS=1 python bench/bench_vectorize.py``.
+Writes bench/results/vectorize.json. Measures only; asserts nothing.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+from superfusion.evaluation.synthetic import LAYOUTS, noisy_outputs, perfect_outputs  # noqa: E402
+from superfusion.postprocess.vectorize import vectorize  # noqa: E402
+from superfusion.runtime.grid import BEVGrid  # noqa: E402
+
+
+def bench(resolution: float, repeats: int) -> dict:
+    grid = BEVGrid(resolution)
+    frames = []
+    for name, make in LAYOUTS.items():
+        els = make()
+        frames.append((f"{name}/perfect", perfect_outputs(els, grid)))
+        frames.append((f"{name}/noisy", noisy_outputs(els, grid, seed=1)))
+    per_frame, stages, counts = {}, {}, {}
+    all_ms = []
+    for name, (sem, emb, d) in frames:
+        vectorize(sem, emb, d, grid)  # warm up
+        ms = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            pred = vectorize(sem, emb, d, grid)
+            ms.append((time.perf_counter() - t) * 1e3)
+            for k, v in pred.timings_ms.items():
+                stages.setdefault(k, []).append(v)
+        per_frame[name] = {"median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95))}
+        counts[name] = len(pred.elements)
+        all_ms += ms
+    return {
+        "grid": f"{grid.W}x{grid.H} at {resolution} m",
+        "median_ms": float(np.median(all_ms)),
+        "p95_ms": float(np.percentile(all_ms, 95)),
+        "typical_frame": per_frame.get("busy/noisy"),
+        "per_frame": per_frame,
+        "stage_median_ms": {k: float(np.median(v)) for k, v in stages.items()},
+        "elements": counts,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "vectorize.json"))
+    args = ap.parse_args()
+    cv2.setNumThreads(1)
+    res = {
+        "machine": {"cpu": platform.processor() or platform.machine(), "python": platform.python_version(),
+                    "threads": 1, "load_avg": os.getloadavg()},
+        "0.15": bench(0.15, args.repeats),
+        "0.3": bench(0.3, args.repeats),
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(res, indent=2))
+    for r in ("0.15", "0.3"):
+        b = res[r]
+        print(f"{b['grid']}: median {b['median_ms']:.2f} ms, p95 {b['p95_ms']:.2f} ms; typical (busy/noisy) "
+              f"{b['typical_frame']}; stages {({k: round(v, 2) for k, v in b['stage_median_ms'].items()})}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,74 @@
+"""Polyline helpers: smoothing, simplification, end extension, resampling, length.
+
+Units are whatever the points are in (pixels during vectorisation, metres in the
+metrics); every function takes and returns (K, 2) float arrays ordered along the line.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def length(pts: np.ndarray) -> float:
+    """Total length of a polyline (K, 2)."""
+    pts = np.asarray(pts, np.float64)
+    if len(pts) < 2:
+        return 0.0
+    return float(np.hypot(*np.diff(pts, axis=0).T).sum())
+
+
+def smooth(pts: np.ndarray, window: int = 5) -> np.ndarray:
+    """Moving average over ``window`` consecutive points; the window shrinks towards the
+    two ends so that the end points stay where they are."""
+    pts = np.asarray(pts, np.float64)
+    n = len(pts)
+    if window <= 1 or n < 3:
+        return pts.copy()
+    half = window // 2
+    idx = np.arange(n)
+    h = np.minimum(np.minimum(idx, n - 1 - idx), half)  # symmetric half-width per point
+    c = np.vstack([np.zeros((1, 2)), np.cumsum(pts, axis=0)])
+    return (c[idx + h + 1] - c[idx - h]) / (2 * h + 1)[:, None]
+
+
+def simplify(pts: np.ndarray, tolerance: float) -> np.ndarray:
+    """Douglas-Peucker simplification (OpenCV) keeping both end points; ``tolerance`` is
+    the largest allowed deviation in the points' units."""
+    pts = np.asarray(pts, np.float64)
+    if len(pts) < 3 or tolerance <= 0:
+        return pts.copy()
+    out = cv2.approxPolyDP(pts.astype(np.float32).reshape(-1, 1, 2), float(tolerance), False)
+    out = out.reshape(-1, 2).astype(np.float64)
+    # OpenCV returns float32 copies of input vertices: restore the exact float64 values
+    keep = np.argmin(np.abs(pts[None, :, :] - out[:, None, :]).sum(-1), axis=1)
+    return pts[np.unique(keep)]
+
+
+def extend_ends(pts: np.ndarray, amount: float, tangent_span: int = 3) -> np.ndarray:
+    """Move the two end points outwards by ``amount`` along the end tangents (measured
+    over ``tangent_span`` points)."""
+    pts = np.asarray(pts, np.float64).copy()
+    if len(pts) < 2 or amount <= 0:
+        return pts
+    k = min(tangent_span, len(pts) - 1)
+    for end, inner in ((0, k), (len(pts) - 1, len(pts) - 1 - k)):
+        v = pts[end] - pts[inner]
+        n = float(np.hypot(v[0], v[1]))
+        if n > 1e-9:
+            pts[end] = pts[end] + v / n * amount
+    return pts
+
+
+def resample(pts: np.ndarray, num: int) -> np.ndarray:
+    """``num`` points evenly spaced by arc length along the polyline (end points kept)."""
+    pts = np.asarray(pts, np.float64)
+    if len(pts) == 0:
+        return np.zeros((0, 2))
+    if len(pts) == 1:
+        return np.repeat(pts, num, axis=0)
+    seg = np.hypot(*np.diff(pts, axis=0).T)
+    s = np.r_[0.0, np.cumsum(seg)]
+    if s[-1] <= 0:
+        return np.repeat(pts[:1], num, axis=0)
+    t = np.linspace(0.0, s[-1], num)
+    return np.stack([np.interp(t, s, pts[:, 0]), np.interp(t, s, pts[:, 1])], axis=1)

@@ -1,0 +1,201 @@
+"""Ridge pixels -> ordered polylines (pixel coordinates), deterministically.
+
+Two stages, both in pixel units of the BEV raster ((u, v) = (column, row), DESIGN.md):
+
+1. ``skeleton_chains``: the ridge pixels of each instance form an 8-connected graph
+   (edge weights 1 and sqrt 2). Per connected piece, a double sweep of Dijkstra (from
+   the piece's first pixel in raster order to the farthest pixel ``e0``, an END point;
+   then from ``e0`` to the farthest ``e1``) gives its longest path, ordered from ``e0``.
+   Pixels farther than ``cover_px`` (along the graph) from that path, e.g. the other
+   half of a closed ring or a long branch, are traced again in a later round; shorter
+   spurs are dropped. All pieces of a round are swept together (multi-source Dijkstra
+   in scipy), so the cost is a few C-level graph passes, not a loop over pixels.
+2. ``link_chains``: greedy, direction-guided linking of the chains of one instance
+   across gaps, starting from the chain end with the smallest (u, v) and extending the
+   line BOTH ways: from a line's end the next chain is the one whose nearest end lies
+   within ``max_gap_px`` inside a cone of ``max_angle_deg`` around the heading (the
+   predicted direction at that end, signed to agree with the line's own tangent).
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components, dijkstra
+
+# forward half of the 8-neighbourhood (drow, dcol, weight)
+_FORWARD = ((0, 1, 1.0), (1, -1, np.sqrt(2.0)), (1, 0, 1.0), (1, 1, np.sqrt(2.0)))
+
+
+def pixel_graph(rows: np.ndarray, cols: np.ndarray, group: np.ndarray, shape: tuple[int, int]):
+    """Sparse symmetric graph (CSR) of 8-neighbouring pixels with equal ``group`` id."""
+    H, W = shape
+    n = len(rows)
+    index = np.full((H + 2, W + 2), -1, np.int64)
+    index[rows + 1, cols + 1] = np.arange(n)
+    src, dst, wts = [], [], []
+    for dr, dc, w in _FORWARD:
+        j = index[rows + 1 + dr, cols + 1 + dc]
+        ok = j >= 0
+        ok[ok] = group[j[ok]] == group[ok]
+        src.append(np.flatnonzero(ok))
+        dst.append(j[ok])
+        wts.append(np.full(int(ok.sum()), w))
+    s, d, w = np.concatenate(src), np.concatenate(dst), np.concatenate(wts)
+    g = coo_matrix((np.r_[w, w], (np.r_[s, d], np.r_[d, s])), shape=(n, n)).tocsr()
+    return g
+
+
+def large_pieces(rows, cols, group, shape, min_px: int) -> np.ndarray:
+    """Bool (N,): pixels of 8-connected pieces (same ``group``) with at least ``min_px``
+    pixels. On a one-pixel ridge this is a length filter (pixels ~ length in pixels)."""
+    n = len(rows)
+    if n == 0 or min_px <= 1:
+        return np.ones(n, bool)
+    g = pixel_graph(np.asarray(rows), np.asarray(cols), np.asarray(group), shape)
+    _, comp = connected_components(g, directed=False)
+    return np.bincount(comp)[comp] >= min_px
+
+
+def _farthest_per_component(dist: np.ndarray, comp: np.ndarray, ncomp: int) -> np.ndarray:
+    """Index of the node with the largest finite ``dist`` in each component (ties: lowest index)."""
+    d = np.where(np.isfinite(dist), dist, -1.0)
+    order = np.lexsort((np.arange(len(d)), -d, comp))
+    first = np.searchsorted(comp[order], np.arange(ncomp))
+    return order[first]
+
+
+def _walk(pred: list, end: int) -> list:
+    path = [end]
+    p = pred[end]
+    while p >= 0:
+        path.append(p)
+        p = pred[p]
+    return path  # from end back to the source
+
+
+def skeleton_chains(rows, cols, group, shape, min_chain_px: float = 4.0, cover_px: float = 3.0,
+                    max_rounds: int = 3) -> list[tuple[int, np.ndarray]]:
+    """Ordered chains of ridge pixels, per ``group`` (instance) id.
+
+    rows, cols: (N,) ridge pixel indices; group: (N,) instance ids (>= 0; pixels of
+    different ids are never joined). Returns [(group id, node indices (K,) into the
+    inputs, ordered along the line from an end point)], in a deterministic order;
+    chains shorter than ``min_chain_px`` (geodesic pixels) are dropped.
+    """
+    rows, cols, group = (np.asarray(a, np.int64) for a in (rows, cols, group))
+    out: list[tuple[int, np.ndarray]] = []
+    alive = np.arange(len(rows))
+    for _ in range(max_rounds):
+        if alive.size == 0:
+            break
+        g = pixel_graph(rows[alive], cols[alive], group[alive], shape)
+        ncomp, comp = connected_components(g, directed=False)
+        _, first = np.unique(comp, return_index=True)
+        d0 = dijkstra(g, indices=first, min_only=True)
+        e0 = _farthest_per_component(d0, comp, ncomp)
+        d1, pred = dijkstra(g, indices=e0, min_only=True, return_predecessors=True)[:2]
+        e1 = _farthest_per_component(d1, comp, ncomp)
+        pred_l = pred.tolist()
+        on_path = []
+        for c in range(ncomp):
+            path = _walk(pred_l, int(e1[c]))[::-1]  # from e0 to e1
+            if d1[e1[c]] + 1.0 >= min_chain_px:
+                out.append((int(group[alive[path[0]]]), alive[np.asarray(path)]))
+            on_path.extend(path)
+        cover = dijkstra(g, indices=np.asarray(on_path), min_only=True, limit=cover_px)
+        alive = alive[~np.isfinite(cover)]
+    return out
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = float(np.hypot(v[0], v[1]))
+    return v / n if n > 1e-9 else np.zeros(2)
+
+
+def axis_from_bins(bins: np.ndarray) -> np.ndarray | None:
+    """Mean line axis (unit (2,), sign arbitrary) of direction labels 1..36 (0 ignored),
+    by averaging doubled angles; None when no label is set."""
+    b = np.asarray(bins)
+    b = b[b > 0]
+    if b.size == 0:
+        return None
+    ang = np.radians((b - 1) * 10.0)
+    c, s = np.cos(2 * ang).mean(), np.sin(2 * ang).mean()
+    if np.hypot(c, s) < 1e-6:
+        return None
+    a = 0.5 * np.arctan2(s, c)
+    return np.array([np.cos(a), np.sin(a)])
+
+
+def _end_heading(pts: np.ndarray, axis: np.ndarray | None, k: int) -> np.ndarray:
+    """Outward heading at the LAST point of ``pts`` (K, 2)."""
+    j = max(0, len(pts) - 1 - k)
+    t = _unit(pts[-1] - pts[j])
+    if axis is None:
+        return t
+    if not t.any():
+        return axis
+    return axis if float(axis @ t) >= 0 else -axis
+
+
+def link_chains(chains: list[np.ndarray], end_axes: list[tuple], max_gap_px: float = 50.0,
+                max_angle_deg: float = 45.0, tangent_px: int = 5) -> list[list[int]]:
+    """Greedy direction-guided linking of the chains of ONE instance.
+
+    chains: ordered (K, 2) pixel polylines; end_axes: per chain (axis at its first
+    point, axis at its last point), each a unit (2,) line axis from the direction head
+    or None. Returns the lines as lists of signed chain references: ``i`` means chain i
+    as given, ``~i`` (= -i - 1) chain i reversed, in order along the line.
+    """
+    n = len(chains)
+    unused = set(range(n))
+    cos_min = np.cos(np.radians(max_angle_deg))
+    lines: list[list[int]] = []
+
+    def oriented(ref):
+        i = ref if ref >= 0 else ~ref
+        c = chains[i]
+        return (c if ref >= 0 else c[::-1]), (end_axes[i] if ref >= 0 else end_axes[i][::-1])
+
+    def extend(line: list[int]) -> list[int]:
+        while unused:
+            last, axes = oriented(line[-1])
+            p = last[-1]
+            h = _end_heading(last, axes[1], tangent_px)
+            best = None
+            for j in sorted(unused):
+                for ref, q, nxt in ((j, chains[j][0], chains[j][min(tangent_px, len(chains[j]) - 1)]),
+                                    (~j, chains[j][-1], chains[j][max(0, len(chains[j]) - 1 - tangent_px)])):
+                    v = q - p
+                    d = float(np.hypot(v[0], v[1]))
+                    if d > max_gap_px:
+                        continue
+                    cos = 1.0 if d < 1.5 else float(v @ h) / d
+                    if cos < cos_min or float((nxt - q) @ h) < 0:
+                        continue
+                    score = d * (2.0 - cos)
+                    if best is None or score < best[0]:
+                        best = (score, ref)
+            if best is None:
+                return line
+            line.append(best[1])
+            unused.discard(best[1] if best[1] >= 0 else ~best[1])
+        return line
+
+    while unused:
+        # deterministic start: the chain END with the smallest (u, v)
+        cand = []
+        for i in sorted(unused):
+            c = chains[i]
+            cand.append((float(c[0][0]), float(c[0][1]), i))
+            cand.append((float(c[-1][0]), float(c[-1][1]), ~i))
+        _, _, start = min(cand, key=lambda t: (t[0], t[1], t[2] if t[2] >= 0 else -t[2] - 0.5))
+        i0 = start if start >= 0 else ~start
+        unused.discard(i0)
+        # start end first: if the start is chain i's last point, run it reversed
+        line = extend([i0 if start >= 0 else ~i0])
+        # the other way: from the line's first point
+        rev = [~r for r in line[::-1]]
+        rev = extend(rev)
+        lines.append([~r for r in rev[::-1]])
+    return lines

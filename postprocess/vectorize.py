@@ -1,0 +1,186 @@
+"""Network head rasters of one frame -> vector map elements (``MapPrediction``).
+
+Inputs (numpy, no batch dimension, on the BEV grid of DESIGN.md, rows along y, columns
+along x): semantic logits (4, H, W), instance embedding (E, H, W) (E = 16), direction
+logits (37, H, W) (channel 0 background, 1..36 the 10-degree bins).
+
+Steps (lengths are given in metres and converted with the grid's resolution, so the
+same defaults hold at 0.15 m and at 0.3 m):
+1. argmax of the semantic logits; per class a 0.75 m closing (HDMapNet's 5 px at 0.15 m);
+2. Zhang-Suen thinning to a one-pixel ridge (``ridge.thin``); ridge pieces shorter than
+   3 m (HDMapNet's 100 px components: 2.25 m^2 / 0.75 m line width) are dropped; each
+   ridge pixel is moved across the line to its class's local centroid;
+3. instances: DBSCAN (eps 1.5 in embedding units) on the ridge pixels' embeddings,
+   per class (``cluster.cluster_embeddings``);
+4. per instance, longest paths through its ridge graph from an END point, then greedy
+   linking of the pieces across gaps (up to 7.5 m) guided by the predicted direction,
+   both ways (``trace``);
+5. a 0.75 m moving average and a 0.075 m Douglas-Peucker simplification; lines shorter
+   than 1 m are dropped;
+6. confidence = mean softmax probability of the element's class over its ridge pixels.
+Output polylines are in ego metres, ordered along the line. Deterministic: no random
+state anywhere; ties are broken by pixel order.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from superfusion.runtime.errors import InputError
+from superfusion.runtime.grid import BEVGrid
+from superfusion.runtime.types import CLASSES, NUM_DIRECTIONS, MapElement, MapPrediction
+
+from .cluster import cluster_embeddings
+from .polyline import extend_ends, length, simplify, smooth
+from .ridge import centre_offsets, class_masks, odd_kernel, thin
+from .trace import axis_from_bins, large_pieces, link_chains, skeleton_chains
+
+#: Default parameters (metres unless named otherwise).
+DEFAULTS = dict(
+    close_m=0.75,
+    min_area_m2=2.25,
+    eps=1.5,
+    min_cluster_m=1.5,
+    max_points=200,
+    cluster_backend="numpy",
+    cover_m=0.45,
+    link_gap_m=7.5,
+    link_angle_deg=45.0,
+    tangent_m=0.75,
+    smooth_m=0.75,
+    simplify_m=0.075,
+    extend_m=0.0,
+    min_length_m=1.0,
+)
+
+
+def _check(name: str, a, channels: int | None, shape: tuple[int, int]) -> np.ndarray:
+    a = np.asarray(a)
+    if a.ndim != 3 or a.shape[1:] != shape or (channels is not None and a.shape[0] != channels):
+        want = f"({channels if channels is not None else 'C'}, {shape[0]}, {shape[1]})"
+        raise InputError(name, f"an array of shape {want} on the BEV grid", f"shape {a.shape}")
+    return a
+
+
+def _argmax0(a: np.ndarray) -> np.ndarray:
+    """argmax over axis 0 of a (C, H, W) array (first index on ties), as C - 1
+    whole-raster comparisons (faster than ``np.argmax(axis=0)`` on the strided axis)."""
+    best = a[0].copy()
+    out = np.zeros(a.shape[1:], np.uint8)
+    for c in range(1, a.shape[0]):
+        m = a[c] > best
+        out[m] = c
+        np.maximum(best, a[c], out=best)
+    return out
+
+
+def _recentre(uv: np.ndarray, offsets: np.ndarray, window: int) -> np.ndarray:
+    """Move ridge points (K, 2) across the line by the across-line part of ``offsets``."""
+    if len(uv) < 2:
+        return uv + offsets
+    t = np.gradient(smooth(uv, window), axis=0)
+    t /= np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-9)[:, None]
+    n = np.stack([-t[:, 1], t[:, 0]], axis=1)
+    return uv + n * (offsets * n).sum(axis=1, keepdims=True)
+
+
+def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray | None,
+              grid: BEVGrid, token: str = "", ego_pose: np.ndarray | None = None,
+              **params) -> MapPrediction:
+    """Vectorise one frame's head outputs into a ``MapPrediction`` in ego metres.
+
+    ``direction`` may be None (then chains are linked by their own tangents only).
+    ``params`` override ``DEFAULTS`` (unknown names raise ``InputError``); the
+    prediction's ``timings_ms`` holds the time of each stage in milliseconds.
+    """
+    unknown = set(params) - set(DEFAULTS)
+    if unknown:
+        raise InputError("vectorize params", f"names among {sorted(DEFAULTS)}", ", ".join(sorted(unknown)))
+    p = {**DEFAULTS, **params}
+    shape = grid.shape
+    semantic = _check("semantic", semantic, len(CLASSES), shape)
+    embedding = _check("embedding", embedding, None, shape)
+    if direction is not None:
+        direction = _check("direction", direction, NUM_DIRECTIONS + 1, shape)
+    r = grid.resolution
+    times: dict[str, float] = {}
+    t0 = time.perf_counter()
+
+    # 1-2: masks and ridge
+    labels = _argmax0(semantic)
+    masks = class_masks(labels, (1, 2, 3), odd_kernel(p["close_m"] / r))
+    ridge = thin(masks)
+    rr, cc = np.nonzero(ridge)
+    cls = ridge[rr, cc].astype(np.int64)
+    # HDMapNet drops components of <= 100 px at 0.15 m (2.25 m^2); on the ridge that is
+    # a piece shorter than area / line width
+    big = large_pieces(rr, cc, cls, shape, int(round(p["min_area_m2"] / p["close_m"] / r)) + 1)
+    rr, cc, cls = rr[big], cc[big], cls[big]
+    offsets = centre_offsets(masks, rr, cc, max(1, int(round(p["close_m"] / r))))
+    t1 = time.perf_counter()
+    times["ridge"] = (t1 - t0) * 1e3
+
+    # per-pixel features of the ridge only
+    logit = semantic[:, rr, cc].astype(np.float64)
+    logit -= logit.max(axis=0, keepdims=True)
+    prob = np.exp(logit)
+    prob /= prob.sum(axis=0, keepdims=True)
+    p_cls = prob[cls, np.arange(len(cls))]
+    if direction is not None and len(rr):
+        d = direction[:, rr, cc]
+        bins = np.argmax(d[1:], axis=0) + 1
+        bins[d[0] >= d[1:].max(axis=0)] = 0
+    else:
+        bins = np.zeros(len(rr), np.int64)
+
+    # 3: instances per class
+    emb = embedding[:, rr, cc].T
+    inst = np.full(len(rr), -1, np.int64)
+    offset = 0
+    for c in (1, 2, 3):
+        sel = np.flatnonzero(cls == c)
+        if sel.size == 0:
+            continue
+        lab = cluster_embeddings(emb[sel], p["eps"], max(2, int(round(p["min_cluster_m"] / r))),
+                                 p["max_points"], p["cluster_backend"])
+        ok = lab >= 0
+        inst[sel[ok]] = lab[ok] + offset
+        if ok.any():
+            offset += int(lab.max()) + 1
+    t2 = time.perf_counter()
+    times["cluster"] = (t2 - t1) * 1e3
+
+    # 4: chains per instance, then direction-guided linking
+    keep = np.flatnonzero(inst >= 0)
+    chains = skeleton_chains(rr[keep], cc[keep], inst[keep], shape,
+                             min_chain_px=max(2.0, p["min_length_m"] / r / 2),
+                             cover_px=max(1.5, p["cover_m"] / r))
+    by_inst: dict[int, list[np.ndarray]] = {}
+    for g, nodes in chains:
+        by_inst.setdefault(g, []).append(keep[nodes])
+    k_tan = max(2, int(round(p["tangent_m"] / r)))
+    elements: list[MapElement] = []
+    for g in sorted(by_inst):
+        node_lists = by_inst[g]
+        pts = [np.stack([cc[n], rr[n]], axis=1).astype(np.float64) for n in node_lists]
+        axes = [(axis_from_bins(bins[n[:k_tan]]), axis_from_bins(bins[n[-k_tan:]])) for n in node_lists]
+        lines = link_chains(pts, axes, max_gap_px=p["link_gap_m"] / r,
+                            max_angle_deg=p["link_angle_deg"], tangent_px=k_tan)
+        c = int(cls[node_lists[0][0]])
+        for refs in lines:
+            seq = [pts[i] if i >= 0 else pts[~i][::-1] for i in refs]
+            nodes = np.concatenate([node_lists[i if i >= 0 else ~i] for i in refs])
+            uv = _recentre(np.concatenate(seq), offsets[nodes], odd_kernel(p["smooth_m"] / r))
+            uv = smooth(uv, odd_kernel(p["smooth_m"] / r))
+            uv = simplify(uv, p["simplify_m"] / r)
+            if p["extend_m"] > 0:
+                uv = extend_ends(uv, p["extend_m"] / r)
+            xy = grid.pixel_to_ego(uv)
+            if length(xy) < p["min_length_m"]:
+                continue
+            elements.append(MapElement(c, xy, float(p_cls[nodes].mean()), instance_id=g))
+    t3 = time.perf_counter()
+    times["trace"] = (t3 - t2) * 1e3
+    times["total"] = (t3 - t0) * 1e3
+    return MapPrediction(token=token, elements=elements, ego_pose=ego_pose, timings_ms=times)
