@@ -77,8 +77,11 @@ class ExportWrapper(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, *inputs):
-        out = self.model(*inputs)
+    def forward(self, image: Tensor, sparse_depth: Tensor, point_features: Tensor, pillar_bounds: Tensor,
+                pillar_cell_map: Tensor, frustum_depth_index: Tensor, frustum_feature_index: Tensor,
+                frustum_bounds: Tensor, frustum_cell_map: Tensor):
+        out = self.model(image, sparse_depth, point_features, pillar_bounds, pillar_cell_map,
+                         frustum_depth_index, frustum_feature_index, frustum_bounds, frustum_cell_map)
         return tuple(out[k] for k in OUTPUTS if k in out)
 
 

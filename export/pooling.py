@@ -15,7 +15,9 @@ calibration / per frame: ``runtime/frustum.py``, ``runtime/pillars.py``), and:
 
 No scatter at all, so the graph is deterministic and exact on any thread count, and the
 same code runs in training (parity by construction). float64 matters: a float32 prefix
-over ~500k rows drifts by ~4e-4.
+over ~500k rows drifts by ~4e-4. Rows are (M, C) with the prefix along M: onnxruntime's
+CumSum runs ~3x faster on that layout than on (C, M) (9 vs 33 ms on the `small`
+frustum here), though torch eager prefers the other (48 vs 20 ms).
 """
 from __future__ import annotations
 
