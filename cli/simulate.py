@@ -1,0 +1,46 @@
+"""``superfusion simulate``: write a synthetic driving world in nuScenes format."""
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--dataroot", required=True, help="output folder (nuScenes layout)")
+    parser.add_argument("--version", default="v1.0-mini", help="table folder name (default v1.0-mini)")
+    parser.add_argument("--scenes", type=int, default=10, help="number of scenes (default 10)")
+    parser.add_argument("--samples", type=int, default=40, help="key frames per scene, 2 Hz (default 40)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed; same seed, same dataset")
+    parser.add_argument("--sweeps", type=int, default=10, help="LiDAR sweeps per key frame (10 = 20 Hz)")
+    parser.add_argument("--calib-error-deg", type=float, default=0.5,
+                        help="max rotation error of the written calibration (degrees)")
+    parser.add_argument("--calib-error-m", type=float, default=0.05,
+                        help="max translation error of the written calibration (metres)")
+    parser.add_argument("--all-cameras", action="store_true", help="also render the other five cameras")
+    parser.add_argument("--weather", choices=["clear", "overcast", "dusk", "random"], default="random")
+    parser.add_argument("--preview", action="store_true", help="write preview pictures to DATAROOT/preview")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    import importlib
+    import json
+    from pathlib import Path
+
+    from superfusion.datasets.simulate import simulate
+
+    summary = simulate(args.dataroot, version=args.version, n_scenes=args.scenes, n_samples=args.samples,
+                       seed=args.seed, sweeps_per_sample=args.sweeps, calib_error_deg=args.calib_error_deg,
+                       calib_error_m=args.calib_error_m, all_cameras=args.all_cameras, weather=args.weather,
+                       progress=not args.quiet)
+    print(json.dumps(summary, indent=1))
+    if args.preview:
+        try:
+            preview = importlib.import_module("superfusion.datasets.preview")
+        except ModuleNotFoundError as e:
+            if e.name != "superfusion.datasets.preview":
+                raise
+            print("previews are not available yet (superfusion.datasets.preview is missing)")
+            return 0
+        out = preview.write_previews(args.dataroot, args.version, out_dir=Path(args.dataroot) / "preview")
+        print(f"previews: {out if out is not None else Path(args.dataroot) / 'preview'}")
+    return 0
