@@ -99,10 +99,10 @@ def perfect_outputs(elements: list[MapElement], grid: BEVGrid, seed: int = 0):
 
 def busy_road() -> list[MapElement]:
     """A "typical" frame: a 4-lane road (14 m wide, three dividers), a ped crossing at
-    30 m and a road branching left at 60 m."""
+    32 m and a road branching left at 60 m."""
     main = np.array([[-5.0, 0.0], [95.0, 0.0]])
     side = np.array([[60.0, 0.0], [60.0, 20.0]])
-    els = road_map([main, side], half_width=7.0, dividers=False, crossings=[(30.0, -6.5, 6.5)])
+    els = road_map([main, side], half_width=7.0, dividers=False, crossings=[(32.0, -6.5, 6.5)])
     for y in (-3.5, 0.0, 3.5):
         for a, b in ((0.2, 52.0), (68.0, 89.8)):
             els.append(MapElement(1, _resample(np.array([[a, y], [b, y]]))))

@@ -49,13 +49,26 @@ def dbscan_samples(X: np.ndarray, eps: float, min_samples: int, backend: str = "
     labels = np.full(n, -1, np.int64)
     ci = np.flatnonzero(core)
     if ci.size:
-        a, b = np.nonzero(adj[np.ix_(ci, ci)])
-        g = csr_matrix((np.ones(len(a), np.int8), (a, b)), shape=(len(ci), len(ci)))
-        _, comp = connected_components(g, directed=False)
-        labels[ci] = comp
+        labels[ci] = _dense_components(adj[np.ix_(ci, ci)])
         labels = _relabel(labels)
         labels = _attach_borders(X, labels, core, eps)
     return labels, core
+
+
+def _dense_components(adj: np.ndarray) -> np.ndarray:
+    """Connected components of a small dense symmetric boolean adjacency (k, k) with
+    self loops: min-label propagation (iterations = the graph's diameter)."""
+    k = len(adj)
+    if k > 2000:  # large: sparse graph search instead
+        a, b = np.nonzero(adj)
+        g = csr_matrix((np.ones(len(a), np.int8), (a, b)), shape=(k, k))
+        return connected_components(g, directed=False)[1]
+    lab = np.arange(k)
+    while True:
+        new = np.where(adj, lab[None, :], k).min(axis=1)
+        if np.array_equal(new, lab):
+            return lab
+        lab = new
 
 
 def _relabel(labels: np.ndarray) -> np.ndarray:
@@ -111,3 +124,34 @@ def cluster_embeddings(emb: np.ndarray, eps: float = 1.5, min_pixels: int = 10,
     lab = labels_s[ci[j]]
     lab[d2[np.arange(n), j] > eps * eps] = -1
     return lab
+
+
+def cluster_along_graph(emb: np.ndarray, graph, sample: np.ndarray, eps: float = 1.5,
+                        min_pixels: int = 10, backend: str = "numpy") -> np.ndarray:
+    """Instance labels (N,) for the N nodes of ``graph`` (pixels of ONE class's ridge,
+    8-connected, sparse CSR), -1 = none.
+
+    DBSCAN runs on the embeddings of the ``sample`` nodes only (``min_samples`` scaled
+    by the sampling stride as in ``cluster_embeddings``); every other node takes the
+    label of the nearest labelled sample ALONG THE RIDGE (one multi-source Dijkstra),
+    nodes on pieces holding no labelled sample get -1. Neighbouring pixels of a ridge
+    thus share an instance unless their samples' embeddings disagree."""
+    from scipy.sparse.csgraph import dijkstra
+
+    n = graph.shape[0]
+    out = np.full(n, -1, np.int64)
+    if n == 0 or len(sample) == 0:
+        return out
+    stride = max(1, n // len(sample))
+    lab_s, _ = dbscan_samples(np.asarray(emb[sample], np.float64), eps,
+                              max(2, int(round(min_pixels / stride))), backend)
+    ok = lab_s >= 0
+    if not ok.any():
+        return out
+    src = sample[ok]
+    _, _, sources = dijkstra(graph, indices=src, min_only=True, return_predecessors=True)
+    reach = sources >= 0
+    lab_of = np.full(n, -1, np.int64)
+    lab_of[src] = lab_s[ok]
+    out[reach] = lab_of[sources[reach]]
+    return out

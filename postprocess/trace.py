@@ -27,8 +27,10 @@ _FORWARD = ((0, 1, 1.0), (1, -1, np.sqrt(2.0)), (1, 0, 1.0), (1, 1, np.sqrt(2.0)
 
 
 def pixel_graph(rows: np.ndarray, cols: np.ndarray, group: np.ndarray, shape: tuple[int, int]):
-    """Sparse symmetric graph (CSR) of 8-neighbouring pixels with equal ``group`` id."""
+    """Sparse symmetric graph (CSR) of 8-neighbouring pixels with equal ``group`` id
+    (edge weights 1 and sqrt 2, in pixels)."""
     H, W = shape
+    rows, cols, group = (np.asarray(x, np.int64) for x in (rows, cols, group))
     n = len(rows)
     index = np.full((H + 2, W + 2), -1, np.int64)
     index[rows + 1, cols + 1] = np.arange(n)
@@ -41,8 +43,20 @@ def pixel_graph(rows: np.ndarray, cols: np.ndarray, group: np.ndarray, shape: tu
         dst.append(j[ok])
         wts.append(np.full(int(ok.sum()), w))
     s, d, w = np.concatenate(src), np.concatenate(dst), np.concatenate(wts)
-    g = coo_matrix((np.r_[w, w], (np.r_[s, d], np.r_[d, s])), shape=(n, n)).tocsr()
-    return g
+    return coo_matrix((np.r_[w, w], (np.r_[s, d], np.r_[d, s])), shape=(n, n)).tocsr()
+
+
+def restrict(graph, group: np.ndarray):
+    """The edges of ``graph`` between nodes of equal ``group`` id >= 0."""
+    g = graph.tocoo()
+    group = np.asarray(group)
+    keep = (group[g.row] == group[g.col]) & (group[g.row] >= 0)
+    return coo_matrix((g.data[keep], (g.row[keep], g.col[keep])), shape=g.shape).tocsr()
+
+
+def subgraph(graph, nodes: np.ndarray):
+    """The graph induced by ``nodes`` (renumbered 0..len(nodes)-1 in that order)."""
+    return graph[nodes][:, nodes]
 
 
 def large_pieces(rows, cols, group, shape, min_px: int) -> np.ndarray:
@@ -64,46 +78,47 @@ def _farthest_per_component(dist: np.ndarray, comp: np.ndarray, ncomp: int) -> n
     return order[first]
 
 
-def _walk(pred: list, end: int) -> list:
-    path = [end]
-    p = pred[end]
-    while p >= 0:
-        path.append(p)
-        p = pred[p]
-    return path  # from end back to the source
-
-
-def skeleton_chains(rows, cols, group, shape, min_chain_px: float = 4.0, cover_px: float = 3.0,
+def skeleton_chains(graph, group: np.ndarray, min_chain_px: float = 4.0, cover_px: float = 3.0,
                     max_rounds: int = 3) -> list[tuple[int, np.ndarray]]:
     """Ordered chains of ridge pixels, per ``group`` (instance) id.
 
-    rows, cols: (N,) ridge pixel indices; group: (N,) instance ids (>= 0; pixels of
-    different ids are never joined). Returns [(group id, node indices (K,) into the
-    inputs, ordered along the line from an end point)], in a deterministic order;
-    chains shorter than ``min_chain_px`` (geodesic pixels) are dropped.
+    graph: (N, N) sparse ridge graph (``pixel_graph``) whose edges join only pixels of
+    the same group (``restrict``); group: (N,) instance ids, -1 = ignore. Returns
+    [(group id, node indices (K,) ordered along the line from an end point)], in a
+    deterministic order; chains shorter than ``min_chain_px`` (pixels along the
+    graph) are dropped.
+
+    The path of a piece is the set of nodes x with d(e0, x) + d(x, e1) = d(e0, e1),
+    ordered by d(e0, x) (three multi-source Dijkstra calls a round, no walk in
+    Python); nodes with d(e0, x) + d(x, e1) <= d(e0, e1) + 2 cover_px count as
+    covered (spurs up to ``cover_px`` long), the rest is traced in the next round.
     """
-    rows, cols, group = (np.asarray(a, np.int64) for a in (rows, cols, group))
+    group = np.asarray(group, np.int64)
     out: list[tuple[int, np.ndarray]] = []
-    alive = np.arange(len(rows))
+    alive = np.flatnonzero(group >= 0)
     for _ in range(max_rounds):
-        if alive.size == 0:
+        if alive.size < max(2, min_chain_px):
             break
-        g = pixel_graph(rows[alive], cols[alive], group[alive], shape)
+        g = subgraph(graph, alive) if alive.size < graph.shape[0] else graph
         ncomp, comp = connected_components(g, directed=False)
         _, first = np.unique(comp, return_index=True)
         d0 = dijkstra(g, indices=first, min_only=True)
         e0 = _farthest_per_component(d0, comp, ncomp)
-        d1, pred = dijkstra(g, indices=e0, min_only=True, return_predecessors=True)[:2]
-        e1 = _farthest_per_component(d1, comp, ncomp)
-        pred_l = pred.tolist()
-        on_path = []
+        da = dijkstra(g, indices=e0, min_only=True)
+        e1 = _farthest_per_component(da, comp, ncomp)
+        db = dijkstra(g, indices=e1, min_only=True)
+        L = da[e1][comp]  # per node: length of its piece's path
+        excess = da + db - L
+        on = excess <= 1e-6
+        covered = excess <= 2.0 * cover_px
+        order = np.lexsort((da, comp))
+        order = order[on[order]]
+        starts = np.searchsorted(comp[order], np.arange(ncomp + 1))
         for c in range(ncomp):
-            path = _walk(pred_l, int(e1[c]))[::-1]  # from e0 to e1
-            if d1[e1[c]] + 1.0 >= min_chain_px:
-                out.append((int(group[alive[path[0]]]), alive[np.asarray(path)]))
-            on_path.extend(path)
-        cover = dijkstra(g, indices=np.asarray(on_path), min_only=True, limit=cover_px)
-        alive = alive[~np.isfinite(cover)]
+            nodes = order[starts[c]:starts[c + 1]]
+            if len(nodes) and L[nodes[0]] + 1.0 >= min_chain_px:
+                out.append((int(group[alive[nodes[0]]]), alive[nodes]))
+        alive = alive[~covered]
     return out
 
 

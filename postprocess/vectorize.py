@@ -26,15 +26,16 @@ from __future__ import annotations
 import time
 
 import numpy as np
+from scipy.sparse.csgraph import connected_components
 
 from superfusion.runtime.errors import InputError
 from superfusion.runtime.grid import BEVGrid
 from superfusion.runtime.types import CLASSES, NUM_DIRECTIONS, MapElement, MapPrediction
 
-from .cluster import cluster_embeddings
+from .cluster import cluster_along_graph
 from .polyline import extend_ends, length, simplify, smooth
 from .ridge import centre_offsets, class_masks, odd_kernel, thin
-from .trace import axis_from_bins, large_pieces, link_chains, skeleton_chains
+from .trace import axis_from_bins, link_chains, pixel_graph, restrict, skeleton_chains, subgraph
 
 #: Default parameters (metres unless named otherwise).
 DEFAULTS = dict(
@@ -113,10 +114,16 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
     ridge = thin(masks)
     rr, cc = np.nonzero(ridge)
     cls = ridge[rr, cc].astype(np.int64)
-    # HDMapNet drops components of <= 100 px at 0.15 m (2.25 m^2); on the ridge that is
-    # a piece shorter than area / line width
-    big = large_pieces(rr, cc, cls, shape, int(round(p["min_area_m2"] / p["close_m"] / r)) + 1)
-    rr, cc, cls = rr[big], cc[big], cls[big]
+    # ridge graph (8-neighbours of the same class). HDMapNet drops components of
+    # <= 100 px at 0.15 m (2.25 m^2); on the ridge that is a piece shorter than
+    # area / line width
+    graph = pixel_graph(rr, cc, cls, shape)
+    _, comp = connected_components(graph, directed=False)
+    min_px = int(round(p["min_area_m2"] / p["close_m"] / r)) + 1
+    big = np.flatnonzero(np.bincount(comp)[comp] >= min_px)
+    if big.size < len(rr):
+        rr, cc, cls = rr[big], cc[big], cls[big]
+        graph = subgraph(graph, big)
     offsets = centre_offsets(masks, rr, cc, max(1, int(round(p["close_m"] / r))))
     t1 = time.perf_counter()
     times["ridge"] = (t1 - t0) * 1e3
@@ -134,7 +141,8 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
     else:
         bins = np.zeros(len(rr), np.int64)
 
-    # 3: instances per class
+    # 3: instances per class: DBSCAN on a strided sample of the class's ridge pixels,
+    # labels spread along the ridge graph
     emb = embedding[:, rr, cc].T
     inst = np.full(len(rr), -1, np.int64)
     offset = 0
@@ -142,8 +150,10 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
         sel = np.flatnonzero(cls == c)
         if sel.size == 0:
             continue
-        lab = cluster_embeddings(emb[sel], p["eps"], max(2, int(round(p["min_cluster_m"] / r))),
-                                 p["max_points"], p["cluster_backend"])
+        stride = max(1, -(-sel.size // p["max_points"]))
+        sample = np.arange(0, sel.size, stride)
+        lab = cluster_along_graph(emb[sel], subgraph(graph, sel), sample, p["eps"],
+                                  max(2, int(round(p["min_cluster_m"] / r))), p["cluster_backend"])
         ok = lab >= 0
         inst[sel[ok]] = lab[ok] + offset
         if ok.any():
@@ -152,13 +162,12 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
     times["cluster"] = (t2 - t1) * 1e3
 
     # 4: chains per instance, then direction-guided linking
-    keep = np.flatnonzero(inst >= 0)
-    chains = skeleton_chains(rr[keep], cc[keep], inst[keep], shape,
+    chains = skeleton_chains(restrict(graph, inst), inst,
                              min_chain_px=max(2.0, p["min_length_m"] / r / 2),
                              cover_px=max(1.5, p["cover_m"] / r))
     by_inst: dict[int, list[np.ndarray]] = {}
     for g, nodes in chains:
-        by_inst.setdefault(g, []).append(keep[nodes])
+        by_inst.setdefault(g, []).append(nodes)
     k_tan = max(2, int(round(p["tangent_m"] / r)))
     elements: list[MapElement] = []
     for g in sorted(by_inst):

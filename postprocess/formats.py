@@ -1,0 +1,145 @@
+"""Vector map output formats: the SuperFusion / HDMapNet submission JSON and GeoJSON.
+
+Submission layout (one file for a whole split)::
+
+    {"meta": {"use_camera": true, "use_lidar": true, "use_radar": false,
+              "use_external": false, "vector": true, "frame": "ego",
+              "classes": ["divider", "ped_crossing", "boundary"],
+              "ego_poses": {token: 4x4 ego -> global, ...}},      # when known
+     "results": {token: [{"pts": [[x, y], ...], "pts_num": K,
+                          "type": 0 | 1 | 2, "confidence_level": c}, ...]}}
+
+``pts`` are ego metres (x forward, y left) ordered along the line; ``type`` uses
+HDMapNet's vector class numbering (0 divider, 1 ped_crossing, 2 boundary), i.e. our
+class id minus one; ``confidence_level`` is in [0, 1]. ``meta.ego_poses`` is our
+addition (readers of the public layout ignore unknown meta keys).
+
+GeoJSON: a FeatureCollection of LineString features, coordinates [x, y] in metres in
+the ego frame, or in the global (map) frame when the ego pose is known; properties
+``class`` (name), ``class_id``, ``confidence``, ``token`` and ``frame``.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from superfusion.runtime.errors import InputError
+from superfusion.runtime.types import CLASSES, MapElement, MapPrediction
+
+SUBMISSION_CLASSES = ("divider", "ped_crossing", "boundary")
+
+
+def _meta(use_camera: bool, use_lidar: bool) -> dict:
+    return {"use_camera": use_camera, "use_lidar": use_lidar, "use_radar": False,
+            "use_external": False, "vector": True, "frame": "ego", "classes": list(SUBMISSION_CLASSES)}
+
+
+def to_submission(preds: list[MapPrediction], use_camera: bool = True, use_lidar: bool = True) -> dict:
+    """Predictions of a split -> the submission dict (see the module docstring)."""
+    meta = _meta(use_camera, use_lidar)
+    results: dict[str, list] = {}
+    poses = {}
+    for pred in preds:
+        results[pred.token] = [
+            {"pts": np.asarray(e.points, float).round(4).tolist(), "pts_num": int(len(e.points)),
+             "type": int(e.cls) - 1, "confidence_level": float(e.confidence)}
+            for e in pred.elements
+        ]
+        if pred.ego_pose is not None:
+            poses[pred.token] = np.asarray(pred.ego_pose, float).tolist()
+    if poses:
+        meta["ego_poses"] = poses
+    return {"meta": meta, "results": results}
+
+
+def from_submission(obj: dict) -> list[MapPrediction]:
+    """The submission dict -> predictions (tokens in the file's order). Raises
+    ``InputError`` naming the entry that does not fit the layout."""
+    if not isinstance(obj, dict) or not isinstance(obj.get("results"), dict):
+        raise InputError("submission", 'a dict with a "results" dict of token -> list of vectors',
+                         type(obj).__name__ if not isinstance(obj, dict) else f"keys {sorted(obj)}")
+    poses = (obj.get("meta") or {}).get("ego_poses") or {}
+    out = []
+    for token, vectors in obj["results"].items():
+        if not isinstance(vectors, list):
+            raise InputError(f"results[{token!r}]", "a list of vectors", type(vectors).__name__)
+        els = []
+        for i, v in enumerate(vectors):
+            where = f"results[{token!r}][{i}]"
+            try:
+                pts = np.asarray(v["pts"], dtype=np.float64).reshape(-1, 2)
+                cls = int(v["type"]) + 1
+                conf = float(v.get("confidence_level", 1.0))
+            except (KeyError, TypeError, ValueError) as e:
+                raise InputError(where, '{"pts": [[x, y], ...], "type": 0..2, "confidence_level": c}', str(e)) from None
+            if not 1 <= cls < len(CLASSES):
+                raise InputError(f"{where}.type", "0 (divider), 1 (ped_crossing) or 2 (boundary)", str(cls - 1))
+            if not np.all(np.isfinite(pts)):
+                raise InputError(f"{where}.pts", "finite coordinates", "NaN or inf")
+            els.append(MapElement(cls, pts, conf))
+        pose = poses.get(token)
+        out.append(MapPrediction(token, els, None if pose is None else np.asarray(pose, float)))
+    return out
+
+
+def to_geojson(pred: MapPrediction, frame: str = "ego") -> dict:
+    """One frame's elements as a GeoJSON FeatureCollection in the ``"ego"`` or the
+    ``"global"`` frame (needs ``pred.ego_pose``, 4x4 ego -> global)."""
+    if frame not in ("ego", "global"):
+        raise InputError("frame", '"ego" or "global"', repr(frame))
+    T = None
+    if frame == "global":
+        if pred.ego_pose is None:
+            raise InputError("ego_pose", "a known 4x4 ego -> global pose for frame='global'", "None")
+        T = np.asarray(pred.ego_pose, float)
+    feats = []
+    for e in pred.elements:
+        xy = np.asarray(e.points, float)
+        if T is not None:
+            xy = xy @ T[:2, :2].T + T[:2, 3]  # map plane: z of the ground ignored
+        feats.append({
+            "type": "Feature",
+            "geometry": {"type": "LineString", "coordinates": xy.round(4).tolist()},
+            "properties": {"class": e.class_name, "class_id": e.cls, "confidence": float(e.confidence),
+                           "token": pred.token, "frame": frame},
+        })
+    return {"type": "FeatureCollection", "features": feats}
+
+
+def from_geojson(obj: dict) -> list[MapElement]:
+    """Elements of a FeatureCollection written by ``to_geojson`` (coordinates as stored)."""
+    try:
+        return [MapElement(int(f["properties"]["class_id"]), f["geometry"]["coordinates"],
+                           float(f["properties"].get("confidence", 1.0))) for f in obj["features"]]
+    except (KeyError, TypeError, ValueError) as e:
+        raise InputError("geojson", "a FeatureCollection of LineStrings with class_id properties", str(e)) from None
+
+
+def write_json(path, obj) -> Path:
+    """Write ``obj`` as JSON atomically: a temporary file in the same folder, then
+    ``os.replace`` (readers never see a half-written file)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def read_json(path) -> dict:
+    """Read a JSON file (``InputError`` naming the path when it is not JSON)."""
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except json.JSONDecodeError as e:
+        raise InputError(str(path), "a JSON file", str(e)) from None
