@@ -85,7 +85,7 @@ class TextureMap:
         mid = cv2.GaussianBlur(rng.standard_normal((H, W)).astype(np.float32), (0, 0), 2)
         fine = cv2.GaussianBlur(rng.standard_normal((H, W)).astype(np.float32), (0, 0), 0.8)
         albedo = 1.0 + 2.2 * coarse / (coarse.std() + 1e-6) * 0.06 + mid / (mid.std() + 1e-6) * 0.05
-        wear = np.clip(0.35 + 0.9 * (fine / (fine.std() + 1e-6) * 0.35 + mid / (mid.std() + 1e-6) * 0.4), 0.05, 1.0)
+        wear = np.clip(0.6 + 0.9 * (fine / (fine.std() + 1e-6) * 0.35 + mid / (mid.std() + 1e-6) * 0.4), 0.05, 1.0)
         self.img = np.dstack([albedo, wear]).astype(np.float32)
         self.A = np.array([[1 / res, 0, -self.x0 / res], [0, -1 / res, self.y1 / res]])
 
