@@ -1,7 +1,7 @@
 """Small synthetic map layouts and "perfect" head outputs, for tests and benchmarks.
 
 Layouts are lists of ``MapElement`` in ego metres on the default 90 m x 30 m patch: a
-straight road, a left curve, and a T intersection with a road branching left. Road
+straight road, a left curve, a T intersection with a road branching left, and an L-shaped corner. Road
 boundaries are the exterior rings of the union of the road strips, clipped to the
 patch; dividers are the centre lines; a ped crossing is the two long edges of a stripe.
 """
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 from shapely.geometry import LineString, MultiLineString, box
-from shapely.ops import unary_union
+from shapely.ops import linemerge, unary_union
 
 from superfusion.datasets.rasterize import direction_two_hot, rasterize
 from superfusion.runtime.grid import BEVGrid
@@ -44,7 +44,10 @@ def road_map(centrelines: list[np.ndarray], half_width: float = 5.0, dividers: b
     out: list[MapElement] = []
     for poly in polys:
         for ring in [poly.exterior, *poly.interiors]:
-            for ln in _lines(LineString(ring.coords).intersection(_INNER)):
+            clipped = LineString(ring.coords).intersection(_INNER)
+            if isinstance(clipped, MultiLineString):
+                clipped = linemerge(clipped)  # rejoin the two pieces meeting at the ring's start
+            for ln in _lines(clipped):
                 out.append(MapElement(3, _resample(ln)))
     if dividers:
         for c in centrelines:
@@ -76,7 +79,12 @@ def intersection() -> list[MapElement]:
     return road_map([main, side], dividers=True)
 
 
-LAYOUTS = {"straight": straight_road, "curve": curve_road, "intersection": intersection}
+def corner() -> list[MapElement]:
+    """A road along x that turns 90 degrees left at x = 60 m (an L-shaped corner)."""
+    return road_map([np.array([[-5.0, 0.0], [60.0, 0.0], [60.0, 20.0]])])
+
+
+LAYOUTS = {"straight": straight_road, "curve": curve_road, "intersection": intersection, "corner": corner}
 
 
 def perfect_outputs(elements: list[MapElement], grid: BEVGrid, seed: int = 0):
