@@ -60,6 +60,24 @@ def camera_panel(frame: Frame, height: int) -> np.ndarray:
     return img
 
 
+def draw_map_on_camera(img: np.ndarray, frame: Frame, elements: list[MapElement]) -> None:
+    """Draw map elements (on the ground, z = 0 in the ego frame) into a camera picture
+    ``img`` of any size (in place), through the frame's calibration: a check by eye of
+    the calibration, the poses and the map."""
+    h0, w0 = frame.image.shape[:2]
+    K = resize_intrinsics(frame.calibration.intrinsics, (w0, h0), (img.shape[1], img.shape[0]))
+    for e in elements:
+        p = np.c_[e.points, np.zeros(len(e.points))]
+        uv, depth = project_to_image(p, K, frame.calibration.cam_to_ego)
+        ok = (depth[:-1] > 1.0) & (depth[1:] > 1.0)
+        if not ok.any():
+            continue
+        a = np.round(uv[:-1][ok] * 16).astype(np.int32)
+        b = np.round(uv[1:][ok] * 16).astype(np.int32)
+        segs = [np.stack([x, y]) for x, y in zip(a, b)]
+        cv2.polylines(img, segs, False, CLASS_COLOURS[e.cls], 2, cv2.LINE_AA, 4)
+
+
 def lidar_bev_panel(frame: Frame, grid: BEVGrid) -> np.ndarray:
     """Points in the BEV grid, forward up (RGB; brightness = height above ground)."""
     pts = points_in_ego(frame)
@@ -113,9 +131,12 @@ def _with_header(panel: np.ndarray, title: str, legend: list[tuple[str, tuple]] 
 
 
 def preview_image(frame: Frame, elements: list[MapElement], grid: BEVGrid = BEVGrid(0.15),
-                  height: int = 600) -> np.ndarray:
-    """The three-panel preview of one frame as an RGB uint8 image."""
+                  height: int = 600, map_on_camera: bool = False) -> np.ndarray:
+    """The three-panel preview of one frame as an RGB uint8 image (``map_on_camera``:
+    also draw the GT map, on the ground, into the camera panel)."""
     cam = camera_panel(frame, height)
+    if map_on_camera:
+        draw_map_on_camera(cam, frame, elements)
     scale = height / grid.W  # BEV pictures are W (x) tall
     bw = max(1, int(round(grid.H * scale)))
     bev = cv2.resize(lidar_bev_panel(frame, grid), (bw, height), interpolation=cv2.INTER_NEAREST)
@@ -149,7 +170,8 @@ def preview_image(frame: Frame, elements: list[MapElement], grid: BEVGrid = BEVG
 
 
 def write_previews(dataroot, version: str, out_dir, grid: BEVGrid = BEVGrid(0.15),
-                   max_samples: int | None = None, sweeps: int = 0, progress: bool = True) -> list[Path]:
+                   max_samples: int | None = None, sweeps: int = 0, progress: bool = True,
+                   map_on_camera: bool = False) -> list[Path]:
     """Write one preview PNG per sample (scene order) to ``out_dir``; returns the paths."""
     from tqdm import tqdm
 
@@ -165,7 +187,7 @@ def write_previews(dataroot, version: str, out_dir, grid: BEVGrid = BEVGrid(0.15
     patch = (grid.xmin, grid.xmax, grid.ymin, grid.ymax)
     for i, tok in enumerate(tqdm(tokens, desc="preview", unit="sample", disable=not progress)):
         frame = reader.frame(tok, sweeps=sweeps)
-        img = preview_image(frame, reader.map_elements(tok, patch), grid)
+        img = preview_image(frame, reader.map_elements(tok, patch), grid, map_on_camera=map_on_camera)
         p = out / f"{i:04d}_{frame.scene or 'scene'}_{tok}.png"
         cv2.imwrite(str(p), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
         paths.append(p)
@@ -180,8 +202,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max", type=int, default=None, help="at most this many samples")
     ap.add_argument("--resolution", type=float, default=0.15, help="BEV cell size in metres")
     ap.add_argument("--sweeps", type=int, default=0, help="earlier LiDAR sweeps to add")
+    ap.add_argument("--map-on-camera", action="store_true", help="also draw the GT map into the camera image")
     a = ap.parse_args(argv)
-    paths = write_previews(a.dataroot, a.version, a.out_dir, BEVGrid(a.resolution), a.max, a.sweeps)
+    paths = write_previews(a.dataroot, a.version, a.out_dir, BEVGrid(a.resolution), a.max, a.sweeps,
+                           map_on_camera=a.map_on_camera)
     print(f"wrote {len(paths)} previews to {a.out_dir}")
     return 0
 

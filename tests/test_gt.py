@@ -52,3 +52,17 @@ def test_previews_are_written_per_sample(data, tmp_path):
     tok = r.sample_tokens()[0]
     pic = preview_image(r.frame(tok), r.map_elements(tok), BEVGrid(0.15))
     assert pic.dtype == np.uint8 and pic.shape[1] == 1067 + 6 + 200 + 6 + 200
+
+
+def test_map_drawn_on_the_camera_lands_where_the_road_is(data):
+    _, world, r = data
+    tok = r.sample_tokens()[0]
+    fr = r.frame(tok)
+    from superfusion.datasets.preview import CLASS_COLOURS, draw_map_on_camera
+
+    img = fr.image.copy()
+    draw_map_on_camera(img, fr, r.map_elements(tok))
+    changed = np.any(img != fr.image, axis=2)
+    assert changed.sum() > 1000
+    # everything drawn is below the horizon (the map is on the ground)
+    assert not changed[: 900 // 2 - 10].any()
