@@ -140,14 +140,16 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
         d = [M[i, 0] * us[None, :] + M[i, 1] * vs[:, None] + M[i, 2] for i in range(3)]
         return d[0], d[1], d[2]
 
-    # sky at 1x over the whole image
-    dx1, dy1, dz1 = rays(np.arange(H, dtype=np.float32) + 0.5)
-    el = dz1 / np.sqrt(dx1 * dx1 + dy1 * dy1 + dz1 * dz1)  # > 0 looking up
+    # sky over the whole image, from a coarse grid (it is smooth)
+    dxc, dyc, dzc = [cv2.resize(a, (W, H), interpolation=cv2.INTER_LINEAR) for a in
+                     rays_coarse(M, W, H)]
+    el = dzc / np.sqrt(dxc * dxc + dyc * dyc + dzc * dzc)  # > 0 looking up
     sk = (np.clip(el / 0.35, 0, 1) ** 0.7)[..., None]
-    img = (look.sky_horizon * (1 - sk) + look.sky_top * sk).astype(np.float32)
+    img = (look.sky_horizon.astype(np.float32) * (1 - sk) + look.sky_top.astype(np.float32) * sk)
+    dz1 = dzc
     rows_ground = np.nonzero((dz1 < -1e-4).any(1))[0]
     if len(rows_ground):
-        v0 = int(rows_ground[0])
+        v0 = max(int(rows_ground[0]) - 8, 0)
         vs = v0 + (np.arange((H - v0) * _SS, dtype=np.float32) + 0.5) / _SS
         dx, dy, dz = rays(vs)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -200,56 +202,55 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
         img[v0:] = col * isg + img[v0:] * (1 - isg)
 
     # --- vertical objects, far to near ---
-    prims = []  # (depth, polygon (K, 3) camera coords, colour)
     sun_cam = T_cw[:3, :3] @ look.sun_dir
-
-    def add_box(b, color, glass=None):
-        C = _box_corners3(b)
-        Cc = C @ T_cw[:3, :3].T + T_cw[:3, 3]
-        if (Cc[:, 2] < 0.3).all() or np.linalg.norm(C.mean(0)[:2] - cam[:2]) > 220:
-            return
-        ctr = Cc.mean(0)
-        for f in _BOX_FACES:
-            P = Cc[list(f)]
-            n = np.cross(P[1] - P[0], P[2] - P[0])
-            n /= np.linalg.norm(n) + 1e-12
-            if n @ (P.mean(0) - ctr) < 0:
-                n = -n
-            if n @ P.mean(0) >= 0:  # back face
-                continue
-            shade = look.ambient + look.sun * max(float(n @ sun_cam), 0.0) * 0.9
-            prims.append((float(np.linalg.norm(P.mean(0))), P, np.asarray(color) / 255.0 * shade))
-
-    for b, c in zip(world.buildings, world.building_colors):
-        add_box(np.array([b[0], b[1], world.curb_h, b[2], b[3], b[4], b[5]]), c)
+    h = world.curb_h
+    groups, cols, kinds = [], [], []
+    if len(world.buildings):
+        bl = world.buildings
+        groups.append(np.column_stack([bl[:, 0], bl[:, 1], np.full(len(bl), h), bl[:, 2:6]]))
+        cols.append(world.building_colors)
+        kinds.append(np.full(len(bl), 1))
     vb, vc = world.vehicle_boxes(t)
-    for b, c in zip(vb, vc):
-        lower = b.copy()
-        lower[6] = b[6] * 0.55
-        add_box(lower, c)
-        cab = b.copy()
-        cab[2] = b[2] + b[6] * 0.55
-        cab[6] = b[6] * 0.45
-        cab[4] = b[4] * 0.62
-        cab[5] = b[5] * 0.9
-        add_box(cab, np.asarray(c) * 0.35 + 15)
-    for p in world.poles:
-        add_box(np.array([p[0], p[1], world.curb_h, 0.0, 2 * p[2], 2 * p[2], p[3]]), (120, 120, 118))
+    if len(vb):
+        lower = vb.copy()
+        lower[:, 6] = vb[:, 6] * 0.55
+        cab = vb.copy()
+        cab[:, 2] = vb[:, 2] + vb[:, 6] * 0.55
+        cab[:, 6] = vb[:, 6] * 0.45
+        cab[:, 4] = vb[:, 4] * 0.62
+        cab[:, 5] = vb[:, 5] * 0.9
+        groups += [lower, cab]
+        cols += [vc, vc * 0.35 + 15]
+        kinds += [np.zeros(len(vb)), np.zeros(len(vb))]
+    if len(world.poles):
+        pl = world.poles
+        groups.append(np.column_stack([pl[:, 0], pl[:, 1], np.full(len(pl), h), np.zeros(len(pl)), 2 * pl[:, 2],
+                                       2 * pl[:, 2], pl[:, 3]]))
+        cols.append(np.tile([120.0, 120.0, 118.0], (len(pl), 1)))
+        kinds.append(np.zeros(len(pl)))
+    tr = world.trees
+    if len(tr):
+        groups.append(np.column_stack([tr[:, 0], tr[:, 1], np.full(len(tr), h), np.zeros(len(tr)), 2 * tr[:, 2],
+                                       2 * tr[:, 2], tr[:, 3] + tr[:, 4] * 0.3]))
+        cols.append(np.tile([80.0, 60.0, 45.0], (len(tr), 1)))
+        kinds.append(np.zeros(len(tr)))
+    prims = []  # (depth, polygon (K, 3) camera coords, colour 0-1, is building)
+    if groups:
+        prims = _box_faces(np.vstack(groups), np.vstack(cols), np.concatenate(kinds), T_cw, K, (W, H), look, sun_cam)
     canopies = []
-    for tr in world.trees:
-        add_box(np.array([tr[0], tr[1], world.curb_h, 0.0, 2 * tr[2], 2 * tr[2], tr[3] + tr[4] * 0.5]), (80, 60, 45))
-        c3 = np.array([tr[0], tr[1], world.curb_h + tr[3] + tr[4] * 0.7])
-        cc = T_cw[:3, :3] @ c3 + T_cw[:3, 3]
-        if cc[2] > tr[4] + 0.3:
-            canopies.append((float(np.linalg.norm(cc)), cc, tr[4]))
-    order = sorted([(d, 0, i) for i, (d, _, _) in enumerate(prims)] + [(d, 1, i) for i, (d, _, _) in
-                                                                       enumerate(canopies)], reverse=True)
+    if len(tr):
+        c3 = np.column_stack([tr[:, 0], tr[:, 1], h + tr[:, 3] + tr[:, 4] * 0.7])
+        cc = c3 @ T_cw[:3, :3].T + T_cw[:3, 3]
+        for c_, r_ in zip(cc[cc[:, 2] > tr[:, 4] + 0.3], tr[cc[:, 2] > tr[:, 4] + 0.3, 4]):
+            canopies.append((float(np.linalg.norm(c_)) - 0.6 * r_, c_, r_))
+    order = sorted([(p[0], 0, i) for i, p in enumerate(prims)] + [(c[0], 1, i) for i, c in enumerate(canopies)],
+                   reverse=True)
     sh = 3
     for d, kind, i in order:
         hz = 1.0 - np.exp(-d / look.visibility)
         if kind == 0:
-            _, P, color = prims[i]
-            P = _clip_near(P)
+            _, P0, color, is_bld = prims[i]
+            P = _clip_near(P0)
             if len(P) < 3:
                 continue
             uv = (P @ K.T)
@@ -258,6 +259,12 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
                 continue
             color = color * (1 - hz) + look.haze * hz
             cv2.fillPoly(img, [np.round(uv * (1 << sh)).astype(np.int32)], color.tolist(), cv2.LINE_AA, sh)
+            if is_bld and d < 160 and len(P) == 4 and (P0[:, 2] > 0.3).all():
+                win = _windows(P0, K)
+                if win is not None:
+                    glass = (0.25 * look.sky_horizon + 0.08) * (1 - hz) + look.haze * hz
+                    cv2.fillPoly(img, list(np.round(win * (1 << sh)).astype(np.int32)), glass.tolist(),
+                                 cv2.LINE_AA, sh)
         else:
             _, cc, r = canopies[i]
             uv = K @ cc
@@ -270,16 +277,88 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
                             g.tolist(), -1, cv2.LINE_AA, 3)
 
     # --- exposure, optics, noise ---
-    img = img * (look.exposure * _vignette(W, H))[..., None]
-    img = np.clip(img, 0, 1) ** (1 / 1.15) * 255.0
-    img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7)
+    img *= (look.exposure * _vignette(W, H))[..., None]
+    img8 = cv2.LUT(np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8), _GAMMA)
+    img8 = cv2.GaussianBlur(img8, (0, 0), 0.7)
     bank = _noise_bank()
     oy, ox = rng.integers(0, 64, 2)
-    img += bank[oy:oy + H, ox:ox + W] * np.float32(look.noise)
-    return np.clip(img, 0, 255).astype(np.uint8)
+    noisy = img8.astype(np.float32) + bank[oy:oy + H, ox:ox + W] * np.float32(look.noise)
+    return np.clip(noisy, 0, 255).astype(np.uint8)
+
+
+_GAMMA = np.clip(((np.arange(256) / 255.0) ** (1 / 1.15)) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def rays_coarse(M: np.ndarray, W: int, H: int, step: int = 16):
+    """World ray direction components on a coarse grid (every ``step`` px) of the image."""
+    us = (np.arange(0, W + step, step, dtype=np.float32) + 0.5)[None, :]
+    vs = (np.arange(0, H + step, step, dtype=np.float32) + 0.5)[:, None]
+    return [(M[i, 0] * us + M[i, 1] * vs + M[i, 2]).astype(np.float32) for i in range(3)]
 
 
 _CACHE: dict = {}
+
+
+def _windows(P: np.ndarray, K: np.ndarray) -> np.ndarray | None:
+    """Image quads (n, 4, 2) of a window grid on a vertical building face P (4, 3) in camera
+    coordinates (P[0], P[1] a horizontal edge, P[3] above P[0]); None for roofs."""
+    up = P[3] - P[0]
+    along = P[1] - P[0]
+    if abs(up[1]) < 0.8 * np.linalg.norm(up):  # camera y is down: not a vertical face
+        return None
+    if up[1] > 0:  # make P0-P3 go up in the world
+        return None
+    h, w = np.linalg.norm(up), np.linalg.norm(along)
+    nf, nc = int(h // 3.3), int(w // 3.0)
+    if nf < 1 or nc < 1 or nf * nc > 600:
+        return None
+    i, j = np.meshgrid(np.arange(nc), np.arange(nf))
+    a0, a1 = ((i + 0.22) / nc).ravel(), ((i + 0.78) / nc).ravel()
+    b0, b1 = ((j + 0.35) / nf).ravel(), ((j + 0.8) / nf).ravel()
+    corners = np.stack([np.stack([a0, b0], 1), np.stack([a1, b0], 1), np.stack([a1, b1], 1), np.stack([a0, b1], 1)], 1)
+    X = P[0] + corners[..., :1] * along + corners[..., 1:] * up
+    uv = X @ K.T
+    return uv[..., :2] / uv[..., 2:3]
+
+
+def _box_faces(boxes: np.ndarray, colors: np.ndarray, kinds: np.ndarray, T_cw: np.ndarray, K: np.ndarray,
+               size: tuple[int, int], look: Look, sun_cam: np.ndarray) -> list:
+    """Visible, shaded faces of boxes (N, 7) [x, y, z0, yaw, l, w, h] (scene-local) as
+    (depth m, corners (4, 3) in camera coordinates, colour RGB 0-1, kind) tuples; boxes
+    behind the camera, outside the view or beyond 220 m are culled."""
+    W, H = size
+    N = len(boxes)
+    xy = building_corners(boxes[:, [0, 1, 3, 4, 5]])  # (N, 4, 2)
+    z0 = np.repeat(boxes[:, 2:3], 4, 1)
+    z1 = z0 + boxes[:, 6:7]
+    C = np.concatenate([np.dstack([xy, z0]), np.dstack([xy, z1])], 1)  # (N, 8, 3)
+    Cc = C @ T_cw[:3, :3].T + T_cw[:3, 3]
+    z = Cc[..., 2]
+    keep = (z > 0.3).any(1) & (np.linalg.norm(Cc.mean(1), axis=1) < 220)
+    zc = np.maximum(z, 0.3)
+    u = (K[0, 0] * Cc[..., 0] + K[0, 2] * zc) / zc
+    v = (K[1, 1] * Cc[..., 1] + K[1, 2] * zc) / zc
+    allz = (z > 0.3).all(1)
+    out_view = allz & ((u < 0).all(1) | (u > W).all(1) | (v < 0).all(1) | (v > H).all(1))
+    keep &= ~out_view
+    idx = np.nonzero(keep)[0]
+    if not len(idx):
+        return []
+    F = np.array(_BOX_FACES)
+    P = Cc[idx][:, F]  # (n, 6, 4, 3)
+    n = np.cross(P[:, :, 1] - P[:, :, 0], P[:, :, 2] - P[:, :, 0])
+    n /= np.linalg.norm(n, axis=-1, keepdims=True) + 1e-12
+    ctr = Cc[idx].mean(1)[:, None]
+    fc = P.mean(2)
+    flip = np.einsum("nfk,nfk->nf", n, fc - ctr) < 0
+    n[flip] *= -1
+    vis = np.einsum("nfk,nfk->nf", n, fc) < 0
+    shade = look.ambient + look.sun * np.clip(n @ sun_cam, 0, None) * 0.9
+    depth = np.linalg.norm(fc, axis=-1)
+    out = []
+    for bi, fi in zip(*np.nonzero(vis)):
+        out.append((float(depth[bi, fi]), P[bi, fi], colors[idx[bi]] / 255.0 * shade[bi, fi], int(kinds[idx[bi]])))
+    return out
 
 
 def _vignette(W: int, H: int) -> np.ndarray:
