@@ -1,0 +1,158 @@
+"""``superfusion predict``: batch offline map generation over a nuScenes-format dataset.
+
+Layout of ``--out``:
+  samples/<token>.json     one frame's vector map (written atomically, the resume unit)
+  predictions.json         submission layout (SuperFusion / HDMapNet) of every sample done
+  geojson/<scene>.geojson  each scene's frames in global coordinates
+  render/<token>.png       camera view + BEV pictures (with --render)
+  summary.json             what was run (deterministic: no timings)
+Resumable: samples whose file exists are skipped, so a rerun after a crash (even kill -9)
+finishes the rest and leaves the same files as an uninterrupted run.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+_STATE: dict = {}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dataroot", required=True, help="nuScenes-format dataset folder")
+    p.add_argument("--version", default="v1.0-mini")
+    p.add_argument("--model", required=True, help="the .onnx model")
+    p.add_argument("--out", required=True, help="output folder (created; reused to resume)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--split", help="official split name (mini_val, val, ...) or a text file of scene names")
+    g.add_argument("--scenes", nargs="+", help="scene names")
+    p.add_argument("--workers", type=int, default=1, help="worker processes, one model each")
+    p.add_argument("--threads", type=int, default=1, help="onnxruntime threads per worker")
+    p.add_argument("--render", action="store_true", help="write PNG pictures per sample")
+    p.add_argument("--limit", type=int, default=None, help="at most this many samples")
+
+
+def write_atomic(path: Path, data: bytes | str) -> None:
+    """Write a file so that a crash leaves either the old file or the whole new one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data.encode() if isinstance(data, str) else data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def dumps(obj) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"))
+
+
+def _init(dataroot, version, model, threads, render, out):
+    from superfusion.datasets.nuscenes import NuScenesReader
+    from superfusion.runtime.engine import Engine
+    from superfusion.service.pipeline import MapPipeline
+
+    engine = Engine(model, threads=threads)
+    _STATE.update(reader=NuScenesReader(dataroot, version), pipeline=MapPipeline(engine), engine=engine,
+                  render=render, out=Path(out))
+
+
+def _work(token: str) -> tuple[str, dict]:
+    from superfusion.postprocess.formats import to_submission
+
+    reader, pipeline, out = _STATE["reader"], _STATE["pipeline"], _STATE["out"]
+    frame = reader.frame(token, sweeps=_STATE["engine"].sweeps)
+    pred, _ = pipeline.predict(frame)
+    record = {"token": token, "scene": frame.scene, "ego_pose": frame.ego_pose.round(6).tolist(),
+              "results": to_submission([pred])["results"].get(token, [])}
+    if _STATE["render"]:
+        import cv2
+
+        from superfusion.service.render import render_bev, render_camera
+
+        gt = reader.map_elements(token)
+        cam = render_camera(frame, pred.elements, width=800)
+        bev = render_bev(pred.elements, pipeline.grid, scale=int(cam.shape[0] / 90) or 1, frame=frame, gt=gt)
+        h = max(cam.shape[0], bev.shape[0])
+        pad = lambda im: cv2.copyMakeBorder(im, 0, h - im.shape[0], 0, 0, cv2.BORDER_CONSTANT)
+        write_atomic(out / "render" / f"{token}.png", cv2.imencode(".png", cv2.hconcat([pad(cam), pad(bev)]))[1].tobytes())
+    write_atomic(out / "samples" / f"{token}.json", dumps(record))
+    return token, pred.timings_ms
+
+
+def run(args) -> int:
+    from tqdm import tqdm
+
+    from superfusion.datasets.nuscenes import NuScenesReader
+    from superfusion.runtime.errors import ModelError
+
+    if not os.path.isfile(args.model):
+        raise ModelError(f"--model: no such file {args.model!r}")
+    out = Path(args.out)
+    reader = NuScenesReader(args.dataroot, args.version)
+    tokens = reader.sample_tokens(split=args.split, scenes=args.scenes)
+    if args.limit is not None:
+        tokens = tokens[: args.limit]
+    todo = [t for t in tokens if not (out / "samples" / f"{t}.json").is_file()]
+    print(f"predict: {len(tokens)} samples, {len(tokens) - len(todo)} already done, {len(todo)} to go -> {out}")
+    init = (args.dataroot, args.version, args.model, args.threads, args.render, str(out))
+    timings: list[dict] = []
+    t0 = time.perf_counter()
+    if todo:
+        if args.workers <= 1:
+            _init(*init)
+            results = map(_work, todo)
+            for _, tm in tqdm(results, total=len(todo), unit="frame", file=sys.stderr):
+                timings.append(tm)
+        else:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            with ProcessPoolExecutor(args.workers, mp_context=mp.get_context("spawn"), initializer=_init,
+                                     initargs=init) as ex:
+                for _, tm in tqdm(ex.map(_work, todo, chunksize=2), total=len(todo), unit="frame", file=sys.stderr):
+                    timings.append(tm)
+    wall = time.perf_counter() - t0
+    write_outputs(out, tokens, args)
+    if timings:
+        import numpy as np
+
+        stages = sorted({k for t in timings for k in t})
+        med = {k: float(np.median([t[k] for t in timings if k in t])) for k in stages}
+        print("median ms per stage: " + ", ".join(f"{k} {v:.1f}" for k, v in med.items()))
+        print(f"{len(timings)} frames in {wall:.1f} s ({len(timings) / wall:.2f} frames/s)")
+    print(f"wrote {out / 'predictions.json'} and {out / 'geojson'}/")
+    return 0
+
+
+def write_outputs(out: Path, tokens: list[str], args) -> None:
+    """The aggregate files, rebuilt from the per-sample files (so a resumed run equals
+    an uninterrupted one)."""
+    import numpy as np
+
+    from superfusion.postprocess.formats import from_submission, to_geojson
+
+    records = [json.loads((out / "samples" / f"{t}.json").read_text()) for t in tokens]
+    submission = {
+        "meta": {"use_camera": True, "use_lidar": True, "use_radar": False, "use_map": False, "use_external": False,
+                 "model": os.path.basename(args.model)},
+        "results": {r["token"]: r["results"] for r in records},
+    }
+    write_atomic(out / "predictions.json", dumps(submission))
+    by_scene: dict[str, list] = {}
+    for r in records:
+        by_scene.setdefault(r["scene"], []).append(r)
+    for scene, recs in by_scene.items():
+        features = []
+        for r in recs:
+            pred = from_submission({"results": {r["token"]: r["results"]}})[0]
+            pred.ego_pose = np.asarray(r["ego_pose"])
+            for f in to_geojson(pred, frame="global")["features"]:
+                f["properties"]["sample_token"] = r["token"]
+                features.append(f)
+        write_atomic(out / "geojson" / f"{scene}.geojson", dumps({"type": "FeatureCollection", "features": features}))
+    write_atomic(out / "summary.json", dumps({"samples": len(tokens), "scenes": sorted(by_scene),
+                                              "dataroot": os.path.abspath(args.dataroot), "version": args.version}))
