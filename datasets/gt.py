@@ -33,14 +33,19 @@ def sample_targets(reader, sample_token: str, grid: BEVGrid = BEVGrid(0.15),
       dense_depth   (h, w) float32 metres, completed from ``depth_sweeps`` sweeps (0 = none)
       depth_target  (h / stride, w / stride) int64 bins, n_bins = invalid
     """
-    frame = reader.frame(sample_token, sweeps=sweeps)
+    frame = reader.frame(sample_token, sweeps=max(sweeps, depth_sweeps))
+    all_points = frame.points
+    if depth_sweeps > sweeps:  # read once; the input keeps the newest ``sweeps`` sweeps
+        recs = reader.lidar_sweeps(sample_token, sweeps)
+        oldest = (recs[0]["timestamp"] - recs[-1]["timestamp"]) * 1e-6
+        frame.points = all_points[all_points[:, 4] <= oldest + 1e-6]
     elements = reader.map_elements(sample_token, patch=(grid.xmin, grid.xmax, grid.ymin, grid.ymax))
     gt = rasterize(elements, grid, line_width_m)
     image, K, sparse = camera_inputs(frame, image_size)
     if depth_sweeps == sweeps:
         target_sparse = sparse
     else:
-        pts = reader.points(sample_token, depth_sweeps)
+        pts = all_points if depth_sweeps > sweeps else reader.points(sample_token, depth_sweeps)
         target_sparse = sparse_depth_image(pts, K, frame.calibration.cam_to_ego, image_size)
     dense = complete_depth(target_sparse) if complete else target_sparse
     w, h = image_size

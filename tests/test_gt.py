@@ -66,3 +66,12 @@ def test_map_drawn_on_the_camera_lands_where_the_road_is(data):
     assert changed.sum() > 1000
     # everything drawn is below the horizon (the map is on the ground)
     assert not changed[: 900 // 2 - 10].any()
+
+
+def test_input_and_depth_sweeps_are_counted_separately(data):
+    _, _, r = data
+    t = sample_targets(r, "sample_0_2", grid=BEVGrid(0.3), sweeps=1, depth_sweeps=6)
+    assert np.allclose(np.unique(t["frame"].points[:, 4]), [0.0, 0.1])
+    assert np.allclose(t["frame"].points, r.frame("sample_0_2", sweeps=1).points)
+    more = sample_targets(r, "sample_0_2", grid=BEVGrid(0.3), sweeps=1, depth_sweeps=1)
+    assert (t["dense_depth"] > 0).sum() >= (more["dense_depth"] > 0).sum()
