@@ -183,6 +183,18 @@ class APAccumulator:
             out.append(per)
         return out
 
+    def pair_matrices(self, pred_elements: list[MapElement], gt_elements: list[MapElement],
+                      interval: str = "all"):
+        """(CD (P, G) metres, IoU (P, G) or None for MapTR) of one frame's instances of
+        one class in ``interval``, rows / columns for the instances present there."""
+        j = self.names.index(interval)
+        if self.protocol == "superfusion":
+            ps, gs = self._raster_sets(pred_elements), self._raster_sets(gt_elements)
+            return self._raster_matrices([p[j] for p in ps if p[j] is not None], [g[j] for g in gs if g[j] is not None])
+        ps, gs = self._point_sets(pred_elements), self._point_sets(gt_elements)
+        P, G = [p[j] for p in ps if p[j] is not None], [g[j] for g in gs if g[j] is not None]
+        return np.array([[chamfer(a, b, True) for b in G] for a in P]).reshape(len(P), len(G)), None
+
     def add(self, pred_elements: list[MapElement], gt_elements: list[MapElement]) -> None:
         """Add one frame's predicted and GT elements (ego metres)."""
         frame = self.frames
