@@ -148,3 +148,12 @@ def test_returns_from_the_car_itself_are_dropped_like_the_devkit(tmp_path):
     np.concatenate([raw, roof]).tofile(tmp_path / sd["filename"])
     assert len(r.frame("sample_0_0").points) == len(raw)
     assert len(r.frame("sample_0_0", min_distance=0).points) == len(raw) + 1
+
+
+def test_full_size_splits_without_the_devkit_say_what_to_do(data, monkeypatch):
+    import sys
+
+    _, _, r = data
+    monkeypatch.setitem(sys.modules, "nuscenes", None)  # as if the devkit were not installed
+    with pytest.raises(DatasetError, match="split 'train'.*nuscenes-devkit"):
+        r.sample_tokens(split="train")
