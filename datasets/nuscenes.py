@@ -13,6 +13,8 @@ Frames returned by ``NuScenesReader.frame``:
   frame's ego frame (the ego motion between the camera and LiDAR timestamps folded in,
   as the devkit does when it projects points); ``lidar_to_ego`` from calibrated_sensor;
 - ego_pose: 4x4 ego -> global of the LIDAR_TOP key frame; timestamp: the sample's (us).
+Returns from the car itself (within 1 m of the LiDAR in x and y) are dropped, as the
+devkit does; ``min_distance=0`` keeps every point.
 """
 from __future__ import annotations
 
@@ -201,7 +203,8 @@ class NuScenesReader:
         elif scenes is not None:
             names = list(scenes)
         elif split is not None:
-            wanted = load_split_file(split) if Path(split).suffix in (".txt", ".lst") else split_scenes(split)
+            wanted = (load_split_file(split) if Path(split).suffix in (".txt", ".lst")
+                      else split_scenes(split, self.scenes()))
             names = [n for n in wanted if n in self._scene_by_name]
             if not names:
                 raise DatasetError(f"split '{split}': none of its {len(wanted)} scenes is in {self.table_dir}")

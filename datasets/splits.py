@@ -22,14 +22,38 @@ MINI_SPLITS: dict[str, tuple[str, ...]] = {
 DEVKIT_SPLITS = ("train", "val", "test", "train_detect", "train_track")
 
 
-def split_scenes(split: str) -> list[str]:
-    """Scene names of an official split (``mini_train``, ``mini_val``, ``train``, ``val``, ...)."""
+def known_scene_splits() -> dict[str, set[str]]:
+    """The official train / val membership of the scene names this project knows without
+    the devkit: the mini scenes and the names the simulator gives its scenes."""
+    known = {"train": set(MINI_SPLITS["mini_train"]), "val": set(MINI_SPLITS["mini_val"])}
+    try:
+        from . import sim_scenes
+    except ImportError:
+        return known
+    for name, _location, split in getattr(sim_scenes, "MINI", ()):
+        known.setdefault(split, set()).add(name)
+    for attr, split in (("_EXTRA_TRAIN", "train"), ("_EXTRA_VAL", "val")):
+        known[split] |= {n if n.startswith("scene-") else f"scene-{n}" for n in getattr(sim_scenes, attr, ())}
+    return known
+
+
+def split_scenes(split: str, available: list[str] | None = None) -> list[str]:
+    """Scene names of an official split (``mini_train``, ``mini_val``, ``train``, ``val``, ...).
+
+    The full-size splits come from the nuScenes devkit when it is installed. Without it,
+    ``train`` / ``val`` still work when every scene in ``available`` (the dataset's scene
+    names) is a name whose split is known here (mini scenes, simulated datasets)."""
     if split in MINI_SPLITS:
         return list(MINI_SPLITS[split])
     if split in DEVKIT_SPLITS:
         try:
             from nuscenes.utils.splits import create_splits_scenes  # optional dependency
         except ImportError:
+            known = known_scene_splits()
+            if split in ("train", "val") and available is not None:
+                everything = known["train"] | known["val"]
+                if all(n in everything for n in available):
+                    return [n for n in available if n in known[split]]
             raise DatasetError(
                 f"split '{split}': the full nuScenes splits need the nuscenes-devkit "
                 "(pip install nuscenes-devkit); or pass scenes=[...] / a split file"

@@ -150,10 +150,21 @@ def test_returns_from_the_car_itself_are_dropped_like_the_devkit(tmp_path):
     assert len(r.frame("sample_0_0", min_distance=0).points) == len(raw) + 1
 
 
-def test_full_size_splits_without_the_devkit_say_what_to_do(data, monkeypatch):
+def test_full_size_splits_without_the_devkit_say_what_to_do(tmp_path, monkeypatch):
     import sys
 
-    _, _, r = data
+    write_dataset(tmp_path, scenes=("scene-0061", "scene-4242"), samples_per_scene=2, sweeps_between=1)
+    r = NuScenesReader(tmp_path)
     monkeypatch.setitem(sys.modules, "nuscenes", None)  # as if the devkit were not installed
     with pytest.raises(DatasetError, match="split 'train'.*nuscenes-devkit"):
         r.sample_tokens(split="train")
+
+
+def test_train_val_splits_of_known_scene_names_work_without_the_devkit(data, monkeypatch):
+    import sys
+
+    _, _, r = data
+    monkeypatch.setitem(sys.modules, "nuscenes", None)
+    # the fixture's scenes are mini scenes: scene-0061 is in train, scene-0103 in val
+    assert r.sample_tokens(split="train") == r.sample_tokens(scene="scene-0061")
+    assert r.sample_tokens(split="val") == r.sample_tokens(scene="scene-0103")
