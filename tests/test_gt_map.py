@@ -115,3 +115,32 @@ def test_missing_map_expansion_and_bad_json(tmp_path):
     p.write_text(json.dumps({"node": [], "line": []}))
     with pytest.raises(DatasetError, match="polygon"):
         MapExpansion(p)
+
+
+def test_self_intersecting_polygons_are_repaired_not_fatal(tmp_path):
+    # a bow-tie lane polygon (as found in real map files) next to a valid road
+    world = World(n_lanes=2)
+    m = _map_json(world)
+    bow = [world.to_global(10, 8), world.to_global(30, 12), world.to_global(30, 8), world.to_global(10, 12)]
+    toks = []
+    for i, xy in enumerate(bow):
+        m["node"].append({"token": f"bow_{i}", "x": float(xy[0]), "y": float(xy[1])})
+        toks.append(f"bow_{i}")
+    m["polygon"].append({"token": "poly_bow", "exterior_node_tokens": toks, "holes": []})
+    m["lane"].append({"token": "lane_bow", "polygon_token": "poly_bow"})
+    path = tmp_path / "map.json"
+    path.write_text(json.dumps(m))
+    els = MapExpansion(path).elements_in_patch(world.pose(0.0))
+    bnd = [e for e in els if e.cls == BND]
+    assert len(bnd) >= 3  # the road's two edges plus the repaired bow-tie's outline
+    assert all(np.all(np.isfinite(e.points)) for e in els)
+
+
+def test_unknown_node_in_a_line_names_the_line(tmp_path):
+    world = World(n_lanes=2)
+    m = _map_json(world)
+    m["line"][0]["node_tokens"][0] = "ghost"
+    path = tmp_path / "map.json"
+    path.write_text(json.dumps(m))
+    with pytest.raises(DatasetError, match="line_0.*ghost"):
+        MapExpansion(path).elements_in_patch(world.pose(0.0))

@@ -120,3 +120,17 @@ def test_lidar_ground_points_on_the_road_land_on_asphalt_in_the_camera(data):
         if len(o) >= 20:  # grass beside the road is greener than the road
             greenness = lambda a: (a[:, 1] - (a[:, 0] + a[:, 2]) / 2).mean()
             assert greenness(o) > greenness(c) + 8
+
+
+def test_map_elements_of_simulated_samples_are_well_formed(data):
+    _, _, r = data
+    for tok in r.sample_tokens():
+        els = r.map_elements(tok)
+        assert any(e.cls == 3 for e in els) and any(e.cls == 1 for e in els)
+        for e in els:
+            p = e.points
+            assert len(p) >= 2 and e.cls in (1, 2, 3)
+            assert p[:, 0].min() >= -1e-6 and p[:, 0].max() <= 90 + 1e-6 and np.abs(p[:, 1]).max() <= 15 + 1e-6
+            assert np.hypot(*np.diff(p, axis=0).T).max() <= 1.0 + 1e-6  # resampled every 1 m
+            if e.cls == 3:  # boundaries are clipped to the patch shrunk by 0.2 m
+                assert p[:, 0].min() >= 0.2 - 1e-6 and p[:, 0].max() <= 89.8 + 1e-6 and np.abs(p[:, 1]).max() <= 14.8 + 1e-6
