@@ -8,6 +8,7 @@ into ``MapElement``s in EGO metres (x forward, y left), following HDMapNet's gro
 - divider: ``road_divider`` + ``lane_divider`` lines, clipped to the patch;
 - ped_crossing: the two longest edges of each ``ped_crossing`` polygon (two elements),
   taken on the whole polygon (so a patch border never becomes a crossing edge), then clipped;
+  nearly collinear vertices (within 5 cm) are merged first, so a side split in two is one edge;
 - boundary: exterior and interior rings of the union of ``road_segment`` and ``lane``
   polygons (exteriors clockwise, interiors counter-clockwise in the ego frame), clipped
   to the patch shrunk by 0.2 m.
@@ -216,6 +217,9 @@ class MapExpansion:
 
         for g in self._query("ped_crossing", area):
             for poly in _polygons_of(ego(g)):
+                # merge nearly collinear vertices first, so that a long side drawn as two
+                # segments still counts as one edge (no change for 4-corner crossings)
+                poly = poly.simplify(0.05, preserve_topology=True)
                 xy = np.asarray(poly.exterior.coords)[:, :2]
                 lengths = np.hypot(*np.diff(xy, axis=0).T)
                 for k in sorted(np.argsort(lengths)[-2:]):

@@ -144,3 +144,22 @@ def test_unknown_node_in_a_line_names_the_line(tmp_path):
     path.write_text(json.dumps(m))
     with pytest.raises(DatasetError, match="line_0.*ghost"):
         MapExpansion(path).elements_in_patch(world.pose(0.0))
+
+
+def test_a_crossing_side_drawn_as_two_segments_is_one_edge(tmp_path):
+    world = World(n_lanes=2)
+    m = _map_json(world)
+    poly = next(p for p in m["polygon"] if p["token"] == m["ped_crossing"][0]["polygon_token"])
+    # add a midpoint on each long side (across the road): 6 vertices, 4 long half-sides
+    c, h = world.crossing_at, world.half
+    for i, (s, l) in enumerate([(c, 0.0), (c + 4.0, 0.0)]):
+        xy = world.to_global(s, l)
+        m["node"].append({"token": f"mid_{i}", "x": float(xy[0]), "y": float(xy[1])})
+    ext = poly["exterior_node_tokens"]  # corners: (c,-h), (c+4,-h), (c+4,h), (c,h)
+    poly["exterior_node_tokens"] = [ext[0], ext[1], "mid_1", ext[2], ext[3], "mid_0"]
+    path = tmp_path / "map.json"
+    path.write_text(json.dumps(m))
+    ped = [e for e in MapExpansion(path).elements_in_patch(world.pose(0.0)) if e.cls == PED]
+    assert len(ped) == 2
+    assert sorted(round(float(e.points[:, 0].mean()), 6) for e in ped) == [c, c + 4.0]
+    assert all(np.isclose(np.ptp(e.points[:, 1]), 2 * h) for e in ped)
