@@ -17,8 +17,11 @@ from .sim_ground import ASPHALT, BUILDING, CURB, GRASS, MEDIAN, SIDEWALK, buildi
 from .sim_world import World
 
 _SS = 2  # vertical supersampling of the ground
-#: ground tiers: (forward from, forward to, half width, metres per pixel)
-_TIERS = ((0.5, 24.0, 16.0, 0.02), (20.0, 62.0, 42.0, 0.045), (58.0, 175.0, 115.0, 0.12))
+#: ground tiers: (forward from, forward to, half width, metres per pixel forward, lateral);
+#: far tiers are coarse along the view (one image row covers metres there) but keep ~4 cm
+#: laterally so that 15 cm lines stay visible at 90 m
+_TIERS = ((0.5, 24.0, 16.0, 0.02, 0.02), (20.0, 62.0, 42.0, 0.08, 0.04), (58.0, 132.0, 88.0, 0.2, 0.045),
+          (128.0, 260.0, 170.0, 0.4, 0.3))
 
 
 @dataclass
@@ -168,7 +171,7 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
         mat = np.full((Hs, W), GRASS, np.uint8)
         paint = np.zeros((Hs, W, 2), np.uint8)
         lo_f = _TIERS[0][0]
-        for k, (f0, f1, hw, res) in enumerate(_TIERS):
+        for k, (f0, f1, hw, res, res_l) in enumerate(_TIERS):
             hi_f = f1 - 2.0 if k < len(_TIERS) - 1 else f1
             band = np.nonzero(np.isfinite(f_row) & (f_row >= lo_f) & (f_row < hi_f))[0]
             lo_f = hi_f
@@ -176,11 +179,11 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
                 continue
             r0, r1 = int(band[0]), int(band[-1]) + 1
             A = np.zeros((2, 3))
-            A[0, :2] = -left[:2] / res
+            A[0, :2] = -left[:2] / res_l
             A[1, :2] = -fwd[:2] / res
-            A[0, 2] = hw / res - A[0, :2] @ cam[:2]
+            A[0, 2] = hw / res_l - A[0, :2] @ cam[:2]
             A[1, 2] = f1 / res - A[1, :2] @ cam[:2]
-            m_r, w_r, y_r = draw_ground(world, A, (int(round((f1 - f0) / res)), int(round(2 * hw / res))))
+            m_r, w_r, y_r = draw_ground(world, A, (int(round((f1 - f0) / res)), int(round(2 * hw / res_l))))
             Hk = np.array([[1.0, 0, 0], [0, 1, -r0], [0, 0, 1]]) @ S @ Hg @ np.linalg.inv(np.vstack([A, [0, 0, 1]]))
             mat[r0:r1] = cv2.warpPerspective(m_r, Hk, (W, r1 - r0), flags=cv2.INTER_NEAREST, borderValue=GRASS)
             paint[r0:r1] = cv2.warpPerspective(np.dstack([w_r, y_r]), Hk, (W, r1 - r0), flags=cv2.INTER_LINEAR)

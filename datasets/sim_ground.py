@@ -56,7 +56,7 @@ def draw_ground(world: World, A: np.ndarray, shape: tuple[int, int], buildings: 
     """
     H, W = shape
     bbox = raster_bbox(A, shape)
-    res = 1.0 / max(np.hypot(A[0, 0], A[0, 1]), 1e-9)  # metres per pixel
+    res = 1.0 / max(np.hypot(A[0, 0], A[0, 1]), np.hypot(A[1, 0], A[1, 1]), 1e-9)  # finest metres per pixel
     mat = np.full((H, W), GRASS, np.uint8)
     line = cv2.LINE_AA if aa else cv2.LINE_8
 
