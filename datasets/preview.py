@@ -116,9 +116,31 @@ def _distance_marks(panel: np.ndarray, grid: BEVGrid) -> None:
             cv2.putText(panel, f"{x:.0f} m", (4, r - 4), _FONT, 0.4, (170, 170, 170), 1, cv2.LINE_AA)
 
 
-def _with_header(panel: np.ndarray, title: str, legend: list[tuple[str, tuple]] | None = None) -> np.ndarray:
+def _ego_marker(panel: np.ndarray, grid: BEVGrid) -> None:
+    """A small white triangle at the ego origin (x = 0, y = 0) of a forward-up BEV picture."""
     h, w = panel.shape[:2]
-    rows = 1 + (1 if legend else 0)
+    r = h * (grid.xmax - 0.0) / (grid.xmax - grid.xmin)
+    c = w * (grid.ymax - 0.0) / (grid.ymax - grid.ymin)
+    if 0 <= r <= h and 0 <= c <= w:
+        tri = np.array([[c, r - 12], [c - 6, r], [c + 6, r]], np.int32)
+        cv2.fillConvexPoly(panel, tri, (255, 255, 255), cv2.LINE_AA)
+
+
+def _depth_bar(panel: np.ndarray) -> np.ndarray:
+    """Draw a depth colour bar (0 .. 60 m) into the header of a camera panel (in place)."""
+    x0, y0, bw, bh = 46, _HEADER + 8, 240, 12
+    d = np.linspace(*DEPTH_RANGE_M, bw)
+    panel[y0:y0 + bh, x0:x0 + bw] = _depth_colours(d)[None]
+    lo, hi = DEPTH_RANGE_M
+    cv2.putText(panel, f"{lo:.0f} m", (8, y0 + 11), _FONT, 0.42, (20, 20, 20), 1, cv2.LINE_AA)
+    cv2.putText(panel, f"{hi:.0f} m", (x0 + bw + 6, y0 + 11), _FONT, 0.42, (20, 20, 20), 1, cv2.LINE_AA)
+    return panel
+
+
+def _with_header(panel: np.ndarray, title: str, legend: list[tuple[str, tuple]] | None = None,
+                 rows: int | None = None) -> np.ndarray:
+    h, w = panel.shape[:2]
+    rows = rows or 1 + (1 if legend else 0)
     head = np.full((_HEADER * rows, w, 3), 245, np.uint8)
     cv2.putText(head, title, (6, 22), _FONT, 0.55, (20, 20, 20), 1, cv2.LINE_AA)
     if legend:
@@ -143,12 +165,11 @@ def preview_image(frame: Frame, elements: list[MapElement], grid: BEVGrid = BEVG
     gt = cv2.resize(gt_bev_panel(elements, grid), (bw, height), interpolation=cv2.INTER_NEAREST)
     for p in (bev, gt):
         _distance_marks(p, grid)
+        _ego_marker(p, grid)
     legend = [(CLASS_LABELS[c], CLASS_COLOURS[c]) for c in (1, 2, 3)]
     counts = {c: sum(e.cls == c for e in elements) for c in (1, 2, 3)}
     panels = [
-        _with_header(cam, f"CAM_FRONT + LiDAR ({len(frame.points)} pts, colour = depth 0-60 m)",
-                     [("near", tuple(int(v) for v in _depth_colours(np.array([2.0]))[0])),
-                      ("far", tuple(int(v) for v in _depth_colours(np.array([58.0]))[0]))]),
+        _depth_bar(_with_header(cam, f"CAM_FRONT + LiDAR ({len(frame.points)} points, colour = depth)", rows=2)),
         _with_header(bev, "LiDAR BEV"),
         _with_header(gt, "GT map"),
     ]
