@@ -464,13 +464,16 @@ def generate_world(seed: int, drive_length: float) -> World:
                 vehicles.append(Vehicle(0, main.lane_offset(lane), 0, 0, 1, vsize(), vcolor(),
                                         follow_gap=float(rng.uniform(14, 45))))
             continue
-        for _ in range(int(rng.integers(1, 4))):
-            vehicles.append(Vehicle(0, main.lane_offset(lane), float(rng.uniform(ego_s0 - 30, total - 20)),
-                                    float(rng.uniform(5, 14)), 1, vsize(), vcolor()))
+        # one speed per lane and gaps of >= 15 m, so vehicles in a lane never overlap
+        v_lane = float(rng.uniform(5, 14))
+        starts = ego_s0 - 30 + np.cumsum(rng.uniform(15, 90, int(rng.integers(1, 4))))
+        for s0 in starts:
+            vehicles.append(Vehicle(0, main.lane_offset(lane), float(s0), v_lane, 1, vsize(), vcolor()))
     for k in range(main.n_bwd):
-        for _ in range(int(rng.integers(1, 5))):
-            vehicles.append(Vehicle(0, main.lane_offset(-(k + 1)), float(rng.uniform(ego_s0, total + 100)),
-                                    float(rng.uniform(5, 14)), -1, vsize(), vcolor()))
+        v_lane = float(rng.uniform(5, 14))
+        starts = ego_s0 + np.cumsum(rng.uniform(15, 90, int(rng.integers(1, 5))))
+        for s0 in starts:
+            vehicles.append(Vehicle(0, main.lane_offset(-(k + 1)), float(s0), v_lane, -1, vsize(), vcolor()))
     for ri, r in enumerate(roads):
         if r.parking_w > 0:
             for d in (r.right_edge + r.parking_w / 2, r.left_edge - r.parking_w / 2):
