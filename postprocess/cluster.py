@@ -126,32 +126,44 @@ def cluster_embeddings(emb: np.ndarray, eps: float = 1.5, min_pixels: int = 10,
     return lab
 
 
-def cluster_along_graph(emb: np.ndarray, graph, sample: np.ndarray, eps: float = 1.5,
-                        min_pixels: int = 10, backend: str = "numpy") -> np.ndarray:
-    """Instance labels (N,) for the N nodes of ``graph`` (pixels of ONE class's ridge,
-    8-connected, sparse CSR), -1 = none.
+def cluster_ridge(emb: np.ndarray, cls: np.ndarray, graph, valid: np.ndarray | None = None, eps: float = 1.5,
+                  min_pixels: int = 10, max_points: int = 200, backend: str = "numpy") -> np.ndarray:
+    """Instance labels (N,) of the N ridge pixels (nodes of ``graph``, the sparse
+    8-neighbour graph joining pixels of the same class), -1 = none; ids are unique
+    across classes, numbered class by class.
 
-    DBSCAN runs on the embeddings of the ``sample`` nodes only (``min_samples`` scaled
-    by the sampling stride as in ``cluster_embeddings``); every other node takes the
-    label of the nearest labelled sample ALONG THE RIDGE (one multi-source Dijkstra),
-    nodes on pieces holding no labelled sample get -1. Neighbouring pixels of a ridge
-    thus share an instance unless their samples' embeddings disagree."""
+    Per class, DBSCAN runs on the embeddings (N, D) of every ``s``-th valid pixel of
+    that class (``s = ceil(n / max_points)``, ``min_samples = max(2, round(min_pixels /
+    s))``). Every other pixel takes the label of the nearest labelled sample ALONG THE
+    RIDGE (one multi-source Dijkstra for all classes; the graph has no edges between
+    classes); pixels on pieces holding no labelled sample get -1. Neighbouring ridge
+    pixels thus share an instance unless their samples' embeddings disagree."""
     from scipy.sparse.csgraph import dijkstra
 
-    n = graph.shape[0]
+    n = len(cls)
     out = np.full(n, -1, np.int64)
-    if n == 0 or len(sample) == 0:
+    if n == 0:
         return out
-    stride = max(1, n // len(sample))
-    lab_s, _ = dbscan_samples(np.asarray(emb[sample], np.float64), eps,
-                              max(2, int(round(min_pixels / stride))), backend)
-    ok = lab_s >= 0
-    if not ok.any():
+    valid = np.ones(n, bool) if valid is None else np.asarray(valid, bool)
+    src, labs = [], []
+    offset = 0
+    for c in np.unique(cls[valid]):
+        sel = np.flatnonzero((cls == c) & valid)
+        stride = max(1, -(-sel.size // max_points))
+        sample = sel[::stride]
+        lab, _ = dbscan_samples(np.asarray(emb[sample], np.float64), eps,
+                                max(2, int(round(min_pixels / stride))), backend)
+        ok = lab >= 0
+        if ok.any():
+            src.append(sample[ok])
+            labs.append(lab[ok] + offset)
+            offset += int(lab.max()) + 1
+    if not src:
         return out
-    src = sample[ok]
+    src = np.concatenate(src)
+    lab_of = np.full(n, -1, np.int64)
+    lab_of[src] = np.concatenate(labs)
     _, _, sources = dijkstra(graph, indices=src, min_only=True, return_predecessors=True)
     reach = sources >= 0
-    lab_of = np.full(n, -1, np.int64)
-    lab_of[src] = lab_s[ok]
     out[reach] = lab_of[sources[reach]]
     return out

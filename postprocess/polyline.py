@@ -44,14 +44,16 @@ def simplify(pts: np.ndarray, tolerance: float) -> np.ndarray:
     return pts[np.unique(keep)]
 
 
-def extend_ends(pts: np.ndarray, amount: float, tangent_span: int = 3) -> np.ndarray:
-    """Move the two end points outwards by ``amount`` along the end tangents (measured
-    over ``tangent_span`` points)."""
+def extend_ends(pts: np.ndarray, amount: float, tangent_span: int = 3, ends=(True, True)) -> np.ndarray:
+    """Move the end points outwards by ``amount`` along the end tangents (measured over
+    ``tangent_span`` points); ``ends`` says which of (first, last) to move."""
     pts = np.asarray(pts, np.float64).copy()
     if len(pts) < 2 or amount <= 0:
         return pts
     k = min(tangent_span, len(pts) - 1)
-    for end, inner in ((0, k), (len(pts) - 1, len(pts) - 1 - k)):
+    for end, inner, on in ((0, k, ends[0]), (len(pts) - 1, len(pts) - 1 - k, ends[1])):
+        if not on:
+            continue
         v = pts[end] - pts[inner]
         n = float(np.hypot(v[0], v[1]))
         if n > 1e-9:

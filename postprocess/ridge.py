@@ -53,47 +53,42 @@ def _zhang_suen_tables() -> tuple[np.ndarray, np.ndarray]:
     return first, second
 
 
-_TABLES = _zhang_suen_tables()
+_TABLES = tuple(t.astype(np.uint8) for t in _zhang_suen_tables())
+# correlation kernel giving each pixel the 8-bit code of its neighbours (bit k = p(k+2))
+_CODE_KERNEL = np.zeros((3, 3), np.float32)
+for _k, (_dr, _dc) in enumerate(_NEIGHBOURS):
+    _CODE_KERNEL[_dr + 1, _dc + 1] = 2 ** _k
 
 
-def thin(label_image: np.ndarray, max_iter: int = 50) -> np.ndarray:
-    """Zhang-Suen thinning of every class region of ``label_image`` at once.
+def class_seams(label_image: np.ndarray) -> np.ndarray:
+    """(H, W) bool: line pixels with an 8-neighbour of a HIGHER class id (the class
+    that won the overlap: boundary > ped_crossing > divider). Dropping them leaves the
+    higher class whole and separates the lower one from it by a pixel."""
+    hi = cv2.dilate(label_image, np.ones((3, 3), np.uint8))
+    return (label_image > 0) & (hi > label_image)
 
-    label_image: (H, W) uint8, 0 = background, > 0 = class id; regions of different
-    classes are thinned independently (a neighbour counts only if it has the same id).
-    Returns (H, W) uint8 of the same ids on the one-pixel (8-connected) ridge.
-    Works on the list of region pixels (gathers + a 256-entry look-up table per
-    sub-iteration); only pixels next to a deletion are re-examined.
+
+def thin(label_image: np.ndarray, max_iter: int = 100) -> np.ndarray:
+    """Zhang-Suen thinning of every class region of ``label_image``.
+
+    label_image: (H, W) uint8, 0 = background, > 0 = class id. Regions of different
+    classes are kept apart by dropping the lower class's pixels where they touch
+    (``class_seams``), so one class's ridge never runs into another's. Returns (H, W) uint8 with the class
+    ids on the one-pixel (8-connected) ridge. Each sub-iteration is one OpenCV
+    correlation (the neighbour code of every pixel) and one 256-entry look-up table.
     """
-    H, W = label_image.shape
-    pad = np.zeros((H + 2, W + 2), np.uint8)
-    pad[1:-1, 1:-1] = label_image
-    flat = pad.reshape(-1)
-    Wp = W + 2
-    offs = np.array([dr * Wp + dc for dr, dc in _NEIGHBOURS], np.int64)
-    active = np.flatnonzero(flat)
+    m = ((label_image > 0) & ~class_seams(label_image)).astype(np.uint8)
     for _ in range(max_iter):
-        deleted_any = []
+        changed = False
         for table in _TABLES:
-            if active.size == 0:
-                break
-            cls = flat[active]
-            nb = flat[active[:, None] + offs[None, :]] == cls[:, None]
-            kill = table[np.packbits(nb, axis=1, bitorder="little")[:, 0]]
-            if kill.any():
-                gone = active[kill]
-                flat[gone] = 0
-                deleted_any.append(gone)
-                active = active[~kill]
-        if not deleted_any:
+            code = cv2.filter2D(m, cv2.CV_8U, _CODE_KERNEL, borderType=cv2.BORDER_CONSTANT)
+            kill = cv2.LUT(code, table) & m
+            if cv2.countNonZero(kill):
+                m ^= kill
+                changed = True
+        if not changed:
             break
-        # next pass: only still-on pixels next to something deleted in this pass
-        gone = np.concatenate(deleted_any)
-        mark = np.zeros(flat.size, bool)
-        mark[(gone[:, None] + offs[None, :]).ravel()] = True
-        mark &= flat > 0
-        active = np.flatnonzero(mark)
-    return pad[1:-1, 1:-1].copy()
+    return np.where(m > 0, label_image, 0).astype(np.uint8)
 
 
 def centre_offsets(label_image: np.ndarray, rows: np.ndarray, cols: np.ndarray, radius_px: int) -> np.ndarray:

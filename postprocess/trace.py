@@ -95,11 +95,11 @@ def skeleton_chains(graph, group: np.ndarray, min_chain_px: float = 4.0, cover_p
     """
     group = np.asarray(group, np.int64)
     out: list[tuple[int, np.ndarray]] = []
-    alive = np.flatnonzero(group >= 0)
-    for _ in range(max_rounds):
+    alive = np.arange(len(group))  # round 1 on the whole graph: ignored nodes are isolated
+    for rnd in range(max_rounds):
         if alive.size < max(2, min_chain_px):
             break
-        g = subgraph(graph, alive) if alive.size < graph.shape[0] else graph
+        g = graph if rnd == 0 else subgraph(graph, alive)
         ncomp, comp = connected_components(g, directed=False)
         _, first = np.unique(comp, return_index=True)
         d0 = dijkstra(g, indices=first, min_only=True)
@@ -107,16 +107,17 @@ def skeleton_chains(graph, group: np.ndarray, min_chain_px: float = 4.0, cover_p
         da = dijkstra(g, indices=e0, min_only=True)
         e1 = _farthest_per_component(da, comp, ncomp)
         db = dijkstra(g, indices=e1, min_only=True)
-        L = da[e1][comp]  # per node: length of its piece's path
-        excess = da + db - L
+        Lc = da[e1]  # per piece: length of its path
+        excess = da + db - Lc[comp]
         on = excess <= 1e-6
-        covered = excess <= 2.0 * cover_px
-        order = np.lexsort((da, comp))
-        order = order[on[order]]
-        starts = np.searchsorted(comp[order], np.arange(ncomp + 1))
-        for c in range(ncomp):
-            nodes = order[starts[c]:starts[c + 1]]
-            if len(nodes) and L[nodes[0]] + 1.0 >= min_chain_px:
+        covered = (excess <= 2.0 * cover_px) | (group[alive] < 0)
+        good = np.flatnonzero((Lc + 1.0 >= min_chain_px) & (group[alive[first]] >= 0))
+        if good.size:
+            order = np.lexsort((da, comp))
+            order = order[on[order]]
+            starts = np.searchsorted(comp[order], np.arange(ncomp + 1))
+            for c in good:
+                nodes = order[starts[c]:starts[c + 1]]
                 out.append((int(group[alive[nodes[0]]]), alive[nodes]))
         alive = alive[~covered]
     return out

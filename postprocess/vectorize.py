@@ -15,8 +15,9 @@ same defaults hold at 0.15 m and at 0.3 m):
 4. per instance, longest paths through its ridge graph from an END point, then greedy
    linking of the pieces across gaps (up to 7.5 m) guided by the predicted direction,
    both ways (``trace``);
-5. a 0.75 m moving average and a 0.075 m Douglas-Peucker simplification; lines shorter
-   than 1 m are dropped;
+5. a 0.75 m moving average, a 0.075 m Douglas-Peucker simplification, and both ends
+   moved out by what thinning took off them ((0.75 m - cell) / 2 by default); lines
+   shorter than 1 m are dropped;
 6. confidence = mean softmax probability of the element's class over its ridge pixels.
 Output polylines are in ego metres, ordered along the line. Deterministic: no random
 state anywhere; ties are broken by pixel order.
@@ -32,10 +33,10 @@ from superfusion.runtime.errors import InputError
 from superfusion.runtime.grid import BEVGrid
 from superfusion.runtime.types import CLASSES, NUM_DIRECTIONS, MapElement, MapPrediction
 
-from .cluster import cluster_along_graph
+from .cluster import cluster_ridge
 from .polyline import extend_ends, length, simplify, smooth
 from .ridge import centre_offsets, class_masks, odd_kernel, thin
-from .trace import axis_from_bins, link_chains, pixel_graph, restrict, skeleton_chains, subgraph
+from .trace import axis_from_bins, link_chains, pixel_graph, restrict, skeleton_chains
 
 #: Default parameters (metres unless named otherwise).
 DEFAULTS = dict(
@@ -51,7 +52,7 @@ DEFAULTS = dict(
     tangent_m=0.75,
     smooth_m=0.75,
     simplify_m=0.075,
-    extend_m=0.0,
+    extend_m=None,
     min_length_m=1.0,
 )
 
@@ -100,6 +101,7 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
         raise InputError("vectorize params", f"names among {sorted(DEFAULTS)}", ", ".join(sorted(unknown)))
     p = {**DEFAULTS, **params}
     shape = grid.shape
+    H, W = shape
     semantic = _check("semantic", semantic, len(CLASSES), shape)
     embedding = _check("embedding", embedding, None, shape)
     if direction is not None:
@@ -120,10 +122,7 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
     graph = pixel_graph(rr, cc, cls, shape)
     _, comp = connected_components(graph, directed=False)
     min_px = int(round(p["min_area_m2"] / p["close_m"] / r)) + 1
-    big = np.flatnonzero(np.bincount(comp)[comp] >= min_px)
-    if big.size < len(rr):
-        rr, cc, cls = rr[big], cc[big], cls[big]
-        graph = subgraph(graph, big)
+    big = np.bincount(comp)[comp] >= min_px
     offsets = centre_offsets(masks, rr, cc, max(1, int(round(p["close_m"] / r))))
     t1 = time.perf_counter()
     times["ridge"] = (t1 - t0) * 1e3
@@ -143,21 +142,8 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
 
     # 3: instances per class: DBSCAN on a strided sample of the class's ridge pixels,
     # labels spread along the ridge graph
-    emb = embedding[:, rr, cc].T
-    inst = np.full(len(rr), -1, np.int64)
-    offset = 0
-    for c in (1, 2, 3):
-        sel = np.flatnonzero(cls == c)
-        if sel.size == 0:
-            continue
-        stride = max(1, -(-sel.size // p["max_points"]))
-        sample = np.arange(0, sel.size, stride)
-        lab = cluster_along_graph(emb[sel], subgraph(graph, sel), sample, p["eps"],
-                                  max(2, int(round(p["min_cluster_m"] / r))), p["cluster_backend"])
-        ok = lab >= 0
-        inst[sel[ok]] = lab[ok] + offset
-        if ok.any():
-            offset += int(lab.max()) + 1
+    inst = cluster_ridge(embedding[:, rr, cc].T, cls, graph, big, p["eps"],
+                         max(2, int(round(p["min_cluster_m"] / r))), p["max_points"], p["cluster_backend"])
     t2 = time.perf_counter()
     times["cluster"] = (t2 - t1) * 1e3
 
@@ -169,6 +155,8 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
     for g, nodes in chains:
         by_inst.setdefault(g, []).append(nodes)
     k_tan = max(2, int(round(p["tangent_m"] / r)))
+    # thinning leaves a line about half its width (less the centre pixel) short at each end
+    ext_px = (max(0.0, p["close_m"] - r) / 2 if p["extend_m"] is None else p["extend_m"]) / r
     elements: list[MapElement] = []
     for g in sorted(by_inst):
         node_lists = by_inst[g]
@@ -183,9 +171,13 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
             uv = _recentre(np.concatenate(seq), offsets[nodes], odd_kernel(p["smooth_m"] / r))
             uv = smooth(uv, odd_kernel(p["smooth_m"] / r))
             uv = simplify(uv, p["simplify_m"] / r)
-            if p["extend_m"] > 0:
-                uv = extend_ends(uv, p["extend_m"] / r)
+            if ext_px > 0:
+                # an end at the raster's border was cut by it, not shortened by thinning
+                far = [min(q[0], q[1], W - 1 - q[0], H - 1 - q[1]) > ext_px + 1.0 for q in (uv[0], uv[-1])]
+                uv = extend_ends(uv, ext_px, ends=far)
             xy = grid.pixel_to_ego(uv)
+            xy[:, 0] = np.clip(xy[:, 0], grid.xmin, grid.xmax)
+            xy[:, 1] = np.clip(xy[:, 1], grid.ymin, grid.ymax)
             if length(xy) < p["min_length_m"]:
                 continue
             elements.append(MapElement(c, xy, float(p_cls[nodes].mean()), instance_id=g))
