@@ -13,6 +13,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import shapely
+import shapely.errors
+from shapely.affinity import translate
 from shapely.geometry import LineString, Polygon
 
 from .sim_world import World, as_polygons
@@ -58,9 +61,20 @@ class MapBuilder:
         return t
 
     def polygon(self, poly: Polygon, off: np.ndarray) -> str:
-        poly = poly.simplify(0.05)
-        ext = np.asarray(poly.exterior.coords)[:-1] + off
-        holes = [np.asarray(r.coords)[:-1] + off for r in poly.interiors]
+        # simplify, then snap to the 1 mm grid the nodes are written with (keeps it valid)
+        g = translate(poly, *off)
+        poly = g.simplify(0.05)
+        for attempt in (poly, g.buffer(0), g.buffer(0.001).buffer(-0.001)):
+            try:
+                poly = shapely.set_precision(attempt, 0.001)
+            except shapely.errors.GEOSException:
+                continue
+            if poly.is_valid:
+                break
+        if not isinstance(poly, Polygon):  # snapping may split slivers off: keep the largest piece
+            poly = max(as_polygons(poly), key=lambda p: p.area)
+        ext = np.asarray(poly.exterior.coords)[:-1]
+        holes = [np.asarray(r.coords)[:-1] for r in poly.interiors]
         t = self._tok("polygon")
         self.layers["polygon"].append({
             "token": t,

@@ -174,9 +174,9 @@ def test_lidar_ground_projects_onto_the_road_in_the_camera(sim):
 
 
 def test_map_expansion_is_complete_and_consistent(sim):
+    from shapely.geometry import Polygon
+
     root, _, t, _ = sim
-    for m in t["map"]:
-        pass
     locations = {lg["location"] for lg in t["log"]}
     for loc in locations:
         js = json.loads((root / "maps" / "expansion" / f"{loc}.json").read_text())
@@ -190,8 +190,12 @@ def test_map_expansion_is_complete_and_consistent(sim):
         polys = {p["token"]: p for p in js["polygon"]}
         for ln in js["line"]:
             assert len(ln["node_tokens"]) >= 2 and set(ln["node_tokens"]) <= nodes
+        xy_of = {n["token"]: (n["x"], n["y"]) for n in js["node"]}
         for p in js["polygon"]:
             assert len(p["exterior_node_tokens"]) >= 3 and set(p["exterior_node_tokens"]) <= nodes
+            shape = Polygon([xy_of[k] for k in p["exterior_node_tokens"]],
+                            [[xy_of[k] for k in h["node_tokens"]] for h in p["holes"]])
+            assert shape.is_valid and shape.area > 0.1  # consumers union these polygons
         for key in ("road_segment", "road_block", "lane", "ped_crossing", "walkway", "stop_line"):
             assert all(r["polygon_token"] in polys for r in js[key]), key
         for key in ("road_divider", "lane_divider"):
