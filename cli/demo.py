@@ -1,0 +1,64 @@
+"""``superfusion demo``: simulate a short drive, map it with the bundled model, score it.
+
+Everything lands under ``--out``: data/ (the drive, nuScenes format), preview/ (what the
+sensors and the ground truth look like), maps/ (vector maps, GeoJSON, pictures) and
+eval/ (score tables and the IoU-against-distance plot).
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+BUNDLED = "models/superfusion-small.onnx"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default="demo_out", help="output folder")
+    p.add_argument("--model", default=None, help=f"ONNX model (default: the bundled {BUNDLED})")
+    p.add_argument("--scenes", type=int, default=1)
+    p.add_argument("--samples", type=int, default=12, help="key frames per scene (2 Hz)")
+    p.add_argument("--seed", type=int, default=2024, help="seed of the simulated drive (not a training seed)")
+    p.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
+
+
+def bundled_model() -> Path | None:
+    for base in (Path.cwd(), Path(__file__).resolve().parents[1]):
+        if (base / BUNDLED).is_file():
+            return base / BUNDLED
+    return None
+
+
+def run(args) -> int:
+    from superfusion.datasets.preview import write_previews
+    from superfusion.datasets.simulate import simulate
+
+    out = Path(args.out)
+    data = out / "data"
+    version = "v1.0-mini"
+    if not (data / version / "sample.json").is_file():
+        print(f"demo: simulating {args.scenes} scene(s) x {args.samples} key frames (seed {args.seed}) -> {data}")
+        simulate(data, version, n_scenes=args.scenes, n_samples=args.samples, seed=args.seed)
+    else:
+        print(f"demo: reusing the simulated drive in {data}")
+    previews = write_previews(data, version, out / "preview", max_samples=3)
+    model = Path(args.model) if args.model else bundled_model()
+    if model is None or not model.is_file():
+        print(f"demo: no model yet ({args.model or BUNDLED} not found); the drive and its previews are in "
+              f"{data} and {out / 'preview'} (e.g. {previews[0] if previews else '-'})")
+        return 0
+    from . import evaluate as evaluate_cmd
+    from . import predict as predict_cmd
+
+    maps = out / "maps"
+    predict_cmd.run(argparse.Namespace(dataroot=str(data), version=version, model=str(model), out=str(maps),
+                                       split=None, scenes=None, workers=1, threads=args.threads, render=True,
+                                       limit=None))
+    evaluate_cmd.run(argparse.Namespace(pred=str(maps / "predictions.json"), dataroot=str(data), version=version,
+                                        out=str(out / "eval"), resolution=0.15, no_planning=False, goals=5, seed=0,
+                                        limit=None))
+    print("\ndemo: done. Look at:")
+    print(f"  {out / 'preview'}/        sensors and ground truth, one picture per frame")
+    print(f"  {maps / 'render'}/   camera view + BEV of each predicted vector map")
+    print(f"  {maps / 'predictions.json'}  vector maps (submission layout); GeoJSON in {maps / 'geojson'}/")
+    print(f"  {out / 'eval' / 'report.md'}      score tables; plot: {out / 'eval' / 'iou_vs_distance.png'}")
+    return 0
