@@ -215,16 +215,22 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
         kinds.append(np.full(len(bl), 1))
     vb, vc = world.vehicle_boxes(t)
     if len(vb):
+        clear = 0.32  # ground clearance; the dark box below stands for wheels and shadow
+        under = vb.copy()
+        under[:, 4] *= 0.84
+        under[:, 5] *= 0.94
+        under[:, 6] = clear + 0.02
         lower = vb.copy()
-        lower[:, 6] = vb[:, 6] * 0.55
+        lower[:, 2] = vb[:, 2] + clear
+        lower[:, 6] = vb[:, 6] * 0.58 - clear
         cab = vb.copy()
-        cab[:, 2] = vb[:, 2] + vb[:, 6] * 0.55
-        cab[:, 6] = vb[:, 6] * 0.45
+        cab[:, 2] = vb[:, 2] + vb[:, 6] * 0.58
+        cab[:, 6] = vb[:, 6] * 0.42
         cab[:, 4] = vb[:, 4] * 0.62
         cab[:, 5] = vb[:, 5] * 0.9
-        groups += [lower, cab]
-        cols += [vc, vc * 0.35 + 15]
-        kinds += [np.zeros(len(vb)), np.zeros(len(vb))]
+        groups += [under, lower, cab]
+        cols += [np.full_like(vc, 22.0), vc, vc * 0.3 + 18]
+        kinds += [np.zeros(len(vb))] * 3
     if len(world.poles):
         pl = world.poles
         groups.append(np.column_stack([pl[:, 0], pl[:, 1], np.full(len(pl), h), np.zeros(len(pl)), 2 * pl[:, 2],
