@@ -64,3 +64,7 @@ def scene_plan(n_scenes: int) -> list[tuple[str, str, str]]:
             raise InputError("n_scenes", f"at most {len(MINI) + len(_EXTRA_TRAIN) + len(_EXTRA_VAL)}", str(n_scenes))
         extra.append((f"scene-{name}", LOCATIONS[len(extra) % len(LOCATIONS)], split))
     return list(MINI[:n_scenes]) + extra
+
+#: public names of the extra official scene lists (number parts)
+EXTRA_TRAIN = _EXTRA_TRAIN
+EXTRA_VAL = _EXTRA_VAL
