@@ -38,10 +38,7 @@ def simplify(pts: np.ndarray, tolerance: float) -> np.ndarray:
     if len(pts) < 3 or tolerance <= 0:
         return pts.copy()
     out = cv2.approxPolyDP(pts.astype(np.float32).reshape(-1, 1, 2), float(tolerance), False)
-    out = out.reshape(-1, 2).astype(np.float64)
-    # OpenCV returns float32 copies of input vertices: restore the exact float64 values
-    keep = np.argmin(np.abs(pts[None, :, :] - out[:, None, :]).sum(-1), axis=1)
-    return pts[np.unique(keep)]
+    return out.reshape(-1, 2).astype(np.float64)  # float32 vertices: ~1e-4 px off at most
 
 
 def extend_ends(pts: np.ndarray, amount: float, tangent_span: int = 3, ends=(True, True)) -> np.ndarray:

@@ -89,24 +89,3 @@ def thin(label_image: np.ndarray, max_iter: int = 100) -> np.ndarray:
         if not changed:
             break
     return np.where(m > 0, label_image, 0).astype(np.uint8)
-
-
-def centre_offsets(label_image: np.ndarray, rows: np.ndarray, cols: np.ndarray, radius_px: int) -> np.ndarray:
-    """Offset (N, 2) [du, dv] in pixels from each ridge pixel to the centroid of the
-    pixels of ITS class in the (2 radius + 1)^2 box around it (gathered for the ridge
-    pixels only). Thinning leaves the ridge up to half a pixel off the line's centre;
-    the component of this offset across the line corrects that."""
-    H, W = label_image.shape
-    n = len(rows)
-    if n == 0:
-        return np.zeros((0, 2))
-    k = int(radius_px)
-    pad = np.zeros((H + 2 * k, W + 2 * k), np.uint8)
-    pad[k:-k or None, k:-k or None] = label_image
-    flat = pad.reshape(-1)
-    dr, dc = np.mgrid[-k:k + 1, -k:k + 1]
-    offs = (dr * (W + 2 * k) + dc).ravel()
-    idx = (rows + k) * (W + 2 * k) + (cols + k)
-    same = (flat[idx[:, None] + offs[None, :]] == flat[idx][:, None]).astype(np.float64)
-    cnt = np.maximum(same.sum(axis=1), 1.0)
-    return np.stack([same @ dc.ravel().astype(np.float64), same @ dr.ravel().astype(np.float64)], axis=1) / cnt[:, None]

@@ -128,21 +128,6 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / n if n > 1e-9 else np.zeros(2)
 
 
-def axis_from_bins(bins: np.ndarray) -> np.ndarray | None:
-    """Mean line axis (unit (2,), sign arbitrary) of direction labels 1..36 (0 ignored),
-    by averaging doubled angles; None when no label is set."""
-    b = np.asarray(bins)
-    b = b[b > 0]
-    if b.size == 0:
-        return None
-    ang = np.radians((b - 1) * 10.0)
-    c, s = np.cos(2 * ang).mean(), np.sin(2 * ang).mean()
-    if np.hypot(c, s) < 1e-6:
-        return None
-    a = 0.5 * np.arctan2(s, c)
-    return np.array([np.cos(a), np.sin(a)])
-
-
 def _end_heading(pts: np.ndarray, axis: np.ndarray | None, k: int) -> np.ndarray:
     """Outward heading at the LAST point of ``pts`` (K, 2)."""
     j = max(0, len(pts) - 1 - k)

@@ -34,9 +34,10 @@ from superfusion.runtime.grid import BEVGrid
 from superfusion.runtime.types import CLASSES, NUM_DIRECTIONS, MapElement, MapPrediction
 
 from .cluster import cluster_ridge
-from .polyline import extend_ends, length, simplify, smooth
-from .ridge import centre_offsets, class_masks, odd_kernel, thin
-from .trace import axis_from_bins, link_chains, pixel_graph, restrict, skeleton_chains
+from .polyline import extend_ends, length, simplify
+from .refine import end_axes, recentre, smooth_lines
+from .ridge import class_masks, odd_kernel, thin
+from .trace import link_chains, pixel_graph, restrict, skeleton_chains
 
 #: Default parameters (metres unless named otherwise).
 DEFAULTS = dict(
@@ -77,16 +78,6 @@ def _argmax0(a: np.ndarray) -> np.ndarray:
     return out
 
 
-def _recentre(uv: np.ndarray, offsets: np.ndarray, window: int) -> np.ndarray:
-    """Move ridge points (K, 2) across the line by the across-line part of ``offsets``."""
-    if len(uv) < 2:
-        return uv + offsets
-    t = np.gradient(smooth(uv, window), axis=0)
-    t /= np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-9)[:, None]
-    n = np.stack([-t[:, 1], t[:, 0]], axis=1)
-    return uv + n * (offsets * n).sum(axis=1, keepdims=True)
-
-
 def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray | None,
               grid: BEVGrid, token: str = "", ego_pose: np.ndarray | None = None,
               **params) -> MapPrediction:
@@ -123,7 +114,6 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
     _, comp = connected_components(graph, directed=False)
     min_px = int(round(p["min_area_m2"] / p["close_m"] / r)) + 1
     big = np.bincount(comp)[comp] >= min_px
-    offsets = centre_offsets(masks, rr, cc, max(1, int(round(p["close_m"] / r))))
     t1 = time.perf_counter()
     times["ridge"] = (t1 - t0) * 1e3
 
@@ -157,30 +147,42 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
     k_tan = max(2, int(round(p["tangent_m"] / r)))
     # thinning leaves a line about half its width (less the centre pixel) short at each end
     ext_px = (max(0.0, p["close_m"] - r) / 2 if p["extend_m"] is None else p["extend_m"]) / r
-    elements: list[MapElement] = []
+    # direction head as doubled angles (a line's axis has no sign)
+    ang2 = np.radians((bins - 1) * 20.0)
+    cos2, sin2, dvalid = np.cos(ang2), np.sin(ang2), bins > 0
+    line_nodes: list[np.ndarray] = []
+    line_cls: list[int] = []
+    line_inst: list[int] = []
     for g in sorted(by_inst):
         node_lists = by_inst[g]
         pts = [np.stack([cc[n], rr[n]], axis=1).astype(np.float64) for n in node_lists]
-        axes = [(axis_from_bins(bins[n[:k_tan]]), axis_from_bins(bins[n[-k_tan:]])) for n in node_lists]
+        axes = end_axes(cos2, sin2, dvalid, node_lists, k_tan)
         lines = link_chains(pts, axes, max_gap_px=p["link_gap_m"] / r,
                             max_angle_deg=p["link_angle_deg"], tangent_px=k_tan)
-        c = int(cls[node_lists[0][0]])
         for refs in lines:
-            seq = [pts[i] if i >= 0 else pts[~i][::-1] for i in refs]
-            nodes = np.concatenate([node_lists[i if i >= 0 else ~i] for i in refs])
-            uv = _recentre(np.concatenate(seq), offsets[nodes], odd_kernel(p["smooth_m"] / r))
-            uv = smooth(uv, odd_kernel(p["smooth_m"] / r))
-            uv = simplify(uv, p["simplify_m"] / r)
+            line_nodes.append(np.concatenate([node_lists[i] if i >= 0 else node_lists[~i][::-1] for i in refs]))
+            line_cls.append(int(cls[node_lists[0][0]]))
+            line_inst.append(g)
+    elements: list[MapElement] = []
+    if line_nodes:
+        nodes = np.concatenate(line_nodes)
+        starts = np.r_[0, np.cumsum([len(n) for n in line_nodes])]
+        uv = np.stack([cc[nodes], rr[nodes]], axis=1).astype(np.float64)
+        uv = recentre(uv, starts, masks, cls[nodes], max(1, int(round(p["close_m"] / r))))
+        uv = smooth_lines(uv, starts, odd_kernel(p["smooth_m"] / r))
+        conf = np.add.reduceat(p_cls[nodes], starts[:-1]) / np.diff(starts)
+        for l in range(len(line_nodes)):
+            u = simplify(uv[starts[l]:starts[l + 1]], p["simplify_m"] / r)
             if ext_px > 0:
                 # an end at the raster's border was cut by it, not shortened by thinning
-                far = [min(q[0], q[1], W - 1 - q[0], H - 1 - q[1]) > ext_px + 1.0 for q in (uv[0], uv[-1])]
-                uv = extend_ends(uv, ext_px, ends=far)
-            xy = grid.pixel_to_ego(uv)
-            xy[:, 0] = np.clip(xy[:, 0], grid.xmin, grid.xmax)
-            xy[:, 1] = np.clip(xy[:, 1], grid.ymin, grid.ymax)
+                far = [min(q[0], q[1], W - 1 - q[0], H - 1 - q[1]) > ext_px + 1.0 for q in (u[0], u[-1])]
+                u = extend_ends(u, ext_px, ends=far)
+            xy = grid.pixel_to_ego(u)
+            np.clip(xy[:, 0], grid.xmin, grid.xmax, out=xy[:, 0])
+            np.clip(xy[:, 1], grid.ymin, grid.ymax, out=xy[:, 1])
             if length(xy) < p["min_length_m"]:
                 continue
-            elements.append(MapElement(c, xy, float(p_cls[nodes].mean()), instance_id=g))
+            elements.append(MapElement(line_cls[l], xy, float(conf[l]), instance_id=line_inst[l]))
     t3 = time.perf_counter()
     times["trace"] = (t3 - t2) * 1e3
     times["total"] = (t3 - t0) * 1e3

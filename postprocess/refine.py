@@ -1,0 +1,83 @@
+"""Operations on many ordered pixel polylines at once (concatenated, with start offsets).
+
+Lines are given as one (N, 2) array of [u, v] pixel coordinates (u = column, v = row)
+and ``starts`` (L + 1,) so that line l is ``uv[starts[l]:starts[l + 1]]``. Every
+operation is a handful of whole-array numpy calls, whatever the number of lines.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def line_ids(starts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(line id, line start, line end (exclusive)) of every point."""
+    starts = np.asarray(starts, np.int64)
+    lens = np.diff(starts)
+    lid = np.repeat(np.arange(len(lens)), lens)
+    return lid, starts[:-1][lid], starts[1:][lid]
+
+
+def smooth_lines(uv: np.ndarray, starts: np.ndarray, window: int) -> np.ndarray:
+    """Moving average over ``window`` points within each line; the window shrinks
+    symmetrically near a line's ends, so end points stay put."""
+    uv = np.asarray(uv, np.float64)
+    if window <= 1 or len(uv) == 0:
+        return uv.copy()
+    _, a, b = line_ids(starts)
+    i = np.arange(len(uv))
+    h = np.minimum(np.minimum(i - a, b - 1 - i), window // 2)
+    c = np.vstack([np.zeros((1, 2)), np.cumsum(uv, axis=0)])
+    return (c[i + h + 1] - c[i - h]) / (2 * h + 1)[:, None]
+
+
+def normals(uv: np.ndarray, starts: np.ndarray, span: int = 2) -> np.ndarray:
+    """Unit normals (N, 2) (tangent turned +90 deg) from central differences over
+    ``span`` points each side, within each line."""
+    _, a, b = line_ids(starts)
+    i = np.arange(len(uv))
+    t = uv[np.minimum(i + span, b - 1)] - uv[np.maximum(i - span, a)]
+    t /= np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-9)[:, None]
+    return np.stack([-t[:, 1], t[:, 0]], axis=1)
+
+
+def recentre(uv: np.ndarray, starts: np.ndarray, label_image: np.ndarray, cls: np.ndarray,
+             radius_px: int, span: int = 2) -> np.ndarray:
+    """Move each ridge point across its line to the centre of its class's pixels on the
+    normal (samples at -radius..radius pixels, nearest cell). Thinning leaves the ridge
+    up to half a pixel off centre; this takes that back."""
+    if len(uv) == 0:
+        return uv
+    H, W = label_image.shape
+    n = normals(uv, starts, span)
+    s = np.arange(-radius_px, radius_px + 1, dtype=np.float64)
+    q = uv[:, None, :] + s[None, :, None] * n[:, None, :]  # (N, S, 2)
+    col = np.rint(q[..., 0]).astype(np.int64)
+    row = np.rint(q[..., 1]).astype(np.int64)
+    inside = (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    w = (label_image[np.clip(row, 0, H - 1), np.clip(col, 0, W - 1)] == np.asarray(cls)[:, None]) & inside
+    # a line cut by the raster's border: keep the profile symmetric about the point
+    w &= inside[:, ::-1]
+    w = w.astype(np.float64)
+    cnt = w.sum(axis=1)
+    off = np.where(cnt > 0, (w * s[None, :]).sum(axis=1) / np.maximum(cnt, 1.0), 0.0)
+    return uv + n * off[:, None]
+
+
+def end_axes(cos2: np.ndarray, sin2: np.ndarray, valid: np.ndarray, chains: list[np.ndarray], k: int):
+    """Per chain, the mean line axis of the direction head over its first and its last
+    ``k`` pixels (doubled-angle mean of per-pixel cos 2a, sin 2a where ``valid``), as
+    [(axis_first, axis_last)] of unit (2,) arrays or None where no pixel is valid."""
+    if not chains:
+        return []
+    heads = [c[:k] for c in chains] + [c[-k:] for c in chains]
+    idx = np.concatenate(heads)
+    starts = np.r_[0, np.cumsum([len(h) for h in heads])[:-1]]
+    v = valid[idx].astype(np.float64)
+    C = np.add.reduceat(cos2[idx] * v, starts)
+    S = np.add.reduceat(sin2[idx] * v, starts)
+    N = np.add.reduceat(v, starts)
+    ang = 0.5 * np.arctan2(S, C)
+    ok = (N > 0) & (np.hypot(C, S) > 1e-6 * np.maximum(N, 1))
+    axes = [np.array([np.cos(a), np.sin(a)]) if good else None for a, good in zip(ang, ok)]
+    m = len(chains)
+    return list(zip(axes[:m], axes[m:]))
