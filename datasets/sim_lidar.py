@@ -70,12 +70,13 @@ def _ray_box(O, D, box):
     ld = np.stack([c * D[:, 0] + s * D[:, 1], -s * D[:, 0] + c * D[:, 1], D[:, 2]], 1)
     half = np.array([l / 2, w / 2, h / 2])
     lo[2] -= h / 2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / ld
-        t1 = (-half - lo) * inv
-        t2 = (half - lo) * inv
-    tmin = np.nanmax(np.minimum(t1, t2), axis=1)
-    tmax = np.nanmin(np.maximum(t1, t2), axis=1)
+    ld = np.where(np.abs(ld) < 1e-12, 1e-12, ld)
+    inv = 1.0 / ld
+    t1 = (-half - lo) * inv
+    t2 = (half - lo) * inv
+    a, b = np.minimum(t1, t2), np.maximum(t1, t2)
+    tmin = np.maximum(np.maximum(a[:, 0], a[:, 1]), a[:, 2])
+    tmax = np.minimum(np.minimum(b[:, 0], b[:, 1]), b[:, 2])
     hit = (tmax >= tmin) & (tmin > 0)
     return np.where(hit, tmin, np.inf)
 
@@ -137,15 +138,22 @@ def cast_sweep(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: f
     az_col0 = float(np.arctan2(D[N_BEAMS // 2, 0, 1], D[N_BEAMS // 2, 0, 0]))
     boxes, _ = world.vehicle_boxes(t)
     objs = []
+
+    def near(x, y, r):
+        return np.hypot(x - O[0], y - O[1]) - r < MAX_RANGE
+
     if len(world.buildings):
         b = world.buildings
         bb = np.column_stack([b[:, 0], b[:, 1], np.full(len(b), h), b[:, 2], b[:, 3], b[:, 4], b[:, 5]])
+        bb = bb[near(bb[:, 0], bb[:, 1], np.hypot(bb[:, 4], bb[:, 5]) / 2)]
         objs += [("box", row, WALL) for row in bb]
     objs += [("box", row, VEHICLE) for row in boxes]
-    for tr in world.trees:
-        objs.append(("cyl", (tr[0], tr[1], tr[2], h, h + tr[3]), TRUNK))
-        objs.append(("sph", (tr[0], tr[1], h + tr[3] + tr[4] * 0.7, tr[4]), CANOPY))
-    for p in world.poles:
+    tr = world.trees
+    for t_ in tr[near(tr[:, 0], tr[:, 1], tr[:, 4])] if len(tr) else []:
+        objs.append(("cyl", (t_[0], t_[1], t_[2], h, h + t_[3]), TRUNK))
+        objs.append(("sph", (t_[0], t_[1], h + t_[3] + t_[4] * 0.7, t_[4]), CANOPY))
+    pl = world.poles
+    for p in pl[near(pl[:, 0], pl[:, 1], pl[:, 2])] if len(pl) else []:
         objs.append(("cyl", (p[0], p[1], p[2], h, h + p[3]), POLE))
     for kind, prm, m in objs:
         if kind == "box":

@@ -79,7 +79,9 @@ class Road:
         s = np.clip(np.asarray(s, dtype=np.float64), self.s[0], self.s[-1])
         x = np.interp(s, self.s, self.center[:, 0])
         y = np.interp(s, self.s, self.center[:, 1])
-        h = np.interp(s, self.s, np.unwrap(self.heading))
+        if getattr(self, "_h_unwrapped", None) is None:
+            self._h_unwrapped = np.unwrap(self.heading)
+        h = np.interp(s, self.s, self._h_unwrapped)
         return np.stack([x - d * np.sin(h), y + d * np.cos(h), h], -1)
 
     def strip(self, d0: float, d1: float, s0=None, s1=None) -> Polygon:
