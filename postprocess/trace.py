@@ -32,7 +32,7 @@ def pixel_graph(rows: np.ndarray, cols: np.ndarray, group: np.ndarray, shape: tu
     H, W = shape
     rows, cols, group = (np.asarray(x, np.int64) for x in (rows, cols, group))
     n = len(rows)
-    index = np.full((H + 2, W + 2), -1, np.int64)
+    index = np.full((H + 2, W + 2), -1, np.int32)
     index[rows + 1, cols + 1] = np.arange(n)
     src, dst, wts = [], [], []
     for dr, dc, w in _FORWARD:
@@ -70,12 +70,17 @@ def large_pieces(rows, cols, group, shape, min_px: int) -> np.ndarray:
     return np.bincount(comp)[comp] >= min_px
 
 
-def _farthest_per_component(dist: np.ndarray, comp: np.ndarray, ncomp: int) -> np.ndarray:
-    """Index of the node with the largest finite ``dist`` in each component (ties: lowest index)."""
+def _farthest_per_component(dist: np.ndarray, comp: np.ndarray, ncomp: int, order: np.ndarray | None = None) -> np.ndarray:
+    """Index of the node with the largest finite ``dist`` in each component (ties: lowest
+    index). ``order``: a stable argsort of ``comp`` (computed when not given)."""
     d = np.where(np.isfinite(dist), dist, -1.0)
-    order = np.lexsort((np.arange(len(d)), -d, comp))
-    first = np.searchsorted(comp[order], np.arange(ncomp))
-    return order[first]
+    if order is None:
+        order = np.argsort(comp, kind="stable")
+    cs, ds = comp[order], d[order]
+    starts = np.searchsorted(cs, np.arange(ncomp))
+    best = np.maximum.reduceat(ds, starts)
+    hit = np.flatnonzero(ds == best[cs])
+    return order[hit[np.searchsorted(cs[hit], np.arange(ncomp))]]
 
 
 def skeleton_chains(graph, group: np.ndarray, min_chain_px: float = 4.0, cover_px: float = 3.0,
@@ -102,10 +107,11 @@ def skeleton_chains(graph, group: np.ndarray, min_chain_px: float = 4.0, cover_p
         g = graph if rnd == 0 else subgraph(graph, alive)
         ncomp, comp = connected_components(g, directed=False)
         _, first = np.unique(comp, return_index=True)
+        by_comp = np.argsort(comp, kind="stable")
         d0 = dijkstra(g, indices=first, min_only=True)
-        e0 = _farthest_per_component(d0, comp, ncomp)
+        e0 = _farthest_per_component(d0, comp, ncomp, by_comp)
         da = dijkstra(g, indices=e0, min_only=True)
-        e1 = _farthest_per_component(da, comp, ncomp)
+        e1 = _farthest_per_component(da, comp, ncomp, by_comp)
         db = dijkstra(g, indices=e1, min_only=True)
         Lc = da[e1]  # per piece: length of its path
         excess = da + db - Lc[comp]
