@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from superfusion.datasets.rasterize import GTRasters, rasterize
+from superfusion.datasets.rasterize import DEFAULT_LINE_WIDTH_M, GTRasters, rasterize
 from superfusion.runtime.config import ModelConfig
 from superfusion.runtime.geometry import euler_to_rot, make_transform
 from superfusion.runtime.types import MapElement
@@ -81,8 +81,10 @@ def _texture(elements, res: float = 0.1):
     return tex, cls, res
 
 
-def toy_sample(config: ModelConfig, seed: int, n_points: int = 20000, jitter_camera: bool = True) -> ToySample:
-    """One toy frame: camera image, LiDAR points, GT rasters and the depth target."""
+def toy_sample(config: ModelConfig, seed: int, n_points: int = 20000, jitter_camera: bool = True,
+               line_width_m: float = DEFAULT_LINE_WIDTH_M) -> ToySample:
+    """One toy frame: camera image, LiDAR points, GT rasters (lines ``line_width_m`` wide)
+    and the depth target."""
     rng = np.random.default_rng(seed)
     els = toy_elements(rng)
     K, T = toy_camera(config, rng if jitter_camera else None)
@@ -123,4 +125,4 @@ def toy_sample(config: ModelConfig, seed: int, n_points: int = 20000, jitter_cam
     k = np.floor((depth - config.depth_min) / config.depth_step)
     valid = np.isfinite(k) & (k >= 0) & (k < config.n_depth_bins)
     depth_target = np.where(valid, np.nan_to_num(k), config.n_depth_bins).astype(np.int64)
-    return ToySample(img, K, T, points, rasterize(els, config.grid), depth_target, els)
+    return ToySample(img, K, T, points, rasterize(els, config.grid, line_width_m), depth_target, els)

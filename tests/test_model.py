@@ -1,0 +1,232 @@
+"""The network: presets and switches build and run forward + backward with the expected
+shapes, gradients reach every enabled module, batching is per-sample, a tiny model
+overfits a few toy scenes, and supervising the depth head raises its accuracy."""
+import numpy as np
+import pytest
+import torch
+
+from superfusion.export.inputs import network_inputs, to_tensors
+from superfusion.export.losses import SuperFusionLoss, network_targets
+from superfusion.export.model import SuperFusion, build_model, count_parameters
+from superfusion.export.toy import toy_sample
+from superfusion.runtime.config import VARIANTS, ModelConfig, preset
+from superfusion.runtime.errors import ConfigError
+
+torch.set_num_threads(2)
+
+
+def _batch(cfg, seeds, **kw):
+    ss = [toy_sample(cfg, s, **kw) for s in seeds]
+    x = to_tensors(network_inputs([(s.image, s.K, s.cam_to_ego, s.points) for s in ss], cfg))
+    y = network_targets([s.gt for s in ss], [s.depth_target for s in ss])
+    return x, y
+
+
+def _check_shapes(cfg, out, B):
+    H, W = cfg.bev_shape
+    assert out["semantic"].shape == (B, 4, H, W)
+    assert out["embedding"].shape == (B, 16, H, W)
+    assert out["direction"].shape == (B, 37, H, W)
+    if cfg.use_camera:
+        assert out["depth"].shape == (B, 89, *cfg.feature_size)
+    else:
+        assert "depth" not in out
+
+
+# ---- configuration -------------------------------------------------------------------
+@pytest.mark.parametrize("name", ["paper", "small", "tiny"])
+def test_presets_round_trip_through_json(name):
+    for variant in VARIANTS:
+        cfg = preset(name, variant)
+        again = ModelConfig.from_json(cfg.to_json())
+        assert again == cfg and again.bev_shape == cfg.bev_shape
+    assert preset(name).n_depth_bins == 88 and preset(name).depth_classes == 89
+
+
+def test_paper_preset_sizes():
+    cfg = preset("paper")
+    assert cfg.bev_shape == (200, 600) and cfg.image_size == (704, 256) and cfg.feature_size == (64, 176)
+
+
+def test_config_errors_name_the_field():
+    with pytest.raises(ConfigError, match="variant"):
+        preset("tiny", "fusion_magic")
+    with pytest.raises(ConfigError, match="preset"):
+        preset("huge")
+    with pytest.raises(ConfigError, match="unknown field"):
+        ModelConfig.from_dict({**preset("tiny").to_dict(), "colour": "red"})
+    with pytest.raises(ConfigError, match="bev_alignment"):
+        preset("tiny", "camera_only", bev_alignment=True)
+    with pytest.raises(ConfigError, match="image_size"):
+        preset("tiny", image_size=[100, 64])
+
+
+def test_variants_set_the_paper_switches():
+    c = preset("tiny", "concat")
+    assert c.use_camera and c.use_lidar and not (c.depth_prior or c.depth_supervision or c.lidar_prediction or c.bev_alignment)
+    assert not preset("tiny", "camera_only").use_lidar and not preset("tiny", "lidar_only").use_camera
+    n = preset("tiny", "no_cross_attention")
+    assert n.lidar_prediction and not n.cross_attention
+
+
+# ---- build, forward, backward ----------------------------------------------------------
+def _modules_that_must_learn(model: SuperFusion):
+    mods = {"decoder.semantic": model.decoder.semantic, "decoder.embedding": model.decoder.embedding,
+            "decoder.direction": model.decoder.direction, "decoder.trunk": model.decoder.layer1}
+    if model.camera is not None:
+        mods.update({"camera.trunk": model.camera.trunk, "camera.context": model.camera.context,
+                     "camera.depth": model.camera.depth_out})
+        if model.camera.tokens is not None:
+            mods["camera.tokens"] = model.camera.tokens
+    if model.lidar is not None:
+        mods.update({"lidar.pointnet": model.lidar.pointnet, "lidar.backbone": model.lidar.block3})
+    if model.prediction is not None:
+        mods["prediction.encoder"] = model.prediction.enc1
+        if model.prediction.use_attention:
+            mods["prediction.attention"] = model.prediction.attention
+    if model.align is not None:
+        mods["align.flow"] = model.align.flow
+    return mods
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_tiny_variants_forward_backward_and_gradients(variant):
+    cfg = preset("tiny", variant)
+    model = build_model(cfg)
+    x, y = _batch(cfg, [0, 1], n_points=4000)
+    out = model(**x)
+    _check_shapes(cfg, out, 2)
+    loss, terms = SuperFusionLoss(depth_supervision=cfg.depth_supervision)(out, y)
+    assert ("depth" in terms) == cfg.depth_supervision
+    loss.backward()
+    for name, mod in _modules_that_must_learn(model).items():
+        grads = [p.grad for p in mod.parameters()]
+        assert all(g is not None for g in grads), f"{variant}: {name} has parameters outside the graph"
+        assert any(float(g.abs().sum()) > 0 for g in grads), f"{variant}: no gradient reaches {name}"
+    # the disabled parts really are absent
+    assert (model.camera is None) == (not cfg.use_camera) and (model.lidar is None) == (not cfg.use_lidar)
+    assert (model.align is None) == (not cfg.bev_alignment)
+    assert (model.camera is None or model.camera.trunk.stem[0][0].in_channels == (4 if cfg.depth_prior else 3))
+
+
+def test_alignment_starts_as_identity_and_then_learns():
+    cfg = preset("tiny")
+    model = build_model(cfg)
+    cam = torch.randn(1, cfg.context_channels, *cfg.bev_shape)
+    lid = torch.randn(1, cfg.lidar_out_channels, *cfg.bev_shape)
+    assert torch.allclose(model.align(cam, lid), cam, atol=1e-4)  # float32 grid round trip
+    x, y = _batch(cfg, [0, 1], n_points=4000)
+    opt = torch.optim.SGD(model.parameters(), lr=0.1)
+    for _ in range(2):
+        opt.zero_grad()
+        SuperFusionLoss()(model(**x), y)[0].backward()
+        opt.step()
+    assert float(model.align.flow.weight.abs().sum()) > 0
+    assert any(float(p.grad.abs().sum()) > 0 for p in model.align.hidden.parameters())
+
+
+def test_batch_equals_per_sample_in_eval_mode():
+    cfg = preset("tiny")
+    model = build_model(cfg).eval()
+    x2, _ = _batch(cfg, [3, 4], n_points=3000)
+    with torch.no_grad():
+        both = model(**x2)
+        for b, seed in enumerate([3, 4]):
+            x1, _ = _batch(cfg, [seed], n_points=3000)
+            one = model(**x1)
+            for k in one:
+                assert torch.allclose(both[k][b:b + 1], one[k], atol=1e-4), k
+
+
+def test_small_preset_forward_backward():
+    cfg = preset("small")
+    model = build_model(cfg)
+    assert 1e6 < count_parameters(model) < 20e6
+    x, y = _batch(cfg, [0], n_points=10000)
+    out = model(**x)
+    _check_shapes(cfg, out, 1)
+    SuperFusionLoss()(out, y)[0].backward()
+    assert model.camera.trunk.stem[0][0].weight.grad.abs().sum() > 0
+
+
+@pytest.mark.slow
+def test_paper_preset_builds_and_has_the_published_shapes():
+    """Shape test only (ResNet-101 dilated at 704x256, 600x200 BEV): no_grad, batch 1, ~10 s."""
+    cfg = preset("paper")
+    model = build_model(cfg).eval()
+    assert model.camera.trunk.channels[-1] == 2048 and model.camera.trunk.strides == [4, 8, 8, 8]
+    x, _ = _batch(cfg, [0], n_points=20000)
+    with torch.no_grad():
+        out = model(**x)
+    _check_shapes(cfg, out, 1)
+
+
+# ---- learning -------------------------------------------------------------------------
+def _iou(pred, gt, classes=(1, 2, 3)):
+    out = {}
+    for c in classes:
+        u = ((pred == c) | (gt == c)).sum()
+        if u:
+            out[c] = float(((pred == c) & (gt == c)).sum()) / float(u)
+    return out
+
+
+def _settle_and_eval(model, x):
+    """Refresh BN running statistics on the batch (no grad), then predict in eval mode."""
+    model.train()
+    with torch.no_grad():
+        for _ in range(5):
+            model(**x)
+    model.eval()
+    with torch.no_grad():
+        return model(**x)
+
+
+def test_tiny_model_overfits_a_handful_of_toy_scenes():
+    torch.manual_seed(0)
+    cfg = preset("tiny")
+    model = build_model(cfg)
+    # 3 m lines (3 px on the 1 m tiny grid) so that thin-line aliasing does not dominate
+    x, y = _batch(cfg, [0, 1, 2, 3], n_points=8000, line_width_m=3.0)
+    loss_fn = SuperFusionLoss()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    first = None
+    for step in range(90):
+        model.train()
+        loss, _ = loss_fn(model(**x), y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        first = first if first is not None else float(loss)
+    out = _settle_and_eval(model, x)
+    iou = _iou(out["semantic"].argmax(1), y["semantic"])
+    assert float(loss) < 0.3 * first
+    assert iou[1] > 0.7 and iou[3] > 0.7, iou  # divider, boundary
+
+
+def _depth_accuracy(out, target):
+    valid = target < 88
+    pred = out["depth"].argmax(1)
+    return float((pred[valid] == target[valid]).float().mean())
+
+
+def test_depth_head_accuracy_rises_when_supervised():
+    accs = {}
+    for variant in ("superfusion", "no_depth_supervision"):
+        torch.manual_seed(0)
+        cfg = preset("tiny", variant)
+        model = build_model(cfg)
+        x, y = _batch(cfg, [5, 6], n_points=4000)
+        before = _depth_accuracy(_settle_and_eval(model, x), y["depth"])
+        loss_fn = SuperFusionLoss(depth_supervision=cfg.depth_supervision)
+        opt = torch.optim.Adam(model.parameters(), lr=5e-3)
+        for _ in range(30):
+            model.train()
+            loss, _ = loss_fn(model(**x), y)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        accs[variant] = (before, _depth_accuracy(_settle_and_eval(model, x), y["depth"]))
+    sup, unsup = accs["superfusion"], accs["no_depth_supervision"]
+    assert sup[1] > sup[0] + 0.3, accs
+    assert sup[1] > unsup[1] + 0.2, accs
