@@ -83,6 +83,22 @@ def _farthest_per_component(dist: np.ndarray, comp: np.ndarray, ncomp: int, orde
     return order[hit[np.searchsorted(cs[hit], np.arange(ncomp))]]
 
 
+def _tree_path_mask(pred: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """Bool (N,): nodes on the shortest-path-tree paths from ``ends`` back to their roots
+    (``pred`` from scipy, < 0 at roots), by pointer doubling (log depth whole-array steps)."""
+    n = len(pred)
+    jump = np.where(pred >= 0, pred, np.arange(n))
+    on = np.zeros(n, bool)
+    on[ends] = True
+    while True:
+        idx = np.flatnonzero(on)
+        before = idx.size
+        on[jump[idx]] = True
+        if np.count_nonzero(on) == before and np.array_equal(jump[jump], jump):
+            return on
+        jump = jump[jump]
+
+
 def skeleton_chains(graph, group: np.ndarray, min_chain_px: float = 4.0, cover_px: float = 3.0,
                     max_rounds: int = 3) -> list[tuple[int, np.ndarray]]:
     """Ordered chains of ridge pixels, per ``group`` (instance) id.
@@ -93,10 +109,10 @@ def skeleton_chains(graph, group: np.ndarray, min_chain_px: float = 4.0, cover_p
     deterministic order; chains shorter than ``min_chain_px`` (pixels along the
     graph) are dropped.
 
-    The path of a piece is the set of nodes x with d(e0, x) + d(x, e1) = d(e0, e1),
-    ordered by d(e0, x) (three multi-source Dijkstra calls a round, no walk in
-    Python); nodes with d(e0, x) + d(x, e1) <= d(e0, e1) + 2 cover_px count as
-    covered (spurs up to ``cover_px`` long), the rest is traced in the next round.
+    Per round, three multi-source Dijkstra calls (first pixel -> e0, e0 -> e1 with the
+    shortest-path tree, and the distance to the traced paths) and pointer doubling on
+    the tree pick every piece's path; nodes within ``cover_px`` of it (spurs) are done,
+    the rest (a ring's other half, a long branch) is traced in the next round.
     """
     group = np.asarray(group, np.int64)
     out: list[tuple[int, np.ndarray]] = []
@@ -106,25 +122,25 @@ def skeleton_chains(graph, group: np.ndarray, min_chain_px: float = 4.0, cover_p
             break
         g = graph if rnd == 0 else subgraph(graph, alive)
         ncomp, comp = connected_components(g, directed=False)
-        _, first = np.unique(comp, return_index=True)
         by_comp = np.argsort(comp, kind="stable")
+        first = by_comp[np.searchsorted(comp[by_comp], np.arange(ncomp))]
         d0 = dijkstra(g, indices=first, min_only=True)
         e0 = _farthest_per_component(d0, comp, ncomp, by_comp)
-        da = dijkstra(g, indices=e0, min_only=True)
+        da, pred, _ = dijkstra(g, indices=e0, min_only=True, return_predecessors=True)
         e1 = _farthest_per_component(da, comp, ncomp, by_comp)
-        db = dijkstra(g, indices=e1, min_only=True)
-        Lc = da[e1]  # per piece: length of its path
-        excess = da + db - Lc[comp]
-        on = excess <= 1e-6
-        covered = (excess <= 2.0 * cover_px) | (group[alive] < 0)
+        Lc = da[e1]
         good = np.flatnonzero((Lc + 1.0 >= min_chain_px) & (group[alive[first]] >= 0))
-        if good.size:
-            order = np.lexsort((da, comp))
-            order = order[on[order]]
-            starts = np.searchsorted(comp[order], np.arange(ncomp + 1))
-            for c in good:
-                nodes = order[starts[c]:starts[c + 1]]
-                out.append((int(group[alive[nodes[0]]]), alive[nodes]))
+        if good.size == 0:
+            break
+        on = _tree_path_mask(pred, e1[good])
+        order = np.lexsort((da, comp))
+        order = order[on[order]]
+        starts = np.searchsorted(comp[order], np.arange(ncomp + 1))
+        for c in good:
+            nodes = order[starts[c]:starts[c + 1]]
+            out.append((int(group[alive[nodes[0]]]), alive[nodes]))
+        near = dijkstra(g, indices=np.flatnonzero(on), min_only=True, limit=cover_px)
+        covered = np.isfinite(near) | (group[alive] < 0)
         alive = alive[~covered]
     return out
 

@@ -146,6 +146,7 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
         by_inst.setdefault(g, []).append(nodes)
     k_tan = max(2, int(round(p["tangent_m"] / r)))
     # thinning leaves a line about half its width (less the centre pixel) short at each end
+    close_px = 2.0 * max(1.5, p["cover_m"] / r) + 2.0
     ext_px = (max(0.0, p["close_m"] - r) / 2 if p["extend_m"] is None else p["extend_m"]) / r
     # direction head as doubled angles (a line's axis has no sign)
     ang2 = np.radians((bins - 1) * 20.0)
@@ -173,7 +174,9 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
         conf = np.add.reduceat(p_cls[nodes], starts[:-1]) / np.diff(starts)
         for l in range(len(line_nodes)):
             u = simplify(uv[starts[l]:starts[l + 1]], p["simplify_m"] / r)
-            if ext_px > 0:
+            if len(u) > 3 and np.hypot(*(u[0] - u[-1])) <= close_px and length(u) > 4 * close_px:
+                u = np.vstack([u, u[:1]])  # a ring (e.g. an island's boundary): close it
+            elif ext_px > 0:
                 # an end at the raster's border was cut by it, not shortened by thinning
                 far = [min(q[0], q[1], W - 1 - q[0], H - 1 - q[1]) > ext_px + 1.0 for q in (u[0], u[-1])]
                 u = extend_ends(u, ext_px, ends=far)

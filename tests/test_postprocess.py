@@ -197,3 +197,34 @@ def test_geojson_ego_and_global():
     assert from_geojson(json.loads(json.dumps(ego)))[0].cls == 2
     with pytest.raises(InputError, match="ego_pose"):
         to_geojson(MapPrediction("t", []), frame="global")
+
+
+def test_gaps_are_bridged_along_the_predicted_direction():
+    # one wavy divider whose head outputs vanish every 6 m (4 m dashes, 2 m gaps)
+    xs = np.linspace(2, 88, 87)
+    gt = [MapElement(1, np.c_[xs, 3 + 2 * np.sin(xs / 15)])]
+    sem, emb, d = perfect_outputs(gt, GRID)
+    x = (np.arange(GRID.W) + 0.5) * GRID.resolution
+    gap = (x % 6.0) > 4.0
+    sem[:, :, gap] = 0
+    sem[0][:, gap] = 10
+    emb[:, :, gap] = 0
+    d[:, :, gap] = np.log(1e-4)
+    d[0][:, gap] = 0
+    pred = vectorize(sem, emb, d, GRID)
+    assert len(pred.elements) == 1
+    pts = pred.elements[0].points
+    assert np.all(np.diff(pts[:, 0]) > 0) or np.all(np.diff(pts[:, 0]) < 0)  # ordered across the gaps
+    assert length(pts) > 80.0
+
+
+def test_closed_ring_comes_out_whole_and_closed():
+    t = np.linspace(0, 2 * np.pi, 80)
+    ring = MapElement(3, np.c_[45 + 8 * np.cos(t), 6 * np.sin(t)])
+    pred = vectorize(*perfect_outputs([ring], GRID), GRID)
+    assert len(pred.elements) == 1
+    pts = pred.elements[0].points
+    assert np.allclose(pts[0], pts[-1]) and abs(length(pts) - length(ring.points)) < 0.5
+    from shapely.geometry import LineString, Point
+
+    assert max(LineString(ring.points).distance(Point(q)) for q in pts) < 0.1
