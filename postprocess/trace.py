@@ -5,11 +5,12 @@ Two stages, both in pixel units of the BEV raster ((u, v) = (column, row), DESIG
 1. ``skeleton_chains``: the ridge pixels of each instance form an 8-connected graph
    (edge weights 1 and sqrt 2). Per connected piece, a double sweep of Dijkstra (from
    the piece's first pixel in raster order to the farthest pixel ``e0``, an END point;
-   then from ``e0`` to the farthest ``e1``) gives its longest path, ordered from ``e0``.
-   Pixels farther than ``cover_px`` (along the graph) from that path, e.g. the other
-   half of a closed ring or a long branch, are traced again in a later round; shorter
-   spurs are dropped. All pieces of a round are swept together (multi-source Dijkstra
-   in scipy), so the cost is a few C-level graph passes, not a loop over pixels.
+   then from ``e0`` to the farthest ``e1``) gives its longest path, ordered from ``e0``
+   (read off the shortest-path tree by pointer doubling). Pixels farther than
+   ``cover_px`` (along the graph) from that path, e.g. the other half of a closed ring
+   or a long branch, are traced again in a later round; shorter spurs are dropped. All
+   pieces of a round are swept together (multi-source Dijkstra in scipy), so the cost
+   is a few C-level graph passes, not a loop over pixels.
 2. ``link_chains``: greedy, direction-guided linking of the chains of one instance
    across gaps, starting from the chain end with the smallest (u, v) and extending the
    line BOTH ways: from a line's end the next chain is the one whose nearest end lies

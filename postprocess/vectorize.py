@@ -8,16 +8,17 @@ Steps (lengths are given in metres and converted with the grid's resolution, so 
 same defaults hold at 0.15 m and at 0.3 m):
 1. argmax of the semantic logits; per class a 0.75 m closing (HDMapNet's 5 px at 0.15 m);
 2. Zhang-Suen thinning to a one-pixel ridge (``ridge.thin``); ridge pieces shorter than
-   3 m (HDMapNet's 100 px components: 2.25 m^2 / 0.75 m line width) are dropped; each
-   ridge pixel is moved across the line to its class's local centroid;
-3. instances: DBSCAN (eps 1.5 in embedding units) on the ridge pixels' embeddings,
-   per class (``cluster.cluster_embeddings``);
+   3 m (HDMapNet's 100 px components: 2.25 m^2 / 0.75 m line width) are dropped;
+3. instances: DBSCAN (eps 1.5 in embedding units) per class on a strided sample of at
+   most 200 ridge pixels, labels spread to the other ridge pixels along the ridge
+   (``cluster.cluster_ridge``);
 4. per instance, longest paths through its ridge graph from an END point, then greedy
    linking of the pieces across gaps (up to 7.5 m) guided by the predicted direction,
-   both ways (``trace``);
-5. a 0.75 m moving average, a 0.075 m Douglas-Peucker simplification, and both ends
-   moved out by what thinning took off them ((0.75 m - cell) / 2 by default); lines
-   shorter than 1 m are dropped;
+   both ways (``trace``); rings are closed;
+5. each point moved across the line to the centre of its class's pixels, a 0.75 m
+   moving average, a 0.075 m Douglas-Peucker simplification, and both ends moved out by
+   what thinning took off them ((0.75 m - cell) / 2 by default, not at the raster's
+   border) (``refine``); lines shorter than 1 m are dropped;
 6. confidence = mean softmax probability of the element's class over its ridge pixels.
 Output polylines are in ego metres, ordered along the line. Deterministic: no random
 state anywhere; ties are broken by pixel order.
