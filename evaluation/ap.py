@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+from scipy.spatial.distance import cdist
 from shapely.geometry import LineString, box
 
 from superfusion.datasets.rasterize import DEFAULT_LINE_WIDTH_M, cv_thickness, draw_polylines, line_width_px
@@ -53,7 +54,7 @@ def chamfer(a: np.ndarray, b: np.ndarray, bidirectional: bool = True) -> float:
     b = np.asarray(b, float).reshape(-1, 2)
     if len(a) == 0 or len(b) == 0:
         return float("inf")
-    d = np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(-1))
+    d = cdist(a, b)
     ab = d.min(axis=1).mean()
     return float((ab + d.min(axis=0).mean()) / 2) if bidirectional else float(ab)
 
@@ -211,32 +212,55 @@ class APAccumulator:
                 gi = [k for k in range(len(gts)) if gs[k][j] is not None]
                 conf = np.array([preds[i].confidence for i in pi], float)
                 if self.protocol == "superfusion":
-                    cd, iou = self._raster_matrices([ps[i][j] for i in pi], [gs[k][j] for k in gi])
+                    cd, iou = self._raster_matrices([ps[i][j] for i in pi], [gs[k][j] for k in gi],
+                                                    prune=self.iou_gate > 0)
                 else:
                     cd = np.array([[chamfer(ps[i][j], gs[k][j], True) for k in gi] for i in pi]).reshape(len(pi), len(gi))
                     iou = None
                 self.records[(c, name)].append((frame, conf, cd, iou, len(gi)))
 
-    def _raster_matrices(self, pmasks, gmasks):
+    def _raster_matrices(self, pmasks, gmasks, prune: bool = False):
+        """CD (P, G) in metres and pixel IoU (P, G) of instance masks. With ``prune``,
+        pairs that cannot pass the IoU gate get CD inf without computing it, and each
+        distance transform covers only the boxes of the GT and its candidates."""
         r = self.grid.resolution
         P, G = len(pmasks), len(gmasks)
         cd = np.full((P, G), np.inf)
         iou = np.zeros((P, G))
         if P == 0 or G == 0:
             return cd, iou
-        gdt = [cv2.distanceTransform((1 - m).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE) for m in gmasks]
-        pdt = [cv2.distanceTransform((1 - m).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-               for m in pmasks] if self.bidirectional else None
-        for i, pm in enumerate(pmasks):
-            pon = pm.astype(bool)
-            n_p = pon.sum()
-            for k, gm in enumerate(gmasks):
-                gon = gm.astype(bool)
-                inter = np.count_nonzero(pon & gon)
-                iou[i, k] = inter / (n_p + gon.sum() - inter)
-                d = gdt[k][pon].mean()
-                if pdt is not None:
-                    d = 0.5 * (d + pdt[i][gon].mean())
+        pon = [m.astype(bool) for m in pmasks]
+        gon = [m.astype(bool) for m in gmasks]
+        pbox = [cv2.boundingRect(m) for m in pmasks]
+        gbox = [cv2.boundingRect(m) for m in gmasks]
+        n_p, n_g = [int(m.sum()) for m in pon], [int(m.sum()) for m in gon]
+        H, W = pmasks[0].shape
+        for k in range(G):
+            xb, yb, wb, hb = gbox[k]
+            cand = []
+            for i in range(P):
+                xa, ya, wa, ha = pbox[i]
+                if xa < xb + wb and xb < xa + wa and ya < yb + hb and yb < ya + ha:
+                    inter = np.count_nonzero(pon[i] & gon[k])
+                    iou[i, k] = inter / (n_p[i] + n_g[k] - inter)
+                if not prune or (iou[i, k] > 0 and iou[i, k] >= self.iou_gate):
+                    cand.append(i)
+            if not cand:
+                continue
+            if prune:  # exact within the union of the boxes: every candidate pixel is inside
+                x0 = min([xb] + [pbox[i][0] for i in cand])
+                y0 = min([yb] + [pbox[i][1] for i in cand])
+                x1 = max([xb + wb] + [pbox[i][0] + pbox[i][2] for i in cand])
+                y1 = max([yb + hb] + [pbox[i][1] + pbox[i][3] for i in cand])
+            else:
+                x0, y0, x1, y1 = 0, 0, W, H
+            win = (slice(y0, y1), slice(x0, x1))
+            gdt = cv2.distanceTransform((1 - gmasks[k][win]).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+            for i in cand:
+                d = gdt[pon[i][win]].mean()
+                if self.bidirectional:
+                    pdt = cv2.distanceTransform((1 - pmasks[i][win]).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+                    d = 0.5 * (d + pdt[gon[k][win]].mean())
                 cd[i, k] = d * r
         return cd, iou
 
