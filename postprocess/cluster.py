@@ -21,7 +21,12 @@ from superfusion.runtime.errors import ConfigError
 
 
 def _sq_dists(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    d = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T)
+    """Squared Euclidean distances (len(a), len(b)). The inner products use numpy's own
+    einsum loop, not BLAS: the same bits whatever the machine's thread settings (a BLAS
+    matmul may round differently with another thread count, flipping eps decisions), and
+    no thread start-up for these small products."""
+    ab = np.einsum("ik,jk->ij", a, b, optimize=False)
+    d = np.einsum("ik,ik->i", a, a)[:, None] + np.einsum("ik,ik->i", b, b)[None, :] - 2.0 * ab
     return np.maximum(d, 0.0)
 
 
