@@ -12,7 +12,8 @@ from superfusion.export.toy import toy_sample
 from superfusion.runtime.config import VARIANTS, ModelConfig, preset
 from superfusion.runtime.errors import ConfigError
 
-torch.set_num_threads(2)
+# one thread: on a shared, oversubscribed CPU two threads were 10x slower (barrier stalls)
+torch.set_num_threads(1)
 
 
 def _batch(cfg, seeds, **kw):
@@ -200,6 +201,7 @@ def test_tiny_model_overfits_a_handful_of_toy_scenes():
         first = first if first is not None else float(loss)
     out = _settle_and_eval(model, x)
     iou = _iou(out["semantic"].argmax(1), y["semantic"])
+    print("overfit IoU:", iou, "loss", first, "->", float(loss))
     assert float(loss) < 0.3 * first
     assert iou[1] > 0.7 and iou[3] > 0.7, iou  # divider, boundary
 
@@ -220,7 +222,7 @@ def test_depth_head_accuracy_rises_when_supervised():
         before = _depth_accuracy(_settle_and_eval(model, x), y["depth"])
         loss_fn = SuperFusionLoss(depth_supervision=cfg.depth_supervision)
         opt = torch.optim.Adam(model.parameters(), lr=5e-3)
-        for _ in range(30):
+        for _ in range(25):
             model.train()
             loss, _ = loss_fn(model(**x), y)
             opt.zero_grad()
@@ -229,4 +231,5 @@ def test_depth_head_accuracy_rises_when_supervised():
         accs[variant] = (before, _depth_accuracy(_settle_and_eval(model, x), y["depth"]))
     sup, unsup = accs["superfusion"], accs["no_depth_supervision"]
     assert sup[1] > sup[0] + 0.3, accs
+    print("depth accuracy (before, after):", accs)
     assert sup[1] > unsup[1] + 0.2, accs
