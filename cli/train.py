@@ -1,0 +1,96 @@
+"""``superfusion train``: train a preset (and variant) on a nuScenes-format dataset.
+
+Example: ``superfusion train --config small --dataroot data/sim --out runs/small-v1
+--epochs 8`` (train / val scenes from ``--train-scenes`` / ``--val-scenes`` or official
+splits). Writes checkpoint.pt, best.pt, metrics.jsonl and val_epoch_N.json to ``--out``
+(see ``superfusion.export.train``); ``--resume`` continues an interrupted run exactly.
+"""
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default="small", choices=("small", "tiny", "paper"), help="model preset")
+    p.add_argument("--variant", default="superfusion", help="baseline / ablation switch set (runtime.config.VARIANTS)")
+    p.add_argument("--dataroot", required=True, help="nuScenes-format dataset folder")
+    p.add_argument("--version", default="v1.0-mini")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--train-scenes", nargs="+", default=None, help="scene names to train on")
+    g.add_argument("--train-split", default=None, help="official split name or a .txt file of scene names")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--val-scenes", nargs="+", default=None, help="scene names to validate on")
+    g.add_argument("--val-split", default=None, help="official split name or a .txt file of scene names")
+    p.add_argument("--out", required=True, help="run folder (checkpoints, metrics)")
+    p.add_argument("--cache-dir", default=None, help="per-sample cache (default: <out>/cache)")
+    p.add_argument("--epochs", type=int, default=10)
+    p.add_argument("--batch-size", type=int, default=4)
+    p.add_argument("--lr", type=float, default=0.1, help="SGD learning rate (paper 0.1)")
+    p.add_argument("--momentum", type=float, default=0.9)
+    p.add_argument("--weight-decay", type=float, default=1e-7)
+    p.add_argument("--grad-clip", type=float, default=5.0, help="max gradient norm")
+    p.add_argument("--schedule", default="none", choices=("none", "cosine", "step"))
+    p.add_argument("--warmup-steps", type=int, default=0)
+    p.add_argument("--workers", type=int, default=2, help="DataLoader worker processes (0 = main process)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads in the main process")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
+    p.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"))
+    p.add_argument("--augment", action=argparse.BooleanOptionalAction, default=True,
+                   help="mirror + photometric jitter (+ --yaw-deg) on the training samples")
+    p.add_argument("--yaw-deg", type=float, default=0.0, help="max random ego yaw (degrees) when augmenting")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (checkpointed)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _tokens(reader, scenes, split, fallback):
+    if scenes is not None:
+        return reader.sample_tokens(scenes=scenes)
+    if split is not None:
+        return reader.sample_tokens(split=split)
+    return reader.sample_tokens(scenes=fallback) if fallback else []
+
+
+def run(args) -> int:
+    import json
+    from pathlib import Path
+
+    from superfusion.datasets.nuscenes import NuScenesReader
+    from superfusion.evaluation.iou import IoUAccumulator
+    from superfusion.export.augment import AugmentConfig
+    from superfusion.export.data import MapDataset
+    from superfusion.export.train import TrainConfig, fit
+    from superfusion.runtime.config import preset
+    from superfusion.runtime.errors import InputError
+
+    model_cfg = preset(args.config, args.variant)
+    reader = NuScenesReader(args.dataroot, args.version)
+    scenes = reader.scenes()
+    # defaults: every scene but the last for training, the last one for validation
+    default_train = scenes[:-1] if len(scenes) > 1 and args.train_scenes is None and args.train_split is None else scenes
+    train_tokens = _tokens(reader, args.train_scenes, args.train_split, default_train)
+    default_val = scenes[-1:] if (args.train_scenes is None and args.train_split is None and len(scenes) > 1) else []
+    val_tokens = _tokens(reader, args.val_scenes, args.val_split, default_val)
+    if not train_tokens:
+        raise InputError("--train-scenes / --train-split", "at least one sample", "none")
+    overlap = set(train_tokens) & set(val_tokens)
+    if overlap:
+        print(f"warning: {len(overlap)} samples are in both the train and the val set")
+    out = Path(args.out)
+    cache = Path(args.cache_dir) if args.cache_dir else out / "cache"
+    aug = AugmentConfig(enabled=bool(args.augment), yaw_deg=float(args.yaw_deg))
+    train_set = MapDataset(args.dataroot, args.version, train_tokens, model_cfg, cache, aug, args.seed)
+    val_set = (MapDataset(args.dataroot, args.version, val_tokens, model_cfg, cache, None, args.seed)
+               if val_tokens else None)
+    cfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, momentum=args.momentum,
+                      weight_decay=args.weight_decay, grad_clip=args.grad_clip, schedule=args.schedule,
+                      warmup_steps=args.warmup_steps, workers=args.workers, seed=args.seed, device=args.device,
+                      max_steps=args.max_steps, threads=args.threads, progress=not args.no_progress, augment=aug)
+    model_cfg.extra = {"dataroot": str(args.dataroot), "version": args.version,
+                       "train_samples": len(train_tokens), "val_samples": len(val_tokens)}
+    print(f"train: {len(train_tokens)} samples, val: {len(val_tokens)} samples, preset {args.config}/{args.variant}, "
+          f"out {out}")
+    summary = fit(model_cfg, train_set, val_set, out, cfg, make_metrics=lambda: IoUAccumulator(model_cfg.grid),
+                  resume=args.resume, log=lambda s: print(s, flush=True))
+    print(json.dumps({k: v for k, v in summary.items() if k != "last_val"}, default=str))
+    return 0

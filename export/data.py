@@ -1,0 +1,266 @@
+"""Training data: a per-sample on-disk cache over the nuScenes reader, a torch Dataset
+that augments cached samples, and the collate step that builds network inputs + targets.
+
+What is cached (one ``.npz`` per sample token, written atomically) is everything that is
+expensive and does not depend on augmentation, at the network's input size:
+the resized image (h, w, 3) uint8, its intrinsics K, cam_to_ego (ego frame), the input
+LiDAR points (N, 5) in the key ego frame (``config.lidar_sweeps`` sweeps), the depth
+target (h_f, w_f) at the feature stride (IP-Basic-completed from the key frame + 9
+sweeps) and the GT map elements (ego metres). The cache folder's name carries a hash
+of every setting that shapes those arrays, so a changed config never reads stale files.
+
+Per item the Dataset then draws its augmentation from ``default_rng([seed, epoch,
+index])``: the result does not depend on which worker loads it or in which order, so a
+run is reproducible and a resumed run sees exactly the data an uninterrupted one would.
+Sparse depth, pillars, frustum indices and GT rasters are computed after augmenting
+(in the collate step, inside the worker processes), so they always agree with it.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import random
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from superfusion.datasets.rasterize import DEFAULT_LINE_WIDTH_M, GTRasters, rasterize
+from superfusion.runtime.config import ModelConfig
+from superfusion.runtime.errors import DatasetError
+from superfusion.runtime.frustum import FrustumCache
+from superfusion.runtime.types import MapElement
+
+from .augment import AugmentConfig, augment
+from .inputs import network_inputs, to_tensors
+from .losses import network_targets
+
+CACHE_FORMAT = 1
+#: GT patch (ego metres, xmin xmax ymin ymax) read around the grid when the yaw
+#: augmentation is on, so that rotated corners still have their map elements.
+YAW_MARGIN_M = 12.0
+
+
+@dataclass(frozen=True)
+class CacheSpec:
+    """Settings that shape a cached sample (see the module docstring)."""
+
+    image_size: tuple[int, int]
+    feature_stride: int
+    sweeps: int  # earlier sweeps added to the key frame for the network input
+    depth_sweeps: int  # ... and for the depth target
+    depth_min: float
+    depth_max: float
+    depth_step: float
+    patch: tuple[float, float, float, float]  # map elements read in this ego patch (metres)
+    format: int = CACHE_FORMAT
+
+    @classmethod
+    def from_config(cls, cfg: ModelConfig, depth_sweeps: int = 9, margin_m: float = 0.0) -> "CacheSpec":
+        m = float(margin_m)
+        return cls(tuple(cfg.image_size), cfg.feature_stride, max(cfg.lidar_sweeps - 1, 0), depth_sweeps,
+                   cfg.depth_min, cfg.depth_max, cfg.depth_step,
+                   (cfg.x_range[0] - m, cfg.x_range[1] + m, cfg.y_range[0] - m, cfg.y_range[1] + m))
+
+    def key(self) -> str:
+        text = json.dumps(asdict(self), sort_keys=True)
+        return hashlib.sha1(text.encode()).hexdigest()[:12]
+
+
+def cache_folder(cache_root: str | Path, spec: CacheSpec) -> Path:
+    return Path(cache_root) / f"samples-{spec.key()}"
+
+
+def build_sample(reader, token: str, spec: CacheSpec, grid) -> dict:
+    """Read and preprocess one sample (the expensive part) into cacheable arrays."""
+    from superfusion.datasets.gt import sample_targets
+
+    t = sample_targets(reader, token, grid=grid, image_size=spec.image_size, feature_stride=spec.feature_stride,
+                       sweeps=spec.sweeps, depth_sweeps=spec.depth_sweeps, dmin=spec.depth_min,
+                       dmax=spec.depth_max, step=spec.depth_step)
+    if spec.patch != (grid.xmin, grid.xmax, grid.ymin, grid.ymax):
+        elements = reader.map_elements(token, patch=spec.patch)
+    else:
+        elements = t["elements"]
+    frame = t["frame"]
+    return {
+        "token": token,
+        "image": t["image"],
+        "K": t["intrinsics"],
+        "cam_to_ego": frame.calibration.cam_to_ego,
+        "points": np.asarray(frame.points, dtype=np.float32),
+        "depth_target": t["depth_target"],
+        "elements": elements,
+    }
+
+
+def save_sample(path: Path, s: dict) -> None:
+    """Write a sample dict atomically (tmp file + os.replace)."""
+    els = s["elements"]
+    lens = np.array([len(e.points) for e in els], np.int64)
+    pts = np.concatenate([e.points for e in els]) if els else np.zeros((0, 2))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, image=s["image"], K=s["K"], cam_to_ego=s["cam_to_ego"], points=s["points"],
+                 depth_target=s["depth_target"].astype(np.int16), elem_cls=np.array([e.cls for e in els], np.int64),
+                 elem_len=lens, elem_pts=pts.astype(np.float64), token=np.array(s["token"]))
+    os.replace(tmp, path)
+
+
+def load_sample(path: Path) -> dict:
+    with np.load(path) as z:
+        cls, lens, pts = z["elem_cls"], z["elem_len"], z["elem_pts"]
+        starts = np.r_[0, np.cumsum(lens)]
+        els = [MapElement(int(c), pts[a:b], 1.0, i + 1) for i, (c, a, b) in enumerate(zip(cls, starts[:-1], starts[1:]))]
+        return {"token": str(z["token"]), "image": z["image"], "K": z["K"], "cam_to_ego": z["cam_to_ego"],
+                "points": z["points"], "depth_target": z["depth_target"].astype(np.int64), "elements": els}
+
+
+class MapDataset(Dataset):
+    """Cached, augmented samples of a list of sample tokens (items are sample dicts, see
+    ``export.augment``). ``set_epoch`` selects the augmentation draws of an epoch."""
+
+    def __init__(self, dataroot: str | Path, version: str, tokens: list[str], config: ModelConfig,
+                 cache_root: str | Path, augment_cfg: AugmentConfig | None = None, seed: int = 0,
+                 depth_sweeps: int = 9):
+        if not tokens:
+            raise DatasetError(f"no samples selected in {dataroot} ({version})")
+        self.dataroot, self.version = str(dataroot), version
+        self.tokens = list(tokens)
+        self.config = config
+        self.augment_cfg = augment_cfg or AugmentConfig(enabled=False)
+        margin = YAW_MARGIN_M if (self.augment_cfg.enabled and self.augment_cfg.yaw_deg > 0) else 0.0
+        self.spec = CacheSpec.from_config(config, depth_sweeps, margin)
+        self.folder = cache_folder(cache_root, self.spec)
+        self.seed = int(seed)
+        self.epoch = 0
+        self._reader = None
+
+    def __len__(self) -> int:
+        return len(self.tokens)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    @property
+    def reader(self):
+        if self._reader is None:
+            from superfusion.datasets.nuscenes import NuScenesReader
+
+            self._reader = NuScenesReader(self.dataroot, self.version)
+        return self._reader
+
+    def path(self, i: int) -> Path:
+        return self.folder / f"{self.tokens[i]}.npz"
+
+    def cached(self, i: int) -> dict:
+        """The un-augmented sample ``i`` (built and written to the cache if missing)."""
+        p = self.path(i)
+        if p.is_file():
+            try:
+                return load_sample(p)
+            except (OSError, ValueError, KeyError, EOFError):
+                pass  # a damaged file (should not happen: writes are atomic): rebuild it
+        s = build_sample(self.reader, self.tokens[i], self.spec, self.config.grid)
+        save_sample(p, s)
+        return s
+
+    def __getitem__(self, i: int) -> dict:
+        s = self.cached(i)
+        if self.augment_cfg.enabled:
+            rng = np.random.default_rng([self.seed, self.epoch, int(i)])
+            s = augment(s, rng, self.augment_cfg)
+        s["index"] = int(i)
+        return s
+
+    def missing(self) -> list[int]:
+        return [i for i in range(len(self)) if not self.path(i).is_file()]
+
+
+class Collate:
+    """Samples -> (network inputs {name: tensor}, loss targets {name: tensor}, meta).
+
+    Runs inside the DataLoader workers; keeps a per-worker frustum cache (indices are
+    recomputed only for calibrations not seen recently, e.g. a mirrored rig)."""
+
+    def __init__(self, config: ModelConfig, line_width_m: float = DEFAULT_LINE_WIDTH_M):
+        self.config = config
+        self.line_width_m = line_width_m
+        self._cache = None
+
+    def __call__(self, samples: list[dict]):
+        if self._cache is None:
+            self._cache = FrustumCache(self.config, maxsize=64)
+        arrays = network_inputs([(s["image"], s["K"], s["cam_to_ego"], s["points"]) for s in samples],
+                                self.config, self._cache)
+        gts: list[GTRasters] = [rasterize(s["elements"], self.config.grid, self.line_width_m) for s in samples]
+        targets = network_targets(gts, [s["depth_target"] for s in samples])
+        meta = {"tokens": [s["token"] for s in samples], "index": [s["index"] for s in samples],
+                "gt_semantic": np.stack([g.semantic for g in gts])}
+        return to_tensors(arrays), targets, meta
+
+
+def _worker_init(base_seed: int):
+    def init(worker_id: int) -> None:
+        torch.set_num_threads(1)
+        s = (base_seed + 7919 * (worker_id + 1)) % (2 ** 32)
+        np.random.seed(s)
+        random.seed(s)
+        torch.manual_seed(s)
+    return init
+
+
+def epoch_order(n: int, seed: int, epoch: int, shuffle: bool = True) -> np.ndarray:
+    """The sample order of one epoch (a pure function of seed and epoch)."""
+    if not shuffle:
+        return np.arange(n)
+    return np.random.default_rng([int(seed), int(epoch), 1]).permutation(n)
+
+
+def make_loader(dataset: MapDataset, batch_size: int, epoch: int, shuffle: bool, workers: int,
+                seed: int = 0, skip_batches: int = 0, drop_last: bool = False) -> DataLoader:
+    """A DataLoader over one epoch in a fixed order, optionally skipping the first batches
+    (to resume mid-epoch)."""
+    dataset.set_epoch(epoch)
+    order = epoch_order(len(dataset), seed, epoch, shuffle)
+    n_batches = len(order) // batch_size if drop_last else -(-len(order) // batch_size)
+    order = order[: n_batches * batch_size] if drop_last else order
+    order = order[skip_batches * batch_size:]
+    kw = {}
+    if workers > 0:
+        kw = dict(num_workers=workers, worker_init_fn=_worker_init(seed + 1000 * epoch),
+                  multiprocessing_context="fork", prefetch_factor=2)
+    return DataLoader(dataset, batch_size=batch_size, sampler=order.tolist(), collate_fn=Collate(dataset.config),
+                      drop_last=False, **kw)
+
+
+class _Builder(Dataset):
+    def __init__(self, dataset: MapDataset, indices: list[int]):
+        self.dataset, self.indices = dataset, indices
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, k: int) -> int:
+        i = self.indices[k]
+        self.dataset.cached(i)
+        return i
+
+
+def build_cache(dataset: MapDataset, workers: int = 0, progress: bool = True) -> int:
+    """Fill the on-disk cache of every missing sample (in ``workers`` processes); returns
+    how many were built."""
+    from tqdm import tqdm
+
+    todo = dataset.missing()
+    if not todo:
+        return 0
+    kw = dict(num_workers=workers, multiprocessing_context="fork", worker_init_fn=_worker_init(0)) if workers > 0 else {}
+    loader = DataLoader(_Builder(dataset, todo), batch_size=None, shuffle=False, **kw)
+    for _ in tqdm(loader, total=len(todo), desc=f"cache {dataset.folder.name}", unit="sample", disable=not progress):
+        pass
+    return len(todo)

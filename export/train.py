@@ -1,0 +1,327 @@
+"""The training loop: SGD as the paper, per-epoch validation, atomic checkpoints, resume.
+
+``fit`` trains a ``SuperFusion`` network on ``export.data.MapDataset`` items and writes
+to ``out``:
+
+- ``checkpoint.pt``: model, optimizer, epoch, step, position in the epoch, RNG states,
+  the model config JSON and the training settings (written each epoch and when
+  ``max_steps`` stops a run, always as tmp file + ``os.replace``);
+- ``best.pt``: the same, for the epoch with the best validation mean IoU ("all");
+- ``metrics.jsonl``: one JSON line per epoch (train loss terms, validation loss terms,
+  IoU per class per distance interval, lr, wall time); ``val_epoch_N.json`` per epoch.
+
+Reproducibility: the sample order of epoch e and every augmentation draw are pure
+functions of (seed, epoch, index) (see ``export.data``), model init uses the seeded
+torch RNG, and the RNG states are checkpointed; so ``resume=True`` after an
+interruption continues to the same weights as an uninterrupted run on CPU.
+
+``export`` may not import ``evaluation``, so validation metrics come from a factory
+(``make_metrics() -> object with add(pred (H, W), gt (H, W)) and result() -> dict``).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from superfusion.runtime.config import ModelConfig
+from superfusion.runtime.errors import ConfigError, ModelError
+
+from .augment import AugmentConfig
+from .data import MapDataset, build_cache, make_loader
+from .losses import LossConfig, SuperFusionLoss
+from .model import build_model
+
+SCHEDULES = ("none", "cosine", "step")
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation settings (paper: SGD lr 0.1, momentum 0.9, weight decay 1e-7, clip 5)."""
+
+    epochs: int = 10
+    batch_size: int = 4
+    lr: float = 0.1
+    momentum: float = 0.9
+    weight_decay: float = 1e-7
+    grad_clip: float = 5.0
+    schedule: str = "none"  # none | cosine | step (x0.1 at 70 % of the steps)
+    warmup_steps: int = 0  # linear warm-up from lr/10 over this many steps
+    workers: int = 2
+    seed: int = 0
+    device: str = "cpu"  # cpu | cuda | auto
+    max_steps: int | None = None  # stop (with a checkpoint) after this many steps in all
+    threads: int | None = None  # torch intra-op threads in the main process
+    progress: bool = True
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+
+    def validate(self) -> "TrainConfig":
+        if self.schedule not in SCHEDULES:
+            raise ConfigError(f"schedule: expected one of {SCHEDULES}, got {self.schedule!r}")
+        if self.epochs < 1 or self.batch_size < 1:
+            raise ConfigError(f"epochs / batch_size: expected >= 1, got {self.epochs} / {self.batch_size}")
+        if not self.lr > 0:
+            raise ConfigError(f"lr: expected > 0, got {self.lr}")
+        if self.device not in ("cpu", "cuda", "auto"):
+            raise ConfigError(f"device: expected cpu, cuda or auto, got {self.device!r}")
+        return self
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("device: 'cuda' asked for but torch sees no CUDA device (use --device cpu or auto)")
+    return torch.device(name)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % (2 ** 32))
+    torch.manual_seed(seed)
+
+
+def lr_factor(schedule: str, step: int, total: int, warmup: int = 0) -> float:
+    """Multiplier of the base lr at optimisation step ``step`` (0-based) of ``total``."""
+    f = 1.0
+    if warmup > 0 and step < warmup:
+        f = 0.1 + 0.9 * step / warmup
+    p = min(step / max(total, 1), 1.0)
+    if schedule == "cosine":
+        f *= 0.5 * (1.0 + math.cos(math.pi * p))
+    elif schedule == "step":
+        f *= 0.1 if p >= 0.7 else 1.0
+    return f
+
+
+def rng_state() -> dict:
+    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
+
+
+def set_rng_state(s: dict) -> None:
+    random.setstate(s["python"])
+    np.random.set_state(s["numpy"])
+    torch.set_rng_state(s["torch"])
+    if s.get("cuda") and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(s["cuda"])
+
+
+def save_atomic(obj, path: Path) -> None:
+    """torch.save to a temporary file next to ``path``, then rename it over ``path``."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(f"checkpoint not found: {path}")
+    try:
+        return torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as e:  # noqa: BLE001 - any unpickling failure means a bad file
+        raise ModelError(f"checkpoint {path} is not readable: {e}") from None
+
+
+def model_from_checkpoint(path: str | Path, map_location="cpu"):
+    """(model in eval mode, ModelConfig) from a checkpoint written by ``fit``."""
+    ck = load_checkpoint(path, map_location)
+    cfg = ModelConfig.from_json(ck["config"])
+    model = build_model(cfg)
+    model.load_state_dict(ck["model"])
+    return model.eval(), cfg
+
+
+def markdown_iou(result: dict) -> str:
+    """IoU result ({class: {interval: iou}}) as a Markdown table (percent)."""
+    names = list(next(iter(result.values())).keys())
+    lines = ["| class | " + " | ".join(f"{n} m" if n != "all" else "all" for n in names) + " |",
+             "|---|" + "---:|" * len(names)]
+    for cls, row in result.items():
+        cells = ["n/a" if not np.isfinite(row[n]) else f"{100 * row[n]:.1f}" for n in names]
+        lines.append(f"| {cls} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _to(batch: dict, device: torch.device) -> dict:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def _json_safe(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    return x
+
+
+def evaluate(model, loader, criterion, device, make_metrics: Callable | None, progress: bool = False) -> dict:
+    """Validation pass: mean loss terms and (with ``make_metrics``) the IoU result."""
+    from tqdm import tqdm
+
+    model.eval()
+    metrics = make_metrics() if make_metrics is not None else None
+    sums: dict[str, float] = {}
+    n = 0
+    with torch.no_grad():
+        for inputs, targets, meta in tqdm(loader, desc="val", leave=False, disable=not progress):
+            out = model(**_to(inputs, device))
+            total, terms = criterion(out, _to(targets, device))
+            terms["total"] = float(total)
+            k = len(meta["tokens"])
+            for name, v in terms.items():
+                sums[name] = sums.get(name, 0.0) + v * k
+            n += k
+            if metrics is not None:
+                pred = out["semantic"].argmax(1).cpu().numpy()
+                for p, g in zip(pred, meta["gt_semantic"]):
+                    metrics.add(p, g)
+    res = {"loss": {k: v / max(n, 1) for k, v in sums.items()}, "samples": n}
+    if metrics is not None:
+        res["iou"] = metrics.result()
+    return res
+
+
+def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | None, out: str | Path,
+        cfg: TrainConfig | None = None, make_metrics: Callable | None = None, resume: bool = False,
+        log: Callable[[str], None] = print) -> dict:
+    """Train (or resume) and return a summary: epochs, steps, last and best validation,
+    wall time. See the module docstring for the files written to ``out``."""
+    from tqdm import tqdm
+
+    cfg = (cfg or TrainConfig()).validate()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    device = resolve_device(cfg.device)
+    ck_path = out / "checkpoint.pt"
+
+    seed_everything(cfg.seed)
+    model = build_model(model_cfg).to(device)
+    opt = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
+    criterion = SuperFusionLoss(cfg.loss, depth_supervision=model_cfg.depth_supervision)
+    start_epoch, step, skip, best = 0, 0, 0, -1.0
+    if resume:
+        if not ck_path.is_file():
+            raise ModelError(f"--resume: no checkpoint at {ck_path}")
+        ck = load_checkpoint(ck_path, device)
+        saved = ModelConfig.from_json(ck["config"])
+        if saved.to_dict() != model_cfg.to_dict():
+            raise ConfigError(f"--resume: {ck_path} was trained with another model config "
+                              f"({saved.preset}/{saved.variant}); use a new --out")
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        start_epoch, step, skip, best = ck["epoch"], ck["step"], ck["step_in_epoch"], ck.get("best", -1.0)
+        set_rng_state(ck["rng"])
+        log(f"resumed from {ck_path}: epoch {start_epoch + 1}, step {step} ({skip} steps into the epoch)")
+
+    # the cache first (all workers busy with it, one progress bar), then the epochs
+    t0 = time.time()
+    for ds in (train_set, val_set):
+        if ds is not None:
+            built = build_cache(ds, cfg.workers, cfg.progress)
+            if built:
+                log(f"cached {built} samples in {ds.folder} ({time.time() - t0:.0f} s)")
+
+    steps_per_epoch = -(-len(train_set) // cfg.batch_size)
+    total_steps = steps_per_epoch * cfg.epochs
+    if cfg.max_steps is not None:
+        total_steps = min(total_steps, cfg.max_steps) if cfg.schedule == "none" else total_steps
+    summary = {"out": str(out), "epochs": cfg.epochs, "steps_per_epoch": steps_per_epoch, "device": str(device)}
+    last_val = None
+
+    def checkpoint(epoch: int, step_in_epoch: int) -> dict:
+        return {"model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch, "step": step,
+                "step_in_epoch": step_in_epoch, "rng": rng_state(), "config": model_cfg.to_json(),
+                "train_config": _json_safe(cfg.to_dict()), "best": best}
+
+    stopped = False
+    for epoch in range(start_epoch, cfg.epochs):
+        model.train()
+        t_epoch = time.time()
+        loader = make_loader(train_set, cfg.batch_size, epoch, True, cfg.workers, cfg.seed, skip_batches=skip)
+        sums: dict[str, float] = {}
+        n = 0
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", total=steps_per_epoch, initial=skip,
+                   disable=not cfg.progress, dynamic_ncols=True)
+        k_in_epoch = skip
+        for inputs, targets, meta in bar:
+            for g in opt.param_groups:
+                g["lr"] = cfg.lr * lr_factor(cfg.schedule, step, steps_per_epoch * cfg.epochs, cfg.warmup_steps)
+            outputs = model(**_to(inputs, device))
+            total, terms = criterion(outputs, _to(targets, device))
+            opt.zero_grad(set_to_none=True)
+            if torch.isfinite(total):
+                total.backward()
+                gnorm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
+                opt.step()
+            else:
+                gnorm = float("nan")
+                log(f"warning: non-finite loss at step {step} ({terms}); step skipped")
+            terms["total"] = float(total.detach())
+            for name, v in terms.items():
+                sums[name] = sums.get(name, 0.0) + v
+            n += 1
+            step += 1
+            k_in_epoch += 1
+            bar.set_postfix({k: f"{v:.3f}" for k, v in terms.items()} | {"gn": f"{gnorm:.2f}"}, refresh=False)
+            if cfg.max_steps is not None and step >= cfg.max_steps:
+                stopped = True
+                break
+        bar.close()
+        train_terms = {k: v / max(n, 1) for k, v in sums.items()}
+        skip = 0
+        if stopped and k_in_epoch < steps_per_epoch:
+            save_atomic(checkpoint(epoch, k_in_epoch), ck_path)
+            log(f"stopped at step {step} (--max-steps); checkpoint {ck_path}")
+            summary.update(stopped_at_step=step, train=train_terms)
+            break
+        record = {"epoch": epoch + 1, "step": step, "lr": opt.param_groups[0]["lr"], "train": train_terms,
+                  "train_time_s": time.time() - t_epoch}
+        if val_set is not None:
+            vl = make_loader(val_set, cfg.batch_size, 0, False, cfg.workers, cfg.seed)
+            last_val = evaluate(model, vl, criterion, device, make_metrics, cfg.progress)
+            record["val"] = last_val
+            if "iou" in last_val:
+                log(f"epoch {epoch + 1} validation IoU (%), {last_val['samples']} samples:\n"
+                    + markdown_iou(last_val["iou"]))
+                miou = last_val["iou"].get("mean", {}).get("all", float("nan"))
+                record["mean_iou_all"] = miou
+        record["time_s"] = time.time() - t_epoch
+        log(f"epoch {epoch + 1}: train " + ", ".join(f"{k} {v:.4f}" for k, v in train_terms.items())
+            + (f"; val total {last_val['loss']['total']:.4f}" if last_val else "")
+            + f" ({record['time_s']:.0f} s)")
+        with open(out / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(_json_safe(record)) + "\n")
+        (out / f"val_epoch_{epoch + 1}.json").write_text(json.dumps(_json_safe(record), indent=2))
+        miou = record.get("mean_iou_all", float("nan"))
+        is_best = miou is not None and math.isfinite(miou) and miou > best
+        if is_best:
+            best = float(miou)
+        state = checkpoint(epoch + 1, 0)
+        save_atomic(state, ck_path)
+        if is_best:
+            save_atomic(state, out / "best.pt")
+        if stopped:
+            summary.update(stopped_at_step=step)
+            break
+    summary.update(step=step, best_mean_iou=best if best >= 0 else None, last_val=last_val,
+                   wall_s=time.time() - t0)
+    return summary
