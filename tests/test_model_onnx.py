@@ -1,0 +1,87 @@
+"""The whole `tiny` network exports to ONE ONNX graph (pooling, pillar mean and the
+grid_sample warp included) that onnxruntime runs exactly and deterministically with 1
+and 2 intra-op threads, for several rigs and point counts (0 included)."""
+import numpy as np
+import pytest
+import torch
+
+from superfusion.export.inputs import network_inputs
+from superfusion.export.model import OUTPUTS, ExportWrapper, SuperFusion, build_model
+from superfusion.export.toy import toy_sample
+from superfusion.runtime.config import preset
+
+onnx = pytest.importorskip("onnx")
+ort = pytest.importorskip("onnxruntime")
+
+
+def _randomise(model):
+    """Non-trivial BN statistics and a non-zero flow, so parity is tested on real arithmetic."""
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
+                m.running_mean.copy_(torch.rand(m.running_mean.shape, generator=g) * 0.2 - 0.1)
+                m.running_var.copy_(torch.rand(m.running_var.shape, generator=g) + 0.5)
+        model.align.flow.weight.normal_(0, 0.05, generator=g)
+    return model.eval()
+
+
+def export_model(model: SuperFusion, example: dict, path) -> "onnx.ModelProto":
+    """Export with dynamic point / pillar / frustum counts (opset 18, dynamo exporter)."""
+    N, P1, M, U1 = (torch.export.Dim(n) for n in ("N", "P1", "M", "U1"))
+    dyn = (None, None, {0: N}, {0: P1}, None, {0: M}, {0: M}, {0: U1}, None)
+    args = tuple(torch.from_numpy(example[k]) for k in SuperFusion.INPUTS)
+    names = [k for k in OUTPUTS if k != "depth" or model.cfg.use_camera]
+    torch.onnx.export(ExportWrapper(model), args, str(path), input_names=list(SuperFusion.INPUTS),
+                      output_names=names, opset_version=18, dynamic_shapes=dyn, dynamo=True)
+    proto = onnx.load(str(path))
+    onnx.checker.check_model(proto)
+    return proto
+
+
+@pytest.fixture(scope="module")
+def tiny_onnx(tmp_path_factory):
+    cfg = preset("tiny")
+    model = _randomise(build_model(cfg))
+    s = toy_sample(cfg, 0)
+    ex = network_inputs([(s.image, s.K, s.cam_to_ego, s.points)], cfg)
+    path = tmp_path_factory.mktemp("onnx") / "tiny.onnx"
+    return cfg, model, export_model(model, ex, path), path
+
+
+def test_graph_has_no_reducing_scatter_and_keeps_pooling_and_warp(tiny_onnx):
+    _, _, proto, _ = tiny_onnx
+    ops = {n.op_type for n in proto.graph.node}
+    for n in proto.graph.node:
+        if n.op_type.startswith("Scatter"):
+            red = [a.s for a in n.attribute if a.name == "reduction"]
+            assert not red or red[0] in (b"", b"none"), f"{n.op_type} reduction {red}"
+    assert {"CumSum", "Gather", "GridSample"} <= ops
+    assert proto.opset_import[0].version >= 18
+    assert [i.name for i in proto.graph.input] == list(SuperFusion.INPUTS)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_onnxruntime_matches_torch_bit_stably(tiny_onnx, threads):
+    cfg, model, _, path = tiny_onnx
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(threads)
+    for seed, n_points in [(1, 0), (2, 1), (3, 1000), (4, 100_000)]:  # three rigs (jittered cameras)
+        s = toy_sample(cfg, seed, n_points=max(n_points, 1))
+        pts = s.points[:n_points]
+        if n_points == 100_000:
+            pts = np.c_[rng.uniform(0, 90, (n_points, 1)), rng.uniform(-15, 15, (n_points, 1)),
+                        rng.normal(0, 0.3, (n_points, 1)), rng.random((n_points, 2)) * [1, 0.1]].astype(np.float32)
+        feed = network_inputs([(s.image, s.K, s.cam_to_ego, pts)], cfg)
+        runs = [sess.run(None, feed) for _ in range(3)]
+        for r in runs[1:]:
+            assert all(np.array_equal(a, b) for a, b in zip(runs[0], r)), "repeated runs differ"
+        with torch.no_grad():
+            ref = model(**{k: torch.from_numpy(v) for k, v in feed.items()})
+        for name, got in zip([o.name for o in sess.get_outputs()], runs[0]):
+            err = np.abs(got - ref[name].numpy()).max()
+            assert err <= 1e-4, f"{name}: max abs error {err} (N={n_points})"
+        agree = (runs[0][0].argmax(1) == ref["semantic"].numpy().argmax(1)).mean()
+        assert agree >= 0.999
