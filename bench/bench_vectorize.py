@@ -32,23 +32,29 @@ def bench(resolution: float, repeats: int) -> dict:
         frames.append((f"{name}/perfect", perfect_outputs(els, grid)))
         frames.append((f"{name}/noisy", noisy_outputs(els, grid, seed=1)))
     per_frame, stages, counts = {}, {}, {}
-    all_ms = []
+    all_ms, all_cpu = [], []
     for name, (sem, emb, d) in frames:
         vectorize(sem, emb, d, grid)  # warm up
-        ms = []
+        ms, cpu = [], []
         for _ in range(repeats):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             pred = vectorize(sem, emb, d, grid)
             ms.append((time.perf_counter() - t) * 1e3)
+            cpu.append((time.process_time() - c) * 1e3)
             for k, v in pred.timings_ms.items():
                 stages.setdefault(k, []).append(v)
-        per_frame[name] = {"median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95))}
+        per_frame[name] = {"median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)),
+                           "min_ms": float(np.min(ms)), "cpu_median_ms": float(np.median(cpu))}
         counts[name] = len(pred.elements)
         all_ms += ms
+        all_cpu += cpu
     return {
         "grid": f"{grid.W}x{grid.H} at {resolution} m",
         "median_ms": float(np.median(all_ms)),
         "p95_ms": float(np.percentile(all_ms, 95)),
+        "min_ms": float(np.min(all_ms)),
+        "cpu_median_ms": float(np.median(all_cpu)),
+        "cpu_p95_ms": float(np.percentile(all_cpu, 95)),
         "typical_frame": per_frame.get("busy/noisy"),
         "per_frame": per_frame,
         "stage_median_ms": {k: float(np.median(v)) for k, v in stages.items()},
@@ -62,18 +68,24 @@ def main() -> None:
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "vectorize.json"))
     args = ap.parse_args()
     cv2.setNumThreads(1)
+    load_before = os.getloadavg()
     res = {
-        "machine": {"cpu": platform.processor() or platform.machine(), "python": platform.python_version(),
-                    "threads": 1, "load_avg": os.getloadavg()},
         "0.15": bench(0.15, args.repeats),
         "0.3": bench(0.3, args.repeats),
     }
+    res["machine"] = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+                      "python": platform.python_version(), "threads": 1,
+                      "load_avg_before": load_before, "load_avg_after": os.getloadavg(),
+                      "note": "wall times include waiting for a shared CPU; cpu_* is this process's CPU time"}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=2))
     for r in ("0.15", "0.3"):
         b = res[r]
-        print(f"{b['grid']}: median {b['median_ms']:.2f} ms, p95 {b['p95_ms']:.2f} ms; typical (busy/noisy) "
-              f"{b['typical_frame']}; stages {({k: round(v, 2) for k, v in b['stage_median_ms'].items()})}")
+        t = b["typical_frame"]
+        print(f"{b['grid']}: median {b['median_ms']:.2f} ms, p95 {b['p95_ms']:.2f} ms, min {b['min_ms']:.2f} ms, "
+              f"CPU median {b['cpu_median_ms']:.2f} ms; typical (busy/noisy) median {t['median_ms']:.2f} ms "
+              f"p95 {t['p95_ms']:.2f} ms; stages {({k: round(v, 2) for k, v in b['stage_median_ms'].items()})}")
+    print(f"load average before/after: {res['machine']['load_avg_before']} / {res['machine']['load_avg_after']}")
 
 
 if __name__ == "__main__":

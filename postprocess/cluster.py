@@ -15,19 +15,18 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.sparse import csr_matrix
+from scipy.spatial.distance import cdist
 from scipy.sparse.csgraph import connected_components
 
 from superfusion.runtime.errors import ConfigError
 
 
 def _sq_dists(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Squared Euclidean distances (len(a), len(b)). The inner products use numpy's own
-    einsum loop, not BLAS: the same bits whatever the machine's thread settings (a BLAS
-    matmul may round differently with another thread count, flipping eps decisions), and
-    no thread start-up for these small products."""
-    ab = np.einsum("ik,jk->ij", a, b, optimize=False)
-    d = np.einsum("ik,ik->i", a, a)[:, None] + np.einsum("ik,ik->i", b, b)[None, :] - 2.0 * ab
-    return np.maximum(d, 0.0)
+    """Squared Euclidean distances (len(a), len(b)) by scipy's C loop, not BLAS: the
+    same bits whatever the machine's thread settings (a BLAS matmul may round
+    differently with another thread count, flipping eps decisions), and no thread
+    start-up for these small products."""
+    return cdist(a, b, "sqeuclidean")
 
 
 def dbscan_samples(X: np.ndarray, eps: float, min_samples: int, backend: str = "numpy"):
