@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import time
 
+import cv2
 import numpy as np
 from scipy.sparse.csgraph import connected_components
 
@@ -106,7 +107,9 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
     labels = _argmax0(semantic)
     masks = class_masks(labels, (1, 2, 3), odd_kernel(p["close_m"] / r))
     ridge = thin(masks)
-    rr, cc = np.nonzero(ridge)
+    nz = cv2.findNonZero(ridge)  # raster order, like np.nonzero, ~8x faster
+    nz = np.zeros((0, 2), np.int64) if nz is None else nz.reshape(-1, 2).astype(np.int64)
+    rr, cc = nz[:, 1].copy(), nz[:, 0].copy()
     cls = ridge[rr, cc].astype(np.int64)
     # ridge graph (8-neighbours of the same class). HDMapNet drops components of
     # <= 100 px at 0.15 m (2.25 m^2); on the ridge that is a piece shorter than
