@@ -32,7 +32,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--schedule", default="none", choices=("none", "cosine", "step"))
     p.add_argument("--warmup-steps", type=int, default=0)
     p.add_argument("--workers", type=int, default=2, help="DataLoader worker processes (0 = main process)")
-    p.add_argument("--threads", type=int, default=None, help="torch threads in the main process")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads in the main process (1: on a shared 2-core machine 2 threads ran 3x slower)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"))
@@ -40,6 +41,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="mirror + photometric jitter (+ --yaw-deg) on the training samples")
     p.add_argument("--yaw-deg", type=float, default=0.0, help="max random ego yaw (degrees) when augmenting")
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (checkpointed)")
+    p.add_argument("--checkpoint-every", type=int, default=None, help="also checkpoint every N steps within an epoch")
+    p.add_argument("--val-stride", type=int, default=1, help="validate on every K-th val sample (faster epochs)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -71,6 +74,9 @@ def run(args) -> int:
     train_tokens = _tokens(reader, args.train_scenes, args.train_split, default_train)
     default_val = scenes[-1:] if (args.train_scenes is None and args.train_split is None and len(scenes) > 1) else []
     val_tokens = _tokens(reader, args.val_scenes, args.val_split, default_val)
+    if args.val_stride < 1:
+        raise InputError("--val-stride", "an integer >= 1", str(args.val_stride))
+    val_tokens = val_tokens[:: args.val_stride]
     if not train_tokens:
         raise InputError("--train-scenes / --train-split", "at least one sample", "none")
     overlap = set(train_tokens) & set(val_tokens)
@@ -85,7 +91,7 @@ def run(args) -> int:
     cfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, momentum=args.momentum,
                       weight_decay=args.weight_decay, grad_clip=args.grad_clip, schedule=args.schedule,
                       warmup_steps=args.warmup_steps, workers=args.workers, seed=args.seed, device=args.device,
-                      max_steps=args.max_steps, threads=args.threads, progress=not args.no_progress, augment=aug)
+                      max_steps=args.max_steps, checkpoint_every=args.checkpoint_every, threads=args.threads, progress=not args.no_progress, augment=aug)
     model_cfg.extra = {"dataroot": str(args.dataroot), "version": args.version,
                        "train_samples": len(train_tokens), "val_samples": len(val_tokens)}
     print(f"train: {len(train_tokens)} samples, val: {len(val_tokens)} samples, preset {args.config}/{args.variant}, "

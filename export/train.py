@@ -59,6 +59,7 @@ class TrainConfig:
     seed: int = 0
     device: str = "cpu"  # cpu | cuda | auto
     max_steps: int | None = None  # stop (with a checkpoint) after this many steps in all
+    checkpoint_every: int | None = None  # also checkpoint every N steps inside an epoch
     threads: int | None = None  # torch intra-op threads in the main process
     progress: bool = True
     augment: AugmentConfig = field(default_factory=AugmentConfig)
@@ -241,9 +242,6 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
                 log(f"cached {built} samples in {ds.folder} ({time.time() - t0:.0f} s)")
 
     steps_per_epoch = -(-len(train_set) // cfg.batch_size)
-    total_steps = steps_per_epoch * cfg.epochs
-    if cfg.max_steps is not None:
-        total_steps = min(total_steps, cfg.max_steps) if cfg.schedule == "none" else total_steps
     summary = {"out": str(out), "epochs": cfg.epochs, "steps_per_epoch": steps_per_epoch, "device": str(device)}
     last_val = None
 
@@ -285,6 +283,8 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
             if cfg.max_steps is not None and step >= cfg.max_steps:
                 stopped = True
                 break
+            if cfg.checkpoint_every and step % cfg.checkpoint_every == 0 and k_in_epoch < steps_per_epoch:
+                save_atomic(checkpoint(epoch, k_in_epoch), ck_path)
         bar.close()
         train_terms = {k: v / max(n, 1) for k, v in sums.items()}
         skip = 0
