@@ -117,3 +117,20 @@ def test_calibration_perturbation_bounds():
     assert np.allclose(sim_rig.perturb(T, rng, 0.0, 0.0), T)
     # nominal mounting: camera looks along ego +x, LiDAR x axis points to ego -y
     assert np.allclose(T[:3, 2], [1, 0, 0]) and np.allclose(sim_rig.lidar_to_ego()[:3, 0], [0, -1, 0])
+
+
+def test_lidar_sees_the_curb_step(world):
+    """Sidewalk returns sit a curb height (0.10-0.20 m) above the road returns."""
+    from superfusion.datasets.sim_ground import SIDEWALK
+
+    w, ground = world
+    rng = np.random.default_rng(2)
+    x, y, yaw = w.ego_pose(1.0)
+    T = sim_rig.ego_pose_matrix(x, y, yaw) @ sim_rig.lidar_to_ego()
+    pts, st = cast_sweep(w, ground, T, 1.0, rng)
+    gp = transform_points(T, pts[st["ground"], :3].astype(np.float64))
+    mat, _ = ground.lookup(gp[:, 0], gp[:, 1])
+    road_z = np.median(gp[mat == ASPHALT, 2])
+    walk_z = np.median(gp[mat == SIDEWALK, 2])
+    assert abs(road_z) < 0.03
+    assert abs((walk_z - road_z) - w.curb_h) < 0.03
