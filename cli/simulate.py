@@ -41,6 +41,8 @@ def run(args: argparse.Namespace) -> int:
                 raise
             print("previews are not available yet (superfusion.datasets.preview is missing)")
             return 0
-        out = preview.write_previews(args.dataroot, args.version, out_dir=Path(args.dataroot) / "preview")
-        print(f"previews: {out if out is not None else Path(args.dataroot) / 'preview'}")
+        out_dir = Path(args.dataroot) / "preview"
+        out = preview.write_previews(args.dataroot, args.version, out_dir=out_dir)
+        n = len(out) if isinstance(out, (list, tuple)) else "the"
+        print(f"previews: {n} pictures in {out_dir}")
     return 0

@@ -277,3 +277,15 @@ def test_cli_writes_a_dataset(tmp_path, capsys):
     out = capsys.readouterr().out
     assert '"samples": 1' in out
     assert (Path(tmp_path) / VERSION / "sample.json").is_file()
+
+
+def test_cli_preview_writes_pictures(tmp_path, capsys):
+    from superfusion.cli.main import main
+
+    rc = main(["simulate", "--dataroot", str(tmp_path), "--scenes", "1", "--samples", "1", "--sweeps", "1",
+               "--quiet", "--preview"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "previews" in out
+    if "not available" not in out:
+        assert list((tmp_path / "preview").glob("*.png"))
