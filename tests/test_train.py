@@ -1,0 +1,124 @@
+"""`superfusion train` on a tiny simulated dataset: checkpoint + metrics, exact resume,
+the cache, and worker-independent batches."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from superfusion.cli.main import main
+from superfusion.datasets.nuscenes import NuScenesReader
+from superfusion.export.augment import AugmentConfig
+from superfusion.export.data import MapDataset, build_cache, load_sample, make_loader
+from superfusion.export.train import TrainConfig, fit, load_checkpoint, markdown_iou, model_from_checkpoint
+from superfusion.runtime.config import preset
+from superfusion.runtime.errors import ConfigError, ModelError
+
+
+@pytest.fixture(scope="session")
+def simroot(tmp_path_factory):
+    from superfusion.datasets.simulate import simulate
+
+    root = tmp_path_factory.mktemp("trainsim")
+    simulate(root, n_scenes=2, n_samples=3, sweeps_per_sample=3, progress=False, image_size=(480, 270))
+    return root
+
+
+@pytest.fixture(scope="session")
+def cache_root(tmp_path_factory):
+    return tmp_path_factory.mktemp("traincache")
+
+
+def _sets(simroot, cache_root, cfg, augment=True):
+    r = NuScenesReader(simroot)
+    scenes = r.scenes()
+    train = MapDataset(simroot, "v1.0-mini", r.sample_tokens(scenes=scenes[:1]), cfg, cache_root,
+                       AugmentConfig(enabled=augment), seed=0)
+    val = MapDataset(simroot, "v1.0-mini", r.sample_tokens(scenes=scenes[1:]), cfg, cache_root, None, seed=0)
+    return train, val
+
+
+def _iou():
+    from superfusion.evaluation.iou import IoUAccumulator
+
+    return IoUAccumulator(preset("tiny").grid)
+
+
+def test_cli_two_steps_write_checkpoint_and_metrics(simroot, cache_root, tmp_path, capsys):
+    out = tmp_path / "run"
+    rc = main(["train", "--config", "tiny", "--dataroot", str(simroot), "--out", str(out), "--epochs", "1",
+               "--batch-size", "2", "--workers", "1", "--cache-dir", str(cache_root), "--no-progress"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "| divider |" in text and "0-30 m" in text  # the Markdown IoU table
+    ck = load_checkpoint(out / "checkpoint.pt")
+    assert {"model", "optimizer", "epoch", "step", "rng", "config", "train_config"} <= set(ck)
+    assert ck["epoch"] == 1 and ck["step"] == 2 and ck["step_in_epoch"] == 0
+    lines = [json.loads(s) for s in (out / "metrics.jsonl").read_text().splitlines()]
+    assert len(lines) == 1 and lines[0]["epoch"] == 1
+    assert {"seg", "instance", "direction", "depth", "total"} <= set(lines[0]["train"])
+    iou = lines[0]["val"]["iou"]
+    assert set(iou) == {"divider", "ped_crossing", "boundary", "mean"}
+    assert set(iou["boundary"]) == {"0-30", "30-60", "60-90", "all"}
+    assert json.loads((out / "val_epoch_1.json").read_text())["epoch"] == 1
+    assert (out / "best.pt").is_file()
+    model, cfg = model_from_checkpoint(out / "best.pt")
+    assert cfg.preset == "tiny" and not model.training
+    assert not list(out.glob(".*.tmp"))  # atomic writes leave no temporary files
+
+
+def test_resume_continues_to_the_same_weights_bit_for_bit(simroot, cache_root, tmp_path):
+    cfg = preset("tiny")
+    train, val = _sets(simroot, cache_root, cfg)
+    tc = dict(epochs=2, batch_size=2, workers=0, seed=1, progress=False, schedule="cosine", threads=1)
+    a = fit(cfg, train, val, tmp_path / "a", TrainConfig(**tc), make_metrics=_iou, log=lambda s: None)
+    assert a["step"] == 4
+    # interrupted mid-epoch 2 (step 3 of 4), then resumed
+    b1 = fit(cfg, train, val, tmp_path / "b", TrainConfig(**tc, max_steps=3), make_metrics=_iou, log=lambda s: None)
+    assert b1["stopped_at_step"] == 3
+    ck = load_checkpoint(tmp_path / "b" / "checkpoint.pt")
+    assert (ck["epoch"], ck["step"], ck["step_in_epoch"]) == (1, 3, 1)
+    b2 = fit(cfg, train, val, tmp_path / "b", TrainConfig(**tc), make_metrics=_iou, resume=True, log=lambda s: None)
+    assert b2["step"] == 4
+    wa = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)
+    wb = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)
+    for k, v in wa["model"].items():
+        assert torch.equal(v, wb["model"][k]), k
+    ma = [json.loads(s) for s in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    mb = [json.loads(s) for s in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
+    assert ma[-1]["val"]["loss"] == mb[-1]["val"]["loss"]
+    # a different model config cannot resume this run
+    with pytest.raises(ConfigError, match="resume"):
+        fit(preset("tiny", "lidar_only"), train, val, tmp_path / "b", TrainConfig(**tc), resume=True,
+            log=lambda s: None)
+    with pytest.raises(ModelError, match="no checkpoint"):
+        fit(cfg, train, val, tmp_path / "none", TrainConfig(**tc), resume=True, log=lambda s: None)
+
+
+def test_batches_do_not_depend_on_workers_and_cache_round_trips(simroot, cache_root):
+    cfg = preset("tiny")
+    train, _ = _sets(simroot, cache_root, cfg)
+    assert build_cache(train, 0, progress=False) == 0 or not train.missing()
+    s = load_sample(train.path(0))
+    assert s["image"].shape == (cfg.image_size[1], cfg.image_size[0], 3)
+    assert s["depth_target"].shape == cfg.feature_size and s["points"].shape[1] == 5
+    b0 = next(iter(make_loader(train, 2, epoch=1, shuffle=True, workers=0, seed=3)))
+    b1 = next(iter(make_loader(train, 2, epoch=1, shuffle=True, workers=1, seed=3)))
+    assert b0[2]["tokens"] == b1[2]["tokens"]
+    for k in b0[0]:
+        assert torch.equal(b0[0][k], b1[0][k]), k
+    for k in b0[1]:
+        assert torch.equal(b0[1][k], b1[1][k]), k
+    # another epoch draws another order / augmentation
+    b2 = next(iter(make_loader(train, 2, epoch=2, shuffle=True, workers=0, seed=3)))
+    assert any(not torch.equal(b0[0][k], b2[0][k]) for k in ("image", "point_features")) or \
+        b0[2]["tokens"] != b2[2]["tokens"]
+
+
+def test_settings_are_checked():
+    with pytest.raises(ConfigError, match="schedule"):
+        TrainConfig(schedule="linear").validate()
+    with pytest.raises(ConfigError, match="device"):
+        TrainConfig(device="tpu").validate()
+    table = markdown_iou({"divider": {"0-30": 0.5, "all": float("nan")}})
+    assert "| divider | 50.0 | n/a |" in table
