@@ -53,7 +53,10 @@ def dbscan_samples(X: np.ndarray, eps: float, min_samples: int, backend: str = "
     labels = np.full(n, -1, np.int64)
     ci = np.flatnonzero(core)
     if ci.size:
-        labels[ci] = _dense_components(adj[np.ix_(ci, ci)])
+        if ci.size < n:
+            adj &= core[:, None] & core[None, :]  # only core points link clusters
+            adj[np.arange(n), np.arange(n)] = True
+        labels[ci] = _dense_components(adj)[ci]
         labels = _relabel(labels)
         labels = _attach_borders(X, labels, core, eps)
     return labels, core
@@ -70,6 +73,7 @@ def _dense_components(adj: np.ndarray) -> np.ndarray:
     lab = np.arange(k)
     while True:
         new = np.where(adj, lab[None, :], k).min(axis=1)
+        new = new[new]  # pointer jumping: halves the remaining distance to the minimum
         if np.array_equal(new, lab):
             return lab
         lab = new
