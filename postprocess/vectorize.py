@@ -149,8 +149,9 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
     for g, nodes in chains:
         by_inst.setdefault(g, []).append(nodes)
     k_tan = max(2, int(round(p["tangent_m"] / r)))
-    # thinning leaves a line about half its width (less the centre pixel) short at each end
+    # a line whose two ends are this close (pixels) is a ring
     close_px = 2.0 * max(1.5, p["cover_m"] / r) + 2.0
+    # thinning leaves a line about half its width (less the centre pixel) short at each end
     ext_px = (max(0.0, p["close_m"] - r) / 2 if p["extend_m"] is None else p["extend_m"]) / r
     # direction head as doubled angles (a line's axis has no sign)
     ang2 = np.radians((bins - 1) * 20.0)
