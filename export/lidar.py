@@ -5,7 +5,9 @@ Points arrive as per-point features sorted by pillar (``runtime.pillars``); a Po
 no scatter) forms the pillar BEV, and a three-stage 2D backbone (strides 1, 2, 2; each
 stage projected, upsampled to full size and summed) gives the LiDAR BEV.
 
-``BEVPrediction`` (feature-level fusion): encoder to a 1/4 bottleneck, cross-attention
+``BEVPrediction`` (feature-level fusion): encoder to a 1/4 bottleneck (with
+``pred_full_resolution`` off, the first conv has stride 2 instead of conv + max-pool and
+the last conv runs at 1/2 before the upsampling: 4x fewer FLOPs in those two), cross-attention
 with Q = BEV tokens and K = V = image tokens (2D sine positional encodings added to both),
 1x1 conv on the result, concatenated with the bottleneck, 3x3 conv, decoder back to full
 size; its output is added to the input LiDAR BEV (a residual, which keeps the near-range
@@ -99,7 +101,8 @@ class BEVPrediction(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         cin, P = cfg.lidar_out_channels, cfg.pred_channels
-        self.enc1 = conv_bn_relu(cin, P)
+        self.full = cfg.pred_full_resolution
+        self.enc1 = conv_bn_relu(cin, P, stride=1 if self.full else 2)
         self.enc2 = conv_bn_relu(P, P)
         self.enc3 = conv_bn_relu(P, P)
         self.pool = nn.MaxPool2d(2, 2, ceil_mode=True)
@@ -119,7 +122,7 @@ class BEVPrediction(nn.Module):
 
     def forward(self, lidar_bev: Tensor, tokens: Tensor | None) -> Tensor:
         x = self.enc1(lidar_bev)
-        x = self.enc2(self.pool(x))
+        x = self.enc2(self.pool(x) if self.full else x)  # (B, P, H/2, W/2)
         b = self.enc3(self.pool(x))  # bottleneck (B, P, H/4, W/4)
         if self.use_attention:
             B, P, hb, wb = b.shape
@@ -130,5 +133,8 @@ class BEVPrediction(nn.Module):
             b = self.fuse(torch.cat([a, b], dim=1))
         y = F.interpolate(b, size=self.sizes[1], mode="bilinear", align_corners=False)
         y = self.dec1(y)
-        y = F.interpolate(y, size=self.sizes[0], mode="bilinear", align_corners=False)
-        return lidar_bev + self.dec2(y)
+        if self.full:
+            y = self.dec2(F.interpolate(y, size=self.sizes[0], mode="bilinear", align_corners=False))
+        else:
+            y = F.interpolate(self.dec2(y), size=self.sizes[0], mode="bilinear", align_corners=False)
+        return lidar_bev + y

@@ -64,7 +64,7 @@ class ModelConfig:
     camera_width: int = 32  # channels of the trunk's first stage (64 in a standard ResNet)
     camera_dilated: bool = False  # dilate the last two stages (output stride 8, DeepLabV3)
     depth_head: str = "conv"  # "aspp" (DeepLabV3 head) or "conv"
-    aspp_channels: int = 256
+    aspp_channels: int = 128
     context_channels: int = 64
     depth_min: float = 2.0
     depth_max: float = 90.0
@@ -79,6 +79,7 @@ class ModelConfig:
     # image-guided BEV prediction module
     pred_channels: int = 128
     attention_heads: int = 4
+    pred_full_resolution: bool = False  # first / last conv at full BEV size (paper) or at 1/2 (cheaper)
     # BEV decoder (ResNet-18-style trunk) and heads
     decoder_channels: tuple[int, int, int] = (32, 64, 128)
     decoder_stem_kernel: int = 3
@@ -232,9 +233,9 @@ def preset(name: str, variant: str = "superfusion", **overrides) -> ModelConfig:
     if name == "paper":
         cfg = ModelConfig(
             preset="paper", resolution=0.15, image_size=(704, 256), feature_stride=4,
-            camera_backbone="resnet101", camera_width=64, camera_dilated=True, depth_head="aspp",
+            camera_backbone="resnet101", camera_width=64, camera_dilated=True, depth_head="aspp", aspp_channels=256,
             context_channels=64, pillar_channels=64, lidar_channels=(64, 128, 256),
-            lidar_out_channels=128, pred_channels=256, decoder_channels=(64, 128, 256),
+            lidar_out_channels=128, pred_channels=256, pred_full_resolution=True, decoder_channels=(64, 128, 256),
             decoder_stem_kernel=7, head_up_channels=256, head_channels=128,
         )
     elif name == "small":
