@@ -396,7 +396,9 @@ def generate_world(seed: int, drive_length: float) -> World:
     for sl in stop_lines:
         rect = np.asarray(sl.minimum_rotated_rectangle.exterior.coords)[:4]
         paint_w.append(rect[None])
-    paint = [(np.concatenate(paint_w + zebra_quads), WHITE)]
+    paint = []
+    if paint_w or zebra_quads:  # a world of single-lane roads without crossings has no white paint
+        paint.append((np.concatenate(paint_w + zebra_quads), WHITE))
     if paint_y:
         paint.append((np.concatenate(paint_y), YELLOW))
 
