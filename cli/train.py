@@ -44,6 +44,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint-every", type=int, default=None, help="also checkpoint every N steps within an epoch")
     p.add_argument("--val-stride", type=int, default=1, help="validate on every K-th val sample (faster epochs)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--bn-recalibrate", type=int, default=0,
+                   help="re-estimate BatchNorm statistics over N train batches before each validation")
+    p.add_argument("--lazy-cache", action="store_true",
+                   help="fill the sample cache while training (in the workers) instead of before")
 
 
 def _tokens(reader, scenes, split, fallback):
@@ -91,7 +95,9 @@ def run(args) -> int:
     cfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, momentum=args.momentum,
                       weight_decay=args.weight_decay, grad_clip=args.grad_clip, schedule=args.schedule,
                       warmup_steps=args.warmup_steps, workers=args.workers, seed=args.seed, device=args.device,
-                      max_steps=args.max_steps, checkpoint_every=args.checkpoint_every, threads=args.threads, progress=not args.no_progress, augment=aug)
+                      max_steps=args.max_steps, checkpoint_every=args.checkpoint_every, threads=args.threads,
+                      progress=not args.no_progress, augment=aug, prebuild_cache=not args.lazy_cache,
+                      bn_recalibrate=args.bn_recalibrate)
     model_cfg.extra = {"dataroot": str(args.dataroot), "version": args.version,
                        "train_samples": len(train_tokens), "val_samples": len(val_tokens)}
     print(f"train: {len(train_tokens)} samples, val: {len(val_tokens)} samples, preset {args.config}/{args.variant}, "

@@ -61,6 +61,8 @@ class TrainConfig:
     max_steps: int | None = None  # stop (with a checkpoint) after this many steps in all
     checkpoint_every: int | None = None  # also checkpoint every N steps inside an epoch
     threads: int | None = None  # torch intra-op threads in the main process
+    bn_recalibrate: int = 0  # before validation, re-estimate BatchNorm statistics over N train batches
+    prebuild_cache: bool = True  # fill the sample cache before training (else: lazily, in the workers)
     progress: bool = True
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -172,6 +174,33 @@ def _json_safe(x):
     return x
 
 
+def recalibrate_bn(model, loader, batches: int, device) -> int:
+    """Re-estimate every BatchNorm's running mean / var as the plain average over
+    ``batches`` batches (train-mode forward, no gradients, weights untouched).
+
+    With few, fast-moving SGD steps the exponential running averages lag the weights and
+    eval-mode outputs drift far from train-mode ones; this puts them back in step.
+    Returns the number of batches used."""
+    bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    if not bns or batches <= 0:
+        return 0
+    saved = [m.momentum for m in bns]
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average
+    model.train()
+    n = 0
+    with torch.no_grad():
+        for inputs, _, _ in loader:
+            model(**_to(inputs, device))
+            n += 1
+            if n >= batches:
+                break
+    for m, mom in zip(bns, saved):
+        m.momentum = mom
+    return n
+
+
 def evaluate(model, loader, criterion, device, make_metrics: Callable | None, progress: bool = False) -> dict:
     """Validation pass: mean loss terms and (with ``make_metrics``) the IoU result."""
     from tqdm import tqdm
@@ -236,7 +265,7 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
     # the cache first (all workers busy with it, one progress bar), then the epochs
     t0 = time.time()
     for ds in (train_set, val_set):
-        if ds is not None:
+        if ds is not None and cfg.prebuild_cache:
             built = build_cache(ds, cfg.workers, cfg.progress)
             if built:
                 log(f"cached {built} samples in {ds.folder} ({time.time() - t0:.0f} s)")
@@ -295,6 +324,12 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
             break
         record = {"epoch": epoch + 1, "step": step, "lr": opt.param_groups[0]["lr"], "train": train_terms,
                   "train_time_s": time.time() - t_epoch}
+        if cfg.bn_recalibrate > 0:
+            rl = make_loader(train_set, cfg.batch_size, epoch, True, cfg.workers, cfg.seed)
+            t_bn = time.time()
+            used = recalibrate_bn(model, rl, cfg.bn_recalibrate, device)
+            record["bn_recalibrated_batches"] = used
+            log(f"BatchNorm statistics re-estimated over {used} train batches ({time.time() - t_bn:.0f} s)")
         if val_set is not None:
             vl = make_loader(val_set, cfg.batch_size, 0, False, cfg.workers, cfg.seed)
             last_val = evaluate(model, vl, criterion, device, make_metrics, cfg.progress)

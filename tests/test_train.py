@@ -122,3 +122,21 @@ def test_settings_are_checked():
         TrainConfig(device="tpu").validate()
     table = markdown_iou({"divider": {"0-30": 0.5, "all": float("nan")}})
     assert "| divider | 50.0 | n/a |" in table
+
+
+def test_bn_recalibration_sets_running_stats_to_the_batch_average():
+    from superfusion.export.train import recalibrate_bn
+
+    class Net(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.bn = torch.nn.BatchNorm1d(3, momentum=0.1)
+
+        def forward(self, x):
+            return self.bn(x)
+
+    net = Net()
+    xs = [torch.randn(64, 3) * 4 + 2 for _ in range(3)]
+    used = recalibrate_bn(net, [({"x": x}, None, None) for x in xs], 2, torch.device("cpu"))
+    assert used == 2 and net.bn.momentum == 0.1
+    assert torch.allclose(net.bn.running_mean, (xs[0].mean(0) + xs[1].mean(0)) / 2, atol=1e-5)
