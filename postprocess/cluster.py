@@ -141,8 +141,8 @@ def cluster_ridge(emb: np.ndarray, cls: np.ndarray, graph, valid: np.ndarray | N
     across classes, numbered class by class.
 
     Per class, DBSCAN runs on the embeddings (N, D) of every ``s``-th valid pixel of
-    that class (``s = ceil(n / max_points)``, ``min_samples = max(2, round(min_pixels /
-    s))``). Every other pixel takes the label of the nearest labelled sample ALONG THE
+    each ridge piece of that class (``s = ceil(n / max_points)``, ``min_samples =
+    max(2, round(min_pixels / s))``). Every other pixel takes the label of the nearest labelled sample ALONG THE
     RIDGE (one multi-source Dijkstra for all classes; the graph has no edges between
     classes); pixels on pieces holding no labelled sample get -1. Neighbouring ridge
     pixels thus share an instance unless their samples' embeddings disagree."""
@@ -153,12 +153,20 @@ def cluster_ridge(emb: np.ndarray, cls: np.ndarray, graph, valid: np.ndarray | N
     if n == 0:
         return out
     valid = np.ones(n, bool) if valid is None else np.asarray(valid, bool)
+    _, comp = connected_components(graph, directed=False)
     src, labs = [], []
     offset = 0
     for c in np.unique(cls[valid]):
         sel = np.flatnonzero((cls == c) & valid)
         stride = max(1, -(-sel.size // max_points))
-        sample = sel[::stride]
+        # every stride-th pixel OF EACH RIDGE PIECE (a stride over the raster order would
+        # alias with parallel lines: four vertical lines, stride 4, one line never sampled)
+        cs = comp[sel]
+        order = np.argsort(cs, kind="stable")
+        first = np.searchsorted(cs[order], cs[order])
+        rank = np.empty(sel.size, np.int64)
+        rank[order] = np.arange(sel.size) - first
+        sample = sel[rank % stride == 0]
         lab, _ = dbscan_samples(np.asarray(emb[sample], np.float64), eps,
                                 max(2, int(round(min_pixels / stride))), backend)
         ok = lab >= 0

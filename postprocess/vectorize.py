@@ -113,11 +113,16 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
     cls = ridge[rr, cc].astype(np.int64)
     # ridge graph (8-neighbours of the same class). HDMapNet drops components of
     # <= 100 px at 0.15 m (2.25 m^2); on the ridge that is a piece shorter than
-    # area / line width
+    # area / line width. A piece touching the raster's border is a line cut by the
+    # patch edge, not a speck: it only needs the minimum line length.
     graph = pixel_graph(rr, cc, cls, shape)
-    _, comp = connected_components(graph, directed=False)
+    ncomp, comp = connected_components(graph, directed=False)
     min_px = int(round(p["min_area_m2"] / p["close_m"] / r)) + 1
-    big = np.bincount(comp)[comp] >= min_px
+    mg = odd_kernel(p["close_m"] / r) // 2 + 1  # thinning keeps a ridge about this far from the border
+    edge = (rr <= mg) | (cc <= mg) | (rr >= H - 1 - mg) | (cc >= W - 1 - mg)
+    at_border = np.bincount(comp[edge], minlength=ncomp) > 0
+    size = np.bincount(comp, minlength=ncomp)
+    big = ((size >= min_px) | (at_border & (size >= p["min_length_m"] / r)))[comp]
     t1 = time.perf_counter()
     times["ridge"] = (t1 - t0) * 1e3
 

@@ -228,3 +228,21 @@ def test_closed_ring_comes_out_whole_and_closed():
     from shapely.geometry import LineString, Point
 
     assert max(LineString(ring.points).distance(Point(q)) for q in pts) < 0.1
+
+
+def test_parallel_lines_are_all_found():
+    # four vertical ped-crossing edges interleave in raster order: a plain stride over the
+    # class's pixels would sample only one of them (aliasing); every piece must be sampled
+    gt = [MapElement(2, [[x, -12.0], [x, 12.0]]) for x in (10.0, 14.0, 70.0, 74.0)]
+    gt += [MapElement(2, [[20.0, y], [40.0, y]]) for y in (-8.0, 8.0)]
+    pred = vectorize(*perfect_outputs(gt, GRID), GRID)
+    acc = APAccumulator("maptr", GRID)
+    acc.add(pred.elements, gt)
+    assert len(pred.elements) == len(gt)
+    assert acc.result()["ped_crossing"]["all"]["0.5"] == 1.0
+
+
+def test_short_line_cut_by_the_patch_edge_is_kept():
+    gt = [MapElement(1, [[87.0, -5.0], [90.0, -5.2]]), MapElement(1, [[5.0, 0.0], [80.0, 0.0]])]
+    pred = vectorize(*perfect_outputs(gt, GRID), GRID)
+    assert len(pred.elements) == 2
