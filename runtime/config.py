@@ -27,6 +27,9 @@ from .grid import BEVGrid
 
 CONFIG_VERSION = 1
 
+#: ONNX metadata key holding ``ModelConfig.to_json()`` (see ``ModelConfig.from_metadata``).
+METADATA_KEY = "superfusion.config"
+
 #: Columns of the per-point LiDAR features built by ``runtime.pillars`` (15).
 POINT_FEATURES = (
     "x", "y", "z", "intensity", "dt", "count",
@@ -216,6 +219,14 @@ class ModelConfig:
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_metadata(cls, metadata: dict[str, str]) -> "ModelConfig":
+        """The config stored in an ONNX model's metadata, e.g. onnxruntime's
+        ``session.get_modelmeta().custom_metadata_map`` (no torch, no onnx needed)."""
+        if METADATA_KEY not in metadata:
+            raise ConfigError(f"model metadata: expected a {METADATA_KEY!r} entry, found {sorted(metadata)}")
+        return cls.from_json(metadata[METADATA_KEY])
 
     @classmethod
     def from_json(cls, text: str) -> "ModelConfig":

@@ -6,9 +6,10 @@ import pytest
 import torch
 
 from superfusion.export.inputs import network_inputs
-from superfusion.export.model import OUTPUTS, ExportWrapper, SuperFusion, build_model
+from superfusion.export.model import SuperFusion, build_model
+from superfusion.export.onnx_export import export_onnx, parity, reducing_scatters
 from superfusion.export.toy import toy_sample
-from superfusion.runtime.config import preset
+from superfusion.runtime.config import ModelConfig, preset
 
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
@@ -26,19 +27,6 @@ def _randomise(model):
     return model.eval()
 
 
-def export_model(model: SuperFusion, example: dict, path) -> "onnx.ModelProto":
-    """Export with dynamic point / pillar / frustum counts (opset 18, dynamo exporter)."""
-    N, P1, M, U1 = (torch.export.Dim(n) for n in ("N", "P1", "M", "U1"))
-    dyn = (None, None, {0: N}, {0: P1}, None, {0: M}, {0: M}, {0: U1}, None)
-    args = tuple(torch.from_numpy(example[k]) for k in SuperFusion.INPUTS)
-    names = [k for k in OUTPUTS if k != "depth" or model.cfg.use_camera]
-    torch.onnx.export(ExportWrapper(model), args, str(path), input_names=list(SuperFusion.INPUTS),
-                      output_names=names, opset_version=18, dynamic_shapes=dyn, dynamo=True)
-    proto = onnx.load(str(path))
-    onnx.checker.check_model(proto)
-    return proto
-
-
 @pytest.fixture(scope="module")
 def tiny_onnx(tmp_path_factory):
     cfg = preset("tiny")
@@ -46,7 +34,7 @@ def tiny_onnx(tmp_path_factory):
     s = toy_sample(cfg, 0)
     ex = network_inputs([(s.image, s.K, s.cam_to_ego, s.points)], cfg)
     path = tmp_path_factory.mktemp("onnx") / "tiny.onnx"
-    return cfg, model, export_model(model, ex, path), path
+    return cfg, model, export_onnx(model, path, ex, metadata={"superfusion.commit": "test"}), path
 
 
 def test_graph_has_no_reducing_scatter_and_keeps_pooling_and_warp(tiny_onnx):
@@ -56,6 +44,7 @@ def test_graph_has_no_reducing_scatter_and_keeps_pooling_and_warp(tiny_onnx):
         if n.op_type.startswith("Scatter"):
             red = [a.s for a in n.attribute if a.name == "reduction"]
             assert not red or red[0] in (b"", b"none"), f"{n.op_type} reduction {red}"
+    assert reducing_scatters(proto) == []
     assert {"CumSum", "Gather", "GridSample"} <= ops
     assert proto.opset_import[0].version >= 18
     assert [i.name for i in proto.graph.input] == list(SuperFusion.INPUTS)
@@ -85,3 +74,16 @@ def test_onnxruntime_matches_torch_bit_stably(tiny_onnx, threads):
             assert err <= 1e-4, f"{name}: max abs error {err} (N={n_points})"
         agree = (runs[0][0].argmax(1) == ref["semantic"].numpy().argmax(1)).mean()
         assert agree >= 0.999
+
+
+def test_runtime_rebuilds_the_config_from_the_file_alone(tiny_onnx):
+    cfg, _, _, path = tiny_onnx
+    meta = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).get_modelmeta().custom_metadata_map
+    assert ModelConfig.from_metadata(meta) == cfg and meta["superfusion.commit"] == "test"
+
+
+def test_parity_helper_reports_exact_runs(tiny_onnx):
+    cfg, model, _, path = tiny_onnx
+    s = toy_sample(cfg, 7)
+    rep = parity(model, path, [network_inputs([(s.image, s.K, s.cam_to_ego, s.points)], cfg)], threads=(2,))
+    assert rep["bit_identical"] and max(rep["max_abs_err"].values()) <= 1e-4 and rep["argmax_agreement"] >= 0.999

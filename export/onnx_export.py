@@ -1,0 +1,102 @@
+"""Export a SuperFusion model to ONE ONNX graph, with its config in the metadata, and
+check it: no reducing scatter, onnx.checker, and torch-vs-onnxruntime parity.
+
+The graph's inputs are ``SuperFusion.INPUTS`` with dynamic point (N), pillar (P + 1),
+frustum-point (M) and frustum-segment (U + 1) counts, so one file serves any rig and any
+point count (0 included); the image size, BEV grid and batch (1) are fixed by the config.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from superfusion.runtime.config import METADATA_KEY
+
+from .inputs import network_inputs
+from .model import OUTPUTS, ExportWrapper, SuperFusion
+from .toy import toy_sample
+
+OPSET = 18
+
+
+def example_inputs(cfg) -> dict[str, np.ndarray]:
+    """A toy frame's network inputs (batch 1), to trace the export with."""
+    s = toy_sample(cfg, 0)
+    return network_inputs([(s.image, s.K, s.cam_to_ego, s.points)], cfg)
+
+
+def output_names(cfg) -> list[str]:
+    return [k for k in OUTPUTS if k != "depth" or cfg.use_camera]
+
+
+def export_onnx(model: SuperFusion, path: str | Path, example: dict[str, np.ndarray] | None = None,
+                metadata: dict[str, str] | None = None):
+    """Write ``model`` (put in eval mode) to ``path``; returns the checked ``onnx.ModelProto``.
+
+    Metadata: ``superfusion.config`` (the ModelConfig JSON), ``superfusion.inputs`` /
+    ``superfusion.outputs`` (JSON lists), plus ``metadata`` (e.g. training data, commit)."""
+    import onnx
+
+    model = model.eval()
+    cfg = model.cfg
+    example = example if example is not None else example_inputs(cfg)
+    N, P1, M, U1 = (torch.export.Dim(n) for n in ("N", "P1", "M", "U1"))
+    dyn = (None, None, {0: N}, {0: P1}, None, {0: M}, {0: M}, {0: U1}, None)
+    args = tuple(torch.from_numpy(np.ascontiguousarray(example[k])) for k in SuperFusion.INPUTS)
+    path = Path(path)
+    torch.onnx.export(ExportWrapper(model), args, str(path), input_names=list(SuperFusion.INPUTS),
+                      output_names=output_names(cfg), opset_version=OPSET, dynamic_shapes=dyn,
+                      dynamo=True, verbose=False)
+    proto = onnx.load(str(path))
+    meta = {METADATA_KEY: cfg.to_json(), "superfusion.inputs": json.dumps(list(SuperFusion.INPUTS)),
+            "superfusion.outputs": json.dumps(output_names(cfg)), **(metadata or {})}
+    del proto.metadata_props[:]
+    for k, v in meta.items():
+        proto.metadata_props.add(key=k, value=str(v))
+    onnx.checker.check_model(proto)
+    bad = reducing_scatters(proto)
+    if bad:
+        raise RuntimeError(f"exported graph has scatter(s) with a reduction (racy in onnxruntime): {bad}")
+    onnx.save(proto, str(path))
+    return proto
+
+
+def reducing_scatters(proto) -> list[str]:
+    """Names of Scatter* nodes with a reduction attribute other than none (should be [])."""
+    out = []
+    for n in proto.graph.node:
+        if n.op_type.startswith("Scatter"):
+            red = [a.s for a in n.attribute if a.name == "reduction"]
+            if red and red[0] not in (b"", b"none"):
+                out.append(f"{n.op_type}({red[0].decode()}):{n.name}")
+    return out
+
+
+def parity(model: SuperFusion, path: str | Path, feeds: list[dict[str, np.ndarray]],
+           threads: tuple[int, ...] = (1, 2), repeats: int = 3) -> dict:
+    """torch vs onnxruntime on ``feeds``: per output the max abs error, whether repeated
+    runs are bit-identical, and the semantic argmax agreement (worst over feeds/threads)."""
+    import onnxruntime as ort
+
+    model = model.eval()
+    report = {"max_abs_err": {}, "bit_identical": True, "argmax_agreement": 1.0}
+    for t in threads:
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = t
+        sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        names = [o.name for o in sess.get_outputs()]
+        for feed in feeds:
+            runs = [sess.run(None, feed) for _ in range(repeats)]
+            same = all(np.array_equal(a, b) for r in runs[1:] for a, b in zip(runs[0], r))
+            report["bit_identical"] &= bool(same)
+            with torch.no_grad():
+                ref = model(**{k: torch.from_numpy(v) for k, v in feed.items()})
+            for name, got in zip(names, runs[0]):
+                err = float(np.abs(got - ref[name].numpy()).max())
+                report["max_abs_err"][name] = max(err, report["max_abs_err"].get(name, 0.0))
+            agree = float((runs[0][0].argmax(1) == ref["semantic"].numpy().argmax(1)).mean())
+            report["argmax_agreement"] = min(report["argmax_agreement"], agree)
+    return report
