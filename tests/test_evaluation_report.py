@@ -2,7 +2,6 @@
 import json
 
 import cv2
-import numpy as np
 import pytest
 
 from superfusion.evaluation.report import evaluate_split, markdown_tables, write_report
