@@ -42,25 +42,35 @@ def normals(uv: np.ndarray, starts: np.ndarray, span: int = 2) -> np.ndarray:
 
 def recentre(uv: np.ndarray, starts: np.ndarray, label_image: np.ndarray, cls: np.ndarray,
              radius_px: int, span: int = 2) -> np.ndarray:
-    """Move each ridge point across its line to the centre of its class's pixels on the
-    normal (samples at -radius..radius pixels, nearest cell). Thinning leaves the ridge
-    up to half a pixel off centre; this takes that back."""
+    """Move each ridge point (integer pixel coordinates) to the centre of its class's
+    run of pixels along the image axis closest to the line's normal (column for a
+    line running along u, row for one along v; 2 radius + 1 cells, integer gathers
+    only). For a straight line the run's centre lies on the centre line; thinning
+    leaves the ridge up to half a pixel off it. Cells beyond the raster's border are
+    left out symmetrically, so a line cut by the border is not pulled inwards."""
     if len(uv) == 0:
         return uv
     H, W = label_image.shape
     n = normals(uv, starts, span)
-    s = np.arange(-radius_px, radius_px + 1, dtype=np.float64)
-    q = uv[:, None, :] + s[None, :, None] * n[:, None, :]  # (N, S, 2)
-    col = np.rint(q[..., 0]).astype(np.int64)
-    row = np.rint(q[..., 1]).astype(np.int64)
-    inside = (col >= 0) & (col < W) & (row >= 0) & (row < H)
-    w = (label_image[np.clip(row, 0, H - 1), np.clip(col, 0, W - 1)] == np.asarray(cls)[:, None]) & inside
-    # a line cut by the raster's border: keep the profile symmetric about the point
-    w &= inside[:, ::-1]
-    w = w.astype(np.float64)
+    across_v = np.abs(n[:, 1]) >= np.abs(n[:, 0])  # normal mostly along v: sample the column
+    u = np.rint(uv[:, 0]).astype(np.int64)
+    v = np.rint(uv[:, 1]).astype(np.int64)
+    R = int(radius_px)
+    s = np.arange(-R, R + 1)
+    pos = np.where(across_v, v, u)[:, None] + s[None, :]  # (N, S) coordinate along the axis
+    lim = np.where(across_v, H, W)[:, None]
+    inside = (pos >= 0) & (pos < lim)
+    inside &= inside[:, ::-1]
+    pos = np.clip(pos, 0, lim - 1)
+    rows = np.where(across_v[:, None], pos, v[:, None])
+    cols = np.where(across_v[:, None], u[:, None], pos)
+    w = (label_image[rows, cols] == np.asarray(cls)[:, None]) & inside
     cnt = w.sum(axis=1)
-    off = np.where(cnt > 0, (w * s[None, :]).sum(axis=1) / np.maximum(cnt, 1.0), 0.0)
-    return uv + n * off[:, None]
+    off = np.where(cnt > 0, (w * s[None, :]).sum(axis=1) / np.maximum(cnt, 1), 0.0)
+    out = uv.astype(np.float64).copy()
+    out[across_v, 1] += off[across_v]
+    out[~across_v, 0] += off[~across_v]
+    return out
 
 
 def end_axes(cos2: np.ndarray, sin2: np.ndarray, valid: np.ndarray, chains: list[np.ndarray], k: int):
@@ -71,7 +81,7 @@ def end_axes(cos2: np.ndarray, sin2: np.ndarray, valid: np.ndarray, chains: list
         return []
     heads = [c[:k] for c in chains] + [c[-k:] for c in chains]
     idx = np.concatenate(heads)
-    starts = np.r_[0, np.cumsum([len(h) for h in heads])[:-1]]
+    starts = np.concatenate([[0], np.cumsum([len(h) for h in heads])[:-1]])
     v = valid[idx].astype(np.float64)
     C = np.add.reduceat(cos2[idx] * v, starts)
     S = np.add.reduceat(sin2[idx] * v, starts)

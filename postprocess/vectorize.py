@@ -164,10 +164,15 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
     line_nodes: list[np.ndarray] = []
     line_cls: list[int] = []
     line_inst: list[int] = []
+    uv_all = np.stack([cc, rr], axis=1).astype(np.float64)
+    order = sorted(range(len(chains)), key=lambda i: chains[i][0])  # by instance, stable
+    axes_all = end_axes(cos2, sin2, dvalid, [chains[i][1] for i in order], k_tan)
+    j = 0
     for g in sorted(by_inst):
         node_lists = by_inst[g]
-        pts = [np.stack([cc[n], rr[n]], axis=1).astype(np.float64) for n in node_lists]
-        axes = end_axes(cos2, sin2, dvalid, node_lists, k_tan)
+        axes = axes_all[j:j + len(node_lists)]
+        j += len(node_lists)
+        pts = [uv_all[n] for n in node_lists]
         lines = link_chains(pts, axes, max_gap_px=p["link_gap_m"] / r,
                             max_angle_deg=p["link_angle_deg"], tangent_px=k_tan)
         for refs in lines:
@@ -177,8 +182,8 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
     elements: list[MapElement] = []
     if line_nodes:
         nodes = np.concatenate(line_nodes)
-        starts = np.r_[0, np.cumsum([len(n) for n in line_nodes])]
-        uv = np.stack([cc[nodes], rr[nodes]], axis=1).astype(np.float64)
+        starts = np.concatenate([[0], np.cumsum([len(n) for n in line_nodes])])
+        uv = uv_all[nodes]
         uv = recentre(uv, starts, masks, cls[nodes], max(1, int(round(p["close_m"] / r))))
         uv = smooth_lines(uv, starts, odd_kernel(p["smooth_m"] / r))
         conf = np.add.reduceat(p_cls[nodes], starts[:-1]) / np.diff(starts)
