@@ -135,7 +135,8 @@ def cluster_embeddings(emb: np.ndarray, eps: float = 1.5, min_pixels: int = 10,
 
 
 def cluster_ridge(emb: np.ndarray, cls: np.ndarray, graph, valid: np.ndarray | None = None, eps: float = 1.5,
-                  min_pixels: int = 10, max_points: int = 200, backend: str = "numpy") -> np.ndarray:
+                  min_pixels: int = 10, max_points: int = 200, backend: str = "numpy",
+                  comp: np.ndarray | None = None) -> np.ndarray:
     """Instance labels (N,) of the N ridge pixels (nodes of ``graph``, the sparse
     8-neighbour graph joining pixels of the same class), -1 = none; ids are unique
     across classes, numbered class by class.
@@ -153,7 +154,8 @@ def cluster_ridge(emb: np.ndarray, cls: np.ndarray, graph, valid: np.ndarray | N
     if n == 0:
         return out
     valid = np.ones(n, bool) if valid is None else np.asarray(valid, bool)
-    _, comp = connected_components(graph, directed=False)
+    if comp is None:
+        _, comp = connected_components(graph, directed=False)
     src, labs = [], []
     offset = 0
     for c in np.unique(cls[valid]):

@@ -142,7 +142,7 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
     # 3: instances per class: DBSCAN on a strided sample of the class's ridge pixels,
     # labels spread along the ridge graph
     inst = cluster_ridge(embedding[:, rr, cc].T, cls, graph, big, p["eps"],
-                         max(2, int(round(p["min_cluster_m"] / r))), p["max_points"], p["cluster_backend"])
+                         max(2, int(round(p["min_cluster_m"] / r))), p["max_points"], p["cluster_backend"], comp)
     t2 = time.perf_counter()
     times["cluster"] = (t2 - t1) * 1e3
 
