@@ -184,6 +184,14 @@ def test_lift_splat_onnx_is_exact_and_deterministic_with_two_threads(tmp_path):
             ref = lift_splat(depth, ctx, *(torch.from_numpy(a) for a in fi.arrays().values()), H, W).numpy()
             assert np.abs(runs[0] - ref).max() <= 1e-4
             assert np.abs(runs[0] - _naive_lift(depth.numpy(), ctx.numpy(), fi, H, W)).max() <= 1e-4
+    # a camera looking backwards sees no BEV cell: M = U = 0, an all-zero camera BEV
+    K, T = cals[0]
+    back = T.copy()
+    back[:3, :3] = np.diag([-1.0, -1.0, 1.0]) @ T[:3, :3]
+    fi = frustum_index(K, back, cfg)
+    assert fi.n_points == 0 and fi.n_segments == 0
+    feed = dict(zip(names, [depth.numpy(), ctx.numpy(), *fi.arrays().values()]))
+    assert np.all(_session(tmp_path / "lift.onnx", 2).run(None, feed)[0] == 0)
 
 
 @pytest.fixture(scope="module")
