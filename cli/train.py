@@ -41,6 +41,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="mirror + photometric jitter (+ --yaw-deg) on the training samples")
     p.add_argument("--yaw-deg", type=float, default=0.0, help="max random ego yaw (degrees) when augmenting")
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (checkpointed)")
+    p.add_argument("--time-limit-min", type=float, default=None,
+                   help="stop (with a resumable checkpoint) once the run has taken this many minutes")
     p.add_argument("--checkpoint-every", type=int, default=None, help="also checkpoint every N steps within an epoch")
     p.add_argument("--val-stride", type=int, default=1, help="validate on every K-th val sample (faster epochs)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -95,7 +97,8 @@ def run(args) -> int:
     cfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, momentum=args.momentum,
                       weight_decay=args.weight_decay, grad_clip=args.grad_clip, schedule=args.schedule,
                       warmup_steps=args.warmup_steps, workers=args.workers, seed=args.seed, device=args.device,
-                      max_steps=args.max_steps, checkpoint_every=args.checkpoint_every, threads=args.threads,
+                      max_steps=args.max_steps, checkpoint_every=args.checkpoint_every,
+                      time_limit_s=args.time_limit_min * 60 if args.time_limit_min else None, threads=args.threads,
                       progress=not args.no_progress, augment=aug, prebuild_cache=not args.lazy_cache,
                       bn_recalibrate=args.bn_recalibrate)
     model_cfg.extra = {"dataroot": str(args.dataroot), "version": args.version,

@@ -59,6 +59,7 @@ class TrainConfig:
     seed: int = 0
     device: str = "cpu"  # cpu | cuda | auto
     max_steps: int | None = None  # stop (with a checkpoint) after this many steps in all
+    time_limit_s: float | None = None  # stop like max_steps once the run has taken this long
     checkpoint_every: int | None = None  # also checkpoint every N steps inside an epoch
     threads: int | None = None  # torch intra-op threads in the main process
     bn_recalibrate: int = 0  # before validation, re-estimate BatchNorm statistics over N train batches
@@ -312,6 +313,10 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
             if cfg.max_steps is not None and step >= cfg.max_steps:
                 stopped = True
                 break
+            if cfg.time_limit_s and time.time() - t0 > cfg.time_limit_s:
+                log(f"time limit of {cfg.time_limit_s:.0f} s reached at step {step}")
+                stopped = True
+                break
             if cfg.checkpoint_every and step % cfg.checkpoint_every == 0 and k_in_epoch < steps_per_epoch:
                 save_atomic(checkpoint(epoch, k_in_epoch), ck_path)
         bar.close()
@@ -319,7 +324,7 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
         skip = 0
         if stopped and k_in_epoch < steps_per_epoch:
             save_atomic(checkpoint(epoch, k_in_epoch), ck_path)
-            log(f"stopped at step {step} (--max-steps); checkpoint {ck_path}")
+            log(f"stopped at step {step}; resumable checkpoint {ck_path}")
             summary.update(stopped_at_step=step, train=train_terms)
             break
         record = {"epoch": epoch + 1, "step": step, "lr": opt.param_groups[0]["lr"], "train": train_terms,
