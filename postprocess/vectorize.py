@@ -187,17 +187,19 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
         uv = recentre(uv, starts, masks, cls[nodes], max(1, int(round(p["close_m"] / r))))
         uv = smooth_lines(uv, starts, odd_kernel(p["smooth_m"] / r))
         conf = np.add.reduceat(p_cls[nodes], starts[:-1]) / np.diff(starts)
+        xy_all = grid.pixel_to_ego(uv)  # metres from here on
+        lo = np.array([grid.xmin, grid.ymin])
+        hi = np.array([grid.xmax, grid.ymax])
+        ring_m, ext_m, tol_m = close_px * r, ext_px * r, p["simplify_m"]
         for l in range(len(line_nodes)):
-            u = simplify(uv[starts[l]:starts[l + 1]], p["simplify_m"] / r)
-            if len(u) > 3 and np.hypot(*(u[0] - u[-1])) <= close_px and length(u) > 4 * close_px:
-                u = np.vstack([u, u[:1]])  # a ring (e.g. an island's boundary): close it
-            elif ext_px > 0:
+            xy = simplify(xy_all[starts[l]:starts[l + 1]], tol_m)
+            if len(xy) > 3 and np.hypot(*(xy[0] - xy[-1])) <= ring_m and length(xy) > 4 * ring_m:
+                xy = np.vstack([xy, xy[:1]])  # a ring (e.g. an island's boundary): close it
+            elif ext_m > 0:
                 # an end at the raster's border was cut by it, not shortened by thinning
-                far = [min(q[0], q[1], W - 1 - q[0], H - 1 - q[1]) > ext_px + 1.0 for q in (u[0], u[-1])]
-                u = extend_ends(u, ext_px, ends=far)
-            xy = grid.pixel_to_ego(u)
-            np.clip(xy[:, 0], grid.xmin, grid.xmax, out=xy[:, 0])
-            np.clip(xy[:, 1], grid.ymin, grid.ymax, out=xy[:, 1])
+                margin = (ext_px + 1.5) * r
+                far = [bool(np.all(q - lo > margin) and np.all(hi - q > margin)) for q in (xy[0], xy[-1])]
+                xy = np.clip(extend_ends(xy, ext_m, ends=far), lo, hi)
             if length(xy) < p["min_length_m"]:
                 continue
             elements.append(MapElement(line_cls[l], xy, float(conf[l]), instance_id=line_inst[l]))
