@@ -143,18 +143,17 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
         d = [M[i, 0] * us[None, :] + M[i, 1] * vs[:, None] + M[i, 2] for i in range(3)]
         return d[0], d[1], d[2]
 
-    # sky over the whole image, from a coarse grid (it is smooth)
-    dxc, dyc, dzc = [cv2.resize(a, (W, H), interpolation=cv2.INTER_LINEAR) for a in
-                     rays_coarse(M, W, H)]
+    # sky over the whole image: coloured on a coarse grid (it is smooth), then resized
+    dxc, dyc, dzc = rays_coarse(M, W, H)
     el = dzc / np.sqrt(dxc * dxc + dyc * dyc + dzc * dzc)  # > 0 looking up
     sk = (np.clip(el / 0.35, 0, 1) ** 0.7)[..., None]
-    img = (look.sky_horizon.astype(np.float32) * (1 - sk) + look.sky_top.astype(np.float32) * sk)
-    dz1 = dzc
-    rows_ground = np.nonzero((dz1 < -1e-4).any(1))[0]
+    sky = look.sky_horizon.astype(np.float32) * (1 - sk) + look.sky_top.astype(np.float32) * sk
+    img = cv2.resize(sky, (W, H), interpolation=cv2.INTER_LINEAR)
+    rows_ground = np.nonzero((cv2.resize(dzc, (W, H), interpolation=cv2.INTER_LINEAR) < -1e-4).any(1))[0]
     if len(rows_ground):
         v0 = max(int(rows_ground[0]) - 8, 0)
-        vs = v0 + (np.arange((H - v0) * _SS, dtype=np.float32) + 0.5) / _SS
-        dx, dy, dz = rays(vs)
+        # ground distance per pixel at 1x (for haze and the ground mask)
+        dx, dy, dz = rays(np.arange(v0, H, dtype=np.float32) + 0.5)
         with np.errstate(divide="ignore", invalid="ignore"):
             tg = np.where(dz < -1e-6, np.float32(cam[2]) / -dz, np.inf).astype(np.float32)
         dist = tg * np.sqrt(dx * dx + dy * dy + dz * dz)
@@ -163,8 +162,12 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
         fwd /= np.linalg.norm(fwd) + 1e-12
         left = np.array([-fwd[1], fwd[0], 0.0])
         # forward ground distance of each supersampled row (centre column)
+        vs = v0 + (np.arange((H - v0) * _SS, dtype=np.float32) + 0.5) / _SS
         c = W // 2
-        f_row = tg[:, c] * (dx[:, c] * fwd[0] + dy[:, c] * fwd[1])
+        dcol = M @ np.stack([np.full_like(vs, c + 0.5), vs, np.ones_like(vs)])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tcol = np.where(dcol[2] < -1e-6, cam[2] / -dcol[2], np.inf)
+        f_row = tcol * (dcol[0] * fwd[0] + dcol[1] * fwd[1])
         Hg = _ground_homography(K, T_cw)
         S = np.array([[1.0, 0, 0], [0, _SS, -v0 * _SS], [0, 0, 1]])  # image px -> band px
         Hs = len(vs)
@@ -194,15 +197,19 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
             lut[MEDIAN] = _ALBEDO[SIDEWALK] * 0.9
         light = look.ambient + look.sun * max(look.sun_dir[2], 0.0)
         col = lut[np.minimum(mat, 7)] * (tw[..., :1] * np.float32(light))
-        pw = paint.astype(np.float32) * (tw[..., 1:2] / 255.0)
-        pwht, pyel = pw[..., :1], pw[..., 1:2]
-        col += (_WHITE * np.float32(light) - col) * pwht
-        col += (_YELLOW * np.float32(light) - col) * pyel
+        # paint only where there is some (a few per cent of the pixels)
+        py, px = np.nonzero(paint.max(2) > 0)
+        if len(py):
+            pw = paint[py, px].astype(np.float32) * (tw[py, px, 1:2] / 255.0)
+            cp = col[py, px]
+            cp += (_WHITE * np.float32(light) - cp) * pw[:, :1]
+            cp += (_YELLOW * np.float32(light) - cp) * pw[:, 1:2]
+            col[py, px] = cp
+        col = col.reshape(H - v0, _SS, W, 3).mean(1)
         hz = (1.0 - np.exp(-np.minimum(dist, 1e6) / np.float32(look.visibility)))[..., None]
         col += (look.haze.astype(np.float32) - col) * hz
-        col = col.reshape(H - v0, _SS, W, 3).mean(1)
-        isg = np.isfinite(tg).reshape(H - v0, _SS, W).mean(1)[..., None]
-        img[v0:] = col * isg + img[v0:] * (1 - isg)
+        isg = np.isfinite(tg)[..., None]
+        img[v0:] = np.where(isg, col, img[v0:])
 
     # --- vertical objects, far to near ---
     sun_cam = T_cw[:3, :3] @ look.sun_dir
@@ -300,8 +307,8 @@ _GAMMA = np.clip(((np.arange(256) / 255.0) ** (1 / 1.15)) * 255.0 + 0.5, 0, 255)
 
 def rays_coarse(M: np.ndarray, W: int, H: int, step: int = 16):
     """World ray direction components on a coarse grid (every ``step`` px) of the image."""
-    us = (np.arange(0, W + step, step, dtype=np.float32) + 0.5)[None, :]
-    vs = (np.arange(0, H + step, step, dtype=np.float32) + 0.5)[:, None]
+    us = np.linspace(0.5, W - 0.5, W // step + 2, dtype=np.float32)[None, :]
+    vs = np.linspace(0.5, H - 0.5, H // step + 2, dtype=np.float32)[:, None]
     return [(M[i, 0] * us + M[i, 1] * vs + M[i, 2]).astype(np.float32) for i in range(3)]
 
 
