@@ -1,7 +1,7 @@
 """Vectorisation time per frame (median, p95), per stage, at 0.15 m and 0.3 m.
 
 Frames are the synthetic layouts (evaluation.synthetic) with "perfect" and noisy head
-outputs. Run on one core: ``OMP_NUM_THREADS=1 python bench/bench_vectorize.py``.
+outputs, plus noisy outputs of six frames of the simulator's worlds when available. Run on one core: ``OMP_NUM_THREADS=1 python bench/bench_vectorize.py``.
 Writes bench/results/vectorize.json. Measures only; asserts nothing.
 """
 from __future__ import annotations
@@ -24,12 +24,47 @@ from superfusion.postprocess.vectorize import vectorize  # noqa: E402
 from superfusion.runtime.grid import BEVGrid  # noqa: E402
 
 
-def bench(resolution: float, repeats: int) -> dict:
+def sim_maps() -> dict[str, list]:
+    """GT elements of a few frames of the simulator's worlds (denser than the synthetic
+    layouts: 8-21 elements), or {} when the simulator's API is not there."""
+    try:
+        import json
+        import tempfile
+
+        from superfusion.datasets.map_expansion import MapExpansion
+        from superfusion.datasets.sim_map import MapBuilder
+        from superfusion.datasets.sim_world import generate_world
+        from superfusion.runtime.geometry import make_transform, yaw_to_quat
+    except ImportError:
+        return {}
+    out = {}
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            for seed in (0, 1):
+                world = generate_world(seed, 400.0)
+                mb = MapBuilder("singapore-onenorth")
+                mb.add_world(world)
+                path = Path(tmp) / f"sim{seed}.json"
+                path.write_text(json.dumps(mb.to_json()))
+                exp = MapExpansion(path)
+                for t in (0.0, 6.0, 12.0):
+                    x, y, yaw = world.ego_pose(t)
+                    pose = make_transform(yaw_to_quat(yaw), [x + world.origin[0], y + world.origin[1], 0.0])
+                    out[f"sim{seed}_t{t:g}"] = exp.elements_in_patch(pose)
+    except Exception as e:  # the simulator is another component: measure without it
+        print(f"(simulator maps skipped: {e})")
+        return {}
+    return out
+
+
+def bench(resolution: float, repeats: int, sims: dict) -> dict:
     grid = BEVGrid(resolution)
     frames = []
     for name, make in LAYOUTS.items():
         els = make()
         frames.append((f"{name}/perfect", perfect_outputs(els, grid)))
+        frames.append((f"{name}/noisy", noisy_outputs(els, grid, seed=1)))
+    for name, els in sims.items():
         frames.append((f"{name}/noisy", noisy_outputs(els, grid, seed=1)))
     per_frame, stages, counts = {}, {}, {}
     all_ms, all_cpu = [], []
@@ -56,6 +91,9 @@ def bench(resolution: float, repeats: int) -> dict:
         "cpu_median_ms": float(np.median(all_cpu)),
         "cpu_p95_ms": float(np.percentile(all_cpu, 95)),
         "typical_frame": per_frame.get("busy/noisy"),
+        "sim_frames": ({"median_ms": float(np.median([v["median_ms"] for k, v in per_frame.items() if k.startswith("sim")])),
+                        "min_ms": float(np.min([v["min_ms"] for k, v in per_frame.items() if k.startswith("sim")]))}
+                       if sims else None),
         "per_frame": per_frame,
         "stage_median_ms": {k: float(np.median(v)) for k, v in stages.items()},
         "elements": counts,
@@ -68,10 +106,11 @@ def main() -> None:
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "vectorize.json"))
     args = ap.parse_args()
     cv2.setNumThreads(1)
+    sims = sim_maps()
     load_before = os.getloadavg()
     res = {
-        "0.15": bench(0.15, args.repeats),
-        "0.3": bench(0.3, args.repeats),
+        "0.15": bench(0.15, args.repeats, sims),
+        "0.3": bench(0.3, args.repeats, sims),
     }
     res["machine"] = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
                       "python": platform.python_version(), "threads": 1,
@@ -84,7 +123,8 @@ def main() -> None:
         t = b["typical_frame"]
         print(f"{b['grid']}: median {b['median_ms']:.2f} ms, p95 {b['p95_ms']:.2f} ms, min {b['min_ms']:.2f} ms, "
               f"CPU median {b['cpu_median_ms']:.2f} ms; typical (busy/noisy) median {t['median_ms']:.2f} ms "
-              f"p95 {t['p95_ms']:.2f} ms; stages {({k: round(v, 2) for k, v in b['stage_median_ms'].items()})}")
+              f"p95 {t['p95_ms']:.2f} ms; simulator frames {b['sim_frames']}; "
+              f"stages {({k: round(v, 2) for k, v in b['stage_median_ms'].items()})}")
     print(f"load average before/after: {res['machine']['load_avg_before']} / {res['machine']['load_avg_after']}")
 
 

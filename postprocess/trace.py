@@ -19,6 +19,8 @@ Two stages, both in pixel units of the BEV raster ((u, v) = (column, row), DESIG
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
@@ -146,20 +148,25 @@ def skeleton_chains(graph, group: np.ndarray, min_chain_px: float = 4.0, cover_p
     return out
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
-    n = float(np.hypot(v[0], v[1]))
-    return v / n if n > 1e-9 else np.zeros(2)
+def _ends(c: np.ndarray, k: int):
+    """(first, first_in, last, last_in) of a chain as float tuples: its end points and the
+    points ``k`` steps inside them."""
+    K = len(c)
+    pick = c[[0, min(k, K - 1), K - 1, max(0, K - 1 - k)]].tolist()
+    return tuple(map(tuple, pick))
 
 
-def _end_heading(pts: np.ndarray, axis: np.ndarray | None, k: int) -> np.ndarray:
-    """Outward heading at the LAST point of ``pts`` (K, 2)."""
-    j = max(0, len(pts) - 1 - k)
-    t = _unit(pts[-1] - pts[j])
+def _heading(tip, inner, axis):
+    """Outward unit heading at ``tip``: the line axis from the direction head, signed to
+    agree with the chain's own tangent (inner -> tip), or that tangent without an axis."""
+    tx, ty = tip[0] - inner[0], tip[1] - inner[1]
+    n = math.hypot(tx, ty)
     if axis is None:
-        return t
-    if not t.any():
-        return axis
-    return axis if float(axis @ t) >= 0 else -axis
+        return (tx / n, ty / n) if n > 1e-9 else (0.0, 0.0)
+    ax, ay = float(axis[0]), float(axis[1])
+    if n <= 1e-9:
+        return ax, ay
+    return (ax, ay) if ax * tx + ay * ty >= 0 else (-ax, -ay)
 
 
 def link_chains(chains: list[np.ndarray], end_axes: list[tuple], max_gap_px: float = 50.0,
@@ -172,30 +179,32 @@ def link_chains(chains: list[np.ndarray], end_axes: list[tuple], max_gap_px: flo
     as given, ``~i`` (= -i - 1) chain i reversed, in order along the line.
     """
     n = len(chains)
+    ends = [_ends(c, tangent_px) for c in chains]
     unused = set(range(n))
-    cos_min = np.cos(np.radians(max_angle_deg))
+    cos_min = math.cos(math.radians(max_angle_deg))
     lines: list[list[int]] = []
 
-    def oriented(ref):
-        i = ref if ref >= 0 else ~ref
-        c = chains[i]
-        return (c if ref >= 0 else c[::-1]), (end_axes[i] if ref >= 0 else end_axes[i][::-1])
+    def tail(ref):
+        """(tip, inner, axis) at the far end of chain ``ref`` as oriented."""
+        f, fi, l, li = ends[ref if ref >= 0 else ~ref]
+        if ref >= 0:
+            return l, li, end_axes[ref][1]
+        return f, fi, end_axes[~ref][0]
 
     def extend(line: list[int]) -> list[int]:
         while unused:
-            last, axes = oriented(line[-1])
-            p = last[-1]
-            h = _end_heading(last, axes[1], tangent_px)
+            p, pin, ax = tail(line[-1])
+            hx, hy = _heading(p, pin, ax)
             best = None
             for j in sorted(unused):
-                for ref, q, nxt in ((j, chains[j][0], chains[j][min(tangent_px, len(chains[j]) - 1)]),
-                                    (~j, chains[j][-1], chains[j][max(0, len(chains[j]) - 1 - tangent_px)])):
-                    v = q - p
-                    d = float(np.hypot(v[0], v[1]))
+                f, fi, l, li = ends[j]
+                for ref, q, nxt in ((j, f, fi), (~j, l, li)):
+                    vx, vy = q[0] - p[0], q[1] - p[1]
+                    d = math.hypot(vx, vy)
                     if d > max_gap_px:
                         continue
-                    cos = 1.0 if d < 1.5 else float(v @ h) / d
-                    if cos < cos_min or float((nxt - q) @ h) < 0:
+                    cos = 1.0 if d < 1.5 else (vx * hx + vy * hy) / d
+                    if cos < cos_min or (nxt[0] - q[0]) * hx + (nxt[1] - q[1]) * hy < 0:
                         continue
                     score = d * (2.0 - cos)
                     if best is None or score < best[0]:
@@ -210,14 +219,14 @@ def link_chains(chains: list[np.ndarray], end_axes: list[tuple], max_gap_px: flo
         # deterministic start: the chain END with the smallest (u, v)
         cand = []
         for i in sorted(unused):
-            c = chains[i]
-            cand.append((float(c[0][0]), float(c[0][1]), i))
-            cand.append((float(c[-1][0]), float(c[-1][1]), ~i))
-        _, _, start = min(cand, key=lambda t: (t[0], t[1], t[2] if t[2] >= 0 else -t[2] - 0.5))
+            f, _, l, _ = ends[i]
+            cand.append((f[0], f[1], 2 * i, i))
+            cand.append((l[0], l[1], 2 * i + 1, ~i))
+        start = min(cand)[3]
         i0 = start if start >= 0 else ~start
         unused.discard(i0)
         # start end first: if the start is chain i's last point, run it reversed
-        line = extend([i0 if start >= 0 else ~i0])
+        line = extend([start])
         # the other way: from the line's first point
         rev = [~r for r in line[::-1]]
         rev = extend(rev)

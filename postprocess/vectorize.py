@@ -198,7 +198,8 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
             elif ext_m > 0:
                 # an end at the raster's border was cut by it, not shortened by thinning
                 margin = (ext_px + 1.5) * r
-                far = [bool(np.all(q - lo > margin) and np.all(hi - q > margin)) for q in (xy[0], xy[-1])]
+                far = [x - grid.xmin > margin and grid.xmax - x > margin and y - grid.ymin > margin
+                       and grid.ymax - y > margin for x, y in xy[[0, -1]].tolist()]
                 xy = np.clip(extend_ends(xy, ext_m, ends=far), lo, hi)
             if length(xy) < p["min_length_m"]:
                 continue
