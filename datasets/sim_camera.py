@@ -172,7 +172,8 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
         S = np.array([[1.0, 0, 0], [0, _SS, -v0 * _SS], [0, 0, 1]])  # image px -> band px
         Hs = len(vs)
         mat = np.full((Hs, W), GRASS, np.uint8)
-        paint = np.zeros((Hs, W, 2), np.uint8)
+        paint = np.zeros((Hs, W, 3), np.uint8)  # white, yellow, shadow coverage
+        shadows = shadow_polygons(world, look, t, cam[:2])
         lo_f = _TIERS[0][0]
         for k, (f0, f1, hw, res, res_l) in enumerate(_TIERS):
             hi_f = f1 - 2.0 if k < len(_TIERS) - 1 else f1
@@ -186,10 +187,15 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
             A[1, :2] = -fwd[:2] / res
             A[0, 2] = hw / res_l - A[0, :2] @ cam[:2]
             A[1, 2] = f1 / res - A[1, :2] @ cam[:2]
-            m_r, w_r, y_r = draw_ground(world, A, (int(round((f1 - f0) / res)), int(round(2 * hw / res_l))))
+            shape = (int(round((f1 - f0) / res)), int(round(2 * hw / res_l)))
+            m_r, w_r, y_r = draw_ground(world, A, shape)
+            s_r = np.zeros(shape, np.uint8)
+            if shadows:
+                cv2.fillPoly(s_r, [np.round((q @ A[:, :2].T + A[:, 2]) * 8).astype(np.int32) for q in shadows],
+                             255, cv2.LINE_AA, 3)
             Hk = np.array([[1.0, 0, 0], [0, 1, -r0], [0, 0, 1]]) @ S @ Hg @ np.linalg.inv(np.vstack([A, [0, 0, 1]]))
             mat[r0:r1] = cv2.warpPerspective(m_r, Hk, (W, r1 - r0), flags=cv2.INTER_NEAREST, borderValue=GRASS)
-            paint[r0:r1] = cv2.warpPerspective(np.dstack([w_r, y_r]), Hk, (W, r1 - r0), flags=cv2.INTER_LINEAR)
+            paint[r0:r1] = cv2.warpPerspective(np.dstack([w_r, y_r, s_r]), Hk, (W, r1 - r0), flags=cv2.INTER_LINEAR)
         Ht = S @ Hg @ np.linalg.inv(np.vstack([tex.A, [0, 0, 1]]))
         tw = cv2.warpPerspective(tex.img, Ht, (W, Hs), flags=cv2.INTER_LINEAR, borderValue=(1.0, 1.0, 0))
         lut = _ALBEDO.copy()
@@ -200,11 +206,13 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
         # paint only where there is some (a few per cent of the pixels)
         py, px = np.nonzero(paint.max(2) > 0)
         if len(py):
-            pw = paint[py, px].astype(np.float32) * (tw[py, px, 1:2] / 255.0)
+            pw = paint[py, px, :2].astype(np.float32) * (tw[py, px, 1:2] / 255.0)
             cp = col[py, px]
             cp += (_WHITE * np.float32(light) - cp) * pw[:, :1]
             cp += (_YELLOW * np.float32(light) - cp) * pw[:, 1:2]
-            col[py, px] = cp
+            # cast shadows: only the ambient part of the light reaches the ground there
+            dark = 1.0 - (1.0 - look.ambient / light) * (paint[py, px, 2:3].astype(np.float32) / 255.0)
+            col[py, px] = cp * dark
         col = col.reshape(H - v0, _SS, W, 3).mean(1)
         hz = (1.0 - np.exp(-np.minimum(dist, 1e6) / np.float32(look.visibility)))[..., None]
         col += (look.haze.astype(np.float32) - col) * hz
@@ -293,13 +301,52 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
                             g.tolist(), -1, cv2.LINE_AA, 3)
 
     # --- exposure, optics, noise ---
-    img *= (look.exposure * _vignette(W, H))[..., None]
+    img *= (look.exposure * rng.uniform(0.97, 1.03) * _vignette(W, H))[..., None]  # auto-exposure jitter
     img8 = cv2.LUT(np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8), _GAMMA)
     img8 = cv2.GaussianBlur(img8, (0, 0), 0.7)
     bank = _noise_bank()
     oy, ox = rng.integers(0, 64, 2)
     noisy = img8.astype(np.float32) + bank[oy:oy + H, ox:ox + W] * np.float32(look.noise)
     return np.clip(noisy, 0, 255).astype(np.uint8)
+
+
+def shadow_polygons(world: World, look: Look, t: float, near_xy: np.ndarray, radius: float = 180.0) -> list:
+    """Ground polygons (scene-local metres) of the shadows that buildings, vehicles, trees and
+    poles within ``radius`` m of ``near_xy`` cast at scene time ``t`` (none without sun)."""
+    el = float(np.arcsin(np.clip(look.sun_dir[2], -1, 1)))
+    if look.sun < 0.3 or el <= np.deg2rad(2):
+        return []
+    d = -look.sun_dir[:2] / (np.linalg.norm(look.sun_dir[:2]) + 1e-12)  # shadows point away from the sun
+    k = 1.0 / np.tan(el)
+    boxes = []
+    if len(world.buildings):
+        b = world.buildings
+        boxes.append(np.column_stack([b[:, :5], b[:, 5]]))
+    vb, _ = world.vehicle_boxes(t)
+    if len(vb):
+        boxes.append(np.column_stack([vb[:, 0], vb[:, 1], vb[:, 3], vb[:, 4], vb[:, 5], vb[:, 6]]))
+    if len(world.poles):
+        p = world.poles
+        boxes.append(np.column_stack([p[:, 0], p[:, 1], np.zeros(len(p)), 2 * p[:, 2], 2 * p[:, 2], p[:, 3]]))
+    if len(world.trees):
+        tr = world.trees
+        boxes.append(np.column_stack([tr[:, 0], tr[:, 1], np.zeros(len(tr)), 2 * tr[:, 2], 2 * tr[:, 2], tr[:, 3]]))
+    out = []
+    if boxes:
+        B = np.vstack(boxes)
+        B = B[np.hypot(B[:, 0] - near_xy[0], B[:, 1] - near_xy[1]) < radius]
+        foot = building_corners(B[:, :5])  # (N, 4, 2)
+        shift = np.minimum(B[:, 5] * k, 60.0)[:, None, None] * d
+        pts = np.concatenate([foot, foot + shift], 1).astype(np.float32)
+        out += [cv2.convexHull(q)[:, 0, :].astype(np.float64) for q in pts]
+    if len(world.trees):
+        tr = world.trees[np.hypot(world.trees[:, 0] - near_xy[0], world.trees[:, 1] - near_xy[1]) < radius]
+        ang = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+        ring = np.stack([np.cos(ang), np.sin(ang)], 1)
+        for x, y, _, th, r in tr:
+            c = np.array([x, y]) + min((th + 0.7 * r) * k, 60.0) * d
+            out.append(c + r * ring * np.array([1.0, 1.0]))
+    return out
 
 
 _GAMMA = np.clip(((np.arange(256) / 255.0) ** (1 / 1.15)) * 255.0 + 0.5, 0, 255).astype(np.uint8)
