@@ -26,7 +26,7 @@ def class_masks(labels: np.ndarray, classes, close_px: int = 5) -> np.ndarray:
     close_px: morphological closing kernel (pixels, odd; 1 = none), per class.
     Returns (H, W) uint8: the class id where a class's closed mask is on, else 0 (where
     two classes' closings overlap, the later class in ``classes`` wins). Small pieces
-    are removed later, on the ridge (``trace.large_pieces``), which is much cheaper than
+    are removed later, on the ridge (in ``vectorize``), which is much cheaper than
     labelling the components of every mask.
     """
     out = np.zeros(labels.shape, np.uint8)

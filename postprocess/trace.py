@@ -62,17 +62,6 @@ def subgraph(graph, nodes: np.ndarray):
     return graph[nodes][:, nodes]
 
 
-def large_pieces(rows, cols, group, shape, min_px: int) -> np.ndarray:
-    """Bool (N,): pixels of 8-connected pieces (same ``group``) with at least ``min_px``
-    pixels. On a one-pixel ridge this is a length filter (pixels ~ length in pixels)."""
-    n = len(rows)
-    if n == 0 or min_px <= 1:
-        return np.ones(n, bool)
-    g = pixel_graph(np.asarray(rows), np.asarray(cols), np.asarray(group), shape)
-    _, comp = connected_components(g, directed=False)
-    return np.bincount(comp)[comp] >= min_px
-
-
 def _farthest_per_component(dist: np.ndarray, comp: np.ndarray, ncomp: int, order: np.ndarray | None = None) -> np.ndarray:
     """Index of the node with the largest finite ``dist`` in each component (ties: lowest
     index). ``order``: a stable argsort of ``comp`` (computed when not given)."""
