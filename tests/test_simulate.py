@@ -289,3 +289,40 @@ def test_cli_preview_writes_pictures(tmp_path, capsys):
     assert "previews" in out
     if "not available" not in out:
         assert list((tmp_path / "preview").glob("*.png"))
+
+
+def test_lidar_paint_lies_on_the_written_map(sim):
+    """Bright LiDAR ground returns (paint), moved to global with the TRUE rig and the written
+    ego pose, fall on the map's dividers, crossings or stop lines: map, poses and sensors
+    share one global frame."""
+    from shapely.geometry import LineString, MultiPoint, Polygon
+    from shapely.ops import unary_union
+
+    root, _, t, truth = sim
+    ep = _index(t["ego_pose"])
+    samples = _index(t["sample"])
+    scenes = _index(t["scene"])
+    logs = _index(t["log"])
+    near = far = 0
+    for r in t["sample_data"]:
+        if r["fileformat"] != "pcd" or not r["is_key_frame"]:
+            continue
+        scene = scenes[samples[r["sample_token"]]["scene_token"]]
+        loc = logs[scene["log_token"]]["location"]
+        js = json.loads((root / "maps" / "expansion" / f"{loc}.json").read_text())
+        xy = {n["token"]: (n["x"], n["y"]) for n in js["node"]}
+        lines = {ln["token"]: ln["node_tokens"] for ln in js["line"]}
+        polys = {p["token"]: p["exterior_node_tokens"] for p in js["polygon"]}
+        geoms = [LineString([xy[k] for k in lines[d["line_token"]]]) for d in js["lane_divider"] + js["road_divider"]]
+        geoms += [Polygon([xy[k] for k in polys[p["polygon_token"]]]) for p in js["ped_crossing"] + js["stop_line"]]
+        paint = unary_union(geoms).buffer(0.35)
+        L = np.array(truth["scenes"][scene["name"]]["true_sensor_to_ego"]["LIDAR_TOP"])
+        pts = np.fromfile(root / r["filename"], dtype=np.float32).reshape(-1, 5).astype(np.float64)
+        ego = transform_points(L, pts[:, :3])
+        sel = (np.abs(ego[:, 2]) < 0.05) & (pts[:, 3] > 40) & (np.hypot(ego[:, 0], ego[:, 1]) < 25)
+        glob = transform_points(_pose(ep[r["ego_pose_token"]]), ego[sel])
+        inside = np.array([paint.contains(p) for p in MultiPoint(glob[:, :2]).geoms]) if len(glob) else np.zeros(0)
+        near += int(inside.sum())
+        far += int((~inside.astype(bool)).sum())
+    assert near > 50
+    assert near / (near + far) > 0.8  # the rest: parking edge lines, which no map layer holds
