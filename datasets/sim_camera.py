@@ -390,7 +390,6 @@ def _box_faces(boxes: np.ndarray, colors: np.ndarray, kinds: np.ndarray, T_cw: n
     (depth m, corners (4, 3) in camera coordinates, colour RGB 0-1, kind) tuples; boxes
     behind the camera, outside the view or beyond 220 m are culled."""
     W, H = size
-    N = len(boxes)
     xy = building_corners(boxes[:, [0, 1, 3, 4, 5]])  # (N, 4, 2)
     z0 = np.repeat(boxes[:, 2:3], 4, 1)
     z1 = z0 + boxes[:, 6:7]

@@ -16,7 +16,7 @@ import numpy as np
 import shapely
 import shapely.errors
 from shapely.affinity import translate
-from shapely.geometry import LineString, Polygon
+from shapely.geometry import Polygon
 
 from .sim_world import World, as_polygons
 
@@ -238,15 +238,3 @@ def arcline_paths(center: np.ndarray, piece: float = 10.0) -> list[dict]:
                     "end_pose": [float(center[i1, 0]), float(center[i1, 1]), float(h1)],
                     "shape": shape, "radius": float(radius), "segment_length": seglen})
     return out
-
-
-def world_lines(world: World) -> dict[str, list[LineString]]:
-    """The vector elements of a world in global metres (for tests and previews)."""
-    from shapely.affinity import translate
-
-    ox, oy = world.origin
-    return {
-        "road_divider": [translate(g, ox, oy) for g in world.road_dividers],
-        "lane_divider": [translate(g, ox, oy) for g in world.lane_dividers],
-        "ped_crossing": [translate(g, ox, oy) for g in world.ped_crossings],
-    }

@@ -138,7 +138,6 @@ def test_lidar_ground_projects_onto_the_road_in_the_camera(sim):
     """Frames right: LiDAR ground points through the TRUE rig land in the lower half of the
     image, and bright (painted) ground returns land on brighter pixels than asphalt ones."""
     root, _, t, truth = sim
-    sd = _index(t["sample_data"])
     ep = _index(t["ego_pose"])
     scenes = {s["token"]: s["name"] for s in t["scene"]}
     samples = _index(t["sample"])
