@@ -17,6 +17,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="max translation error of the written calibration (metres)")
     parser.add_argument("--all-cameras", action="store_true", help="also render the other five cameras")
     parser.add_argument("--weather", choices=["clear", "overcast", "dusk", "random"], default="random")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="render scenes in this many processes (same output as 1)")
     parser.add_argument("--preview", action="store_true", help="write preview pictures to DATAROOT/preview")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -31,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
     summary = simulate(args.dataroot, version=args.version, n_scenes=args.scenes, n_samples=args.samples,
                        seed=args.seed, sweeps_per_sample=args.sweeps, calib_error_deg=args.calib_error_deg,
                        calib_error_m=args.calib_error_m, all_cameras=args.all_cameras, weather=args.weather,
-                       progress=not args.quiet)
+                       progress=not args.quiet, workers=args.workers)
     print(json.dumps(summary, indent=1))
     if args.preview:
         try:

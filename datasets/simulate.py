@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -37,14 +38,41 @@ def _scene_seed(seed: int, i: int) -> int:
     return int(np.random.SeedSequence([int(seed), i]).generate_state(1)[0])
 
 
+@dataclass
+class _SceneJob:
+    """Everything one worker needs to render a scene (picklable)."""
+
+    index: int
+    name: str
+    location: str
+    seed: int
+    origin: np.ndarray
+    dataroot: Path
+    version: str
+    n_samples: int
+    sweeps_per_sample: int
+    calib_error_deg: float
+    calib_error_m: float
+    channels: list
+    weather: str
+    image_size: tuple
+
+
+def _drive_length(n_samples: int, sweeps_per_sample: int) -> float:
+    duration = (n_samples - 1) * SAMPLE_DT + (sweeps_per_sample - 1) * SAMPLE_DT / sweeps_per_sample
+    return 15.0 * duration + 5.0
+
+
 def simulate(dataroot: str | Path, version: str = "v1.0-mini", n_scenes: int = 10, n_samples: int = 40,
              seed: int = 0, sweeps_per_sample: int = 10, calib_error_deg: float = 0.5,
              calib_error_m: float = 0.05, all_cameras: bool = False, weather: str = "random",
-             progress: bool = True, image_size: tuple[int, int] = sim_rig.IMAGE_SIZE) -> dict:
+             progress: bool = True, image_size: tuple[int, int] = sim_rig.IMAGE_SIZE, workers: int = 1) -> dict:
     """Write ``n_scenes`` scenes of ``n_samples`` key frames under ``dataroot`` in nuScenes
-    format (tables in ``dataroot/version``). Deterministic for ``seed``. Returns a summary:
-    counts, points per sweep, share of ground returns beyond 30 m, timings in seconds.
-    ``image_size`` (width, height) other than 1600x900 scales the intrinsics (tests only)."""
+    format (tables in ``dataroot/version``). Deterministic for ``seed`` (whatever ``workers``).
+    Returns a summary: counts, points per sweep, share of ground returns beyond 30 m,
+    timings in seconds (summed over workers). ``image_size`` (width, height) other than
+    1600x900 scales the intrinsics (tests only); ``workers`` > 1 renders scenes in that
+    many processes."""
     if n_scenes < 1:
         raise InputError("n_scenes", "at least 1", str(n_scenes))
     if n_samples < 1:
@@ -56,30 +84,21 @@ def simulate(dataroot: str | Path, version: str = "v1.0-mini", n_scenes: int = 1
         raise InputError("weather", f"one of {WEATHERS + ('random',)}", repr(weather))
     if calib_error_deg < 0 or calib_error_m < 0:
         raise InputError("calib_error", "non-negative degrees and metres", f"{calib_error_deg}, {calib_error_m}")
+    if workers < 1:
+        raise InputError("workers", "at least 1", str(workers))
     dataroot = Path(dataroot)
     channels = list(sim_rig.CAMERAS) if all_cameras else ["CAM_FRONT"]
-    tables = Tables(version)
-    maps: dict[str, MapBuilder] = {}
-    cursors: dict[str, float] = {}
-    loc_logs: dict[str, list[str]] = {}
-    truth = {"version": version, "seed": seed, "scenes": {}}
-    sweep_dt = SAMPLE_DT / sweeps_per_sample
-    n_points, far_share, t_lidar, t_cam, t_world = [], [], 0.0, 0.0, 0.0
     t_start = time.perf_counter()
     plan = scene_plan(n_scenes)
-    bar = None
-    if progress:
-        from tqdm import tqdm
 
-        bar = tqdm(total=n_scenes * n_samples, desc="simulate", unit="sample")
-    sx, sy = image_size[0] / sim_rig.IMAGE_SIZE[0], image_size[1] / sim_rig.IMAGE_SIZE[1]
+    # worlds and maps first (cheap, sequential: a scene's place in its map depends on the others)
+    maps: dict[str, MapBuilder] = {}
+    cursors: dict[str, float] = {}
+    jobs = []
+    t0 = time.perf_counter()
     for si, (name, location, _split) in enumerate(plan):
         s_seed = _scene_seed(seed, si)
-        rng = np.random.default_rng(s_seed + 1)
-        t0 = time.perf_counter()
-        duration = (n_samples - 1) * SAMPLE_DT + (sweeps_per_sample - 1) * sweep_dt
-        world = generate_world(s_seed, drive_length=15.0 * duration + 5.0)
-        # place the scene in its location's map, next to the previous ones
+        world = generate_world(s_seed, drive_length=_drive_length(n_samples, sweeps_per_sample))
         x0, y0, x1, y1 = world.bounds
         cur = cursors.get(location, 0.0)
         world.origin = np.array([cur + 150.0 - x0, 150.0 - y0])
@@ -87,104 +106,44 @@ def simulate(dataroot: str | Path, version: str = "v1.0-mini", n_scenes: int = 1
         mb = maps.setdefault(location, MapBuilder(location))
         mb.add_world(world)
         mb.canvas = [cursors[location], max(mb.canvas[1], world.origin[1] + y1 + 150.0)]
-        ground = GroundMap(world, res=0.1)
-        tex = TextureMap(world, rng)
-        look = make_look(str(rng.choice(WEATHERS)) if weather == "random" else weather, rng)
-        t_world += time.perf_counter() - t0
+        jobs.append(_SceneJob(si, name, location, s_seed, world.origin, dataroot, version, n_samples,
+                              sweeps_per_sample, calib_error_deg, calib_error_m, channels, weather,
+                              tuple(image_size)))
+    t_maps = time.perf_counter() - t0
 
-        # rig: truth for rendering, perturbed for the tables
-        true_rig = {"LIDAR_TOP": sim_rig.lidar_to_ego()}
-        for ch in channels:
-            true_rig[ch] = sim_rig.camera_to_ego(ch)
-        calib_rng = np.random.default_rng(s_seed + 2)
-        written = {ch: sim_rig.perturb(T, calib_rng, calib_error_deg, calib_error_m) for ch, T in true_rig.items()}
-        Ks = {}
-        for ch in channels:
-            K = sim_rig.intrinsics(ch).copy()
-            K[0] *= sx
-            K[1] *= sy
-            Ks[ch] = K
-        cs_tok = {ch: tables.calibrated_sensor(name, ch, written[ch], Ks.get(ch)) for ch in true_rig}
+    bar = None
+    if progress:
+        from tqdm import tqdm
 
-        vehicle = "n008" if location.startswith("boston") else "n015"
-        date = f"2018-{7 + si % 3:02d}-{1 + si % 27:02d}"
-        logfile = f"{vehicle}-{date}-{10 + si % 8:02d}-{si % 60:02d}-{(7 * si) % 60:02d}+0800"
-        log_tok = make_token("log", version, name)
-        tables.log(log_tok, logfile, vehicle, date, location)
-        loc_logs.setdefault(location, []).append(log_tok)
-        scene_tok = make_token("scene", version, name)
-        base_us = _T0_US + si * 3_600_000_000
+        bar = tqdm(total=n_scenes * n_samples, desc="simulate", unit="sample")
+    results = [None] * len(jobs)
+    if workers == 1:
+        for job in jobs:
+            results[job.index] = _render_scene(job, bar)
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
 
-        samples, lidar_sd, cam_sd = [], [], {ch: [] for ch in channels}
-        for k in range(n_samples):
-            t_key = (sweeps_per_sample - 1) * sweep_dt + k * SAMPLE_DT
-            ts_key = base_us + int(round(t_key * 1e6))
-            s_tok = make_token("sample", version, name, k)
-            samples.append({"token": s_tok, "timestamp": ts_key, "scene_token": scene_tok})
-            for j in range(sweeps_per_sample - 1, -1, -1):  # the sweeps before the key frame, then it
-                t = t_key - j * sweep_dt
-                ts = base_us + int(round(t * 1e6))
-                key = j == 0
-                sd_tok = make_token("sample_data", version, name, "LIDAR_TOP", ts)
-                folder = "samples" if key else "sweeps"
-                fname = f"{folder}/LIDAR_TOP/{logfile}__LIDAR_TOP__{ts}.pcd.bin"
-                x, y, yaw = world.ego_pose(t)
-                T_ego = sim_rig.ego_pose_matrix(x, y, yaw)
-                t1 = time.perf_counter()
-                pts, st = cast_sweep(world, ground, T_ego @ true_rig["LIDAR_TOP"], t, rng)
-                t_lidar += time.perf_counter() - t1
-                out = dataroot / fname
-                out.parent.mkdir(parents=True, exist_ok=True)
-                pts.astype(np.float32).tofile(out)
-                n_points.append(len(pts))
-                g = st["ground"]
-                if g.any():
-                    far_share.append(float((np.hypot(pts[g, 0], pts[g, 1]) > 30.0).mean()))
-                tables.ego_pose(sd_tok, _global(T_ego, world.origin), ts)
-                lidar_sd.append({"token": sd_tok, "sample_token": s_tok, "ego_pose_token": sd_tok,
-                                 "calibrated_sensor_token": cs_tok["LIDAR_TOP"], "timestamp": ts,
-                                 "fileformat": "pcd", "is_key_frame": key, "height": 0, "width": 0,
-                                 "filename": fname})
-            for ch in channels:
-                t = t_key + CAMERA_LAG_S
-                ts = base_us + int(round(t * 1e6))
-                sd_tok = make_token("sample_data", version, name, ch, ts)
-                fname = f"samples/{ch}/{logfile}__{ch}__{ts}.jpg"
-                x, y, yaw = world.ego_pose(t)
-                T_ego = sim_rig.ego_pose_matrix(x, y, yaw)
-                t1 = time.perf_counter()
-                img = render_camera(world, look, Ks[ch], T_ego @ true_rig[ch], t, rng, tex, image_size)
-                t_cam += time.perf_counter() - t1
-                out = dataroot / fname
-                out.parent.mkdir(parents=True, exist_ok=True)
-                ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
-                out.write_bytes(buf.tobytes())
-                tables.ego_pose(sd_tok, _global(T_ego, world.origin), ts)
-                cam_sd[ch].append({"token": sd_tok, "sample_token": s_tok, "ego_pose_token": sd_tok,
-                                   "calibrated_sensor_token": cs_tok[ch], "timestamp": ts, "fileformat": "jpg",
-                                   "is_key_frame": True, "height": image_size[1], "width": image_size[0],
-                                   "filename": fname})
-            if bar is not None:
-                bar.update(1)
-        link_chain(samples)
-        link_chain(lidar_sd)
-        for ch in channels:
-            link_chain(cam_sd[ch])
-        tables.t["sample"] += samples
-        tables.t["sample_data"] += lidar_sd + [r for ch in channels for r in cam_sd[ch]]
-        tables.t["scene"].append({"token": scene_tok, "log_token": log_tok, "nbr_samples": n_samples,
-                                  "first_sample_token": samples[0]["token"], "last_sample_token": samples[-1]["token"],
-                                  "name": name, "description": f"simulated, {look.name}, seed {s_seed}"})
-        truth["scenes"][name] = {
-            "seed": s_seed, "location": location, "origin": world.origin.tolist(), "weather": look.name,
-            "true_sensor_to_ego": {ch: T.tolist() for ch, T in true_rig.items()},
-            "written_sensor_to_ego": {ch: T.tolist() for ch, T in written.items()},
-            "intrinsics": {ch: K.tolist() for ch, K in Ks.items()},
-        }
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+            futs = {pool.submit(_render_scene, job): job.index for job in jobs}
+            for fut in as_completed(futs):
+                results[futs[fut]] = fut.result()
+                if bar is not None:
+                    bar.update(n_samples)
     if bar is not None:
         bar.close()
 
     t1 = time.perf_counter()
+    tables = Tables(version)
+    for ch in ["LIDAR_TOP"] + channels:
+        tables.sensor(ch)
+    loc_logs: dict[str, list[str]] = {}
+    truth = {"version": version, "seed": seed, "scenes": {}}
+    for job, res in zip(jobs, results):
+        for name in ("calibrated_sensor", "ego_pose", "log", "scene", "sample", "sample_data"):
+            tables.t[name] += res["tables"][name]
+        loc_logs.setdefault(job.location, []).append(res["tables"]["log"][0]["token"])
+        truth["scenes"][job.name] = res["truth"]
     for location, mb in maps.items():
         png = f"{make_token('map', location)}.png"
         mb.write(dataroot, png)
@@ -194,14 +153,128 @@ def simulate(dataroot: str | Path, version: str = "v1.0-mini", n_scenes: int = 1
     tdir.mkdir(parents=True, exist_ok=True)
     (tdir / "truth.json").write_text(json.dumps(truth, indent=1))
     t_write = time.perf_counter() - t1
+    n_points = [n for r in results for n in r["n_points"]]
+    far_share = [f for r in results for f in r["far_share"]]
     return {
         "dataroot": str(dataroot), "version": version, "scenes": n_scenes, "samples": n_scenes * n_samples,
         "sweeps": len(n_points), "images": n_scenes * n_samples * len(channels),
         "locations": sorted(maps), "points_per_sweep": float(np.mean(n_points)),
         "ground_share_beyond_30m": float(np.mean(far_share)) if far_share else 0.0,
-        "seconds": {"total": time.perf_counter() - t_start, "world": t_world, "lidar": t_lidar,
-                    "camera": t_cam, "write_maps_tables": t_write},
+        "seconds": {"total": time.perf_counter() - t_start,
+                    "world": t_maps + sum(r["t_world"] for r in results),
+                    "lidar": sum(r["t_lidar"] for r in results), "camera": sum(r["t_cam"] for r in results),
+                    "write_maps_tables": t_write},
     }
+
+
+def _render_scene(job: _SceneJob, bar=None) -> dict:
+    """Render one scene's sensor files and build its table records (runs in a worker)."""
+    t0 = time.perf_counter()
+    name, version, n_samples, sps = job.name, job.version, job.n_samples, job.sweeps_per_sample
+    sweep_dt = SAMPLE_DT / sps
+    world = generate_world(job.seed, drive_length=_drive_length(n_samples, sps))
+    world.origin = np.asarray(job.origin, dtype=np.float64)
+    rng = np.random.default_rng(job.seed + 1)
+    ground = GroundMap(world, res=0.1)
+    tex = TextureMap(world, rng)
+    look = make_look(str(rng.choice(WEATHERS)) if job.weather == "random" else job.weather, rng)
+    t_world = time.perf_counter() - t0
+    t_lidar = t_cam = 0.0
+    tables = Tables(version)
+    dataroot, channels, image_size = job.dataroot, job.channels, job.image_size
+
+    # rig: truth for rendering, perturbed for the tables
+    true_rig = {"LIDAR_TOP": sim_rig.lidar_to_ego()}
+    for ch in channels:
+        true_rig[ch] = sim_rig.camera_to_ego(ch)
+    calib_rng = np.random.default_rng(job.seed + 2)
+    written = {ch: sim_rig.perturb(T, calib_rng, job.calib_error_deg, job.calib_error_m) for ch, T in true_rig.items()}
+    sx, sy = image_size[0] / sim_rig.IMAGE_SIZE[0], image_size[1] / sim_rig.IMAGE_SIZE[1]
+    Ks = {}
+    for ch in channels:
+        K = sim_rig.intrinsics(ch).copy()
+        K[0] *= sx
+        K[1] *= sy
+        Ks[ch] = K
+    cs_tok = {ch: tables.calibrated_sensor(name, ch, written[ch], Ks.get(ch)) for ch in true_rig}
+
+    si, location = job.index, job.location
+    vehicle = "n008" if location.startswith("boston") else "n015"
+    date = f"2018-{7 + si % 3:02d}-{1 + si % 27:02d}"
+    logfile = f"{vehicle}-{date}-{10 + si % 8:02d}-{si % 60:02d}-{(7 * si) % 60:02d}+0800"
+    log_tok = make_token("log", version, name)
+    tables.log(log_tok, logfile, vehicle, date, location)
+    scene_tok = make_token("scene", version, name)
+    base_us = _T0_US + si * 3_600_000_000
+
+    n_points, far_share = [], []
+    samples, lidar_sd, cam_sd = [], [], {ch: [] for ch in channels}
+    for k in range(n_samples):
+        t_key = (sps - 1) * sweep_dt + k * SAMPLE_DT
+        ts_key = base_us + int(round(t_key * 1e6))
+        s_tok = make_token("sample", version, name, k)
+        samples.append({"token": s_tok, "timestamp": ts_key, "scene_token": scene_tok})
+        for j in range(sps - 1, -1, -1):  # the sweeps before the key frame, then it
+            t = t_key - j * sweep_dt
+            ts = base_us + int(round(t * 1e6))
+            key = j == 0
+            sd_tok = make_token("sample_data", version, name, "LIDAR_TOP", ts)
+            fname = f"{'samples' if key else 'sweeps'}/LIDAR_TOP/{logfile}__LIDAR_TOP__{ts}.pcd.bin"
+            x, y, yaw = world.ego_pose(t)
+            T_ego = sim_rig.ego_pose_matrix(x, y, yaw)
+            t1 = time.perf_counter()
+            pts, st = cast_sweep(world, ground, T_ego @ true_rig["LIDAR_TOP"], t, rng)
+            t_lidar += time.perf_counter() - t1
+            out = dataroot / fname
+            out.parent.mkdir(parents=True, exist_ok=True)
+            pts.astype(np.float32).tofile(out)
+            n_points.append(len(pts))
+            g = st["ground"]
+            if g.any():
+                far_share.append(float((np.hypot(pts[g, 0], pts[g, 1]) > 30.0).mean()))
+            tables.ego_pose(sd_tok, _global(T_ego, world.origin), ts)
+            lidar_sd.append({"token": sd_tok, "sample_token": s_tok, "ego_pose_token": sd_tok,
+                             "calibrated_sensor_token": cs_tok["LIDAR_TOP"], "timestamp": ts,
+                             "fileformat": "pcd", "is_key_frame": key, "height": 0, "width": 0,
+                             "filename": fname})
+        for ch in channels:
+            t = t_key + CAMERA_LAG_S
+            ts = base_us + int(round(t * 1e6))
+            sd_tok = make_token("sample_data", version, name, ch, ts)
+            fname = f"samples/{ch}/{logfile}__{ch}__{ts}.jpg"
+            x, y, yaw = world.ego_pose(t)
+            T_ego = sim_rig.ego_pose_matrix(x, y, yaw)
+            t1 = time.perf_counter()
+            img = render_camera(world, look, Ks[ch], T_ego @ true_rig[ch], t, rng, tex, image_size)
+            t_cam += time.perf_counter() - t1
+            out = dataroot / fname
+            out.parent.mkdir(parents=True, exist_ok=True)
+            _, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
+            out.write_bytes(buf.tobytes())
+            tables.ego_pose(sd_tok, _global(T_ego, world.origin), ts)
+            cam_sd[ch].append({"token": sd_tok, "sample_token": s_tok, "ego_pose_token": sd_tok,
+                               "calibrated_sensor_token": cs_tok[ch], "timestamp": ts, "fileformat": "jpg",
+                               "is_key_frame": True, "height": image_size[1], "width": image_size[0],
+                               "filename": fname})
+        if bar is not None:
+            bar.update(1)
+    link_chain(samples)
+    link_chain(lidar_sd)
+    for ch in channels:
+        link_chain(cam_sd[ch])
+    tables.t["sample"] += samples
+    tables.t["sample_data"] += lidar_sd + [r for ch in channels for r in cam_sd[ch]]
+    tables.t["scene"].append({"token": scene_tok, "log_token": log_tok, "nbr_samples": n_samples,
+                              "first_sample_token": samples[0]["token"], "last_sample_token": samples[-1]["token"],
+                              "name": name, "description": f"simulated, {look.name}, seed {job.seed}"})
+    truth = {
+        "seed": job.seed, "location": location, "origin": world.origin.tolist(), "weather": look.name,
+        "true_sensor_to_ego": {ch: T.tolist() for ch, T in true_rig.items()},
+        "written_sensor_to_ego": {ch: T.tolist() for ch, T in written.items()},
+        "intrinsics": {ch: K.tolist() for ch, K in Ks.items()},
+    }
+    return {"tables": tables.t, "truth": truth, "n_points": n_points, "far_share": far_share,
+            "t_world": t_world, "t_lidar": t_lidar, "t_cam": t_cam}
 
 
 def _global(T_ego_local: np.ndarray, origin: np.ndarray) -> np.ndarray:

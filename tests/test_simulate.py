@@ -258,6 +258,17 @@ def test_deterministic_for_a_seed(tmp_path):
     assert a != c
 
 
+def test_parallel_workers_write_the_same_dataset(tmp_path):
+    from superfusion.datasets.simulate import simulate
+
+    kw = dict(n_scenes=2, n_samples=1, seed=5, sweeps_per_sample=1, progress=False, image_size=(320, 180))
+    simulate(tmp_path / "one", VERSION, **kw)
+    simulate(tmp_path / "two", VERSION, workers=2, **kw)
+    files = sorted(p.relative_to(tmp_path / "one") for p in (tmp_path / "one").rglob("*") if p.is_file())
+    for f in files:
+        assert (tmp_path / "one" / f).read_bytes() == (tmp_path / "two" / f).read_bytes(), f
+
+
 def test_bad_arguments_name_the_input(tmp_path):
     from superfusion.datasets.simulate import simulate
 
@@ -265,6 +276,8 @@ def test_bad_arguments_name_the_input(tmp_path):
         simulate(tmp_path, n_scenes=0, progress=False)
     with pytest.raises(InputError, match="weather"):
         simulate(tmp_path, weather="snow", progress=False)
+    with pytest.raises(InputError, match="workers"):
+        simulate(tmp_path, workers=0, progress=False)
 
 
 def test_cli_writes_a_dataset(tmp_path, capsys):
