@@ -47,7 +47,7 @@ def export_onnx(model: SuperFusion, path: str | Path, example: dict[str, np.ndar
     dyn = (None, None, {0: N}, {0: P1}, None, {0: M}, {0: M}, {0: U1}, None)
     args = tuple(torch.from_numpy(np.ascontiguousarray(example[k])) for k in SuperFusion.INPUTS)
     path = Path(path)
-    torch.onnx.export(ExportWrapper(model), args, str(path), input_names=list(SuperFusion.INPUTS),
+    torch.onnx.export(ExportWrapper(model).eval(), args, str(path), input_names=list(SuperFusion.INPUTS),
                       output_names=output_names(cfg), opset_version=OPSET, dynamic_shapes=dyn,
                       dynamo=True, verbose=False)
     proto = onnx.load(str(path))

@@ -17,7 +17,9 @@ No scatter at all, so the graph is deterministic and exact on any thread count, 
 same code runs in training (parity by construction). float64 matters: a float32 prefix
 over ~500k rows drifts by ~4e-4. Rows are (M, C) with the prefix along M: onnxruntime's
 CumSum runs ~3x faster on that layout than on (C, M) (9 vs 33 ms on the `small`
-frustum here), though torch eager prefers the other (48 vs 20 ms).
+frustum here) while torch eager prefers the other (48 vs 20 ms), so eager mode runs the
+prefix on a transposed copy: the same sequential float64 sums, bit for bit (tested by
+the ONNX parity tests, which compare eager torch with onnxruntime).
 """
 from __future__ import annotations
 
@@ -25,11 +27,20 @@ import torch
 from torch import Tensor, nn
 
 
+def _exporting() -> bool:
+    return bool(torch.compiler.is_exporting() or torch.onnx.is_in_onnx_export())
+
+
 def segment_sum(values: Tensor, bounds: Tensor) -> Tensor:
     """Sums (U, C) float64 of the row segments values[bounds[k]:bounds[k+1]] of (M, C) rows.
 
     ``bounds`` (U + 1,) int64 is non-decreasing with bounds[0] = 0 and bounds[-1] = M."""
-    prefix = torch.cumsum(values.to(torch.float64), dim=0)
+    v = values.to(torch.float64)
+    if _exporting():
+        prefix = torch.cumsum(v, dim=0)  # ONNX CumSum along axis 0: the fast layout in onnxruntime
+    else:
+        # the same sequential sums, bit for bit, computed along contiguous memory (3x faster in eager)
+        prefix = torch.cumsum(v.t().contiguous(), dim=1).t()
     prefix = torch.cat([prefix.new_zeros((1, values.shape[1])), prefix], dim=0)
     at = prefix.index_select(0, bounds)
     return at[1:] - at[:-1]
