@@ -1,0 +1,93 @@
+"""The torch-free ONNX engine on an exported tiny model: config from metadata, raw
+frames of any size, parity with torch through the same preprocessing, thread-independence."""
+import numpy as np
+import pytest
+import torch
+
+from superfusion.export.model import build_model
+from superfusion.export.onnx_export import export_onnx
+from superfusion.export.toy import toy_sample
+from superfusion.runtime.config import preset
+from superfusion.runtime.engine import Engine
+from superfusion.runtime.errors import ModelError
+from superfusion.runtime.preprocess import resize_image, resize_intrinsics
+from superfusion.runtime.types import Calibration, Frame
+
+
+@pytest.fixture(scope="module")
+def tiny_onnx(tmp_path_factory):
+    torch.manual_seed(0)
+    model = build_model(preset("tiny")).eval()
+    path = tmp_path_factory.mktemp("engine") / "tiny.onnx"
+    export_onnx(model, path, metadata={"superfusion.training_data": "none (random weights)"})
+    return model, path
+
+
+def _frame(cfg, seed=1, scale=2):
+    """A toy frame at ``scale`` times the network input size (the engine must resize)."""
+    s = toy_sample(cfg, seed)
+    w, h = cfg.image_size
+    big = (w * scale, h * scale)
+    K = resize_intrinsics(s.K, (w, h), big)
+    return Frame(resize_image(s.image, big), s.points, Calibration(K, s.cam_to_ego, np.eye(4), big),
+                 points_frame="ego", token=f"toy-{seed}")
+
+
+def test_engine_rebuilds_config_and_shapes_from_the_file(tiny_onnx):
+    model, path = tiny_onnx
+    eng = Engine(path, threads=2)
+    assert eng.config == model.cfg
+    assert eng.metadata["superfusion.training_data"].startswith("none")
+    out, timings = eng.infer(_frame(eng.config))
+    H, W = eng.config.bev_shape
+    assert out["semantic"].shape == (4, H, W) and out["embedding"].shape == (16, H, W)
+    assert out["direction"].shape == (37, H, W)
+    assert set(timings) == {"preprocess", "inference"}
+    assert len(eng.sha256) == 64
+
+
+def test_engine_matches_torch_and_is_thread_independent(tiny_onnx):
+    model, path = tiny_onnx
+    frames = [_frame(model.cfg, seed) for seed in (1, 2, 3)]  # three calibrations (toy camera jitter)
+    frames.append(Frame(frames[0].image, np.zeros((0, 5), np.float32), frames[0].calibration, points_frame="ego"))
+    e1, e2 = Engine(path, threads=1), Engine(path, threads=2)
+    for f in frames:
+        feed = e2.prepare(f)
+        a, b = e1.run(feed), e2.run(feed)
+        assert all(np.array_equal(a[k], b[k]) for k in a)
+        with torch.no_grad():
+            ref = model(**{k: torch.from_numpy(v) for k, v in feed.items()})
+        for k in ("semantic", "embedding", "direction"):
+            assert np.abs(b[k] - ref[k].numpy()).max() <= 1e-4
+        agree = (b["semantic"].argmax(1) == ref["semantic"].numpy().argmax(1)).mean()
+        assert agree >= 0.999
+
+
+def test_lidar_frame_points_are_moved_to_ego(tiny_onnx):
+    _, path = tiny_onnx
+    eng = Engine(path)
+    f = _frame(eng.config)
+    lidar_to_ego = np.array([[0, 1, 0, 0.9], [-1, 0, 0, 0], [0, 0, 1, 1.8], [0, 0, 0, 1.0]])
+    pts = f.points.copy()
+    pts[:, :3] = (pts[:, :3] - lidar_to_ego[:3, 3]) @ lidar_to_ego[:3, :3]  # ego -> lidar
+    g = Frame(f.image, pts, Calibration(f.calibration.intrinsics, f.calibration.cam_to_ego, lidar_to_ego,
+                                        f.calibration.image_size), points_frame="lidar")
+    a, b = eng.prepare(f), eng.prepare(g)
+    assert np.allclose(a["point_features"], b["point_features"], atol=1e-4)
+
+
+def test_engine_errors_name_the_problem(tmp_path):
+    with pytest.raises(ModelError, match="no such file"):
+        Engine(tmp_path / "missing.onnx")
+    import onnx
+    from onnx import TensorProto, helper
+
+    g = helper.make_graph([helper.make_node("Identity", ["x"], ["semantic"])], "g",
+                          [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])],
+                          [helper.make_tensor_value_info("semantic", TensorProto.FLOAT, [1])])
+    onnx.save(helper.make_model(g), tmp_path / "plain.onnx")
+    with pytest.raises(ModelError, match="superfusion.config"):
+        Engine(tmp_path / "plain.onnx")
+    (tmp_path / "junk.onnx").write_bytes(b"not a model")
+    with pytest.raises(ModelError, match="cannot load"):
+        Engine(tmp_path / "junk.onnx")
