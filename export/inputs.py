@@ -1,7 +1,8 @@
 """Sensor data -> the network's input tensors.
 
-``network_inputs`` lives in ``runtime.inputs`` (torch-free, the ONNX engine feeds the
-same arrays); ``to_tensors`` only wraps the arrays.
+The numpy work is ``runtime.inputs.network_inputs`` (re-exported here), the one path
+shared by training, the export's parity checks and the ONNX engine; ``to_tensors``
+only wraps its arrays for torch.
 """
 from __future__ import annotations
 
