@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import shapely
 
 from .sim_ground import ASPHALT, BUILDING, CURB, GRASS, MEDIAN, SIDEWALK, building_corners, draw_ground
 from .sim_world import World
@@ -89,8 +90,36 @@ class TextureMap:
         fine = cv2.GaussianBlur(rng.standard_normal((H, W)).astype(np.float32), (0, 0), 0.8)
         albedo = 1.0 + 2.2 * coarse / (coarse.std() + 1e-6) * 0.06 + mid / (mid.std() + 1e-6) * 0.05
         wear = np.clip(0.6 + 0.9 * (fine / (fine.std() + 1e-6) * 0.35 + mid / (mid.std() + 1e-6) * 0.4), 0.05, 1.0)
-        self.img = np.dstack([albedo, wear]).astype(np.float32)
         self.A = np.array([[1 / res, 0, -self.x0 / res], [0, -1 / res, self.y1 / res]])
+        albedo = albedo.astype(np.float32)
+        self._stains(world, rng, albedo)
+        self.img = np.dstack([albedo, wear]).astype(np.float32)
+
+    def _stains(self, world: World, rng: np.random.Generator, albedo: np.ndarray) -> None:
+        """Darker wheel paths along the lanes and a few repaired (darker) asphalt patches:
+        long stripes and edges that are not markings, as on real roads."""
+        stain = np.zeros(albedo.shape, np.float32)
+        for ln in world.lanes:
+            c = ln["center"]
+            d = np.diff(c, axis=0)
+            n = np.stack([-d[:, 1], d[:, 0]], 1) / (np.linalg.norm(d, axis=1, keepdims=True) + 1e-9)
+            n = np.vstack([n, n[-1:]])
+            for side in (-0.85, 0.85):
+                pts = (c + side * n) @ self.A[:, :2].T + self.A[:, 2]
+                cv2.polylines(stain, [np.round(pts * 8).astype(np.int32)], False, float(rng.uniform(0.05, 0.1)),
+                              max(int(round(0.55 / self.res)), 1), cv2.LINE_AA, 3)
+        for poly, _ in world.road_segments:
+            for _ in range(int(rng.integers(0, 3))):
+                p = poly.representative_point() if rng.random() < 0.3 else None
+                x0, y0, x1, y1 = poly.bounds
+                cx, cy = (p.x, p.y) if p is not None else (rng.uniform(x0, x1), rng.uniform(y0, y1))
+                if not poly.contains(shapely.Point(cx, cy)):
+                    continue
+                w_, l_, a = rng.uniform(1.5, 4), rng.uniform(2, 10), rng.uniform(0, np.pi)
+                box = cv2.boxPoints(((0.0, 0.0), (l_, w_), np.rad2deg(a))) + [cx, cy]
+                cv2.fillPoly(stain, [np.round((box @ self.A[:, :2].T + self.A[:, 2]) * 8).astype(np.int32)],
+                             float(rng.uniform(-0.08, 0.15)), cv2.LINE_AA, 3)
+        albedo *= 1.0 - cv2.GaussianBlur(stain, (0, 0), 0.8)
 
 
 def _ground_homography(K: np.ndarray, T_cam_world: np.ndarray) -> np.ndarray:
