@@ -4,23 +4,11 @@ import numpy as np
 import pytest
 import torch
 
-from superfusion.export.model import build_model
-from superfusion.export.onnx_export import export_onnx
 from superfusion.export.toy import toy_sample
-from superfusion.runtime.config import preset
 from superfusion.runtime.engine import Engine
 from superfusion.runtime.errors import ModelError
 from superfusion.runtime.preprocess import resize_image, resize_intrinsics
 from superfusion.runtime.types import Calibration, Frame
-
-
-@pytest.fixture(scope="module")
-def tiny_onnx(tmp_path_factory):
-    torch.manual_seed(0)
-    model = build_model(preset("tiny")).eval()
-    path = tmp_path_factory.mktemp("engine") / "tiny.onnx"
-    export_onnx(model, path, metadata={"superfusion.training_data": "none (random weights)"})
-    return model, path
 
 
 def _frame(cfg, seed=1, scale=2):

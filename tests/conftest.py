@@ -1,0 +1,29 @@
+"""Shared, session-scoped test data: a small simulated drive and an exported tiny model."""
+import pytest
+
+
+@pytest.fixture(scope="session")
+def sim_small(tmp_path_factory):
+    """1 scene x 6 key frames at 480x270, 2 sweeps per key frame (nuScenes format)."""
+    from superfusion.datasets.simulate import simulate
+
+    root = tmp_path_factory.mktemp("sim_small")
+    simulate(root, "v1.0-mini", n_scenes=1, n_samples=6, seed=5, sweeps_per_sample=2, progress=False,
+             image_size=(480, 270))
+    return root
+
+
+@pytest.fixture(scope="session")
+def tiny_onnx(tmp_path_factory):
+    """(torch model, path) of the `tiny` preset with seeded random weights, exported."""
+    import torch
+
+    from superfusion.export.model import build_model
+    from superfusion.export.onnx_export import export_onnx
+    from superfusion.runtime.config import preset
+
+    torch.manual_seed(0)
+    model = build_model(preset("tiny")).eval()
+    path = tmp_path_factory.mktemp("tiny_onnx") / "tiny.onnx"
+    export_onnx(model, path, metadata={"superfusion.training_data": "none (random weights)"})
+    return model, path

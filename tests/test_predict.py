@@ -1,0 +1,48 @@
+"""Batch map generation: outputs, and resuming after kill -9 gives the same files."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+
+def _predict_cmd(sim, model, out, *extra):
+    return [sys.executable, "-m", "superfusion.cli.main", "predict", "--dataroot", str(sim), "--model", str(model),
+            "--out", str(out), *extra]
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_predict_writes_maps_and_resumes_after_kill(sim_small, tiny_onnx, tmp_path):
+    _, model = tiny_onnx
+    a, b = tmp_path / "a", tmp_path / "b"
+    r = subprocess.run(_predict_cmd(sim_small, model, a, "--render"), capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    sub = json.loads((a / "predictions.json").read_text())
+    assert len(sub["results"]) == 6 and set(sub["meta"]) >= {"use_camera", "use_lidar"}
+    gj = json.loads(next((a / "geojson").glob("*.geojson")).read_text())
+    assert gj["type"] == "FeatureCollection"
+    assert len(list((a / "render").glob("*.png"))) == 6
+    assert "frames/s" in r.stdout
+
+    # kill -9 after the first sample file appears, then rerun
+    p = subprocess.Popen(_predict_cmd(sim_small, model, b, "--render"), stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and not list((b / "samples").glob("*.json")):
+        time.sleep(0.01)
+    os.killpg(p.pid, signal.SIGKILL)
+    p.wait()
+    done = len(list((b / "samples").glob("*.json")))
+    assert 1 <= done < 6, "the kill came too late to test resuming"
+    r = subprocess.run(_predict_cmd(sim_small, model, b, "--render"), capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert f"{done} already done" in r.stdout
+    fa, fb = _files(a), _files(b)
+    assert not [k for k in fb if k.endswith(".tmp")]
+    assert fa.keys() == fb.keys()
+    assert all(fa[k] == fb[k] for k in fa), [k for k in fa if fa[k] != fb[k]]
