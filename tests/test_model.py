@@ -110,6 +110,16 @@ def test_tiny_variants_forward_backward_and_gradients(variant):
     assert (model.camera is None or model.camera.trunk.stem[0][0].in_channels == (4 if cfg.depth_prior else 3))
 
 
+def test_sizes_follow_the_config_not_one_input_size():
+    cfg = preset("tiny", image_size=[160, 96], resolution=1.5, feature_stride=16)
+    model = build_model(cfg)
+    x, y = _batch(cfg, [0], n_points=2000)
+    out = model(**x)
+    assert cfg.bev_shape == (20, 60) and cfg.feature_size == (6, 10)
+    _check_shapes(cfg, out, 1)
+    SuperFusionLoss()(out, y)[0].backward()
+
+
 def test_alignment_starts_as_identity_and_then_learns():
     cfg = preset("tiny")
     model = build_model(cfg)
