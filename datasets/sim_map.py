@@ -71,8 +71,11 @@ class MapBuilder:
                 continue
             if poly.is_valid:
                 break
-        if not isinstance(poly, Polygon):  # snapping may split slivers off: keep the largest piece
-            poly = max(as_polygons(poly), key=lambda p: p.area)
+        if not isinstance(poly, Polygon) or poly.is_empty:  # snapping may split slivers off: keep the largest piece
+            pieces = [p for p in as_polygons(poly) if not p.is_empty]
+            if not pieces:  # a sliver that snapping erased: keep it, thickened to 1 cm
+                pieces = [p for p in as_polygons(g.buffer(0.01)) if not p.is_empty]
+            poly = max(pieces, key=lambda p: p.area)
         ext = np.asarray(poly.exterior.coords)[:-1]
         holes = [np.asarray(r.coords)[:-1] for r in poly.interiors]
         t = self._tok("polygon")
