@@ -176,7 +176,7 @@ def _render_scene(job: _SceneJob, bar=None) -> dict:
     world.origin = np.asarray(job.origin, dtype=np.float64)
     rng = np.random.default_rng(job.seed + 1)
     ground = GroundMap(world, res=0.1)
-    tex = TextureMap(world, rng)
+    tex = TextureMap(world, np.random.default_rng(job.seed + 3))  # own stream: texture changes leave the rest
     look = make_look(str(rng.choice(WEATHERS)) if job.weather == "random" else job.weather, rng)
     t_world = time.perf_counter() - t0
     t_lidar = t_cam = 0.0

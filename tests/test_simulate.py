@@ -166,10 +166,12 @@ def test_lidar_ground_projects_onto_the_road_in_the_camera(sim):
         img = cv2.cvtColor(cv2.imread(str(root / d["jpg"]["filename"])), cv2.COLOR_BGR2GRAY).astype(float)
         u, v = uv[inside].astype(int).T
         inten = pts[g][inside, 3]
-        bright += list(img[v[inten > 40], u[inten > 40]])
-        dark += list(img[v[inten < 10], u[inten < 10]])
+        b, d_ = img[v[inten > 40], u[inten > 40]], img[v[inten < 10], u[inten < 10]]
+        if len(b) >= 5:  # paint is brighter than asphalt in both sensors (per frame: any weather)
+            assert np.median(b) > 1.2 * np.median(d_), (np.median(b), np.median(d_))
+        bright += list(b)
+        dark += list(d_)
     assert len(bright) > 20 and len(dark) > 200
-    assert np.median(bright) > np.median(dark) + 20  # paint is bright in both sensors
 
 
 def test_map_expansion_is_complete_and_consistent(sim):
