@@ -44,7 +44,13 @@ class PointPillars(nn.Module):
         self.H, self.W = cfg.bev_shape
 
     def forward(self, point_features: Tensor, bounds: Tensor, cell_map: Tensor, batch: int) -> Tensor:
-        p = self.pointnet(point_features)
+        if self.training and point_features.shape[0] == 1:
+            # BatchNorm cannot take batch statistics of one point: use the running ones
+            lin, bn, act = self.pointnet
+            p = act(F.batch_norm(lin(point_features), bn.running_mean, bn.running_var, bn.weight, bn.bias,
+                                 False, 0.0, bn.eps))
+        else:
+            p = self.pointnet(point_features)
         x = pillar_mean(p, bounds, cell_map, batch, self.H, self.W)
         x1 = self.block1(x)
         x2 = self.block2(x1)

@@ -120,6 +120,19 @@ def test_sizes_follow_the_config_not_one_input_size():
     SuperFusionLoss()(out, y)[0].backward()
 
 
+@pytest.mark.parametrize("n_points", [0, 1])
+def test_training_step_with_no_or_one_lidar_point(n_points):
+    cfg = preset("tiny")
+    model = build_model(cfg)
+    s = toy_sample(cfg, 0)
+    pts = np.array([[20.0, 0.3, 0.0, 0.5, 0.0]] * n_points, np.float32).reshape(-1, 5)
+    x = to_tensors(network_inputs([(s.image, s.K, s.cam_to_ego, pts)], cfg))
+    assert x["point_features"].shape[0] == n_points
+    loss, _ = SuperFusionLoss()(model(**x), network_targets([s.gt], [s.depth_target]))
+    loss.backward()
+    assert torch.isfinite(loss)
+
+
 def test_alignment_starts_as_identity_and_then_learns():
     cfg = preset("tiny")
     model = build_model(cfg)
