@@ -174,11 +174,11 @@ class World:
         road = self.roads[0]
         return road.pose_at(self.ego_s(t), road.lane_offset(self.ego_lane))
 
-    def vehicle_boxes(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+    def vehicle_boxes(self, t: float, with_index: bool = False):
         """Boxes (V, 7) [x, y, z_bottom, yaw, length, width, height] at time ``t`` s, and
-        their colours (V, 3)."""
-        out, cols = [], []
-        for v in self.vehicles:
+        their colours (V, 3); with ``with_index`` also the indices (V,) into ``vehicles``."""
+        out, cols, idx = [], [], []
+        for i, v in enumerate(self.vehicles):
             road = self.roads[v.road]
             if v.follow_gap is not None:
                 s = self.ego_s(t) + v.follow_gap
@@ -190,9 +190,10 @@ class World:
             yaw = h if v.yaw_sign > 0 else h + np.pi
             out.append([x, y, 0.0, yaw, *v.size])
             cols.append(v.color)
-        if not out:
-            return np.zeros((0, 7)), np.zeros((0, 3))
-        return np.asarray(out), np.asarray(cols, dtype=np.float64)
+            idx.append(i)
+        boxes = np.asarray(out).reshape(-1, 7)
+        colors = np.asarray(cols, dtype=np.float64).reshape(-1, 3)
+        return (boxes, colors, np.asarray(idx, dtype=int)) if with_index else (boxes, colors)
 
 
 def _pieces(rng: np.random.Generator, length: float) -> list[tuple[float, float]]:

@@ -20,6 +20,7 @@ import numpy as np
 from superfusion.runtime.errors import InputError
 
 from . import sim_rig
+from .sim_annotations import AnnotationBuilder
 from .sim_camera import TextureMap, make_look, render_camera
 from .sim_ground import GroundMap
 from .sim_lidar import cast_sweep
@@ -140,7 +141,8 @@ def simulate(dataroot: str | Path, version: str = "v1.0-mini", n_scenes: int = 1
     loc_logs: dict[str, list[str]] = {}
     truth = {"version": version, "seed": seed, "scenes": {}}
     for job, res in zip(jobs, results):
-        for name in ("calibrated_sensor", "ego_pose", "log", "scene", "sample", "sample_data"):
+        for name in ("calibrated_sensor", "ego_pose", "log", "scene", "sample", "sample_data", "instance",
+                     "sample_annotation"):
             tables.t[name] += res["tables"][name]
         loc_logs.setdefault(job.location, []).append(res["tables"]["log"][0]["token"])
         truth["scenes"][job.name] = res["truth"]
@@ -209,6 +211,7 @@ def _render_scene(job: _SceneJob, bar=None) -> dict:
 
     n_points, far_share = [], []
     samples, lidar_sd, cam_sd = [], [], {ch: [] for ch in channels}
+    ann = AnnotationBuilder(version, name, world)
     for k in range(n_samples):
         t_key = (sps - 1) * sweep_dt + k * SAMPLE_DT
         ts_key = base_us + int(round(t_key * 1e6))
@@ -223,8 +226,12 @@ def _render_scene(job: _SceneJob, bar=None) -> dict:
             x, y, yaw = world.ego_pose(t)
             T_ego = sim_rig.ego_pose_matrix(x, y, yaw)
             t1 = time.perf_counter()
-            pts, st = cast_sweep(world, ground, T_ego @ true_rig["LIDAR_TOP"], t, rng)
+            T_lidar = T_ego @ true_rig["LIDAR_TOP"]
+            pts, st = cast_sweep(world, ground, T_lidar, t, rng)
             t_lidar += time.perf_counter() - t1
+            if key:
+                p_world = pts[:, :3].astype(np.float64) @ T_lidar[:3, :3].T + T_lidar[:3, 3]
+                ann.add_key_frame(s_tok, t, (x, y), p_world)
             out = dataroot / fname
             out.parent.mkdir(parents=True, exist_ok=True)
             pts.astype(np.float32).tofile(out)
@@ -262,6 +269,7 @@ def _render_scene(job: _SceneJob, bar=None) -> dict:
     link_chain(lidar_sd)
     for ch in channels:
         link_chain(cam_sd[ch])
+    tables.t["instance"], tables.t["sample_annotation"] = ann.records()
     tables.t["sample"] += samples
     tables.t["sample_data"] += lidar_sd + [r for ch in channels for r in cam_sd[ch]]
     tables.t["scene"].append({"token": scene_tok, "log_token": log_tok, "nbr_samples": n_samples,

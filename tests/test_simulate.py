@@ -340,3 +340,37 @@ def test_lidar_paint_lies_on_the_written_map(sim):
         far += int((~inside.astype(bool)).sum())
     assert near > 50
     assert near / (near + far) > 0.8  # the rest: parking edge lines, which no map layer holds
+
+
+def test_vehicle_annotations_are_consistent(sim):
+    """Vehicles are annotated as nuScenes boxes: chains per instance, LiDAR points inside."""
+    from superfusion.runtime.geometry import quat_to_rot
+
+    root, _, t, truth = sim
+    anns = _index(t["sample_annotation"])
+    attrs = _index(t["attribute"])
+    assert t["instance"] and anns
+    for inst in t["instance"]:
+        tok, n, prev = inst["first_annotation_token"], 0, ""
+        while tok:
+            a = anns[tok]
+            assert a["instance_token"] == inst["token"] and a["prev"] == prev
+            assert all(k in attrs for k in a["attribute_tokens"])
+            prev, tok, n = tok, a["next"], n + 1
+        assert n == inst["nbr_annotations"] and prev == inst["last_annotation_token"]
+    # the key frame's LiDAR points (true rig, global) fall inside the boxes as counted
+    sd = {r["sample_token"]: r for r in t["sample_data"] if r["is_key_frame"] and r["fileformat"] == "pcd"}
+    ep = _index(t["ego_pose"])
+    scenes = _index(t["scene"])
+    samples = _index(t["sample"])
+    for a in list(anns.values())[:10]:
+        r = sd[a["sample_token"]]
+        name = scenes[samples[a["sample_token"]]["scene_token"]]["name"]
+        L = np.array(truth["scenes"][name]["true_sensor_to_ego"]["LIDAR_TOP"])
+        pts = np.fromfile(root / r["filename"], dtype=np.float32).reshape(-1, 5)[:, :3].astype(np.float64)
+        glob = transform_points(_pose(ep[r["ego_pose_token"]]) @ L, pts)
+        local = (glob - a["translation"]) @ quat_to_rot(a["rotation"])
+        w, l, h = a["size"]
+        inside = (np.abs(local[:, 0]) <= l / 2 + 0.1) & (np.abs(local[:, 1]) <= w / 2 + 0.1) & \
+                 (np.abs(local[:, 2]) <= h / 2 + 0.1)
+        assert inside.sum() == a["num_lidar_pts"] > 0
