@@ -3,8 +3,8 @@ nuscenes-devkit 1.2.0 and numpy < 2; the project itself does not depend on the d
 
     python scripts/check_devkit.py DATAROOT [VERSION]
 
-Checks NuScenes(version, dataroot), LidarPointCloud.from_file on every key frame of the
-first scene, NuScenesMap per location, and that the map explorer's get_records_in_patch
+Checks NuScenes(version, dataroot), LidarPointCloud.from_file, get_sample_data and
+get_boxes on every key frame of the first scene, NuScenesMap per location, and that the map explorer's get_records_in_patch
 around each ego pose finds the lines and polygons written in the map expansion.
 Exits non-zero on the first failure.
 """
@@ -33,9 +33,11 @@ def main(dataroot: str, version: str = "v1.0-mini") -> int:
         assert pc.points.shape[0] == 4 and pc.points.shape[1] > 1000, pc.points.shape
         _, boxes, K = nusc.get_sample_data(sample["data"]["CAM_FRONT"])
         assert K.shape == (3, 3)
+        n_boxes = len(nusc.get_boxes(sample["data"]["LIDAR_TOP"]))
         n += 1
         tok = sample["next"]
-    print(f"scene {scene['name']}: {n} key frames, LidarPointCloud ok ({pc.points.shape[1]} points in the last)")
+    print(f"scene {scene['name']}: {n} key frames, LidarPointCloud ok ({pc.points.shape[1]} points in the last), "
+          f"{len(nusc.sample_annotation)} annotations / {len(nusc.instance)} instances, {n_boxes} boxes in the last")
     maps = {}
     layers = ["road_divider", "lane_divider", "ped_crossing", "road_segment", "lane", "drivable_area", "walkway"]
     total = {k: 0 for k in layers}
