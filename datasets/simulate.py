@@ -3,9 +3,10 @@
 Per scene: a procedural world (``sim_world``), an ego drive along its lanes, LiDAR sweeps
 at 20 Hz (``sim_lidar``; key frames every ``sweeps_per_sample`` sweeps = 2 Hz samples),
 CAM_FRONT (and optionally the other five cameras) at the key frames (``sim_camera``),
-the 13 tables (``sim_nuscenes``) and, per location, the map expansion and basemap
-(``sim_map``). The calibration written differs from the true rig used for rendering by
-a random error; the true rig is kept in ``<dataroot>/sim/<version>/truth.json``.
+vehicle boxes (``sim_annotations``), the 13 tables (``sim_nuscenes``) and, per location,
+the map expansion and basemap (``sim_map``). The calibration written differs from the
+true rig used for rendering by a random error; the true rig, the intrinsics and each
+scene's place in its map are kept in ``<dataroot>/sim/<version>/truth.json``.
 """
 from __future__ import annotations
 
