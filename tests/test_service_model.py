@@ -1,0 +1,119 @@
+"""The service with the real engine + vectoriser: TestClient and a real uvicorn process on
+127.0.0.1 under concurrent clients."""
+import json
+import socket
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import httpx
+import pytest
+from fastapi.testclient import TestClient
+
+from superfusion.datasets.nuscenes import NuScenesReader
+from superfusion.runtime.engine import Engine
+from superfusion.service.app import create_app
+from superfusion.service.pipeline import MapPipeline
+from superfusion.service.settings import Settings
+
+
+@pytest.fixture(scope="module")
+def request_parts(sim_small):
+    """(image bytes, pcd.bin bytes, calibration JSON) of a simulated key frame, as a client sends them."""
+    r = NuScenesReader(sim_small, "v1.0-mini")
+    tok = r.sample_tokens()[2]
+    cam = r.key_sample_data(tok, "CAM_FRONT")
+    lidar = r.key_sample_data(tok, "LIDAR_TOP")
+    c = r.calibration(tok)
+    calib = {"intrinsics": c.intrinsics.tolist(), "cam_to_ego": c.cam_to_ego.tolist(),
+             "lidar_to_ego": c.lidar_to_ego.tolist(), "ego_pose": r.ego_pose(lidar).tolist(), "token": tok}
+    return r.path(cam).read_bytes(), r.path(lidar).read_bytes(), json.dumps(calib)
+
+
+def _files(parts, n_points=None):
+    img, pcd, calib = parts
+    if n_points is not None:
+        pcd = pcd[: 20 * n_points]
+    return {"image": ("cam.jpg", img, "image/jpeg"), "points": ("lidar.pcd.bin", pcd, "application/octet-stream")}, \
+        {"calibration": calib}
+
+
+def test_real_model_round_trip(tiny_onnx, request_parts):
+    _, path = tiny_onnx
+    app = create_app(lambda: MapPipeline(Engine(path)), Settings())
+    with TestClient(app) as c:
+        for _ in range(200):
+            if c.get("/readyz").status_code == 200:
+                break
+            time.sleep(0.05)
+        files, data = _files(request_parts)
+        r = c.post("/v1/map", files=files, data=data)
+        assert r.status_code == 200, r.text
+        body = r.json()
+        assert set(body["timings_ms"]) >= {"preprocess", "inference", "vectorize"}
+        assert isinstance(body["elements"], list)
+        r = c.post("/v1/map", files=files, data=data, params={"format": "geojson"})
+        assert r.status_code == 200 and r.json()["type"] == "FeatureCollection"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return 0.0
+
+
+def test_uvicorn_process_under_concurrent_clients(tiny_onnx, request_parts):
+    _, path = tiny_onnx
+    port = _free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "superfusion.cli.main", "serve", "--model", str(path),
+                             "--port", str(port), "--threads", "1", "--log-level", "warning"])
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            try:
+                if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        else:
+            pytest.fail("server never became ready")
+        n_total = len(request_parts[1]) // 20
+        counts = [0, 1, 1000, n_total]
+
+        def client(k):
+            codes = []
+            with httpx.Client(base_url=base, timeout=60) as c:
+                for i in range(25):
+                    files, data = _files(request_parts, counts[(k + i) % len(counts)])
+                    codes.append(c.post("/v1/map", files=files, data=data).status_code)
+                codes.append(c.post("/v1/map", files={"image": ("x.jpg", b"junk", "image/jpeg")},
+                                    data={"calibration": "{}"}).status_code)
+            return codes
+
+        with ThreadPoolExecutor(8) as ex:  # warm-up round, then measure memory over a second round
+            first = [c for codes in ex.map(client, range(8)) for c in codes]
+        rss0 = _rss_mb(proc.pid)
+        with ThreadPoolExecutor(8) as ex:
+            second = [c for codes in ex.map(client, range(8)) for c in codes]
+        rss1 = _rss_mb(proc.pid)
+        codes = first + second
+        assert not [c for c in codes if c >= 500], sorted(set(codes))
+        assert codes.count(200) == 2 * 8 * 25
+        assert rss1 - rss0 < 100, f"RSS grew {rss1 - rss0:.0f} MB over 200 requests"
+        m = httpx.get(f"{base}/metrics").text
+        assert 'superfusion_requests_total{endpoint="/v1/map",status="200"}' in m
+        assert httpx.get(f"{base}/v1/model").json()["sha256"]
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
