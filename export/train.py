@@ -280,7 +280,7 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
                 "step_in_epoch": step_in_epoch, "rng": rng_state(), "config": model_cfg.to_json(),
                 "train_config": _json_safe(cfg.to_dict()), "best": best}
 
-    stopped = False
+    stopped = timed_out = False
     for epoch in range(start_epoch, cfg.epochs):
         model.train()
         t_epoch = time.time()
@@ -315,20 +315,21 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
                 break
             if cfg.time_limit_s and time.time() - t0 > cfg.time_limit_s:
                 log(f"time limit of {cfg.time_limit_s:.0f} s reached at step {step}")
-                stopped = True
+                stopped = timed_out = True
                 break
             if cfg.checkpoint_every and step % cfg.checkpoint_every == 0 and k_in_epoch < steps_per_epoch:
                 save_atomic(checkpoint(epoch, k_in_epoch), ck_path)
         bar.close()
         train_terms = {k: v / max(n, 1) for k, v in sums.items()}
         skip = 0
-        if stopped and k_in_epoch < steps_per_epoch:
+        partial = stopped and k_in_epoch < steps_per_epoch
+        if partial and not timed_out:  # --max-steps: checkpoint only (a time limit validates too)
             save_atomic(checkpoint(epoch, k_in_epoch), ck_path)
             log(f"stopped at step {step}; resumable checkpoint {ck_path}")
             summary.update(stopped_at_step=step, train=train_terms)
             break
-        record = {"epoch": epoch + 1, "step": step, "lr": opt.param_groups[0]["lr"], "train": train_terms,
-                  "train_time_s": time.time() - t_epoch}
+        record = {"epoch": epoch + 1, "partial": partial, "step": step, "lr": opt.param_groups[0]["lr"],
+                  "train": train_terms, "train_time_s": time.time() - t_epoch}
         if cfg.bn_recalibrate > 0:
             rl = make_loader(train_set, cfg.batch_size, epoch, True, cfg.workers, cfg.seed)
             t_bn = time.time()
@@ -355,7 +356,7 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
         is_best = miou is not None and math.isfinite(miou) and miou > best
         if is_best:
             best = float(miou)
-        state = checkpoint(epoch + 1, 0)
+        state = checkpoint(epoch, k_in_epoch) if partial else checkpoint(epoch + 1, 0)
         save_atomic(state, ck_path)
         if is_best:
             save_atomic(state, out / "best.pt")
