@@ -1,0 +1,141 @@
+"""Static int8 quantisation (QDQ, S8S8, per-channel weights) of an exported model.
+
+What is quantised: ``Conv``, ``MatMul`` and ``Gemm`` nodes (``QUANTIZED_OPS``) - the
+convolutional trunks, the BEV prediction module with its attention, the decoder and
+the heads, i.e. nearly all of the arithmetic. What stays in fp32, untouched:
+
+- every index / pooling / geometry node: the Gather + CumSum segment sums of the camera
+  BEV pooling and of the pillar pooling, the ScatterND that writes pillars into the BEV
+  grid, GridSample, Casts and all int64 arithmetic (they are not in ``QUANTIZED_OPS``,
+  so they get no Q/DQ pair);
+- the nodes of the module scopes ``FP32_SCOPES``: the BEV alignment (its flow convs
+  produce the sampling offsets of GridSample, i.e. geometry) and the PointNet of the
+  pillars (its inputs are raw coordinates in metres up to 90 m, which an int8 scale
+  would cut to ~0.7 m steps).
+
+Activation ranges are calibrated (MinMax) on real network inputs: pass feeds built by
+``runtime.engine.Engine.prepare`` from simulated frames (``engine_feeds``). The fp32
+model's metadata is carried over and ``superfusion.quantization`` records the settings.
+"""
+from __future__ import annotations
+
+import ast
+import json
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+
+from superfusion.runtime.errors import InputError, ModelError
+
+QUANTIZED_OPS = ("Conv", "MatMul", "Gemm")
+FP32_SCOPES = ("model.align", "model.lidar.pointnet")
+#: op types that must never be quantised (checked on the result)
+FP32_OPS = ("ScatterND", "ScatterElements", "GridSample", "CumSum", "Gather", "GatherND", "GatherElements")
+QUANT_KEY = "superfusion.quantization"
+
+
+def node_scopes(node) -> list[str]:
+    """The torch module scopes the dynamo exporter recorded on an ONNX node ([] if none)."""
+    for p in node.metadata_props:
+        if p.key == "pkg.torch.onnx.name_scopes":
+            try:
+                return [str(s) for s in ast.literal_eval(p.value)]
+            except (ValueError, SyntaxError):
+                return []
+    return []
+
+
+def fp32_nodes(proto, scopes: Iterable[str] = FP32_SCOPES) -> list[str]:
+    """Names of the ``QUANTIZED_OPS`` nodes inside one of ``scopes`` (kept fp32)."""
+    scopes = tuple(scopes)
+    out = []
+    for n in proto.graph.node:
+        if n.op_type in QUANTIZED_OPS and any(s == sc or s.startswith(sc + ".") for s in node_scopes(n) for sc in scopes):
+            out.append(n.name)
+    return out
+
+
+class FeedReader:
+    """An onnxruntime ``CalibrationDataReader`` over a list of feed dicts (name -> array)."""
+
+    def __init__(self, feeds: list[dict[str, np.ndarray]]):
+        if not feeds:
+            raise InputError("calibration feeds", "at least one frame")
+        self.feeds = feeds
+        self._it = iter(feeds)
+
+    def get_next(self):
+        return next(self._it, None)
+
+    def rewind(self) -> None:
+        self._it = iter(self.feeds)
+
+
+def engine_feeds(engine, frames) -> list[dict[str, np.ndarray]]:
+    """``engine.prepare(frame)`` for each frame: the exact inputs the runtime feeds."""
+    return [engine.prepare(f) for f in frames]
+
+
+def quantize_int8(fp32_path: str | Path, out_path: str | Path, feeds: list[dict[str, np.ndarray]],
+                  per_channel: bool = True, scopes: Iterable[str] = FP32_SCOPES) -> dict:
+    """Write the S8S8 QDQ model of ``fp32_path`` to ``out_path``, calibrated on ``feeds``.
+
+    Returns a summary: the number of quantised / fp32-kept nodes, the op counts that
+    stayed fp32, the calibration frame count and the file sizes in bytes."""
+    import onnx
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+
+    fp32_path, out_path = Path(fp32_path), Path(out_path)
+    src = onnx.load(str(fp32_path))
+    meta = {p.key: p.value for p in src.metadata_props}
+    exclude = fp32_nodes(src, scopes)
+    n_candidates = sum(n.op_type in QUANTIZED_OPS for n in src.graph.node)
+    # the torch exporter's per-node metadata is large and unused by onnxruntime
+    for n in src.graph.node:
+        del n.metadata_props[:]
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        quantize_static(src, str(out_path), FeedReader(feeds), quant_format=QuantFormat.QDQ,
+                        op_types_to_quantize=list(QUANTIZED_OPS), per_channel=per_channel,
+                        activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
+                        nodes_to_exclude=exclude, calibrate_method=CalibrationMethod.MinMax,
+                        extra_options={"ActivationSymmetric": False, "WeightSymmetric": True})
+    except Exception as e:  # noqa: BLE001 - report which model failed and why
+        raise ModelError(f"int8 quantisation of {str(fp32_path)!r} failed: {e}") from None
+    q = onnx.load(str(out_path))
+    summary = {"format": "QDQ", "activation_type": "int8", "weight_type": "int8", "per_channel": per_channel,
+               "calibration": "MinMax", "calibration_frames": len(feeds), "quantized_ops": list(QUANTIZED_OPS),
+               "fp32_scopes": list(scopes), "quantizable_nodes": n_candidates, "fp32_kept_nodes": len(exclude),
+               "fp32_ops": fp32_op_report(q)}
+    meta[QUANT_KEY] = json.dumps(summary, sort_keys=True)
+    del q.metadata_props[:]
+    for k, v in meta.items():
+        q.metadata_props.add(key=k, value=v)
+    onnx.checker.check_model(q)
+    onnx.save(q, str(out_path))
+    bad = quantized_fp32_ops(q)
+    if bad:
+        raise ModelError(f"int8 model {str(out_path)!r}: fp32-only node(s) fed by DequantizeLinear: {bad}")
+    summary.update(fp32_bytes=fp32_path.stat().st_size, int8_bytes=out_path.stat().st_size)
+    return summary
+
+
+def fp32_op_report(proto) -> dict[str, int]:
+    """Counts of the ``FP32_OPS`` node types in a graph."""
+    counts: dict[str, int] = {}
+    for n in proto.graph.node:
+        if n.op_type in FP32_OPS:
+            counts[n.op_type] = counts.get(n.op_type, 0) + 1
+    return counts
+
+
+def quantized_fp32_ops(proto) -> list[str]:
+    """``FP32_OPS`` nodes whose inputs come straight from a DequantizeLinear, or that were
+    replaced by a quantised kernel (should be [])."""
+    dq_out = {o for n in proto.graph.node if n.op_type == "DequantizeLinear" for o in n.output}
+    bad = [f"{n.op_type}:{n.name}" for n in proto.graph.node
+           if n.op_type in FP32_OPS and any(i in dq_out for i in n.input)]
+    bad += [f"{n.op_type}:{n.name}" for n in proto.graph.node if n.op_type.startswith("QLinear")
+            and n.op_type[len("QLinear"):] in FP32_OPS]
+    return bad
