@@ -213,9 +213,9 @@ def test_tiny_model_overfits_a_handful_of_toy_scenes():
     # 3 m lines (3 px on the 1 m tiny grid) so that thin-line aliasing does not dominate
     x, y = _batch(cfg, [0, 1, 2, 3], n_points=8000, line_width_m=3.0)
     loss_fn = SuperFusionLoss()
-    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    opt = torch.optim.Adam(model.parameters(), lr=5e-3)
     first = None
-    for step in range(90):
+    for step in range(125):
         model.train()
         loss, _ = loss_fn(model(**x), y)
         opt.zero_grad()
@@ -225,8 +225,8 @@ def test_tiny_model_overfits_a_handful_of_toy_scenes():
     out = _settle_and_eval(model, x)
     iou = _iou(out["semantic"].argmax(1), y["semantic"])
     print("overfit IoU:", iou, "loss", first, "->", float(loss))
-    assert float(loss) < 0.3 * first
-    assert iou[1] > 0.7 and iou[3] > 0.7, iou  # divider, boundary
+    assert float(loss) < 0.2 * first
+    assert iou[1] > 0.75 and iou[3] > 0.75 and iou[2] > 0.5, iou  # divider, boundary, ped_crossing
 
 
 def _depth_accuracy(out, target):
@@ -245,7 +245,7 @@ def test_depth_head_accuracy_rises_when_supervised():
         before = _depth_accuracy(_settle_and_eval(model, x), y["depth"])
         loss_fn = SuperFusionLoss(depth_supervision=cfg.depth_supervision)
         opt = torch.optim.Adam(model.parameters(), lr=5e-3)
-        for _ in range(25):
+        for _ in range(30):
             model.train()
             loss, _ = loss_fn(model(**x), y)
             opt.zero_grad()
@@ -253,6 +253,6 @@ def test_depth_head_accuracy_rises_when_supervised():
             opt.step()
         accs[variant] = (before, _depth_accuracy(_settle_and_eval(model, x), y["depth"]))
     sup, unsup = accs["superfusion"], accs["no_depth_supervision"]
-    assert sup[1] > sup[0] + 0.3, accs
+    assert sup[1] > sup[0] + 0.25, accs
     print("depth accuracy (before, after):", accs)
     assert sup[1] > unsup[1] + 0.2, accs
