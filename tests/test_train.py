@@ -140,3 +140,15 @@ def test_bn_recalibration_sets_running_stats_to_the_batch_average():
     used = recalibrate_bn(net, [({"x": x}, None, None) for x in xs], 2, torch.device("cpu"))
     assert used == 2 and net.bn.momentum == 0.1
     assert torch.allclose(net.bn.running_mean, (xs[0].mean(0) + xs[1].mean(0)) / 2, atol=1e-5)
+
+
+def test_time_limit_stops_with_a_validated_resumable_checkpoint(simroot, cache_root, tmp_path):
+    cfg = preset("tiny")
+    train, val = _sets(simroot, cache_root, cfg)
+    s = fit(cfg, train, val, tmp_path / "t", TrainConfig(epochs=3, batch_size=2, workers=0, progress=False,
+                                                         time_limit_s=1e-9), make_metrics=_iou, log=lambda m: None)
+    assert s["stopped_at_step"] == 1
+    ck = load_checkpoint(tmp_path / "t" / "checkpoint.pt")
+    assert (ck["epoch"], ck["step"], ck["step_in_epoch"]) == (0, 1, 1)
+    rec = json.loads((tmp_path / "t" / "metrics.jsonl").read_text().splitlines()[-1])
+    assert rec["partial"] and "iou" in rec["val"]
