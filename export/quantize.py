@@ -61,7 +61,7 @@ class FeedReader:
 
     def __init__(self, feeds: list[dict[str, np.ndarray]]):
         if not feeds:
-            raise InputError("calibration feeds", "at least one frame")
+            raise InputError("calibration feeds", "at least one frame", "none")
         self.feeds = feeds
         self._it = iter(feeds)
 
@@ -94,9 +94,10 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, feeds: list[dict[
     # the torch exporter's per-node metadata is large and unused by onnxruntime
     for n in src.graph.node:
         del n.metadata_props[:]
+    reader = FeedReader(feeds)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     try:
-        quantize_static(src, str(out_path), FeedReader(feeds), quant_format=QuantFormat.QDQ,
+        quantize_static(src, str(out_path), reader, quant_format=QuantFormat.QDQ,
                         op_types_to_quantize=list(QUANTIZED_OPS), per_channel=per_channel,
                         activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
                         nodes_to_exclude=exclude, calibrate_method=CalibrationMethod.MinMax,

@@ -1,0 +1,107 @@
+"""`superfusion export` on a tiny checkpoint saved the way training saves one: the ONNX
+file rebuilds the config and carries provenance, the command prints (and enforces) the
+parity line over toy and simulated frames, and int8 writes its report."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from superfusion.cli.export import parity_line, parity_ok, split_tokens
+from superfusion.cli.main import main
+from superfusion.export.metadata import KEYS, export_metadata, git_commit, read_metadata, training_data
+from superfusion.export.model import build_model
+from superfusion.export.train import save_atomic
+from superfusion.runtime.config import ModelConfig, preset
+from superfusion.runtime.engine import Engine
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory, sim_small):
+    """Run the CLI once: tiny checkpoint -> fp32 + int8 ONNX, report JSON, stdout."""
+    tmp = tmp_path_factory.mktemp("export_cli")
+    torch.manual_seed(3)
+    cfg = preset("tiny")
+    model = build_model(cfg).eval()
+    ck = {"model": model.state_dict(), "config": cfg.to_json(), "epoch": 2, "step": 6, "step_in_epoch": 0,
+          "best": 0.12, "train_config": {"epochs": 2, "batch_size": 2, "lr": 0.1, "seed": 0, "workers": 0}}
+    save_atomic(ck, tmp / "best.pt")
+    out = tmp / "m.onnx"
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = main(["export", "--checkpoint", str(tmp / "best.pt"), "--out", str(out), "--quantize", "int8",
+                   "--calib-dataroot", str(sim_small), "--calib-frames", "3", "--eval-frames", "3",
+                   "--sim-parity-frames", "2", "--report", str(tmp / "report.json")])
+    return {"rc": rc, "stdout": buf.getvalue(), "out": out, "cfg": cfg, "model": model,
+            "report": json.loads((tmp / "report.json").read_text())}
+
+
+def test_export_cli_exits_0_and_prints_the_parity_line(exported):
+    assert exported["rc"] == 0, exported["stdout"]
+    text = exported["stdout"]
+    assert "parity torch vs onnxruntime (6 frames, threads 1,2)" in text  # 4 toy + 2 simulated
+    assert "bit-identical repeats: yes" in text and "parity: PASS" in text
+    for name in ("semantic", "embedding", "direction", "depth"):
+        assert f"{name} " in text.split("max abs err")[1]
+    par = exported["report"]["parity"]
+    assert par["pass"] and max(par["max_abs_err"].values()) <= 1e-4 and par["argmax_agreement"] >= 0.999
+    assert sum(n.startswith("sim-") for n in par["frames"]) == 2
+
+
+def test_exported_metadata_rebuilds_config_and_records_provenance(exported):
+    meta = read_metadata(exported["out"])
+    assert ModelConfig.from_metadata(meta) == exported["cfg"]
+    assert set(KEYS) <= set(meta)
+    assert meta["superfusion.version"] == "0.1.0"
+    assert meta["superfusion.git_commit"] == git_commit() != ""
+    td = json.loads(meta["superfusion.training_data"])
+    assert td["epoch"] == 2 and td["step"] == 6 and td["train_config"]["epochs"] == 2
+    assert td["checkpoint"].endswith("best.pt")
+    assert meta["superfusion.exported_at"].endswith("+00:00")
+    eng = Engine(exported["out"])  # the torch-free runtime accepts it as is
+    assert eng.config == exported["cfg"]
+
+
+def test_export_cli_int8_report(exported):
+    text, rep = exported["stdout"], exported["report"]["int8"]
+    assert "int8 vs fp32 on 3 held-out frames" in text and "| change (points) |" in text
+    assert "speedup x" in text
+    assert rep["calibration_frames"] == 3 and rep["frames"] == 3
+    assert set(rep["iou_delta"]["mean"]) == {"0-30", "30-60", "60-90", "all"}
+    assert rep["median_ms_fp32"] > 0 and rep["median_ms_int8"] > 0
+    int8 = Engine(rep["path"])
+    assert int8.config == exported["cfg"] and "superfusion.quantization" in int8.metadata
+    assert int8.metadata["superfusion.git_commit"] == read_metadata(exported["out"])["superfusion.git_commit"]
+
+
+def test_export_cli_refuses_bad_requests(tmp_path, capsys):
+    assert main(["export", "--preset", "tiny", "--out", str(tmp_path / "a.onnx")]) == 1
+    assert "--random-init" in capsys.readouterr().err
+    assert main(["export", "--preset", "tiny", "--random-init", "--out", str(tmp_path / "a.onnx"),
+                 "--quantize", "int8"]) == 1
+    assert "--calib-dataroot" in capsys.readouterr().err
+    assert main(["export", "--checkpoint", str(tmp_path / "none.pt"), "--out", str(tmp_path / "a.onnx")]) == 1
+    assert "checkpoint not found" in capsys.readouterr().err
+    assert not (tmp_path / "a.onnx").exists()
+
+
+def test_parity_verdict_and_line():
+    good = {"max_abs_err": {"semantic": 3e-7, "embedding": 1e-6}, "bit_identical": True, "argmax_agreement": 1.0}
+    assert parity_ok(good, 1e-4)
+    assert not parity_ok({**good, "bit_identical": False}, 1e-4)
+    assert not parity_ok({**good, "argmax_agreement": 0.998}, 1e-4)
+    assert not parity_ok({**good, "max_abs_err": {"semantic": 2e-4}}, 1e-4)
+    line = parity_line(good, (1, 2), 5)
+    assert "semantic 3.00e-07" in line and "100.000 %" in line and "threads 1,2" in line
+
+
+def test_metadata_helpers_without_checkpoint():
+    assert training_data(None) == "none (random weights)"
+    meta = export_metadata(None, extra={"superfusion.note": 1})
+    assert meta["superfusion.note"] == "1" and meta["superfusion.training_data"].startswith("none")
+    assert git_commit("/") == "unknown"
+    assert split_tokens(list("abcdef"), 4, 10) == (list("abcd"), list("ef"))
+    assert split_tokens(list("ab"), 4, 10) == (list("ab"), [])

@@ -1,0 +1,92 @@
+"""int8 static QDQ quantisation of the exported tiny model: it loads in the engine with its
+config, the pooling / warp / geometry nodes stay fp32, and its outputs track fp32.
+
+Why "tracks fp32" is checked by correlation and argmax agreement and not by a tolerance:
+int8 rounds every quantised activation to 1/255 of its calibrated range, so the logits
+move by ~1 % of their range by design; on random weights (no trained checkpoint in
+the test) the meaningful claim is that they are the same function up to that rounding
+(measured: correlation 0.99999, argmax agreement 100 % on these frames)."""
+import json
+
+import numpy as np
+import onnx
+import pytest
+
+from superfusion.datasets.nuscenes import NuScenesReader
+from superfusion.export.quantize import (FP32_OPS, QUANT_KEY, fp32_nodes, fp32_op_report, quantize_int8,
+                                         quantized_fp32_ops, engine_feeds)
+from superfusion.runtime.engine import Engine
+from superfusion.runtime.errors import InputError
+
+
+@pytest.fixture(scope="module")
+def int8_model(tiny_onnx, sim_small, tmp_path_factory):
+    _, path = tiny_onnx
+    eng = Engine(path, threads=2)
+    reader = NuScenesReader(sim_small, "v1.0-mini")
+    tokens = reader.sample_tokens()
+    frames = [reader.frame(t, sweeps=eng.sweeps) for t in tokens]
+    out = tmp_path_factory.mktemp("int8") / "tiny.int8.onnx"
+    summary = quantize_int8(path, out, engine_feeds(eng, frames[:3]))
+    return {"fp32": eng, "path": out, "summary": summary, "held_out": frames[3:]}
+
+
+def test_int8_loads_in_the_engine_with_the_fp32_metadata(int8_model, tiny_onnx):
+    eng8 = Engine(int8_model["path"], threads=2)
+    fp32 = int8_model["fp32"]
+    assert eng8.config == fp32.config
+    for k, v in fp32.metadata.items():
+        assert eng8.metadata[k] == v
+    q = json.loads(eng8.metadata[QUANT_KEY])
+    assert q["activation_type"] == q["weight_type"] == "int8" and q["per_channel"] and q["format"] == "QDQ"
+    assert q["calibration_frames"] == 3
+    assert int8_model["summary"]["int8_bytes"] < 0.5 * int8_model["summary"]["fp32_bytes"]
+
+
+def test_pooling_warp_and_geometry_stay_fp32(int8_model, tiny_onnx):
+    src = onnx.load(str(tiny_onnx[1]))
+    q = onnx.load(str(int8_model["path"]))
+    ops = {n.op_type for n in q.graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} <= ops
+    assert not any(o.startswith("QLinear") or o == "ConvInteger" for o in ops)  # QDQ, not operator format
+    # the same pooling / warp nodes as fp32, none fed by a DequantizeLinear
+    assert fp32_op_report(q) == fp32_op_report(src)
+    assert {"CumSum", "Gather", "GridSample"} <= set(fp32_op_report(q))
+    assert quantized_fp32_ops(q) == []
+    # the alignment flow (GridSample's offsets) and the PointNet keep fp32 weights
+    kept = set(fp32_nodes(src))
+    assert len(kept) >= 3
+    dq_out = {o for n in q.graph.node if n.op_type == "DequantizeLinear" for o in n.output}
+    by_name = {n.name: n for n in q.graph.node}
+    for name in kept:
+        assert not any(i in dq_out for i in by_name[name].input), f"{name} was quantised"
+    conv_q = [n for n in q.graph.node if n.op_type == "Conv" and n.input[1] in dq_out]
+    assert len(conv_q) >= 0.9 * (sum(n.op_type == "Conv" for n in src.graph.node) - len(kept))
+    # integer inputs are untouched
+    assert [(i.name, i.type.tensor_type.elem_type) for i in q.graph.input] == \
+        [(i.name, i.type.tensor_type.elem_type) for i in src.graph.input]
+
+
+def test_int8_outputs_track_fp32_on_held_out_frames(int8_model):
+    fp32 = int8_model["fp32"]
+    e1, e2 = Engine(int8_model["path"], threads=1), Engine(int8_model["path"], threads=2)
+    H, W = fp32.config.bev_shape
+    frames = int8_model["held_out"]
+    empty = frames[0].__class__(frames[0].image, np.zeros((0, 5), np.float32), frames[0].calibration,
+                                points_frame="ego")
+    for f in frames + [empty]:
+        feed = fp32.prepare(f)
+        a, b, c = fp32.run(feed), e1.run(feed), e2.run(feed)
+        assert b["semantic"].shape == (1, 4, H, W) and b["direction"].shape == (1, 37, H, W)
+        for k in a:
+            assert np.isfinite(b[k]).all()
+            assert np.array_equal(b[k], c[k]), f"int8 {k}: 1 and 2 threads differ"
+            r = np.corrcoef(a[k].ravel(), b[k].ravel())[0, 1]
+            assert r > 0.99, f"{k}: correlation with fp32 {r:.4f}"
+        assert (a["semantic"].argmax(1) == b["semantic"].argmax(1)).mean() > 0.95
+
+
+def test_quantize_needs_calibration_frames(tiny_onnx, tmp_path):
+    with pytest.raises(InputError, match="calibration feeds"):
+        quantize_int8(tiny_onnx[1], tmp_path / "x.onnx", [])
+    assert set(FP32_OPS) >= {"ScatterND", "GridSample", "CumSum"}
