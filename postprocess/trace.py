@@ -92,7 +92,7 @@ def _tree_path_mask(pred: np.ndarray, ends: np.ndarray) -> np.ndarray:
 
 
 def skeleton_chains(graph, group: np.ndarray, min_chain_px: float = 4.0, cover_px: float = 3.0,
-                    max_rounds: int = 3) -> list[tuple[int, np.ndarray]]:
+                    max_rounds: int = 2) -> list[tuple[int, np.ndarray]]:
     """Ordered chains of ridge pixels, per ``group`` (instance) id.
 
     graph: (N, N) sparse ridge graph (``pixel_graph``) whose edges join only pixels of
@@ -104,7 +104,8 @@ def skeleton_chains(graph, group: np.ndarray, min_chain_px: float = 4.0, cover_p
     Per round, three multi-source Dijkstra calls (first pixel -> e0, e0 -> e1 with the
     shortest-path tree, and the distance to the traced paths) and pointer doubling on
     the tree pick every piece's path; nodes within ``cover_px`` of it (spurs) are done,
-    the rest (a ring's other half, a long branch) is traced in the next round.
+    the rest (a ring's other half, a long branch) is traced in the next round (two
+    rounds by default: a third found nothing new on the simulator's maps).
     """
     group = np.asarray(group, np.int64)
     out: list[tuple[int, np.ndarray]] = []
@@ -131,6 +132,8 @@ def skeleton_chains(graph, group: np.ndarray, min_chain_px: float = 4.0, cover_p
         for c in good:
             nodes = order[starts[c]:starts[c + 1]]
             out.append((int(group[alive[nodes[0]]]), alive[nodes]))
+        if rnd == max_rounds - 1:
+            break
         near = dijkstra(g, indices=np.flatnonzero(on), min_only=True, limit=cover_px)
         covered = np.isfinite(near) | (group[alive] < 0)
         alive = alive[~covered]
