@@ -32,6 +32,7 @@ from .sim_world import generate_world
 
 SAMPLE_DT = 0.5  # s between key frames (2 Hz)
 WEATHERS = ("clear", "overcast", "dusk")
+WEATHER_P = (0.5, 0.3, 0.2)  # how often "random" picks each (mostly daylight, as nuScenes)
 CAMERA_LAG_S = 0.008  # camera key frame fires this long after the LiDAR key frame
 _T0_US = 1532402927647951  # first timestamp (microseconds)
 
@@ -180,7 +181,7 @@ def _render_scene(job: _SceneJob, bar=None) -> dict:
     rng = np.random.default_rng(job.seed + 1)
     ground = GroundMap(world, res=0.1)
     tex = TextureMap(world, np.random.default_rng(job.seed + 3))  # own stream: texture changes leave the rest
-    look = make_look(str(rng.choice(WEATHERS)) if job.weather == "random" else job.weather, rng)
+    look = make_look(str(rng.choice(WEATHERS, p=WEATHER_P)) if job.weather == "random" else job.weather, rng)
     t_world = time.perf_counter() - t0
     t_lidar = t_cam = 0.0
     tables = Tables(version)
