@@ -132,13 +132,6 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
     prob = np.exp(logit)
     prob /= prob.sum(axis=0, keepdims=True)
     p_cls = prob[cls, np.arange(len(cls))]
-    if direction is not None and len(rr):
-        d = direction[:, rr, cc]
-        bins = np.argmax(d[1:], axis=0) + 1
-        bins[d[0] >= d[1:].max(axis=0)] = 0
-    else:
-        bins = np.zeros(len(rr), np.int64)
-
     # 3: instances per class: DBSCAN on a strided sample of the class's ridge pixels,
     # labels spread along the ridge graph
     inst = cluster_ridge(embedding[:, rr, cc].T, cls, graph, big, p["eps"],
@@ -158,15 +151,24 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
     close_px = 2.0 * max(1.5, p["cover_m"] / r) + 2.0
     # thinning leaves a line about half its width (less the centre pixel) short at each end
     ext_px = (max(0.0, p["close_m"] - r) / 2 if p["extend_m"] is None else p["extend_m"]) / r
-    # direction head as doubled angles (a line's axis has no sign)
+    order = sorted(range(len(chains)), key=lambda i: chains[i][0])  # by instance, stable
+    ordered = [chains[i][1] for i in order]
+    # the direction head is read only where it is used: the first / last k_tan pixels of
+    # every chain; as doubled angles (a line's axis has no sign); 0 = background
+    bins = np.zeros(len(rr), np.int64)
+    if direction is not None and ordered:
+        idx = np.unique(np.concatenate([c[:k_tan] for c in ordered] + [c[-k_tan:] for c in ordered]))
+        d = direction[:, rr[idx], cc[idx]]
+        b = np.argmax(d[1:], axis=0) + 1
+        b[d[0] >= d[1:].max(axis=0)] = 0
+        bins[idx] = b
     ang2 = np.radians((bins - 1) * 20.0)
     cos2, sin2, dvalid = np.cos(ang2), np.sin(ang2), bins > 0
     line_nodes: list[np.ndarray] = []
     line_cls: list[int] = []
     line_inst: list[int] = []
     uv_all = np.stack([cc, rr], axis=1).astype(np.float64)
-    order = sorted(range(len(chains)), key=lambda i: chains[i][0])  # by instance, stable
-    axes_all = end_axes(cos2, sin2, dvalid, [chains[i][1] for i in order], k_tan)
+    axes_all = end_axes(cos2, sin2, dvalid, ordered, k_tan)
     j = 0
     for g in sorted(by_inst):
         node_lists = by_inst[g]
