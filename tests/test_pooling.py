@@ -57,6 +57,20 @@ def test_frustum_index_is_sorted_and_covers_each_cell_once():
     assert np.array_equal(fi.feature_index, fi.depth_index % hw)
 
 
+def test_frustum_points_project_back_to_their_pixel_and_depth():
+    from superfusion.runtime.preprocess import project_to_image
+
+    cfg = preset("tiny")
+    K, T = toy_camera(cfg, np.random.default_rng(5))
+    pts = frustum_points_ego(K, T, cfg)  # (D, h_f, w_f, 3)
+    s = cfg.feature_stride
+    uv, depth = project_to_image(pts.reshape(-1, 3), K, T)
+    D, (hf, wf) = cfg.n_depth_bins, cfg.feature_size
+    k, v, u = np.unravel_index(np.arange(D * hf * wf), (D, hf, wf))
+    assert np.allclose(uv[:, 0], u * s + (s - 1) / 2) and np.allclose(uv[:, 1], v * s + (s - 1) / 2)
+    assert np.allclose(depth, cfg.depth_min + (k + 0.5) * cfg.depth_step)  # bin centres, metres
+
+
 def test_frustum_rejects_singular_intrinsics_and_caches():
     cfg = preset("tiny")
     K, T = toy_camera(cfg)
