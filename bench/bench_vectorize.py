@@ -88,6 +88,9 @@ def bench(resolution: float, repeats: int, sims: dict) -> dict:
         "median_ms": float(np.median(all_ms)),
         "p95_ms": float(np.percentile(all_ms, 95)),
         "min_ms": float(np.min(all_ms)),
+        # each frame's fastest run is the one least disturbed by other processes: their
+        # median estimates the time on a quiet core
+        "median_of_frame_min_ms": float(np.median([v["min_ms"] for v in per_frame.values()])),
         "cpu_median_ms": float(np.median(all_cpu)),
         "cpu_p95_ms": float(np.percentile(all_cpu, 95)),
         "typical_frame": per_frame.get("busy/noisy"),
@@ -122,6 +125,7 @@ def main() -> None:
         b = res[r]
         t = b["typical_frame"]
         print(f"{b['grid']}: median {b['median_ms']:.2f} ms, p95 {b['p95_ms']:.2f} ms, min {b['min_ms']:.2f} ms, "
+              f"median of per-frame minima {b['median_of_frame_min_ms']:.2f} ms, "
               f"CPU median {b['cpu_median_ms']:.2f} ms; typical (busy/noisy) median {t['median_ms']:.2f} ms "
               f"p95 {t['p95_ms']:.2f} ms; simulator frames {b['sim_frames']}; "
               f"stages {({k: round(v, 2) for k, v in b['stage_median_ms'].items()})}")
