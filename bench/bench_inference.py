@@ -148,14 +148,18 @@ def stats(ms: list[float]) -> dict:
 
 
 def markdown(rows: list[dict]) -> str:
-    lines = ["| threads | torch eager ms (p95) | ORT fp32 ms (p95) | ORT int8 ms (p95) | fp32 vs torch | "
-             "int8 vs fp32 | fp32 % of peak |", "|---:|---:|---:|---:|---:|---:|---:|"]
+    u8 = "ort_u8s8" in rows[0]
+    lines = ["| threads | torch eager ms (p95) | ORT fp32 ms (p95) | ORT int8 S8S8 ms (p95) | fp32 vs torch | "
+             "int8 vs fp32 | fp32 % of peak |" + (" ORT U8S8 ms (p95) | U8S8 vs fp32 |" if u8 else ""),
+             "|---:|---:|---:|---:|---:|---:|---:|" + ("---:|---:|" if u8 else "")]
     for r in rows:
         t, f, q = r["torch_eager"], r["ort_fp32"], r["ort_int8"]
         lines.append(f"| {r['threads']} | {t['median_ms']:.1f} ({t['p95_ms']:.1f}) | {f['median_ms']:.1f} "
                      f"({f['p95_ms']:.1f}) | {q['median_ms']:.1f} ({q['p95_ms']:.1f}) | "
                      f"x{r['speedup_fp32_vs_torch']:.2f} | x{r['speedup_int8_vs_fp32']:.2f} | "
-                     f"{r['fp32_fraction_of_peak'] * 100:.1f} % |")
+                     f"{r['fp32_fraction_of_peak'] * 100:.1f} % |"
+                     + (f" {r['ort_u8s8']['median_ms']:.1f} ({r['ort_u8s8']['p95_ms']:.1f}) | "
+                        f"x{r['speedup_u8s8_vs_fp32']:.2f} |" if u8 else ""))
     return "\n".join(lines)
 
 
@@ -198,6 +202,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=6, help="benchmark frames (after the calibration ones)")
     ap.add_argument("--repeats", type=int, default=4, help="passes over the benchmark frames")
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--u8s8", action="store_true", help="also time a U8S8 (uint8 activations) int8 model")
     ap.add_argument("--paper", action="store_true", help="also export the paper preset and time it")
     ap.add_argument("--paper-runs", type=int, default=2)
     ap.add_argument("--work", default=None, help="folder for the ONNX files (default: a temp dir)")
@@ -245,6 +250,10 @@ def main(argv=None) -> int:
     prep = lambda toks: [e0.prepare(reader.frame(t, sweeps=e0.sweeps)) for t in toks]  # noqa: E731
     print(f"quantising on {len(cal_tok)} frames -> {int8}", file=sys.stderr)
     qsum = quantize_int8(fp32, int8, prep(cal_tok))
+    u8 = None
+    if args.u8s8:
+        u8 = work / f"{cfg.preset}.u8s8.onnx"
+        quantize_int8(fp32, u8, prep(cal_tok), activations="uint8")
     feeds = prep(bench_tok)
     tfeeds = [{k: torch.from_numpy(v) for k, v in f.items()} for f in feeds]
 
@@ -268,31 +277,30 @@ def main(argv=None) -> int:
     rows = []
     for t in args.threads:
         torch.set_num_threads(t)
-        s32, s8 = Engine(fp32, threads=t), Engine(int8, threads=t)
-        for f, tf in zip(feeds[:1], tfeeds[:1]):  # warm-up
-            with torch.no_grad():
-                model(**tf)
-            s32.run(f)
-            s8.run(f)
-        ms = {"torch_eager": [], "ort_fp32": [], "ort_int8": []}
-        for _ in range(args.repeats):
+        sess = {"ort_fp32": Engine(fp32, threads=t), "ort_int8": Engine(int8, threads=t)}
+        if u8 is not None:
+            sess["ort_u8s8"] = Engine(u8, threads=t)
+        ms = {"torch_eager": [], **{k: [] for k in sess}}
+        for rep in range(args.repeats + 1):  # the first pass warms up, not recorded
             for f, tf in zip(feeds, tfeeds):
                 t0 = time.perf_counter()
                 with torch.no_grad():
                     model(**tf)
-                t1 = time.perf_counter()
-                s32.run(f)
-                t2 = time.perf_counter()
-                s8.run(f)
-                t3 = time.perf_counter()
-                ms["torch_eager"].append((t1 - t0) * 1e3)
-                ms["ort_fp32"].append((t2 - t1) * 1e3)
-                ms["ort_int8"].append((t3 - t2) * 1e3)
+                lap = {"torch_eager": time.perf_counter() - t0}
+                for k, e in sess.items():
+                    t1 = time.perf_counter()
+                    e.run(f)
+                    lap[k] = time.perf_counter() - t1
+                if rep > 0:
+                    for k, v in lap.items():
+                        ms[k].append(v * 1e3)
         row = {"threads": t, **{k: stats(v) for k, v in ms.items()}}
         peak = cpu_peak(t)
         row["speedup_fp32_vs_torch"] = row["torch_eager"]["median_ms"] / row["ort_fp32"]["median_ms"]
         row["speedup_int8_vs_fp32"] = row["ort_fp32"]["median_ms"] / row["ort_int8"]["median_ms"]
         row["speedup_int8_vs_torch"] = row["torch_eager"]["median_ms"] / row["ort_int8"]["median_ms"]
+        if "ort_u8s8" in row:
+            row["speedup_u8s8_vs_fp32"] = row["ort_fp32"]["median_ms"] / row["ort_u8s8"]["median_ms"]
         for k, name in (("torch_eager", "torch"), ("ort_fp32", "fp32"), ("ort_int8", "int8")):
             # int8: the same FLOPs over the FP32 peak (an "effective" fraction)
             row[f"{name}_fraction_of_peak"] = fl["flops"] / (row[k]["median_ms"] * 1e-3) / (peak["peak_gflops"] * 1e9)
@@ -317,6 +325,14 @@ def main(argv=None) -> int:
                   wall_s=time.perf_counter() - t_start)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    if "paper" not in result and out.is_file():  # keep an earlier run's (slow) paper measurement
+        try:
+            old = json.loads(out.read_text())
+        except (OSError, json.JSONDecodeError):
+            old = {}
+        if "paper" in old:
+            result["paper"] = {**old["paper"], "measured_in_an_earlier_run": True,
+                               "load_avg_of_that_run": old.get("load_avg_after")}
     out.write_text(json.dumps(result, indent=2, default=lambda x: None if isinstance(x, float) else str(x)))
     gf = fl["flops"] / 1e9
     print(f"\n{cfg.preset}, {result['weights']}, {len(feeds)} frames x {args.repeats} passes; "

@@ -45,6 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output .onnx path")
     p.add_argument("--quantize", choices=("none", "int8"), default="none",
                    help="int8: also write <out stem>.int8.onnx (static QDQ S8S8, needs --calib-dataroot)")
+    p.add_argument("--int8-activations", choices=("int8", "uint8"), default="int8",
+                   help="activation type of the int8 model: int8 (S8S8) or uint8 (U8S8, faster on VNNI CPUs)")
     p.add_argument("--calib-dataroot", default=None, help="nuScenes-format (e.g. simulated) dataset for "
                    "calibration, simulated-frame parity and the int8 IoU report")
     p.add_argument("--calib-version", default="v1.0-mini")
@@ -241,7 +243,7 @@ def run(args) -> int:
             held, note = cal, " (no held-out frames left: evaluated on the calibration frames)"
         int8_path = out.with_name(out.stem + ".int8.onnx")
         engine = Engine(out, threads=args.threads)
-        summary = quantize_int8(out, int8_path, sim_feeds(engine, reader, cal))
+        summary = quantize_int8(out, int8_path, sim_feeds(engine, reader, cal), activations=args.int8_activations)
         print(f"int8 -> {int8_path} ({summary['int8_bytes'] / 2 ** 20:.1f} MiB, fp32 "
               f"{summary['fp32_bytes'] / 2 ** 20:.1f} MiB); quantised {summary['quantizable_nodes'] - summary['fp32_kept_nodes']}"
               f" of {summary['quantizable_nodes']} Conv/MatMul/Gemm; fp32 ops {summary['fp32_ops']}; "

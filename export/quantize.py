@@ -1,4 +1,4 @@
-"""Static int8 quantisation (QDQ, S8S8, per-channel weights) of an exported model.
+"""Static int8 quantisation (QDQ, S8S8 by default, per-channel weights) of an exported model.
 
 What is quantised: ``Conv``, ``MatMul`` and ``Gemm`` nodes (``QUANTIZED_OPS``) - the
 convolutional trunks, the BEV prediction module with its attention, the decoder and
@@ -78,8 +78,12 @@ def engine_feeds(engine, frames) -> list[dict[str, np.ndarray]]:
 
 
 def quantize_int8(fp32_path: str | Path, out_path: str | Path, feeds: list[dict[str, np.ndarray]],
-                  per_channel: bool = True, scopes: Iterable[str] = FP32_SCOPES) -> dict:
-    """Write the S8S8 QDQ model of ``fp32_path`` to ``out_path``, calibrated on ``feeds``.
+                  per_channel: bool = True, scopes: Iterable[str] = FP32_SCOPES, activations: str = "int8") -> dict:
+    """Write the QDQ model of ``fp32_path`` to ``out_path``, calibrated on ``feeds``.
+
+    ``activations``: "int8" (S8S8, the default) or "uint8" (U8S8: on this repo's
+    AVX-512-VNNI CPU with onnxruntime 1.32 measured faster, see bench/README.md);
+    weights are always signed int8, symmetric, per output channel with ``per_channel``.
 
     Returns a summary: the number of quantised / fp32-kept nodes, the op counts that
     stayed fp32, the calibration frame count and the file sizes in bytes."""
@@ -94,18 +98,20 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, feeds: list[dict[
     # the torch exporter's per-node metadata is large and unused by onnxruntime
     for n in src.graph.node:
         del n.metadata_props[:]
+    if activations not in ("int8", "uint8"):
+        raise InputError("activations", "'int8' or 'uint8'", repr(activations))
     reader = FeedReader(feeds)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     try:
         quantize_static(src, str(out_path), reader, quant_format=QuantFormat.QDQ,
                         op_types_to_quantize=list(QUANTIZED_OPS), per_channel=per_channel,
-                        activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
+                        activation_type=QuantType.QInt8 if activations == "int8" else QuantType.QUInt8, weight_type=QuantType.QInt8,
                         nodes_to_exclude=exclude, calibrate_method=CalibrationMethod.MinMax,
                         extra_options={"ActivationSymmetric": False, "WeightSymmetric": True})
     except Exception as e:  # noqa: BLE001 - report which model failed and why
         raise ModelError(f"int8 quantisation of {str(fp32_path)!r} failed: {e}") from None
     q = onnx.load(str(out_path))
-    summary = {"format": "QDQ", "activation_type": "int8", "weight_type": "int8", "per_channel": per_channel,
+    summary = {"format": "QDQ", "activation_type": activations, "weight_type": "int8", "per_channel": per_channel,
                "calibration": "MinMax", "calibration_frames": len(feeds), "quantized_ops": list(QUANTIZED_OPS),
                "fp32_scopes": list(scopes), "quantizable_nodes": n_candidates, "fp32_kept_nodes": len(exclude),
                "fp32_ops": fp32_op_report(q)}

@@ -89,4 +89,6 @@ def test_int8_outputs_track_fp32_on_held_out_frames(int8_model):
 def test_quantize_needs_calibration_frames(tiny_onnx, tmp_path):
     with pytest.raises(InputError, match="calibration feeds"):
         quantize_int8(tiny_onnx[1], tmp_path / "x.onnx", [])
+    with pytest.raises(InputError, match="activations"):
+        quantize_int8(tiny_onnx[1], tmp_path / "x.onnx", [{}], activations="fp8")
     assert set(FP32_OPS) >= {"ScatterND", "GridSample", "CumSum"}
