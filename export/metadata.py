@@ -58,7 +58,9 @@ def training_data(checkpoint: dict | None, path: str | Path | None = None) -> st
     """A JSON string describing a checkpoint's training (or "none (random weights)").
 
     Records the checkpoint path, the fields of ``_CHECKPOINT_FIELDS`` it has, the
-    training settings (``train_config``) and any ``training_data`` dict it carries."""
+    training settings (``train_config``), any ``training_data`` dict it carries and the
+    model config's ``extra`` (where ``superfusion train`` puts dataroot, version and
+    sample counts)."""
     if checkpoint is None:
         return "none (random weights)"
     rec: dict = {}
@@ -69,6 +71,12 @@ def training_data(checkpoint: dict | None, path: str | Path | None = None) -> st
             rec[k] = checkpoint[k]
     if isinstance(checkpoint.get("training_data"), dict):
         rec.update(checkpoint["training_data"])
+    try:  # `superfusion train` records the dataset in the model config's ``extra``
+        extra = json.loads(checkpoint.get("config", "{}")).get("extra", {})
+    except (TypeError, ValueError, AttributeError):
+        extra = {}
+    if isinstance(extra, dict):
+        rec.update(extra)
     tc = checkpoint.get("train_config")
     if isinstance(tc, dict):
         keep = ("epochs", "batch_size", "lr", "schedule", "seed", "max_steps", "augment")

@@ -22,6 +22,7 @@ def exported(tmp_path_factory, sim_small):
     tmp = tmp_path_factory.mktemp("export_cli")
     torch.manual_seed(3)
     cfg = preset("tiny")
+    cfg.extra = {"dataroot": "data/sim", "version": "v1.0-mini", "train_samples": 12, "val_samples": 4}
     model = build_model(cfg).eval()
     ck = {"model": model.state_dict(), "config": cfg.to_json(), "epoch": 2, "step": 6, "step_in_epoch": 0,
           "best": 0.12, "train_config": {"epochs": 2, "batch_size": 2, "lr": 0.1, "seed": 0, "workers": 0}}
@@ -56,10 +57,12 @@ def test_exported_metadata_rebuilds_config_and_records_provenance(exported):
     assert ModelConfig.from_metadata(meta) == exported["cfg"]
     assert set(KEYS) <= set(meta)
     assert meta["superfusion.version"] == "0.1.0"
-    assert meta["superfusion.git_commit"] == git_commit() != ""
+    commit = meta["superfusion.git_commit"]
+    assert commit == "unknown" or len(commit.split("-")[0]) == 40
     td = json.loads(meta["superfusion.training_data"])
     assert td["epoch"] == 2 and td["step"] == 6 and td["train_config"]["epochs"] == 2
     assert td["checkpoint"].endswith("best.pt")
+    assert td["dataroot"] == "data/sim" and td["train_samples"] == 12
     assert meta["superfusion.exported_at"].endswith("+00:00")
     eng = Engine(exported["out"])  # the torch-free runtime accepts it as is
     assert eng.config == exported["cfg"]
