@@ -51,6 +51,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "calibration, simulated-frame parity and the int8 IoU report")
     p.add_argument("--calib-version", default="v1.0-mini")
     p.add_argument("--calib-frames", type=int, default=8, help="frames to calibrate int8 on")
+    p.add_argument("--calib-scenes", nargs="+", default=None, help="scenes to take calibration frames from "
+                   "(default: all, in order)")
+    p.add_argument("--eval-scenes", nargs="+", default=None, help="held-out scenes for the int8 report "
+                   "(default: the frames after the calibration ones)")
     p.add_argument("--eval-frames", type=int, default=16, help="held-out frames for the int8 IoU / speed report")
     p.add_argument("--sim-parity-frames", type=int, default=3, help="simulated frames in the parity check")
     p.add_argument("--threads", type=int, default=2, help="parity at 1 and this many intra-op threads; int8 timing")
@@ -237,7 +241,14 @@ def run(args) -> int:
     if args.quantize == "int8":
         from superfusion.export.quantize import quantize_int8
 
-        cal, held = split_tokens(tokens, args.calib_frames, args.eval_frames)
+        cal_pool = reader.sample_tokens(scenes=args.calib_scenes) if args.calib_scenes else tokens
+        if args.calib_scenes:  # spread the calibration frames over the scenes
+            step = max(1, len(cal_pool) // max(1, args.calib_frames))
+            cal_pool = cal_pool[::step]
+        cal, held = split_tokens(cal_pool, args.calib_frames, args.eval_frames)
+        if args.eval_scenes:
+            held = reader.sample_tokens(scenes=args.eval_scenes)
+            held = held[::max(1, len(held) // max(1, args.eval_frames))][:args.eval_frames]
         note = ""
         if not held:
             held, note = cal, " (no held-out frames left: evaluated on the calibration frames)"
@@ -247,7 +258,7 @@ def run(args) -> int:
         print(f"int8 -> {int8_path} ({summary['int8_bytes'] / 2 ** 20:.1f} MiB, fp32 "
               f"{summary['fp32_bytes'] / 2 ** 20:.1f} MiB); quantised {summary['quantizable_nodes'] - summary['fp32_kept_nodes']}"
               f" of {summary['quantizable_nodes']} Conv/MatMul/Gemm; fp32 ops {summary['fp32_ops']}; "
-              f"calibrated on {len(cal)} frames")
+              f"{args.int8_activations} activations, calibrated on {len(cal)} frames")
         cmp = compare_int8(out, int8_path, reader, held, threads=args.threads)
         print(f"int8 vs fp32 on {len(held)} held-out frames{note}:")
         print(iou_table(cmp))
