@@ -195,6 +195,20 @@ def _json_safe(x):
     return x
 
 
+def _drop_stale_external_data(path: Path) -> None:
+    """torch's exporter writes weights to ``<out>.data``; ``export_onnx`` re-saves the
+    model self-contained, so that file is a stale copy (291 MiB for `paper`): delete it
+    when the saved graph references no external data."""
+    import onnx
+    from onnx.external_data_helper import uses_external_data
+
+    side = path.with_name(path.name + ".data")
+    if side.is_file():
+        proto = onnx.load(str(path), load_external_data=False)
+        if not any(uses_external_data(t) for t in proto.graph.initializer):
+            side.unlink()
+
+
 def run(args) -> int:
     from superfusion.export.metadata import export_metadata
     from superfusion.export.onnx_export import export_onnx, parity
@@ -211,6 +225,7 @@ def run(args) -> int:
     cfg = model.cfg
     t0 = time.perf_counter()
     export_onnx(model, out, metadata=export_metadata(ck, args.checkpoint))
+    _drop_stale_external_data(out)
     size = out.stat().st_size
     print(f"exported {cfg.preset}/{cfg.variant} -> {out} ({size / 2 ** 20:.1f} MiB, "
           f"{time.perf_counter() - t0:.0f} s); onnx.checker passed; no reducing scatter")

@@ -64,6 +64,7 @@ def test_exported_metadata_rebuilds_config_and_records_provenance(exported):
     assert td["checkpoint"].endswith("best.pt")
     assert td["dataroot"] == "data/sim" and td["train_samples"] == 12
     assert meta["superfusion.exported_at"].endswith("+00:00")
+    assert not exported["out"].with_name("m.onnx.data").exists()  # one self-contained file
     eng = Engine(exported["out"])  # the torch-free runtime accepts it as is
     assert eng.config == exported["cfg"]
 
