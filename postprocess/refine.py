@@ -53,18 +53,19 @@ def recentre(uv: np.ndarray, starts: np.ndarray, label_image: np.ndarray, cls: n
     H, W = label_image.shape
     n = normals(uv, starts, span)
     across_v = np.abs(n[:, 1]) >= np.abs(n[:, 0])  # normal mostly along v: sample the column
-    u = np.rint(uv[:, 0]).astype(np.int64)
-    v = np.rint(uv[:, 1]).astype(np.int64)
+    u = np.rint(uv[:, 0]).astype(np.int32)
+    v = np.rint(uv[:, 1]).astype(np.int32)
     R = int(radius_px)
-    s = np.arange(-R, R + 1)
-    pos = np.where(across_v, v, u)[:, None] + s[None, :]  # (N, S) coordinate along the axis
-    lim = np.where(across_v, H, W)[:, None]
-    inside = (pos >= 0) & (pos < lim)
+    s = np.arange(-R, R + 1, dtype=np.int32)
+    base = np.where(across_v, v, u)
+    lim = np.where(across_v, H, W).astype(np.int32)
+    pos = base[:, None] + s[None, :]  # (N, S) coordinate along the sampled axis
+    inside = (pos >= 0) & (pos < lim[:, None])
     inside &= inside[:, ::-1]
-    pos = np.clip(pos, 0, lim - 1)
-    rows = np.where(across_v[:, None], pos, v[:, None])
-    cols = np.where(across_v[:, None], u[:, None], pos)
-    w = (label_image[rows, cols] == np.asarray(cls)[:, None]) & inside
+    np.clip(pos, 0, lim[:, None] - 1, out=pos)
+    # flat index into the label image: along a column (step W) or along a row (step 1)
+    flat = np.where(across_v[:, None], pos * W + u[:, None], v[:, None] * W + pos)
+    w = (label_image.reshape(-1)[flat] == np.asarray(cls, np.uint8)[:, None]) & inside
     cnt = w.sum(axis=1)
     off = np.where(cnt > 0, (w * s[None, :]).sum(axis=1) / np.maximum(cnt, 1), 0.0)
     out = uv.astype(np.float64).copy()

@@ -186,7 +186,9 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
         nodes = np.concatenate(line_nodes)
         starts = np.concatenate([[0], np.cumsum([len(n) for n in line_nodes])])
         uv = uv_all[nodes]
-        uv = recentre(uv, starts, masks, cls[nodes], max(1, int(round(p["close_m"] / r))))
+        # a window of half the line width plus one cell each side holds the whole run
+        # even when the ridge is a cell off centre
+        uv = recentre(uv, starts, masks, cls[nodes], odd_kernel(p["close_m"] / r) // 2 + 1)
         uv = smooth_lines(uv, starts, odd_kernel(p["smooth_m"] / r))
         conf = np.add.reduceat(p_cls[nodes], starts[:-1]) / np.diff(starts)
         xy_all = grid.pixel_to_ego(uv)  # metres from here on
