@@ -20,6 +20,9 @@ def settings_from_env() -> Settings:
 
 def app_from_env():
     """uvicorn factory: ``uvicorn --factory superfusion.service.main:app_from_env``."""
+    import cv2
+
+    cv2.setNumThreads(1)  # requests run side by side; each vectorises on one core
     settings = settings_from_env()
     holder = {}
 
