@@ -25,7 +25,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache-dir", default=None, help="per-sample cache (default: <out>/cache)")
     p.add_argument("--epochs", type=int, default=10)
     p.add_argument("--batch-size", type=int, default=4)
-    p.add_argument("--lr", type=float, default=0.1, help="SGD learning rate (paper 0.1)")
+    p.add_argument("--optimizer", default="sgd", choices=("sgd", "adam"), help="SGD as the paper, or Adam")
+    p.add_argument("--lr", type=float, default=0.1, help="learning rate (paper: SGD 0.1)")
+    p.add_argument("--seg-loss", default="ce", choices=("ce", "bce"),
+                   help="segmentation loss: softmax CE (paper) or BCE with pos_weight 2.13 (public code)")
     p.add_argument("--momentum", type=float, default=0.9)
     p.add_argument("--weight-decay", type=float, default=1e-7)
     p.add_argument("--grad-clip", type=float, default=5.0, help="max gradient norm")
@@ -67,6 +70,7 @@ def run(args) -> int:
     from superfusion.datasets.nuscenes import NuScenesReader
     from superfusion.evaluation.iou import IoUAccumulator
     from superfusion.export.augment import AugmentConfig
+    from superfusion.export.losses import LossConfig
     from superfusion.export.data import MapDataset
     from superfusion.export.train import TrainConfig, fit
     from superfusion.runtime.config import preset
@@ -94,7 +98,8 @@ def run(args) -> int:
     train_set = MapDataset(args.dataroot, args.version, train_tokens, model_cfg, cache, aug, args.seed)
     val_set = (MapDataset(args.dataroot, args.version, val_tokens, model_cfg, cache, None, args.seed)
                if val_tokens else None)
-    cfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, momentum=args.momentum,
+    cfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, optimizer=args.optimizer, lr=args.lr,
+                      loss=LossConfig(seg_loss=args.seg_loss), momentum=args.momentum,
                       weight_decay=args.weight_decay, grad_clip=args.grad_clip, schedule=args.schedule,
                       warmup_steps=args.warmup_steps, workers=args.workers, seed=args.seed, device=args.device,
                       max_steps=args.max_steps, checkpoint_every=args.checkpoint_every,

@@ -49,6 +49,7 @@ class TrainConfig:
 
     epochs: int = 10
     batch_size: int = 4
+    optimizer: str = "sgd"  # sgd (paper) | adam (HDMapNet's public code: Adam 1e-3)
     lr: float = 0.1
     momentum: float = 0.9
     weight_decay: float = 1e-7
@@ -69,6 +70,8 @@ class TrainConfig:
     loss: LossConfig = field(default_factory=LossConfig)
 
     def validate(self) -> "TrainConfig":
+        if self.optimizer not in ("sgd", "adam"):
+            raise ConfigError(f"optimizer: expected 'sgd' or 'adam', got {self.optimizer!r}")
         if self.schedule not in SCHEDULES:
             raise ConfigError(f"schedule: expected one of {SCHEDULES}, got {self.schedule!r}")
         if self.epochs < 1 or self.batch_size < 1:
@@ -246,7 +249,10 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
 
     seed_everything(cfg.seed)
     model = build_model(model_cfg).to(device)
-    opt = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
+    if cfg.optimizer == "adam":
+        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    else:
+        opt = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
     criterion = SuperFusionLoss(cfg.loss, depth_supervision=model_cfg.depth_supervision)
     start_epoch, step, skip, best = 0, 0, 0, -1.0
     if resume:
