@@ -136,7 +136,9 @@ def gt_semantic(reader, token: str, grid) -> np.ndarray:
 
 def compare_int8(fp32_path, int8_path, reader, tokens: list[str], threads: int = 2, repeats: int = 3) -> dict:
     """fp32 vs int8 on the same frames: semantic IoU per class / interval of each vs the
-    GT, their difference (int8 - fp32, IoU points in [0, 1]), the argmax agreement, and
+    GT, their difference (int8 - fp32, IoU points in [0, 1]), the argmax agreement, the
+    worst correlation and max abs difference (relative to max |fp32 logit|) of the
+    semantic logits, and
     the median inference latency (ms, ``Engine.run`` only, runs interleaved)."""
     from superfusion.evaluation.iou import IoUAccumulator
     from superfusion.runtime.engine import Engine
@@ -145,9 +147,12 @@ def compare_int8(fp32_path, int8_path, reader, tokens: list[str], threads: int =
     grid = e32.config.grid
     acc = {"fp32": IoUAccumulator(grid), "int8": IoUAccumulator(grid)}
     feeds = sim_feeds(e32, reader, tokens)
-    agree, t32, t8 = [], [], []
+    agree, corr, err, t32, t8 = [], [], [], [], []
     for tok, feed in zip(tokens, feeds):
-        a, b = e32.run(feed)["semantic"][0].argmax(0), e8.run(feed)["semantic"][0].argmax(0)
+        la, lb = e32.run(feed)["semantic"][0], e8.run(feed)["semantic"][0]
+        corr.append(float(np.corrcoef(la.ravel(), lb.ravel())[0, 1]))
+        err.append(float(np.abs(la - lb).max() / max(float(np.abs(la).max()), 1e-12)))
+        a, b = la.argmax(0), lb.argmax(0)
         g = gt_semantic(reader, tok, grid)
         acc["fp32"].add(a, g)
         acc["int8"].add(b, g)
@@ -166,7 +171,8 @@ def compare_int8(fp32_path, int8_path, reader, tokens: list[str], threads: int =
     m32, m8 = float(np.median(t32)), float(np.median(t8))
     return {"frames": len(tokens), "threads": threads, "iou_fp32": res["fp32"], "iou_int8": res["int8"],
             "iou_delta": delta, "argmax_agreement_mean": float(np.mean(agree)),
-            "argmax_agreement_min": float(np.min(agree)), "median_ms_fp32": m32, "median_ms_int8": m8,
+            "argmax_agreement_min": float(np.min(agree)), "semantic_logit_corr_min": float(np.min(corr)),
+            "semantic_max_rel_err": float(np.max(err)), "median_ms_fp32": m32, "median_ms_int8": m8,
             "speedup": m32 / m8 if m8 > 0 else float("nan")}
 
 
@@ -278,7 +284,8 @@ def run(args) -> int:
         print(f"int8 vs fp32 on {len(held)} held-out frames{note}:")
         print(iou_table(cmp))
         print(f"argmax agreement int8 vs fp32: mean {100 * cmp['argmax_agreement_mean']:.2f} %, "
-              f"min {100 * cmp['argmax_agreement_min']:.2f} %; median latency fp32 {cmp['median_ms_fp32']:.1f} ms, "
+              f"min {100 * cmp['argmax_agreement_min']:.2f} %; semantic logits: correlation >= "
+              f"{cmp['semantic_logit_corr_min']:.5f}, max abs diff {100 * cmp['semantic_max_rel_err']:.2f} % of their range; median latency fp32 {cmp['median_ms_fp32']:.1f} ms, "
               f"int8 {cmp['median_ms_int8']:.1f} ms at {args.threads} threads: speedup x{cmp['speedup']:.2f}")
         report["int8"] = {"path": str(int8_path), **summary, **cmp, "note": note.strip(" ()")}
     if args.report:
