@@ -76,6 +76,12 @@ def run(args) -> int:
     from superfusion.runtime.config import preset
     from superfusion.runtime.errors import InputError
 
+    import signal
+    import sys
+
+    # SIGTERM -> SystemExit, so the DataLoader shuts its worker processes down (a bare
+    # SIGTERM leaves them orphaned, still reading the cache)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     model_cfg = preset(args.config, args.variant)
     reader = NuScenesReader(args.dataroot, args.version)
     scenes = reader.scenes()
