@@ -191,16 +191,6 @@ def iou_table(rep: dict) -> str:
     return "\n".join(rows)
 
 
-def _json_safe(x):
-    if isinstance(x, float) and not np.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    return x
-
-
 def _drop_stale_external_data(path: Path) -> None:
     """torch's exporter writes weights to ``<out>.data``; ``export_onnx`` re-saves the
     model self-contained, so that file is a stale copy (291 MiB for `paper`): delete it
@@ -290,7 +280,9 @@ def run(args) -> int:
         report["int8"] = {"path": str(int8_path), **summary, **cmp, "note": note.strip(" ()")}
     if args.report:
         Path(args.report).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.report).write_text(json.dumps(_json_safe(report), indent=2, default=str))
+        from superfusion.runtime.jsonable import jsonable
+
+        Path(args.report).write_text(json.dumps(jsonable(report), indent=2, default=str))
     if not ok:
         print(f"superfusion export: parity check failed for {out}", file=sys.stderr)
         return 1

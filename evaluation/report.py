@@ -18,6 +18,7 @@ import numpy as np
 from superfusion.datasets.rasterize import rasterize
 from superfusion.postprocess.formats import write_json
 from superfusion.runtime.grid import BEVGrid
+from superfusion.runtime.jsonable import jsonable
 from superfusion.runtime.types import CLASSES, MapElement, MapPrediction
 
 from .ap import APAccumulator
@@ -120,23 +121,11 @@ def iou_plot(iou: dict, size=(640, 420)) -> np.ndarray:
     return img
 
 
-def _jsonable(obj):
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None  # JSON has no NaN: "no data"
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return _jsonable(obj.item())
-    return obj
-
-
 def write_report(results: dict, out_dir) -> dict[str, Path]:
     """Write results.json (NaN -> null), report.md and iou_vs_distance.png into ``out_dir``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = {"json": write_json(out / "results.json", _jsonable(results))}
+    paths = {"json": write_json(out / "results.json", jsonable(results))}
     md = out / "report.md"
     tmp = md.with_suffix(".md.tmp")
     tmp.write_text(markdown_tables(results) + "\n")

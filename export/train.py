@@ -34,6 +34,7 @@ import torch
 
 from superfusion.runtime.config import ModelConfig
 from superfusion.runtime.errors import ConfigError, ModelError
+from superfusion.runtime.jsonable import jsonable
 
 from .augment import AugmentConfig
 from .data import MapDataset, build_cache, make_loader
@@ -168,16 +169,6 @@ def _to(batch: dict, device: torch.device) -> dict:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
 
-def _json_safe(x):
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    return x
-
-
 def recalibrate_bn(model, loader, batches: int, device) -> int:
     """Re-estimate every BatchNorm's running mean / var as the plain average over
     ``batches`` batches (train-mode forward, no gradients, weights untouched).
@@ -284,7 +275,7 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
     def checkpoint(epoch: int, step_in_epoch: int) -> dict:
         return {"model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch, "step": step,
                 "step_in_epoch": step_in_epoch, "rng": rng_state(), "config": model_cfg.to_json(),
-                "train_config": _json_safe(cfg.to_dict()), "best": best}
+                "train_config": jsonable(cfg.to_dict()), "best": best}
 
     stopped = timed_out = False
     for epoch in range(start_epoch, cfg.epochs):
@@ -356,8 +347,8 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
             + (f"; val total {last_val['loss']['total']:.4f}" if last_val else "")
             + f" ({record['time_s']:.0f} s)")
         with open(out / "metrics.jsonl", "a") as f:
-            f.write(json.dumps(_json_safe(record)) + "\n")
-        (out / f"val_epoch_{epoch + 1}.json").write_text(json.dumps(_json_safe(record), indent=2))
+            f.write(json.dumps(jsonable(record)) + "\n")
+        (out / f"val_epoch_{epoch + 1}.json").write_text(json.dumps(jsonable(record), indent=2))
         miou = record.get("mean_iou_all", float("nan"))
         is_best = miou is not None and math.isfinite(miou) and miou > best
         if is_best:

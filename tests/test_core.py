@@ -92,3 +92,12 @@ def test_bad_inputs_name_the_field():
     f = Frame(np.zeros((10, 10, 3), np.uint8), np.full((3, 5), np.nan, np.float32), _calib())
     with pytest.raises(InputError, match="points"):
         f.validate()
+
+
+def test_jsonable_turns_nan_into_null_and_numpy_into_numbers():
+    import json
+
+    from superfusion.runtime.jsonable import jsonable
+
+    out = jsonable({"a": float("nan"), "b": [np.float32(0.5), (np.int64(3), float("inf"))], "c": "x"})
+    assert json.dumps(out, allow_nan=False) == '{"a": null, "b": [0.5, [3, null]], "c": "x"}'
