@@ -60,13 +60,16 @@ def cv_thickness(width_px: int) -> int:
     """The OpenCV ``thickness`` argument that draws lines ``width_px`` wide.
 
     OpenCV versions disagree on what ``thickness`` means (5.x draws thickness 5 as 7 px),
-    so measure it once instead of trusting it."""
+    so measure it once instead of trusting it. OpenCV draws odd widths only; an even
+    ``width_px`` gets the next wider line (2 px -> 3 px), so thin lines on coarse grids
+    stay learnable rather than shrinking to 1 px."""
     best, best_err = 1, None
     for t in range(1, 2 * width_px + 2):
         c = np.zeros((3 * width_px + 8, 16), np.uint8)
         y = c.shape[0] // 2
         cv2.line(c, (0, y), (15, y), 1, t, cv2.LINE_8)
-        err = abs(int(c[:, 8].sum()) - width_px)
+        drawn = int(c[:, 8].sum())
+        err = (abs(drawn - width_px), drawn < width_px)  # on a tie, prefer the wider line
         if best_err is None or err < best_err:
             best, best_err = t, err
     return best

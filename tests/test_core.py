@@ -101,3 +101,10 @@ def test_jsonable_turns_nan_into_null_and_numpy_into_numbers():
 
     out = jsonable({"a": float("nan"), "b": [np.float32(0.5), (np.int64(3), float("inf"))], "c": "x"})
     assert json.dumps(out, allow_nan=False) == '{"a": null, "b": [0.5, [3, null]], "c": "x"}'
+
+
+def test_line_widths_round_up_to_what_opencv_can_draw():
+    for res, want in ((0.15, 5), (0.3, 3), (0.5, 3), (1.0, 1)):
+        g = BEVGrid(res)
+        gt = rasterize([MapElement(1, [[0, 0.1], [90, 0.1]])], g)
+        assert (gt.semantic == 1).sum(axis=0)[g.W // 2] == want, res
