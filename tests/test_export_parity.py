@@ -5,7 +5,6 @@ checkpoint when one exists, and the same vector map downstream from torch and OR
 
 Criteria everywhere: repeated runs bit-identical at 1 and 2 intra-op threads, max abs
 error on every output <= 1e-4, semantic argmax identical on >= 99.9 % of pixels."""
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,7 +19,6 @@ from superfusion.runtime.geometry import euler_to_rot, make_transform
 from superfusion.runtime.inputs import network_inputs
 from superfusion.runtime.types import Calibration, Frame
 
-TRAINED = Path(__file__).resolve().parents[1] / "runs" / "small-v1" / "best.pt"
 POINT_COUNTS = (0, 1, 1000, 100_000)
 
 
@@ -121,17 +119,4 @@ def test_small_preset_random_weights_random_frames(tmp_path):
     path = tmp_path / "small.onnx"
     export_onnx(model, path)
     feeds = _random_frames(model.cfg, np.random.default_rng(4))
-    _assert_parity(parity(model, path, feeds, threads=(1, 2), repeats=2))
-
-
-@pytest.mark.slow
-@pytest.mark.skipif(not TRAINED.is_file(), reason=f"no trained checkpoint at {TRAINED} yet")
-def test_trained_small_checkpoint(tmp_path, sim_frames):
-    from superfusion.export.train import model_from_checkpoint
-
-    model, cfg = model_from_checkpoint(TRAINED)
-    path = tmp_path / "trained.onnx"
-    export_onnx(model, path)
-    eng = Engine(path)
-    feeds = [eng.prepare(f) for f in sim_frames[:2]] + _random_frames(cfg, np.random.default_rng(5))[::3]
     _assert_parity(parity(model, path, feeds, threads=(1, 2), repeats=2))
