@@ -262,13 +262,16 @@ def create_app(pipeline_factory: Callable[[], MapPipeline], settings: Settings |
     async def map_multipart(
         image: UploadFile = File(..., description="CAM_FRONT image, JPEG or PNG"),
         points: UploadFile = File(..., description="LiDAR key frame: nuScenes .pcd.bin (float32 x5) or .npy (N, 4|5)"),
-        calibration: str = Form(..., description="calibration JSON", examples=[__import__("json").dumps(EXAMPLE_CALIBRATION)]),
+        calibration: UploadFile | str = Form(..., description="calibration JSON, as text or as a file (curl -F calibration=@calib.json)",
+                                             examples=[__import__("json").dumps(EXAMPLE_CALIBRATION)]),
         sweeps: list[UploadFile] = File(default=[], description="previous sweeps, one per calibration.sweeps entry"),
         format: str = fmt_q, render: bool = render_q,
     ):
         t0 = time.perf_counter()
         img = decode_image(await image.read())
         pts = decode_points(await points.read(), points.filename, max_points=settings.max_points)
+        if not isinstance(calibration, str):
+            calibration = await calibration.read()
         meta = parse_calibration(calibration, (img.shape[1], img.shape[0]))
         sw = [decode_points(await s.read(), s.filename, field=f"sweeps[{i}]", max_points=settings.max_points)
               for i, s in enumerate(sweeps)]

@@ -76,6 +76,9 @@ def test_round_trip_multipart_and_json(client):
     assert cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR) is not None
     r = _post(client, format="png")
     assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+    files = {"image": ("cam.jpg", _jpeg(), "image/jpeg"), "points": ("l.pcd.bin", _pcd(), "x"),
+             "calibration": ("calib.json", json.dumps(EXAMPLE_CALIBRATION).encode(), "application/json")}
+    assert client.post("/v1/map", files=files).status_code == 200  # calibration sent as a file (curl -F c=@f)
 
 
 def test_npy_points_and_zero_points(client):
