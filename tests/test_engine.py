@@ -79,3 +79,15 @@ def test_engine_errors_name_the_problem(tmp_path):
     (tmp_path / "junk.onnx").write_bytes(b"not a model")
     with pytest.raises(ModelError, match="cannot load"):
         Engine(tmp_path / "junk.onnx")
+
+
+def test_optimised_model_cache_is_written_then_reused(tiny_onnx, tmp_path):
+    _, path = tiny_onnx
+    cache = tmp_path / "cache" / "tiny.opt.onnx"
+    first = Engine(path, optimized_cache=cache)
+    assert cache.is_file()
+    second = Engine(path, optimized_cache=cache)  # loads the saved optimised graph
+    assert second.config == first.config and second.sha256 == first.sha256
+    feed = first.prepare(_frame(first.config))
+    a, b = first.run(feed), second.run(feed)
+    assert all(np.array_equal(a[k], b[k]) for k in a)
