@@ -31,8 +31,7 @@ def frames_and_parts(dataroot: str, n: int):
     for tok in r.sample_tokens()[:n]:
         cam, lidar = r.key_sample_data(tok, "CAM_FRONT"), r.key_sample_data(tok, "LIDAR_TOP")
         c = r.calibration(tok)
-        calib = {"intrinsics": c.intrinsics.tolist(), "cam_to_ego": c.cam_to_ego.tolist(),
-                 "lidar_to_ego": c.lidar_to_ego.tolist(), "token": tok}
+        calib = {**c.to_dict(), "token": tok}
         from superfusion.runtime.types import Frame
 
         f = r.frame(tok)

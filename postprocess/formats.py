@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from superfusion.runtime.errors import InputError
+from superfusion.runtime.geometry import ego_xy_to_global
 from superfusion.runtime.types import CLASSES, MapElement, MapPrediction
 
 SUBMISSION_CLASSES = ("divider", "ped_crossing", "boundary")
@@ -100,7 +101,7 @@ def to_geojson(pred: MapPrediction, frame: str = "ego") -> dict:
     for e in pred.elements:
         xy = np.asarray(e.points, float)
         if T is not None:
-            xy = xy @ T[:2, :2].T + T[:2, 3]  # map plane: z of the ground ignored
+            xy = ego_xy_to_global(T, xy)
         feats.append({
             "type": "Feature",
             "geometry": {"type": "LineString", "coordinates": xy.round(4).tolist()},

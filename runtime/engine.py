@@ -73,9 +73,8 @@ class Engine:
             self.session = ort.InferenceSession(load_from, so, providers=providers or ["CPUExecutionProvider"])
         except Exception as e:
             raise ModelError(f"model {str(path)!r}: onnxruntime cannot load it ({e})") from None
-        meta = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).get_modelmeta() \
-            if load_from != str(path) else self.session.get_modelmeta()
-        self.metadata: dict[str, str] = dict(meta.custom_metadata_map)
+        # (an optimised model saved by onnxruntime keeps the custom metadata)
+        self.metadata: dict[str, str] = dict(self.session.get_modelmeta().custom_metadata_map)
         if METADATA_KEY not in self.metadata:
             raise ModelError(f"model {str(path)!r}: no '{METADATA_KEY}' metadata; export it with `superfusion export`")
         self.config = ModelConfig.from_metadata(self.metadata)

@@ -82,6 +82,13 @@ def invert_transform(T) -> np.ndarray:
     return out
 
 
+def ego_xy_to_global(ego_pose, xy) -> np.ndarray:
+    """Map-plane polyline points (K, 2) in ego metres -> global metres with a 4x4 ego ->
+    global pose (the ground's z is ignored)."""
+    T = np.asarray(ego_pose, dtype=np.float64)
+    return np.asarray(xy, dtype=np.float64) @ T[:2, :2].T + T[:2, 3]
+
+
 def transform_points(T, points) -> np.ndarray:
     """Apply a 4x4 transform to points (N, 3) (extra columns, if any, are kept unchanged)."""
     T = np.asarray(T)

@@ -31,8 +31,7 @@ r = NuScenesReader(data)
 tok = r.sample_tokens()[-1]
 cam, lidar = r.key_sample_data(tok, "CAM_FRONT"), r.key_sample_data(tok, "LIDAR_TOP")
 c = r.calibration(tok)
-calib = {"intrinsics": c.intrinsics.tolist(), "cam_to_ego": c.cam_to_ego.tolist(),
-         "lidar_to_ego": c.lidar_to_ego.tolist(), "ego_pose": r.ego_pose(lidar).tolist(), "token": tok}
+calib = {**c.to_dict(), "ego_pose": r.ego_pose(lidar).tolist(), "token": tok}
 open("/tmp/sf-calib.json", "w").write(json.dumps(calib))
 out = subprocess.run(["curl", "-s", "-F", f"image=@{r.path(cam)}", "-F", f"points=@{r.path(lidar)}",
                       "-F", "calibration=</tmp/sf-calib.json", f"http://127.0.0.1:{port}/v1/map"],

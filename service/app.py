@@ -11,6 +11,7 @@ import asyncio
 import base64
 import binascii
 import hmac
+import json
 import threading
 import time
 from typing import Any, Callable, Literal
@@ -23,6 +24,7 @@ from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, Field
 
 from superfusion.runtime.errors import InputError, SuperfusionError
+from superfusion.runtime.geometry import ego_xy_to_global
 from superfusion.runtime.types import CLASSES, MapPrediction
 
 from .inputs import build_frame, decode_image, decode_points, parse_calibration
@@ -126,8 +128,7 @@ def _elements_out(pred: MapPrediction) -> list[dict]:
         item = {"type": CLASSES[e.cls], "cls": e.cls, "pts": np.round(pts, 3).tolist(),
                 "confidence_level": round(float(e.confidence), 4)}
         if T is not None:
-            g = pts @ np.asarray(T)[:2, :2].T + np.asarray(T)[:2, 3]
-            item["pts_global"] = np.round(g, 3).tolist()
+            item["pts_global"] = np.round(ego_xy_to_global(T, pts), 3).tolist()
         out.append(item)
     return out
 
@@ -263,7 +264,7 @@ def create_app(pipeline_factory: Callable[[], MapPipeline], settings: Settings |
         image: UploadFile = File(..., description="CAM_FRONT image, JPEG or PNG"),
         points: UploadFile = File(..., description="LiDAR key frame: nuScenes .pcd.bin (float32 x5) or .npy (N, 4|5)"),
         calibration: UploadFile | str = Form(..., description="calibration JSON, as text or as a file (curl -F calibration=@calib.json)",
-                                             examples=[__import__("json").dumps(EXAMPLE_CALIBRATION)]),
+                                             examples=[json.dumps(EXAMPLE_CALIBRATION)]),
         sweeps: list[UploadFile] = File(default=[], description="previous sweeps, one per calibration.sweeps entry"),
         format: str = fmt_q, render: bool = render_q,
     ):

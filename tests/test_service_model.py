@@ -27,8 +27,7 @@ def request_parts(sim_small):
     cam = r.key_sample_data(tok, "CAM_FRONT")
     lidar = r.key_sample_data(tok, "LIDAR_TOP")
     c = r.calibration(tok)
-    calib = {"intrinsics": c.intrinsics.tolist(), "cam_to_ego": c.cam_to_ego.tolist(),
-             "lidar_to_ego": c.lidar_to_ego.tolist(), "ego_pose": r.ego_pose(lidar).tolist(), "token": tok}
+    calib = {**c.to_dict(), "ego_pose": r.ego_pose(lidar).tolist(), "token": tok}
     return r.path(cam).read_bytes(), r.path(lidar).read_bytes(), json.dumps(calib)
 
 
