@@ -29,6 +29,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr", type=float, default=0.1, help="learning rate (paper: SGD 0.1)")
     p.add_argument("--seg-loss", default="ce", choices=("ce", "bce"),
                    help="segmentation loss: softmax CE (paper) or BCE with pos_weight 2.13 (public code)")
+    p.add_argument("--seg-class-weights", type=float, nargs=4, default=None,
+                   metavar=("BG", "DIVIDER", "PED", "BOUNDARY"),
+                   help="per-class CE weights (default: unweighted, as the paper)")
     p.add_argument("--momentum", type=float, default=0.9)
     p.add_argument("--weight-decay", type=float, default=1e-7)
     p.add_argument("--grad-clip", type=float, default=5.0, help="max gradient norm")
@@ -105,7 +108,8 @@ def run(args) -> int:
     val_set = (MapDataset(args.dataroot, args.version, val_tokens, model_cfg, cache, None, args.seed)
                if val_tokens else None)
     cfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, optimizer=args.optimizer, lr=args.lr,
-                      loss=LossConfig(seg_loss=args.seg_loss), momentum=args.momentum,
+                      loss=LossConfig(seg_loss=args.seg_loss, seg_class_weights=(
+                          tuple(args.seg_class_weights) if args.seg_class_weights else None)), momentum=args.momentum,
                       weight_decay=args.weight_decay, grad_clip=args.grad_clip, schedule=args.schedule,
                       warmup_steps=args.warmup_steps, workers=args.workers, seed=args.seed, device=args.device,
                       max_steps=args.max_steps, checkpoint_every=args.checkpoint_every,

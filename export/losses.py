@@ -31,6 +31,11 @@ class LossConfig:
     direction_weight: float = 0.2
     seg_loss: str = "ce"  # "ce" (paper) or "bce" (public code, pos_weight 2.13)
     bce_pos_weight: float = 2.13
+    # per-class weights of the CE loss (background, divider, ped_crossing, boundary);
+    # None = unweighted as the paper. Ped crossings cover ~1.7 % of the BEV pixels of the
+    # simulated set (dividers 11 %, boundaries 12 %): unweighted, the small model never
+    # predicted them in 400 steps.
+    seg_class_weights: tuple[float, ...] | None = None
     delta_v: float = 0.5
     delta_d: float = 3.0
     alpha: float = 1.0  # pull (variance) term weight
@@ -40,10 +45,16 @@ class LossConfig:
     focal_alpha: float = 0.25
 
 
-def segmentation_loss(logits: Tensor, semantic: Tensor, kind: str = "ce", pos_weight: float = 2.13) -> Tensor:
-    """logits (B, C, H, W), semantic (B, H, W) int64 class ids."""
+def segmentation_loss(logits: Tensor, semantic: Tensor, kind: str = "ce", pos_weight: float = 2.13,
+                      class_weights: tuple[float, ...] | None = None) -> Tensor:
+    """logits (B, C, H, W), semantic (B, H, W) int64 class ids; ``class_weights``
+    (C values) weight the CE terms per target class (a weighted mean)."""
     if kind == "ce":
-        return F.cross_entropy(logits, semantic)
+        if class_weights is None:
+            return F.cross_entropy(logits, semantic)
+        if len(class_weights) != logits.shape[1]:
+            raise ValueError(f"seg_class_weights: expected {logits.shape[1]} values, got {len(class_weights)}")
+        return F.cross_entropy(logits, semantic, weight=logits.new_tensor(class_weights))
     if kind == "bce":
         target = F.one_hot(semantic, logits.shape[1]).permute(0, 3, 1, 2).to(logits.dtype)
         return F.binary_cross_entropy_with_logits(logits, target, pos_weight=logits.new_tensor(pos_weight))
@@ -108,7 +119,8 @@ class SuperFusionLoss(nn.Module):
 
     def forward(self, outputs: dict[str, Tensor], targets: dict[str, Tensor]):
         c = self.cfg
-        terms = {"seg": segmentation_loss(outputs["semantic"], targets["semantic"], c.seg_loss, c.bce_pos_weight)}
+        terms = {"seg": segmentation_loss(outputs["semantic"], targets["semantic"], c.seg_loss, c.bce_pos_weight,
+                                           c.seg_class_weights)}
         pull, push, reg = discriminative_loss(outputs["embedding"], targets["instance"], c.delta_v, c.delta_d, c.gamma_reg)
         terms["instance"] = c.alpha * pull + c.beta * push + reg
         terms["direction"] = direction_loss(outputs["direction"], targets["direction"], targets["direction_mask"])

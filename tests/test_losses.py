@@ -25,6 +25,20 @@ def test_segmentation_ce_and_bce_variants():
         segmentation_loss(logits, target, "dice")
 
 
+def test_segmentation_class_weights_raise_the_cost_of_missing_a_rare_class():
+    target = torch.zeros(1, 4, 4, dtype=torch.long)
+    target[0, 0, 0] = 2  # one ped-crossing pixel, the rest background
+    logits = torch.zeros(1, 4, 4, 4)
+    logits[:, 0] = 5.0  # predicts background everywhere
+    plain = segmentation_loss(logits, target)
+    weighted = segmentation_loss(logits, target, class_weights=(1.0, 2.0, 4.0, 2.0))
+    assert weighted > plain * 2  # the missed ped pixel weighs 4x in a weighted mean
+    same = segmentation_loss(logits, target, class_weights=(1.0, 1.0, 1.0, 1.0))
+    assert torch.isclose(same, plain)
+    with pytest.raises(ValueError, match="seg_class_weights"):
+        segmentation_loss(logits, target, class_weights=(1.0, 2.0))
+
+
 def _two_instances(emb_a, emb_b, spread=0.0):
     E = len(emb_a)
     inst = torch.zeros(1, 4, 4, dtype=torch.long)
