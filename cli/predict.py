@@ -5,6 +5,10 @@ Layout of ``--out``:
   predictions.json         submission layout (SuperFusion / HDMapNet) of every sample done
   geojson/<scene>.geojson  each scene's frames in global coordinates
   render/<token>.png       camera view + BEV pictures (with --render)
+  stitched/<scene>.geojson each scene's frames merged into ONE map in global coordinates,
+                           with the ego path and poses (with --stitch; postprocess.stitch)
+  stitched/<scene>.png     that map, north up, over the GT map where the dataset has one
+  stitched/scores.json     the merged maps against the GT map (evaluation.stitched)
   summary.json             what was run (deterministic: no timings)
 Resumable: samples whose file exists are skipped, so a rerun after a crash (even kill -9)
 finishes the rest and leaves the same files as an uninterrupted run.
@@ -33,6 +37,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=1, help="onnxruntime threads per worker")
     p.add_argument("--render", action="store_true", help="write PNG pictures per sample")
     p.add_argument("--limit", type=int, default=None, help="at most this many samples")
+    p.add_argument("--stitch", action="store_true",
+                   help="also merge each scene's frames into one global map (stitched/)")
+    p.add_argument("--stitch-resolution", type=float, default=None,
+                   help="cell size of the merged map in metres (default: the model's grid, at most 0.25)")
+    p.add_argument("--stitch-min-share", type=float, default=0.3,
+                   help="share of the frames that saw a cell which must agree on its class")
 
 
 def write_atomic(path: Path, data: bytes | str) -> None:
@@ -66,7 +76,9 @@ def _work(token: str) -> tuple[str, dict]:
     reader, pipeline, out = _STATE["reader"], _STATE["pipeline"], _STATE["out"]
     frame = reader.frame(token, sweeps=_STATE["engine"].sweeps)
     pred, _ = pipeline.predict(frame)
+    g = pipeline.grid
     record = {"token": token, "scene": frame.scene, "ego_pose": frame.ego_pose.round(6).tolist(),
+              "grid": [g.resolution, g.xmin, g.xmax, g.ymin, g.ymax],
               "results": to_submission([pred])["results"].get(token, [])}
     if _STATE["render"]:
         import cv2
@@ -117,6 +129,8 @@ def run(args) -> int:
                     timings.append(tm)
     wall = time.perf_counter() - t0
     write_outputs(out, tokens, args)
+    if args.stitch:
+        write_stitched(out, tokens, args, reader)
     if timings:
         import numpy as np
 
@@ -156,3 +170,55 @@ def write_outputs(out: Path, tokens: list[str], args) -> None:
         write_atomic(out / "geojson" / f"{scene}.geojson", dumps({"type": "FeatureCollection", "features": features}))
     write_atomic(out / "summary.json", dumps({"samples": len(tokens), "scenes": sorted(by_scene),
                                               "dataroot": os.path.abspath(args.dataroot), "version": args.version}))
+
+
+def write_stitched(out: Path, tokens: list[str], args, reader) -> dict:
+    """Merge each scene's frames (from the per-sample files) into one map; GeoJSON and a
+    picture per scene, and scores against the GT map where the dataset has one."""
+    import cv2
+    import numpy as np
+
+    from superfusion.evaluation.stitched import agreement_table, map_agreement
+    from superfusion.postprocess.formats import from_submission
+    from superfusion.postprocess.stitch import stitch
+    from superfusion.runtime.errors import DatasetError
+    from superfusion.runtime.grid import BEVGrid
+    from superfusion.service.render import render_stitched
+
+    by_scene: dict[str, list] = {}
+    for t in tokens:
+        r = json.loads((out / "samples" / f"{t}.json").read_text())
+        by_scene.setdefault(r["scene"], []).append(r)
+    scores = {}
+    for scene, recs in sorted(by_scene.items()):
+        preds = []
+        for r in recs:
+            pred = from_submission({"results": {r["token"]: r["results"]}})[0]
+            pred.ego_pose = np.asarray(r["ego_pose"])
+            preds.append(pred)
+        grid = BEVGrid(*recs[0]["grid"])
+        t0 = time.perf_counter()
+        m = stitch(preds, grid, resolution=args.stitch_resolution, min_share=args.stitch_min_share)
+        ms = (time.perf_counter() - t0) * 1e3
+        write_atomic(out / "stitched" / f"{scene}.geojson", dumps(m.to_geojson(scene)))
+        gt = None
+        try:
+            o, g = m.origin, m.grid
+            gt = reader.map_expansion(reader.location(recs[0]["token"])).elements_in_patch(
+                np.eye(4), (o[0], o[0] + g.xmax, o[1], o[1] + g.ymax))
+        except DatasetError as e:  # no map expansion for this location: picture without GT
+            print(f"{scene}: no GT map ({e}); stitched map not scored")
+        img = render_stitched(m, gt, title=f"{scene}: {len(preds)} frames merged")
+        write_atomic(out / "stitched" / f"{scene}.png", cv2.imencode(".png", img)[1].tobytes())
+        line = f"{scene}: {len(preds)} frames -> {len(m.elements)} polylines ({ms:.0f} ms)"
+        if gt is not None:
+            scores[scene] = map_agreement(m, gt)
+            f1 = scores[scene]["mean"]["f1"]
+            line += f", F1 @1 m vs GT {100 * f1:.1f} %" if f1 is not None else ""
+        print(line)
+    if scores:
+        write_atomic(out / "stitched" / "scores.json", dumps(scores))
+        if len(scores) == 1:
+            print(agreement_table(next(iter(scores.values()))))
+    print(f"wrote {out / 'stitched'}/")
+    return scores

@@ -77,3 +77,38 @@ def _densify(pts: np.ndarray, step: float) -> np.ndarray:
 def encode_png(img_bgr: np.ndarray) -> bytes:
     ok, buf = cv2.imencode(".png", img_bgr)
     return buf.tobytes()
+
+
+def render_stitched(stitched, gt: list[MapElement] | None = None, max_side: int = 1600,
+                    title: str = "") -> np.ndarray:
+    """BGR picture of a stitched scene map (``postprocess.stitch.StitchedMap``), global
+    north up: the area the frames saw in grey, GT elements (global metres) as thin white
+    lines under the merged map, the ego positions as green dots."""
+    g, o = stitched.grid, np.asarray(stitched.origin, float)
+    scale = max(1.0, min(8.0, max_side / max(g.xmax, g.ymax)))  # pixels per metre
+    W, H = int(round(g.xmax * scale)), int(round(g.ymax * scale))
+    seen = cv2.resize((stitched.observed > 0).astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST)
+    img = np.full((H, W, 3), 18, np.uint8)
+    img[seen[::-1] > 0] = (44, 44, 44)
+
+    def to_px(xy):
+        xy = np.asarray(xy, dtype=np.float64) - o
+        return np.round(np.stack([xy[:, 0] * scale, (g.ymax - xy[:, 1]) * scale], 1) * 16).astype(np.int32)
+
+    for e in gt or []:
+        if len(e.points) >= 2:
+            cv2.polylines(img, [to_px(e.points)], False, (235, 235, 235), 1, cv2.LINE_AA, 4)
+    for e in stitched.elements:
+        if len(e.points) >= 2:
+            cv2.polylines(img, [to_px(e.points)], False, COLORS_BGR.get(e.cls, (200, 200, 200)), 2, cv2.LINE_AA, 4)
+    for T in stitched.poses:
+        u, v = (to_px(np.asarray(T, float)[None, :2, 3])[0] // 16).tolist()
+        cv2.circle(img, (u, v), 2, (90, 220, 90), -1, cv2.LINE_AA)
+    y = 16
+    for text, colour in [(title, (220, 220, 220)), ("divider", COLORS_BGR[1]), ("ped crossing", COLORS_BGR[2]),
+                         ("boundary", COLORS_BGR[3]), ("GT" if gt else "", (235, 235, 235)),
+                         ("ego", (90, 220, 90))]:
+        if text:
+            cv2.putText(img, text, (6, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
+            y += 16
+    return img

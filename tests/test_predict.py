@@ -20,8 +20,20 @@ def _files(root: Path) -> dict[str, bytes]:
 def test_predict_writes_maps_and_resumes_after_kill(sim_small, tiny_onnx, tmp_path):
     _, model = tiny_onnx
     a, b = tmp_path / "a", tmp_path / "b"
-    r = subprocess.run(_predict_cmd(sim_small, model, a, "--render"), capture_output=True, text=True, timeout=600)
+    r = subprocess.run(_predict_cmd(sim_small, model, a, "--render", "--stitch"), capture_output=True, text=True,
+                       timeout=600)
     assert r.returncode == 0, r.stderr
+    # one merged map per scene, with the ego path, a picture and scores against the GT map
+    scenes = json.loads((a / "summary.json").read_text())["scenes"]
+    scores = json.loads((a / "stitched" / "scores.json").read_text())
+    assert sorted(scores) == scenes
+    for scene in scenes:
+        st = json.loads((a / "stitched" / f"{scene}.geojson").read_text())
+        kinds = [f["properties"].get("kind") for f in st["features"]]
+        assert kinds.count("ego_path") == 1 and kinds.count("ego_pose") >= 1
+        assert (a / "stitched" / f"{scene}.png").read_bytes()[:4] == b"\x89PNG"
+        assert set(scores[scene]) == {"divider", "ped_crossing", "boundary", "mean"}
+    assert "frames ->" in r.stdout and "polylines" in r.stdout
     sub = json.loads((a / "predictions.json").read_text())
     assert len(sub["results"]) == 6 and set(sub["meta"]) >= {"use_camera", "use_lidar"}
     gj = json.loads(next((a / "geojson").glob("*.geojson")).read_text())
@@ -30,7 +42,7 @@ def test_predict_writes_maps_and_resumes_after_kill(sim_small, tiny_onnx, tmp_pa
     assert "frames/s" in r.stdout
 
     # kill -9 after the first sample file appears, then rerun
-    p = subprocess.Popen(_predict_cmd(sim_small, model, b, "--render"), stdout=subprocess.DEVNULL,
+    p = subprocess.Popen(_predict_cmd(sim_small, model, b, "--render", "--stitch"), stdout=subprocess.DEVNULL,
                          stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 300
     while time.time() < deadline and not list((b / "samples").glob("*.json")):
@@ -39,7 +51,8 @@ def test_predict_writes_maps_and_resumes_after_kill(sim_small, tiny_onnx, tmp_pa
     p.wait()
     done = len(list((b / "samples").glob("*.json")))
     assert 1 <= done < 6, "the kill came too late to test resuming"
-    r = subprocess.run(_predict_cmd(sim_small, model, b, "--render"), capture_output=True, text=True, timeout=600)
+    r = subprocess.run(_predict_cmd(sim_small, model, b, "--render", "--stitch"), capture_output=True, text=True,
+                       timeout=600)
     assert r.returncode == 0, r.stderr
     assert f"{done} already done" in r.stdout
     fa, fb = _files(a), _files(b)
