@@ -52,7 +52,7 @@ def run(args) -> int:
     maps = out / "maps"
     predict_cmd.run(argparse.Namespace(dataroot=str(data), version=version, model=str(model), out=str(maps),
                                        split=None, scenes=None, workers=1, threads=args.threads, render=True,
-                                       limit=None))
+                                       limit=None, stitch=True, stitch_resolution=None, stitch_min_share=0.3))
     evaluate_cmd.run(argparse.Namespace(pred=str(maps / "predictions.json"), dataroot=str(data), version=version,
                                         out=str(out / "eval"), resolution=0.15, no_planning=False, goals=5, seed=0,
                                         limit=None))
@@ -60,5 +60,6 @@ def run(args) -> int:
     print(f"  {out / 'preview'}/        sensors and ground truth, one picture per frame")
     print(f"  {maps / 'render'}/   camera view + BEV of each predicted vector map")
     print(f"  {maps / 'predictions.json'}  vector maps (submission layout); GeoJSON in {maps / 'geojson'}/")
+    print(f"  {maps / 'stitched'}/ the drive merged into one global map (GeoJSON + picture, scores vs GT)")
     print(f"  {out / 'eval' / 'report.md'}      score tables; plot: {out / 'eval' / 'iou_vs_distance.png'}")
     return 0

@@ -34,3 +34,21 @@ def test_bundled_model_runs_identically_on_any_thread_count(path, sim_small):
         pa = vectorize(a["semantic"][0], a["embedding"][0], a["direction"][0], e1.grid, token=tok)
         pb = vectorize(b["semantic"][0], b["embedding"][0], b["direction"][0], e2.grid, token=tok)
         assert to_submission([pa]) == to_submission([pb])
+
+
+def test_demo_maps_a_short_drive_with_the_bundled_model(tmp_path):
+    """`superfusion demo` (what `make demo` runs) on a 3-frame drive: maps, pictures, the
+    stitched scene map and the score tables land where it says."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "demo"
+    r = subprocess.run([sys.executable, "-m", "superfusion.cli.main", "demo", "--out", str(out), "--samples", "3",
+                        "--threads", "1"], capture_output=True, text=True, timeout=600, cwd=MODELS.parent)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "demo: done" in r.stdout
+    maps = out / "maps"
+    assert len(list((maps / "samples").glob("*.json"))) == 3
+    assert len(list((maps / "render").glob("*.png"))) == 3
+    assert len(list((maps / "stitched").glob("*.geojson"))) == 1 and (maps / "stitched" / "scores.json").is_file()
+    assert (out / "eval" / "report.md").read_text().count("|") > 20
