@@ -15,6 +15,12 @@ For one frame (ego metres, x forward, y left):
    crosses no GT boundary. Failures are "crossed" (reached, but through a GT boundary;
    or crossed on the way before getting stuck), "no_path" (every rollout collides) and
    "timeout".
+4. Map-dependent goals: most goals on a gently curving road are reached by driving
+   straight at them, with no map at all (an early model's near-empty map scored 94 %).
+   Each goal is therefore also planned on an EMPTY map; the goals that fail there are
+   the ones that need a map, and ``success_rate_map_dependent`` (success on those only)
+   is the number that ranks maps. ``success_rate`` over all goals is kept for the
+   paper's Table VI layout.
 """
 from __future__ import annotations
 
@@ -164,22 +170,30 @@ def planning_success(pred_elements: list[MapElement], gt_elements: list[MapEleme
     clear = clearance_map(pred_elements, grid)
     gt_b = _boundaries(gt_elements)
     walls = MultiLineString([LineString(b) for b in gt_b]) if gt_b else None
-    per_goal, paths = [], []
+    empty = clearance_map([], grid)
+
+    def outcome_of(clearance, g):
+        path, outcome = dwa_plan(clearance, grid, g, cfg)
+        if walls is not None and len(path) >= 2 and LineString(path).intersects(walls):
+            return path, "crossed"
+        return path, "success" if outcome == "reached" else outcome
+
+    per_goal, paths, needs_map = [], [], []
     for g in goals:
-        path, outcome = dwa_plan(clear, grid, g, cfg)
-        crossed = walls is not None and len(path) >= 2 and LineString(path).intersects(walls)
-        if crossed:
-            outcome = "crossed"
-        elif outcome == "reached":
-            outcome = "success"
+        path, outcome = outcome_of(clear, g)
         per_goal.append(outcome)
         paths.append(path)
+        needs_map.append(outcome_of(empty, g)[1] != "success")
     counts = {k: per_goal.count(k) for k in ("success", "crossed", "no_path", "timeout")}
     n = len(goals)
+    n_dep = int(sum(needs_map))
+    n_dep_ok = int(sum(o == "success" for o, d in zip(per_goal, needs_map) if d))
     out = {"n_goals": n, "n_success": counts["success"],
            "success_rate": counts["success"] / n if n else float("nan"),
+           "n_map_dependent": n_dep, "n_success_map_dependent": n_dep_ok,
+           "success_rate_map_dependent": n_dep_ok / n_dep if n_dep else float("nan"),
            "outcomes": counts, "goals": np.asarray(goals).round(3).tolist(), "per_goal": per_goal,
-           "config": asdict(cfg)}
+           "map_dependent": needs_map, "config": asdict(cfg)}
     if return_paths:
         out["paths"] = paths
     return out
@@ -189,5 +203,9 @@ def combine(results: list[dict]) -> dict:
     """Sum per-frame ``planning_success`` results into split totals."""
     counts = {k: sum(r["outcomes"][k] for r in results) for k in ("success", "crossed", "no_path", "timeout")}
     n = sum(r["n_goals"] for r in results)
+    n_dep = sum(r.get("n_map_dependent", 0) for r in results)
+    n_dep_ok = sum(r.get("n_success_map_dependent", 0) for r in results)
     return {"n_frames": len(results), "n_goals": n, "n_success": counts["success"],
-            "success_rate": counts["success"] / n if n else float("nan"), "outcomes": counts}
+            "success_rate": counts["success"] / n if n else float("nan"), "outcomes": counts,
+            "n_map_dependent": n_dep, "n_success_map_dependent": n_dep_ok,
+            "success_rate_map_dependent": n_dep_ok / n_dep if n_dep else float("nan")}

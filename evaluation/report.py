@@ -81,8 +81,12 @@ def markdown_tables(results: dict) -> str:
         pl = results["planning"]
         o = pl["outcomes"]
         parts += ["### Planning success (DWA)", "",
-                  "| Goals | Success | Crossed a GT boundary | No path | Timeout |", "|---|---|---|---|---|",
-                  f"| {pl['n_goals']} | {_pct(pl['success_rate'])} % | {o['crossed']} | {o['no_path']} | {o['timeout']} |", ""]
+                  "| Goals | Success | Crossed a GT boundary | No path | Timeout | Map-dependent goals | Success on those |",
+                  "|---|---|---|---|---|---|---|",
+                  f"| {pl['n_goals']} | {_pct(pl['success_rate'])} % | {o['crossed']} | {o['no_path']} | {o['timeout']} "
+                  f"| {pl.get('n_map_dependent', 0)} | {_pct(pl.get('success_rate_map_dependent', float('nan')))} % |", "",
+                  "Map-dependent goals: those that planning on an empty map fails (driving straight at the goal "
+                  "crosses a GT boundary); success on them is what ranks maps.", ""]
     return "\n".join(parts)
 
 

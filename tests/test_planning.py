@@ -88,3 +88,18 @@ def test_frame_without_boundaries_has_goals_and_succeeds():
     gt = [MapElement(1, [[0.5, 0.0], [89.0, 0.0]])]  # a divider only: everything drivable
     r = planning_success(gt, gt, n_goals=3, seed=0)
     assert r["n_goals"] == 3 and r["success_rate"] == 1.0
+
+
+def test_map_dependent_goals_rank_maps_where_driving_straight_would_not(results):
+    gt_runs, cut_runs = results
+    gt, cut = combine(list(gt_runs.values())), combine(list(cut_runs.values()))
+    assert gt["n_map_dependent"] == cut["n_map_dependent"] > 0  # same goals, same empty-map runs
+    assert gt["success_rate_map_dependent"] >= 0.9
+    assert cut["success_rate_map_dependent"] <= gt["success_rate_map_dependent"] - 0.2
+    # an empty map fails every map-dependent goal, by definition
+    layout = LAYOUTS["corner"]()
+    empty = planning_success([], layout, n_goals=N_GOALS, seed=1)
+    assert empty["n_map_dependent"] > 0 and empty["success_rate_map_dependent"] == 0.0
+    assert empty["n_success"] == N_GOALS - empty["n_map_dependent"]
+    print({k: (r["n_map_dependent"], r["success_rate_map_dependent"]) for k, r in gt_runs.items()},
+          cut["success_rate_map_dependent"])
