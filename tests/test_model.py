@@ -174,15 +174,23 @@ def test_small_preset_forward_backward():
 
 
 @pytest.mark.slow
-def test_paper_preset_builds_and_has_the_published_shapes():
-    """Shape test only (ResNet-101 dilated at 704x256, 600x200 BEV): no_grad, batch 1, ~10 s."""
+def test_paper_preset_forward_backward_with_the_published_shapes():
+    """ResNet-101 dilated at 704x256, 600x200 BEV, batch 1, one training step's forward
+    and backward: shapes, and gradients reach every module (a few minutes on 1 core)."""
+    torch.manual_seed(0)
     cfg = preset("paper")
-    model = build_model(cfg).eval()
+    model = build_model(cfg).train()
     assert model.camera.trunk.channels[-1] == 2048 and model.camera.trunk.strides == [4, 8, 8, 8]
-    x, _ = _batch(cfg, [0], n_points=20000)
-    with torch.no_grad():
-        out = model(**x)
+    x, y = _batch(cfg, [0], n_points=20000)
+    out = model(**x)
     _check_shapes(cfg, out, 1)
+    loss, terms = SuperFusionLoss()(out, y)
+    assert set(terms) >= {"seg", "instance", "direction", "depth"}
+    loss.backward()
+    for name, mod in _modules_that_must_learn(model).items():
+        grads = [p.grad for p in mod.parameters()]
+        assert all(g is not None for g in grads), f"paper: {name} has parameters outside the graph"
+        assert any(float(g.abs().sum()) > 0 for g in grads), f"paper: no gradient reaches {name}"
 
 
 # ---- learning -------------------------------------------------------------------------
