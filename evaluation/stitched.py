@@ -1,7 +1,8 @@
 """How well a stitched scene map (``postprocess.stitch``) matches the GT map.
 
 Both maps are sampled every ``step_m`` along their polylines, in global metres, and
-only the samples inside the area the frames saw (``StitchedMap.observed`` > 0) count.
+only the samples at least ``edge_m`` inside the area the frames saw
+(``StitchedMap.observed`` > 0) count.
 Per class:
 - precision: share of predicted samples within ``tol_m`` of a GT sample of the class;
 - recall: share of GT samples within ``tol_m`` of a predicted sample of the class;
@@ -11,6 +12,7 @@ Per class:
 """
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -19,37 +21,50 @@ from superfusion.postprocess.stitch import StitchedMap
 from superfusion.runtime.types import CLASSES, MapElement
 
 
-def _samples(elements: list[MapElement], cls: int, step_m: float) -> tuple[np.ndarray, int]:
-    out, n = [], 0
-    for e in elements:
-        if e.cls != cls or len(e.points) < 2:
-            continue
+def _samples(elements: list[MapElement], cls: int, step_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Samples (N, 2) every ``step_m`` along the class's polylines, and the index of the
+    polyline each sample is on."""
+    out, ids = [], []
+    for i, e in enumerate(x for x in elements if x.cls == cls and len(x.points) >= 2):
         p = np.asarray(e.points, float)
-        seg = np.hypot(*np.diff(p, axis=0).T)
-        s = np.r_[0.0, np.cumsum(seg)]
-        k = max(2, int(np.ceil(length(p) / step_m)) + 1)
-        t = np.linspace(0.0, s[-1], k)
+        s = np.r_[0.0, np.cumsum(np.hypot(*np.diff(p, axis=0).T))]
+        t = np.linspace(0.0, s[-1], max(2, int(np.ceil(length(p) / step_m)) + 1))
         out.append(np.stack([np.interp(t, s, p[:, 0]), np.interp(t, s, p[:, 1])], 1))
-        n += 1
-    return (np.concatenate(out) if out else np.zeros((0, 2))), n
+        ids.append(np.full(len(t), i))
+    if not out:
+        return np.zeros((0, 2)), np.zeros(0, np.int64)
+    return np.concatenate(out), np.concatenate(ids)
 
 
-def _inside(m: StitchedMap, xy: np.ndarray) -> np.ndarray:
+def seen_area(m: StitchedMap, edge_m: float = 1.0) -> np.ndarray:
+    """(H, W) bool: cells at least ``edge_m`` inside the area the frames saw (a line just
+    at a patch's side is cut by every frame's clipping, in the GT as in a prediction)."""
+    seen = (m.observed > 0).astype(np.uint8)
+    k = 2 * int(np.ceil(edge_m / m.grid.resolution)) + 1
+    return cv2.erode(seen, np.ones((k, k), np.uint8), borderValue=0) > 0 if edge_m > 0 else seen > 0
+
+
+def _inside(m: StitchedMap, seen: np.ndarray, xy: np.ndarray) -> np.ndarray:
     row, col = m.grid.cell_index(xy - m.origin)
     ok = row >= 0
-    ok[ok] = m.observed[row[ok], col[ok]] > 0
+    ok[ok] = seen[row[ok], col[ok]]
     return ok
 
 
-def map_agreement(m: StitchedMap, gt: list[MapElement], tol_m: float = 1.0, step_m: float = 0.5) -> dict:
+def map_agreement(m: StitchedMap, gt: list[MapElement], tol_m: float = 1.0, step_m: float = 0.5,
+                  edge_m: float = 1.0) -> dict:
     """{class name: {precision, recall, f1, mean_error_m, pred_lines, gt_lines}} plus
     "mean" (precision / recall / f1 averaged over the classes present in the GT)."""
     out: dict = {}
+    seen = seen_area(m, edge_m)
     for cls in (1, 2, 3):
-        P, n_p = _samples(m.elements, cls, step_m)
-        G, n_g = _samples(gt, cls, step_m)
-        P, G = P[_inside(m, P)], G[_inside(m, G)]
-        r = {"pred_lines": n_p, "gt_lines": n_g, "pred_samples": len(P), "gt_samples": len(G)}
+        P, ip = _samples(m.elements, cls, step_m)
+        G, ig = _samples(gt, cls, step_m)
+        kp, kg = _inside(m, seen, P), _inside(m, seen, G)
+        P, G = P[kp], G[kg]
+        # polylines with at least one sample in the area the frames saw
+        r = {"pred_lines": len(np.unique(ip[kp])), "gt_lines": len(np.unique(ig[kg])),
+             "pred_samples": len(P), "gt_samples": len(G)}
         if len(P) and len(G):
             dp, _ = cKDTree(G).query(P)
             dg, _ = cKDTree(P).query(G)

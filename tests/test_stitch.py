@@ -134,3 +134,23 @@ def test_bad_inputs_name_the_field():
         stitch(preds, GRID, min_share=0.0)
     with pytest.raises(InputError, match="vectorize params"):
         stitch(preds, GRID, bogus=1)
+
+
+def test_stitching_the_gt_of_a_simulated_drive_gives_back_its_global_map(sim_small):
+    """Real poses and map records through the nuScenes reader: the per-frame GT maps of a
+    drive, stitched, agree with the map expansion's global map of the area."""
+    from superfusion.datasets.nuscenes import LIDAR, NuScenesReader
+
+    reader = NuScenesReader(sim_small)
+    toks = reader.sample_tokens()
+    preds = [MapPrediction(t, reader.map_elements(t), reader.ego_pose(reader.key_sample_data(t, LIDAR)))
+             for t in toks]
+    m = stitch(preds, GRID)
+    o, g = m.origin, m.grid
+    gt = reader.map_expansion(reader.location(toks[0])).elements_in_patch(
+        np.eye(4), (o[0], o[0] + g.xmax, o[1], o[1] + g.ymax))
+    res = map_agreement(m, gt)
+    print(agreement_table(res))
+    assert res["mean"]["precision"] >= 0.95 and res["mean"]["recall"] >= 0.85, res["mean"]
+    for c in ("divider", "boundary"):
+        assert res[c]["f1"] >= 0.9 and res[c]["mean_error_m"] < 0.3, (c, res[c])
