@@ -59,6 +59,11 @@ def _pct(v) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{100 * v:.1f}"
 
 
+def _pct_sign(v) -> str:
+    p = _pct(v)
+    return p if p == "-" else f"{p} %"
+
+
 def _class_table(title: str, per_class: dict, intervals: list[str], key=None) -> list[str]:
     get = (lambda d: d) if key is None else (lambda d: d[key])
     lines = [f"### {title}", "", "| Range | Divider | Ped crossing | Boundary | Mean |", "|---|---|---|---|---|"]
@@ -83,8 +88,8 @@ def markdown_tables(results: dict) -> str:
         parts += ["### Planning success (DWA)", "",
                   "| Goals | Success | Crossed a GT boundary | No path | Timeout | Map-dependent goals | Success on those |",
                   "|---|---|---|---|---|---|---|",
-                  f"| {pl['n_goals']} | {_pct(pl['success_rate'])} % | {o['crossed']} | {o['no_path']} | {o['timeout']} "
-                  f"| {pl.get('n_map_dependent', 0)} | {_pct(pl.get('success_rate_map_dependent', float('nan')))} % |", "",
+                  f"| {pl['n_goals']} | {_pct_sign(pl['success_rate'])} | {o['crossed']} | {o['no_path']} | {o['timeout']} "
+                  f"| {pl.get('n_map_dependent', 0)} | {_pct_sign(pl.get('success_rate_map_dependent', float('nan')))} |", "",
                   "Map-dependent goals: those that planning on an empty map fails (driving straight at the goal "
                   "crosses a GT boundary); success on them is what ranks maps.", ""]
     return "\n".join(parts)
