@@ -83,14 +83,14 @@ def _work(token: str) -> tuple[str, dict]:
     if _STATE["render"]:
         import cv2
 
-        from superfusion.service.render import render_bev, render_camera
+        from superfusion.service.render import encode_png, render_bev, render_camera
 
         gt = reader.map_elements(token)
         cam = render_camera(frame, pred.elements, width=800)
         bev = render_bev(pred.elements, pipeline.grid, scale=int(cam.shape[0] / 90) or 1, frame=frame, gt=gt)
         h = max(cam.shape[0], bev.shape[0])
         pad = lambda im: cv2.copyMakeBorder(im, 0, h - im.shape[0], 0, 0, cv2.BORDER_CONSTANT)
-        write_atomic(out / "render" / f"{token}.png", cv2.imencode(".png", cv2.hconcat([pad(cam), pad(bev)]))[1].tobytes())
+        write_atomic(out / "render" / f"{token}.png", encode_png(cv2.hconcat([pad(cam), pad(bev)])))
     write_atomic(out / "samples" / f"{token}.json", dumps(record))
     return token, pred.timings_ms
 
@@ -128,9 +128,9 @@ def run(args) -> int:
                 for _, tm in tqdm(ex.map(_work, todo, chunksize=2), total=len(todo), unit="frame", file=sys.stderr):
                     timings.append(tm)
     wall = time.perf_counter() - t0
-    write_outputs(out, tokens, args)
+    scenes = write_outputs(out, tokens, args)
     if args.stitch:
-        write_stitched(out, tokens, args, reader)
+        write_stitched(out, scenes, args, reader)
     if timings:
         import numpy as np
 
@@ -142,9 +142,9 @@ def run(args) -> int:
     return 0
 
 
-def write_outputs(out: Path, tokens: list[str], args) -> None:
+def write_outputs(out: Path, tokens: list[str], args) -> dict[str, list]:
     """The aggregate files, rebuilt from the per-sample files (so a resumed run equals
-    an uninterrupted one)."""
+    an uninterrupted one). Returns {scene: [(record, prediction with its ego pose)]}."""
     import numpy as np
 
     from superfusion.postprocess.formats import from_submission, to_geojson
@@ -158,45 +158,37 @@ def write_outputs(out: Path, tokens: list[str], args) -> None:
     write_atomic(out / "predictions.json", dumps(submission))
     by_scene: dict[str, list] = {}
     for r in records:
-        by_scene.setdefault(r["scene"], []).append(r)
-    for scene, recs in by_scene.items():
+        pred = from_submission({"results": {r["token"]: r["results"]}})[0]
+        pred.ego_pose = np.asarray(r["ego_pose"])
+        by_scene.setdefault(r["scene"], []).append((r, pred))
+    for scene, frames in by_scene.items():
         features = []
-        for r in recs:
-            pred = from_submission({"results": {r["token"]: r["results"]}})[0]
-            pred.ego_pose = np.asarray(r["ego_pose"])
+        for r, pred in frames:
             for f in to_geojson(pred, frame="global")["features"]:
                 f["properties"]["sample_token"] = r["token"]
                 features.append(f)
         write_atomic(out / "geojson" / f"{scene}.geojson", dumps({"type": "FeatureCollection", "features": features}))
     write_atomic(out / "summary.json", dumps({"samples": len(tokens), "scenes": sorted(by_scene),
                                               "dataroot": os.path.abspath(args.dataroot), "version": args.version}))
+    return by_scene
 
 
-def write_stitched(out: Path, tokens: list[str], args, reader) -> dict:
-    """Merge each scene's frames (from the per-sample files) into one map; GeoJSON and a
+def write_stitched(out: Path, scenes: dict[str, list], args, reader) -> dict:
+    """Merge each scene's frames (``write_outputs``' result) into one map; GeoJSON and a
     picture per scene, and scores against the GT map where the dataset has one."""
-    import cv2
     import numpy as np
 
     from superfusion.evaluation.stitched import agreement_table, map_agreement
-    from superfusion.postprocess.formats import from_submission
     from superfusion.postprocess.stitch import stitch
     from superfusion.runtime.errors import DatasetError
     from superfusion.runtime.grid import BEVGrid
-    from superfusion.service.render import render_stitched
+    from superfusion.service.render import encode_png, render_stitched
 
-    by_scene: dict[str, list] = {}
-    for t in tokens:
-        r = json.loads((out / "samples" / f"{t}.json").read_text())
-        by_scene.setdefault(r["scene"], []).append(r)
     scores = {}
-    for scene, recs in sorted(by_scene.items()):
-        preds = []
-        for r in recs:
-            pred = from_submission({"results": {r["token"]: r["results"]}})[0]
-            pred.ego_pose = np.asarray(r["ego_pose"])
-            preds.append(pred)
-        grid = BEVGrid(*recs[0]["grid"])
+    for scene, frames in sorted(scenes.items()):
+        first = frames[0][0]
+        preds = [p for _, p in frames]
+        grid = BEVGrid(*first["grid"])
         t0 = time.perf_counter()
         m = stitch(preds, grid, resolution=args.stitch_resolution, min_share=args.stitch_min_share)
         ms = (time.perf_counter() - t0) * 1e3
@@ -204,12 +196,12 @@ def write_stitched(out: Path, tokens: list[str], args, reader) -> dict:
         gt = None
         try:
             o, g = m.origin, m.grid
-            gt = reader.map_expansion(reader.location(recs[0]["token"])).elements_in_patch(
+            gt = reader.map_expansion(reader.location(first["token"])).elements_in_patch(
                 np.eye(4), (o[0], o[0] + g.xmax, o[1], o[1] + g.ymax))
         except DatasetError as e:  # no map expansion for this location: picture without GT
             print(f"{scene}: no GT map ({e}); stitched map not scored")
         img = render_stitched(m, gt, title=f"{scene}: {len(preds)} frames merged")
-        write_atomic(out / "stitched" / f"{scene}.png", cv2.imencode(".png", img)[1].tobytes())
+        write_atomic(out / "stitched" / f"{scene}.png", encode_png(img))
         line = f"{scene}: {len(preds)} frames -> {len(m.elements)} polylines ({ms:.0f} ms)"
         if gt is not None:
             scores[scene] = map_agreement(m, gt)
