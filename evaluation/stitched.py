@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from superfusion.postprocess.polyline import length
+from superfusion.postprocess.polyline import length, resample
 from superfusion.postprocess.stitch import StitchedMap
 from superfusion.runtime.types import CLASSES, MapElement
 
@@ -26,11 +26,8 @@ def _samples(elements: list[MapElement], cls: int, step_m: float) -> tuple[np.nd
     polyline each sample is on."""
     out, ids = [], []
     for i, e in enumerate(x for x in elements if x.cls == cls and len(x.points) >= 2):
-        p = np.asarray(e.points, float)
-        s = np.r_[0.0, np.cumsum(np.hypot(*np.diff(p, axis=0).T))]
-        t = np.linspace(0.0, s[-1], max(2, int(np.ceil(length(p) / step_m)) + 1))
-        out.append(np.stack([np.interp(t, s, p[:, 0]), np.interp(t, s, p[:, 1])], 1))
-        ids.append(np.full(len(t), i))
+        out.append(resample(e.points, max(2, int(np.ceil(length(e.points) / step_m)) + 1)))
+        ids.append(np.full(len(out[-1]), i))
     if not out:
         return np.zeros((0, 2)), np.zeros(0, np.int64)
     return np.concatenate(out), np.concatenate(ids)
