@@ -72,6 +72,7 @@ def main() -> int:
     import httpx
 
     from superfusion.runtime.engine import Engine
+    from superfusion.service.main import wait_until_ready
     from superfusion.service.pipeline import MapPipeline
 
     data = args.dataroot
@@ -96,13 +97,7 @@ def main() -> int:
     results = {"model": args.model, "threads": args.threads, "requests": args.requests,
                "loadavg_start": os.getloadavg(), "raw": {}, "service": {}}
     try:
-        for _ in range(240):
-            try:
-                if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.25)
+        wait_until_ready(base, timeout_s=60, poll_s=0.25)
         client = httpx.Client(base_url=base, timeout=120, limits=httpx.Limits(max_connections=8))
 
         def post(item):

@@ -3,6 +3,9 @@ which ``superfusion serve`` sets from its flags)."""
 from __future__ import annotations
 
 import os
+import time
+import urllib.error
+import urllib.request
 
 from .app import create_app
 from .pipeline import MapPipeline
@@ -39,3 +42,19 @@ def app_from_env():
         return {} if e is None else {"path": settings.model_path, "sha256": e.sha256, "metadata": e.metadata}
 
     return create_app(load, settings, model_info=info)
+
+
+def wait_until_ready(base_url: str, timeout_s: float = 120.0, poll_s: float = 0.2) -> bool:
+    """Poll ``GET {base_url}/readyz`` (a server started with ``superfusion serve``) until
+    it answers 200 (True) or ``timeout_s`` has passed (False)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            with urllib.request.urlopen(f"{base_url}/readyz", timeout=2) as r:
+                if r.status == 200:
+                    return True
+        except (urllib.error.URLError, OSError):
+            pass  # not listening yet, or 503 while the model loads
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(poll_s)

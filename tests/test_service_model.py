@@ -16,6 +16,7 @@ from superfusion.datasets.nuscenes import NuScenesReader
 from superfusion.runtime.engine import Engine
 from superfusion.service.app import create_app
 from superfusion.service.pipeline import MapPipeline
+from superfusion.service.main import wait_until_ready
 from superfusion.service.settings import Settings
 
 
@@ -77,15 +78,7 @@ def test_uvicorn_process_under_concurrent_clients(tiny_onnx, request_parts):
                              "--port", str(port), "--threads", "1", "--log-level", "warning"])
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.time() + 120
-        while time.time() < deadline:
-            try:
-                if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.2)
-        else:
+        if not wait_until_ready(base, timeout_s=120):
             pytest.fail("server never became ready")
         n_total = len(request_parts[1]) // 20
         counts = [0, 1, 1000, n_total]
