@@ -19,6 +19,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--goals", type=int, default=5, help="planning goals per frame")
     p.add_argument("--seed", type=int, default=0, help="seed of the planning goals")
     p.add_argument("--limit", type=int, default=None, help="at most this many frames")
+    p.add_argument("--model", default=None,
+                   help="also run this .onnx model's modality check on the same frames: network IoU with both "
+                        "sensors, without camera, without LiDAR (evaluation.modality)")
+    p.add_argument("--threads", type=int, default=1, help="onnxruntime threads for --model")
 
 
 def run(args) -> int:
@@ -44,6 +48,18 @@ def run(args) -> int:
     results["pred"] = str(pred_path)
     results["dataroot"] = str(args.dataroot)
     results["version"] = args.version
+    meta = read_json(pred_path).get("meta", {})
+    if meta.get("ablate"):
+        results["ablate"] = meta["ablate"]
+        print(f"note: these predictions were made without the {meta['ablate']} (predict --ablate)")
+    if args.model:
+        from superfusion.evaluation import modality
+        from superfusion.runtime.engine import Engine
+
+        engine = Engine(args.model, threads=args.threads)
+        res = modality.modality_check(engine, reader, [p.token for p in preds], progress=True)
+        res["verdict"] = modality.verdict(res, engine.config.use_camera, engine.config.use_lidar)
+        results["modality"] = res
     out = Path(args.out) if args.out else pred_path.parent / "eval"
     paths = write_report(results, out)
     print(markdown_tables(results))

@@ -43,6 +43,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="cell size of the merged map in metres (default: the model's grid, at most 0.25)")
     p.add_argument("--stitch-min-share", type=float, default=0.3,
                    help="share of the frames that saw a cell which must agree on its class")
+    p.add_argument("--ablate", choices=("camera", "lidar"), default=None,
+                   help="test-time modality check: predict with an all-black camera image or without LiDAR "
+                        "points (use a fresh --out)")
 
 
 def write_atomic(path: Path, data: bytes | str) -> None:
@@ -60,21 +63,23 @@ def dumps(obj) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"))
 
 
-def _init(dataroot, version, model, threads, render, out):
+def _init(dataroot, version, model, threads, render, out, ablate=None):
     from superfusion.datasets.nuscenes import NuScenesReader
     from superfusion.runtime.engine import Engine
     from superfusion.service.pipeline import MapPipeline
 
     engine = Engine(model, threads=threads)
     _STATE.update(reader=NuScenesReader(dataroot, version), pipeline=MapPipeline(engine), engine=engine,
-                  render=render, out=Path(out))
+                  render=render, out=Path(out), ablate=ablate)
 
 
 def _work(token: str) -> tuple[str, dict]:
     from superfusion.postprocess.formats import to_submission
 
     reader, pipeline, out = _STATE["reader"], _STATE["pipeline"], _STATE["out"]
-    frame = reader.frame(token, sweeps=_STATE["engine"].sweeps)
+    from superfusion.runtime.preprocess import ablate
+
+    frame = ablate(reader.frame(token, sweeps=_STATE["engine"].sweeps), _STATE.get("ablate"))
     pred, _ = pipeline.predict(frame)
     g = pipeline.grid
     record = {"token": token, "scene": frame.scene, "ego_pose": frame.ego_pose.round(6).tolist(),
@@ -108,9 +113,13 @@ def run(args) -> int:
     tokens = reader.sample_tokens(split=args.split, scenes=args.scenes)
     if args.limit is not None:
         tokens = tokens[: args.limit]
+    check_ablation(out, args.ablate)
     todo = [t for t in tokens if not (out / "samples" / f"{t}.json").is_file()]
     print(f"predict: {len(tokens)} samples, {len(tokens) - len(todo)} already done, {len(todo)} to go -> {out}")
-    init = (args.dataroot, args.version, args.model, args.threads, args.render, str(out))
+    if args.ablate:
+        print(f"predict: --ablate {args.ablate}: every frame without its {args.ablate} "
+              f"({'an all-black image' if args.ablate == 'camera' else 'no LiDAR points'})")
+    init = (args.dataroot, args.version, args.model, args.threads, args.render, str(out), args.ablate)
     timings: list[dict] = []
     t0 = time.perf_counter()
     if todo:
@@ -142,6 +151,22 @@ def run(args) -> int:
     return 0
 
 
+def check_ablation(out: Path, ablate: str | None) -> None:
+    """Refuse to resume into an --out written with another --ablate (the sample files of
+    the two runs would mix)."""
+    from superfusion.runtime.errors import InputError
+
+    summary = out / "summary.json"
+    if summary.is_file():
+        try:
+            before = json.loads(summary.read_text()).get("ablate")
+        except (OSError, ValueError):
+            return
+        if before != ablate:
+            raise InputError("--ablate", f"the setting {out} was written with ({before!r}); use a fresh --out",
+                             repr(ablate))
+
+
 def write_outputs(out: Path, tokens: list[str], args) -> dict[str, list]:
     """The aggregate files, rebuilt from the per-sample files (so a resumed run equals
     an uninterrupted one). Returns {scene: [(record, prediction with its ego pose)]}."""
@@ -150,9 +175,11 @@ def write_outputs(out: Path, tokens: list[str], args) -> dict[str, list]:
     from superfusion.postprocess.formats import from_submission, to_geojson
 
     records = [json.loads((out / "samples" / f"{t}.json").read_text()) for t in tokens]
+    ablated = getattr(args, "ablate", None)
     submission = {
-        "meta": {"use_camera": True, "use_lidar": True, "use_radar": False, "use_map": False, "use_external": False,
-                 "model": os.path.basename(args.model)},
+        "meta": {"use_camera": ablated != "camera", "use_lidar": ablated != "lidar", "use_radar": False,
+                 "use_map": False, "use_external": False, "model": os.path.basename(args.model),
+                 **({"ablate": ablated} if ablated else {})},
         "results": {r["token"]: r["results"] for r in records},
     }
     write_atomic(out / "predictions.json", dumps(submission))
@@ -169,7 +196,8 @@ def write_outputs(out: Path, tokens: list[str], args) -> dict[str, list]:
                 features.append(f)
         write_atomic(out / "geojson" / f"{scene}.geojson", dumps({"type": "FeatureCollection", "features": features}))
     write_atomic(out / "summary.json", dumps({"samples": len(tokens), "scenes": sorted(by_scene),
-                                              "dataroot": os.path.abspath(args.dataroot), "version": args.version}))
+                                              "dataroot": os.path.abspath(args.dataroot), "version": args.version,
+                                              "ablate": ablated}))
     return by_scene
 
 

@@ -21,6 +21,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="render scenes in this many processes (same output as 1)")
     parser.add_argument("--preview", action="store_true", help="write preview pictures to DATAROOT/preview")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--no-true-depth", action="store_true",
+                        help="do not write the cameras' true depth images (sim/<version>/depth/)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -33,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     summary = simulate(args.dataroot, version=args.version, n_scenes=args.scenes, n_samples=args.samples,
                        seed=args.seed, sweeps_per_sample=args.sweeps, calib_error_deg=args.calib_error_deg,
                        calib_error_m=args.calib_error_m, all_cameras=args.all_cameras, weather=args.weather,
-                       progress=not args.quiet, workers=args.workers)
+                       progress=not args.quiet, workers=args.workers, true_depth=not args.no_true_depth)
     print(json.dumps(summary, indent=1))
     if args.preview:
         try:

@@ -25,18 +25,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache-dir", default=None, help="per-sample cache (default: <out>/cache)")
     p.add_argument("--epochs", type=int, default=10)
     p.add_argument("--batch-size", type=int, default=4)
-    p.add_argument("--optimizer", default="sgd", choices=("sgd", "adam"), help="SGD as the paper, or Adam")
-    p.add_argument("--lr", type=float, default=0.1, help="learning rate (paper: SGD 0.1)")
-    p.add_argument("--seg-loss", default="ce", choices=("ce", "bce"),
-                   help="segmentation loss: softmax CE (paper) or BCE with pos_weight 2.13 (public code)")
+    p.add_argument("--recipe", default="default", choices=("default", "paper"),
+                   help="optimisation recipe: 'default' (Adam 2e-3, cosine, warm-up 30, class-weighted CE, "
+                        "BatchNorm re-estimated before validation: learns on the simulated data) or 'paper' "
+                        "(SGD 0.1, momentum 0.9, dampening 0.9, weight decay 1e-7, no schedule, BCE pos_weight "
+                        "2.13, as the public code); the flags below override single settings")
+    p.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"),
+                   help="auto: bf16 autocast + channels-last where the CPU has bf16 units (AMX), else fp32")
+    p.add_argument("--optimizer", default=None, choices=("sgd", "adam"))
+    p.add_argument("--lr", type=float, default=None, help="learning rate")
+    p.add_argument("--seg-loss", default=None, choices=("ce", "bce"),
+                   help="segmentation loss: softmax CE or BCE with pos_weight 2.13 (public code)")
     p.add_argument("--seg-class-weights", type=float, nargs=4, default=None,
                    metavar=("BG", "DIVIDER", "PED", "BOUNDARY"),
-                   help="per-class CE weights (default: unweighted, as the paper)")
-    p.add_argument("--momentum", type=float, default=0.9)
-    p.add_argument("--weight-decay", type=float, default=1e-7)
-    p.add_argument("--grad-clip", type=float, default=5.0, help="max gradient norm")
-    p.add_argument("--schedule", default="none", choices=("none", "cosine", "step"))
-    p.add_argument("--warmup-steps", type=int, default=0)
+                   help="per-class CE weights (default recipe: 1 2 4 2)")
+    p.add_argument("--momentum", type=float, default=None)
+    p.add_argument("--dampening", type=float, default=None, help="SGD dampening (paper recipe: 0.9)")
+    p.add_argument("--weight-decay", type=float, default=None)
+    p.add_argument("--grad-clip", type=float, default=None, help="max gradient norm")
+    p.add_argument("--schedule", default=None, choices=("none", "cosine", "step"))
+    p.add_argument("--warmup-steps", type=int, default=None)
     p.add_argument("--workers", type=int, default=2, help="DataLoader worker processes (0 = main process)")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads in the main process (1: on a shared 2-core machine 2 threads ran 3x slower)")
@@ -52,8 +60,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint-every", type=int, default=None, help="also checkpoint every N steps within an epoch")
     p.add_argument("--val-stride", type=int, default=1, help="validate on every K-th val sample (faster epochs)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.add_argument("--bn-recalibrate", type=int, default=0,
-                   help="re-estimate BatchNorm statistics over N train batches before each validation")
+    p.add_argument("--bn-recalibrate", type=int, default=None,
+                   help="re-estimate BatchNorm statistics over N train batches before each validation "
+                        "(default recipe: 20; 0 = off)")
     p.add_argument("--lazy-cache", action="store_true",
                    help="fill the sample cache while training (in the workers) instead of before")
 
@@ -73,9 +82,8 @@ def run(args) -> int:
     from superfusion.datasets.nuscenes import NuScenesReader
     from superfusion.evaluation.iou import IoUAccumulator
     from superfusion.export.augment import AugmentConfig
-    from superfusion.export.losses import LossConfig
     from superfusion.export.data import MapDataset
-    from superfusion.export.train import TrainConfig, fit
+    from superfusion.export.train import fit, recipe
     from superfusion.runtime.config import preset
     from superfusion.runtime.errors import InputError
 
@@ -107,15 +115,20 @@ def run(args) -> int:
     train_set = MapDataset(args.dataroot, args.version, train_tokens, model_cfg, cache, aug, args.seed)
     val_set = (MapDataset(args.dataroot, args.version, val_tokens, model_cfg, cache, None, args.seed)
                if val_tokens else None)
-    cfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, optimizer=args.optimizer, lr=args.lr,
-                      loss=LossConfig(seg_loss=args.seg_loss, seg_class_weights=(
-                          tuple(args.seg_class_weights) if args.seg_class_weights else None)), momentum=args.momentum,
-                      weight_decay=args.weight_decay, grad_clip=args.grad_clip, schedule=args.schedule,
-                      warmup_steps=args.warmup_steps, workers=args.workers, seed=args.seed, device=args.device,
-                      max_steps=args.max_steps, checkpoint_every=args.checkpoint_every,
-                      time_limit_s=args.time_limit_min * 60 if args.time_limit_min else None, threads=args.threads,
-                      progress=not args.no_progress, augment=aug, prebuild_cache=not args.lazy_cache,
-                      bn_recalibrate=args.bn_recalibrate)
+    # the recipe's settings, then every flag given explicitly
+    chosen = {k: getattr(args, k) for k in ("optimizer", "lr", "momentum", "dampening", "weight_decay", "grad_clip",
+                                             "schedule", "warmup_steps", "bn_recalibrate")
+              if getattr(args, k) is not None}
+    loss = {}
+    if args.seg_loss is not None:
+        loss["seg_loss"] = args.seg_loss
+    if args.seg_class_weights is not None:
+        loss["seg_class_weights"] = tuple(args.seg_class_weights)
+    cfg = recipe(args.recipe, loss=loss, epochs=args.epochs, batch_size=args.batch_size, workers=args.workers,
+                 seed=args.seed, device=args.device, max_steps=args.max_steps, checkpoint_every=args.checkpoint_every,
+                 time_limit_s=args.time_limit_min * 60 if args.time_limit_min else None, threads=args.threads,
+                 progress=not args.no_progress, augment=aug, prebuild_cache=not args.lazy_cache,
+                 precision=args.precision, **chosen)
     model_cfg.extra = {"dataroot": str(args.dataroot), "version": args.version,
                        "train_samples": len(train_tokens), "val_samples": len(val_tokens)}
     print(f"train: {len(train_tokens)} samples, val: {len(val_tokens)} samples, preset {args.config}/{args.variant}, "

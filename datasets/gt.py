@@ -3,15 +3,18 @@ preprocessing in runtime/, the rasteriser and the depth completion).
 
 SuperFusion's recipe: the network sees the key frame plus 2 earlier sweeps (3 in all) as
 LiDAR input and as the sparse-depth 4th image channel; the depth head is supervised with
-the key frame plus 9 earlier sweeps (10 in all), projected into the resized image,
-completed IP-Basic style and binned at the feature resolution.
+the key frame plus 9 earlier sweeps (10 in all). The target is built per feature cell
+from those points in 3D (``depth_method="lidar"``, the default: ``depth.lidar_depth_target``)
+or, as the paper, projected into the resized image, completed IP-Basic style and
+down-sampled by the block minimum (``depth_method="ipbasic"``: wrong beyond ~30 m).
 """
 from __future__ import annotations
 
+from superfusion.runtime.errors import InputError
 from superfusion.runtime.grid import BEVGrid
 from superfusion.runtime.preprocess import camera_inputs, sparse_depth_image
 
-from .depth import complete_depth, depth_bin_target
+from .depth import DEPTH_METHODS, complete_depth, depth_bin_target, lidar_depth_target
 from .rasterize import DEFAULT_LINE_WIDTH_M, rasterize
 
 
@@ -19,10 +22,12 @@ def sample_targets(reader, sample_token: str, grid: BEVGrid = BEVGrid(0.15),
                    image_size: tuple[int, int] = (704, 256), feature_stride: int = 4,
                    sweeps: int = 2, depth_sweeps: int = 9, complete: bool = True,
                    dmin: float = 2.0, dmax: float = 90.0, step: float = 1.0,
-                   line_width_m: float = DEFAULT_LINE_WIDTH_M) -> dict:
+                   line_width_m: float = DEFAULT_LINE_WIDTH_M, depth_method: str = "lidar",
+                   image_crop: tuple[float, float] = (0.0, 1.0)) -> dict:
     """Inputs and targets of one sample.
 
-    ``reader``: a ``NuScenesReader``; ``image_size`` = (w, h) network input pixels;
+    ``reader``: a ``NuScenesReader``; ``image_size`` = (w, h) network input pixels of the
+    source rows ``image_crop`` (``runtime.preprocess.network_image``);
     ``sweeps`` / ``depth_sweeps``: earlier LiDAR sweeps added for the input / the depth target.
     Returns a dict:
       frame         runtime.types.Frame (points in the key ego frame, ``sweeps`` sweeps)
@@ -31,8 +36,10 @@ def sample_targets(reader, sample_token: str, grid: BEVGrid = BEVGrid(0.15),
       image         (h, w, 3) uint8 resized RGB;  intrinsics  (3, 3) for that size
       sparse_depth  (h, w) float32 metres from the input points (the 4th channel)
       dense_depth   (h, w) float32 metres, completed from ``depth_sweeps`` sweeps (0 = none)
-      depth_target  (h / stride, w / stride) int64 bins, n_bins = invalid
+      depth_target  (h / stride, w / stride) int64 bins, n_bins = invalid, -1 = ignored
     """
+    if depth_method not in DEPTH_METHODS:
+        raise InputError("depth_method", f"one of {DEPTH_METHODS}", repr(depth_method))
     frame = reader.frame(sample_token, sweeps=max(sweeps, depth_sweeps))
     all_points = frame.points
     if depth_sweeps > sweeps:  # read once; the input keeps the newest ``sweeps`` sweeps
@@ -41,7 +48,7 @@ def sample_targets(reader, sample_token: str, grid: BEVGrid = BEVGrid(0.15),
         frame.points = all_points[all_points[:, 4] <= oldest + 1e-6]
     elements = reader.map_elements(sample_token, patch=(grid.xmin, grid.xmax, grid.ymin, grid.ymax))
     gt = rasterize(elements, grid, line_width_m)
-    image, K, sparse = camera_inputs(frame, image_size)
+    image, K, sparse = camera_inputs(frame, image_size, image_crop)
     if depth_sweeps == sweeps:
         target_sparse = sparse
     else:
@@ -50,6 +57,11 @@ def sample_targets(reader, sample_token: str, grid: BEVGrid = BEVGrid(0.15),
     dense = complete_depth(target_sparse) if complete else target_sparse
     w, h = image_size
     out_size = (w // feature_stride, h // feature_stride)
+    if depth_method == "lidar":
+        pts = all_points if depth_sweeps > sweeps else reader.points(sample_token, depth_sweeps)
+        target = lidar_depth_target(pts, K, frame.calibration.cam_to_ego, image_size, feature_stride, dmin, dmax, step)
+    else:
+        target = depth_bin_target(dense, out_size, dmin, dmax, step)
     return {
         "frame": frame,
         "elements": elements,
@@ -58,5 +70,5 @@ def sample_targets(reader, sample_token: str, grid: BEVGrid = BEVGrid(0.15),
         "intrinsics": K,
         "sparse_depth": sparse,
         "dense_depth": dense,
-        "depth_target": depth_bin_target(dense, out_size, dmin, dmax, step),
+        "depth_target": target,
     }

@@ -117,8 +117,8 @@ def rasterize(elements: list[MapElement], grid: BEVGrid, width_m: float = DEFAUL
                 keep = np.hypot(d[:, 0], d[:, 1]) > 1e-9
                 labels = direction_labels(d[keep, 0], d[keep, 1])
                 a, b = _fixed(grid, p[:-1][keep]), _fixed(grid, p[1:][keep])
+                pairs = np.stack([a, b], axis=1)  # (segments, 2 points, xy)
                 for lab in np.unique(labels):
-                    m = labels == lab
-                    segs = [np.stack([a[i], b[i]]) for i in np.flatnonzero(m)]
+                    segs = list(pairs[labels == lab])
                     cv2.polylines(direction[k], segs, False, int(lab), t, cv2.LINE_8, _SHIFT)
     return GTRasters(semantic, instance, direction)

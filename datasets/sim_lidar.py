@@ -104,19 +104,16 @@ def _ray_sphere(O, D, c3, r):
     return np.where((disc >= 0) & (t > 0), t, np.inf)
 
 
-def cast_sweep(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: float,
-               rng: np.random.Generator) -> tuple[np.ndarray, dict]:
-    """One revolution from the sensor pose ``T_world_sensor`` (4, 4, scene-local) at scene
-    time ``t`` s. Returns points (N, 5) float32 [x, y, z, intensity, ring] in the sensor
-    frame, and stats {"ground": bool mask (N,) of ground returns}."""
-    R, O = T_world_sensor[:3, :3], T_world_sensor[:3, 3]
-    D = _DIRS @ R.T  # (B, A, 3) world directions
-    tbest = np.full((N_BEAMS, N_AZIMUTH), np.inf)
-    mat = np.full((N_BEAMS, N_AZIMUTH), -1, np.int16)
-    paint = np.zeros((N_BEAMS, N_AZIMUTH))
-
-    # --- ground with the curb step ---
+def ground_hits(world: World, ground: GroundMap, O: np.ndarray, D: np.ndarray):
+    """Ray distances, material ids and paint coverage (0-255) of the ground for rays from
+    ``O`` (3,) along unit directions ``D`` (..., 3) (scene-local): asphalt at z = 0,
+    everything off the road raised by the curb height, the curb face in between. Rays
+    that do not hit it within range get inf / -1 / 0."""
     h = world.curb_h
+    shape = D.shape[:-1]
+    tbest = np.full(shape, np.inf)
+    mat = np.full(shape, -1, np.int16)
+    paint = np.zeros(shape)
     dz = D[..., 2]
     down = dz < -1e-3
     with np.errstate(divide="ignore"):
@@ -133,14 +130,18 @@ def cast_sweep(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: f
     mg = np.where(raised1, m1, np.where(raised0, CURB, m0))
     cg = np.where(raised1 | raised0, 0, c0).astype(np.float64)
     tbest[g], mat[g], paint[g] = tg, mg, cg
+    return tbest, mat, paint
 
-    # --- objects, each tested on the azimuth columns it spans ---
-    az_col0 = float(np.arctan2(D[N_BEAMS // 2, 0, 1], D[N_BEAMS // 2, 0, 0]))
+
+def scene_objects(world: World, O: np.ndarray, t: float, max_range: float = MAX_RANGE) -> list:
+    """The solid objects within ``max_range`` m of ``O`` at scene time ``t``:
+    [(kind "box" | "cyl" | "sph", parameters, material id)] (see the ``_ray_*`` helpers)."""
+    h = world.curb_h
     boxes, _ = world.vehicle_boxes(t)
     objs = []
 
     def near(x, y, r):
-        return np.hypot(x - O[0], y - O[1]) - r < MAX_RANGE
+        return np.hypot(x - O[0], y - O[1]) - r < max_range
 
     if len(world.buildings):
         b = world.buildings
@@ -155,6 +156,31 @@ def cast_sweep(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: f
     pl = world.poles
     for p in pl[near(pl[:, 0], pl[:, 1], pl[:, 2])] if len(pl) else []:
         objs.append(("cyl", (p[0], p[1], p[2], h, h + p[3]), POLE))
+    return objs
+
+
+def ray_distances(kind: str, prm, O: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """Entry distances (R,) of rays from O along D (R, 3) into one ``scene_objects`` entry."""
+    if kind == "box":
+        return _ray_box(O, D, prm)
+    if kind == "cyl":
+        return _ray_cylinder(O, D, *prm)
+    return _ray_sphere(O, D, np.array(prm[:3]), prm[3])
+
+
+def cast_sweep(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: float,
+               rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+    """One revolution from the sensor pose ``T_world_sensor`` (4, 4, scene-local) at scene
+    time ``t`` s. Returns points (N, 5) float32 [x, y, z, intensity, ring] in the sensor
+    frame, and stats {"ground": bool mask (N,) of ground returns}."""
+    R, O = T_world_sensor[:3, :3], T_world_sensor[:3, 3]
+    D = _DIRS @ R.T  # (B, A, 3) world directions
+    dz = D[..., 2]
+    tbest, mat, paint = ground_hits(world, ground, O, D)  # the ground with the curb step
+
+    # --- objects, each tested on the azimuth columns it spans ---
+    az_col0 = float(np.arctan2(D[N_BEAMS // 2, 0, 1], D[N_BEAMS // 2, 0, 0]))
+    objs = scene_objects(world, O, t)
     for kind, prm, m in objs:
         if kind == "box":
             x, y, _, yaw, l, w, _ = prm
@@ -173,14 +199,7 @@ def cast_sweep(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: f
             corners = np.array([[x, y] + off, [x, y] - off])
         span = _az_span(O, corners)
         cols = np.arange(N_AZIMUTH) if span is None else _col_window(az_col0, *span)
-        Dsub = D[:, cols].reshape(-1, 3)
-        if kind == "box":
-            tt = _ray_box(O, Dsub, prm)
-        elif kind == "cyl":
-            tt = _ray_cylinder(O, Dsub, *prm)
-        else:
-            tt = _ray_sphere(O, Dsub, np.array(prm[:3]), prm[3])
-        tt = tt.reshape(N_BEAMS, -1)
+        tt = ray_distances(kind, prm, O, D[:, cols].reshape(-1, 3)).reshape(N_BEAMS, -1)
         cur = tbest[:, cols]
         better = tt < cur
         if better.any():

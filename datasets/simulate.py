@@ -23,6 +23,7 @@ from superfusion.runtime.errors import InputError
 from . import sim_rig
 from .sim_annotations import AnnotationBuilder
 from .sim_camera import TextureMap, make_look, render_camera
+from .sim_depth import depth_intrinsics, depth_path, depth_size, render_depth, write_depth
 from .sim_ground import GroundMap
 from .sim_lidar import cast_sweep
 from .sim_map import MapBuilder, make_token
@@ -59,6 +60,7 @@ class _SceneJob:
     channels: list
     weather: str
     image_size: tuple
+    true_depth: bool = True
 
 
 def _drive_length(n_samples: int, sweeps_per_sample: int) -> float:
@@ -69,13 +71,15 @@ def _drive_length(n_samples: int, sweeps_per_sample: int) -> float:
 def simulate(dataroot: str | Path, version: str = "v1.0-mini", n_scenes: int = 10, n_samples: int = 40,
              seed: int = 0, sweeps_per_sample: int = 10, calib_error_deg: float = 0.5,
              calib_error_m: float = 0.05, all_cameras: bool = False, weather: str = "random",
-             progress: bool = True, image_size: tuple[int, int] = sim_rig.IMAGE_SIZE, workers: int = 1) -> dict:
+             progress: bool = True, image_size: tuple[int, int] = sim_rig.IMAGE_SIZE, workers: int = 1,
+             true_depth: bool = True) -> dict:
     """Write ``n_scenes`` scenes of ``n_samples`` key frames under ``dataroot`` in nuScenes
     format (tables in ``dataroot/version``). Deterministic for ``seed`` (whatever ``workers``).
     Returns a summary: counts, points per sweep, share of ground returns beyond 30 m,
     timings in seconds (summed over workers). ``image_size`` (width, height) other than
     1600x900 scales the intrinsics (tests only); ``workers`` > 1 renders scenes in that
-    many processes."""
+    many processes. ``true_depth`` also writes each camera image's true depth beside the
+    dataset (``sim_depth``: ``sim/<version>/depth/``), for checking depth targets."""
     if n_scenes < 1:
         raise InputError("n_scenes", "at least 1", str(n_scenes))
     if n_samples < 1:
@@ -111,7 +115,7 @@ def simulate(dataroot: str | Path, version: str = "v1.0-mini", n_scenes: int = 1
         mb.canvas = [cursors[location], max(mb.canvas[1], world.origin[1] + y1 + 150.0)]
         jobs.append(_SceneJob(si, name, location, s_seed, world.origin, dataroot, version, n_samples,
                               sweeps_per_sample, calib_error_deg, calib_error_m, channels, weather,
-                              tuple(image_size)))
+                              tuple(image_size), bool(true_depth)))
     t_maps = time.perf_counter() - t0
 
     bar = None
@@ -167,6 +171,7 @@ def simulate(dataroot: str | Path, version: str = "v1.0-mini", n_scenes: int = 1
         "seconds": {"total": time.perf_counter() - t_start,
                     "world": t_maps + sum(r["t_world"] for r in results),
                     "lidar": sum(r["t_lidar"] for r in results), "camera": sum(r["t_cam"] for r in results),
+                    "true_depth": sum(r["t_depth"] for r in results),
                     "write_maps_tables": t_write},
     }
 
@@ -183,7 +188,7 @@ def _render_scene(job: _SceneJob, bar=None) -> dict:
     tex = TextureMap(world, np.random.default_rng(job.seed + 3))  # own stream: texture changes leave the rest
     look = make_look(str(rng.choice(WEATHERS, p=WEATHER_P)) if job.weather == "random" else job.weather, rng)
     t_world = time.perf_counter() - t0
-    t_lidar = t_cam = 0.0
+    t_lidar = t_cam = t_depth = 0.0
     tables = Tables(version)
     dataroot, channels, image_size = job.dataroot, job.channels, job.image_size
 
@@ -256,6 +261,13 @@ def _render_scene(job: _SceneJob, bar=None) -> dict:
             t1 = time.perf_counter()
             img = render_camera(world, look, Ks[ch], T_ego @ true_rig[ch], t, rng, tex, image_size)
             t_cam += time.perf_counter() - t1
+            if job.true_depth:
+                t1 = time.perf_counter()
+                dsize = depth_size(image_size)
+                depth = render_depth(world, ground, depth_intrinsics(Ks[ch], image_size), T_ego @ true_rig[ch], t,
+                                     dsize)
+                write_depth(depth_path(dataroot, version, fname), depth)
+                t_depth += time.perf_counter() - t1
             out = dataroot / fname
             out.parent.mkdir(parents=True, exist_ok=True)
             _, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
@@ -284,7 +296,7 @@ def _render_scene(job: _SceneJob, bar=None) -> dict:
         "intrinsics": {ch: K.tolist() for ch, K in Ks.items()},
     }
     return {"tables": tables.t, "truth": truth, "n_points": n_points, "far_share": far_share,
-            "t_world": t_world, "t_lidar": t_lidar, "t_cam": t_cam}
+            "t_world": t_world, "t_lidar": t_lidar, "t_cam": t_cam, "t_depth": t_depth}
 
 
 def _global(T_ego_local: np.ndarray, origin: np.ndarray) -> np.ndarray:

@@ -26,6 +26,15 @@ MapTR protocol (``protocol="maptr"``, thresholds 0.5 / 1.0 / 1.5 m):
   the smallest CD; it is a true positive iff that CD < threshold and that GT is not
   matched yet (VOC style), else a false positive. AP = area under the precision-recall
   curve with the precision envelope (VOC "area" mode).
+SuperFusion public-code protocol (``protocol="superfusion-public"``, thresholds 0.2 / 0.5 /
+1.0 m): the instances, rasters, Chamfer distance and IoU gate of the SuperFusion
+protocol, aggregated as the authors' released evaluation code does, so that numbers can
+stand beside the paper's: AP is computed PER FRAME and averaged over the frames that
+have GT of the class in the interval; within a frame, the pairs that pass the IoU gate
+and the threshold are matched greedily by the globally smallest Chamfer distance (not in
+confidence order), and the frame's predictions are ranked by confidence ASCENDING, as
+that code sorts them (``ascending=False`` ranks descending instead). On the same
+predictions it reads up to 2x higher than the split-wide protocols.
 The mean AP of an interval is the mean over classes and thresholds.
 """
 from __future__ import annotations
@@ -42,7 +51,9 @@ from superfusion.runtime.types import CLASSES, MapElement
 
 from .iou import LINE_CLASSES, interval_names
 
-THRESHOLDS = {"superfusion": (0.2, 0.5, 1.0), "maptr": (0.5, 1.0, 1.5)}
+THRESHOLDS = {"superfusion": (0.2, 0.5, 1.0), "superfusion-public": (0.2, 0.5, 1.0), "maptr": (0.5, 1.0, 1.5)}
+#: protocols on the per-instance rasters (the others sample points along the polylines)
+_RASTER = ("superfusion", "superfusion-public")
 RECALL_LEVELS = np.linspace(0.1, 1.0, 10)
 
 
@@ -122,10 +133,11 @@ class APAccumulator:
 
     def __init__(self, protocol: str = "superfusion", grid: BEVGrid | None = None, thresholds=None,
                  bidirectional: bool = False, iou_gate: float = 0.1, width_m: float = DEFAULT_LINE_WIDTH_M,
-                 num_points: int = 100, edges=INTERVALS_M):
+                 num_points: int = 100, edges=INTERVALS_M, ascending: bool = True):
         if protocol not in THRESHOLDS:
             raise ConfigError(f"AP protocol: expected one of {sorted(THRESHOLDS)}, got {protocol!r}")
         self.protocol = protocol
+        self.ascending = bool(ascending)  # superfusion-public only: the public code's rank order
         self.grid = grid or BEVGrid(0.15)
         self.thresholds = tuple(thresholds or THRESHOLDS[protocol])
         self.bidirectional = bidirectional
@@ -189,7 +201,7 @@ class APAccumulator:
         """(CD (P, G) metres, IoU (P, G) or None for MapTR) of one frame's instances of
         one class in ``interval``, rows / columns for the instances present there."""
         j = self.names.index(interval)
-        if self.protocol == "superfusion":
+        if self.protocol in _RASTER:
             ps, gs = self._raster_sets(pred_elements), self._raster_sets(gt_elements)
             return self._raster_matrices([p[j] for p in ps if p[j] is not None], [g[j] for g in gs if g[j] is not None])
         ps, gs = self._point_sets(pred_elements), self._point_sets(gt_elements)
@@ -203,7 +215,7 @@ class APAccumulator:
         for c in LINE_CLASSES:
             preds = [e for e in pred_elements if e.cls == c]
             gts = [e for e in gt_elements if e.cls == c]
-            if self.protocol == "superfusion":
+            if self.protocol in _RASTER:
                 ps, gs = self._raster_sets(preds), self._raster_sets(gts)
             else:
                 ps, gs = self._point_sets(preds), self._point_sets(gts)
@@ -211,7 +223,7 @@ class APAccumulator:
                 pi = [i for i in range(len(preds)) if ps[i][j] is not None]
                 gi = [k for k in range(len(gts)) if gs[k][j] is not None]
                 conf = np.array([preds[i].confidence for i in pi], float)
-                if self.protocol == "superfusion":
+                if self.protocol in _RASTER:
                     cd, iou = self._raster_matrices([ps[i][j] for i in pi], [gs[k][j] for k in gi],
                                                     prune=self.iou_gate > 0)
                 else:
@@ -292,6 +304,29 @@ class APAccumulator:
                     used[k] = True
         return tp
 
+    def _per_frame_ap(self, recs, thr: float) -> float:
+        """The public code's aggregation (see the module docstring): the mean over frames
+        with GT of each frame's own AP."""
+        aps = []
+        for _, conf, cd, iou, G in recs:
+            if G == 0:
+                continue
+            P = len(conf)
+            tp = np.zeros(P)
+            if P:
+                ok = (iou >= self.iou_gate) & (cd < thr)
+                pi, gi = np.nonzero(ok)
+                used_p, used_g = np.zeros(P, bool), np.zeros(G, bool)
+                for n in np.argsort(cd[pi, gi], kind="stable"):  # globally smallest CD first
+                    i, k = pi[n], gi[n]
+                    if not used_p[i] and not used_g[k]:
+                        used_p[i] = used_g[k] = True
+                        tp[i] = 1
+                rank = np.argsort(conf if self.ascending else -conf, kind="stable")
+                tp = tp[rank]
+            aps.append(ap_interpolated(tp, G))
+        return float(np.mean(aps)) if aps else float("nan")
+
     def result(self) -> dict:
         """{class name: {interval: {"<thr>": AP, ..., "mean": mean over thresholds}},
         "mean": {interval: mean over classes and thresholds}, "n_gt": {class: {interval: n}}}."""
@@ -306,6 +341,9 @@ class APAccumulator:
                 n_gt[cname][name] = G
                 aps = {}
                 for thr in self.thresholds:
+                    if self.protocol == "superfusion-public":
+                        aps[f"{thr:g}"] = self._per_frame_ap(recs, thr)
+                        continue
                     tp = self._tp_sequence(recs, thr)
                     aps[f"{thr:g}"] = ap_interpolated(tp, G) if self.protocol == "superfusion" else ap_area(tp, G)
                 vals = np.array(list(aps.values()))

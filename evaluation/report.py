@@ -26,19 +26,23 @@ from .iou import LINE_CLASSES, IoUAccumulator
 from .planning import combine, planning_success
 
 NAMES = {"divider": "Divider", "ped_crossing": "Ped crossing", "boundary": "Boundary"}
+#: AP protocols reported (evaluation.ap); the split-wide "superfusion" one is the project's headline
+PROTOCOLS = ("superfusion", "superfusion-public", "maptr")
+_PROTOCOL_LABELS = {"superfusion": "SuperFusion protocol", "maptr": "MapTR protocol",
+                    "superfusion-public": "SuperFusion public-code protocol (per-frame, as the paper's numbers)"}
 
 
 def evaluate_split(preds: list[MapPrediction], gt_of: Callable[[str], list[MapElement]],
                    grid: BEVGrid | None = None, planning: bool = True, n_goals: int = 5, seed: int = 0,
                    progress: bool = True) -> dict:
     """All metrics over a split. ``gt_of(token)`` returns the GT elements (ego metres)
-    of a sample. Returns {"frames", "grid", "iou", "ap": {"superfusion", "maptr"},
+    of a sample. Returns {"frames", "grid", "iou", "ap": {protocol: ...} for ``PROTOCOLS``,
     "planning" (when asked)}."""
     from tqdm import tqdm
 
     grid = grid or BEVGrid(0.15)
     iou = IoUAccumulator(grid)
-    aps = {p: APAccumulator(p, grid) for p in ("superfusion", "maptr")}
+    aps = {p: APAccumulator(p, grid) for p in PROTOCOLS}
     plans = []
     for k, pred in enumerate(tqdm(preds, desc="evaluate", unit="frame", disable=not progress)):
         gt = gt_of(pred.token)
@@ -78,10 +82,20 @@ def markdown_tables(results: dict) -> str:
     """Paper-style Markdown tables (values in %) of ``evaluate_split``'s results."""
     iv = list(results["iou"]["mean"])
     parts = [f"## Evaluation ({results['frames']} frames, {results['grid']['resolution']} m grid)", ""]
+    if results.get("ablate"):
+        parts += [f"Predictions made WITHOUT the {results['ablate']} (`predict --ablate {results['ablate']}`).", ""]
     parts += _class_table("IoU (rasterised vectors)", results["iou"], iv)
-    for p, label in (("superfusion", "SuperFusion protocol"), ("maptr", "MapTR protocol")):
+    for p, label in _PROTOCOL_LABELS.items():
+        if p not in results["ap"]:
+            continue
         thr = " / ".join(f"{t:g}" for t in results["ap_thresholds"][p])
         parts += _class_table(f"AP, {label} (mean over Chamfer thresholds {thr} m)", results["ap"][p], iv, "mean")
+    if "modality" in results:
+        from .modality import markdown as modality_markdown
+
+        m = results["modality"]
+        parts += [f"### Modality check (network raster IoU on its own grid, {m['frames']} frames)", "",
+                  modality_markdown(m), ""] + [f"- {v}" for v in m.get("verdict", [])] + [""]
     if "planning" in results:
         pl = results["planning"]
         o = pl["outcomes"]

@@ -40,7 +40,12 @@ class CameraBranch(nn.Module):
         a = cfg.aspp_channels
         self.depth_deep = ASPP(c_deep, a) if cfg.depth_head == "aspp" else conv_bn_relu(c_deep, a, 3)
         self.depth_out = nn.Sequential(conv_bn_relu(a + c_feat, a, 3), nn.Conv2d(a, cfg.depth_classes, 1))
-        self.tokens = (nn.Conv2d(c_deep, cfg.pred_channels, 1)
+        # image tokens from the last trunk stage at the token stride (the last stage by default)
+        ts = min(cfg.token_stride, cfg.trunk_stride)
+        if ts not in self.trunk.strides:
+            raise ConfigError(f"token_stride: expected one of the trunk's strides {self.trunk.strides}, got {ts}")
+        self.token_stage = len(self.trunk.strides) - 1 - self.trunk.strides[::-1].index(ts)
+        self.tokens = (nn.Conv2d(self.trunk.channels[self.token_stage], cfg.pred_channels, 1)
                        if cfg.lidar_prediction and cfg.cross_attention else None)
         self.H, self.W = cfg.bev_shape
         self.D = cfg.n_depth_bins
@@ -59,5 +64,5 @@ class CameraBranch(nn.Module):
         depth_logits = self.depth_out(torch.cat([d, f], dim=1))
         prob = depth_logits.softmax(dim=1)[:, : self.D]
         bev = lift_splat(prob, ctx, depth_index, feature_index, bounds, cell_map, self.H, self.W)
-        tokens = self.tokens(deep) if self.tokens is not None else None
+        tokens = self.tokens(feats[self.token_stage]) if self.tokens is not None else None
         return bev, depth_logits, tokens

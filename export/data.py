@@ -38,7 +38,7 @@ from .augment import AugmentConfig, augment
 from .inputs import network_inputs, to_tensors
 from .losses import network_targets
 
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2  # 2: depth targets per cell in 3D ("lidar"), -1 = ignored
 #: GT patch (ego metres, xmin xmax ymin ymax) read around the grid when the yaw
 #: augmentation is on, so that rotated corners still have their map elements.
 YAW_MARGIN_M = 12.0
@@ -56,6 +56,8 @@ class CacheSpec:
     depth_max: float
     depth_step: float
     patch: tuple[float, float, float, float]  # map elements read in this ego patch (metres)
+    depth_method: str = "lidar"  # datasets.depth.DEPTH_METHODS
+    image_crop: tuple[float, float] = (0.0, 1.0)
     format: int = CACHE_FORMAT
 
     @classmethod
@@ -63,7 +65,8 @@ class CacheSpec:
         m = float(margin_m)
         return cls(tuple(cfg.image_size), cfg.feature_stride, max(cfg.lidar_sweeps - 1, 0), depth_sweeps,
                    cfg.depth_min, cfg.depth_max, cfg.depth_step,
-                   (cfg.x_range[0] - m, cfg.x_range[1] + m, cfg.y_range[0] - m, cfg.y_range[1] + m))
+                   (cfg.x_range[0] - m, cfg.x_range[1] + m, cfg.y_range[0] - m, cfg.y_range[1] + m),
+                   image_crop=tuple(cfg.image_crop))
 
     def key(self) -> str:
         text = json.dumps(asdict(self), sort_keys=True)
@@ -80,7 +83,8 @@ def build_sample(reader, token: str, spec: CacheSpec, grid) -> dict:
 
     t = sample_targets(reader, token, grid=grid, image_size=spec.image_size, feature_stride=spec.feature_stride,
                        sweeps=spec.sweeps, depth_sweeps=spec.depth_sweeps, dmin=spec.depth_min,
-                       dmax=spec.depth_max, step=spec.depth_step)
+                       dmax=spec.depth_max, step=spec.depth_step, depth_method=spec.depth_method,
+                       image_crop=spec.image_crop)
     if spec.patch != (grid.xmin, grid.xmax, grid.ymin, grid.ymax):
         elements = reader.map_elements(token, patch=spec.patch)
     else:

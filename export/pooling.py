@@ -20,6 +20,12 @@ CumSum runs ~3x faster on that layout than on (C, M) (9 vs 33 ms on the `small`
 frustum here) while torch eager prefers the other (48 vs 20 ms), so eager mode runs the
 prefix on a transposed copy: the same sequential float64 sums, bit for bit (tested by
 the ONNX parity tests, which compare eager torch with onnxruntime).
+
+Training is the exception: when gradients flow, the prefix sum's backward (a reversed
+cumsum over every row, twice flipped) cost 20 % of a `small` training step here, so
+with autograd on the segment sums are a float32 ``index_add`` (deterministic on CPU;
+its backward is one gather). Inference, export and the parity tests keep the prefix
+path above.
 """
 from __future__ import annotations
 
@@ -35,6 +41,12 @@ def segment_sum(values: Tensor, bounds: Tensor) -> Tensor:
     """Sums (U, C) float64 of the row segments values[bounds[k]:bounds[k+1]] of (M, C) rows.
 
     ``bounds`` (U + 1,) int64 is non-decreasing with bounds[0] = 0 and bounds[-1] = M."""
+    if not _exporting() and torch.is_grad_enabled() and values.requires_grad:
+        counts = bounds[1:] - bounds[:-1]
+        ids = torch.repeat_interleave(torch.arange(len(counts), device=values.device), counts,
+                                      output_size=values.shape[0])
+        v = values.to(torch.float32)
+        return v.new_zeros((len(counts), values.shape[1])).index_add_(0, ids, v)
     v = values.to(torch.float64)
     if _exporting():
         prefix = torch.cumsum(v, dim=0)  # ONNX CumSum along axis 0: the fast layout in onnxruntime

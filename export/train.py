@@ -1,4 +1,4 @@
-"""The training loop: SGD as the paper, per-epoch validation, atomic checkpoints, resume.
+"""The training loop: per-epoch validation, atomic checkpoints, resume, bf16 on CPU.
 
 ``fit`` trains a ``SuperFusion`` network on ``export.data.MapDataset`` items and writes
 to ``out``:
@@ -9,6 +9,12 @@ to ``out``:
 - ``best.pt``: the same, for the epoch with the best validation mean IoU ("all");
 - ``metrics.jsonl``: one JSON line per epoch (train loss terms, validation loss terms,
   IoU per class per distance interval, lr, wall time); ``val_epoch_N.json`` per epoch.
+
+Precision: ``precision="auto"`` (the default) trains in bfloat16 autocast with
+channels-last activations where the CPU has bf16 matrix units (AMX / AVX512-BF16) or on
+CUDA, else in float32; the losses, the BEV pooling sums and the optimiser state stay in
+float32 (on this project's 2-core Sapphire Rapids a `small` network step ran 3.2x faster
+than float32 NCHW: ``bench/bench_train.py``).
 
 Reproducibility: the sample order of epoch e and every augmentation draw are pure
 functions of (seed, epoch, index) (see ``export.data``), model init uses the seeded
@@ -42,21 +48,26 @@ from .losses import LossConfig, SuperFusionLoss
 from .model import build_model
 
 SCHEDULES = ("none", "cosine", "step")
+PRECISIONS = ("auto", "fp32", "bf16")
 
 
 @dataclass
 class TrainConfig:
-    """Optimisation settings (paper: SGD lr 0.1, momentum 0.9, weight decay 1e-7, clip 5)."""
+    """Optimisation settings. The defaults are the recipe that learns on the simulated
+    data (Adam 2e-3, cosine with warm-up, class-weighted CE, BatchNorm re-estimated
+    before validation); ``recipe("paper")`` gives the published one (SGD 0.1, momentum
+    0.9 with the public code's dampening 0.9, weight decay 1e-7, clip 5, BCE)."""
 
     epochs: int = 10
     batch_size: int = 4
-    optimizer: str = "sgd"  # sgd (paper) | adam (HDMapNet's public code: Adam 1e-3)
-    lr: float = 0.1
+    optimizer: str = "adam"  # adam | sgd (paper)
+    lr: float = 0.002
     momentum: float = 0.9
+    dampening: float = 0.0  # SGD only; the public SuperFusion code uses 0.9
     weight_decay: float = 1e-7
     grad_clip: float = 5.0
-    schedule: str = "none"  # none | cosine | step (x0.1 at 70 % of the steps)
-    warmup_steps: int = 0  # linear warm-up from lr/10 over this many steps
+    schedule: str = "cosine"  # none | cosine | step (x0.1 at 70 % of the steps)
+    warmup_steps: int = 30  # linear warm-up from lr/10 over this many steps
     workers: int = 2
     seed: int = 0
     device: str = "cpu"  # cpu | cuda | auto
@@ -64,13 +75,18 @@ class TrainConfig:
     time_limit_s: float | None = None  # stop like max_steps once the run has taken this long
     checkpoint_every: int | None = None  # also checkpoint every N steps inside an epoch
     threads: int | None = None  # torch intra-op threads in the main process
-    bn_recalibrate: int = 0  # before validation, re-estimate BatchNorm statistics over N train batches
+    precision: str = "auto"  # auto | fp32 | bf16 (autocast + channels-last)
+    bn_recalibrate: int = 20  # before validation, re-estimate BatchNorm statistics over N train batches
     prebuild_cache: bool = True  # fill the sample cache before training (else: lazily, in the workers)
     progress: bool = True
     augment: AugmentConfig = field(default_factory=AugmentConfig)
-    loss: LossConfig = field(default_factory=LossConfig)
+    loss: LossConfig = field(default_factory=lambda: LossConfig(seg_class_weights=DEFAULT_CLASS_WEIGHTS))
 
     def validate(self) -> "TrainConfig":
+        if self.precision not in PRECISIONS:
+            raise ConfigError(f"precision: expected one of {PRECISIONS}, got {self.precision!r}")
+        if not 0.0 <= self.dampening < 1.0:
+            raise ConfigError(f"dampening: expected 0 <= dampening < 1, got {self.dampening}")
         if self.optimizer not in ("sgd", "adam"):
             raise ConfigError(f"optimizer: expected 'sgd' or 'adam', got {self.optimizer!r}")
         if self.schedule not in SCHEDULES:
@@ -85,6 +101,54 @@ class TrainConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+#: CE weights (background, divider, ped_crossing, boundary) of the default recipe: ped
+#: crossings cover ~1.7 % of the simulated BEV pixels, and unweighted runs never predicted one
+DEFAULT_CLASS_WEIGHTS = (1.0, 2.0, 4.0, 2.0)
+
+#: Named recipes: the TrainConfig fields each one sets (explicit flags override them).
+RECIPES = {
+    "default": dict(optimizer="adam", lr=0.002, momentum=0.9, dampening=0.0, weight_decay=1e-7, grad_clip=5.0,
+                    schedule="cosine", warmup_steps=30, bn_recalibrate=20,
+                    loss=dict(seg_loss="ce", seg_class_weights=DEFAULT_CLASS_WEIGHTS)),
+    # the paper / public SuperFusion code: SGD 0.1, momentum 0.9 with dampening 0.9, no
+    # schedule, BCE with pos_weight 2.13 on the one-hot (the paper's text says CE)
+    "paper": dict(optimizer="sgd", lr=0.1, momentum=0.9, dampening=0.9, weight_decay=1e-7, grad_clip=5.0,
+                  schedule="none", warmup_steps=0, bn_recalibrate=0,
+                  loss=dict(seg_loss="bce", seg_class_weights=None)),
+}
+
+
+def recipe(name: str, **overrides) -> TrainConfig:
+    """A TrainConfig of a named recipe (``RECIPES``), with field overrides; ``loss``
+    overrides may be a dict of LossConfig fields."""
+    if name not in RECIPES:
+        raise ConfigError(f"recipe: expected one of {sorted(RECIPES)}, got {name!r}")
+    fields = dict(RECIPES[name])
+    loss = dict(fields.pop("loss"))
+    extra = overrides.pop("loss", None)
+    if isinstance(extra, LossConfig):
+        extra = asdict(extra)
+    loss.update(extra or {})
+    fields.update(overrides)
+    return TrainConfig(loss=LossConfig(**loss), **fields).validate()
+
+
+def bf16_supported(device: torch.device) -> bool:
+    """Whether bfloat16 autocast runs on fast units here (CUDA, or a CPU with AMX /
+    AVX512-BF16); elsewhere bf16 on CPU is emulated and slower than float32."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    cpu = getattr(torch, "cpu", None)
+    checks = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
+    return any(bool(getattr(cpu, c, lambda: False)()) for c in checks)
+
+
+def resolve_precision(name: str, device: torch.device) -> str:
+    if name == "auto":
+        return "bf16" if bf16_supported(device) else "fp32"
+    return name
 
 
 def resolve_device(name: str) -> torch.device:
@@ -165,11 +229,46 @@ def markdown_iou(result: dict) -> str:
     return "\n".join(lines)
 
 
-def _to(batch: dict, device: torch.device) -> dict:
-    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+_IMAGE_INPUTS = ("image", "sparse_depth")
 
 
-def recalibrate_bn(model, loader, batches: int, device) -> int:
+def _to(batch: dict, device: torch.device, channels_last: bool = False) -> dict:
+    out = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+    if channels_last:
+        for k in _IMAGE_INPUTS:
+            if k in out and out[k].dim() == 4:
+                out[k] = out[k].contiguous(memory_format=torch.channels_last)
+    return out
+
+
+class Precision:
+    """The forward-pass context of a precision: ``with p: out = model(...)``, then
+    ``p.outputs(out)`` gives float32 outputs for the losses and metrics."""
+
+    def __init__(self, name: str, device: torch.device):
+        self.name, self.device = name, device
+        self.channels_last = name == "bf16"
+        self._ctx = None
+
+    def __enter__(self):
+        self._ctx = torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.name == "bf16")
+        return self._ctx.__enter__()
+
+    def __exit__(self, *exc):
+        return self._ctx.__exit__(*exc)
+
+    def inputs(self, batch: dict) -> dict:
+        return _to(batch, self.device, self.channels_last)
+
+    @staticmethod
+    def outputs(out: dict) -> dict:
+        return {k: v.float() for k, v in out.items()}
+
+    def prepare(self, model: torch.nn.Module) -> torch.nn.Module:
+        return model.to(memory_format=torch.channels_last) if self.channels_last else model
+
+
+def recalibrate_bn(model, loader, batches: int, device, precision: "Precision | None" = None) -> int:
     """Re-estimate every BatchNorm's running mean / var as the plain average over
     ``batches`` batches (train-mode forward, no gradients, weights untouched).
 
@@ -185,9 +284,11 @@ def recalibrate_bn(model, loader, batches: int, device) -> int:
         m.momentum = None  # cumulative average
     model.train()
     n = 0
+    prec = precision or Precision("fp32", torch.device(device))
     with torch.no_grad():
         for inputs, _, _ in loader:
-            model(**_to(inputs, device))
+            with prec:
+                model(**prec.inputs(inputs))
             n += 1
             if n >= batches:
                 break
@@ -196,17 +297,21 @@ def recalibrate_bn(model, loader, batches: int, device) -> int:
     return n
 
 
-def evaluate(model, loader, criterion, device, make_metrics: Callable | None, progress: bool = False) -> dict:
+def evaluate(model, loader, criterion, device, make_metrics: Callable | None, progress: bool = False,
+             precision: "Precision | None" = None) -> dict:
     """Validation pass: mean loss terms and (with ``make_metrics``) the IoU result."""
     from tqdm import tqdm
 
+    prec = precision or Precision("fp32", torch.device(device))
     model.eval()
     metrics = make_metrics() if make_metrics is not None else None
     sums: dict[str, float] = {}
     n = 0
     with torch.no_grad():
         for inputs, targets, meta in tqdm(loader, desc="val", leave=False, disable=not progress):
-            out = model(**_to(inputs, device))
+            with prec:
+                out = model(**prec.inputs(inputs))
+            out = prec.outputs(out)
             total, terms = criterion(out, _to(targets, device))
             terms["total"] = float(total)
             k = len(meta["tokens"])
@@ -238,12 +343,14 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
     device = resolve_device(cfg.device)
     ck_path = out / "checkpoint.pt"
 
+    prec = Precision(resolve_precision(cfg.precision, device), device)
     seed_everything(cfg.seed)
-    model = build_model(model_cfg).to(device)
+    model = prec.prepare(build_model(model_cfg).to(device))
     if cfg.optimizer == "adam":
         opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     else:
-        opt = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
+        opt = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum, dampening=cfg.dampening,
+                              weight_decay=cfg.weight_decay)
     criterion = SuperFusionLoss(cfg.loss, depth_supervision=model_cfg.depth_supervision)
     start_epoch, step, skip, best = 0, 0, 0, -1.0
     if resume:
@@ -269,7 +376,10 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
                 log(f"cached {built} samples in {ds.folder} ({time.time() - t0:.0f} s)")
 
     steps_per_epoch = -(-len(train_set) // cfg.batch_size)
-    summary = {"out": str(out), "epochs": cfg.epochs, "steps_per_epoch": steps_per_epoch, "device": str(device)}
+    summary = {"out": str(out), "epochs": cfg.epochs, "steps_per_epoch": steps_per_epoch, "device": str(device),
+               "precision": prec.name}
+    log(f"precision {prec.name}" + (" (autocast, channels-last)" if prec.name == "bf16" else "")
+        + f", {cfg.optimizer} lr {cfg.lr}, schedule {cfg.schedule}, batch {cfg.batch_size}")
     last_val = None
 
     def checkpoint(epoch: int, step_in_epoch: int) -> dict:
@@ -290,8 +400,9 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
         for inputs, targets, meta in bar:
             for g in opt.param_groups:
                 g["lr"] = cfg.lr * lr_factor(cfg.schedule, step, steps_per_epoch * cfg.epochs, cfg.warmup_steps)
-            outputs = model(**_to(inputs, device))
-            total, terms = criterion(outputs, _to(targets, device))
+            with prec:
+                outputs = model(**prec.inputs(inputs))
+            total, terms = criterion(prec.outputs(outputs), _to(targets, device))
             opt.zero_grad(set_to_none=True)
             if torch.isfinite(total):
                 total.backward()
@@ -330,12 +441,12 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
         if cfg.bn_recalibrate > 0:
             rl = make_loader(train_set, cfg.batch_size, epoch, True, cfg.workers, cfg.seed)
             t_bn = time.time()
-            used = recalibrate_bn(model, rl, cfg.bn_recalibrate, device)
+            used = recalibrate_bn(model, rl, cfg.bn_recalibrate, device, prec)
             record["bn_recalibrated_batches"] = used
             log(f"BatchNorm statistics re-estimated over {used} train batches ({time.time() - t_bn:.0f} s)")
         if val_set is not None:
             vl = make_loader(val_set, cfg.batch_size, 0, False, cfg.workers, cfg.seed)
-            last_val = evaluate(model, vl, criterion, device, make_metrics, cfg.progress)
+            last_val = evaluate(model, vl, criterion, device, make_metrics, cfg.progress, prec)
             record["val"] = last_val
             if "iou" in last_val:
                 log(f"epoch {epoch + 1} validation IoU (%), {last_val['samples']} samples:\n"

@@ -8,6 +8,11 @@ Presets:
 - ``paper``: as published (ResNet-101 dilated + ASPP, 704x256 input, 0.15 m, 600x200 BEV).
 - ``small``: the bundled CPU model (ResNet-18-style trunk at reduced width, 352x128 input,
   0.5 m, 180x60 BEV).
+- ``long``: the CPU study preset for long range: the ``small`` network on a horizon band
+  of the image (rows 42-89 % of a 1600x900 CAM_FRONT, i.e. from ~4 deg above the horizon
+  down to the ground ~6 m ahead) at 352x224, so that the 30-90 m road spans ~24 input rows
+  and 3 feature rows (small: ~6.5 rows, under one feature row), with image tokens at
+  stride 16 (14x22 instead of 4x11).
 - ``tiny``: for tests (a training step well under a second).
 
 Variants (baselines and the paper's Table IV ablations), applied with ``with_variant``:
@@ -62,7 +67,11 @@ class ModelConfig:
     z_range: tuple[float, float] = (-10.0, 10.0)
     # camera branch
     image_size: tuple[int, int] = (352, 128)
+    # rows kept of the source image before the resize, as fractions of its height (top,
+    # bottom); (0, 1) = the whole image (the paper: no crop)
+    image_crop: tuple[float, float] = (0.0, 1.0)
     feature_stride: int = 8
+    token_stride: int = 32  # image tokens (attention K/V) from the trunk stage at this stride
     camera_backbone: str = "resnet18"
     camera_width: int = 32  # channels of the trunk's first stage (64 in a standard ResNet)
     camera_dilated: bool = False  # dilate the last two stages (output stride 8, DeepLabV3)
@@ -134,9 +143,10 @@ class ModelConfig:
 
     @property
     def token_size(self) -> tuple[int, int]:
-        """(h, w) of the image token map (the trunk's last stage) used as attention K/V."""
+        """(h, w) of the image token map (the trunk stage at ``token_stride``; the last stage
+        when that is coarser than the trunk's output stride) used as attention K/V."""
         w, h = self.image_size
-        s = self.trunk_stride
+        s = min(self.token_stride, self.trunk_stride)
         return -(-h // s), -(-w // s)
 
     @property
@@ -154,6 +164,12 @@ class ModelConfig:
             raise ConfigError(f"depth_head: expected 'aspp' or 'conv', got {self.depth_head!r}")
         if self.feature_stride not in (4, 8, 16):
             raise ConfigError(f"feature_stride: expected 4, 8 or 16, got {self.feature_stride}")
+        if self.token_stride not in (8, 16, 32):
+            raise ConfigError(f"token_stride: expected 8, 16 or 32, got {self.token_stride}")
+        top, bottom = self.image_crop
+        if not (0.0 <= top < bottom <= 1.0):
+            raise ConfigError(f"image_crop: expected (top, bottom) fractions with 0 <= top < bottom <= 1, "
+                              f"got {self.image_crop}")
         w, h = self.image_size
         s = max(self.feature_stride, self.trunk_stride)
         if w <= 0 or h <= 0 or w % s or h % s:
@@ -239,8 +255,11 @@ class ModelConfig:
         return cls.from_dict(d)
 
 
+PRESETS = ("paper", "small", "long", "tiny")
+
+
 def preset(name: str, variant: str = "superfusion", **overrides) -> ModelConfig:
-    """The named preset (``paper``, ``small``, ``tiny``), with a variant and field overrides."""
+    """The named preset (``PRESETS``), with a variant and field overrides."""
     if name == "paper":
         cfg = ModelConfig(
             preset="paper", resolution=0.15, image_size=(704, 256), feature_stride=4,
@@ -251,6 +270,8 @@ def preset(name: str, variant: str = "superfusion", **overrides) -> ModelConfig:
         )
     elif name == "small":
         cfg = ModelConfig(preset="small")
+    elif name == "long":
+        cfg = ModelConfig(preset="long", image_size=(352, 224), image_crop=(0.42, 0.89), token_stride=16)
     elif name == "tiny":
         cfg = ModelConfig(
             preset="tiny", resolution=1.0, image_size=(128, 64), feature_stride=8,
@@ -260,7 +281,7 @@ def preset(name: str, variant: str = "superfusion", **overrides) -> ModelConfig:
             decoder_stem_kernel=3, head_up_channels=16, head_channels=16,
         )
     else:
-        raise ConfigError(f"preset: expected 'paper', 'small' or 'tiny', got {name!r}")
+        raise ConfigError(f"preset: expected one of {PRESETS}, got {name!r}")
     cfg = cfg.with_variant(variant)
     if overrides:
         cfg = ModelConfig.from_dict({**cfg.to_dict(), **overrides})

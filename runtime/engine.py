@@ -18,7 +18,7 @@ from .config import METADATA_KEY, ModelConfig
 from .errors import ModelError
 from .frustum import FrustumCache
 from .inputs import network_inputs
-from .preprocess import points_in_ego, resize_image, resize_intrinsics
+from .preprocess import network_image, points_in_ego
 from .types import Frame
 
 
@@ -98,10 +98,8 @@ class Engine:
     def prepare(self, frame: Frame) -> dict[str, np.ndarray]:
         """The ONNX inputs of a frame (resize, intrinsics, sparse depth, pillars, frustum)."""
         frame.validate()
-        size = self.config.image_size
-        src = (frame.image.shape[1], frame.image.shape[0])
-        K = resize_intrinsics(frame.calibration.intrinsics, src, size)
-        image = resize_image(frame.image, size)
+        image, K = network_image(frame.image, frame.calibration.intrinsics, self.config.image_size,
+                                 self.config.image_crop)
         arrays = network_inputs([(image, K, frame.calibration.cam_to_ego, points_in_ego(frame))],
                                 self.config, self.frustums)
         return {k: v for k, v in arrays.items() if k in self.input_names}

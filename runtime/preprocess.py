@@ -8,6 +8,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from .errors import InputError
 from .geometry import invert_transform, transform_points
 from .types import Calibration, Frame
 
@@ -32,6 +33,30 @@ def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
         return image
     shrink = size[0] < image.shape[1]
     return cv2.resize(image, size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
+def crop_rows(size: tuple[int, int], crop: tuple[float, float]) -> tuple[int, int]:
+    """Source rows [r0, r1) kept by a (top, bottom) crop in fractions of the height."""
+    H = int(size[1])
+    r0 = int(round(crop[0] * H))
+    r1 = max(int(round(crop[1] * H)), r0 + 1)
+    return r0, min(r1, H)
+
+
+def network_image(image: np.ndarray, K: np.ndarray, size: tuple[int, int],
+                  crop: tuple[float, float] = (0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
+    """The network's view of a camera image: rows ``crop`` (fractions of the height, top and
+    bottom) kept, then resized (no further crop) to ``size`` = (w, h). Returns the image
+    (h, w, 3) uint8 and its intrinsics (3, 3)."""
+    src = (image.shape[1], image.shape[0])
+    K = np.asarray(K, dtype=np.float64)
+    if tuple(crop) != (0.0, 1.0):
+        r0, r1 = crop_rows(src, crop)
+        image = image[r0:r1]
+        K = K.copy()
+        K[1, 2] -= r0
+        src = (src[0], r1 - r0)
+    return resize_image(image, size), resize_intrinsics(K, src, size)
 
 
 def normalize_image(image: np.ndarray) -> np.ndarray:
@@ -75,7 +100,13 @@ def sparse_depth_image(
     out = np.zeros((h, w), dtype=np.float32)
     if len(points_ego) == 0:
         return out
-    uv, depth = project_to_image(points_ego, K, cam_to_ego)
+    # depth first (one dot product a point), then project only the points in front: the
+    # same arithmetic per kept point as projecting them all, at a third of the cost
+    T_ce = invert_transform(cam_to_ego)
+    p = np.asarray(points_ego, dtype=np.float64)[:, :3]
+    z = p @ T_ce[2, :3] + T_ce[2, 3]
+    front = np.flatnonzero((z > min_depth - 1e-3) & (z < max_depth + 1e-3))  # exact test below
+    uv, depth = project_to_image(p[front], K, cam_to_ego)
     ok = (depth > min_depth) & (depth < max_depth) & np.isfinite(uv).all(axis=1)
     u = np.floor(uv[ok, 0] + 0.5).astype(np.int64)
     v = np.floor(uv[ok, 1] + 0.5).astype(np.int64)
@@ -88,13 +119,31 @@ def sparse_depth_image(
     return out
 
 
-def camera_inputs(frame: Frame, size: tuple[int, int]):
-    """Resized image, its intrinsics and the sparse depth of a frame at ``size`` = (w, h).
+def camera_inputs(frame: Frame, size: tuple[int, int], crop: tuple[float, float] = (0.0, 1.0)):
+    """Cropped and resized image (``network_image``), its intrinsics and the sparse depth of
+    a frame at ``size`` = (w, h).
 
     Returns (image uint8 (h, w, 3), K (3, 3), sparse depth (h, w) metres)."""
     calib: Calibration = frame.calibration
-    src = (frame.image.shape[1], frame.image.shape[0])
-    K = resize_intrinsics(calib.intrinsics, src, size)
-    img = resize_image(frame.image, size)
+    img, K = network_image(frame.image, calib.intrinsics, size, crop)
     depth = sparse_depth_image(points_in_ego(frame), K, calib.cam_to_ego, size)
     return img, K, depth
+
+
+#: test-time sensor ablations (``ablate``)
+ABLATIONS = ("camera", "lidar")
+
+
+def ablate(frame: Frame, sensor: str | None) -> Frame:
+    """A copy of ``frame`` without one sensor, for modality checks: ``"camera"`` gives an
+    all-black image (same size), ``"lidar"`` no points (so no sparse depth either);
+    ``None`` returns the frame unchanged."""
+    import dataclasses
+
+    if sensor is None:
+        return frame
+    if sensor == "camera":
+        return dataclasses.replace(frame, image=np.zeros_like(frame.image))
+    if sensor == "lidar":
+        return dataclasses.replace(frame, points=np.zeros((0, 5), np.float32))
+    raise InputError("ablate", f"one of {ABLATIONS}", repr(sensor))

@@ -83,7 +83,7 @@ def test_maptr_shifted_line_has_the_offset_as_chamfer():
     assert (r["0.5"], r["1"], r["1.5"]) == (0.0, 1.0, 1.0)
 
 
-@pytest.mark.parametrize("protocol", ["superfusion", "maptr"])
+@pytest.mark.parametrize("protocol", ["superfusion", "superfusion-public", "maptr"])
 def test_missed_instance_halves_recall(protocol):
     acc = APAccumulator(protocol, G15)
     acc.add([line(1, -3.0)], [line(1, -3.0), line(1, 3.0)])
@@ -117,7 +117,7 @@ def test_empty_frames(protocol):
     assert acc2.result()["divider"]["all"]["mean"] == pytest.approx(0.5)
 
 
-@pytest.mark.parametrize("protocol", ["superfusion", "maptr"])
+@pytest.mark.parametrize("protocol", ["superfusion", "superfusion-public", "maptr"])
 def test_instances_are_cut_into_distance_intervals(protocol):
     acc = APAccumulator(protocol, G15)
     acc.add([line(2, 0.0, 5.0, 25.0)], [line(2, 0.0, 5.0, 25.0)])
@@ -129,6 +129,40 @@ def test_instances_are_cut_into_distance_intervals(protocol):
     acc.add([line(1, 0.0, 62.0, 88.0)], [line(1, 0.0, 2.0, 88.0)])
     r = acc.result()["divider"]
     assert r["60-90"]["mean"] == 1.0 and r["0-30"]["mean"] == 0.0
+
+
+def test_public_code_protocol_averages_per_frame_ap_and_ranks_ascending():
+    gt = [line(1, 0.0)]
+    # a frame with one hit and a frame whose only prediction misses, split-wide vs per frame
+    split = APAccumulator("superfusion", G15)
+    public = APAccumulator("superfusion-public", G15)
+    for acc in (split, public):
+        acc.add([line(1, 0.0, conf=0.3)], gt)
+        acc.add([line(1, 10.0, conf=0.9)], gt)
+    # split-wide: the 0.9 false positive ranks first -> precision 1/2 at recall 1/2, recall 1 never
+    assert split.result()["divider"]["all"]["mean"] == pytest.approx(0.25)
+    assert public.result()["divider"]["all"]["mean"] == pytest.approx(0.5)  # (1 + 0) / 2
+    # within a frame: ranked by ascending confidence, as the public code (a switch undoes it)
+    asc, desc = APAccumulator("superfusion-public", G15), APAccumulator("superfusion-public", G15, ascending=False)
+    for acc in (asc, desc):
+        acc.add([line(1, 0.0, conf=0.9), line(1, 10.0, conf=0.8)], gt)
+    assert asc.result()["divider"]["all"]["mean"] == pytest.approx(0.5)
+    assert desc.result()["divider"]["all"]["mean"] == pytest.approx(1.0)
+    # frames without GT of a class do not count (the public code averages over frames with GT)
+    nogt = APAccumulator("superfusion-public", G15)
+    nogt.add([line(1, 0.0, conf=0.5)], gt)
+    nogt.add([line(1, 0.0, conf=0.9)], [])
+    assert nogt.result()["divider"]["all"]["mean"] == pytest.approx(1.0)
+    # matching by the smallest Chamfer distance, not by confidence: the nearer, less confident
+    # prediction takes the GT
+    greedy = APAccumulator("superfusion-public", G15, ascending=False)
+    greedy.add([line(1, 0.6, conf=0.9), line(1, 0.0, conf=0.2)], gt)
+    r = greedy.result()["divider"]["all"]
+    assert r["0.2"] == pytest.approx(0.5)  # only the exact one passes 0.2 m, ranked second
+    assert r["0.5"] == pytest.approx(0.5)  # both pass 0.5 m; the GT goes to the nearer one anyway
+    conf_order = APAccumulator("superfusion", G15)
+    conf_order.add([line(1, 0.6, conf=0.9), line(1, 0.0, conf=0.2)], gt)
+    assert conf_order.result()["divider"]["all"]["0.5"] == pytest.approx(1.0)  # split-wide: by confidence
 
 
 def test_ap_curves():

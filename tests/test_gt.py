@@ -6,6 +6,7 @@ import pytest
 from superfusion.datasets.gt import sample_targets
 from superfusion.datasets.nuscenes import NuScenesReader
 from superfusion.datasets.preview import preview_image, write_previews
+from superfusion.runtime.errors import InputError
 from superfusion.runtime.grid import BEVGrid
 
 from test_reader_fixture import write_dataset
@@ -36,8 +37,13 @@ def test_sample_targets_shapes_and_values(data):
     d = t["dense_depth"][t["dense_depth"] > 0]
     assert d.min() > 3 - 1.7 - 0.5 and d.max() < 40 - 1.7 + 1.0
     assert (t["dense_depth"] > 0).sum() > 5 * (t["sparse_depth"] > 0).sum()
-    valid = t["depth_target"][t["depth_target"] < 88]
+    valid = t["depth_target"][(t["depth_target"] >= 0) & (t["depth_target"] < 88)]
     assert valid.size > 100 and valid.min() >= 0 and valid.max() <= 38
+    assert (t["depth_target"] != 88).all()  # unsupervised cells are ignored (-1), not "invalid"
+    t_old = sample_targets(r, "sample_0_1", grid=g, sweeps=1, depth_sweeps=4, depth_method="ipbasic")
+    assert (t_old["depth_target"] >= 0).all()  # the paper's construction: every cell, 88 = invalid
+    with pytest.raises(InputError, match="depth_method"):
+        sample_targets(r, "sample_0_1", grid=g, depth_method="nearest")
     # nothing above the horizon: the top third of the image has no depth at all
     assert not t["dense_depth"][:80].any()
 

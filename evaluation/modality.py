@@ -1,0 +1,79 @@
+"""Modality checks: how much a model relies on each sensor.
+
+The same frames go through the model three times - with both sensors, with an all-black
+camera image, without LiDAR points (``runtime.preprocess.ablate``) - and the network's
+raster IoU (argmax on its own grid, against the GT map rasterised there, ``iou``) is
+accumulated per interval for each. A fusion model that loses (almost) nothing without
+its camera is not using it, whatever its architecture says; ``verdict`` says so.
+"""
+from __future__ import annotations
+
+import math
+
+from superfusion.runtime.preprocess import ablate
+
+from .iou import IoUAccumulator
+
+MODES = {"both": None, "no_camera": "camera", "no_lidar": "lidar"}
+#: a sensor whose removal costs less than this share of the mean IoU counts as unused
+UNUSED_SHARE = 0.05
+
+
+def modality_check(engine, reader, tokens: list[str], progress: bool = False) -> dict:
+    """{mode: IoU result ({class: {interval: IoU}})} for ``MODES`` over ``tokens``, plus
+    "drop" {sensor: {interval: relative drop of the mean IoU}} and "frames"."""
+    from tqdm import tqdm
+
+    from superfusion.datasets.rasterize import rasterize
+
+    grid = engine.grid
+    acc = {m: IoUAccumulator(grid) for m in MODES}
+    for tok in tqdm(tokens, desc="modality check", unit="frame", disable=not progress):
+        frame = reader.frame(tok, sweeps=engine.sweeps)
+        gt = rasterize(reader.map_elements(tok), grid).semantic
+        for mode, sensor in MODES.items():
+            out, _ = engine.infer(ablate(frame, sensor))
+            acc[mode].add(out["semantic"].argmax(0), gt)
+    res = {m: a.result() for m, a in acc.items()}
+    both = res["both"]["mean"]
+    res["drop"] = {}
+    for sensor, mode in (("camera", "no_camera"), ("lidar", "no_lidar")):
+        res["drop"][sensor] = {k: (float((both[k] - res[mode]["mean"][k]) / both[k])
+                                   if both[k] and math.isfinite(both[k]) and both[k] > 0 else float("nan"))
+                               for k in both}
+    res["frames"] = len(tokens)
+    return res
+
+
+def verdict(res: dict, uses_camera: bool = True, uses_lidar: bool = True) -> list[str]:
+    """One line per sensor the model is built to use: what removing it costs, and a
+    warning where it costs under ``UNUSED_SHARE`` of the mean IoU."""
+    lines = []
+    for sensor, used in (("camera", uses_camera), ("lidar", uses_lidar)):
+        if not used:
+            continue
+        d = res["drop"][sensor]
+        far, total = d.get("60-90", float("nan")), d.get("all", float("nan"))
+        line = f"without {sensor}: mean IoU {-100 * total:+.0f} % overall, {-100 * far:+.0f} % at 60-90 m"
+        if math.isfinite(total) and total < UNUSED_SHARE:
+            line += f"  WARNING: this model does not use its {sensor} (removing it costs under " \
+                    f"{100 * UNUSED_SHARE:.0f} % of its mean IoU)"
+        lines.append(line)
+    return lines
+
+
+def markdown(res: dict) -> str:
+    """The mean IoU per interval with both sensors, without camera, without LiDAR (%)."""
+    names = list(res["both"]["mean"].keys())
+    head = "| mean IoU | " + " | ".join(f"{n} m" if n != "all" else "all" for n in names) + " |"
+    lines = [head, "|---|" + "---:|" * len(names)]
+    for mode, label in (("both", "camera + LiDAR"), ("no_camera", "without camera (black image)"),
+                        ("no_lidar", "without LiDAR (no points)")):
+        row = res[mode]["mean"]
+        cells = ["n/a" if not math.isfinite(row[n]) else f"{100 * row[n]:.1f}" for n in names]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    for sensor in ("camera", "lidar"):
+        d = res["drop"][sensor]
+        cells = ["n/a" if not math.isfinite(d[n]) else f"{-100 * d[n]:+.0f} %" for n in names]
+        lines.append(f"| change without {sensor} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
