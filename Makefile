@@ -4,7 +4,7 @@ TEST_VENV := .venv
 DEMO_VENV := .venv-demo
 DEMO_OUT ?= demo_out
 
-.PHONY: test demo clean
+.PHONY: test lint demo clean
 
 # the test path pins the CPU build of torch (a range would pull a multi-GB CUDA build)
 $(TEST_VENV)/.stamp: pyproject.toml
@@ -20,7 +20,13 @@ $(DEMO_VENV)/.stamp: pyproject.toml
 	$(DEMO_VENV)/bin/pip install -q -e .
 	touch $@
 
-test: $(TEST_VENV)/.stamp
+# static checks first: ruff (style, imports, unused names) and pyright (types; the
+# package resolves through tools/static, see pyproject.toml); both must be clean
+lint: $(TEST_VENV)/.stamp
+	$(TEST_VENV)/bin/ruff check .
+	$(TEST_VENV)/bin/pyright
+
+test: lint
 	$(TEST_VENV)/bin/python -m pytest -q
 
 demo: $(DEMO_VENV)/.stamp

@@ -134,7 +134,7 @@ def torch_flops(model, feed: dict) -> int:
 def ensure_dataroot(dataroot: str | None, work: Path, samples: int) -> Path:
     if dataroot:
         return Path(dataroot)
-    from superfusion.datasets.simulate import simulate
+    from superfusion.datasets.sim.simulate import simulate
 
     root = work / "sim"
     if not (root / "v1.0-mini" / "sample.json").is_file():

@@ -77,7 +77,7 @@ def main() -> int:
 
     data = args.dataroot
     if data is None:
-        from superfusion.datasets.simulate import simulate
+        from superfusion.datasets.sim.simulate import simulate
 
         data = tempfile.mkdtemp(prefix="sf-bench-")
         simulate(data, n_scenes=1, n_samples=8, seed=11, progress=False)

@@ -11,7 +11,7 @@ import argparse
 import json
 import tempfile
 
-from superfusion.datasets.simulate import simulate
+from superfusion.datasets.sim.simulate import simulate
 
 
 def main() -> None:

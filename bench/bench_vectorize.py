@@ -1,7 +1,8 @@
 """Vectorisation time per frame (median, p95), per stage, at 0.15 m and 0.3 m.
 
 Frames are the synthetic layouts (evaluation.synthetic) with "perfect" and noisy head
-outputs, plus noisy outputs of six frames of the simulator's worlds when available. Run on one core: ``OMP_NUM_THREADS=1 python bench/bench_vectorize.py``.
+outputs, plus noisy outputs of six frames of the simulator's worlds when available. Run on one core:
+``OMP_NUM_THREADS=1 python bench/bench_vectorize.py``.
 Writes bench/results/vectorize.json. Measures only; asserts nothing.
 """
 from __future__ import annotations
@@ -32,8 +33,8 @@ def sim_maps() -> dict[str, list]:
         import tempfile
 
         from superfusion.datasets.map_expansion import MapExpansion
-        from superfusion.datasets.sim_map import MapBuilder
-        from superfusion.datasets.sim_world import generate_world
+        from superfusion.datasets.sim.map import MapBuilder
+        from superfusion.datasets.sim.world import generate_world
         from superfusion.runtime.geometry import make_transform, yaw_to_quat
     except ImportError:
         return {}

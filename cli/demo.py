@@ -30,7 +30,7 @@ def bundled_model() -> Path | None:
 
 def run(args) -> int:
     from superfusion.datasets.preview import write_previews
-    from superfusion.datasets.simulate import simulate
+    from superfusion.datasets.sim.simulate import simulate
 
     out = Path(args.out)
     data = out / "data"
@@ -46,16 +46,12 @@ def run(args) -> int:
         print(f"demo: no model yet ({args.model or BUNDLED} not found); the drive and its previews are in "
               f"{data} and {out / 'preview'} (e.g. {previews[0] if previews else '-'})")
         return 0
-    from . import evaluate as evaluate_cmd
-    from . import predict as predict_cmd
+    from .batch import predict_dataset
+    from .evaluate import evaluate_predictions
 
     maps = out / "maps"
-    predict_cmd.run(argparse.Namespace(dataroot=str(data), version=version, model=str(model), out=str(maps),
-                                       split=None, scenes=None, workers=1, threads=args.threads, render=True,
-                                       limit=None, stitch=True, stitch_resolution=None, stitch_min_share=0.3))
-    evaluate_cmd.run(argparse.Namespace(pred=str(maps / "predictions.json"), dataroot=str(data), version=version,
-                                        out=str(out / "eval"), resolution=0.15, no_planning=False, goals=5, seed=0,
-                                        limit=None))
+    predict_dataset(data, model, maps, version=version, threads=args.threads, render=True, stitch=True)
+    evaluate_predictions(maps / "predictions.json", data, version=version, out=out / "eval")
     print("\ndemo: done. Look at:")
     print(f"  {out / 'preview'}/        sensors and ground truth, one picture per frame")
     print(f"  {maps / 'render'}/   camera view + BEV of each predicted vector map")

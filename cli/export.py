@@ -29,16 +29,15 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
-PARITY_TOL = 1e-4
-PARITY_AGREEMENT = 0.999
+from superfusion.evaluation.quantized import compare_int8, iou_table, sim_feeds, split_tokens
+from superfusion.export.parity import PARITY_AGREEMENT, PARITY_TOL, parity_line, parity_ok
+from superfusion.runtime.config import PRESETS
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", help="checkpoint written by `superfusion train` (config inside)")
-    src.add_argument("--preset", choices=("tiny", "small", "paper"), help="export a preset (with --random-init)")
+    src.add_argument("--preset", choices=PRESETS, help="export a preset (with --random-init)")
     p.add_argument("--random-init", action="store_true", help="with --preset: seeded random weights (benchmarks)")
     p.add_argument("--variant", default="superfusion", help="with --preset: baseline / ablation switch set")
     p.add_argument("--seed", type=int, default=0, help="with --random-init: torch seed")
@@ -101,96 +100,6 @@ def toy_feeds(cfg, cache=None) -> tuple[list[dict], list[str]]:
     return feeds, names
 
 
-def split_tokens(tokens: list[str], calib: int, held_out: int) -> tuple[list[str], list[str]]:
-    """First ``calib`` tokens calibrate; up to ``held_out`` of the rest evaluate (all of
-    them again when nothing is left over, which the report then says)."""
-    cal = tokens[:max(1, calib)]
-    rest = tokens[len(cal):][:held_out]
-    return cal, rest
-
-
-def sim_feeds(engine, reader, tokens) -> list[dict]:
-    return [engine.prepare(reader.frame(t, sweeps=engine.sweeps)) for t in tokens]
-
-
-# ---- reports -------------------------------------------------------------------------
-def parity_line(rep: dict, threads, n_frames: int) -> str:
-    errs = ", ".join(f"{k} {v:.2e}" for k, v in rep["max_abs_err"].items())
-    return (f"parity torch vs onnxruntime ({n_frames} frames, threads {','.join(map(str, threads))}): "
-            f"max abs err {errs}; argmax agreement {100 * rep['argmax_agreement']:.3f} %; "
-            f"bit-identical repeats: {'yes' if rep['bit_identical'] else 'NO'}")
-
-
-def parity_ok(rep: dict, tol: float) -> bool:
-    return (rep["bit_identical"] and max(rep["max_abs_err"].values()) <= tol
-            and rep["argmax_agreement"] >= PARITY_AGREEMENT)
-
-
-def gt_semantic(reader, token: str, grid) -> np.ndarray:
-    """The (H, W) GT class raster of a sample on ``grid`` (as training rasterises it)."""
-    from superfusion.datasets.rasterize import rasterize
-
-    els = reader.map_elements(token, patch=(grid.xmin, grid.xmax, grid.ymin, grid.ymax))
-    return rasterize(els, grid).semantic
-
-
-def compare_int8(fp32_path, int8_path, reader, tokens: list[str], threads: int = 2, repeats: int = 3) -> dict:
-    """fp32 vs int8 on the same frames: semantic IoU per class / interval of each vs the
-    GT, their difference (int8 - fp32, IoU points in [0, 1]), the argmax agreement, the
-    worst correlation and max abs difference (relative to max |fp32 logit|) of the
-    semantic logits, and
-    the median inference latency (ms, ``Engine.run`` only, runs interleaved)."""
-    from superfusion.evaluation.iou import IoUAccumulator
-    from superfusion.runtime.engine import Engine
-
-    e32, e8 = Engine(fp32_path, threads=threads), Engine(int8_path, threads=threads)
-    grid = e32.config.grid
-    acc = {"fp32": IoUAccumulator(grid), "int8": IoUAccumulator(grid)}
-    feeds = sim_feeds(e32, reader, tokens)
-    agree, corr, err, t32, t8 = [], [], [], [], []
-    for tok, feed in zip(tokens, feeds):
-        la, lb = e32.run(feed)["semantic"][0], e8.run(feed)["semantic"][0]
-        corr.append(float(np.corrcoef(la.ravel(), lb.ravel())[0, 1]))
-        err.append(float(np.abs(la - lb).max() / max(float(np.abs(la).max()), 1e-12)))
-        a, b = la.argmax(0), lb.argmax(0)
-        g = gt_semantic(reader, tok, grid)
-        acc["fp32"].add(a, g)
-        acc["int8"].add(b, g)
-        agree.append(float((a == b).mean()))
-    for _ in range(repeats):
-        for feed in feeds:
-            t0 = time.perf_counter()
-            e32.run(feed)
-            t1 = time.perf_counter()
-            e8.run(feed)
-            t2 = time.perf_counter()
-            t32.append((t1 - t0) * 1e3)
-            t8.append((t2 - t1) * 1e3)
-    res = {k: v.result() for k, v in acc.items()}
-    delta = {c: {i: res["int8"][c][i] - res["fp32"][c][i] for i in res["fp32"][c]} for c in res["fp32"]}
-    m32, m8 = float(np.median(t32)), float(np.median(t8))
-    return {"frames": len(tokens), "threads": threads, "iou_fp32": res["fp32"], "iou_int8": res["int8"],
-            "iou_delta": delta, "argmax_agreement_mean": float(np.mean(agree)),
-            "argmax_agreement_min": float(np.min(agree)), "semantic_logit_corr_min": float(np.min(corr)),
-            "semantic_max_rel_err": float(np.max(err)), "median_ms_fp32": m32, "median_ms_int8": m8,
-            "speedup": m32 / m8 if m8 > 0 else float("nan")}
-
-
-def iou_table(rep: dict) -> str:
-    """Mean IoU per interval: fp32, int8 and the change, in percent (Markdown)."""
-    names = list(rep["iou_fp32"]["mean"])
-    rows = ["| model | " + " | ".join(f"{n} m" if n != "all" else "all" for n in names) + " |",
-            "|---|" + "---:|" * len(names)]
-
-    def cells(d):
-        return " | ".join("n/a" if not np.isfinite(d[n]) else f"{100 * d[n]:+.2f}" if d is rep["iou_delta"]["mean"]
-                          else f"{100 * d[n]:.2f}" for n in names)
-    rows.append("| fp32 mean IoU | " + cells(rep["iou_fp32"]["mean"]) + " |")
-    rows.append("| int8 mean IoU | " + cells(rep["iou_int8"]["mean"]) + " |")
-    rows.append("| change (points) | " + cells(rep["iou_delta"]["mean"]) + " |")
-    return "\n".join(rows)
-
-
 def _drop_stale_external_data(path: Path) -> None:
     """torch's exporter writes weights to ``<out>.data``; ``export_onnx`` re-saves the
     model self-contained, so that file is a stale copy (291 MiB for `paper`): delete it
@@ -227,7 +136,8 @@ def run(args) -> int:
           f"{time.perf_counter() - t0:.0f} s); onnx.checker passed; no reducing scatter")
     report: dict = {"model": str(out), "bytes": size, "preset": cfg.preset, "variant": cfg.variant}
 
-    reader = tokens = None
+    reader = None
+    tokens: list[str] = []
     if args.calib_dataroot:
         from superfusion.datasets.nuscenes import NuScenesReader
 
@@ -252,6 +162,7 @@ def run(args) -> int:
     if args.quantize == "int8":
         from superfusion.export.quantize import quantize_int8
 
+        assert reader is not None  # checked above: int8 needs --calib-dataroot
         cal_pool = reader.sample_tokens(scenes=args.calib_scenes) if args.calib_scenes else tokens
         if args.calib_scenes:  # spread the calibration frames over the scenes
             step = max(1, len(cal_pool) // max(1, args.calib_frames))
@@ -267,7 +178,8 @@ def run(args) -> int:
         engine = Engine(out, threads=args.threads)
         summary = quantize_int8(out, int8_path, sim_feeds(engine, reader, cal), activations=args.int8_activations)
         print(f"int8 -> {int8_path} ({summary['int8_bytes'] / 2 ** 20:.1f} MiB, fp32 "
-              f"{summary['fp32_bytes'] / 2 ** 20:.1f} MiB); quantised {summary['quantizable_nodes'] - summary['fp32_kept_nodes']}"
+              f"{summary['fp32_bytes'] / 2 ** 20:.1f} MiB); quantised "
+              f"{summary['quantizable_nodes'] - summary['fp32_kept_nodes']}"
               f" of {summary['quantizable_nodes']} Conv/MatMul/Gemm; fp32 ops {summary['fp32_ops']}; "
               f"{args.int8_activations} activations, calibrated on {len(cal)} frames")
         cmp = compare_int8(out, int8_path, reader, held, threads=args.threads)
@@ -275,7 +187,8 @@ def run(args) -> int:
         print(iou_table(cmp))
         print(f"argmax agreement int8 vs fp32: mean {100 * cmp['argmax_agreement_mean']:.2f} %, "
               f"min {100 * cmp['argmax_agreement_min']:.2f} %; semantic logits: correlation >= "
-              f"{cmp['semantic_logit_corr_min']:.5f}, max abs diff {100 * cmp['semantic_max_rel_err']:.2f} % of their range; median latency fp32 {cmp['median_ms_fp32']:.1f} ms, "
+              f"{cmp['semantic_logit_corr_min']:.5f}, max abs diff {100 * cmp['semantic_max_rel_err']:.2f} % "
+              f"of their range; median latency fp32 {cmp['median_ms_fp32']:.1f} ms, "
               f"int8 {cmp['median_ms_int8']:.1f} ms at {args.threads} threads: speedup x{cmp['speedup']:.2f}")
         report["int8"] = {"path": str(int8_path), **summary, **cmp, "note": note.strip(" ()")}
     if args.report:

@@ -15,6 +15,7 @@ COMMANDS = {
     "evaluate": "score predictions: IoU / AP per distance interval, planning success",
     "serve": "run the REST service",
     "demo": "simulate a short drive, map it with the bundled model, score it",
+    "benchmark": "the fixed simulated benchmark: build its worlds, train its arms",
 }
 
 

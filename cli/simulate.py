@@ -30,7 +30,7 @@ def run(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from superfusion.datasets.simulate import simulate
+    from superfusion.datasets.sim.simulate import simulate
 
     summary = simulate(args.dataroot, version=args.version, n_scenes=args.scenes, n_samples=args.samples,
                        seed=args.seed, sweeps_per_sample=args.sweeps, calib_error_deg=args.calib_error_deg,

@@ -1,6 +1,6 @@
 """``superfusion train``: train a preset (and variant) on a nuScenes-format dataset.
 
-Example: ``superfusion train --config small --dataroot data/sim --out runs/small-v1
+Example: ``superfusion train --preset long --dataroot data/sim --out runs/long-v1
 --epochs 8`` (train / val scenes from ``--train-scenes`` / ``--val-scenes`` or official
 splits). Writes checkpoint.pt, best.pt, metrics.jsonl and val_epoch_N.json to ``--out``
 (see ``superfusion.export.train``); ``--resume`` continues an interrupted run exactly.
@@ -9,9 +9,12 @@ from __future__ import annotations
 
 import argparse
 
+from superfusion.runtime.config import PRESETS
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default="small", choices=("small", "tiny", "paper"), help="model preset")
+    p.add_argument("--preset", "--config", dest="preset", default="small", choices=PRESETS,
+                   help="model preset (runtime.config.PRESETS; --config is the old name)")
     p.add_argument("--variant", default="superfusion", help="baseline / ablation switch set (runtime.config.VARIANTS)")
     p.add_argument("--dataroot", required=True, help="nuScenes-format dataset folder")
     p.add_argument("--version", default="v1.0-mini")
@@ -77,6 +80,8 @@ def _tokens(reader, scenes, split, fallback):
 
 def run(args) -> int:
     import json
+    import signal
+    import sys
     from pathlib import Path
 
     from superfusion.datasets.nuscenes import NuScenesReader
@@ -87,13 +92,10 @@ def run(args) -> int:
     from superfusion.runtime.config import preset
     from superfusion.runtime.errors import InputError
 
-    import signal
-    import sys
-
     # SIGTERM -> SystemExit, so the DataLoader shuts its worker processes down (a bare
     # SIGTERM leaves them orphaned, still reading the cache)
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
-    model_cfg = preset(args.config, args.variant)
+    model_cfg = preset(args.preset, args.variant)
     reader = NuScenesReader(args.dataroot, args.version)
     scenes = reader.scenes()
     # defaults: every scene but the last for training, the last one for validation
@@ -131,7 +133,7 @@ def run(args) -> int:
                  precision=args.precision, **chosen)
     model_cfg.extra = {"dataroot": str(args.dataroot), "version": args.version,
                        "train_samples": len(train_tokens), "val_samples": len(val_tokens)}
-    print(f"train: {len(train_tokens)} samples, val: {len(val_tokens)} samples, preset {args.config}/{args.variant}, "
+    print(f"train: {len(train_tokens)} samples, val: {len(val_tokens)} samples, preset {args.preset}/{args.variant}, "
           f"out {out}")
     summary = fit(model_cfg, train_set, val_set, out, cfg, make_metrics=lambda: IoUAccumulator(model_cfg.grid),
                   resume=args.resume, log=lambda s: print(s, flush=True))

@@ -271,21 +271,20 @@ def lidar_depth_target(points_ego: np.ndarray, K: np.ndarray, cam_to_ego: np.nda
     order = strip[np.lexsort((uv[strip, 1], cu[strip]))]  # by column, then top to bottom
     col_s, v_s, z_s, p_s = cu[order], uv[order, 1], z[order], xyz[order]
     key = col_s * (h + 1.0) + v_s
-    qcol = np.repeat(np.arange(wf)[None, :], hf, 0).reshape(-1)
-    qv = np.repeat(vc_of_row[:, None], wf, 1).reshape(-1)
-    i = np.searchsorted(key, qcol * (h + 1.0) + qv)  # first return at or below the centre
-    a, b = i - 1, i
-    ok = (a >= 0) & (b < len(key)) & (len(key) > 0)
-    a_, b_ = np.clip(a, 0, len(key) - 1), np.clip(b, 0, len(key) - 1)
-    ok &= (col_s[a_] == qcol) & (col_s[b_] == qcol)
-    ok &= (v_s[b_] - v_s[a_]) <= 3.0 * s  # no interpolation over more than three cells
-    dz = np.abs(p_s[a_, 2] - p_s[b_, 2])
-    dxy = np.hypot(p_s[a_, 0] - p_s[b_, 0], p_s[a_, 1] - p_s[b_, 1])
-    ok &= dz <= max_grade * dxy + 0.05
-    with np.errstate(divide="ignore", invalid="ignore"):
-        f = (qv - v_s[a_]) / np.maximum(v_s[b_] - v_s[a_], 1e-9)
-        inv = (1.0 - f) / z_s[a_] + f / z_s[b_]
-    depth[ok] = 1.0 / inv[ok]
+    if len(key) >= 2:
+        qcol = np.repeat(np.arange(wf)[None, :], hf, 0).reshape(-1)
+        qv = np.repeat(vc_of_row[:, None], wf, 1).reshape(-1)
+        i = np.searchsorted(key, qcol * (h + 1.0) + qv)  # first return at or below the centre
+        a_, b_ = np.clip(i - 1, 0, len(key) - 1), np.clip(i, 0, len(key) - 1)
+        ok = (i >= 1) & (i < len(key)) & (col_s[a_] == qcol) & (col_s[b_] == qcol)
+        ok &= (v_s[b_] - v_s[a_]) <= 3.0 * s  # no interpolation over more than three cells
+        dz = np.abs(p_s[a_, 2] - p_s[b_, 2])
+        dxy = np.hypot(p_s[a_, 0] - p_s[b_, 0], p_s[a_, 1] - p_s[b_, 1])
+        ok &= dz <= max_grade * dxy + 0.05
+        with np.errstate(divide="ignore", invalid="ignore"):
+            f = (qv - v_s[a_]) / np.maximum(v_s[b_] - v_s[a_], 1e-9)
+            inv = (1.0 - f) / z_s[a_] + f / z_s[b_]
+        depth[ok] = 1.0 / inv[ok]
 
     # 2. object cells: the return nearest the centre, where the cell's returns agree. A
     #    ground return counts only if its row is so close to the centre's that the ground's

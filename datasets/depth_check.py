@@ -1,4 +1,4 @@
-"""Depth targets measured against the simulator's true depth (``sim_depth``).
+"""Depth targets measured against the simulator's true depth (``datasets.sim.depth``).
 
 For each sample the depth target is built as training builds it (``gt.sample_targets``)
 and compared, feature cell by feature cell, with the true depth of the camera pixel at
@@ -12,7 +12,7 @@ import numpy as np
 from superfusion.runtime.errors import DatasetError
 
 from .depth import centre_rays, target_accuracy
-from .sim_depth import depth_intrinsics, depth_path, read_depth
+from .sim.depth import depth_intrinsics, depth_path, read_depth
 
 BANDS = ((0.0, 30.0), (30.0, 60.0), (60.0, 90.0))
 
@@ -47,8 +47,9 @@ def measure(reader, tokens: list[str], image_size: tuple[int, int], feature_stri
     """{method: {band: statistics}} over ``tokens`` (cells of all frames pooled)."""
     from tqdm import tqdm
 
-    from .gt import sample_targets
     from superfusion.runtime.grid import BEVGrid
+
+    from .gt import sample_targets
 
     targets = {m: [] for m in methods}
     truths = []
@@ -60,6 +61,7 @@ def measure(reader, tokens: list[str], image_size: tuple[int, int], feature_stri
                                depth_method=m, image_crop=image_crop)
             targets[m].append(t["depth_target"].reshape(-1))
             K = t["intrinsics"]
+        assert K is not None  # at least one method
         truths.append(truth_at_centres(reader, tok, K, image_size, feature_stride).reshape(-1))
     truth = np.concatenate(truths)
     return {m: target_accuracy(np.concatenate(targets[m]), truth, dmin, dmax, step, BANDS) for m in methods}

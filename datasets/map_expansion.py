@@ -28,6 +28,7 @@ from shapely.geometry import LinearRing, LineString, MultiLineString, Polygon, b
 from shapely.ops import linemerge, unary_union
 
 from superfusion.runtime.errors import DatasetError
+from superfusion.runtime.polyline import resample_every
 from superfusion.runtime.types import CLASS_IDS, MapElement
 
 #: Default ego patch (xmin, xmax, ymin, ymax) in metres.
@@ -54,18 +55,7 @@ def pose_2d(ego_pose: np.ndarray) -> tuple[float, float, float]:
 
 def resample_line(coords: np.ndarray, step: float = SAMPLE_STEP_M) -> np.ndarray:
     """Points every ``step`` metres along a polyline (K, 2), the last point always kept."""
-    coords = np.asarray(coords, dtype=np.float64)
-    seg = np.hypot(*np.diff(coords, axis=0).T)
-    cum = np.concatenate([[0.0], np.cumsum(seg)])
-    total = cum[-1]
-    if total <= 0:
-        return coords[:1]
-    s = np.arange(0.0, total, step)
-    if total - s[-1] > 1e-6:
-        s = np.append(s, total)
-    x = np.interp(s, cum, coords[:, 0])
-    y = np.interp(s, cum, coords[:, 1])
-    return np.stack([x, y], axis=1)
+    return resample_every(coords, step)
 
 
 def _lines_of(geom) -> list[LineString]:
@@ -158,7 +148,7 @@ class MapExpansion:
             if not polys:
                 return None
             poly = polys[0] if len(polys) == 1 else unary_union(polys)
-        return poly
+        return poly  # pyright: ignore[reportReturnType] - a union of valid polygon parts (shapely's stubs say BaseGeometry)
 
     def layer(self, name: str) -> tuple[list, shapely.STRtree | None]:
         """(global geometries, STRtree over them) of a layer, built once."""
@@ -220,7 +210,7 @@ class MapExpansion:
                 # merge nearly collinear vertices first, so that a long side drawn as two
                 # segments still counts as one edge (no change for 4-corner crossings)
                 poly = poly.simplify(0.05, preserve_topology=True)
-                xy = np.asarray(poly.exterior.coords)[:, :2]
+                xy = np.asarray(poly.exterior.coords)[:, :2]  # pyright: ignore[reportAttributeAccessIssue] - simplify keeps a Polygon
                 lengths = np.hypot(*np.diff(xy, axis=0).T)
                 for k in sorted(np.argsort(lengths)[-2:]):
                     edge = LineString([xy[k], xy[k + 1]])

@@ -1,5 +1,5 @@
 """The nuScenes-format reader: every consumer reads real nuScenes and the simulator's
-output through this one class (format: REFERENCE.md section 2).
+output through this one class (format: docs/design.md).
 
 Only the format is assumed, not the devkit. Tables are loaded lazily from
 ``<dataroot>/<version>/<table>.json``; sensor files are read on demand.

@@ -14,13 +14,13 @@ import numpy as np
 
 from superfusion.runtime.grid import BEVGrid, to_picture
 from superfusion.runtime.preprocess import points_in_ego, project_to_image, resize_intrinsics
-from superfusion.runtime.types import Frame, MapElement
+from superfusion.runtime.types import CLASS_COLOURS, LINE_CLASSES, Frame, MapElement
+from superfusion.runtime.types import CLASS_LABELS as _LABELS
 
 from .rasterize import rasterize
 
 #: RGB colours of the classes in the GT panel.
-CLASS_COLOURS = {1: (255, 190, 40), 2: (60, 170, 255), 3: (255, 70, 70)}
-CLASS_LABELS = {1: "divider", 2: "ped crossing", 3: "boundary"}
+CLASS_LABELS = {c: name.lower() for c, name in _LABELS.items()}
 DEPTH_RANGE_M = (0.0, 60.0)
 _HEADER = 34
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
@@ -166,8 +166,8 @@ def preview_image(frame: Frame, elements: list[MapElement], grid: BEVGrid = BEVG
     for p in (bev, gt):
         _distance_marks(p, grid)
         _ego_marker(p, grid)
-    legend = [(CLASS_LABELS[c], CLASS_COLOURS[c]) for c in (1, 2, 3)]
-    counts = {c: sum(e.cls == c for e in elements) for c in (1, 2, 3)}
+    legend = [(CLASS_LABELS[c], CLASS_COLOURS[c]) for c in LINE_CLASSES]
+    counts = {c: sum(e.cls == c for e in elements) for c in LINE_CLASSES}
     panels = [
         _depth_bar(_with_header(cam, f"CAM_FRONT + LiDAR ({len(frame.points)} points, colour = depth)", rows=2)),
         _with_header(bev, "LiDAR BEV"),
@@ -216,7 +216,7 @@ def write_previews(dataroot, version: str, out_dir, grid: BEVGrid = BEVGrid(0.15
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m superfusion.datasets.preview", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m superfusion.datasets.preview", description=(__doc__ or "").splitlines()[0])
     ap.add_argument("dataroot")
     ap.add_argument("out_dir")
     ap.add_argument("--version", default="v1.0-mini")

@@ -1,7 +1,7 @@
 """Map elements -> BEV rasters (ground truth for training, and AP rasters for evaluation).
 
 Class priority where lines overlap: boundary > ped_crossing > divider (drawn last wins).
-Directions (DESIGN.md): angle = atan2(dy, dx) in the ego frame, label
+Directions (docs/design.md): angle = atan2(dy, dx) in the ego frame, label
 (round(deg / 10) mod 36) + 1, 0 = background; both directions of a line are labelled.
 """
 from __future__ import annotations
@@ -12,13 +12,12 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from superfusion.runtime.grid import BEVGrid
-from superfusion.runtime.types import CLASSES, NUM_DIRECTIONS, MapElement
+from superfusion.runtime.grid import DEFAULT_LINE_WIDTH_M, BEVGrid, line_width_px  # noqa: F401 - re-exported
+from superfusion.runtime.types import CLASSES, LINE_CLASSES, NUM_DIRECTIONS, MapElement
 
 #: HDMapNet draws 5 px at 0.15 m.
-DEFAULT_LINE_WIDTH_M = 0.75
 _SHIFT = 4  # fractional bits for sub-pixel OpenCV drawing
-_DRAW_ORDER = (1, 2, 3)  # divider, ped_crossing, boundary: later wins
+_DRAW_ORDER = LINE_CLASSES  # divider, ped_crossing, boundary: later wins
 
 
 @dataclass
@@ -48,11 +47,6 @@ def direction_two_hot(direction: np.ndarray) -> np.ndarray:
     for k in range(2):
         np.add.at(out, (direction[k], rows, cols), 0.5)
     return out
-
-
-def line_width_px(grid: BEVGrid, width_m: float = DEFAULT_LINE_WIDTH_M) -> int:
-    """Line width in pixels on ``grid`` (at least 1)."""
-    return max(1, int(round(width_m / grid.resolution)))
 
 
 @lru_cache(maxsize=None)

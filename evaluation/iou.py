@@ -13,9 +13,9 @@ import numpy as np
 
 from superfusion.runtime.errors import InputError
 from superfusion.runtime.grid import INTERVALS_M, BEVGrid
-from superfusion.runtime.types import CLASSES
+from superfusion.runtime.types import CLASSES, LINE_CLASSES
 
-LINE_CLASSES = (1, 2, 3)
+__all__ = ["IoUAccumulator", "LINE_CLASSES", "interval_names"]
 
 
 def interval_names(edges=INTERVALS_M) -> list[str]:

@@ -34,7 +34,7 @@ def modality_check(engine, reader, tokens: list[str], progress: bool = False) ->
         for mode, sensor in MODES.items():
             out, _ = engine.infer(ablate(frame, sensor))
             acc[mode].add(out["semantic"].argmax(0), gt)
-    res = {m: a.result() for m, a in acc.items()}
+    res: dict = {m: a.result() for m, a in acc.items()}
     both = res["both"]["mean"]
     res["drop"] = {}
     for sensor, mode in (("camera", "no_camera"), ("lidar", "no_lidar")):

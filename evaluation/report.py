@@ -17,15 +17,16 @@ import numpy as np
 
 from superfusion.datasets.rasterize import rasterize
 from superfusion.postprocess.formats import write_json
+from superfusion.runtime.files import write_atomic
 from superfusion.runtime.grid import BEVGrid
 from superfusion.runtime.jsonable import jsonable
-from superfusion.runtime.types import CLASSES, MapElement, MapPrediction
+from superfusion.runtime.types import CLASS_LABELS, CLASSES, LINE_CLASSES, MapElement, MapPrediction, class_colour_bgr
 
 from .ap import APAccumulator
-from .iou import LINE_CLASSES, IoUAccumulator
+from .iou import IoUAccumulator
 from .planning import combine, planning_success
 
-NAMES = {"divider": "Divider", "ped_crossing": "Ped crossing", "boundary": "Boundary"}
+NAMES = {CLASSES[c]: CLASS_LABELS[c] for c in LINE_CLASSES}
 #: AP protocols reported (evaluation.ap); the split-wide "superfusion" one is the project's headline
 PROTOCOLS = ("superfusion", "superfusion-public", "maptr")
 _PROTOCOL_LABELS = {"superfusion": "SuperFusion protocol", "maptr": "MapTR protocol",
@@ -130,7 +131,7 @@ def iou_plot(iou: dict, size=(640, 420)) -> np.ndarray:
     cv2.rectangle(img, (x0, y0), (x1, y1), black, 1)
     cv2.putText(img, "distance ahead (m)", ((x0 + x1) // 2 - 70, H - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.5, black, 1, cv2.LINE_AA)
     cv2.putText(img, "IoU (%)", (8, y0 - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.5, black, 1, cv2.LINE_AA)
-    colours = {"divider": (0, 140, 255), "ped_crossing": (60, 180, 60), "boundary": (200, 60, 60), "mean": (0, 0, 0)}
+    colours = {**{CLASSES[c]: class_colour_bgr(c) for c in LINE_CLASSES}, "mean": (0, 0, 0)}
     for n, (name, col) in enumerate(colours.items()):
         vals = [iou[name][k] for k in ivs]
         pts = [(px(d), py(v)) for d, v in zip(cx, vals) if np.isfinite(v)]
@@ -149,15 +150,7 @@ def write_report(results: dict, out_dir) -> dict[str, Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"json": write_json(out / "results.json", jsonable(results))}
-    md = out / "report.md"
-    tmp = md.with_suffix(".md.tmp")
-    tmp.write_text(markdown_tables(results) + "\n")
-    tmp.replace(md)
-    paths["markdown"] = md
-    png = out / "iou_vs_distance.png"
+    paths["markdown"] = write_atomic(out / "report.md", markdown_tables(results) + "\n", fsync=False)
     ok, buf = cv2.imencode(".png", iou_plot(results["iou"]))
-    tmp = png.with_suffix(".png.tmp")
-    tmp.write_bytes(buf.tobytes())
-    tmp.replace(png)
-    paths["plot"] = png
+    paths["plot"] = write_atomic(out / "iou_vs_distance.png", buf.tobytes(), fsync=False)
     return paths

@@ -12,13 +12,15 @@ Per class:
 """
 from __future__ import annotations
 
+from typing import Any
+
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
+from scipy.spatial import cKDTree  # pyright: ignore[reportAttributeAccessIssue] - exported at runtime, missing from scipy's stubs
 
 from superfusion.postprocess.polyline import length, resample
 from superfusion.postprocess.stitch import StitchedMap
-from superfusion.runtime.types import CLASSES, MapElement
+from superfusion.runtime.types import CLASSES, LINE_CLASSES, MapElement
 
 
 def _samples(elements: list[MapElement], cls: int, step_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -54,13 +56,13 @@ def map_agreement(m: StitchedMap, gt: list[MapElement], tol_m: float = 1.0, step
     "mean" (precision / recall / f1 averaged over the classes present in the GT)."""
     out: dict = {}
     seen = seen_area(m, edge_m)
-    for cls in (1, 2, 3):
+    for cls in LINE_CLASSES:
         P, ip = _samples(m.elements, cls, step_m)
         G, ig = _samples(gt, cls, step_m)
         kp, kg = _inside(m, seen, P), _inside(m, seen, G)
         P, G = P[kp], G[kg]
         # polylines with at least one sample in the area the frames saw
-        r = {"pred_lines": len(np.unique(ip[kp])), "gt_lines": len(np.unique(ig[kg])),
+        r: dict[str, Any] = {"pred_lines": len(np.unique(ip[kp])), "gt_lines": len(np.unique(ig[kg])),
              "pred_samples": len(P), "gt_samples": len(G)}
         if len(P) and len(G):
             dp, _ = cKDTree(G).query(P)
@@ -72,7 +74,7 @@ def map_agreement(m: StitchedMap, gt: list[MapElement], tol_m: float = 1.0, step
             r.update(precision=None if not len(P) else 0.0, recall=None if not len(G) else 0.0,
                      f1=None if not len(G) else 0.0, mean_error_m=None)
         out[CLASSES[cls]] = r
-    present = [out[CLASSES[c]] for c in (1, 2, 3) if out[CLASSES[c]]["gt_samples"]]
+    present = [out[CLASSES[c]] for c in LINE_CLASSES if out[CLASSES[c]]["gt_samples"]]
     out["mean"] = {k: float(np.mean([r[k] or 0.0 for r in present])) if present else None
                    for k in ("precision", "recall", "f1")}
     return out
@@ -83,7 +85,7 @@ def agreement_table(res: dict, tol_m: float = 1.0) -> str:
     pct = lambda v: "-" if v is None else f"{100 * v:.1f}"
     rows = [f"| class | precision @{tol_m:g} m | recall @{tol_m:g} m | F1 | mean error (m) | lines (pred / GT) |",
             "|---|---|---|---|---|---|"]
-    for c in (1, 2, 3):
+    for c in LINE_CLASSES:
         r = res[CLASSES[c]]
         err = "-" if r["mean_error_m"] is None else f"{r['mean_error_m']:.2f}"
         rows.append(f"| {CLASSES[c]} | {pct(r['precision'])} | {pct(r['recall'])} | {pct(r['f1'])} | {err} "

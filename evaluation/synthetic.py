@@ -7,12 +7,15 @@ patch; dividers are the centre lines; a ped crossing is the two long edges of a 
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from shapely.geometry import LineString, MultiLineString, box
 from shapely.ops import linemerge, unary_union
 
 from superfusion.datasets.rasterize import direction_two_hot, rasterize
 from superfusion.runtime.grid import BEVGrid
+from superfusion.runtime.polyline import length, resample
 from superfusion.runtime.types import EMBEDDING_DIM, MapElement
 
 _PATCH = box(0.0, -15.0, 90.0, 15.0)
@@ -30,16 +33,14 @@ def _lines(geom) -> list[np.ndarray]:
 
 
 def _resample(line: np.ndarray, step: float = 1.0) -> np.ndarray:
-    ls = LineString(line)
-    n = max(2, int(np.ceil(ls.length / step)) + 1)
-    return np.asarray([ls.interpolate(t).coords[0] for t in np.linspace(0, ls.length, n)])
+    return resample(line, max(2, int(np.ceil(length(line) / step)) + 1))
 
 
 def road_map(centrelines: list[np.ndarray], half_width: float = 5.0, dividers: bool = True,
-             crossings: list[tuple[float, float, float]] = ()) -> list[MapElement]:
+             crossings: Sequence[tuple[float, float, float]] = ()) -> list[MapElement]:
     """Elements of roads along ``centrelines`` (each (K, 2) metres, may extend past the
     patch). ``crossings``: (x, y_min, y_max) stripes 3 m deep across the road."""
-    roads = unary_union([LineString(c).buffer(half_width, cap_style=2, join_style=1) for c in centrelines])
+    roads = unary_union([LineString(c).buffer(half_width, cap_style="flat", join_style="round") for c in centrelines])
     polys = getattr(roads, "geoms", [roads])
     out: list[MapElement] = []
     for poly in polys:

@@ -28,6 +28,7 @@ class BEVAlign(nn.Module):
         self.hidden = conv_bn_relu(c_camera + c_lidar, hidden, 1)
         self.flow = nn.Conv2d(hidden, 2, 3, padding=1)
         nn.init.zeros_(self.flow.weight)
+        assert self.flow.bias is not None
         nn.init.zeros_(self.flow.bias)
         self.register_buffer("grid", base_grid(H, W), persistent=False)
         self.register_buffer("to_norm", torch.tensor([2.0 / W, 2.0 / H]), persistent=False)

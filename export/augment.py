@@ -1,6 +1,6 @@
 """Training augmentation that moves every input and target together (numpy only).
 
-A training sample here is a ``dict`` with (frames and units as DESIGN.md):
+A training sample here is a ``dict`` with (frames and units as docs/design.md):
 
 - ``image``        (h, w, 3) uint8 RGB at the network input size
 - ``K``            (3, 3) intrinsics of that image (pixels)

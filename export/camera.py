@@ -33,7 +33,8 @@ class CameraBranch(nn.Module):
         self.scale = float(cfg.depth_prior_scale)
         self.trunk = ResNet(cfg.camera_backbone, 4 if cfg.depth_prior else 3, cfg.camera_width, cfg.camera_dilated)
         if cfg.feature_stride not in self.trunk.strides:
-            raise ConfigError(f"feature_stride: expected one of the trunk's strides {self.trunk.strides}, got {cfg.feature_stride}")
+            raise ConfigError(f"feature_stride: expected one of the trunk's strides {self.trunk.strides}, "
+                              f"got {cfg.feature_stride}")
         self.feature_stage = self.trunk.strides.index(cfg.feature_stride)
         c_feat, c_deep = self.trunk.channels[self.feature_stage], self.trunk.channels[-1]
         self.context = nn.Conv2d(c_feat, cfg.context_channels, 1)

@@ -19,18 +19,19 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import random
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from superfusion.datasets.rasterize import DEFAULT_LINE_WIDTH_M, GTRasters, rasterize
+from superfusion.datasets.rasterize import GTRasters, rasterize
 from superfusion.runtime.config import ModelConfig
 from superfusion.runtime.errors import DatasetError
+from superfusion.runtime.files import atomic_path
 from superfusion.runtime.frustum import FrustumCache
 from superfusion.runtime.types import MapElement
 
@@ -63,10 +64,11 @@ class CacheSpec:
     @classmethod
     def from_config(cls, cfg: ModelConfig, depth_sweeps: int = 9, margin_m: float = 0.0) -> "CacheSpec":
         m = float(margin_m)
-        return cls(tuple(cfg.image_size), cfg.feature_stride, max(cfg.lidar_sweeps - 1, 0), depth_sweeps,
+        return cls((int(cfg.image_size[0]), int(cfg.image_size[1])), cfg.feature_stride, max(cfg.lidar_sweeps - 1, 0),
+                   depth_sweeps,
                    cfg.depth_min, cfg.depth_max, cfg.depth_step,
                    (cfg.x_range[0] - m, cfg.x_range[1] + m, cfg.y_range[0] - m, cfg.y_range[1] + m),
-                   image_crop=tuple(cfg.image_crop))
+                   image_crop=(float(cfg.image_crop[0]), float(cfg.image_crop[1])))
 
     def key(self) -> str:
         text = json.dumps(asdict(self), sort_keys=True)
@@ -106,13 +108,10 @@ def save_sample(path: Path, s: dict) -> None:
     els = s["elements"]
     lens = np.array([len(e.points) for e in els], np.int64)
     pts = np.concatenate([e.points for e in els]) if els else np.zeros((0, 2))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
         np.savez(f, image=s["image"], K=s["K"], cam_to_ego=s["cam_to_ego"], points=s["points"],
                  depth_target=s["depth_target"].astype(np.int16), elem_cls=np.array([e.cls for e in els], np.int64),
                  elem_len=lens, elem_pts=pts.astype(np.float64), token=np.array(s["token"]))
-    os.replace(tmp, path)
 
 
 def load_sample(path: Path) -> dict:
@@ -191,9 +190,9 @@ class Collate:
     Runs inside the DataLoader workers; keeps a per-worker frustum cache (indices are
     recomputed only for calibrations not seen recently, e.g. a mirrored rig)."""
 
-    def __init__(self, config: ModelConfig, line_width_m: float = DEFAULT_LINE_WIDTH_M):
+    def __init__(self, config: ModelConfig, line_width_m: float | None = None):
         self.config = config
-        self.line_width_m = line_width_m
+        self.line_width_m = float(config.line_width_m if line_width_m is None else line_width_m)
         self._cache = None
 
     def __call__(self, samples: list[dict]):
@@ -234,7 +233,7 @@ def make_loader(dataset: MapDataset, batch_size: int, epoch: int, shuffle: bool,
     n_batches = len(order) // batch_size if drop_last else -(-len(order) // batch_size)
     order = order[: n_batches * batch_size] if drop_last else order
     order = order[skip_batches * batch_size:]
-    kw = {}
+    kw: dict[str, Any] = {}
     if workers > 0:
         kw = dict(num_workers=workers, worker_init_fn=_worker_init(seed + 1000 * epoch),
                   multiprocessing_context="fork", prefetch_factor=2)
@@ -263,7 +262,8 @@ def build_cache(dataset: MapDataset, workers: int = 0, progress: bool = True) ->
     todo = dataset.missing()
     if not todo:
         return 0
-    kw = dict(num_workers=workers, multiprocessing_context="fork", worker_init_fn=_worker_init(0)) if workers > 0 else {}
+    kw: dict[str, Any] = (dict(num_workers=workers, multiprocessing_context="fork", worker_init_fn=_worker_init(0))
+                          if workers > 0 else {})
     loader = DataLoader(_Builder(dataset, todo), batch_size=None, shuffle=False, **kw)
     for _ in tqdm(loader, total=len(todo), desc=f"cache {dataset.folder.name}", unit="sample", disable=not progress):
         pass

@@ -47,6 +47,7 @@ class PointPillars(nn.Module):
         if self.training and point_features.shape[0] == 1:
             # BatchNorm cannot take batch statistics of one point: use the running ones
             lin, bn, act = self.pointnet
+            assert isinstance(bn, nn.BatchNorm1d)
             p = act(F.batch_norm(lin(point_features), bn.running_mean, bn.running_var, bn.weight, bn.bias,
                                  False, 0.0, bn.eps))
         else:
@@ -132,6 +133,8 @@ class BEVPrediction(nn.Module):
         b = self.enc3(self.pool(x))  # bottleneck (B, P, H/4, W/4)
         if self.use_attention:
             B, P, hb, wb = b.shape
+            if tokens is None:
+                raise ValueError("BEVPrediction: cross-attention needs the image tokens")
             q = b.flatten(2).transpose(1, 2)
             kv = tokens.flatten(2).transpose(1, 2)
             a = self.attention(q, kv, self.pos_bev, self.pos_img)

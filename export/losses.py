@@ -89,7 +89,7 @@ def discriminative_loss(embedding: Tensor, instance: Tensor, delta_v: float = 0.
             push.append(F.relu(delta_d - dist[off]).pow(2).mean())
         reg.append(mu.norm(dim=1).mean() * gamma_reg)
     n = max(B, 1)
-    return sum(pull) / n, sum(push) / n, sum(reg) / n
+    return torch.stack(pull).sum() / n, torch.stack(push).sum() / n, torch.stack(reg).sum() / n
 
 
 def direction_loss(logits: Tensor, two_hot: Tensor, mask: Tensor) -> Tensor:

@@ -64,6 +64,7 @@ class SuperFusion(nn.Module):
                 cam = self.align(cam, lid)
             parts = [p for p in (cam, lid) if p is not None]
         else:
+            assert cam is not None  # validated: at least one sensor
             parts = [cam]
         fused = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
         out["semantic"], out["embedding"], out["direction"] = self.decoder(fused)

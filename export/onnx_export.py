@@ -89,7 +89,7 @@ def parity(model: SuperFusion, path: str | Path, feeds: list[dict[str, np.ndarra
         sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
         names = [o.name for o in sess.get_outputs()]
         for feed in feeds:
-            runs = [sess.run(None, feed) for _ in range(repeats)]
+            runs = [[np.asarray(o) for o in sess.run(None, feed)] for _ in range(repeats)]
             same = all(np.array_equal(a, b) for r in runs[1:] for a, b in zip(runs[0], r))
             report["bit_identical"] &= bool(same)
             with torch.no_grad():

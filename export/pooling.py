@@ -5,7 +5,7 @@ Both pooling steps of the network are "sum (or mean) of many rows per BEV cell":
 - pillar pooling: rows = LiDAR points, value = PointNet feature (mean per pillar).
 
 A scatter-add with repeated indices exports to ``ScatterND(reduction=add)``, which
-onnxruntime computes with a data race on > 1 intra-op thread (REFERENCE.md s.3). Here
+onnxruntime computes with a data race on > 1 intra-op thread (docs/design.md). Here
 the rows arrive SORTED by cell with segment ``bounds`` (computed in numpy per
 calibration / per frame: ``runtime/frustum.py``, ``runtime/pillars.py``), and:
 

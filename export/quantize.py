@@ -103,9 +103,11 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, feeds: list[dict[
     reader = FeedReader(feeds)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     try:
-        quantize_static(src, str(out_path), reader, quant_format=QuantFormat.QDQ,
+        quantize_static(src, str(out_path), reader,  # pyright: ignore[reportArgumentType] - duck-typed reader (no onnx import at module load)
+                        quant_format=QuantFormat.QDQ,
                         op_types_to_quantize=list(QUANTIZED_OPS), per_channel=per_channel,
-                        activation_type=QuantType.QInt8 if activations == "int8" else QuantType.QUInt8, weight_type=QuantType.QInt8,
+                        activation_type=QuantType.QInt8 if activations == "int8" else QuantType.QUInt8,
+                        weight_type=QuantType.QInt8,
                         nodes_to_exclude=exclude, calibrate_method=CalibrationMethod.MinMax,
                         extra_options={"ActivationSymmetric": False, "WeightSymmetric": True})
     except Exception as e:  # noqa: BLE001 - report which model failed and why

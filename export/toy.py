@@ -13,11 +13,9 @@ import numpy as np
 
 from superfusion.datasets.rasterize import DEFAULT_LINE_WIDTH_M, GTRasters, rasterize
 from superfusion.runtime.config import ModelConfig
-from superfusion.runtime.geometry import euler_to_rot, make_transform
+from superfusion.runtime.geometry import CAM_AXES, euler_to_rot, make_transform
 from superfusion.runtime.types import MapElement
 
-#: camera OpenCV axes (x right, y down, z forward) -> ego axes (x forward, y left, z up)
-CAM_AXES = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 _COLOURS = {1: (255, 255, 255), 2: (255, 230, 0), 3: (200, 60, 60)}
 _INTENSITY = {1: 0.9, 2: 0.7, 3: 0.5}
 
@@ -62,7 +60,7 @@ def toy_elements(rng: np.random.Generator) -> list[MapElement]:
         xc = rng.uniform(15, 75)
         c = off + bend * xc ** 2
         for dx in (0.0, 3.0):
-            els.append(MapElement(2, [[xc + dx, c - half], [xc + dx, c + half]]))
+            els.append(MapElement(2, np.array([[xc + dx, c - half], [xc + dx, c + half]])))
     return els
 
 

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import random
 import time
 from dataclasses import asdict, dataclass, field
@@ -40,6 +39,7 @@ import torch
 
 from superfusion.runtime.config import ModelConfig
 from superfusion.runtime.errors import ConfigError, ModelError
+from superfusion.runtime.files import atomic_path
 from superfusion.runtime.jsonable import jsonable
 
 from .augment import AugmentConfig
@@ -193,13 +193,11 @@ def set_rng_state(s: dict) -> None:
 
 def save_atomic(obj, path: Path) -> None:
     """torch.save to a temporary file next to ``path``, then rename it over ``path``."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
 
 
-def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
+def load_checkpoint(path: str | Path, map_location: "str | torch.device" = "cpu") -> dict:
     path = Path(path)
     if not path.is_file():
         raise ModelError(f"checkpoint not found: {path}")
@@ -255,6 +253,7 @@ class Precision:
         return self._ctx.__enter__()
 
     def __exit__(self, *exc):
+        assert self._ctx is not None
         return self._ctx.__exit__(*exc)
 
     def inputs(self, batch: dict) -> dict:
@@ -265,7 +264,7 @@ class Precision:
         return {k: v.float() for k, v in out.items()}
 
     def prepare(self, model: torch.nn.Module) -> torch.nn.Module:
-        return model.to(memory_format=torch.channels_last) if self.channels_last else model
+        return model.to(memory_format=torch.channels_last) if self.channels_last else model  # type: ignore[call-overload]
 
 
 def recalibrate_bn(model, loader, batches: int, device, precision: "Precision | None" = None) -> int:
@@ -460,8 +459,9 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
         with open(out / "metrics.jsonl", "a") as f:
             f.write(json.dumps(jsonable(record)) + "\n")
         (out / f"val_epoch_{epoch + 1}.json").write_text(json.dumps(jsonable(record), indent=2))
-        miou = record.get("mean_iou_all", float("nan"))
-        is_best = miou is not None and math.isfinite(miou) and miou > best
+        miou = record.get("mean_iou_all")
+        miou = float("nan") if miou is None else float(miou)
+        is_best = math.isfinite(miou) and miou > best
         if is_best:
             best = float(miou)
         state = checkpoint(epoch, k_in_epoch) if partial else checkpoint(epoch + 1, 0)

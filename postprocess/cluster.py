@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.sparse import csr_matrix
-from scipy.spatial.distance import cdist
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial.distance import cdist
 
 from superfusion.runtime.errors import ConfigError
 
@@ -156,6 +156,7 @@ def cluster_ridge(emb: np.ndarray, cls: np.ndarray, graph, valid: np.ndarray | N
     valid = np.ones(n, bool) if valid is None else np.asarray(valid, bool)
     if comp is None:
         _, comp = connected_components(graph, directed=False)
+    comp = np.asarray(comp)
     src, labs = [], []
     offset = 0
     for c in np.unique(cls[valid]):

@@ -14,6 +14,10 @@ HDMapNet's vector class numbering (0 divider, 1 ped_crossing, 2 boundary), i.e. 
 class id minus one; ``confidence_level`` is in [0, 1]. ``meta.ego_poses`` is our
 addition (readers of the public layout ignore unknown meta keys).
 
+REST (``to_rest``, the service's ``POST /v1/map`` body): {"token", "model_sha256",
+"elements": [{"type", "cls", "pts" (ego metres, mm), "pts_global" (global metres, when
+the ego pose is known), "confidence_level"}], "timings_ms", "rendering_png_b64"}.
+
 GeoJSON: a FeatureCollection of LineString features, coordinates [x, y] in metres in
 the ego frame, or in the global (map) frame when the ego pose is known; properties
 ``class`` (name), ``class_id``, ``confidence``, ``token`` and ``frame``.
@@ -21,35 +25,37 @@ the ego frame, or in the global (map) frame when the ego pose is known; properti
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from superfusion.runtime.errors import InputError
+from superfusion.runtime.files import write_atomic
 from superfusion.runtime.geometry import ego_xy_to_global
 from superfusion.runtime.types import CLASSES, MapElement, MapPrediction
 
-SUBMISSION_CLASSES = ("divider", "ped_crossing", "boundary")
+SUBMISSION_CLASSES = CLASSES[1:]  # submission "type" k = class id k + 1
 
 
-def _meta(use_camera: bool, use_lidar: bool) -> dict:
-    return {"use_camera": use_camera, "use_lidar": use_lidar, "use_radar": False,
-            "use_external": False, "vector": True, "frame": "ego", "classes": list(SUBMISSION_CLASSES)}
+def submission_meta(use_camera: bool = True, use_lidar: bool = True, **extra) -> dict:
+    """The submission's ``meta`` (the public layout's keys, then ``extra``, e.g. the model)."""
+    return {"use_camera": use_camera, "use_lidar": use_lidar, "use_radar": False, "use_map": False,
+            "use_external": False, "vector": True, "frame": "ego", "classes": list(SUBMISSION_CLASSES), **extra}
 
 
-def to_submission(preds: list[MapPrediction], use_camera: bool = True, use_lidar: bool = True) -> dict:
+def submission_results(pred: MapPrediction) -> list[dict]:
+    """One frame's entry of the submission's ``results``."""
+    return [{"pts": np.asarray(e.points, float).round(4).tolist(), "pts_num": int(len(e.points)),
+             "type": int(e.cls) - 1, "confidence_level": float(e.confidence)} for e in pred.elements]
+
+
+def to_submission(preds: list[MapPrediction], use_camera: bool = True, use_lidar: bool = True, **meta_extra) -> dict:
     """Predictions of a split -> the submission dict (see the module docstring)."""
-    meta = _meta(use_camera, use_lidar)
+    meta = submission_meta(use_camera, use_lidar, **meta_extra)
     results: dict[str, list] = {}
     poses = {}
     for pred in preds:
-        results[pred.token] = [
-            {"pts": np.asarray(e.points, float).round(4).tolist(), "pts_num": int(len(e.points)),
-             "type": int(e.cls) - 1, "confidence_level": float(e.confidence)}
-            for e in pred.elements
-        ]
+        results[pred.token] = submission_results(pred)
         if pred.ego_pose is not None:
             poses[pred.token] = np.asarray(pred.ego_pose, float).tolist()
     if poses:
@@ -85,6 +91,24 @@ def from_submission(obj: dict) -> list[MapPrediction]:
         pose = poses.get(token)
         out.append(MapPrediction(token, els, None if pose is None else np.asarray(pose, float)))
     return out
+
+
+def to_rest(pred: MapPrediction, model_sha256: str = "", png: bytes | None = None) -> dict:
+    """The REST response body of one frame (see the module docstring)."""
+    import base64
+
+    T = pred.ego_pose
+    elements = []
+    for e in pred.elements:
+        pts = np.asarray(e.points, dtype=np.float64)
+        item = {"type": CLASSES[e.cls], "cls": int(e.cls), "pts": np.round(pts, 3).tolist(),
+                "confidence_level": round(float(e.confidence), 4)}
+        if T is not None:
+            item["pts_global"] = np.round(ego_xy_to_global(T, pts), 3).tolist()
+        elements.append(item)
+    return {"token": pred.token, "model_sha256": model_sha256, "elements": elements,
+            "timings_ms": {k: round(float(v), 3) for k, v in pred.timings_ms.items()},
+            "rendering_png_b64": base64.b64encode(png).decode() if png is not None else None}
 
 
 def to_geojson(pred: MapPrediction, frame: str = "ego") -> dict:
@@ -123,18 +147,7 @@ def from_geojson(obj: dict) -> list[MapElement]:
 def write_json(path, obj) -> Path:
     """Write ``obj`` as JSON atomically: a temporary file in the same folder, then
     ``os.replace`` (readers never see a half-written file)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return write_atomic(path, json.dumps(obj), fsync=False)
 
 
 def read_json(path) -> dict:

@@ -8,13 +8,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-
-def length(pts: np.ndarray) -> float:
-    """Total length of a polyline (K, 2)."""
-    pts = np.asarray(pts, np.float64)
-    if len(pts) < 2:
-        return 0.0
-    return float(np.hypot(*np.diff(pts, axis=0).T).sum())
+from superfusion.runtime.polyline import densify, length, resample, resample_every  # noqa: F401 - re-exported
 
 
 def smooth(pts: np.ndarray, window: int = 5) -> np.ndarray:
@@ -58,16 +52,3 @@ def extend_ends(pts: np.ndarray, amount: float, tangent_span: int = 3, ends=(Tru
     return pts
 
 
-def resample(pts: np.ndarray, num: int) -> np.ndarray:
-    """``num`` points evenly spaced by arc length along the polyline (end points kept)."""
-    pts = np.asarray(pts, np.float64)
-    if len(pts) == 0:
-        return np.zeros((0, 2))
-    if len(pts) == 1:
-        return np.repeat(pts, num, axis=0)
-    seg = np.hypot(*np.diff(pts, axis=0).T)
-    s = np.r_[0.0, np.cumsum(seg)]
-    if s[-1] <= 0:
-        return np.repeat(pts[:1], num, axis=0)
-    t = np.linspace(0.0, s[-1], num)
-    return np.stack([np.interp(t, s, pts[:, 0]), np.interp(t, s, pts[:, 1])], axis=1)

@@ -1,7 +1,7 @@
 """Class masks and their one-pixel ridges (thinning), on the BEV grid's pixels.
 
 Everything here works in pixel units of the raster it is given: rows along y, columns
-along x (DESIGN.md). Thinning runs on the list of mask pixels only (gathers from a
+along x (docs/design.md). Thinning runs on the list of mask pixels only (gathers from a
 padded label image), never on the whole raster pixel by pixel.
 """
 from __future__ import annotations
@@ -82,7 +82,7 @@ def thin(label_image: np.ndarray, max_iter: int = 100) -> np.ndarray:
         changed = False
         for table in _TABLES:
             code = cv2.filter2D(m, cv2.CV_8U, _CODE_KERNEL, borderType=cv2.BORDER_CONSTANT)
-            kill = cv2.LUT(code, table) & m
+            kill = np.bitwise_and(cv2.LUT(code, table), m)
             if cv2.countNonZero(kill):
                 m ^= kill
                 changed = True

@@ -32,7 +32,7 @@ import numpy as np
 from superfusion.runtime.errors import InputError
 from superfusion.runtime.geometry import ego_xy_to_global
 from superfusion.runtime.grid import BEVGrid
-from superfusion.runtime.types import CLASSES, MapElement, MapPrediction
+from superfusion.runtime.types import CLASSES, LINE_CLASSES, MapElement, MapPrediction
 
 from .vectorize import DEFAULTS as VECTORIZE_DEFAULTS
 from .vectorize import vectorize
@@ -135,7 +135,7 @@ def stitch(preds: list[MapPrediction], grid: BEVGrid, resolution: float | None =
         cv2.fillConvexPoly(tmp, _fixed(sub, poly - origin), 1, cv2.LINE_8, _SHIFT)
         observed[r0:r1, c0:c1] += tmp
         T = np.asarray(p.ego_pose, float)
-        for c in (1, 2, 3):
+        for c in LINE_CLASSES:
             lines = [_fixed(sub, ego_xy_to_global(T, e.points) - origin) for e in p.elements
                      if e.cls == c and len(e.points) >= 2]
             if not lines:
@@ -151,7 +151,7 @@ def stitch(preds: list[MapPrediction], grid: BEVGrid, resolution: float | None =
     logits[0] = min_share - 1e-6  # background unless the class reaches min_share
     embedding = np.zeros((1, H, W), np.float32)  # one instance per class: linking decides
     found: list[MapElement] = []
-    for c in (1, 2, 3):
+    for c in LINE_CLASSES:
         logits[c] = share[c - 1]
         found += vectorize(logits, embedding, None, g, **vectorize_params).elements
         logits[c] = 0.0

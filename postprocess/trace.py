@@ -1,6 +1,6 @@
 """Ridge pixels -> ordered polylines (pixel coordinates), deterministically.
 
-Two stages, both in pixel units of the BEV raster ((u, v) = (column, row), DESIGN.md):
+Two stages, both in pixel units of the BEV raster ((u, v) = (column, row), docs/design.md):
 
 1. ``skeleton_chains``: the ridge pixels of each instance form an 8-connected graph
    (edge weights 1 and sqrt 2). Per connected piece, a double sweep of Dijkstra (from

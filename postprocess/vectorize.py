@@ -1,6 +1,6 @@
 """Network head rasters of one frame -> vector map elements (``MapPrediction``).
 
-Inputs (numpy, no batch dimension, on the BEV grid of DESIGN.md, rows along y, columns
+Inputs (numpy, no batch dimension, on the BEV grid of docs/design.md, rows along y, columns
 along x): semantic logits (4, H, W), instance embedding (E, H, W) (E = 16), direction
 logits (37, H, W) (channel 0 background, 1..36 the 10-degree bins).
 
@@ -32,8 +32,8 @@ import numpy as np
 from scipy.sparse.csgraph import connected_components
 
 from superfusion.runtime.errors import InputError
-from superfusion.runtime.grid import BEVGrid
-from superfusion.runtime.types import CLASSES, NUM_DIRECTIONS, MapElement, MapPrediction
+from superfusion.runtime.grid import DEFAULT_LINE_WIDTH_M, BEVGrid, drawn_line_width_px
+from superfusion.runtime.types import CLASSES, LINE_CLASSES, NUM_DIRECTIONS, MapElement, MapPrediction
 
 from .cluster import cluster_ridge
 from .polyline import extend_ends, length, simplify
@@ -43,7 +43,8 @@ from .trace import link_chains, pixel_graph, restrict, skeleton_chains
 
 #: Default parameters (metres unless named otherwise).
 DEFAULTS = dict(
-    close_m=0.75,
+    line_width_m=DEFAULT_LINE_WIDTH_M,  # the GT line width the model was trained on (its config)
+    close_m=None,  # None: the width the rasteriser draws those lines on this grid
     min_area_m2=2.25,
     eps=1.5,
     min_cluster_m=1.5,
@@ -93,6 +94,11 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
     if unknown:
         raise InputError("vectorize params", f"names among {sorted(DEFAULTS)}", ", ".join(sorted(unknown)))
     p = {**DEFAULTS, **params}
+    # the drawn line width (odd pixels) sets the closing kernel and how far thinning
+    # shortened each end: at 0.15 m 0.75 m lines are 5 px; at 0.5 m they are 3 px = 1.5 m
+    drawn_m = drawn_line_width_px(grid, p["line_width_m"]) * grid.resolution
+    if p["close_m"] is None:
+        p["close_m"] = drawn_m
     shape = grid.shape
     H, W = shape
     semantic = _check("semantic", semantic, len(CLASSES), shape)
@@ -105,7 +111,7 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
 
     # 1-2: masks and ridge
     labels = _argmax0(semantic)
-    masks = class_masks(labels, (1, 2, 3), odd_kernel(p["close_m"] / r))
+    masks = class_masks(labels, LINE_CLASSES, odd_kernel(p["close_m"] / r))
     ridge = thin(masks)
     nz = cv2.findNonZero(ridge)  # raster order, like np.nonzero, ~8x faster
     nz = np.zeros((0, 2), np.int64) if nz is None else nz.reshape(-1, 2).astype(np.int64)
@@ -150,7 +156,7 @@ def vectorize(semantic: np.ndarray, embedding: np.ndarray, direction: np.ndarray
     # a line whose two ends are this close (pixels) is a ring
     close_px = 2.0 * max(1.5, p["cover_m"] / r) + 2.0
     # thinning leaves a line about half its width (less the centre pixel) short at each end
-    ext_px = (max(0.0, p["close_m"] - r) / 2 if p["extend_m"] is None else p["extend_m"]) / r
+    ext_px = (max(0.0, drawn_m - r) / 2 if p["extend_m"] is None else p["extend_m"]) / r
     order = sorted(range(len(chains)), key=lambda i: chains[i][0])  # by instance, stable
     ordered = [chains[i][1] for i in order]
     # the direction head is read only where it is used: the first / last k_tan pixels of

@@ -9,8 +9,8 @@ Presets:
 - ``small``: the bundled CPU model (ResNet-18-style trunk at reduced width, 352x128 input,
   0.5 m, 180x60 BEV).
 - ``long``: the CPU study preset for long range: the ``small`` network on a horizon band
-  of the image (rows 42-89 % of a 1600x900 CAM_FRONT, i.e. from ~4 deg above the horizon
-  down to the ground ~6 m ahead) at 352x224, so that the 30-90 m road spans ~24 input rows
+  of the image (rows 44.5-87.5 % of a 1600x900 CAM_FRONT, i.e. from ~4 deg above the horizon
+  down to the ground ~6.6 m ahead) at 352x224, so that the 30-90 m road spans ~24 input rows
   and 3 feature rows (small: ~6.5 rows, under one feature row), with image tokens at
   stride 16 (14x22 instead of 4x11).
 - ``tiny``: for tests (a training step well under a second).
@@ -28,7 +28,8 @@ import json
 from dataclasses import dataclass, field
 
 from .errors import ConfigError
-from .grid import BEVGrid
+from .grid import DEFAULT_LINE_WIDTH_M, BEVGrid
+from .types import CLASSES, EMBEDDING_DIM, NUM_DIRECTIONS
 
 CONFIG_VERSION = 1
 
@@ -60,7 +61,7 @@ class ModelConfig:
 
     preset: str = "small"
     variant: str = "superfusion"
-    # BEV grid (ego frame, DESIGN.md): x forward, y left, one z bin over z_range
+    # BEV grid (ego frame, docs/design.md): x forward, y left, one z bin over z_range
     resolution: float = 0.5
     x_range: tuple[float, float] = (0.0, 90.0)
     y_range: tuple[float, float] = (-15.0, 15.0)
@@ -97,9 +98,12 @@ class ModelConfig:
     decoder_stem_kernel: int = 3
     head_up_channels: int = 64  # each head's first up-block (1/2 resolution)
     head_channels: int = 32  # each head's second up-block (full resolution)
-    num_classes: int = 4
-    embedding_dim: int = 16
-    direction_bins: int = 37
+    # head sizes: tied to the class table and the conventions (runtime.types); validate()
+    # refuses others, since the GT rasters, the losses and the vectoriser assume them
+    line_width_m: float = DEFAULT_LINE_WIDTH_M  # GT raster line width in training (drawn odd px wide)
+    num_classes: int = len(CLASSES)
+    embedding_dim: int = EMBEDDING_DIM
+    direction_bins: int = NUM_DIRECTIONS + 1
     # switches
     use_camera: bool = True
     use_lidar: bool = True
@@ -164,6 +168,10 @@ class ModelConfig:
             raise ConfigError(f"depth_head: expected 'aspp' or 'conv', got {self.depth_head!r}")
         if self.feature_stride not in (4, 8, 16):
             raise ConfigError(f"feature_stride: expected 4, 8 or 16, got {self.feature_stride}")
+        for name, want in (("num_classes", len(CLASSES)), ("embedding_dim", EMBEDDING_DIM),
+                           ("direction_bins", NUM_DIRECTIONS + 1)):
+            if getattr(self, name) != want:
+                raise ConfigError(f"{name}: expected {want} (runtime.types), got {getattr(self, name)}")
         if self.token_stride not in (8, 16, 32):
             raise ConfigError(f"token_stride: expected 8, 16 or 32, got {self.token_stride}")
         top, bottom = self.image_crop
@@ -271,7 +279,7 @@ def preset(name: str, variant: str = "superfusion", **overrides) -> ModelConfig:
     elif name == "small":
         cfg = ModelConfig(preset="small")
     elif name == "long":
-        cfg = ModelConfig(preset="long", image_size=(352, 224), image_crop=(0.42, 0.89), token_stride=16)
+        cfg = ModelConfig(preset="long", image_size=(352, 224), image_crop=(0.445, 0.875), token_stride=16)
     elif name == "tiny":
         cfg = ModelConfig(
             preset="tiny", resolution=1.0, image_size=(128, 64), feature_stride=8,

@@ -22,7 +22,6 @@ from .preprocess import network_image, points_in_ego
 from .types import Frame
 
 
-
 def file_sha256(path: str | Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -106,7 +105,8 @@ class Engine:
 
     def run(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Raw session run: batched outputs by name."""
-        return dict(zip(self.output_names, self.session.run(self.output_names, inputs)))
+        outs = self.session.run(self.output_names, inputs)
+        return {name: np.asarray(v) for name, v in zip(self.output_names, outs)}
 
     def infer(self, frame: Frame) -> tuple[dict[str, np.ndarray], dict[str, float]]:
         """Per-frame head outputs (batch dimension removed) and timings in ms."""
@@ -119,12 +119,12 @@ class Engine:
 
     def warmup(self, runs: int = 2) -> None:
         """Run a synthetic frame so the first request does not pay for allocation."""
-        from .geometry import make_transform
+        from .geometry import CAM_AXES, make_transform
         from .types import Calibration
 
         w, h = self.config.image_size
         K = np.array([[w * 0.8, 0, w / 2], [0, w * 0.8, h / 2], [0, 0, 1]])
-        cam = make_transform(np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]]), [1.5, 0, 1.5])
+        cam = make_transform(CAM_AXES, [1.5, 0, 1.5])
         rng = np.random.default_rng(0)
         pts = np.c_[rng.uniform(0, 60, (2000, 1)), rng.uniform(-15, 15, (2000, 1)), np.zeros((2000, 3))]
         frame = Frame(np.zeros((h, w, 3), np.uint8), pts.astype(np.float32), Calibration(K, cam, np.eye(4), (w, h)),

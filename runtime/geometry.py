@@ -7,6 +7,11 @@ from __future__ import annotations
 
 import numpy as np
 
+#: rotation taking camera OpenCV axes (x right, y down, z forward) to ego axes (x forward,
+#: y left, z up): the camera_to_ego rotation of a level camera looking straight ahead
+CAM_AXES = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+CAM_AXES.flags.writeable = False
+
 
 def quat_to_rot(q) -> np.ndarray:
     """Rotation matrix (3, 3) of a unit quaternion [w, x, y, z] (normalised here)."""

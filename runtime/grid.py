@@ -1,4 +1,4 @@
-"""The BEV grid (DESIGN.md conventions).
+"""The BEV grid (conventions: docs/design.md).
 
 x forward in [0, 90) m, y left in [-15, 15) m, square cells of ``resolution`` metres.
 Rasters are (C, H, W): row i covers y = ymin + (i + 0.5) r, column j covers
@@ -69,6 +69,23 @@ class BEVGrid:
     def pixels(self, metres: float) -> float:
         """A length in metres expressed in pixels."""
         return metres / self.resolution
+
+
+#: width of the lines the GT rasters draw (HDMapNet: 5 px at 0.15 m)
+DEFAULT_LINE_WIDTH_M = 0.75
+
+
+def line_width_px(grid: BEVGrid, width_m: float = DEFAULT_LINE_WIDTH_M) -> int:
+    """Line width in whole pixels on ``grid`` (at least 1), before OpenCV's odd widths."""
+    return max(1, int(round(width_m / grid.resolution)))
+
+
+def drawn_line_width_px(grid: BEVGrid, width_m: float = DEFAULT_LINE_WIDTH_M) -> int:
+    """The width in pixels the rasteriser actually draws: OpenCV draws odd widths only,
+    so an even width becomes the next odd one (0.75 m: 5 px at 0.15 m, 3 px = 1.5 m at
+    0.5 m)."""
+    w = line_width_px(grid, width_m)
+    return w if w % 2 == 1 else w + 1
 
 
 def to_picture(raster: np.ndarray) -> np.ndarray:

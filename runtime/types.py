@@ -1,6 +1,6 @@
 """Core types exchanged between components (datasets, runtime, postprocess, service).
 
-Frames and units follow DESIGN.md: ego x forward, y left, z up, origin on the ground;
+Frames and units follow docs/design.md: ego x forward, y left, z up, origin on the ground;
 camera OpenCV axes; metres, seconds; transforms are 4x4 sensor -> ego matrices.
 """
 from __future__ import annotations
@@ -12,11 +12,23 @@ import numpy as np
 
 from .errors import CalibrationError, InputError
 
-#: Class ids (0 is background).
+#: Class ids (0 is background): the one class table of the project.
 CLASSES = ("background", "divider", "ped_crossing", "boundary")
 CLASS_IDS = {name: i for i, name in enumerate(CLASSES)}
+#: the map element classes (every class but background), in id order = raster draw order
+LINE_CLASSES = tuple(range(1, len(CLASSES)))
+#: names for people (tables, legends)
+CLASS_LABELS = {1: "Divider", 2: "Ped crossing", 3: "Boundary"}
+#: one palette for every picture (RGB; ``class_colour_bgr`` for OpenCV drawing)
+CLASS_COLOURS = {1: (255, 190, 40), 2: (60, 170, 255), 3: (255, 70, 70)}
 NUM_DIRECTIONS = 36
 EMBEDDING_DIM = 16
+
+def class_colour_bgr(cls: int) -> tuple[int, int, int]:
+    """The picture colour of a class as OpenCV's BGR (grey for an unknown id)."""
+    r, g, b = CLASS_COLOURS.get(int(cls), (200, 200, 200))
+    return (b, g, r)
+
 
 #: Columns of ``Frame.points``.
 POINT_COLUMNS = ("x", "y", "z", "intensity", "dt")

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import io
 import json
+from collections.abc import Sequence
 
 import cv2
 import numpy as np
@@ -157,7 +158,7 @@ def parse_calibration(text: str | bytes | dict, image_size: tuple[int, int]) -> 
     return {"calibration": calib, "ego_pose": ego_pose, "points_frame": frame, "token": token, "sweeps": parsed}
 
 
-def build_frame(image: np.ndarray, points: np.ndarray, meta: dict, sweep_points: list[np.ndarray] = (),
+def build_frame(image: np.ndarray, points: np.ndarray, meta: dict, sweep_points: Sequence[np.ndarray] = (),
                 max_points: int = MAX_POINTS) -> Frame:
     """A ``Frame`` from decoded parts; sweeps are moved into the key frame's ego frame."""
     calib: Calibration = meta["calibration"]

@@ -17,7 +17,8 @@ from superfusion.runtime.types import Frame, MapPrediction
 
 
 class EngineLike(Protocol):
-    grid: BEVGrid
+    @property
+    def grid(self) -> BEVGrid: ...
 
     def infer(self, frame: Frame) -> tuple[dict[str, np.ndarray], dict[str, float]]: ...
 
@@ -25,22 +26,28 @@ class EngineLike(Protocol):
 class MapPipeline:
     def __init__(self, engine: EngineLike, **vectorize_params):
         self.engine = engine
+        # the vectoriser's line-width-dependent defaults follow the model's training rasters
+        config = getattr(engine, "config", None)
+        if config is not None and "line_width_m" not in vectorize_params:
+            vectorize_params = {"line_width_m": float(config.line_width_m), **vectorize_params}
         self.vectorize_params = vectorize_params
 
     @property
     def grid(self) -> BEVGrid:
         return self.engine.grid
 
-    def predict(self, frame: Frame, keep_rasters: bool = False) -> tuple[MapPrediction, dict | None]:
-        """Vector map of a frame (timings per stage in ``timings_ms``), and the head
-        rasters when ``keep_rasters``."""
+    def predict(self, frame: Frame) -> MapPrediction:
+        """Vector map of a frame (timings per stage in ``timings_ms``)."""
+        return self.predict_with_rasters(frame)[0]
+
+    def predict_with_rasters(self, frame: Frame) -> tuple[MapPrediction, dict]:
+        """The vector map and the network's head outputs (numpy, no batch dimension)."""
         from superfusion.postprocess.vectorize import vectorize
 
         outputs, timings = self.engine.infer(frame)
         t0 = time.perf_counter()
         pred = vectorize(outputs["semantic"], outputs["embedding"], outputs["direction"], self.grid,
                          token=frame.token, ego_pose=frame.ego_pose, **self.vectorize_params)
-        timings = dict(timings)
-        timings["vectorize"] = (time.perf_counter() - t0) * 1000.0
-        pred.timings_ms = timings
-        return pred, (outputs if keep_rasters else None)
+        stages = {f"vectorize.{k}": v for k, v in pred.timings_ms.items() if k != "total"}
+        pred.timings_ms = {**timings, "vectorize": (time.perf_counter() - t0) * 1000.0, **stages}
+        return pred, outputs

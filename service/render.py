@@ -5,11 +5,12 @@ import cv2
 import numpy as np
 
 from superfusion.runtime.grid import BEVGrid
+from superfusion.runtime.polyline import densify
 from superfusion.runtime.preprocess import points_in_ego, project_to_image
-from superfusion.runtime.types import Frame, MapElement
+from superfusion.runtime.types import LINE_CLASSES, Frame, MapElement, class_colour_bgr
 
 #: BGR colours per class (divider, ped_crossing, boundary).
-COLORS_BGR = {1: (60, 200, 255), 2: (255, 120, 40), 3: (80, 80, 255)}
+COLORS_BGR = {c: class_colour_bgr(c) for c in LINE_CLASSES}
 
 
 def render_bev(elements: list[MapElement], grid: BEVGrid, scale: int = 4, frame: Frame | None = None,
@@ -38,7 +39,7 @@ def render_bev(elements: list[MapElement], grid: BEVGrid, scale: int = 4, frame:
         cv2.polylines(img, [to_px(e.points)], False, (235, 235, 235), 1, cv2.LINE_AA, 4)
     for e in elements:
         if len(e.points) >= 2:
-            cv2.polylines(img, [to_px(e.points)], False, COLORS_BGR.get(e.cls, (200, 200, 200)), 2, cv2.LINE_AA, 4)
+            cv2.polylines(img, [to_px(e.points)], False, class_colour_bgr(e.cls), 2, cv2.LINE_AA, 4)
     return img
 
 
@@ -52,7 +53,7 @@ def render_camera(frame: Frame, elements: list[MapElement], width: int = 800) ->
         pts = np.asarray(e.points, dtype=np.float64)
         if len(pts) < 2:
             continue
-        dense = _densify(pts, 0.5)
+        dense = densify(pts, 0.5)
         xyz = np.concatenate([dense, np.zeros((len(dense), 1))], 1)
         uv, depth = project_to_image(xyz, calib.intrinsics, calib.cam_to_ego)
         ok = depth > 1.0
@@ -61,17 +62,8 @@ def render_camera(frame: Frame, elements: list[MapElement], width: int = 800) ->
         for r in runs:
             if len(r) >= 2 and ok[r[0]]:
                 cv2.polylines(img, [np.round(uv[r] * s * 16).astype(np.int32)], False,
-                              COLORS_BGR.get(e.cls, (200, 200, 200)), 2, cv2.LINE_AA, 4)
+                              class_colour_bgr(e.cls), 2, cv2.LINE_AA, 4)
     return img
-
-
-def _densify(pts: np.ndarray, step: float) -> np.ndarray:
-    seg = np.hypot(*np.diff(pts, axis=0).T)
-    s = np.concatenate([[0], np.cumsum(seg)])
-    if s[-1] <= 0:
-        return pts
-    t = np.linspace(0, s[-1], max(2, int(s[-1] / step) + 1))
-    return np.stack([np.interp(t, s, pts[:, 0]), np.interp(t, s, pts[:, 1])], 1)
 
 
 def encode_png(img_bgr: np.ndarray) -> bytes:
@@ -100,7 +92,7 @@ def render_stitched(stitched, gt: list[MapElement] | None = None, max_side: int 
             cv2.polylines(img, [to_px(e.points)], False, (235, 235, 235), 1, cv2.LINE_AA, 4)
     for e in stitched.elements:
         if len(e.points) >= 2:
-            cv2.polylines(img, [to_px(e.points)], False, COLORS_BGR.get(e.cls, (200, 200, 200)), 2, cv2.LINE_AA, 4)
+            cv2.polylines(img, [to_px(e.points)], False, class_colour_bgr(e.cls), 2, cv2.LINE_AA, 4)
     for T in stitched.poses:
         u, v = (to_px(np.asarray(T, float)[None, :2, 3])[0] // 16).tolist()
         cv2.circle(img, (u, v), 2, (90, 220, 90), -1, cv2.LINE_AA)

@@ -5,7 +5,7 @@ import pytest
 @pytest.fixture(scope="session")
 def sim_small(tmp_path_factory):
     """1 scene x 6 key frames at 480x270, 2 sweeps per key frame (nuScenes format)."""
-    from superfusion.datasets.simulate import simulate
+    from superfusion.datasets.sim.simulate import simulate
 
     root = tmp_path_factory.mktemp("sim_small")
     simulate(root, "v1.0-mini", n_scenes=1, n_samples=6, seed=5, sweeps_per_sample=2, progress=False,

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from superfusion.datasets.nuscenes import NuScenesReader
-from superfusion.postprocess.vectorize import vectorize
 from superfusion.postprocess.formats import to_submission
+from superfusion.postprocess.vectorize import vectorize
 from superfusion.runtime.engine import Engine
 
 MODELS = Path(__file__).resolve().parents[1] / "models"

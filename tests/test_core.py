@@ -5,7 +5,13 @@ import pytest
 from superfusion.datasets.rasterize import direction_labels, rasterize
 from superfusion.runtime.errors import CalibrationError, InputError
 from superfusion.runtime.geometry import (
-    euler_to_rot, invert_transform, make_transform, quat_to_rot, rot_to_quat, transform_points,
+    CAM_AXES,
+    euler_to_rot,
+    invert_transform,
+    make_transform,
+    quat_to_rot,
+    rot_to_quat,
+    transform_points,
 )
 from superfusion.runtime.grid import BEVGrid, to_picture
 from superfusion.runtime.preprocess import resize_intrinsics, sparse_depth_image
@@ -63,7 +69,7 @@ def test_rasterize_straight_line_both_directions_and_priority():
 
 def _calib():
     K = np.array([[1266.4, 0, 816.3], [0, 1266.4, 491.5], [0, 0, 1]])
-    cam = make_transform(np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]]), [1.7, 0, 1.5])
+    cam = make_transform(CAM_AXES, [1.7, 0, 1.5])
     return Calibration(K, cam, np.eye(4), (1600, 900))
 
 

@@ -3,7 +3,11 @@ import numpy as np
 import pytest
 
 from superfusion.datasets.depth import (
-    bin_centres, block_min, complete_depth, depth_bin_target, n_depth_bins,
+    bin_centres,
+    block_min,
+    complete_depth,
+    depth_bin_target,
+    n_depth_bins,
 )
 from superfusion.runtime.errors import InputError
 
@@ -81,10 +85,13 @@ def test_downsampling_takes_the_nearest_valid_depth_of_each_block():
 
 # ---- depth targets built per feature cell from the LiDAR points ----------------------
 from superfusion.datasets.depth import (  # noqa: E402
-    centre_rays, depth_to_bins, flat_points_mask, lidar_depth_target, target_accuracy,
+    centre_rays,
+    depth_to_bins,
+    flat_points_mask,
+    lidar_depth_target,
+    target_accuracy,
 )
-
-_CAM_AXES = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+from superfusion.runtime.geometry import CAM_AXES as _CAM_AXES  # noqa: E402
 
 
 def _rig(w=352, h=224, height=1.5):

@@ -3,14 +3,14 @@ file rebuilds the config and carries provenance, the command prints (and enforce
 parity line over toy and simulated frames, and int8 writes its report."""
 import json
 
-import numpy as np
 import pytest
 import torch
 
-from superfusion.cli.export import parity_line, parity_ok, split_tokens
 from superfusion.cli.main import main
+from superfusion.evaluation.quantized import split_tokens
 from superfusion.export.metadata import KEYS, export_metadata, git_commit, read_metadata, training_data
 from superfusion.export.model import build_model
+from superfusion.export.parity import parity_line, parity_ok
 from superfusion.export.train import save_atomic
 from superfusion.runtime.config import ModelConfig, preset
 from superfusion.runtime.engine import Engine

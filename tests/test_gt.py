@@ -2,14 +2,13 @@
 import cv2
 import numpy as np
 import pytest
+from test_reader_fixture import write_dataset
 
 from superfusion.datasets.gt import sample_targets
 from superfusion.datasets.nuscenes import NuScenesReader
 from superfusion.datasets.preview import preview_image, write_previews
 from superfusion.runtime.errors import InputError
 from superfusion.runtime.grid import BEVGrid
-
-from test_reader_fixture import write_dataset
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +63,7 @@ def test_map_drawn_on_the_camera_lands_where_the_road_is(data):
     _, world, r = data
     tok = r.sample_tokens()[0]
     fr = r.frame(tok)
-    from superfusion.datasets.preview import CLASS_COLOURS, draw_map_on_camera
+    from superfusion.datasets.preview import draw_map_on_camera
 
     img = fr.image.copy()
     draw_map_on_camera(img, fr, r.map_elements(tok))

@@ -3,6 +3,7 @@ import json
 
 import numpy as np
 import pytest
+from test_reader_fixture import World, _map_json, write_dataset
 
 from superfusion.datasets.map_expansion import MapExpansion, resample_line
 from superfusion.datasets.nuscenes import NuScenesReader
@@ -10,8 +11,6 @@ from superfusion.datasets.rasterize import rasterize
 from superfusion.runtime.errors import DatasetError
 from superfusion.runtime.geometry import make_transform
 from superfusion.runtime.grid import BEVGrid
-
-from test_reader_fixture import _map_json, World, write_dataset
 
 DIV, PED, BND = 1, 2, 3
 

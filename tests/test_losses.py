@@ -6,7 +6,12 @@ import torch.nn.functional as F
 
 from superfusion.datasets.rasterize import rasterize
 from superfusion.export.losses import (
-    LossConfig, SuperFusionLoss, depth_focal_loss, direction_loss, discriminative_loss, network_targets,
+    LossConfig,
+    SuperFusionLoss,
+    depth_focal_loss,
+    direction_loss,
+    discriminative_loss,
+    network_targets,
     segmentation_loss,
 )
 from superfusion.runtime.grid import BEVGrid

@@ -35,7 +35,7 @@ def _check_shapes(cfg, out, B):
 
 
 # ---- configuration -------------------------------------------------------------------
-@pytest.mark.parametrize("name", ["paper", "small", "tiny"])
+@pytest.mark.parametrize("name", ["paper", "small", "long", "tiny"])
 def test_presets_round_trip_through_json(name):
     for variant in VARIANTS:
         cfg = preset(name, variant)
@@ -47,6 +47,36 @@ def test_presets_round_trip_through_json(name):
 def test_paper_preset_sizes():
     cfg = preset("paper")
     assert cfg.bev_shape == (200, 600) and cfg.image_size == (704, 256) and cfg.feature_size == (64, 176)
+
+
+def test_long_preset_sees_the_far_road_in_rows_and_tokens():
+    from superfusion.runtime.preprocess import network_image
+
+    cfg = preset("long")
+    small = preset("small")
+    # CAM_FRONT (1600x900, fy 1266, horizon at row 491.5, 1.5 m up): rows of the 30-90 m road
+    img = np.zeros((900, 1600, 3), np.uint8)
+    K = np.array([[1266.4, 0, 816.3], [0, 1266.4, 491.5], [0, 0, 1.0]])
+    rows = {}
+    for name, c in (("long", cfg), ("small", small)):
+        out, Kn = network_image(img, K, c.image_size, c.image_crop)
+        assert out.shape == (c.image_size[1], c.image_size[0], 3)
+        v = lambda d: Kn[1, 1] * 1.5 / d + Kn[1, 2]  # noqa: E731 - image row of flat ground d m ahead
+        rows[name] = v(30.0) - v(90.0)
+    assert rows["long"] >= 12 and rows["long"] / cfg.feature_stride >= 3
+    assert rows["small"] < 7
+    assert cfg.token_size == (14, 22) and small.token_size == (4, 11)
+    # the crop keeps the ray geometry: a pixel's ray is the same before and after
+    _, Kn = network_image(img, K, cfg.image_size, cfg.image_crop)
+    u, v = 500.0, 600.0
+    ray = np.linalg.solve(K, [u, v, 1.0])
+    p = Kn @ ray
+    r0 = round(0.445 * 900)
+    assert np.allclose(p[:2] / p[2], [(u + 0.5) * 352 / 1600 - 0.5, (v - r0 + 0.5) * 224 / (round(0.875 * 900) - r0) - 0.5])
+    with pytest.raises(ConfigError, match="image_crop"):
+        preset("long", image_crop=(0.5, 0.4))
+    with pytest.raises(ConfigError, match="token_stride"):
+        preset("long", token_stride=12)
 
 
 def test_config_errors_name_the_field():

@@ -2,18 +2,18 @@
 import subprocess
 import sys
 
-MODULES = ["runtime", "postprocess", "service", "datasets", "evaluation", "cli.main"]
+MODULES = ["runtime", "postprocess", "service", "datasets", "datasets.sim", "evaluation", "cli.main", "cli.batch"]
 
 
 def test_torch_free_components_do_not_import_torch():
+    import importlib
     import pkgutil
-    import superfusion
 
     names = []
     for comp in MODULES:
         names.append(f"superfusion.{comp}")
-        if "." not in comp:
-            pkg = __import__(f"superfusion.{comp}", fromlist=["_"])
+        pkg = importlib.import_module(f"superfusion.{comp}")
+        if hasattr(pkg, "__path__"):  # a package: every module in it
             names += [f"superfusion.{comp}.{m.name}" for m in pkgutil.iter_modules(pkg.__path__)]
     code = (
         "import importlib, sys\n"
@@ -25,6 +25,8 @@ def test_torch_free_components_do_not_import_torch():
         "        if 'fastapi' in str(e) or 'uvicorn' in str(e):\n"
         "            continue\n"
         "        raise\n"
+        "from superfusion.cli.main import build_parser\n"
+        "build_parser()  # every command's module and flags\n"
         "bad = [m for m in sys.modules if m == 'torch' or m.startswith('torch.')]\n"
         "print('TORCH' if bad else 'CLEAN')\n"
     )

@@ -4,7 +4,11 @@ import pytest
 from shapely.geometry import LineString, box
 
 from superfusion.evaluation.planning import (
-    DWAConfig, combine, drivable_mask, planning_success, sample_goals,
+    DWAConfig,
+    combine,
+    drivable_mask,
+    planning_success,
+    sample_goals,
 )
 from superfusion.evaluation.synthetic import LAYOUTS
 from superfusion.runtime.grid import BEVGrid

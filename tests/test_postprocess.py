@@ -9,7 +9,12 @@ from superfusion.evaluation.ap import APAccumulator
 from superfusion.evaluation.synthetic import LAYOUTS, noisy_outputs, perfect_outputs
 from superfusion.postprocess.cluster import cluster_embeddings, dbscan_samples
 from superfusion.postprocess.formats import (
-    from_geojson, from_submission, read_json, to_geojson, to_submission, write_json,
+    from_geojson,
+    from_submission,
+    read_json,
+    to_geojson,
+    to_submission,
+    write_json,
 )
 from superfusion.postprocess.polyline import length, resample, simplify, smooth
 from superfusion.postprocess.ridge import thin
@@ -246,3 +251,20 @@ def test_short_line_cut_by_the_patch_edge_is_kept():
     gt = [MapElement(1, [[87.0, -5.0], [90.0, -5.2]]), MapElement(1, [[5.0, 0.0], [80.0, 0.0]])]
     pred = vectorize(*perfect_outputs(gt, GRID), GRID)
     assert len(pred.elements) == 2
+
+
+@pytest.mark.parametrize("res", [0.15, 0.3, 0.5])
+def test_line_ends_land_within_half_a_cell_on_every_grid(res):
+    # the vectoriser's closing kernel and end extension follow the width the model's GT
+    # lines were drawn with (0.75 m -> 5 px at 0.15 m, 3 px = 1.5 m at 0.5 m)
+    g = BEVGrid(res)
+    gt = [MapElement(1, np.array([[10.0, 2.1], [80.0, 2.1]]), 1.0, 1),
+          MapElement(3, np.array([[20.0, -7.3], [60.0, -7.3]]), 1.0, 2)]
+    pred = vectorize(*perfect_outputs(gt, g), g)
+    assert len(pred.elements) == 2
+    for e in pred.elements:
+        x0, x1 = sorted([e.points[0, 0], e.points[-1, 0]])
+        ref = (10.0, 80.0) if e.cls == 1 else (20.0, 60.0)
+        assert abs(x0 - ref[0]) <= res / 2 + 0.1 and abs(x1 - ref[1]) <= res / 2 + 0.1, (e.cls, x0, x1)
+    with pytest.raises(InputError, match="vectorize params"):
+        vectorize(*perfect_outputs(gt, g), g, line_width=1.0)

@@ -13,8 +13,15 @@ import onnx
 import pytest
 
 from superfusion.datasets.nuscenes import NuScenesReader
-from superfusion.export.quantize import (FP32_OPS, QUANT_KEY, fp32_nodes, fp32_op_report, quantize_int8,
-                                         quantized_fp32_ops, engine_feeds)
+from superfusion.export.quantize import (
+    FP32_OPS,
+    QUANT_KEY,
+    engine_feeds,
+    fp32_nodes,
+    fp32_op_report,
+    quantize_int8,
+    quantized_fp32_ops,
+)
 from superfusion.runtime.engine import Engine
 from superfusion.runtime.errors import InputError
 

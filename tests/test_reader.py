@@ -1,15 +1,13 @@
 """The nuScenes reader on a hand-written fixture: samples, splits, frames, calibration, errors."""
-import json
 
 import numpy as np
 import pytest
+from test_reader_fixture import CAM_TO_EGO, CAMERA_LAG_S, LIDAR_TO_EGO, MARKER_EGO, write_dataset
 
 from superfusion.datasets.nuscenes import NuScenesReader
 from superfusion.runtime.errors import DatasetError
 from superfusion.runtime.geometry import invert_transform, transform_points
 from superfusion.runtime.preprocess import points_in_ego, project_to_image
-
-from test_reader_fixture import CAM_TO_EGO, CAMERA_LAG_S, LIDAR_TO_EGO, MARKER_EGO, write_dataset
 
 
 @pytest.fixture(scope="module")

@@ -15,10 +15,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from superfusion.runtime.geometry import invert_transform, make_transform, rot_to_quat, transform_points
+from superfusion.runtime.geometry import CAM_AXES, invert_transform, make_transform, rot_to_quat, transform_points
 
 K_FRONT = np.array([[1266.4, 0, 816.3], [0, 1266.4, 491.5], [0, 0, 1]])
-CAM_TO_EGO = make_transform(np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float), [1.7, 0.0, 1.5])
+CAM_TO_EGO = make_transform(CAM_AXES, [1.7, 0.0, 1.5])
 LIDAR_TO_EGO = make_transform(np.array([[0, 1, 0], [-1, 0, 0], [0, 0, 1]], float), [0.94, 0.0, 1.84])
 SPEED = 10.0
 CAMERA_LAG_S = 0.05  # the camera fires this much after the LiDAR (as on the real car, roughly)
@@ -37,7 +37,8 @@ class World:
 
     def to_global(self, s, l):
         """Road coordinates (along, left) -> global xy."""
-        return self.origin + np.multiply.outer(np.asarray(s, float), self.fwd) + np.multiply.outer(np.asarray(l, float), self.left)
+        return (self.origin + np.multiply.outer(np.asarray(s, float), self.fwd)
+                + np.multiply.outer(np.asarray(l, float), self.left))
 
     def divider_offsets(self):
         """Lateral offsets of all dividers (lane and road) in road coordinates."""
@@ -170,7 +171,8 @@ def write_dataset(root: Path, version="v1.0-mini", n_lanes=4, lane_width=3.5, he
     step = dt_sample // (sweeps_between + 1)
     for si, name in enumerate(scenes):
         log = _tok("log", si)
-        T["log"].append({"token": log, "logfile": f"log{si}", "vehicle": "sim", "date_captured": "2026-01-01", "location": location})
+        T["log"].append({"token": log, "logfile": f"log{si}", "vehicle": "sim", "date_captured": "2026-01-01",
+                         "location": location})
         T["map"][0]["log_tokens"].append(log)
         sample_toks = [_tok("sample", si, k) for k in range(samples_per_scene)]
         T["scene"].append({"token": _tok("scene", si), "log_token": log, "nbr_samples": samples_per_scene,

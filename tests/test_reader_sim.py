@@ -12,7 +12,7 @@ from superfusion.datasets.nuscenes import NuScenesReader, load_pcd_bin
 from superfusion.runtime.geometry import invert_transform, transform_points
 from superfusion.runtime.preprocess import project_to_image
 
-sim = pytest.importorskip("superfusion.datasets.simulate")
+sim = pytest.importorskip("superfusion.datasets.sim.simulate")
 
 VERSION = "v1.0-mini"
 

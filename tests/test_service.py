@@ -26,9 +26,9 @@ class FakePipeline:
     grid = BEVGrid(0.3)
     engine = FakeEngine()
 
-    def predict(self, frame, keep_rasters=False):
-        e = MapElement(1, [[5.0, 1.0], [40.0, 1.5]], confidence=min(1.0, len(frame.points) / 1e6))
-        return MapPrediction(frame.token, [e], frame.ego_pose, {"inference": 1.0, "vectorize": 0.5}), None
+    def predict(self, frame):
+        e = MapElement(1, np.array([[5.0, 1.0], [40.0, 1.5]]), confidence=min(1.0, len(frame.points) / 1e6))
+        return MapPrediction(frame.token, [e], frame.ego_pose, {"inference": 1.0, "vectorize": 0.5})
 
 
 def _jpeg(w=320, h=180, channels=3):

@@ -1,6 +1,6 @@
 """Worlds that once broke the simulator."""
-from superfusion.datasets.sim_world import generate_world
-from superfusion.datasets.simulate import _scene_seed
+from superfusion.datasets.sim.simulate import _scene_seed
+from superfusion.datasets.sim.world import generate_world
 
 
 def test_world_without_white_paint_generates():

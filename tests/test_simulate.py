@@ -19,7 +19,7 @@ TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrat
 
 @pytest.fixture(scope="module")
 def sim(tmp_path_factory):
-    from superfusion.datasets.simulate import simulate
+    from superfusion.datasets.sim.simulate import simulate
 
     root = tmp_path_factory.mktemp("sim")
     summary = simulate(root, VERSION, n_scenes=2, n_samples=3, seed=3, sweeps_per_sample=3, progress=False)
@@ -245,7 +245,7 @@ def test_ego_drives_on_a_lane_at_plausible_speed(sim):
 
 
 def test_deterministic_for_a_seed(tmp_path):
-    from superfusion.datasets.simulate import simulate
+    from superfusion.datasets.sim.simulate import simulate
 
     kw = dict(n_scenes=1, n_samples=2, seed=11, sweeps_per_sample=2, progress=False, image_size=(400, 225))
     simulate(tmp_path / "a", VERSION, **kw)
@@ -261,7 +261,7 @@ def test_deterministic_for_a_seed(tmp_path):
 
 
 def test_parallel_workers_write_the_same_dataset(tmp_path):
-    from superfusion.datasets.simulate import simulate
+    from superfusion.datasets.sim.simulate import simulate
 
     kw = dict(n_scenes=2, n_samples=1, seed=5, sweeps_per_sample=1, progress=False, image_size=(320, 180))
     simulate(tmp_path / "one", VERSION, **kw)
@@ -272,7 +272,7 @@ def test_parallel_workers_write_the_same_dataset(tmp_path):
 
 
 def test_bad_arguments_name_the_input(tmp_path):
-    from superfusion.datasets.simulate import simulate
+    from superfusion.datasets.sim.simulate import simulate
 
     with pytest.raises(InputError, match="n_scenes"):
         simulate(tmp_path, n_scenes=0, progress=False)

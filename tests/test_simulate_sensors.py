@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from superfusion.datasets import sim_rig
-from superfusion.datasets.sim_camera import TextureMap, make_look, render_camera
-from superfusion.datasets.sim_ground import ASPHALT, GroundMap
-from superfusion.datasets.sim_lidar import cast_sweep
-from superfusion.datasets.sim_world import generate_world
+from superfusion.datasets.sim import rig as sim_rig
+from superfusion.datasets.sim.camera import TextureMap, make_look, render_camera
+from superfusion.datasets.sim.ground import ASPHALT, GroundMap
+from superfusion.datasets.sim.lidar import cast_sweep
+from superfusion.datasets.sim.world import generate_world
 from superfusion.runtime.geometry import invert_transform, transform_points
 
 
@@ -121,7 +121,7 @@ def test_calibration_perturbation_bounds():
 
 def test_lidar_sees_the_curb_step(world):
     """Sidewalk returns sit a curb height (0.10-0.20 m) above the road returns."""
-    from superfusion.datasets.sim_ground import SIDEWALK
+    from superfusion.datasets.sim.ground import SIDEWALK
 
     w, ground = world
     rng = np.random.default_rng(2)

@@ -2,7 +2,6 @@
 the cache, and worker-independent batches."""
 import json
 
-import numpy as np
 import pytest
 import torch
 
@@ -17,7 +16,7 @@ from superfusion.runtime.errors import ConfigError, ModelError
 
 @pytest.fixture(scope="session")
 def simroot(tmp_path_factory):
-    from superfusion.datasets.simulate import simulate
+    from superfusion.datasets.sim.simulate import simulate
 
     root = tmp_path_factory.mktemp("trainsim")
     simulate(root, n_scenes=2, n_samples=3, sweeps_per_sample=3, progress=False, image_size=(480, 270))

@@ -12,8 +12,8 @@ import numpy as np
 
 from superfusion.runtime.geometry import yaw_to_quat
 
-from .sim_map import make_token
-from .sim_world import World
+from .map import make_token
+from .world import World
 
 MAX_DISTANCE = 70.0
 

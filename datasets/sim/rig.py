@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from superfusion.runtime.geometry import euler_to_rot, make_transform
+from superfusion.runtime.geometry import CAM_AXES, euler_to_rot, make_transform
 
 IMAGE_SIZE = (1600, 900)  # (width, height) pixels
 
@@ -25,7 +25,7 @@ CAMERAS = {
 LIDAR_TRANSLATION = (0.985, 0.0, 1.84)
 
 # OpenCV camera axes expressed in a forward-looking frame (x fwd, y left, z up)
-_CV_TO_FWD = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+_CV_TO_FWD = CAM_AXES
 
 
 def intrinsics(channel: str) -> np.ndarray:

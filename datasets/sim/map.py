@@ -18,7 +18,7 @@ import shapely.errors
 from shapely.affinity import translate
 from shapely.geometry import Polygon
 
-from .sim_world import World, as_polygons
+from .world import World, as_polygons
 
 MAP_VERSION = "1.3"
 BASEMAP_RES = 0.1  # metres per pixel of the basemap PNG (the devkit's default)
@@ -63,7 +63,7 @@ class MapBuilder:
     def polygon(self, poly: Polygon, off: np.ndarray) -> str:
         # simplify, then snap to the 1 mm grid the nodes are written with (keeps it valid)
         g = translate(poly, *off)
-        poly = g.simplify(0.05)
+        poly = g.simplify(0.05)  # pyright: ignore[reportAssignmentType] - simplify of a Polygon is a Polygon
         for attempt in (poly, g.buffer(0), g.buffer(0.001).buffer(-0.001)):
             try:
                 poly = shapely.set_precision(attempt, 0.001)
@@ -95,7 +95,7 @@ class MapBuilder:
         dpolys = as_polygons(world.drivable)
         L["drivable_area"].append({"token": da, "polygon_tokens": [self.polygon(p, off) for p in dpolys]})
         for p in dpolys:
-            self.drivable_polys.append((np.asarray(p.exterior.coords) + off,
+            self.drivable_polys.append((np.asarray(p.exterior.coords) + off,  # pyright: ignore[reportArgumentType] - list of (ring, holes) pairs
                                         [np.asarray(r.coords) + off for r in p.interiors]))
         segs = []
         for poly, inter in world.road_segments:

@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .sim_ground import ASPHALT, BUILDING, CURB, GRASS, MEDIAN, SIDEWALK, GroundMap
-from .sim_world import World
+from .ground import ASPHALT, BUILDING, CURB, GRASS, MEDIAN, SIDEWALK, GroundMap
+from .world import World
 
 N_BEAMS = 32
 N_AZIMUTH = 1080
@@ -185,18 +185,15 @@ def cast_sweep(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: f
         if kind == "box":
             x, y, _, yaw, l, w, _ = prm
             rad = np.hypot(l, w) / 2
-        else:
-            x, y, rad = prm[0], prm[1], (prm[2] if kind == "cyl" else prm[3])
-        dist = np.hypot(x - O[0], y - O[1])
-        if dist - rad > MAX_RANGE:
-            continue
-        if kind == "box":
             c, s = np.cos(yaw), np.sin(yaw)
             corners = np.array([[l, w], [-l, w], [-l, -w], [l, -w]]) / 2 @ np.array([[c, s], [-s, c]]) + [x, y]
         else:
+            x, y, rad = prm[0], prm[1], (prm[2] if kind == "cyl" else prm[3])
             ang = np.arctan2(y - O[1], x - O[0]) + np.pi / 2
             off = rad * np.array([np.cos(ang), np.sin(ang)])
             corners = np.array([[x, y] + off, [x, y] - off])
+        if np.hypot(x - O[0], y - O[1]) - rad > MAX_RANGE:
+            continue
         span = _az_span(O, corners)
         cols = np.arange(N_AZIMUTH) if span is None else _col_window(az_col0, *span)
         tt = ray_distances(kind, prm, O, D[:, cols].reshape(-1, 3)).reshape(N_BEAMS, -1)
@@ -210,10 +207,10 @@ def cast_sweep(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: f
 
     # --- returns: range limits, grazing-angle dropout, intensity, noise ---
     valid = np.isfinite(tbest) & (tbest < MAX_RANGE) & (tbest > MIN_RANGE)
-    ground = (mat >= 0) & (mat < VEHICLE)
+    is_ground = (mat >= 0) & (mat < VEHICLE)
     graze = np.rad2deg(np.arcsin(np.clip(-dz, 0, 1)))  # elevation below the horizon
     graze = graze + np.where(paint > 128, 0.8, 0.0)  # retro-reflective paint returns from further
-    p_keep = np.where(ground, 1.0 / (1.0 + np.exp(-(graze - 2.8) / 0.35)), 0.97)
+    p_keep = np.where(is_ground, 1.0 / (1.0 + np.exp(-(graze - 2.8) / 0.35)), 0.97)
     valid &= rng.random(valid.shape) < p_keep
     bi, ai = np.nonzero(valid)
     r = tbest[bi, ai] + rng.normal(0, RANGE_SIGMA, len(bi))
@@ -228,4 +225,4 @@ def cast_sweep(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: f
     inten = np.clip(mean + sd * rng.standard_normal(len(m)) * 0.5, 0, 255)
     xyz = r[:, None] * _DIRS[bi, ai]
     pts = np.column_stack([xyz, inten, bi]).astype(np.float32)
-    return pts, {"ground": ground[bi, ai]}
+    return pts, {"ground": is_ground[bi, ai]}

@@ -1,4 +1,4 @@
-"""The 13 nuScenes tables of a simulated dataset (REFERENCE.md section 2).
+"""The 13 nuScenes tables of a simulated dataset (the format: docs/design.md).
 
 ``Tables`` accumulates records and writes ``<dataroot>/<version>/<table>.json``. Tokens
 are deterministic (md5 of their parts). Sensor files follow the nuScenes layout:
@@ -14,7 +14,7 @@ import numpy as np
 
 from superfusion.runtime.geometry import rot_to_quat
 
-from .sim_map import make_token
+from .map import make_token
 
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
           "scene", "sample", "sample_data", "sample_annotation", "map")

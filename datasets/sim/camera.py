@@ -14,8 +14,8 @@ import cv2
 import numpy as np
 import shapely
 
-from .sim_ground import ASPHALT, BUILDING, CURB, GRASS, MEDIAN, SIDEWALK, building_corners, draw_ground
-from .sim_world import World
+from .ground import ASPHALT, BUILDING, CURB, GRASS, MEDIAN, SIDEWALK, building_corners, draw_ground
+from .world import World
 
 _SS = 2  # vertical supersampling of the ground
 #: ground tiers: (forward from, forward to, half width, metres per pixel forward, lateral);

@@ -10,7 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .sim_world import World, as_polygons
+from .world import World, as_polygons
 
 # material ids
 GRASS, ASPHALT, SIDEWALK, MEDIAN, CURB, BUILDING = 0, 1, 2, 3, 4, 5

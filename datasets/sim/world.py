@@ -72,7 +72,7 @@ class Road:
         s0 = self.s[0] if s0 is None else max(float(s0), self.s[0])
         s1 = self.s[-1] if s1 is None else min(float(s1), self.s[-1])
         inner = self.s[(self.s > s0) & (self.s < s1)]
-        return self.pose_at(np.concatenate([[s0], inner, [s1]]), d)[:, :2]
+        return self.pose_at(np.concatenate([np.array([s0]), inner, np.array([s1])]), d)[:, :2]
 
     def pose_at(self, s, d: float = 0.0) -> np.ndarray:
         """(x, y, heading) at arclength(s) ``s`` (scalar or array), offset ``d`` left."""
@@ -174,7 +174,7 @@ class World:
         road = self.roads[0]
         return road.pose_at(self.ego_s(t), road.lane_offset(self.ego_lane))
 
-    def vehicle_boxes(self, t: float, with_index: bool = False):
+    def vehicle_boxes(self, t: float, with_index: bool = False) -> tuple:
         """Boxes (V, 7) [x, y, z_bottom, yaw, length, width, height] at time ``t`` s, and
         their colours (V, 3); with ``with_index`` also the indices (V,) into ``vehicles``."""
         out, cols, idx = [], [], []
@@ -244,7 +244,8 @@ def _zebra(road: Road, s_mid: float, width: float, d0: float, d1: float):
 
 def generate_world(seed: int, drive_length: float) -> World:
     """A random world whose main road is long enough for ``drive_length`` metres of ego
-    travel plus 90+ m of look-ahead and 50 m behind. Deterministic for ``seed``."""
+    travel plus 90+ m of look-ahead and 50 m behind. Deterministic for ``seed``: the
+    steps below draw from one generator in this order."""
     rng = np.random.default_rng(seed)
     ego_s0 = 55.0
     total = ego_s0 + drive_length + 140.0
@@ -258,9 +259,36 @@ def generate_world(seed: int, drive_length: float) -> World:
         acc += L
     main = _road(rng, center, heading, s, straights)
     curb_h = float(rng.uniform(0.10, 0.20))
-    roads = [main]
+    cross_roads, marks = _intersections(rng, main, straights, ego_s0)
+    roads = [main] + cross_roads
+    surf = _surfaces(roads, marks["boxes"], marks["crossing_polys"])
+    lanes, lane_divs, road_divs, paint = _lanes_and_paint(roads, surf["box_union"], surf["clip_zone"],
+                                                          marks["stop_lines"], marks["zebra_quads"], seed)
+    blds, bcols, trees, poles = _static_objects(rng, roads, surf)
+    ego_lane, ego_speed, vehicles = _vehicles(rng, main, roads, ego_s0, surf["clip_zone"], surf["box_union"])
 
-    # --- intersections on straights --------------------------------------------
+    xmin, ymin, xmax, ymax = surf["sidewalks"].bounds
+    if len(blds):
+        b = np.asarray(blds)
+        r_b = np.hypot(b[:, 3], b[:, 4]) / 2
+        xmin, ymin = min(xmin, (b[:, 0] - r_b).min()), min(ymin, (b[:, 1] - r_b).min())
+        xmax, ymax = max(xmax, (b[:, 0] + r_b).max()), max(ymax, (b[:, 1] + r_b).max())
+    return World(
+        seed=seed, roads=roads, curb_h=curb_h, drivable=surf["drivable"], medians=surf["medians"],
+        sidewalks=surf["sidewalks"], boxes=marks["boxes"], clip_zone=surf["clip_zone"],
+        road_segments=surf["road_segments"], lanes=lanes, lane_dividers=lane_divs, road_dividers=road_divs,
+        ped_crossings=marks["crossings"], stop_lines=marks["stop_lines"], paint=paint,
+        buildings=np.asarray(blds).reshape(-1, 6), building_colors=np.asarray(bcols).reshape(-1, 3),
+        trees=trees, poles=poles, vehicles=vehicles, ego_lane=ego_lane, ego_speed=ego_speed, ego_s0=ego_s0,
+        bounds=(float(xmin), float(ymin), float(xmax), float(ymax)), median_grass=bool(rng.random() < 0.6),
+    )
+
+
+def _intersections(rng: np.random.Generator, main: Road, straights: list, ego_s0: float):
+    """Cross roads at intersections on the main road's straights, the zebra crossings
+    around them and mid-block ones. Returns (cross roads, {"boxes", "crossings",
+    "stop_lines", "crossing_polys", "zebra_quads"})."""
+    roads: list[Road] = []
     boxes, crossings, stop_lines, crossing_polys = [], [], [], []
     zebra_quads = []
     inter_s = []
@@ -322,11 +350,14 @@ def generate_world(seed: int, drive_length: float) -> World:
                 crossings.append(poly)
                 zebra_quads.append(bars)
                 crossing_polys.append(poly.buffer(0.6))
+    return roads, {"boxes": boxes, "crossings": crossings, "stop_lines": stop_lines,
+                   "crossing_polys": crossing_polys, "zebra_quads": zebra_quads}
 
+
+def _surfaces(roads: list[Road], boxes: list, crossing_polys: list) -> dict:
+    """Drivable area, medians, sidewalks and road segments (no random draws)."""
     box_union = unary_union(boxes) if boxes else Polygon()
     clip_zone = unary_union([box_union.buffer(0.8, join_style="mitre"), *crossing_polys])
-
-    # --- surfaces ------------------------------------------------------------
     road_polys = [r.strip(r.right_edge, r.left_edge) for r in roads]
     medians = []
     for r in roads:
@@ -339,7 +370,6 @@ def generate_world(seed: int, drive_length: float) -> World:
     drivable = surface.difference(median_union)
     sw = max(r.sidewalk_w for r in roads)
     sidewalks = surface.buffer(sw, join_style="mitre").difference(surface)
-
     # road segments: road pieces outside the boxes, and the boxes (intersections)
     road_segments = []
     for rp in road_polys:
@@ -348,8 +378,14 @@ def generate_world(seed: int, drive_length: float) -> World:
     for b in boxes:
         g = b.intersection(drivable)
         road_segments += [(p, True) for p in getattr(g, "geoms", [g]) if p.area > 5.0]
+    return {"box_union": box_union, "clip_zone": clip_zone, "medians": medians, "median_union": median_union,
+            "surface": surface, "drivable": drivable, "sidewalk_w": sw, "sidewalks": sidewalks,
+            "road_segments": road_segments}
 
-    # lanes, dividers, paint
+
+def _lanes_and_paint(roads: list[Road], box_union, clip_zone, stop_lines: list, zebra_quads: list, seed: int):
+    """Lane polygons and centrelines, lane and road dividers, and the paint quads (white,
+    yellow) of the markings (no random draws; dash phases follow ``seed``)."""
     lanes, lane_divs, road_divs, paint_w, paint_y = [], [], [], [], []
     for ri, r in enumerate(roads):
         for lane in list(range(r.n_fwd)) + [-(k + 1) for k in range(r.n_bwd)]:
@@ -402,9 +438,14 @@ def generate_world(seed: int, drive_length: float) -> World:
         paint.append((np.concatenate(paint_w + zebra_quads), WHITE))
     if paint_y:
         paint.append((np.concatenate(paint_y), YELLOW))
+    return lanes, lane_divs, road_divs, paint
 
-    # --- static objects ----------------------------------------------------------
-    keep_out = unary_union([surface.buffer(sw + 0.3), median_union])
+
+def _static_objects(rng: np.random.Generator, roads: list[Road], surf: dict):
+    """Buildings (with colours) along both sides of every road, trees and poles on the
+    sidewalks. Returns (buildings rows, colours, trees (T, 5), poles (P, 4))."""
+    surface, sw, clip_zone = surf["surface"], surf["sidewalk_w"], surf["clip_zone"]
+    keep_out = unary_union([surface.buffer(sw + 0.3), surf["median_union"]])
     shapely.prepare(keep_out)
     blds, bcols, trees, poles = [], [], [], []
     palette = np.array([[180, 170, 160], [150, 140, 130], [200, 195, 185], [120, 110, 105], [170, 150, 120],
@@ -447,8 +488,12 @@ def generate_world(seed: int, drive_length: float) -> World:
         trees = trees[ok]
     if len(poles):
         poles = poles[~shapely.contains_xy(surface.buffer(0.2), poles[:, 0], poles[:, 1])]
+    return blds, bcols, trees, poles
 
-    # --- vehicles --------------------------------------------------------------
+
+def _vehicles(rng: np.random.Generator, main: Road, roads: list[Road], ego_s0: float, clip_zone, box_union):
+    """The ego's lane and speed, traffic in the main road's lanes, parked cars and cars
+    waiting on cross roads. Returns (ego lane, ego speed (2,), vehicles)."""
     ego_lane = int(rng.integers(main.n_fwd))
     ego_speed = np.array([rng.uniform(6.0, 12.0), 0.0])
     ego_speed[1] = min(ego_speed[0] - 5.0, 15.0 - ego_speed[0], 2.0) * rng.uniform(-1, 1)
@@ -494,21 +539,7 @@ def generate_world(seed: int, drive_length: float) -> World:
             x, y, _ = r.pose_at(s_w)
             if not box_union.buffer(8.0).contains(shapely.Point(x, y)):
                 vehicles.append(Vehicle(ri, r.lane_offset(0), s_w, 0.0, 1, vsize(), vcolor()))
-
-    xmin, ymin, xmax, ymax = sidewalks.bounds
-    if len(blds):
-        b = np.asarray(blds)
-        r_b = np.hypot(b[:, 3], b[:, 4]) / 2
-        xmin, ymin = min(xmin, (b[:, 0] - r_b).min()), min(ymin, (b[:, 1] - r_b).min())
-        xmax, ymax = max(xmax, (b[:, 0] + r_b).max()), max(ymax, (b[:, 1] + r_b).max())
-    return World(
-        seed=seed, roads=roads, curb_h=curb_h, drivable=drivable, medians=medians, sidewalks=sidewalks,
-        boxes=boxes, clip_zone=clip_zone, road_segments=road_segments, lanes=lanes, lane_dividers=lane_divs,
-        road_dividers=road_divs, ped_crossings=crossings, stop_lines=stop_lines, paint=paint,
-        buildings=np.asarray(blds).reshape(-1, 6), building_colors=np.asarray(bcols).reshape(-1, 3),
-        trees=trees, poles=poles, vehicles=vehicles, ego_lane=ego_lane, ego_speed=ego_speed, ego_s0=ego_s0,
-        bounds=(float(xmin), float(ymin), float(xmax), float(ymax)), median_grass=bool(rng.random() < 0.6),
-    )
+    return ego_lane, ego_speed, vehicles
 
 
 def as_polygons(geom) -> list[Polygon]:

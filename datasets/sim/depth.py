@@ -2,7 +2,7 @@
 
 The simulator knows the exact geometry, so it can say how far each camera pixel's ray
 travels before it hits something: the same ground (with the curb step) and the same
-solid objects the LiDAR's rays hit (``sim_lidar.ground_hits`` / ``scene_objects``).
+solid objects the LiDAR's rays hit (``lidar.ground_hits`` / ``scene_objects``).
 Depth is along the camera's optical axis (OpenCV z), in metres; 0 = the ray hits
 nothing within ``max_range`` (sky).
 
@@ -19,11 +19,12 @@ import cv2
 import numpy as np
 
 from superfusion.runtime.errors import DatasetError
+from superfusion.runtime.files import write_atomic
 from superfusion.runtime.preprocess import resize_intrinsics
 
-from .sim_ground import GroundMap
-from .sim_lidar import ground_hits, ray_distances, scene_objects
-from .sim_world import World
+from .ground import GroundMap
+from .lidar import ground_hits, ray_distances, scene_objects
+from .world import World
 
 #: resolution of the stored depth image relative to the camera image
 DEPTH_SCALE = 0.5
@@ -99,14 +100,11 @@ def depth_path(dataroot: str | Path, version: str, image_filename: str) -> Path:
 
 
 def write_depth(path: Path, depth: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
     d16 = np.clip(np.round(depth * 256.0), 0, 65535).astype(np.uint16)
     ok, buf = cv2.imencode(".png", d16)
     if not ok:
         raise DatasetError(f"could not encode the depth image {path}")
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(buf.tobytes())
-    tmp.replace(path)
+    write_atomic(path, buf.tobytes(), fsync=False)
 
 
 def read_depth(path: str | Path) -> np.ndarray:

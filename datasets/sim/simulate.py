@@ -14,22 +14,23 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 
 from superfusion.runtime.errors import InputError
 
-from . import sim_rig
-from .sim_annotations import AnnotationBuilder
-from .sim_camera import TextureMap, make_look, render_camera
-from .sim_depth import depth_intrinsics, depth_path, depth_size, render_depth, write_depth
-from .sim_ground import GroundMap
-from .sim_lidar import cast_sweep
-from .sim_map import MapBuilder, make_token
-from .sim_nuscenes import Tables, link_chain
-from .sim_scenes import scene_plan
-from .sim_world import generate_world
+from . import rig
+from .annotations import AnnotationBuilder
+from .camera import TextureMap, make_look, render_camera
+from .depth import depth_intrinsics, depth_path, depth_size, render_depth, write_depth
+from .ground import GroundMap
+from .lidar import cast_sweep
+from .map import MapBuilder, make_token
+from .scenes import scene_plan
+from .tables import Tables, link_chain
+from .world import generate_world
 
 SAMPLE_DT = 0.5  # s between key frames (2 Hz)
 WEATHERS = ("clear", "overcast", "dusk")
@@ -71,7 +72,7 @@ def _drive_length(n_samples: int, sweeps_per_sample: int) -> float:
 def simulate(dataroot: str | Path, version: str = "v1.0-mini", n_scenes: int = 10, n_samples: int = 40,
              seed: int = 0, sweeps_per_sample: int = 10, calib_error_deg: float = 0.5,
              calib_error_m: float = 0.05, all_cameras: bool = False, weather: str = "random",
-             progress: bool = True, image_size: tuple[int, int] = sim_rig.IMAGE_SIZE, workers: int = 1,
+             progress: bool = True, image_size: tuple[int, int] = rig.IMAGE_SIZE, workers: int = 1,
              true_depth: bool = True) -> dict:
     """Write ``n_scenes`` scenes of ``n_samples`` key frames under ``dataroot`` in nuScenes
     format (tables in ``dataroot/version``). Deterministic for ``seed`` (whatever ``workers``).
@@ -94,7 +95,7 @@ def simulate(dataroot: str | Path, version: str = "v1.0-mini", n_scenes: int = 1
     if workers < 1:
         raise InputError("workers", "at least 1", str(workers))
     dataroot = Path(dataroot)
-    channels = list(sim_rig.CAMERAS) if all_cameras else ["CAM_FRONT"]
+    channels = list(rig.CAMERAS) if all_cameras else ["CAM_FRONT"]
     t_start = time.perf_counter()
     plan = scene_plan(n_scenes)
 
@@ -123,7 +124,7 @@ def simulate(dataroot: str | Path, version: str = "v1.0-mini", n_scenes: int = 1
         from tqdm import tqdm
 
         bar = tqdm(total=n_scenes * n_samples, desc="simulate", unit="sample")
-    results = [None] * len(jobs)
+    results: list[Any] = [None] * len(jobs)
     if workers == 1:
         for job in jobs:
             results[job.index] = _render_scene(job, bar)
@@ -193,15 +194,15 @@ def _render_scene(job: _SceneJob, bar=None) -> dict:
     dataroot, channels, image_size = job.dataroot, job.channels, job.image_size
 
     # rig: truth for rendering, perturbed for the tables
-    true_rig = {"LIDAR_TOP": sim_rig.lidar_to_ego()}
+    true_rig = {"LIDAR_TOP": rig.lidar_to_ego()}
     for ch in channels:
-        true_rig[ch] = sim_rig.camera_to_ego(ch)
+        true_rig[ch] = rig.camera_to_ego(ch)
     calib_rng = np.random.default_rng(job.seed + 2)
-    written = {ch: sim_rig.perturb(T, calib_rng, job.calib_error_deg, job.calib_error_m) for ch, T in true_rig.items()}
-    sx, sy = image_size[0] / sim_rig.IMAGE_SIZE[0], image_size[1] / sim_rig.IMAGE_SIZE[1]
+    written = {ch: rig.perturb(T, calib_rng, job.calib_error_deg, job.calib_error_m) for ch, T in true_rig.items()}
+    sx, sy = image_size[0] / rig.IMAGE_SIZE[0], image_size[1] / rig.IMAGE_SIZE[1]
     Ks = {}
     for ch in channels:
-        K = sim_rig.intrinsics(ch).copy()
+        K = rig.intrinsics(ch).copy()
         K[0] *= sx
         K[1] *= sy
         Ks[ch] = K
@@ -231,14 +232,14 @@ def _render_scene(job: _SceneJob, bar=None) -> dict:
             sd_tok = make_token("sample_data", version, name, "LIDAR_TOP", ts)
             fname = f"{'samples' if key else 'sweeps'}/LIDAR_TOP/{logfile}__LIDAR_TOP__{ts}.pcd.bin"
             x, y, yaw = world.ego_pose(t)
-            T_ego = sim_rig.ego_pose_matrix(x, y, yaw)
+            T_ego = rig.ego_pose_matrix(x, y, yaw)
             t1 = time.perf_counter()
             T_lidar = T_ego @ true_rig["LIDAR_TOP"]
             pts, st = cast_sweep(world, ground, T_lidar, t, rng)
             t_lidar += time.perf_counter() - t1
             if key:
                 p_world = pts[:, :3].astype(np.float64) @ T_lidar[:3, :3].T + T_lidar[:3, 3]
-                ann.add_key_frame(s_tok, t, (x, y), p_world)
+                ann.add_key_frame(s_tok, t, np.array([x, y]), p_world)
             out = dataroot / fname
             out.parent.mkdir(parents=True, exist_ok=True)
             pts.astype(np.float32).tofile(out)
@@ -257,7 +258,7 @@ def _render_scene(job: _SceneJob, bar=None) -> dict:
             sd_tok = make_token("sample_data", version, name, ch, ts)
             fname = f"samples/{ch}/{logfile}__{ch}__{ts}.jpg"
             x, y, yaw = world.ego_pose(t)
-            T_ego = sim_rig.ego_pose_matrix(x, y, yaw)
+            T_ego = rig.ego_pose_matrix(x, y, yaw)
             t1 = time.perf_counter()
             img = render_camera(world, look, Ks[ch], T_ego @ true_rig[ch], t, rng, tex, image_size)
             t_cam += time.perf_counter() - t1

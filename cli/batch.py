@@ -1,0 +1,246 @@
+"""Batch map generation over a nuScenes-format dataset, as a library function
+(``predict_dataset``); ``superfusion predict`` and ``superfusion demo`` call it.
+
+Layout of ``out``:
+  samples/<token>.json     one frame's vector map (written atomically, the resume unit)
+  predictions.json         submission layout (SuperFusion / HDMapNet) of every sample done
+  geojson/<scene>.geojson  each scene's frames in global coordinates
+  render/<token>.png       camera view + BEV pictures (with ``render``)
+  stitched/<scene>.geojson each scene's frames merged into ONE map in global coordinates,
+                           with the ego path and poses (with ``stitch``; postprocess.stitch)
+  stitched/<scene>.png     that map, north up, over the GT map where the dataset has one
+  stitched/scores.json     the merged maps against the GT map (evaluation.stitched)
+  summary.json             what was run (deterministic: no timings)
+Resumable: samples whose file exists are skipped, so a rerun after a crash (even kill -9)
+finishes the rest and leaves the same files as an uninterrupted run.
+
+This lives in ``cli`` because it joins the reader (datasets), the pipeline (service),
+stitching (postprocess) and the stitched-map scores (evaluation), and only ``cli`` may
+import them all (docs/design.md).
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from superfusion.runtime.files import write_atomic
+
+_STATE: dict = {}
+
+
+def _dumps(obj) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"))
+
+
+def _init(dataroot, version, model, threads, render, out, ablate=None):
+    from superfusion.datasets.nuscenes import NuScenesReader
+    from superfusion.runtime.engine import Engine
+    from superfusion.service.pipeline import MapPipeline
+
+    engine = Engine(model, threads=threads)
+    _STATE.update(reader=NuScenesReader(dataroot, version), pipeline=MapPipeline(engine), engine=engine,
+                  render=render, out=Path(out), ablate=ablate)
+
+
+def _work(token: str) -> tuple[str, dict]:
+    from superfusion.postprocess.formats import submission_results
+
+    reader, pipeline, out = _STATE["reader"], _STATE["pipeline"], _STATE["out"]
+    from superfusion.runtime.preprocess import ablate
+
+    frame = ablate(reader.frame(token, sweeps=_STATE["engine"].sweeps), _STATE.get("ablate"))
+    pred = pipeline.predict(frame)
+    g = pipeline.grid
+    pose = frame.ego_pose
+    record = {"token": token, "scene": frame.scene, "ego_pose": None if pose is None else pose.round(6).tolist(),
+              "grid": [g.resolution, g.xmin, g.xmax, g.ymin, g.ymax],
+              "results": submission_results(pred)}
+    if _STATE["render"]:
+        import cv2
+
+        from superfusion.service.render import encode_png, render_bev, render_camera
+
+        gt = reader.map_elements(token)
+        cam = render_camera(frame, pred.elements, width=800)
+        bev = render_bev(pred.elements, pipeline.grid, scale=int(cam.shape[0] / 90) or 1, frame=frame, gt=gt)
+        h = max(cam.shape[0], bev.shape[0])
+        pad = lambda im: cv2.copyMakeBorder(im, 0, h - im.shape[0], 0, 0, cv2.BORDER_CONSTANT)
+        write_atomic(out / "render" / f"{token}.png", encode_png(cv2.hconcat([pad(cam), pad(bev)])))
+    write_atomic(out / "samples" / f"{token}.json", _dumps(record))
+    return token, pred.timings_ms
+
+
+def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, version: str = "v1.0-mini",
+                    split: str | None = None, scenes: list[str] | None = None, workers: int = 1, threads: int = 1,
+                    render: bool = False, limit: int | None = None, stitch: bool = False,
+                    stitch_resolution: float | None = None, stitch_min_share: float = 0.3,
+                    ablate: str | None = None, progress: bool = True, log=print) -> dict:
+    """Map every sample of a nuScenes-format dataset (or a split / scenes of it) with an
+    ONNX model and write the outputs of the module docstring under ``out``. Resumable:
+    samples already written are skipped, and a rerun after a crash leaves the same files
+    as an uninterrupted run. Returns {"samples", "done_before", "frames_per_s",
+    "median_ms" (per stage), "scenes", "stitch_scores" (with ``stitch``)}."""
+    from tqdm import tqdm
+
+    from superfusion.datasets.nuscenes import NuScenesReader
+    from superfusion.runtime.errors import InputError, ModelError
+    from superfusion.runtime.preprocess import ABLATIONS
+
+    if not os.path.isfile(model):
+        raise ModelError(f"--model: no such file {str(model)!r}")
+    if ablate is not None and ablate not in ABLATIONS:
+        raise InputError("ablate", f"one of {ABLATIONS}", repr(ablate))
+    out = Path(out)
+    reader = NuScenesReader(dataroot, version)
+    tokens = reader.sample_tokens(split=split, scenes=scenes)
+    if limit is not None:
+        tokens = tokens[:limit]
+    check_ablation(out, ablate)
+    stale = remove_stale_temporaries(out)
+    if stale:
+        log(f"predict: removed {stale} temporary file(s) an interrupted run left in {out}")
+    todo = [t for t in tokens if not (out / "samples" / f"{t}.json").is_file()]
+    log(f"predict: {len(tokens)} samples, {len(tokens) - len(todo)} already done, {len(todo)} to go -> {out}")
+    if ablate:
+        log(f"predict: --ablate {ablate}: every frame without its {ablate} "
+            f"({'an all-black image' if ablate == 'camera' else 'no LiDAR points'})")
+    init = (str(dataroot), version, str(model), threads, render, str(out), ablate)
+    timings: list[dict] = []
+    t0 = time.perf_counter()
+    if todo:
+        if workers <= 1:
+            _init(*init)
+            results = map(_work, todo)
+            for _, tm in tqdm(results, total=len(todo), unit="frame", file=sys.stderr, disable=not progress):
+                timings.append(tm)
+        else:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init,
+                                     initargs=init) as ex:
+                for _, tm in tqdm(ex.map(_work, todo, chunksize=2), total=len(todo), unit="frame", file=sys.stderr,
+                                  disable=not progress):
+                    timings.append(tm)
+    wall = time.perf_counter() - t0
+    by_scene = write_outputs(out, tokens, str(dataroot), version, str(model), ablate)
+    summary: dict = {"samples": len(tokens), "done_before": len(tokens) - len(todo), "scenes": sorted(by_scene)}
+    if stitch:
+        summary["stitch_scores"] = write_stitched(out, by_scene, reader, stitch_resolution, stitch_min_share, log)
+    if timings:
+        import numpy as np
+
+        stages = sorted({k for t in timings for k in t})
+        med = {k: float(np.median([t[k] for t in timings if k in t])) for k in stages}
+        summary.update(median_ms=med, frames_per_s=len(timings) / wall)
+        log("median ms per stage: " + ", ".join(f"{k} {v:.1f}" for k, v in med.items() if "." not in k))
+        log(f"{len(timings)} frames in {wall:.1f} s ({len(timings) / wall:.2f} frames/s)")
+    log(f"wrote {out / 'predictions.json'} and {out / 'geojson'}/")
+    return summary
+
+
+def remove_stale_temporaries(out: Path) -> int:
+    """Delete the ``.<name>.<pid>.tmp`` files that a killed run left between its write and
+    its rename (a resumed run then leaves exactly the files of an uninterrupted one)."""
+    if not out.is_dir():
+        return 0
+    n = 0
+    for p in out.rglob(".*.tmp"):
+        if p.is_file():
+            p.unlink()
+            n += 1
+    return n
+
+
+def check_ablation(out: Path, ablate: str | None) -> None:
+    """Refuse to resume into an --out written with another --ablate (the sample files of
+    the two runs would mix)."""
+    from superfusion.runtime.errors import InputError
+
+    summary = out / "summary.json"
+    if summary.is_file():
+        try:
+            before = json.loads(summary.read_text()).get("ablate")
+        except (OSError, ValueError):
+            return
+        if before != ablate:
+            raise InputError("--ablate", f"the setting {out} was written with ({before!r}); use a fresh --out",
+                             repr(ablate))
+
+
+def write_outputs(out: Path, tokens: list[str], dataroot: str, version: str, model: str,
+                  ablated: str | None = None) -> dict[str, list]:
+    """The aggregate files, rebuilt from the per-sample files (so a resumed run equals
+    an uninterrupted one). Returns {scene: [(record, prediction with its ego pose)]}."""
+    import numpy as np
+
+    from superfusion.postprocess.formats import from_submission, submission_meta, to_geojson
+
+    records = [json.loads((out / "samples" / f"{t}.json").read_text()) for t in tokens]
+    extra = {"model": os.path.basename(model), **({"ablate": ablated} if ablated else {})}
+    submission = {"meta": submission_meta(ablated != "camera", ablated != "lidar", **extra),
+                  "results": {r["token"]: r["results"] for r in records}}
+    write_atomic(out / "predictions.json", _dumps(submission))
+    by_scene: dict[str, list] = {}
+    for r in records:
+        pred = from_submission({"results": {r["token"]: r["results"]}})[0]
+        pred.ego_pose = np.asarray(r["ego_pose"])
+        by_scene.setdefault(r["scene"], []).append((r, pred))
+    for scene, frames in by_scene.items():
+        features = []
+        for r, pred in frames:
+            for f in to_geojson(pred, frame="global")["features"]:
+                f["properties"]["sample_token"] = r["token"]
+                features.append(f)
+        write_atomic(out / "geojson" / f"{scene}.geojson", _dumps({"type": "FeatureCollection", "features": features}))
+    write_atomic(out / "summary.json", _dumps({"samples": len(tokens), "scenes": sorted(by_scene),
+                                              "dataroot": os.path.abspath(dataroot), "version": version,
+                                              "ablate": ablated}))
+    return by_scene
+
+
+def write_stitched(out: Path, scenes: dict[str, list], reader, resolution: float | None = None,
+                   min_share: float = 0.3, log=print) -> dict:
+    """Merge each scene's frames (``write_outputs``' result) into one map; GeoJSON and a
+    picture per scene, and scores against the GT map where the dataset has one."""
+    import numpy as np
+
+    from superfusion.evaluation.stitched import agreement_table, map_agreement
+    from superfusion.postprocess.stitch import stitch
+    from superfusion.runtime.errors import DatasetError
+    from superfusion.runtime.grid import BEVGrid
+    from superfusion.service.render import encode_png, render_stitched
+
+    scores = {}
+    for scene, frames in sorted(scenes.items()):
+        first = frames[0][0]
+        preds = [p for _, p in frames]
+        grid = BEVGrid(*first["grid"])
+        t0 = time.perf_counter()
+        m = stitch(preds, grid, resolution=resolution, min_share=min_share)
+        ms = (time.perf_counter() - t0) * 1e3
+        write_atomic(out / "stitched" / f"{scene}.geojson", _dumps(m.to_geojson(scene)))
+        gt = None
+        try:
+            o, g = m.origin, m.grid
+            gt = reader.map_expansion(reader.location(first["token"])).elements_in_patch(
+                np.eye(4), (o[0], o[0] + g.xmax, o[1], o[1] + g.ymax))
+        except DatasetError as e:  # no map expansion for this location: picture without GT
+            log(f"{scene}: no GT map ({e}); stitched map not scored")
+        img = render_stitched(m, gt, title=f"{scene}: {len(preds)} frames merged")
+        write_atomic(out / "stitched" / f"{scene}.png", encode_png(img))
+        line = f"{scene}: {len(preds)} frames -> {len(m.elements)} polylines ({ms:.0f} ms)"
+        if gt is not None:
+            scores[scene] = map_agreement(m, gt)
+            f1 = scores[scene]["mean"]["f1"]
+            line += f", F1 @1 m vs GT {100 * f1:.1f} %" if f1 is not None else ""
+        log(line)
+    if scores:
+        write_atomic(out / "stitched" / "scores.json", _dumps(scores))
+        if len(scores) == 1:
+            log(agreement_table(next(iter(scores.values()))))
+    log(f"wrote {out / 'stitched'}/")
+    return scores

@@ -1,0 +1,138 @@
+"""``superfusion benchmark``: the fixed simulated benchmark of ``benchmarks/*.json``.
+
+    superfusion benchmark build --root data/bench                 # simulate every world (skips done ones)
+    superfusion benchmark train --root data/bench --runs runs/bench --variant superfusion --seed 0
+    superfusion benchmark commands                                # the train command of every arm and seed
+
+A definition names its worlds (``superfusion simulate`` seeds and flags), the splits
+(scene lists of a world), one training recipe for every arm and the arms (variants) and
+seeds of the study. ``train`` runs that recipe for one arm into ``<runs>/<variant>-s<seed>``
+(``--time-limit-min`` and ``--resume`` carry a run across sessions).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+DEFAULT_DEF = "benchmarks/sim-v1.json"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("action", choices=("build", "train", "commands"))
+    p.add_argument("--def", dest="definition", default=None, help=f"benchmark definition (default {DEFAULT_DEF})")
+    p.add_argument("--root", default="data/bench", help="folder of the simulated worlds")
+    p.add_argument("--runs", default="runs/bench", help="folder of the training runs")
+    p.add_argument("--worlds", nargs="+", default=None, help="build only these worlds")
+    p.add_argument("--workers", type=int, default=2, help="simulate with this many processes")
+    p.add_argument("--variant", default="superfusion")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--time-limit-min", type=float, default=None)
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def load_definition(path: str | Path | None = None) -> dict:
+    """The benchmark definition (JSON), from ``path`` or the repository's default."""
+    from superfusion.runtime.errors import InputError
+
+    if path is None:
+        here = Path(__file__).resolve().parents[1] / DEFAULT_DEF
+        path = here if here.is_file() else Path(DEFAULT_DEF)
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("--def", "a benchmark definition JSON file", str(path))
+    d = json.loads(path.read_text())
+    for key in ("name", "worlds", "splits", "recipe", "arms"):
+        if key not in d:
+            raise InputError(f"{path}: {key}", "a benchmark definition entry", "missing")
+    d["_path"] = str(path)
+    return d
+
+
+def world_root(root: str | Path, name: str) -> Path:
+    return Path(root) / name
+
+
+def build(d: dict, root: str | Path, worlds: list[str] | None = None, workers: int = 2, log=print) -> list[str]:
+    """Simulate the worlds of a definition under ``root``; a world whose stamp matches its
+    definition is kept. Returns the names simulated now."""
+    from superfusion.datasets.sim.simulate import simulate
+    from superfusion.runtime.errors import InputError
+    from superfusion.runtime.files import write_atomic
+
+    names = worlds or list(d["worlds"])
+    done = []
+    for name in names:
+        if name not in d["worlds"]:
+            raise InputError("--worlds", f"names among {sorted(d['worlds'])}", name)
+        w = d["worlds"][name]
+        out = world_root(root, name)
+        stamp = out / "benchmark-world.json"
+        want = {"benchmark": d["name"], "world": name, **w}
+        if stamp.is_file() and json.loads(stamp.read_text()) == want and (out / "v1.0-mini" / "sample.json").is_file():
+            log(f"{name}: up to date in {out}")
+            continue
+        kw = _simulate_kwargs(w.get("args", []))
+        log(f"{name}: simulating {w['scenes']} scenes x {w['samples']} key frames, seed {w['seed']} {kw} -> {out}")
+        simulate(out, n_scenes=int(w["scenes"]), n_samples=int(w["samples"]), seed=int(w["seed"]), workers=workers,
+                 **kw)
+        write_atomic(stamp, json.dumps(want, indent=1))
+        done.append(name)
+    return done
+
+
+def _simulate_kwargs(args: list[str]) -> dict:
+    """The ``simulate`` keyword arguments of a world's extra command-line flags."""
+    from superfusion.runtime.errors import InputError
+
+    known = {"--calib-error-deg": ("calib_error_deg", float), "--calib-error-m": ("calib_error_m", float),
+             "--weather": ("weather", str), "--sweeps": ("sweeps_per_sample", int)}
+    kw, i = {}, 0
+    while i < len(args):
+        if args[i] not in known or i + 1 >= len(args):
+            raise InputError("world args", f"pairs of {sorted(known)}", " ".join(args))
+        name, typ = known[args[i]]
+        kw[name] = typ(args[i + 1])
+        i += 2
+    return kw
+
+
+def train_argv(d: dict, root: str | Path, runs: str | Path, variant: str, seed: int,
+               time_limit_min: float | None = None, resume: bool = False, progress: bool = True) -> list[str]:
+    """The ``superfusion train`` arguments of one arm and seed."""
+    r, tr, va = d["recipe"], d["splits"]["train"], d["splits"]["val"]
+    if tr["world"] != va["world"]:
+        from superfusion.runtime.errors import InputError
+
+        raise InputError("splits", "train and val in one world (one dataroot)", f"{tr['world']} / {va['world']}")
+    argv = ["train", "--preset", r["preset"], "--variant", variant, "--recipe", r.get("recipe", "default"),
+            "--precision", r.get("precision", "auto"), "--dataroot", str(world_root(root, tr["world"])),
+            "--train-scenes", *tr["scenes"], "--val-scenes", *va["scenes"], "--val-stride", str(va.get("stride", 1)),
+            "--epochs", str(r["epochs"]), "--batch-size", str(r["batch_size"]), "--workers", str(r.get("workers", 2)),
+            "--threads", str(r.get("threads", 1)), "--seed", str(seed), "--checkpoint-every", "100",
+            "--out", str(Path(runs) / f"{variant}-s{seed}")]
+    if time_limit_min:
+        argv += ["--time-limit-min", str(time_limit_min)]
+    if resume:
+        argv.append("--resume")
+    if not progress:
+        argv.append("--no-progress")
+    return argv
+
+
+def run(args) -> int:
+    d = load_definition(args.definition)
+    if args.action == "build":
+        build(d, args.root, args.worlds, args.workers)
+        return 0
+    if args.action == "commands":
+        for table in ("table1", "table4"):
+            for variant in d["arms"][table]:
+                for seed in d["arms"]["seeds"]:
+                    print("superfusion " + " ".join(train_argv(d, args.root, args.runs, variant, seed)))
+        return 0
+    from .main import main
+
+    return main(train_argv(d, args.root, args.runs, args.variant, args.seed, args.time_limit_min, args.resume,
+                           not args.no_progress))

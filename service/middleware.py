@@ -1,0 +1,119 @@
+"""ASGI middleware and exception handlers: body-size limit, bearer-token auth, request
+metrics, and the mapping of the project's errors to 4xx / 503 JSON bodies."""
+from __future__ import annotations
+
+import hmac
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+
+from superfusion.runtime.errors import InputError, SuperfusionError
+
+from .metrics import Metrics
+from .schemas import error_body
+from .settings import Settings
+
+
+class NotReady(Exception):
+    """The model is still loading (or failed to load): 503 with Retry-After."""
+
+
+class Busy(Exception):
+    """Too many requests in flight or queued: 503 with Retry-After."""
+
+
+class BodyLimit:
+    """ASGI middleware: 413 for bodies over ``limit`` bytes (declared or streamed)."""
+
+    def __init__(self, app, limit: int):
+        self.app, self.limit = app, limit
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        declared = dict(scope.get("headers") or []).get(b"content-length")
+        if declared is not None and declared.isdigit() and int(declared) > self.limit:
+            return await _too_large(send, self.limit)
+        seen = 0
+
+        async def counting_receive():
+            nonlocal seen
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > self.limit:
+                    raise _BodyTooLarge()
+            return msg
+
+        try:
+            await self.app(scope, counting_receive, send)
+        except _BodyTooLarge:
+            await _too_large(send, self.limit)
+
+
+class _BodyTooLarge(Exception):
+    pass
+
+
+async def _too_large(send, limit):
+    body = JSONResponse(status_code=413, content=error_body("body", f"a request body of at most {limit} bytes",
+                                                            "request body too large")).body
+    await send({"type": "http.response.start", "status": 413,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+    await send({"type": "http.response.body", "body": body})
+
+
+def add_auth_and_metrics(app: FastAPI, settings: Settings, metrics: Metrics) -> None:
+    """Bearer-token auth on /v1/* (when a token is set) and per-request counters."""
+
+    @app.middleware("http")
+    async def auth_and_count(request: Request, call_next):
+        path = request.url.path
+        metrics.in_flight.inc()
+        try:
+            if settings.api_token and path.startswith("/v1/"):
+                auth = request.headers.get("authorization", "")
+                if not hmac.compare_digest(auth.encode(), f"Bearer {settings.api_token}".encode()):
+                    response = JSONResponse(status_code=401, headers={"WWW-Authenticate": "Bearer"},
+                                            content=error_body("Authorization", "Bearer <token>",
+                                                               "missing or wrong token"))
+                    metrics.requests.labels(path, "401").inc()
+                    return response
+            response = await call_next(request)
+            metrics.requests.labels(path, str(response.status_code)).inc()
+            return response
+        finally:
+            metrics.in_flight.dec()
+
+
+def add_error_handlers(app: FastAPI) -> None:
+    """Project errors -> 400 (bad input, naming the field) or 503 (model not ready,
+    busy); request validation -> 422 in the same body shape."""
+
+    @app.exception_handler(InputError)
+    async def input_error(request, exc: InputError):
+        return JSONResponse(status_code=400, content=error_body(exc.field, exc.expected, str(exc)))
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request, exc: RequestValidationError):
+        errs = exc.errors()
+        first = errs[0] if errs else {}
+        loc = [str(p) for p in first.get("loc", []) if p not in ("body", "query")]
+        field = ".".join(loc) or "request"
+        return JSONResponse(status_code=422, content=error_body(field, first.get("msg", "a valid value"),
+                                                                f"{field}: {first.get('msg', 'invalid')}"))
+
+    @app.exception_handler(SuperfusionError)
+    async def other_error(request, exc: SuperfusionError):
+        return JSONResponse(status_code=503, content=error_body("model", "a loaded model", str(exc)))
+
+    @app.exception_handler(NotReady)
+    async def not_ready(request, exc):
+        return JSONResponse(status_code=503, headers={"Retry-After": "1"},
+                            content=error_body("model", "a loaded model", str(exc)))
+
+    @app.exception_handler(Busy)
+    async def busy(request, exc):
+        return JSONResponse(status_code=503, headers={"Retry-After": "1"},
+                            content=error_body("request", "fewer requests in flight", "server busy, retry"))

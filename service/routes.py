@@ -1,0 +1,120 @@
+"""The routes: health, readiness, model metadata, metrics, and the two map endpoints."""
+from __future__ import annotations
+
+import base64
+import binascii
+import json
+import time
+
+from fastapi import APIRouter, Depends, File, Form, Query, UploadFile
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse, Response
+
+from superfusion.postprocess.formats import to_geojson, to_rest
+from superfusion.runtime.errors import InputError
+
+from .inputs import build_frame, decode_image, decode_points, parse_calibration
+from .pipeline import MapPipeline
+from .schemas import ERROR_RESPONSES, EXAMPLE_CALIBRATION, MapJSONRequest, MapResponse
+from .state import ServiceState, get_pipeline, get_state
+
+router = APIRouter()
+
+FORMAT_Q = Query("json", pattern="^(json|geojson|png)$", description="json (the vector map), geojson, or png")
+RENDER_Q = Query(False, description="add a PNG rendering (base64) to the JSON response")
+
+
+@router.get("/healthz", summary="liveness")
+async def healthz():
+    return {"status": "ok"}
+
+
+@router.get("/readyz", summary="readiness: model loaded and warmed up")
+async def readyz(state: ServiceState = Depends(get_state)):
+    if state.pipeline is None:
+        return JSONResponse(status_code=503, content={"status": "loading" if not state.error else "failed",
+                                                      "error": state.error})
+    return {"status": "ready"}
+
+
+@router.get("/v1/model", summary="the loaded model's ONNX metadata and sha256")
+async def model(state: ServiceState = Depends(get_state), _: MapPipeline = Depends(get_pipeline)):
+    return state.model_info() if state.model_info else {}
+
+
+@router.get("/metrics", summary="Prometheus metrics")
+async def prom(state: ServiceState = Depends(get_state)):
+    return Response(state.metrics.render(), media_type="text/plain; version=0.0.4")
+
+
+async def run_frame(state: ServiceState, pipeline: MapPipeline, frame, fmt: str, render: bool):
+    """Run one frame under the concurrency gate and shape the response."""
+    state.admit()
+    state.waiting += 1
+    try:
+        assert state.slots is not None
+        async with state.slots:
+            state.metrics.points.observe(len(frame.points))
+            pred = await run_in_threadpool(pipeline.predict, frame)
+    finally:
+        state.waiting -= 1
+    state.metrics.observe_stages(pred.timings_ms)
+    if fmt == "geojson":
+        return JSONResponse(to_geojson(pred, frame="global" if pred.ego_pose is not None else "ego"))
+    png = None
+    if render or fmt == "png":
+        from .render import encode_png, render_bev
+
+        png = encode_png(render_bev(pred.elements, pipeline.grid, frame=frame))
+        if fmt == "png":
+            return Response(png, media_type="image/png")
+    return to_rest(pred, getattr(pipeline.engine, "sha256", ""), png)
+
+
+@router.post("/v1/map", response_model=MapResponse, responses=ERROR_RESPONSES,
+             summary="vector map of one frame (multipart)")
+async def map_multipart(
+    image: UploadFile = File(..., description="CAM_FRONT image, JPEG or PNG"),
+    points: UploadFile = File(..., description="LiDAR key frame: nuScenes .pcd.bin (float32 x5) or .npy (N, 4|5)"),
+    calibration: UploadFile | str = Form(..., description="calibration JSON, as text or as a file "
+                                                          "(curl -F calibration=@calib.json)",
+                                         examples=[json.dumps(EXAMPLE_CALIBRATION)]),
+    sweeps: list[UploadFile] = File(default=[], description="previous sweeps, one per calibration.sweeps entry"),
+    format: str = FORMAT_Q, render: bool = RENDER_Q,
+    state: ServiceState = Depends(get_state), pipeline: MapPipeline = Depends(get_pipeline),
+):
+    t0 = time.perf_counter()
+    settings = state.settings
+    img = decode_image(await image.read())
+    pts = decode_points(await points.read(), points.filename, max_points=settings.max_points)
+    calib_text: str | bytes = calibration if isinstance(calibration, str) else await calibration.read()
+    meta = parse_calibration(calib_text, (img.shape[1], img.shape[0]))
+    sw = [decode_points(await s.read(), s.filename, field=f"sweeps[{i}]", max_points=settings.max_points)
+          for i, s in enumerate(sweeps)]
+    frame = build_frame(img, pts, meta, sw, max_points=settings.max_points)
+    state.metrics.latency.labels("decode").observe(time.perf_counter() - t0)
+    return await run_frame(state, pipeline, frame, format, render)
+
+
+@router.post("/v1/map/json", response_model=MapResponse, responses=ERROR_RESPONSES,
+             summary="vector map of one frame (JSON with base64 buffers)")
+async def map_json(req: MapJSONRequest, format: str = FORMAT_Q, render: bool = RENDER_Q,
+                   state: ServiceState = Depends(get_state), pipeline: MapPipeline = Depends(get_pipeline)):
+    t0 = time.perf_counter()
+    settings = state.settings
+    img = decode_image(_b64(req.image_b64, "image_b64"), "image_b64")
+    name = "points.npy" if req.points_format == "npy" else "points.pcd.bin"
+    pts = decode_points(_b64(req.points_b64, "points_b64"), name, "points_b64", settings.max_points)
+    meta = parse_calibration(req.calibration, (img.shape[1], img.shape[0]))
+    sw = [decode_points(_b64(s, f"sweeps_b64[{i}]"), name, f"sweeps_b64[{i}]", settings.max_points)
+          for i, s in enumerate(req.sweeps_b64)]
+    frame = build_frame(img, pts, meta, sw, max_points=settings.max_points)
+    state.metrics.latency.labels("decode").observe(time.perf_counter() - t0)
+    return await run_frame(state, pipeline, frame, format, render)
+
+
+def _b64(s: str, field: str) -> bytes:
+    try:
+        return base64.b64decode(s, validate=True)
+    except (binascii.Error, ValueError):
+        raise InputError(field, "base64 text", "characters outside the base64 alphabet") from None
