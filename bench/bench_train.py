@@ -1,15 +1,19 @@
-"""Training-step speed: float32 NCHW vs bf16 autocast + channels-last, side by side.
+"""Training-step speed: the landed float32 step, float32 with the new pooling sums, and
+bf16 autocast + channels-last, side by side.
 
     .venv/bin/python bench/bench_train.py --dataroot D [--presets small long --steps 30]
 
 For each preset: the first ``--samples`` key frames of D go through the training data
 path (the cache, then mirror/photometric augmentation and ``Collate`` in this process,
-timed: "data"); then the SAME batches, in the same order, train two copies of the
-network from the same initial weights, one in float32 and one in bf16 + channels-last
-(``export.train.Precision``), their steps interleaved so that machine load hits both
-alike ("network" = forward + losses + backward + clip + Adam step). Reported: median
-seconds per step, ratios, and how closely the bf16 loss curve follows the float32 one
-(the same steps, the same data). JSON to ``bench/results/train.json``.
+timed: "data"); then the SAME batches, in the same order, train three copies of the
+network from the same initial weights, their steps interleaved so that machine load hits
+all alike ("network" = forward + losses + backward + clip + Adam step):
+- ``landed``: float32 NCHW with the prefix-sum pooling under autograd (the training step
+  before bf16: ``export.pooling.AUTOGRAD_INDEX_ADD = False``);
+- ``fp32``: float32 NCHW with the index_add pooling sums;
+- ``bf16``: bf16 autocast + channels-last (``export.train.Precision``), index_add sums.
+Reported: median seconds per step, ratios against ``landed``, and how closely the loss
+curves follow each other (the same steps, the same data). JSON to ``bench/results/train.json``.
 """
 from __future__ import annotations
 
@@ -31,6 +35,7 @@ def run_preset(name: str, dataroot: str, samples: int, steps: int, batch: int, c
     import torch
 
     from superfusion.datasets.nuscenes import NuScenesReader
+    from superfusion.export import pooling
     from superfusion.export.augment import AugmentConfig
     from superfusion.export.data import Collate, MapDataset, build_cache, epoch_order
     from superfusion.export.losses import SuperFusionLoss
@@ -55,15 +60,16 @@ def run_preset(name: str, dataroot: str, samples: int, steps: int, batch: int, c
     tc = recipe("default")
     device = torch.device("cpu")
     arms = {}
-    for prec_name in ("fp32", "bf16"):
+    for arm in ("landed", "fp32", "bf16"):
         torch.manual_seed(0)
-        prec = Precision(prec_name, device)
+        prec = Precision("bf16" if arm == "bf16" else "fp32", device)
         model = prec.prepare(build_model(cfg))
         opt = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-        arms[prec_name] = dict(prec=prec, model=model.train(), opt=opt, crit=SuperFusionLoss(tc.loss), times=[],
-                               loss=[])
+        arms[arm] = dict(prec=prec, model=model.train(), opt=opt, crit=SuperFusionLoss(tc.loss), times=[],
+                         loss=[])
     for k, (inputs, targets, _) in enumerate(batches):
-        for prec_name, a in arms.items():
+        for arm, a in arms.items():
+            pooling.AUTOGRAD_INDEX_ADD = arm != "landed"
             t0 = time.perf_counter()
             for g in a["opt"].param_groups:
                 g["lr"] = tc.lr * lr_factor(tc.schedule, k, steps, tc.warmup_steps)
@@ -76,30 +82,32 @@ def run_preset(name: str, dataroot: str, samples: int, steps: int, batch: int, c
             a["opt"].step()
             a["times"].append(time.perf_counter() - t0)
             a["loss"].append(float(total.detach()))
-        log(f"{name} step {k + 1}/{steps}: fp32 {arms['fp32']['times'][-1]:.2f} s loss {arms['fp32']['loss'][-1]:.3f}"
-            f" | bf16 {arms['bf16']['times'][-1]:.2f} s loss {arms['bf16']['loss'][-1]:.3f}")
+        log(f"{name} step {k + 1}/{steps}: " + " | ".join(
+            f"{arm} {a['times'][-1]:.2f} s loss {a['loss'][-1]:.3f}" for arm, a in arms.items()))
+    pooling.AUTOGRAD_INDEX_ADD = True
     skip = 2  # warm-up steps left out of the medians
     med = {p: float(np.median(a["times"][skip:])) for p, a in arms.items()}
     data = float(np.median(data_s))
-    lf, lb = np.array(arms["fp32"]["loss"]), np.array(arms["bf16"]["loss"])
+    losses = {p: np.array(a["loss"]) for p, a in arms.items()}
     w = 5
     smooth = lambda x: np.convolve(x, np.ones(w) / w, mode="valid")  # noqa: E731
+    ref = smooth(losses["landed"])
     return {
         "preset": name, "image_size": list(cfg.image_size), "image_crop": list(cfg.image_crop),
         "batch_size": batch, "steps": steps, "samples": len(tokens),
         "data_s_median": data, "network_s_median": med,
         "whole_step_s": {p: data + m for p, m in med.items()},
-        "network_speedup": med["fp32"] / med["bf16"],
-        "whole_step_speedup": (data + med["fp32"]) / (data + med["bf16"]),
-        "loss_fp32": lf.tolist(), "loss_bf16": lb.tolist(),
-        "loss_first_last_fp32": [float(lf[:w].mean()), float(lf[-w:].mean())],
-        "loss_first_last_bf16": [float(lb[:w].mean()), float(lb[-w:].mean())],
-        "loss_max_rel_diff_smoothed": float(np.max(np.abs(smooth(lb) - smooth(lf)) / np.abs(smooth(lf)))),
+        "network_speedup_vs_landed": {p: med["landed"] / m for p, m in med.items()},
+        "whole_step_speedup_vs_landed": {p: (data + med["landed"]) / (data + m) for p, m in med.items()},
+        "loss": {p: v.tolist() for p, v in losses.items()},
+        "loss_first_last": {p: [float(v[:w].mean()), float(v[-w:].mean())] for p, v in losses.items()},
+        "loss_max_rel_diff_vs_landed_smoothed": {p: float(np.max(np.abs(smooth(v) - ref) / np.abs(ref)))
+                                                 for p, v in losses.items()},
     }
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").split("\n")[0])
     ap.add_argument("--dataroot", required=True)
     ap.add_argument("--presets", nargs="+", default=["small", "long"])
     ap.add_argument("--samples", type=int, default=40)
@@ -122,15 +130,15 @@ def main(argv=None) -> int:
     res["load_after"] = _load()
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(res, indent=1))
-    print("| preset | data s | network fp32 s | network bf16 s | network x | whole step fp32 s | bf16 s | whole x |"
-          " loss fp32 first->last | bf16 first->last |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---|---|")
+    print("| preset | arm | network s/step | x vs landed | whole step s | x vs landed | loss first -> last 5 |")
+    print("|---|---|---:|---:|---:|---:|---|")
     for name, r in res["presets"].items():
-        n, wst = r["network_s_median"], r["whole_step_s"]
-        a, b = r["loss_first_last_fp32"], r["loss_first_last_bf16"]
-        print(f"| {name} | {r['data_s_median']:.2f} | {n['fp32']:.2f} | {n['bf16']:.2f} | x{r['network_speedup']:.2f} |"
-              f" {wst['fp32']:.2f} | {wst['bf16']:.2f} | x{r['whole_step_speedup']:.2f} | {a[0]:.3f} -> {a[1]:.3f} |"
-              f" {b[0]:.3f} -> {b[1]:.3f} |")
+        for arm in ("landed", "fp32", "bf16"):
+            a = r["loss_first_last"][arm]
+            print(f"| {name} | {arm} | {r['network_s_median'][arm]:.2f} | x{r['network_speedup_vs_landed'][arm]:.2f} |"
+                  f" {r['whole_step_s'][arm]:.2f} | x{r['whole_step_speedup_vs_landed'][arm]:.2f} |"
+                  f" {a[0]:.3f} -> {a[1]:.3f} |")
+        print(f"(data {r['data_s_median']:.2f} s a batch, in the step's own process)")
     print(f"load average {res['load_before'][0]:.1f} -> {res['load_after'][0]:.1f}; JSON: {args.json}")
     return 0
 

@@ -17,9 +17,32 @@ from .backbones import ASPP, ResNet, conv_bn_relu
 from .pooling import lift_splat
 
 
+class MLPView(nn.Module):
+    """HDMapNet's view transformer (no depth, no calibration in the graph): the context
+    map pooled to a small front view (h_v, w_v), each channel's front view mapped to a
+    coarse BEV (H/4, W/4) by a shared two-layer MLP over positions, then upsampled to
+    the BEV grid. For one fixed front camera the MLP learns the rig's geometry itself."""
+
+    def __init__(self, view_size: tuple[int, int], bev_shape: tuple[int, int]):
+        super().__init__()
+        self.view_size = (int(view_size[0]), int(view_size[1]))
+        H, W = bev_shape
+        self.coarse = (-(-H // 4), -(-W // 4))
+        n_in, n_out = self.view_size[0] * self.view_size[1], self.coarse[0] * self.coarse[1]
+        self.mlp = nn.Sequential(nn.Linear(n_in, n_out), nn.ReLU(inplace=True), nn.Linear(n_out, n_out))
+        self.size = (H, W)
+
+    def forward(self, ctx: Tensor) -> Tensor:
+        B, C = ctx.shape[:2]
+        v = F.adaptive_avg_pool2d(ctx, self.view_size).flatten(2)  # (B, C, h_v * w_v)
+        bev = self.mlp(v).reshape(B, C, *self.coarse)
+        return F.interpolate(bev, size=self.size, mode="bilinear", align_corners=False)
+
+
 class CameraBranch(nn.Module):
     """image (B, 3, h, w) normalised, sparse depth (B, 1, h, w) metres ->
-    (camera BEV (B, C_F, H, W), depth logits (B, D + 1, h_f, w_f), image tokens or None).
+    (camera BEV (B, C_F, H, W), depth logits (B, D + 1, h_f, w_f) or None with the MLP
+    view, image tokens or None).
 
     Context F comes from the trunk stage at ``feature_stride`` (1x1 conv to C_F); the
     depth head (ASPP or a 3x3 conv on the last stage, upsampled and joined with that
@@ -39,8 +62,12 @@ class CameraBranch(nn.Module):
         c_feat, c_deep = self.trunk.channels[self.feature_stage], self.trunk.channels[-1]
         self.context = nn.Conv2d(c_feat, cfg.context_channels, 1)
         a = cfg.aspp_channels
-        self.depth_deep = ASPP(c_deep, a) if cfg.depth_head == "aspp" else conv_bn_relu(c_deep, a, 3)
-        self.depth_out = nn.Sequential(conv_bn_relu(a + c_feat, a, 3), nn.Conv2d(a, cfg.depth_classes, 1))
+        self.view = MLPView(cfg.mlp_view_size, cfg.bev_shape) if cfg.camera_view == "mlp" else None
+        if self.view is not None:  # the deepest stage joins the context (no depth head uses it)
+            self.deep_context = nn.Conv2d(c_deep, cfg.context_channels, 1)
+        else:
+            self.depth_deep = ASPP(c_deep, a) if cfg.depth_head == "aspp" else conv_bn_relu(c_deep, a, 3)
+            self.depth_out = nn.Sequential(conv_bn_relu(a + c_feat, a, 3), nn.Conv2d(a, cfg.depth_classes, 1))
         # image tokens from the last trunk stage at the token stride (the last stage by default)
         ts = min(cfg.token_stride, cfg.trunk_stride)
         if ts not in self.trunk.strides:
@@ -59,11 +86,14 @@ class CameraBranch(nn.Module):
         feats = self.trunk(x)
         f, deep = feats[self.feature_stage], feats[-1]
         ctx = self.context(f)
+        tokens = self.tokens(feats[self.token_stage]) if self.tokens is not None else None
+        if self.view is not None:  # HDMapNet's MLP view transformer: no depth distribution
+            deep_ctx = F.interpolate(self.deep_context(deep), size=ctx.shape[-2:], mode="bilinear", align_corners=False)
+            return self.view(ctx + deep_ctx), None, tokens
         d = self.depth_deep(deep)
         if d.shape[-2:] != f.shape[-2:]:
             d = F.interpolate(d, size=f.shape[-2:], mode="bilinear", align_corners=False)
         depth_logits = self.depth_out(torch.cat([d, f], dim=1))
         prob = depth_logits.softmax(dim=1)[:, : self.D]
         bev = lift_splat(prob, ctx, depth_index, feature_index, bounds, cell_map, self.H, self.W)
-        tokens = self.tokens(feats[self.token_stage]) if self.tokens is not None else None
         return bev, depth_logits, tokens

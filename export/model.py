@@ -21,6 +21,7 @@ from torch import Tensor, nn
 from superfusion.runtime.config import ModelConfig, preset
 
 from .align import BEVAlign
+from .backbones import conv_bn_relu
 from .camera import CameraBranch
 from .decoder import BEVDecoder
 from .lidar import BEVPrediction, PointPillars
@@ -44,6 +45,8 @@ class SuperFusion(nn.Module):
         H, W = cfg.bev_shape
         self.align = (BEVAlign(cfg.context_channels, cfg.lidar_out_channels, H, W,
                                hidden=cfg.lidar_out_channels) if cfg.bev_alignment else None)
+        # BEVFusion's ConvFuser: a 3x3 conv + BN + ReLU over the concatenated BEVs
+        self.fuser = conv_bn_relu(c_bev, c_bev, 3) if cfg.fuser == "conv" else None
         self.decoder = BEVDecoder(cfg, c_bev)
 
     def forward(self, image: Tensor, sparse_depth: Tensor, point_features: Tensor, pillar_bounds: Tensor,
@@ -54,8 +57,10 @@ class SuperFusion(nn.Module):
         parts = []
         cam = tokens = None
         if self.camera is not None:
-            cam, out["depth"], tokens = self.camera(image, sparse_depth, frustum_depth_index,
-                                                    frustum_feature_index, frustum_bounds, frustum_cell_map)
+            cam, depth, tokens = self.camera(image, sparse_depth, frustum_depth_index, frustum_feature_index,
+                                             frustum_bounds, frustum_cell_map)
+            if depth is not None:
+                out["depth"] = depth
         if self.lidar is not None:
             lid = self.lidar(point_features, pillar_bounds, pillar_cell_map, B)
             if self.prediction is not None:
@@ -67,6 +72,8 @@ class SuperFusion(nn.Module):
             assert cam is not None  # validated: at least one sensor
             parts = [cam]
         fused = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
+        if self.fuser is not None:
+            fused = self.fuser(fused)
         out["semantic"], out["embedding"], out["direction"] = self.decoder(fused)
         return out
 

@@ -32,6 +32,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+#: under autograd, segment sums by float32 ``index_add`` (True) or by the prefix path
+#: (False: what training ran before; ``bench/bench_train.py`` times both)
+AUTOGRAD_INDEX_ADD = True
+
 
 def _exporting() -> bool:
     return bool(torch.compiler.is_exporting() or torch.onnx.is_in_onnx_export())
@@ -41,7 +45,7 @@ def segment_sum(values: Tensor, bounds: Tensor) -> Tensor:
     """Sums (U, C) float64 of the row segments values[bounds[k]:bounds[k+1]] of (M, C) rows.
 
     ``bounds`` (U + 1,) int64 is non-decreasing with bounds[0] = 0 and bounds[-1] = M."""
-    if not _exporting() and torch.is_grad_enabled() and values.requires_grad:
+    if AUTOGRAD_INDEX_ADD and not _exporting() and torch.is_grad_enabled() and values.requires_grad:
         counts = bounds[1:] - bounds[:-1]
         ids = torch.repeat_interleave(torch.arange(len(counts), device=values.device), counts,
                                       output_size=values.shape[0])

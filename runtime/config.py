@@ -17,8 +17,11 @@ Presets:
 
 Variants (baselines and the paper's Table IV ablations), applied with ``with_variant``:
 ``superfusion`` (everything on), ``camera_only`` (LSS), ``lidar_only`` (PointPillars),
-``concat`` (HDMapNet / BEVFusion-style concatenation: no depth prior, no depth
-supervision, no LiDAR prediction, no alignment), ``no_depth_supervision``,
+``concat`` (LSS + PointPillars concatenated: no depth prior, no depth supervision, no
+LiDAR prediction, no alignment), ``hdmapnet_fusion`` (HDMapNet's fusion: its MLP view
+transformer for the camera instead of LSS, concatenated with PointPillars),
+``bevfusion`` (BEVFusion-MIT: LSS without depth supervision, a conv fuser over the
+concatenation), ``no_depth_supervision``,
 ``no_depth_prior``, ``no_lidar_prediction``, ``no_cross_attention``, ``no_bev_alignment``.
 """
 from __future__ import annotations
@@ -44,9 +47,11 @@ POINT_FEATURES = (
 )
 
 VARIANTS = (
-    "superfusion", "camera_only", "lidar_only", "concat", "no_depth_supervision",
+    "superfusion", "camera_only", "lidar_only", "concat", "hdmapnet_fusion", "bevfusion", "no_depth_supervision",
     "no_depth_prior", "no_lidar_prediction", "no_cross_attention", "no_bev_alignment",
 )
+CAMERA_VIEWS = ("lss", "mlp")
+FUSERS = ("concat", "conv")
 
 _BACKBONES = {"resnet18", "resnet34", "resnet50", "resnet101"}
 
@@ -105,6 +110,9 @@ class ModelConfig:
     embedding_dim: int = EMBEDDING_DIM
     direction_bins: int = NUM_DIRECTIONS + 1
     # switches
+    camera_view: str = "lss"  # lss (lift-splat with depth) | mlp (HDMapNet's view transformer, no depth)
+    mlp_view_size: tuple[int, int] = (8, 22)  # (h, w) the front view is pooled to before the MLP
+    fuser: str = "concat"  # concat | conv (BEVFusion's 3x3 conv + BN + ReLU over the concatenation)
     use_camera: bool = True
     use_lidar: bool = True
     depth_prior: bool = True
@@ -162,6 +170,14 @@ class ModelConfig:
         """Raise ``ConfigError`` naming the first inconsistent field."""
         if self.variant not in VARIANTS:
             raise ConfigError(f"variant: expected one of {VARIANTS}, got {self.variant!r}")
+        if self.camera_view not in CAMERA_VIEWS:
+            raise ConfigError(f"camera_view: expected one of {CAMERA_VIEWS}, got {self.camera_view!r}")
+        if self.fuser not in FUSERS:
+            raise ConfigError(f"fuser: expected one of {FUSERS}, got {self.fuser!r}")
+        if self.camera_view == "mlp" and (self.depth_supervision or self.depth_prior or self.bev_alignment
+                                          or self.lidar_prediction):
+            raise ConfigError("camera_view: 'mlp' has no depth and no camera BEV geometry to align; use it "
+                              "without depth_supervision, depth_prior, bev_alignment and lidar_prediction")
         if self.camera_backbone not in _BACKBONES:
             raise ConfigError(f"camera_backbone: expected one of {sorted(_BACKBONES)}, got {self.camera_backbone!r}")
         if self.depth_head not in ("aspp", "conv"):
@@ -205,7 +221,7 @@ class ModelConfig:
         if variant not in VARIANTS:
             raise ConfigError(f"variant: expected one of {VARIANTS}, got {variant!r}")
         on = dict(use_camera=True, use_lidar=True, depth_prior=True, depth_supervision=True,
-                  lidar_prediction=True, cross_attention=True, bev_alignment=True)
+                  lidar_prediction=True, cross_attention=True, bev_alignment=True, camera_view="lss", fuser="concat")
         off = {
             "superfusion": {},
             "camera_only": dict(use_lidar=False, depth_prior=False, depth_supervision=False,
@@ -214,6 +230,10 @@ class ModelConfig:
                                lidar_prediction=False, bev_alignment=False, cross_attention=False),
             "concat": dict(depth_prior=False, depth_supervision=False, lidar_prediction=False,
                            bev_alignment=False, cross_attention=False),
+            "hdmapnet_fusion": dict(camera_view="mlp", depth_prior=False, depth_supervision=False,
+                                    lidar_prediction=False, bev_alignment=False, cross_attention=False),
+            "bevfusion": dict(fuser="conv", depth_prior=False, depth_supervision=False, lidar_prediction=False,
+                              bev_alignment=False, cross_attention=False),
             "no_depth_supervision": dict(depth_supervision=False),
             "no_depth_prior": dict(depth_prior=False),
             "no_lidar_prediction": dict(lidar_prediction=False, cross_attention=False),

@@ -28,7 +28,7 @@ def _check_shapes(cfg, out, B):
     assert out["semantic"].shape == (B, 4, H, W)
     assert out["embedding"].shape == (B, 16, H, W)
     assert out["direction"].shape == (B, 37, H, W)
-    if cfg.use_camera:
+    if cfg.use_camera and cfg.camera_view == "lss":
         assert out["depth"].shape == (B, 89, *cfg.feature_size)
     else:
         assert "depth" not in out
@@ -47,6 +47,21 @@ def test_presets_round_trip_through_json(name):
 def test_paper_preset_sizes():
     cfg = preset("paper")
     assert cfg.bev_shape == (200, 600) and cfg.image_size == (704, 256) and cfg.feature_size == (64, 176)
+
+
+def test_fusion_baselines_are_the_papers_comparisons():
+    h = preset("tiny", "hdmapnet_fusion")
+    assert h.camera_view == "mlp" and h.fuser == "concat" and h.use_lidar and not h.depth_supervision
+    b = preset("tiny", "bevfusion")
+    assert b.camera_view == "lss" and b.fuser == "conv" and not b.depth_supervision and not b.bev_alignment
+    s = preset("tiny")
+    assert s.camera_view == "lss" and s.fuser == "concat"
+    m = build_model(h)
+    assert m.camera.view is not None and not hasattr(m.camera, "depth_out")
+    with pytest.raises(ConfigError, match="camera_view"):
+        preset("tiny", camera_view="mlp")  # superfusion's depth supervision needs LSS
+    with pytest.raises(ConfigError, match="fuser"):
+        preset("tiny", fuser="attention")
 
 
 def test_long_preset_sees_the_far_road_in_rows_and_tokens():
@@ -105,8 +120,11 @@ def _modules_that_must_learn(model: SuperFusion):
     mods = {"decoder.semantic": model.decoder.semantic, "decoder.embedding": model.decoder.embedding,
             "decoder.direction": model.decoder.direction, "decoder.trunk": model.decoder.layer1}
     if model.camera is not None:
-        mods.update({"camera.trunk": model.camera.trunk, "camera.context": model.camera.context,
-                     "camera.depth": model.camera.depth_out})
+        mods.update({"camera.trunk": model.camera.trunk, "camera.context": model.camera.context})
+        if model.camera.view is not None:
+            mods["camera.mlp_view"] = model.camera.view
+        else:
+            mods["camera.depth"] = model.camera.depth_out
         if model.camera.tokens is not None:
             mods["camera.tokens"] = model.camera.tokens
     if model.lidar is not None:
@@ -117,6 +135,8 @@ def _modules_that_must_learn(model: SuperFusion):
             mods["prediction.attention"] = model.prediction.attention
     if model.align is not None:
         mods["align.flow"] = model.align.flow
+    if model.fuser is not None:
+        mods["fuser"] = model.fuser
     return mods
 
 

@@ -87,3 +87,19 @@ def test_parity_helper_reports_exact_runs(tiny_onnx):
     s = toy_sample(cfg, 7)
     rep = parity(model, path, [network_inputs([(s.image, s.K, s.cam_to_ego, s.points)], cfg)], threads=(2,))
     assert rep["bit_identical"] and max(rep["max_abs_err"].values()) <= 1e-4 and rep["argmax_agreement"] >= 0.999
+
+
+@pytest.mark.parametrize("variant", ["hdmapnet_fusion", "bevfusion"])
+def test_fusion_baselines_export_and_run_exactly(variant, tmp_path):
+    from superfusion.cli.export import toy_feeds
+
+    cfg = preset("tiny", variant)
+    torch.manual_seed(1)
+    model = build_model(cfg).eval()
+    path = tmp_path / f"{variant}.onnx"
+    proto = export_onnx(model, path)
+    feeds, _ = toy_feeds(cfg)
+    rep = parity(model, path, feeds[:2], threads=(1, 2))
+    assert rep["bit_identical"] and max(rep["max_abs_err"].values()) < 1e-4 and rep["argmax_agreement"] == 1.0
+    assert ("depth" in rep["max_abs_err"]) == (cfg.camera_view == "lss")  # HDMapNet's camera has no depth
+    assert not reducing_scatters(proto)
