@@ -45,32 +45,37 @@ def _init(dataroot, version, model, threads, render, out, ablate=None):
                   render=render, out=Path(out), ablate=ablate)
 
 
-def _work(token: str) -> tuple[str, dict]:
+def _work(token: str) -> tuple[str, dict, list[str]]:
     from superfusion.postprocess.formats import submission_results
-
-    reader, pipeline, out = _STATE["reader"], _STATE["pipeline"], _STATE["out"]
+    from superfusion.runtime.errors import DatasetError
     from superfusion.runtime.preprocess import ablate
 
-    frame = ablate(reader.frame(token, sweeps=_STATE["engine"].sweeps), _STATE.get("ablate"))
+    reader, pipeline, out = _STATE["reader"], _STATE["pipeline"], _STATE["out"]
+    frame = ablate(reader.frame(token, sweeps=_STATE["engine"].sweeps, skip_missing_sweeps=True), _STATE.get("ablate"))
     pred = pipeline.predict(frame)
     g = pipeline.grid
     pose = frame.ego_pose
     record = {"token": token, "scene": frame.scene, "ego_pose": None if pose is None else pose.round(6).tolist(),
               "grid": [g.resolution, g.xmin, g.xmax, g.ymin, g.ymax],
               "results": submission_results(pred)}
+    if pred.warnings:
+        record["warnings"] = pred.warnings
     if _STATE["render"]:
         import cv2
 
         from superfusion.service.render import encode_png, render_bev, render_camera
 
-        gt = reader.map_elements(token)
+        try:
+            gt = reader.map_elements(token)
+        except DatasetError:  # no map expansion (e.g. real sensor data without maps): no GT overlay
+            gt = None
         cam = render_camera(frame, pred.elements, width=800)
         bev = render_bev(pred.elements, pipeline.grid, scale=int(cam.shape[0] / 90) or 1, frame=frame, gt=gt)
         h = max(cam.shape[0], bev.shape[0])
         pad = lambda im: cv2.copyMakeBorder(im, 0, h - im.shape[0], 0, 0, cv2.BORDER_CONSTANT)
         write_atomic(out / "render" / f"{token}.png", encode_png(cv2.hconcat([pad(cam), pad(bev)])))
     write_atomic(out / "samples" / f"{token}.json", _dumps(record))
-    return token, pred.timings_ms
+    return token, pred.timings_ms, pred.warnings
 
 
 def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, version: str = "v1.0-mini",
@@ -109,25 +114,33 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
             f"({'an all-black image' if ablate == 'camera' else 'no LiDAR points'})")
     init = (str(dataroot), version, str(model), threads, render, str(out), ablate)
     timings: list[dict] = []
+    warned: dict[str, int] = {}
     t0 = time.perf_counter()
     if todo:
         if workers <= 1:
             _init(*init)
             results = map(_work, todo)
-            for _, tm in tqdm(results, total=len(todo), unit="frame", file=sys.stderr, disable=not progress):
+            for _, tm, warns in tqdm(results, total=len(todo), unit="frame", file=sys.stderr, disable=not progress):
                 timings.append(tm)
+                for w in warns:
+                    warned[w] = warned.get(w, 0) + 1
         else:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
 
             with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init,
                                      initargs=init) as ex:
-                for _, tm in tqdm(ex.map(_work, todo, chunksize=2), total=len(todo), unit="frame", file=sys.stderr,
-                                  disable=not progress):
+                for _, tm, warns in tqdm(ex.map(_work, todo, chunksize=2), total=len(todo), unit="frame",
+                                         file=sys.stderr, disable=not progress):
                     timings.append(tm)
+                    for w in warns:
+                        warned[w] = warned.get(w, 0) + 1
     wall = time.perf_counter() - t0
+    for w, n in sorted(warned.items()):
+        log(f"predict: warning on {n} of {len(todo)} frames: {w}")
     by_scene = write_outputs(out, tokens, str(dataroot), version, str(model), ablate)
-    summary: dict = {"samples": len(tokens), "done_before": len(tokens) - len(todo), "scenes": sorted(by_scene)}
+    summary: dict = {"samples": len(tokens), "done_before": len(tokens) - len(todo), "scenes": sorted(by_scene),
+                     "warnings": warned}
     if stitch:
         summary["stitch_scores"] = write_stitched(out, by_scene, reader, stitch_resolution, stitch_min_share, log)
     if timings:

@@ -81,6 +81,13 @@ def load_pcd_bin(path: str | Path, columns: int = 5) -> np.ndarray:
     return raw.reshape(-1, columns)
 
 
+def sweeps_in(points: np.ndarray) -> int:
+    """How many EARLIER sweeps (besides the key frame) points (N, 5) hold, by their dt."""
+    if len(points) == 0:
+        return 0
+    return max(0, int(len(np.unique(np.asarray(points)[:, 4]))) - 1)
+
+
 def load_image(path: str | Path) -> np.ndarray:
     """An image file as RGB uint8 (H, W, 3)."""
     p = Path(path)
@@ -238,17 +245,24 @@ class NuScenesReader:
             out.append(self.get("sample_data", out[-1]["prev"]))
         return out
 
-    def points(self, sample_token: str, sweeps: int = 0, min_distance: float = 1.0) -> np.ndarray:
+    def points(self, sample_token: str, sweeps: int = 0, min_distance: float = 1.0,
+               skip_missing: bool = False) -> np.ndarray:
         """LiDAR points (N, 5) float32 [x, y, z, intensity, dt] in the KEY frame's ego frame.
 
         Points with |x| and |y| both under ``min_distance`` metres in their own sensor frame
-        (returns from the car itself) are dropped, as the devkit does (its default 1 m)."""
+        (returns from the car itself, and the no-return firings real files store at the
+        origin) are dropped, as the devkit does (its default 1 m). With ``skip_missing``
+        an earlier sweep whose file is absent is left out (the key frame's never is);
+        ``sweeps_found`` says how many were used."""
         records = self.lidar_sweeps(sample_token, sweeps)
         key = records[0]
         global_to_key = invert_transform(self.ego_pose(key))
         chunks = []
-        for sd in records:
-            raw = load_pcd_bin(self.path(sd))
+        for k, sd in enumerate(records):
+            path = self.path(sd)
+            if k > 0 and skip_missing and not path.is_file():
+                continue
+            raw = load_pcd_bin(path)
             if min_distance > 0:
                 raw = raw[~((np.abs(raw[:, 0]) < min_distance) & (np.abs(raw[:, 1]) < min_distance))]
             T = global_to_key @ self.ego_pose(sd) @ self.sensor_to_ego(sd)
@@ -271,18 +285,23 @@ class NuScenesReader:
         size = (int(cam.get("width") or 0), int(cam.get("height") or 0))
         return Calibration(K, cam_to_ego, self.sensor_to_ego(lidar), size)
 
-    def frame(self, sample_token: str, sweeps: int = 0, min_distance: float = 1.0) -> Frame:
+    def frame(self, sample_token: str, sweeps: int = 0, min_distance: float = 1.0,
+              skip_missing_sweeps: bool = False) -> Frame:
         """One sample as a ``Frame`` (see the module docstring for frames and units);
-        ``sweeps`` earlier LiDAR sweeps are added, ``min_distance``: see ``points``."""
+        ``sweeps`` earlier LiDAR sweeps are added, ``min_distance`` and
+        ``skip_missing_sweeps``: see ``points``. The frame's ``sweeps`` holds how many
+        earlier sweeps its points really contain."""
         sample = self.get("sample", sample_token)
         cam = self.key_sample_data(sample_token, CAMERA)
         image = load_image(self.path(cam))
         calib = self.calibration(sample_token)
         calib.image_size = (image.shape[1], image.shape[0])
         lidar = self.key_sample_data(sample_token, LIDAR)
+        points = self.points(sample_token, sweeps, min_distance, skip_missing=skip_missing_sweeps)
         return Frame(
             image=image,
-            points=self.points(sample_token, sweeps, min_distance),
+            points=points,
+            sweeps=sweeps_in(points),
             calibration=calib,
             points_frame="ego",
             ego_pose=self.ego_pose(lidar),

@@ -108,6 +108,7 @@ def to_rest(pred: MapPrediction, model_sha256: str = "", png: bytes | None = Non
         elements.append(item)
     return {"token": pred.token, "model_sha256": model_sha256, "elements": elements,
             "timings_ms": {k: round(float(v), 3) for k, v in pred.timings_ms.items()},
+            "warnings": list(pred.warnings),
             "rendering_png_b64": base64.b64encode(png).decode() if png is not None else None}
 
 

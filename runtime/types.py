@@ -119,6 +119,7 @@ class Frame:
     token: str = ""
     timestamp: int | None = None
     scene: str | None = None
+    sweeps: int | None = None  # earlier LiDAR sweeps in ``points`` (None: not known)
 
     def validate(self) -> "Frame":
         img = self.image
@@ -165,3 +166,4 @@ class MapPrediction:
     elements: list[MapElement] = field(default_factory=list)
     ego_pose: np.ndarray | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)  # what degraded this prediction (e.g. fewer sweeps)

@@ -177,4 +177,5 @@ def build_frame(image: np.ndarray, points: np.ndarray, meta: dict, sweep_points:
         if len(points) > max_points:
             raise InputError("points", f"at most {max_points} points with sweeps", f"{len(points)}")
     return Frame(image=image, points=np.ascontiguousarray(points, dtype=np.float32), calibration=calib,
-                 points_frame=frame_name, ego_pose=meta["ego_pose"], token=meta["token"]).validate()
+                 points_frame=frame_name, ego_pose=meta["ego_pose"], token=meta["token"],
+                 sweeps=len(meta["sweeps"])).validate()

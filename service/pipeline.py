@@ -23,6 +23,16 @@ class EngineLike(Protocol):
     def infer(self, frame: Frame) -> tuple[dict[str, np.ndarray], dict[str, float]]: ...
 
 
+def frame_warnings(frame: Frame, expected_sweeps: int | None) -> list[str]:
+    """What makes this frame's prediction worse than the model can do: fewer earlier
+    LiDAR sweeps than it was trained with (a sparser point cloud, a sparser depth prior)."""
+    out = []
+    if expected_sweeps is not None and frame.sweeps is not None and frame.sweeps < expected_sweeps:
+        out.append(f"lidar_sweeps: the model was trained with {expected_sweeps} earlier sweep(s) per key frame, "
+                   f"this frame has {frame.sweeps}; expect a sparser LiDAR input and lower accuracy")
+    return out
+
+
 class MapPipeline:
     def __init__(self, engine: EngineLike, **vectorize_params):
         self.engine = engine
@@ -50,4 +60,5 @@ class MapPipeline:
                          token=frame.token, ego_pose=frame.ego_pose, **self.vectorize_params)
         stages = {f"vectorize.{k}": v for k, v in pred.timings_ms.items() if k != "total"}
         pred.timings_ms = {**timings, "vectorize": (time.perf_counter() - t0) * 1000.0, **stages}
+        pred.warnings = frame_warnings(frame, getattr(self.engine, "sweeps", None))
         return pred, outputs

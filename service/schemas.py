@@ -27,6 +27,8 @@ class MapResponse(BaseModel):
     model_sha256: str
     elements: list[ElementOut]
     timings_ms: dict[str, float]
+    warnings: list[str] = Field(default_factory=list, description="what degraded this prediction, e.g. fewer "
+                                                                   "LiDAR sweeps than the model was trained with")
     rendering_png_b64: str | None = None
 
 
