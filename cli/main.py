@@ -16,6 +16,7 @@ COMMANDS = {
     "serve": "run the REST service",
     "demo": "simulate a short drive, map it with the bundled model, score it",
     "benchmark": "the fixed simulated benchmark: build its worlds, train its arms",
+    "realism": "compare a simulated dataset's LiDAR and camera statistics with real data",
 }
 
 

@@ -1,0 +1,301 @@
+"""How close a simulated dataset is to real sensor data: LiDAR, camera and terrain
+statistics of two nuScenes-format dataroots side by side (``superfusion realism``).
+
+Every statistic is computed per key frame (LIDAR_TOP key sweep, CAM_FRONT image) and
+summarised by its median over the frames (spreads: p90 - p10 over the frames). Frames:
+LiDAR counts use the raw file (sensor frame) for what is stored and the ego frame for
+where points land; "ground" is |z| < 0.25 m in the ego frame (origin on the ground).
+Each row of the table gets the ratio sim / real and a verdict: within 0.67-1.5 (0.5-2
+for the sparse far-range counts), JPEG quality within 6, intensities integers. Works on
+partial tables (no sweeps, no map) such as a one-scene extract.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from superfusion.runtime.geometry import transform_points
+
+BANDS_M = ((10.0, 30.0), (30.0, 60.0), (60.0, 90.0))
+RANGE_BINS_M = tuple(range(0, 110, 10))
+
+# IJG's quality-50 luminance quantisation table (ITU-T T.81 Annex K), natural order
+_STD_LUMA = np.array([
+    16, 11, 10, 16, 24, 40, 51, 61, 12, 12, 14, 19, 26, 58, 60, 55, 14, 13, 16, 24, 40, 57, 69, 56,
+    14, 17, 22, 29, 51, 87, 80, 62, 18, 22, 37, 56, 68, 109, 103, 77, 24, 35, 55, 64, 81, 104, 113, 92,
+    49, 64, 78, 87, 103, 121, 120, 101, 72, 92, 95, 98, 112, 100, 103, 99], np.float64)
+_ZIGZAG = np.array([
+    0, 1, 8, 16, 9, 2, 3, 10, 17, 24, 32, 25, 18, 11, 4, 5, 12, 19, 26, 33, 40, 48, 41, 34, 27, 20, 13, 6, 7, 14,
+    21, 28, 35, 42, 49, 56, 57, 50, 43, 36, 29, 22, 15, 23, 30, 37, 44, 51, 58, 59, 52, 45, 38, 31, 39, 46, 53, 60,
+    61, 54, 47, 55, 62, 63])
+
+
+@dataclass(frozen=True)
+class Row:
+    """One statistic of the table: its key, what people read, and how it is judged."""
+
+    key: str
+    label: str
+    kind: str = "ratio"  # ratio (0.67-1.5) | sparse (0.5-2) | jpeg (within 6) | flag (sim must be true) | info
+
+
+ROWS = (
+    Row("lidar_stored", "LiDAR points stored per file", "info"),
+    Row("lidar_valid", "valid LiDAR points (outside the 1 m box)"),
+    Row("lidar_far_60_90", "points at x 60-90 m, |y| < 15 m, any height", "sparse"),
+    Row("ground_30_50", "ground points (|z| < 0.25 m) at x 30-50 m", "sparse"),
+    Row("ground_50_90", "ground points (|z| < 0.25 m) at x 50-90 m", "sparse"),
+    Row("pitch_spread_deg", "spread (p90-p10) of the near-ground pitch across frames (deg)"),
+    Row("roll_spread_deg", "spread (p90-p10) of the near-ground roll across frames (deg)"),
+    Row("intensity_p50", "intensity median"),
+    Row("intensity_p99", "intensity p99"),
+    Row("intensity_max", "intensity max"),
+    Row("intensity_integer", "intensities are integers 0-255", "flag"),
+    Row("jpeg_quality", "CAM_FRONT JPEG quality (IJG estimate)", "jpeg"),
+    Row("saturation", "mean HSV saturation (0-255)"),
+    Row("noise_sigma", "noise sigma (Immerkaer, grey levels)"),
+    Row("luminance_mean", "luminance mean"),
+    Row("luminance_std", "luminance std"),
+    Row("gradient_energy", "gradient energy (mean |Sobel| of luminance)"),
+    Row("marking_contrast_10_30", "marking contrast on the road 10-30 m (p98 - p50 luminance)"),
+    Row("marking_contrast_30_60", "marking contrast on the road 30-60 m"),
+    Row("marking_contrast_60_90", "marking contrast on the road 60-90 m"),
+)
+
+
+def jpeg_quality(data: bytes) -> float:
+    """IJG quality (1-100) whose luminance table best matches the first DQT of a JPEG
+    file; NaN when the file holds none (e.g. a PNG)."""
+    i = data.find(b"\xff\xdb")
+    if i < 0 or len(data) < i + 5 + 64:
+        return float("nan")
+    pq_tq = data[i + 4]
+    if pq_tq >> 4:  # 16-bit tables: not produced by common encoders
+        return float("nan")
+    table_zz = np.frombuffer(data[i + 5:i + 5 + 64], np.uint8).astype(np.float64)
+    std_zz = _STD_LUMA[_ZIGZAG]
+    best, err = 50, math.inf
+    for q in range(1, 101):
+        s = 5000.0 / q if q < 50 else 200.0 - 2.0 * q
+        t = np.clip(np.floor((std_zz * s + 50.0) / 100.0), 1, 255)
+        e = float(np.abs(t - table_zz).sum())
+        if e < err:
+            best, err = q, e
+    return float(best)
+
+
+def noise_sigma(grey: np.ndarray) -> float:
+    """Immerkaer's fast noise estimate (grey levels) of a grey image."""
+    g = grey.astype(np.float64)
+    k = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float64)
+    conv = cv2.filter2D(g, -1, k)[1:-1, 1:-1]
+    H, W = g.shape
+    return float(np.sqrt(np.pi / 2) * np.abs(conv).sum() / (6.0 * (W - 2) * (H - 2)))
+
+
+def ground_plane(points_ego: np.ndarray) -> tuple[float, float]:
+    """(pitch, roll) in degrees of the plane z = a + b x + c y fitted to the near ground
+    (x 5-25 m, |y| < 10 m, |z| < 0.5 m); NaN with too few points."""
+    p = points_ego
+    m = (p[:, 0] > 5) & (p[:, 0] < 25) & (np.abs(p[:, 1]) < 10) & (np.abs(p[:, 2]) < 0.5)
+    if m.sum() < 50:
+        return float("nan"), float("nan")
+    A = np.c_[np.ones(int(m.sum())), p[m, 0], p[m, 1]]
+    coef, *_ = np.linalg.lstsq(A, p[m, 2], rcond=None)
+    return float(np.degrees(np.arctan(coef[1]))), float(np.degrees(np.arctan(coef[2])))
+
+
+def road_rows(K: np.ndarray, cam_to_ego: np.ndarray, size: tuple[int, int], lo: float, hi: float,
+              half_width: float = 6.0) -> np.ndarray | None:
+    """A mask (H, W) of the image pixels that see flat ground lo..hi m ahead within
+    ``half_width`` m of the car's axis (None when the band is not in view)."""
+    W, H = size
+    xs = np.linspace(lo, hi, 24)
+    ys = np.linspace(-half_width, half_width, 13)
+    g = np.array([[x, y, 0.0] for x in xs for y in ys])
+    cam = transform_points(np.linalg.inv(cam_to_ego), g)
+    ok = cam[:, 2] > 0.5
+    if ok.sum() < 4:
+        return None
+    uv = cam[ok] @ np.asarray(K, np.float64).T
+    uv = uv[:, :2] / uv[:, 2:3]
+    hull = cv2.convexHull(np.round(uv).astype(np.int32))
+    mask = np.zeros((H, W), np.uint8)
+    cv2.fillConvexPoly(mask, hull, 1)
+    return mask.astype(bool) if mask.any() else None
+
+
+def frame_stats(reader, token: str) -> dict:
+    """Every per-frame statistic of one sample (see the module docstring)."""
+    from superfusion.datasets.nuscenes import load_pcd_bin
+
+    out: dict = {}
+    lidar = reader.key_sample_data(token, "LIDAR_TOP")
+    raw = load_pcd_bin(reader.path(lidar))
+    out["lidar_stored"] = len(raw)
+    valid = ~((np.abs(raw[:, 0]) < 1.0) & (np.abs(raw[:, 1]) < 1.0))
+    v = raw[valid]
+    out["lidar_valid"] = int(valid.sum())
+    ego = transform_points(reader.sensor_to_ego(lidar), v[:, :3].astype(np.float64))
+    x, y, z = ego[:, 0], ego[:, 1], ego[:, 2]
+    out["lidar_far_60_90"] = int(((x >= 60) & (x < 90) & (np.abs(y) < 15)).sum())
+    ground = np.abs(z) < 0.25
+    out["ground_30_50"] = int((ground & (x >= 30) & (x < 50) & (np.abs(y) < 15)).sum())
+    out["ground_50_90"] = int((ground & (x >= 50) & (x < 90) & (np.abs(y) < 15)).sum())
+    out["pitch_deg"], out["roll_deg"] = ground_plane(ego)
+    inten = v[:, 3]
+    out["intensity_p50"] = float(np.percentile(inten, 50)) if len(inten) else float("nan")
+    out["intensity_p99"] = float(np.percentile(inten, 99)) if len(inten) else float("nan")
+    out["intensity_max"] = float(inten.max()) if len(inten) else float("nan")
+    out["intensity_integer"] = bool(len(inten) and np.all(inten == np.round(inten)) and inten.min() >= 0
+                                    and inten.max() <= 255)
+    r = np.hypot(x, y)
+    out["range_hist"] = np.histogram(r, bins=RANGE_BINS_M)[0].tolist()
+    rings = raw[:, 4].astype(np.int64) if raw.shape[1] > 4 else np.zeros(len(raw), np.int64)
+    out["ring_counts"] = np.bincount(np.clip(rings, 0, 63)[valid], minlength=32)[:32].tolist()
+    out["intensity_hist"] = np.histogram(np.clip(inten, 0, 255), bins=32, range=(0, 256))[0].tolist()
+    # camera
+    cam = reader.key_sample_data(token, "CAM_FRONT")
+    data = reader.path(cam).read_bytes()
+    out["jpeg_quality"] = jpeg_quality(data)
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
+    grey = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+    out["saturation"] = float(hsv[..., 1].mean())
+    out["noise_sigma"] = noise_sigma(grey)
+    out["luminance_mean"] = float(grey.mean())
+    out["luminance_std"] = float(grey.std())
+    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0)
+    gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1)
+    out["gradient_energy"] = float(np.mean(np.abs(gx) + np.abs(gy)))
+    calib = reader.calibration(token)
+    size = (bgr.shape[1], bgr.shape[0])
+    for lo, hi in BANDS_M:
+        m = road_rows(calib.intrinsics, calib.cam_to_ego, size, lo, hi)
+        key = f"marking_contrast_{lo:g}_{hi:g}"
+        out[key] = float(np.percentile(grey[m], 98) - np.percentile(grey[m], 50)) if m is not None else float("nan")
+    return out
+
+
+def dataset_stats(dataroot, version: str = "v1.0-mini", max_frames: int = 40, progress: bool = False) -> dict:
+    """Per-frame statistics of up to ``max_frames`` key frames spread over the dataroot,
+    and their summary: medians, pitch / roll spreads, mean histograms."""
+    from tqdm import tqdm
+
+    from superfusion.datasets.nuscenes import NuScenesReader
+
+    reader = NuScenesReader(dataroot, version)
+    tokens = reader.sample_tokens()
+    step = max(1, len(tokens) // max(1, max_frames))
+    tokens = tokens[::step][:max_frames]
+    frames = [frame_stats(reader, t) for t in tqdm(tokens, desc=f"realism {Path(dataroot).name}",
+                                                      disable=not progress)]
+    summary: dict = {"frames": len(frames), "dataroot": str(dataroot)}
+    scalar = [k for k, val in frames[0].items() if not isinstance(val, list)] if frames else []
+    for k in scalar:
+        vals = np.array([f[k] for f in frames], dtype=np.float64)
+        summary[k] = bool(vals.all()) if isinstance(frames[0][k], bool) else float(np.nanmedian(vals))
+    for k in ("pitch_deg", "roll_deg"):
+        vals = np.array([f[k] for f in frames], np.float64)
+        vals = vals[np.isfinite(vals)]
+        summary[k.replace("_deg", "_spread_deg")] = (float(np.percentile(vals, 90) - np.percentile(vals, 10))
+                                                     if len(vals) > 2 else float("nan"))
+    for k in ("range_hist", "ring_counts", "intensity_hist"):
+        summary[k] = np.median(np.array([f[k] for f in frames], np.float64), axis=0).tolist() if frames else []
+    return summary
+
+
+def verdict(row: Row, real, sim) -> tuple[float, str]:
+    """(ratio sim / real, verdict text) of one row."""
+    if row.kind == "flag":
+        return float("nan"), "ok" if bool(sim) == bool(real) else ("ok" if sim else "FAIL")
+    try:
+        real_f, sim_f = float(real), float(sim)
+    except (TypeError, ValueError):
+        return float("nan"), "n/a"
+    if not (math.isfinite(real_f) and math.isfinite(sim_f)):
+        return float("nan"), "n/a"
+    ratio = sim_f / real_f if real_f else float("inf") if sim_f else 1.0
+    if row.kind == "info":
+        return ratio, "-"
+    if row.kind == "jpeg":
+        return ratio, "ok" if abs(sim_f - real_f) <= 6 else "FAIL"
+    lo, hi = (0.5, 2.0) if row.kind == "sparse" else (0.67, 1.5)
+    return ratio, "ok" if lo <= ratio <= hi else "FAIL"
+
+
+def compare(real: dict, sim: dict) -> list[dict]:
+    """The table rows: {key, label, real, sim, ratio, verdict}."""
+    out = []
+    for row in ROWS:
+        r, s = real.get(row.key), sim.get(row.key)
+        ratio, v = verdict(row, r, s)
+        out.append({"key": row.key, "label": row.label, "real": r, "sim": s, "ratio": ratio, "verdict": v})
+    return out
+
+
+def markdown(rows: list[dict], real_name: str = "real", sim_name: str = "simulated") -> str:
+    def fmt(v):
+        if isinstance(v, bool):
+            return "yes" if v else "no"
+        if v is None or (isinstance(v, float) and not math.isfinite(v)):
+            return "n/a"
+        return f"{v:.3g}" if abs(v) < 100 else f"{v:.0f}"
+
+    lines = [f"| statistic | {real_name} | {sim_name} | sim/real | verdict |", "|---|---:|---:|---:|---|"]
+    for r in rows:
+        lines.append(f"| {r['label']} | {fmt(r['real'])} | {fmt(r['sim'])} | {fmt(r['ratio'])} | {r['verdict']} |")
+    return "\n".join(lines)
+
+
+def bev_picture(reader, token: str, size_px: int = 500, extent_m: float = 100.0) -> np.ndarray:
+    """BGR top view (forward up) of one key sweep's valid points, coloured by height."""
+    from superfusion.datasets.nuscenes import load_pcd_bin
+
+    lidar = reader.key_sample_data(token, "LIDAR_TOP")
+    raw = load_pcd_bin(reader.path(lidar))
+    raw = raw[~((np.abs(raw[:, 0]) < 1.0) & (np.abs(raw[:, 1]) < 1.0))]
+    ego = transform_points(reader.sensor_to_ego(lidar), raw[:, :3].astype(np.float64))
+    img = np.full((size_px, size_px, 3), 18, np.uint8)
+    s = size_px / (2 * extent_m)
+    u = (size_px / 2 - ego[:, 1] * s).astype(np.int64)
+    v = (size_px / 2 - ego[:, 0] * s).astype(np.int64)
+    ok = (u >= 0) & (u < size_px) & (v >= 0) & (v < size_px)
+    z = np.clip((ego[ok, 2] + 1.0) / 4.0, 0, 1)
+    colours = cv2.applyColorMap((z * 255).astype(np.uint8).reshape(-1, 1), cv2.COLORMAP_TURBO).reshape(-1, 3)
+    img[v[ok], u[ok]] = colours
+    for r_m in (30, 60, 90):
+        cv2.circle(img, (size_px // 2, size_px // 2), int(r_m * s), (90, 90, 90), 1, cv2.LINE_AA)
+    return img
+
+
+def pictures(real_root, sim_root, out_dir: Path, version: str = "v1.0-mini") -> dict[str, Path]:
+    """Side-by-side pictures: BEV of a real and a simulated sweep, camera strips."""
+    from superfusion.datasets.nuscenes import NuScenesReader
+    from superfusion.runtime.files import write_atomic
+
+    paths = {}
+    readers = [NuScenesReader(real_root, version), NuScenesReader(sim_root, version)]
+    toks = [r.sample_tokens()[len(r.sample_tokens()) // 2] for r in readers]
+    bev = [bev_picture(r, t) for r, t in zip(readers, toks)]
+    for img, name in zip(bev, ("real", "simulated")):
+        cv2.putText(img, name, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (235, 235, 235), 2, cv2.LINE_AA)
+    ok, buf = cv2.imencode(".png", np.hstack(bev))
+    paths["bev"] = write_atomic(out_dir / "realism_bev.png", buf.tobytes(), fsync=False)
+    strips = []
+    for r in readers:
+        tt = r.sample_tokens()
+        row = []
+        for t in tt[:: max(1, len(tt) // 3)][:3]:
+            im = cv2.imread(str(r.path(r.key_sample_data(t, "CAM_FRONT"))))
+            row.append(cv2.resize(im, (480, 270), interpolation=cv2.INTER_AREA))
+        while len(row) < 3:
+            row.append(np.zeros((270, 480, 3), np.uint8))
+        strips.append(np.hstack(row))
+    ok, buf = cv2.imencode(".jpg", np.vstack(strips), [cv2.IMWRITE_JPEG_QUALITY, 88])
+    paths["camera"] = write_atomic(out_dir / "realism_camera.jpg", buf.tobytes(), fsync=False)
+    return paths

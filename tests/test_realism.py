@@ -1,0 +1,53 @@
+"""`superfusion realism`: the statistics mean what they say, and the report runs."""
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from superfusion.cli.main import main
+from superfusion.evaluation.realism import ROWS, Row, compare, ground_plane, jpeg_quality, noise_sigma, verdict
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "real-nuscenes"
+
+
+@pytest.mark.parametrize("q", [60, 80, 90, 95])
+def test_jpeg_quality_is_read_from_the_quantisation_table(q):
+    img = np.random.default_rng(0).integers(0, 255, (64, 96, 3), np.uint8)
+    data = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, q])[1].tobytes()
+    assert jpeg_quality(data) == q
+    assert np.isnan(jpeg_quality(cv2.imencode(".png", img)[1].tobytes()))
+
+
+def test_noise_and_ground_plane_estimates():
+    rng = np.random.default_rng(1)
+    flat = np.full((200, 300), 120.0)
+    for sigma in (0.5, 3.0):
+        assert noise_sigma(flat + rng.normal(0, sigma, flat.shape)) == pytest.approx(sigma, rel=0.15)
+    x, y = rng.uniform(5, 25, 2000), rng.uniform(-10, 10, 2000)
+    z = np.tan(np.radians(1.0)) * x - np.tan(np.radians(0.5)) * y + rng.normal(0, 0.01, 2000)
+    pitch, roll = ground_plane(np.c_[x, y, z])
+    assert pitch == pytest.approx(1.0, abs=0.05) and roll == pytest.approx(-0.5, abs=0.05)
+
+
+def test_verdicts_follow_the_bands():
+    assert verdict(Row("a", "a"), 100, 140)[1] == "ok" and verdict(Row("a", "a"), 100, 160)[1] == "FAIL"
+    assert verdict(Row("a", "a", "sparse"), 10, 19)[1] == "ok" and verdict(Row("a", "a", "sparse"), 10, 21)[1] == "FAIL"
+    assert verdict(Row("q", "q", "jpeg"), 80, 86)[1] == "ok" and verdict(Row("q", "q", "jpeg"), 80, 90)[1] == "FAIL"
+    assert verdict(Row("i", "i", "flag"), True, False)[1] == "FAIL"
+    rows = compare({r.key: 1.0 for r in ROWS}, {r.key: 1.0 for r in ROWS})
+    assert len(rows) == len(ROWS) and all(r["verdict"] in ("ok", "-") for r in rows)
+
+
+def test_report_runs_on_two_dataroots_and_writes_table_and_pictures(sim_small, tmp_path, capsys):
+    real = REAL if (REAL / "v1.0-mini" / "sample.json").is_file() else sim_small
+    assert main(["realism", "--real", str(real), "--sim", str(sim_small), "--frames", "3",
+                 "--out", str(tmp_path)]) == 0
+    text = capsys.readouterr().out
+    assert "| statistic |" in text and "rows within their bands" in text
+    res = json.loads((tmp_path / "realism.json").read_text())
+    assert res["real"]["frames"] == 3 and len(res["rows"]) == len(ROWS)
+    assert len(res["sim"]["ring_counts"]) == 32 and len(res["sim"]["range_hist"]) == 10
+    for name in ("realism.md", "realism_bev.png", "realism_camera.jpg"):
+        assert (tmp_path / name).stat().st_size > 1000
