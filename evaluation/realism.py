@@ -163,6 +163,10 @@ def frame_stats(reader, token: str) -> dict:
     data = reader.path(cam).read_bytes()
     out["jpeg_quality"] = jpeg_quality(data)
     bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        from superfusion.runtime.errors import DatasetError
+
+        raise DatasetError(f"camera image {reader.path(cam)} could not be decoded")
     hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
     grey = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
     out["saturation"] = float(hsv[..., 1].mean())
@@ -292,7 +296,8 @@ def pictures(real_root, sim_root, out_dir: Path, version: str = "v1.0-mini") -> 
         row = []
         for t in tt[:: max(1, len(tt) // 3)][:3]:
             im = cv2.imread(str(r.path(r.key_sample_data(t, "CAM_FRONT"))))
-            row.append(cv2.resize(im, (480, 270), interpolation=cv2.INTER_AREA))
+            if im is not None:
+                row.append(cv2.resize(im, (480, 270), interpolation=cv2.INTER_AREA))
         while len(row) < 3:
             row.append(np.zeros((270, 480, 3), np.uint8))
         strips.append(np.hstack(row))
