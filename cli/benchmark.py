@@ -76,7 +76,7 @@ def build(d: dict, root: str | Path, worlds: list[str] | None = None, workers: i
         kw = _simulate_kwargs(w.get("args", []))
         log(f"{name}: simulating {w['scenes']} scenes x {w['samples']} key frames, seed {w['seed']} {kw} -> {out}")
         simulate(out, n_scenes=int(w["scenes"]), n_samples=int(w["samples"]), seed=int(w["seed"]), workers=workers,
-                 **kw)
+                 physics=int(w.get("physics", 1)), **kw)
         write_atomic(stamp, json.dumps(want, indent=1))
         done.append(name)
     return done

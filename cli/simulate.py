@@ -21,6 +21,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="render scenes in this many processes (same output as 1)")
     parser.add_argument("--preview", action="store_true", help="write preview pictures to DATAROOT/preview")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--physics", type=int, default=None,
+                        help="sensor / terrain model version (default: the newest; benchmarks pin one)")
     parser.add_argument("--no-true-depth", action="store_true",
                         help="do not write the cameras' true depth images (sim/<version>/depth/)")
 
@@ -35,7 +37,8 @@ def run(args: argparse.Namespace) -> int:
     summary = simulate(args.dataroot, version=args.version, n_scenes=args.scenes, n_samples=args.samples,
                        seed=args.seed, sweeps_per_sample=args.sweeps, calib_error_deg=args.calib_error_deg,
                        calib_error_m=args.calib_error_m, all_cameras=args.all_cameras, weather=args.weather,
-                       progress=not args.quiet, workers=args.workers, true_depth=not args.no_true_depth)
+                       progress=not args.quiet, workers=args.workers, true_depth=not args.no_true_depth,
+                       **({"physics": args.physics} if args.physics is not None else {}))
     print(json.dumps(summary, indent=1))
     if args.preview:
         try:

@@ -42,6 +42,15 @@ def test_build_simulates_once_and_names_bad_worlds(tmp_path, capsys):
         build(d, tmp_path, log=lambda s: None)
 
 
+def test_worlds_pin_a_physics_version_that_exists(tmp_path):
+    from superfusion.datasets.sim.simulate import PHYSICS_VERSIONS, simulate
+
+    d = load_definition()
+    assert all(w.get("physics") in PHYSICS_VERSIONS for w in d["worlds"].values())
+    with pytest.raises(InputError, match="physics"):
+        simulate(tmp_path, n_scenes=1, n_samples=1, physics=99, progress=False)
+
+
 def test_commands_lists_every_arm_and_seed(capsys):
     assert main(["benchmark", "commands", "--root", "B", "--runs", "R"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()

@@ -39,6 +39,12 @@ CAMERA_LAG_S = 0.008  # camera key frame fires this long after the LiDAR key fra
 _T0_US = 1532402927647951  # first timestamp (microseconds)
 
 
+#: sensor / terrain models: 1 = flat world, returns-only LiDAR, clean camera (the first
+#: simulator, benchmarks/sim-v1.json)
+PHYSICS_VERSIONS = (1,)
+PHYSICS = 1
+
+
 def _scene_seed(seed: int, i: int) -> int:
     return int(np.random.SeedSequence([int(seed), i]).generate_state(1)[0])
 
@@ -73,14 +79,18 @@ def simulate(dataroot: str | Path, version: str = "v1.0-mini", n_scenes: int = 1
              seed: int = 0, sweeps_per_sample: int = 10, calib_error_deg: float = 0.5,
              calib_error_m: float = 0.05, all_cameras: bool = False, weather: str = "random",
              progress: bool = True, image_size: tuple[int, int] = rig.IMAGE_SIZE, workers: int = 1,
-             true_depth: bool = True) -> dict:
+             true_depth: bool = True, physics: int = PHYSICS) -> dict:
     """Write ``n_scenes`` scenes of ``n_samples`` key frames under ``dataroot`` in nuScenes
     format (tables in ``dataroot/version``). Deterministic for ``seed`` (whatever ``workers``).
     Returns a summary: counts, points per sweep, share of ground returns beyond 30 m,
     timings in seconds (summed over workers). ``image_size`` (width, height) other than
     1600x900 scales the intrinsics (tests only); ``workers`` > 1 renders scenes in that
     many processes. ``true_depth`` also writes each camera image's true depth beside the
-    dataset (``sim_depth``: ``sim/<version>/depth/``), for checking depth targets."""
+    dataset (``sim.depth``: ``sim/<version>/depth/``), for checking depth targets.
+    ``physics`` selects the sensor and terrain model (``PHYSICS_VERSIONS``), so that a
+    benchmark defined on one model can be rebuilt bit for bit after the simulator grows."""
+    if physics not in PHYSICS_VERSIONS:
+        raise InputError("physics", f"one of {PHYSICS_VERSIONS}", repr(physics))
     if n_scenes < 1:
         raise InputError("n_scenes", "at least 1", str(n_scenes))
     if n_samples < 1:
@@ -146,7 +156,7 @@ def simulate(dataroot: str | Path, version: str = "v1.0-mini", n_scenes: int = 1
     for ch in ["LIDAR_TOP"] + channels:
         tables.sensor(ch)
     loc_logs: dict[str, list[str]] = {}
-    truth = {"version": version, "seed": seed, "scenes": {}}
+    truth = {"version": version, "seed": seed, "physics": physics, "scenes": {}}
     for job, res in zip(jobs, results):
         for name in ("calibrated_sensor", "ego_pose", "log", "scene", "sample", "sample_data", "instance",
                      "sample_annotation"):
