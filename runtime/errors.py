@@ -23,6 +23,10 @@ class InputError(SuperfusionError, ValueError):
         super().__init__(msg)
 
 
+class TooLargeError(InputError):
+    """An input over a size limit (the service answers 413)."""
+
+
 class CalibrationError(InputError):
     """A calibration is malformed or singular."""
 

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
-from superfusion.runtime.errors import CalibrationError, InputError
+from superfusion.runtime.errors import CalibrationError, InputError, TooLargeError
 from superfusion.runtime.geometry import invert_transform, make_transform, transform_points
 from superfusion.runtime.types import Calibration, Frame
 
@@ -21,23 +21,70 @@ MAX_POINTS = 1_000_000
 _PCD_RECORD = 5 * 4  # nuScenes .pcd.bin: float32 x, y, z, intensity, ring
 
 
-def decode_image(data: bytes, field: str = "image") -> np.ndarray:
-    """JPEG/PNG bytes -> (H, W, 3) uint8 RGB."""
+#: Default cap on an image's pixels: four times a 1600x900 CAM_FRONT frame.
+MAX_IMAGE_PIXELS = 4 * 1600 * 900
+
+
+def image_header(data: bytes, field: str = "image") -> tuple[str, int, int]:
+    """(format "jpeg" | "png", width, height) read from the file's header, without
+    decoding it; anything that is not a whole JPEG or PNG is an ``InputError``."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        if len(data) < 33 or data[12:16] != b"IHDR":
+            raise InputError(field, "a PNG image", "a PNG without an IHDR header")
+        w, h = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+        if b"IEND" not in data[-16:]:
+            raise InputError(field, "a whole PNG image", "a truncated PNG (no IEND chunk at the end)")
+        return "png", w, h
+    if data[:3] == b"\xff\xd8\xff":
+        i, n = 2, len(data)
+        while i + 4 <= n:
+            if data[i] != 0xFF:
+                raise InputError(field, "a JPEG image", f"a corrupt JPEG (no marker at byte {i})")
+            marker = data[i + 1]
+            if marker == 0xFF:  # fill byte
+                i += 1
+                continue
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+                i += 2
+                continue
+            seg = int.from_bytes(data[i + 2:i + 4], "big")
+            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # a start-of-frame
+                if i + 9 > n:
+                    break
+                h, w = int.from_bytes(data[i + 5:i + 7], "big"), int.from_bytes(data[i + 7:i + 9], "big")
+                if b"\xff\xd9" not in data[-16:]:
+                    raise InputError(field, "a whole JPEG image", "a truncated JPEG (no end-of-image marker)")
+                return "jpeg", w, h
+            i += 2 + seg
+        raise InputError(field, "a JPEG image", "a JPEG without a frame header")
+    raise InputError(field, "a JPEG or PNG image (by its magic bytes)", "another format" if data else "an empty body")
+
+
+def decode_image(data: bytes, field: str = "image", max_pixels: int = MAX_IMAGE_PIXELS) -> np.ndarray:
+    """JPEG/PNG bytes -> (H, W, 3) uint8 RGB. The size is checked from the header BEFORE
+    decoding (an image bomb of a few hundred bytes can claim 16000^2 pixels), other
+    formats are refused, and grey / grey + alpha images become RGB like colour ones."""
     if not data:
         raise InputError(field, "a JPEG or PNG image", "an empty body")
+    _fmt, w, h = image_header(data, field)
+    if w < 8 or h < 8:
+        raise InputError(field, "at least 8x8 pixels", f"{w}x{h}")
+    if w * h > max_pixels:
+        raise TooLargeError(field, f"at most {max_pixels} pixels (e.g. {int((max_pixels * 16 / 9) ** 0.5)}x"
+                                   f"{int((max_pixels * 9 / 16) ** 0.5)})", f"{w}x{h}")
     buf = np.frombuffer(data, dtype=np.uint8)
     img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError(field, "a JPEG or PNG image", "bytes that do not decode as one")
     if img.dtype != np.uint8:
         raise InputError(field, "an 8-bit image", f"{img.dtype} pixels")
-    if img.ndim == 2 or img.shape[2] not in (3, 4):
-        ch = 1 if img.ndim == 2 else img.shape[2]
-        raise InputError(field, "an RGB (3-channel) image", f"{ch} channel(s)")
-    if img.shape[0] < 8 or img.shape[1] < 8:
-        raise InputError(field, "at least 8x8 pixels", f"{img.shape[1]}x{img.shape[0]}")
-    img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
-    return img
+    ch = 1 if img.ndim == 2 else img.shape[2]
+    if ch not in (1, 2, 3, 4):
+        raise InputError(field, "a grey, grey + alpha, RGB or RGBA image", f"{ch} channel(s)")
+    conv = {1: cv2.COLOR_GRAY2RGB, 3: cv2.COLOR_BGR2RGB, 4: cv2.COLOR_BGRA2RGB}
+    if ch == 2:  # grey + alpha: the alpha channel carries no light
+        return cv2.cvtColor(np.ascontiguousarray(img[..., 0]), cv2.COLOR_GRAY2RGB)
+    return cv2.cvtColor(img, conv[ch])
 
 
 def decode_points(data: bytes, filename: str | None = None, field: str = "points",

@@ -8,7 +8,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
-from superfusion.runtime.errors import InputError, SuperfusionError
+from superfusion.runtime.errors import InputError, SuperfusionError, TooLargeError
 
 from .metrics import Metrics
 from .schemas import error_body
@@ -93,7 +93,8 @@ def add_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(InputError)
     async def input_error(request, exc: InputError):
-        return JSONResponse(status_code=400, content=error_body(exc.field, exc.expected, str(exc)))
+        status = 413 if isinstance(exc, TooLargeError) else 400
+        return JSONResponse(status_code=status, content=error_body(exc.field, exc.expected, str(exc)))
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request, exc: RequestValidationError):

@@ -85,7 +85,7 @@ async def map_multipart(
 ):
     t0 = time.perf_counter()
     settings = state.settings
-    img = decode_image(await image.read())
+    img = decode_image(await image.read(), max_pixels=settings.max_image_pixels)
     pts = decode_points(await points.read(), points.filename, max_points=settings.max_points)
     calib_text: str | bytes = calibration if isinstance(calibration, str) else await calibration.read()
     meta = parse_calibration(calib_text, (img.shape[1], img.shape[0]))
@@ -102,7 +102,7 @@ async def map_json(req: MapJSONRequest, format: str = FORMAT_Q, render: bool = R
                    state: ServiceState = Depends(get_state), pipeline: MapPipeline = Depends(get_pipeline)):
     t0 = time.perf_counter()
     settings = state.settings
-    img = decode_image(_b64(req.image_b64, "image_b64"), "image_b64")
+    img = decode_image(_b64(req.image_b64, "image_b64"), "image_b64", settings.max_image_pixels)
     name = "points.npy" if req.points_format == "npy" else "points.pcd.bin"
     pts = decode_points(_b64(req.points_b64, "points_b64"), name, "points_b64", settings.max_points)
     meta = parse_calibration(req.calibration, (img.shape[1], img.shape[0]))

@@ -18,5 +18,7 @@ class Settings:
     max_queue: int = 32               # requests waiting for a slot before 503
     max_body_bytes: int = field(default_factory=lambda: _env_int("SUPERFUSION_MAX_BODY_BYTES", 64 * 2**20))
     max_points: int = field(default_factory=lambda: _env_int("SUPERFUSION_MAX_POINTS", 1_000_000))
+    #: images over this many pixels are refused (413) from their header, before decoding
+    max_image_pixels: int = field(default_factory=lambda: _env_int("SUPERFUSION_MAX_IMAGE_PIXELS", 4 * 1600 * 900))
     #: bearer token; auth is off unless SUPERFUSION_API_TOKEN is set
     api_token: str | None = field(default_factory=lambda: os.environ.get("SUPERFUSION_API_TOKEN") or None)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from superfusion.runtime.errors import InputError
 from superfusion.runtime.grid import BEVGrid
 from superfusion.runtime.types import MapElement, MapPrediction
 from superfusion.service.app import EXAMPLE_CALIBRATION, create_app
@@ -89,7 +90,7 @@ def test_npy_points_and_zero_points(client):
 
 
 @pytest.mark.parametrize("kind,field", [
-    ("empty_image", "image"), ("corrupt_image", "image"), ("gray_image", "image"),
+    ("empty_image", "image"), ("corrupt_image", "image"), ("bmp_image", "image"),
     ("ragged_points", "points"), ("nan_points", "points"), ("too_many_points", "points"),
     ("bad_json", "calibration"), ("missing_intrinsics", "calibration.intrinsics"),
     ("singular_intrinsics", "calibration.intrinsics"), ("non_rigid", "calibration.cam_to_ego"),
@@ -101,8 +102,8 @@ def test_bad_input_is_4xx_naming_the_field(client, kind, field):
         kw["image"] = b""
     elif kind == "corrupt_image":
         kw["image"] = b"\xff\xd8not a jpeg at all"
-    elif kind == "gray_image":
-        kw["image"] = cv2.imencode(".png", np.zeros((50, 50), np.uint8))[1].tobytes()
+    elif kind == "bmp_image":
+        kw["image"] = cv2.imencode(".bmp", np.zeros((50, 50, 3), np.uint8))[1].tobytes()
     elif kind == "ragged_points":
         kw["points"] = _pcd(10)[:-3]
     elif kind == "nan_points":
@@ -173,3 +174,66 @@ def test_not_ready_is_503_and_openapi_lists_both_endpoints():
         gate.set()
         paths = c.get("/openapi.json").json()["paths"]
         assert "/v1/map" in paths and "/v1/map/json" in paths
+
+
+def _png_grey_alpha(grey):
+    """A grey + alpha PNG (colour type 4), which OpenCV cannot write."""
+    import struct
+    import zlib
+
+    h, w = grey.shape
+    raw = b"".join(b"\x00" + np.dstack([grey, np.full_like(grey, 255)])[r].tobytes() for r in range(h))
+
+    def chunk(kind, body):
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF)
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 4, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
+
+
+def _bomb_jpeg(w, h):
+    """A tiny valid-looking JPEG whose frame header claims w x h pixels."""
+    small = cv2.imencode(".jpg", np.zeros((16, 16, 3), np.uint8))[1].tobytes()
+    i = small.find(b"\xff\xc0")
+    return small[:i + 5] + h.to_bytes(2, "big") + w.to_bytes(2, "big") + small[i + 9:]
+
+
+def test_image_bombs_other_formats_and_truncation_are_refused_before_decoding():
+    import tracemalloc
+
+    from superfusion.runtime.errors import TooLargeError
+    from superfusion.service.inputs import decode_image, image_header
+
+    bomb = _bomb_jpeg(16000, 16000)
+    assert len(bomb) < 1000 and image_header(bomb)[1:] == (16000, 16000)
+    tracemalloc.start()
+    with pytest.raises(TooLargeError, match="image"):
+        decode_image(bomb)
+    assert tracemalloc.get_traced_memory()[1] < 10 * 2**20  # nothing the size of the claim was allocated
+    tracemalloc.stop()
+    png_big = cv2.imencode(".png", np.zeros((8, 8), np.uint8))[1].tobytes()
+    png_big = png_big[:16] + (32000).to_bytes(4, "big") + (32000).to_bytes(4, "big") + png_big[24:]
+    with pytest.raises(TooLargeError):
+        decode_image(png_big)
+    img = np.random.default_rng(0).integers(0, 255, (40, 64, 3), np.uint8)
+    for ext in (".bmp", ".tiff", ".webp", ".ppm"):
+        ok, buf = cv2.imencode(ext, img)
+        if ok:
+            with pytest.raises(InputError, match="JPEG or PNG"):
+                decode_image(buf.tobytes())
+    jpg = cv2.imencode(".jpg", img)[1].tobytes()
+    with pytest.raises(InputError, match="truncated JPEG"):
+        decode_image(jpg[: len(jpg) // 2])
+    png = cv2.imencode(".png", img)[1].tobytes()
+    with pytest.raises(InputError, match="truncated PNG"):
+        decode_image(png[:-20])
+    # grey and grey + alpha come out as RGB like colour images
+    grey = cv2.imencode(".png", img[..., 0])[1].tobytes()
+    ga = _png_grey_alpha(img[..., 0])
+    for data in (grey, ga):
+        out = decode_image(data)
+        assert out.shape == (40, 64, 3) and np.array_equal(out[..., 0], img[..., 0])
+
+
+def test_image_bomb_is_a_413_naming_the_field(client):
+    r = _post(client, image=_bomb_jpeg(8000, 8000))
+    assert r.status_code == 413 and r.json()["error"]["field"] == "image"
