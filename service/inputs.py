@@ -99,6 +99,8 @@ def decode_points(data: bytes, filename: str | None = None, field: str = "points
             arr = np.load(io.BytesIO(data), allow_pickle=False)
         except Exception:
             raise InputError(field, "a .npy array of shape (N, 4) or (N, 5)", "an unreadable .npy file") from None
+        if not isinstance(arr, np.ndarray):  # e.g. an .npz archive
+            raise InputError(field, "a .npy array of shape (N, 4) or (N, 5)", f"a {type(arr).__name__}")
         if arr.ndim != 2 or arr.shape[1] not in (4, 5) or arr.dtype.kind not in "fiu":
             raise InputError(field, "a numeric .npy array of shape (N, 4) or (N, 5)", f"{arr.dtype} {arr.shape}")
         arr = arr.astype(np.float32)
@@ -117,27 +119,66 @@ def decode_points(data: bytes, filename: str | None = None, field: str = "points
     return arr
 
 
+#: translations beyond this (metres) are not a pose on Earth
+MAX_TRANSLATION_M = 1e7
+
+
+def _finite_array(value, field: str, expected: str) -> np.ndarray:
+    """``value`` as a float64 array; non-numbers, numbers too large for a float (a
+    400-digit integer), NaN and infinities are a ``CalibrationError`` naming ``field``."""
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        raise CalibrationError(field, expected, "non-numeric or out-of-range values") from None
+    if not np.all(np.isfinite(a)):
+        raise CalibrationError(field, expected, "NaN or infinite values")
+    return a
+
+
+def _finite_number(value, field: str, expected: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(field, expected, type(value).__name__)
+    try:
+        v = float(value)
+    except OverflowError:
+        raise InputError(field, expected, "a number too large") from None
+    if not np.isfinite(v):
+        raise InputError(field, expected, "NaN or infinity")
+    return v
+
+
+def _check_rigid(T: np.ndarray, field: str) -> np.ndarray:
+    R = T[:3, :3]
+    if not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(R @ R.T, np.eye(3), atol=1e-4) \
+            or np.linalg.det(R) < 0:
+        raise CalibrationError(field, "a rigid transform (orthonormal rotation, last row 0 0 0 1)")
+    if np.abs(T[:3, 3]).max() > MAX_TRANSLATION_M:
+        raise CalibrationError(field, f"a translation under {MAX_TRANSLATION_M:g} m", str(np.abs(T[:3, 3]).max()))
+    return T
+
+
 def parse_pose(value, field: str) -> np.ndarray:
-    """A 4x4 matrix (nested lists) or {"rotation": [w, x, y, z], "translation": [x, y, z]}."""
+    """A 4x4 matrix (nested lists) or {"rotation": [w, x, y, z], "translation": [x, y, z]};
+    finite and rigid, or a ``CalibrationError`` naming ``field``."""
     try:
         if isinstance(value, dict):
             if "rotation" not in value or "translation" not in value:
                 raise CalibrationError(field, '{"rotation": [w, x, y, z], "translation": [x, y, z]} or a 4x4 matrix')
-            q = np.asarray(value["rotation"], dtype=np.float64)
-            t = np.asarray(value["translation"], dtype=np.float64)
-            if q.shape != (4,) or t.shape != (3,) or not np.all(np.isfinite(q)) or not np.isfinite(t).all():
+            q = _finite_array(value["rotation"], f"{field}.rotation", "4 finite numbers [w, x, y, z]")
+            t = _finite_array(value["translation"], f"{field}.translation", "3 finite numbers [x, y, z]")
+            if q.shape != (4,) or t.shape != (3,):
                 raise CalibrationError(field, "rotation of 4 and translation of 3 finite numbers")
             if np.linalg.norm(q) < 1e-6:
                 raise CalibrationError(field, "a non-zero rotation quaternion")
-            return make_transform(q, t)
-        T = np.asarray(value, dtype=np.float64)
+            return _check_rigid(make_transform(q, t), field)
+        T = _finite_array(value, field, "a finite 4x4 matrix or a rotation/translation pair")
     except (TypeError, ValueError) as e:
         if isinstance(e, InputError):
             raise
         raise CalibrationError(field, "a 4x4 matrix or a rotation/translation pair", "non-numeric values") from None
     if T.shape != (4, 4):
         raise CalibrationError(field, "a 4x4 matrix or a rotation/translation pair", f"shape {T.shape}")
-    return T
+    return _check_rigid(T, field)
 
 
 def parse_calibration(text: str | bytes | dict, image_size: tuple[int, int]) -> dict:
@@ -152,6 +193,8 @@ def parse_calibration(text: str | bytes | dict, image_size: tuple[int, int]) -> 
             d = json.loads(text)
         except (ValueError, UnicodeDecodeError):
             raise InputError("calibration", "a JSON object", "text that is not JSON") from None
+        except RecursionError:
+            raise InputError("calibration", "a JSON object of reasonable depth", "nesting too deep") from None
     else:
         d = text
     if not isinstance(d, dict):
@@ -159,13 +202,14 @@ def parse_calibration(text: str | bytes | dict, image_size: tuple[int, int]) -> 
     for key in ("intrinsics", "cam_to_ego", "lidar_to_ego"):
         if key not in d:
             raise CalibrationError(f"calibration.{key}", "a required field", "nothing")
-    try:
-        K = np.asarray(d["intrinsics"], dtype=np.float64)
-    except (TypeError, ValueError):
-        raise CalibrationError("calibration.intrinsics", "a 3x3 numeric matrix", "non-numeric values") from None
+    K = _finite_array(d["intrinsics"], "calibration.intrinsics", "a finite 3x3 numeric matrix")
     size = d.get("image_size", list(image_size))
-    if not (isinstance(size, (list, tuple)) and len(size) == 2 and all(isinstance(v, (int, float)) for v in size)):
-        raise CalibrationError("calibration.image_size", "[width, height]", repr(size))
+    if not (isinstance(size, (list, tuple)) and len(size) == 2):
+        raise CalibrationError("calibration.image_size", "[width, height]", repr(size)[:80])
+    size = [_finite_number(v, "calibration.image_size", "[width, height] in pixels") for v in size]
+    if any(v <= 0 or v > 100_000 or v != int(v) for v in size):
+        raise CalibrationError("calibration.image_size", "[width, height]: whole pixels, 1..100000", repr(size))
+    size = [int(v) for v in size]
     calib = Calibration(K, parse_pose(d["cam_to_ego"], "calibration.cam_to_ego"),
                         parse_pose(d["lidar_to_ego"], "calibration.lidar_to_ego"), tuple(size))
     try:
@@ -188,8 +232,11 @@ def parse_calibration(text: str | bytes | dict, image_size: tuple[int, int]) -> 
     parsed = []
     for i, s in enumerate(sweeps):
         f = f"calibration.sweeps[{i}]"
-        if not isinstance(s, dict) or not isinstance(s.get("dt"), (int, float)) or not np.isfinite(s["dt"]) or s["dt"] < 0:
-            raise InputError(f"{f}.dt", "a time lag in seconds >= 0")
+        if not isinstance(s, dict):
+            raise InputError(f, "an object {dt, sensor_to_key_ego | ego_pose}", type(s).__name__)
+        dt = _finite_number(s.get("dt"), f"{f}.dt", "a time lag in seconds, 0..10")
+        if not 0 <= dt <= 10:
+            raise InputError(f"{f}.dt", "a time lag in seconds, 0..10", repr(dt))
         if "sensor_to_key_ego" in s:
             T = parse_pose(s["sensor_to_key_ego"], f"{f}.sensor_to_key_ego")
         elif "ego_pose" in s:
@@ -198,7 +245,7 @@ def parse_calibration(text: str | bytes | dict, image_size: tuple[int, int]) -> 
             T = invert_transform(ego_pose) @ parse_pose(s["ego_pose"], f"{f}.ego_pose") @ calib.lidar_to_ego
         else:
             raise InputError(f, "a sensor_to_key_ego or ego_pose field")
-        parsed.append((float(s["dt"]), T))
+        parsed.append((dt, T))
     token = d.get("token", "")
     if not isinstance(token, str):
         raise InputError("calibration.token", "a string", type(token).__name__)

@@ -237,3 +237,45 @@ def test_image_bombs_other_formats_and_truncation_are_refused_before_decoding():
 def test_image_bomb_is_a_413_naming_the_field(client):
     r = _post(client, image=_bomb_jpeg(8000, 8000))
     assert r.status_code == 413 and r.json()["error"]["field"] == "image"
+
+
+HOSTILE_CALIBRATIONS = [
+    ("image_size NaN", '"image_size": [NaN, 900]', "calibration.image_size"),
+    ("image_size Infinity", '"image_size": [Infinity, 900]', "calibration.image_size"),
+    ("image_size fraction", '"image_size": [1600.5, 900]', "calibration.image_size"),
+    ("huge int in intrinsics", '"intrinsics": [[1' + "0" * 400 + ', 0, 816], [0, 1266, 491], [0, 0, 1]]',
+     "calibration.intrinsics"),
+    ("huge int in a rotation", '"cam_to_ego": {"rotation": [1' + "0" * 400 + ', 0, 0, 0], "translation": [0, 0, 1]}',
+     "calibration.cam_to_ego.rotation"),
+    ("sweep dt huge", '"sweeps": [{"dt": 1' + "0" * 400 + ', "sensor_to_key_ego": {"rotation": [1, 0, 0, 0], '
+     '"translation": [0, 0, 0]}}]', "calibration.sweeps[0].dt"),
+    ("ego_pose NaN", '"ego_pose": {"rotation": [1, 0, 0, 0], "translation": [NaN, 0, 0]}',
+     "calibration.ego_pose.translation"),
+    ("ego_pose 1e308", '"ego_pose": {"rotation": [1, 0, 0, 0], "translation": [1e308, 0, 0]}', "calibration.ego_pose"),
+    ("ego_pose all zero", '"ego_pose": [[0, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0]]',
+     "calibration.ego_pose"),
+    ("matrix with NaN", '"lidar_to_ego": [[NaN, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]',
+     "calibration.lidar_to_ego"),
+]
+
+
+@pytest.mark.parametrize("name,override,field", HOSTILE_CALIBRATIONS, ids=[h[0] for h in HOSTILE_CALIBRATIONS])
+def test_hostile_calibration_values_are_4xx_naming_the_field(client, name, override, field):
+    # raw JSON text: NaN / Infinity / 400-digit integers are what a client can send
+    key = override.split(":")[0]
+    text = "{" + override + ", " + ", ".join(
+        f"{json.dumps(k)}: {json.dumps(v)}" for k, v in EXAMPLE_CALIBRATION.items() if json.dumps(k) != key) + "}"
+    for fmt in ("json", "geojson"):
+        r = _post(client, calib=text, format=fmt)
+        assert 400 <= r.status_code < 500, (name, r.status_code, r.text)
+        assert r.json()["error"]["field"] == field, (name, r.json())
+
+
+def test_deep_nesting_and_npz_points_are_4xx(client):
+    r = _post(client, calib="[" * 5000 + "]" * 5000)
+    assert r.status_code == 400 and r.json()["error"]["field"] == "calibration"
+    buf = io.BytesIO()
+    np.savez(buf, a=np.zeros((10, 5), np.float32))
+    files = {"image": ("cam.jpg", _jpeg(), "image/jpeg"), "points": ("p.npy", buf.getvalue(), "x")}
+    r = client.post("/v1/map", files=files, data={"calibration": json.dumps(EXAMPLE_CALIBRATION)})
+    assert r.status_code == 400 and r.json()["error"]["field"] == "points"
