@@ -211,7 +211,7 @@ def parse_calibration(text: str | bytes | dict, image_size: tuple[int, int]) -> 
         raise CalibrationError("calibration.image_size", "[width, height]: whole pixels, 1..100000", repr(size))
     size = [int(v) for v in size]
     calib = Calibration(K, parse_pose(d["cam_to_ego"], "calibration.cam_to_ego"),
-                        parse_pose(d["lidar_to_ego"], "calibration.lidar_to_ego"), tuple(size))
+                        parse_pose(d["lidar_to_ego"], "calibration.lidar_to_ego"), (size[0], size[1]))
     try:
         calib.validate()
     except CalibrationError as e:
