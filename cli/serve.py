@@ -13,13 +13,34 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads per inference")
     p.add_argument("--max-concurrency", type=int, default=2, help="inferences at once per worker")
     p.add_argument("--log-level", default="info")
+    p.add_argument("--allow-no-auth", action="store_true",
+                   help="serve on a non-loopback address WITHOUT a bearer token (SUPERFUSION_API_TOKEN unset); "
+                        "refused otherwise")
+
+
+def _loopback(host: str) -> bool:
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 def run(args) -> int:
-    from superfusion.runtime.errors import ModelError
+    from superfusion.runtime.errors import InputError, ModelError
 
     if not os.path.isfile(args.model):
         raise ModelError(f"--model: no such file {args.model!r}")
+    token = os.environ.get("SUPERFUSION_API_TOKEN")
+    if not token and not _loopback(args.host):
+        if not args.allow_no_auth:
+            raise InputError("--host", "a loopback address, or SUPERFUSION_API_TOKEN set, or --allow-no-auth",
+                             f"{args.host} without a token (anyone who reaches it could use the service)")
+        print("WARNING: superfusion serve listens on {0} WITHOUT authentication (--allow-no-auth); set "
+              "SUPERFUSION_API_TOKEN to require a bearer token".format(args.host), flush=True)
     import uvicorn
 
     os.environ["SUPERFUSION_MODEL"] = os.path.abspath(args.model)

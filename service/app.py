@@ -26,6 +26,29 @@ from .settings import Settings
 from .state import ServiceState
 
 
+def _declare_bearer_auth(app: FastAPI) -> None:
+    """The OpenAPI document declares the bearer scheme on every route but the probes (it
+    is enforced only when SUPERFUSION_API_TOKEN is set)."""
+    from fastapi.openapi.utils import get_openapi
+
+    def openapi():
+        if app.openapi_schema:
+            return app.openapi_schema
+        schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+        schema.setdefault("components", {})["securitySchemes"] = {
+            "bearer": {"type": "http", "scheme": "bearer",
+                       "description": "required when the server has SUPERFUSION_API_TOKEN set"}}
+        for path, ops in schema.get("paths", {}).items():
+            if path in ("/healthz", "/readyz"):
+                continue
+            for op in ops.values():
+                op["security"] = [{"bearer": []}]
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
 def create_app(pipeline_factory: Callable[[], MapPipeline], settings: Settings | None = None,
                model_info: Callable[[], dict] | None = None) -> FastAPI:
     """The app. ``pipeline_factory`` loads (and warms up) the model; it runs in a thread at
@@ -45,6 +68,7 @@ def create_app(pipeline_factory: Callable[[], MapPipeline], settings: Settings |
     add_auth_and_metrics(app, settings, state.metrics)
     add_error_handlers(app)
     app.include_router(router)
+    _declare_bearer_auth(app)
     app.state.service = state
     app.state.settings = settings
     app.state.metrics = state.metrics

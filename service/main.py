@@ -39,7 +39,9 @@ def app_from_env():
 
     def info() -> dict:
         e = holder.get("engine")
-        return {} if e is None else {"path": settings.model_path, "sha256": e.sha256, "metadata": e.metadata}
+        # the file's name, not its absolute path on the server
+        return {} if e is None else {"model": os.path.basename(settings.model_path), "sha256": e.sha256,
+                                     "metadata": e.metadata}
 
     return create_app(load, settings, model_info=info)
 

@@ -64,24 +64,51 @@ async def _too_large(send, limit):
     await send({"type": "http.response.body", "body": body})
 
 
+#: paths that stay open when bearer-token auth is on (liveness and readiness probes)
+OPEN_PATHS = ("/healthz", "/readyz")
+UNMATCHED = "unmatched"
+
+
+def route_label(request: Request) -> str:
+    """The route TEMPLATE a request matched (e.g. "/v1/map"), or "unmatched": metrics are
+    labelled by it, so that arbitrary client paths cannot grow the label set."""
+    route = request.scope.get("route")
+    if route is not None and getattr(route, "path", None):
+        return route.path
+    from starlette.routing import Match
+
+    for r in request.app.router.routes:
+        match, _ = r.matches(request.scope)
+        if match == Match.FULL and getattr(r, "path", None):
+            return r.path
+    return UNMATCHED
+
+
+def bearer_ok(header: str, token: str) -> bool:
+    """Whether an Authorization header carries ``token`` in the Bearer scheme (the scheme
+    name is case-insensitive, RFC 7235)."""
+    scheme, _, given = header.strip().partition(" ")
+    return scheme.lower() == "bearer" and hmac.compare_digest(given.strip().encode(), token.encode())
+
+
 def add_auth_and_metrics(app: FastAPI, settings: Settings, metrics: Metrics) -> None:
-    """Bearer-token auth on /v1/* (when a token is set) and per-request counters."""
+    """Bearer-token auth on everything but the probes (when a token is set; /metrics too)
+    and per-request counters labelled by route template."""
 
     @app.middleware("http")
     async def auth_and_count(request: Request, call_next):
         path = request.url.path
         metrics.in_flight.inc()
         try:
-            if settings.api_token and path.startswith("/v1/"):
-                auth = request.headers.get("authorization", "")
-                if not hmac.compare_digest(auth.encode(), f"Bearer {settings.api_token}".encode()):
+            if settings.api_token and path not in OPEN_PATHS and not path.startswith(("/docs", "/openapi.json")):
+                if not bearer_ok(request.headers.get("authorization", ""), settings.api_token):
                     response = JSONResponse(status_code=401, headers={"WWW-Authenticate": "Bearer"},
                                             content=error_body("Authorization", "Bearer <token>",
                                                                "missing or wrong token"))
-                    metrics.requests.labels(path, "401").inc()
+                    metrics.requests.labels(route_label(request), "401").inc()
                     return response
             response = await call_next(request)
-            metrics.requests.labels(path, str(response.status_code)).inc()
+            metrics.requests.labels(route_label(request), str(response.status_code)).inc()
             return response
         finally:
             metrics.in_flight.dec()

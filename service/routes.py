@@ -32,8 +32,10 @@ async def healthz():
 @router.get("/readyz", summary="readiness: model loaded and warmed up")
 async def readyz(state: ServiceState = Depends(get_state)):
     if state.pipeline is None:
+        # the reason (paths, the runtime's text) goes to the server log, not to clients
         return JSONResponse(status_code=503, content={"status": "loading" if not state.error else "failed",
-                                                      "error": state.error})
+                                                      "error": None if not state.error else
+                                                      "the model failed to load; see the server log"})
     return {"status": "ready"}
 
 

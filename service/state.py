@@ -4,6 +4,7 @@ hand them to the routes."""
 from __future__ import annotations
 
 import asyncio
+import logging
 import threading
 from dataclasses import dataclass, field
 from typing import Callable
@@ -34,8 +35,9 @@ class ServiceState:
         def load():
             try:
                 self.pipeline = self.pipeline_factory()
-            except Exception as e:  # reported by /readyz
+            except Exception as e:  # /readyz says it failed; the details go to the log only
                 self.error = f"{type(e).__name__}: {e}"
+                logging.getLogger("superfusion.service").error("model failed to load: %s", self.error)
 
         threading.Thread(target=load, daemon=True, name="model-loader").start()
 

@@ -279,3 +279,61 @@ def test_deep_nesting_and_npz_points_are_4xx(client):
     files = {"image": ("cam.jpg", _jpeg(), "image/jpeg"), "points": ("p.npy", buf.getvalue(), "x")}
     r = client.post("/v1/map", files=files, data={"calibration": json.dumps(EXAMPLE_CALIBRATION)})
     assert r.status_code == 400 and r.json()["error"]["field"] == "points"
+
+
+def test_metrics_are_labelled_by_route_and_auth_is_case_insensitive(monkeypatch):
+    monkeypatch.setenv("SUPERFUSION_API_TOKEN", "s3cret")
+    app = create_app(lambda: FakePipeline(), Settings())
+    with TestClient(app) as c:
+        for _ in range(100):
+            if c.get("/readyz").status_code == 200:
+                break
+            time.sleep(0.02)
+        for k in range(300):
+            assert c.get(f"/no/such/path/{k}").status_code in (401, 404)
+        assert c.get("/metrics").status_code == 401  # metrics need the token when auth is on
+        for scheme in ("Bearer", "bearer", "BEARER"):
+            m = c.get("/metrics", headers={"Authorization": f"{scheme} s3cret"})
+            assert m.status_code == 200, scheme
+        assert c.get("/metrics", headers={"Authorization": "Bearer wrong"}).status_code == 401
+        assert c.get("/healthz").status_code == 200  # probes stay open
+        files = {"image": ("cam.jpg", _jpeg(), "image/jpeg"), "points": ("l.pcd.bin", _pcd(), "x")}
+        r = c.post("/v1/map", files=files, data={"calibration": json.dumps(EXAMPLE_CALIBRATION)},
+                   headers={"Authorization": "bearer s3cret"})
+        assert r.status_code == 200
+        text = c.get("/metrics", headers={"Authorization": "Bearer s3cret"}).text
+    assert "/no/such/path" not in text and 'endpoint="unmatched"' in text
+    assert 'endpoint="/v1/map",status="200"' in text
+    assert len(text) < 20_000  # 300 unknown paths add one label, not 300
+
+
+def test_readyz_does_not_leak_the_load_error():
+    def broken():
+        raise FileNotFoundError("/secret/place/model.onnx")
+
+    app = create_app(broken, Settings())
+    with TestClient(app) as c:
+        for _ in range(100):
+            r = c.get("/readyz")
+            if r.json()["status"] == "failed":
+                break
+            time.sleep(0.02)
+        assert r.status_code == 503 and r.json()["status"] == "failed"
+        assert "/secret" not in r.text and "FileNotFoundError" not in r.text
+
+
+def test_serve_refuses_a_public_address_without_a_token(monkeypatch, tmp_path, capsys):
+    from superfusion.cli.main import main
+
+    monkeypatch.delenv("SUPERFUSION_API_TOKEN", raising=False)
+    model = tmp_path / "m.onnx"
+    model.write_bytes(b"x")
+    assert main(["serve", "--model", str(model), "--host", "0.0.0.0"]) != 0
+    assert "--allow-no-auth" in capsys.readouterr().err
+
+
+def test_openapi_declares_the_bearer_scheme(client):
+    spec = client.get("/openapi.json").json()
+    assert spec["components"]["securitySchemes"]["bearer"]["scheme"] == "bearer"
+    assert spec["paths"]["/v1/map"]["post"]["security"] == [{"bearer": []}]
+    assert "security" not in spec["paths"]["/healthz"]["get"]
