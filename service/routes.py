@@ -49,11 +49,16 @@ async def prom(state: ServiceState = Depends(get_state)):
     return Response(state.metrics.render(), media_type="text/plain; version=0.0.4")
 
 
-async def run_frame(state: ServiceState, pipeline: MapPipeline, frame, fmt: str, render: bool):
-    """Run one frame under the concurrency gate and shape the response."""
+async def run_frame(state: ServiceState, pipeline: MapPipeline, decode, fmt: str, render: bool):
+    """One request: admitted (or 503) BEFORE any heavy work, then the decoding (``decode()``
+    -> Frame) and the inference run in worker threads, never on the event loop, so /healthz
+    answers whatever the requests carry; the response is shaped last."""
     state.admit()
     state.waiting += 1
     try:
+        t0 = time.perf_counter()
+        frame = await run_in_threadpool(decode)
+        state.metrics.latency.labels("decode").observe(time.perf_counter() - t0)
         assert state.slots is not None
         async with state.slots:
             state.metrics.points.observe(len(frame.points))
@@ -85,34 +90,39 @@ async def map_multipart(
     format: str = FORMAT_Q, render: bool = RENDER_Q,
     state: ServiceState = Depends(get_state), pipeline: MapPipeline = Depends(get_pipeline),
 ):
-    t0 = time.perf_counter()
+    state.admit()  # refuse early, before reading the parts
     settings = state.settings
-    img = decode_image(await image.read(), max_pixels=settings.max_image_pixels)
-    pts = decode_points(await points.read(), points.filename, max_points=settings.max_points)
+    image_bytes, points_bytes = await image.read(), await points.read()
     calib_text: str | bytes = calibration if isinstance(calibration, str) else await calibration.read()
-    meta = parse_calibration(calib_text, (img.shape[1], img.shape[0]))
-    sw = [decode_points(await s.read(), s.filename, field=f"sweeps[{i}]", max_points=settings.max_points)
-          for i, s in enumerate(sweeps)]
-    frame = build_frame(img, pts, meta, sw, max_points=settings.max_points)
-    state.metrics.latency.labels("decode").observe(time.perf_counter() - t0)
-    return await run_frame(state, pipeline, frame, format, render)
+    sweep_parts = [(await s.read(), s.filename) for s in sweeps]
+
+    def decode():
+        img = decode_image(image_bytes, max_pixels=settings.max_image_pixels)
+        pts = decode_points(points_bytes, points.filename, max_points=settings.max_points)
+        meta = parse_calibration(calib_text, (img.shape[1], img.shape[0]))
+        sw = [decode_points(data, name, field=f"sweeps[{i}]", max_points=settings.max_points)
+              for i, (data, name) in enumerate(sweep_parts)]
+        return build_frame(img, pts, meta, sw, max_points=settings.max_points)
+
+    return await run_frame(state, pipeline, decode, format, render)
 
 
 @router.post("/v1/map/json", response_model=MapResponse, responses=ERROR_RESPONSES,
              summary="vector map of one frame (JSON with base64 buffers)")
 async def map_json(req: MapJSONRequest, format: str = FORMAT_Q, render: bool = RENDER_Q,
                    state: ServiceState = Depends(get_state), pipeline: MapPipeline = Depends(get_pipeline)):
-    t0 = time.perf_counter()
     settings = state.settings
-    img = decode_image(_b64(req.image_b64, "image_b64"), "image_b64", settings.max_image_pixels)
-    name = "points.npy" if req.points_format == "npy" else "points.pcd.bin"
-    pts = decode_points(_b64(req.points_b64, "points_b64"), name, "points_b64", settings.max_points)
-    meta = parse_calibration(req.calibration, (img.shape[1], img.shape[0]))
-    sw = [decode_points(_b64(s, f"sweeps_b64[{i}]"), name, f"sweeps_b64[{i}]", settings.max_points)
-          for i, s in enumerate(req.sweeps_b64)]
-    frame = build_frame(img, pts, meta, sw, max_points=settings.max_points)
-    state.metrics.latency.labels("decode").observe(time.perf_counter() - t0)
-    return await run_frame(state, pipeline, frame, format, render)
+
+    def decode():
+        img = decode_image(_b64(req.image_b64, "image_b64"), "image_b64", settings.max_image_pixels)
+        name = "points.npy" if req.points_format == "npy" else "points.pcd.bin"
+        pts = decode_points(_b64(req.points_b64, "points_b64"), name, "points_b64", settings.max_points)
+        meta = parse_calibration(req.calibration, (img.shape[1], img.shape[0]))
+        sw = [decode_points(_b64(s, f"sweeps_b64[{i}]"), name, f"sweeps_b64[{i}]", settings.max_points)
+              for i, s in enumerate(req.sweeps_b64)]
+        return build_frame(img, pts, meta, sw, max_points=settings.max_points)
+
+    return await run_frame(state, pipeline, decode, format, render)
 
 
 def _b64(s: str, field: str) -> bytes:

@@ -337,3 +337,37 @@ def test_openapi_declares_the_bearer_scheme(client):
     assert spec["components"]["securitySchemes"]["bearer"]["scheme"] == "bearer"
     assert spec["paths"]["/v1/map"]["post"]["security"] == [{"bearer": []}]
     assert "security" not in spec["paths"]["/healthz"]["get"]
+
+
+def test_healthz_answers_while_requests_decode_and_infer(monkeypatch):
+    import threading
+
+    import superfusion.service.routes as routes
+
+    real_decode = routes.decode_image
+
+    def slow_decode(*a, **k):  # a heavy decode (an image bomb's worth of CPU) in the worker thread
+        time.sleep(1.0)
+        return real_decode(*a, **k)
+
+    monkeypatch.setattr(routes, "decode_image", slow_decode)
+    app = create_app(lambda: FakePipeline(), Settings(max_concurrency=1, max_queue=0))
+    with TestClient(app) as c:
+        for _ in range(100):
+            if c.get("/readyz").status_code == 200:
+                break
+            time.sleep(0.02)
+        results = []
+        t = threading.Thread(target=lambda: results.append(_post(c).status_code))
+        t.start()
+        time.sleep(0.2)  # the first request is decoding now
+        worst = 0.0
+        for _ in range(5):
+            t0 = time.perf_counter()
+            assert c.get("/healthz").status_code == 200
+            worst = max(worst, time.perf_counter() - t0)
+        busy = _post(c)  # queue full (1 running, 0 waiting allowed): refused at once, before decoding
+        t.join()
+    assert worst < 0.1, worst
+    assert busy.status_code == 503 and busy.elapsed.total_seconds() < 0.5
+    assert results == [200]
