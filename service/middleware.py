@@ -7,6 +7,7 @@ import hmac
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from superfusion.runtime.errors import InputError, SuperfusionError, TooLargeError
 
@@ -43,6 +44,7 @@ class BodyLimit:
             if msg["type"] == "http.request":
                 seen += len(msg.get("body", b""))
                 if seen > self.limit:
+                    scope[TOO_LARGE_KEY] = self.limit  # a body parser may turn the raise into a 400
                     raise _BodyTooLarge()
             return msg
 
@@ -54,6 +56,10 @@ class BodyLimit:
 
 class _BodyTooLarge(Exception):
     pass
+
+
+#: set in the ASGI scope when a streamed (chunked) body passed the limit
+TOO_LARGE_KEY = "superfusion.body_too_large"
 
 
 async def _too_large(send, limit):
@@ -127,10 +133,30 @@ def add_error_handlers(app: FastAPI) -> None:
     async def validation_error(request, exc: RequestValidationError):
         errs = exc.errors()
         first = errs[0] if errs else {}
+        if request.scope.get(TOO_LARGE_KEY) is not None:
+            return JSONResponse(status_code=413, content=error_body(
+                "body", f"a request body of at most {request.scope[TOO_LARGE_KEY]} bytes", "request body too large"))
+        if first.get("type") == "json_invalid":
+            return JSONResponse(status_code=422, content=error_body("body", "a JSON object (see /docs)",
+                                                                    f"body: {first.get('msg', 'invalid JSON')}"))
         loc = [str(p) for p in first.get("loc", []) if p not in ("body", "query")]
         field = ".".join(loc) or "request"
         return JSONResponse(status_code=422, content=error_body(field, first.get("msg", "a valid value"),
                                                                 f"{field}: {first.get('msg', 'invalid')}"))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request, exc: StarletteHTTPException):
+        # FastAPI's own 4xx (unknown route, wrong method, unparsable body, too many parts)
+        # in the documented body shape
+        field = {404: "path", 405: "method"}.get(exc.status_code, "body")
+        expected = {404: "one of the documented routes (see /docs)",
+                    405: "a method the route accepts"}.get(exc.status_code, "a well-formed request body")
+        limit = request.scope.get(TOO_LARGE_KEY)
+        if limit is not None or exc.status_code == 413:
+            expected = f"a request body of at most {limit} bytes" if limit else "a smaller request body"
+            return JSONResponse(status_code=413, content=error_body("body", expected, "request body too large"))
+        return JSONResponse(status_code=exc.status_code, headers=getattr(exc, "headers", None),
+                            content=error_body(field, expected, str(exc.detail)))
 
     @app.exception_handler(SuperfusionError)
     async def other_error(request, exc: SuperfusionError):

@@ -371,3 +371,26 @@ def test_healthz_answers_while_requests_decode_and_infer(monkeypatch):
     assert worst < 0.1, worst
     assert busy.status_code == 503 and busy.elapsed.total_seconds() < 0.5
     assert results == [200]
+
+
+def test_every_4xx_has_the_documented_body_chunked_over_limit_is_413():
+    app = create_app(lambda: FakePipeline(), Settings(max_body_bytes=200_000))
+    with TestClient(app) as c:
+        def chunks():
+            yield b'--xx\r\nContent-Disposition: form-data; name="image"; filename="a.jpg"\r\n\r\n'
+            for _ in range(50):
+                yield b"0" * 10_000
+
+        cases = {
+            "unknown route": (c.get("/no/such"), 404, "path"),
+            "wrong method": (c.get("/v1/map"), 405, "method"),
+            "chunked over the limit": (c.post("/v1/map", content=chunks(),
+                                              headers={"content-type": "multipart/form-data; boundary=xx"}), 413, "body"),
+            "broken JSON": (c.post("/v1/map/json", content=b"{not json",
+                                   headers={"content-type": "application/json"}), 422, "body"),
+            "missing part": (c.post("/v1/map", files={"image": ("a.jpg", _jpeg(), "image/jpeg")}), 422, "points"),
+        }
+    for name, (r, status, field) in cases.items():
+        assert r.status_code == status, (name, r.status_code, r.text)
+        err = r.json()["error"]
+        assert err["field"] == field and err["expected"] and err["message"], (name, err)
