@@ -31,6 +31,15 @@ from superfusion.runtime.files import write_atomic
 _STATE: dict = {}
 
 
+def safe_name(name: str) -> str:
+    """A scene name or sample token as a file name: letters, digits, '.', '_' and '-'
+    only, no leading dot (so "../x" cannot write outside the output folder)."""
+    import re
+
+    s = re.sub(r"[^A-Za-z0-9._-]", "_", str(name)).lstrip(".")
+    return s or "_"
+
+
 def _dumps(obj) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"))
 
@@ -45,7 +54,19 @@ def _init(dataroot, version, model, threads, render, out, ablate=None):
                   render=render, out=Path(out), ablate=ablate)
 
 
-def _work(token: str) -> tuple[str, dict, list[str]]:
+def _work(token: str) -> tuple[str, dict | None, list[str], str | None]:
+    """One sample; a sample whose files are broken (truncated LiDAR or image) is reported
+    (4th item) and skipped, not fatal for the batch, and has no sample file afterwards."""
+    from superfusion.runtime.errors import DatasetError
+
+    try:
+        tm, warns = _work_one(token)
+    except DatasetError as e:
+        return token, None, [], str(e)
+    return token, tm, warns, None
+
+
+def _work_one(token: str) -> tuple[dict, list[str]]:
     from superfusion.postprocess.formats import submission_results
     from superfusion.runtime.errors import DatasetError
     from superfusion.runtime.preprocess import ablate
@@ -73,9 +94,9 @@ def _work(token: str) -> tuple[str, dict, list[str]]:
         bev = render_bev(pred.elements, pipeline.grid, scale=int(cam.shape[0] / 90) or 1, frame=frame, gt=gt)
         h = max(cam.shape[0], bev.shape[0])
         pad = lambda im: cv2.copyMakeBorder(im, 0, h - im.shape[0], 0, 0, cv2.BORDER_CONSTANT)
-        write_atomic(out / "render" / f"{token}.png", encode_png(cv2.hconcat([pad(cam), pad(bev)])))
-    write_atomic(out / "samples" / f"{token}.json", _dumps(record))
-    return token, pred.timings_ms, pred.warnings
+        write_atomic(out / "render" / f"{safe_name(token)}.png", encode_png(cv2.hconcat([pad(cam), pad(bev)])))
+    write_atomic(out / "samples" / f"{safe_name(token)}.json", _dumps(record))
+    return pred.timings_ms, pred.warnings
 
 
 def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, version: str = "v1.0-mini",
@@ -107,7 +128,9 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
     stale = remove_stale_temporaries(out)
     if stale:
         log(f"predict: removed {stale} temporary file(s) an interrupted run left in {out}")
-    todo = [t for t in tokens if not (out / "samples" / f"{t}.json").is_file()]
+    for bad, why in remove_corrupt_samples(out, tokens):
+        log(f"predict: {bad} is corrupt ({why}); that sample is done again")
+    todo = [t for t in tokens if not (out / "samples" / f"{safe_name(t)}.json").is_file()]
     log(f"predict: {len(tokens)} samples, {len(tokens) - len(todo)} already done, {len(todo)} to go -> {out}")
     if ablate:
         log(f"predict: --ablate {ablate}: every frame without its {ablate} "
@@ -115,32 +138,33 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
     init = (str(dataroot), version, str(model), threads, render, str(out), ablate)
     timings: list[dict] = []
     warned: dict[str, int] = {}
+    failed: dict[str, str] = {}
     t0 = time.perf_counter()
     if todo:
         if workers <= 1:
             _init(*init)
             results = map(_work, todo)
-            for _, tm, warns in tqdm(results, total=len(todo), unit="frame", file=sys.stderr, disable=not progress):
-                timings.append(tm)
-                for w in warns:
-                    warned[w] = warned.get(w, 0) + 1
+            for tok, tm, warns, err in tqdm(results, total=len(todo), unit="frame", file=sys.stderr,
+                                            disable=not progress):
+                _collect(tok, tm, warns, err, timings, warned, failed)
         else:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
 
             with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init,
                                      initargs=init) as ex:
-                for _, tm, warns in tqdm(ex.map(_work, todo, chunksize=2), total=len(todo), unit="frame",
-                                         file=sys.stderr, disable=not progress):
-                    timings.append(tm)
-                    for w in warns:
-                        warned[w] = warned.get(w, 0) + 1
+                for tok, tm, warns, err in tqdm(ex.map(_work, todo, chunksize=2), total=len(todo), unit="frame",
+                                                file=sys.stderr, disable=not progress):
+                    _collect(tok, tm, warns, err, timings, warned, failed)
     wall = time.perf_counter() - t0
     for w, n in sorted(warned.items()):
         log(f"predict: warning on {n} of {len(todo)} frames: {w}")
-    by_scene = write_outputs(out, tokens, str(dataroot), version, str(model), ablate)
+    for tok, err in failed.items():
+        log(f"predict: skipped sample {tok}: {err}")
+    done = [t for t in tokens if t not in failed]
+    by_scene = write_outputs(out, done, str(dataroot), version, str(model), ablate)
     summary: dict = {"samples": len(tokens), "done_before": len(tokens) - len(todo), "scenes": sorted(by_scene),
-                     "warnings": warned}
+                     "warnings": warned, "failed": failed}
     if stitch:
         summary["stitch_scores"] = write_stitched(out, by_scene, reader, stitch_resolution, stitch_min_share, log)
     if timings:
@@ -153,6 +177,33 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
         log(f"{len(timings)} frames in {wall:.1f} s ({len(timings) / wall:.2f} frames/s)")
     log(f"wrote {out / 'predictions.json'} and {out / 'geojson'}/")
     return summary
+
+
+def _collect(tok, tm, warns, err, timings, warned, failed) -> None:
+    if err is not None:
+        failed[tok] = err
+        return
+    timings.append(tm)
+    for w in warns:
+        warned[w] = warned.get(w, 0) + 1
+
+
+def remove_corrupt_samples(out: Path, tokens: list[str]) -> list[tuple[Path, str]]:
+    """Delete the sample files of ``tokens`` that do not parse as a sample record (so the
+    run redoes them); returns (file, why) of each."""
+    bad = []
+    for t in tokens:
+        p = out / "samples" / f"{safe_name(t)}.json"
+        if not p.is_file():
+            continue
+        try:
+            rec = json.loads(p.read_text())
+            if not isinstance(rec, dict) or rec.get("token") != t or not isinstance(rec.get("results"), list):
+                raise ValueError("not a sample record of this token")
+        except (ValueError, UnicodeDecodeError) as e:
+            bad.append((p, str(e)[:80]))
+            p.unlink()
+    return bad
 
 
 def remove_stale_temporaries(out: Path) -> int:
@@ -192,7 +243,7 @@ def write_outputs(out: Path, tokens: list[str], dataroot: str, version: str, mod
 
     from superfusion.postprocess.formats import from_submission, submission_meta, to_geojson
 
-    records = [json.loads((out / "samples" / f"{t}.json").read_text()) for t in tokens]
+    records = [json.loads((out / "samples" / f"{safe_name(t)}.json").read_text()) for t in tokens]
     extra = {"model": os.path.basename(model), **({"ablate": ablated} if ablated else {})}
     submission = {"meta": submission_meta(ablated != "camera", ablated != "lidar", **extra),
                   "results": {r["token"]: r["results"] for r in records}}
@@ -208,7 +259,8 @@ def write_outputs(out: Path, tokens: list[str], dataroot: str, version: str, mod
             for f in to_geojson(pred, frame="global")["features"]:
                 f["properties"]["sample_token"] = r["token"]
                 features.append(f)
-        write_atomic(out / "geojson" / f"{scene}.geojson", _dumps({"type": "FeatureCollection", "features": features}))
+        write_atomic(out / "geojson" / f"{safe_name(scene)}.geojson",
+                     _dumps({"type": "FeatureCollection", "features": features}))
     write_atomic(out / "summary.json", _dumps({"samples": len(tokens), "scenes": sorted(by_scene),
                                               "dataroot": os.path.abspath(dataroot), "version": version,
                                               "ablate": ablated}))
@@ -235,7 +287,7 @@ def write_stitched(out: Path, scenes: dict[str, list], reader, resolution: float
         t0 = time.perf_counter()
         m = stitch(preds, grid, resolution=resolution, min_share=min_share)
         ms = (time.perf_counter() - t0) * 1e3
-        write_atomic(out / "stitched" / f"{scene}.geojson", _dumps(m.to_geojson(scene)))
+        write_atomic(out / "stitched" / f"{safe_name(scene)}.geojson", _dumps(m.to_geojson(scene)))
         gt = None
         try:
             o, g = m.origin, m.grid
@@ -244,7 +296,7 @@ def write_stitched(out: Path, scenes: dict[str, list], reader, resolution: float
         except DatasetError as e:  # no map expansion for this location: picture without GT
             log(f"{scene}: no GT map ({e}); stitched map not scored")
         img = render_stitched(m, gt, title=f"{scene}: {len(preds)} frames merged")
-        write_atomic(out / "stitched" / f"{scene}.png", encode_png(img))
+        write_atomic(out / "stitched" / f"{safe_name(scene)}.png", encode_png(img))
         line = f"{scene}: {len(preds)} frames -> {len(m.elements)} polylines ({ms:.0f} ms)"
         if gt is not None:
             scores[scene] = map_agreement(m, gt)

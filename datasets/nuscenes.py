@@ -25,8 +25,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from superfusion.runtime.errors import DatasetError
+from superfusion.runtime.errors import DatasetError, InputError
 from superfusion.runtime.geometry import invert_transform, make_transform, transform_points
+from superfusion.runtime.images import image_header
 from superfusion.runtime.types import Calibration, Frame, MapElement
 
 from .map_expansion import DEFAULT_PATCH, MapExpansion, map_path
@@ -75,9 +76,11 @@ def load_pcd_bin(path: str | Path, columns: int = 5) -> np.ndarray:
     p = Path(path)
     if not p.is_file():
         raise DatasetError(f"LiDAR file not found: {p}")
+    size = p.stat().st_size
+    if size % (4 * columns):
+        raise DatasetError(f"LiDAR file {p}: {size} bytes is not whole float32 x{columns} records "
+                           f"(a multiple of {4 * columns}): truncated?")
     raw = np.fromfile(p, dtype=np.float32)
-    if raw.size % columns:
-        raise DatasetError(f"LiDAR file {p}: {raw.size} floats is not a multiple of {columns} columns")
     return raw.reshape(-1, columns)
 
 
@@ -89,11 +92,17 @@ def sweeps_in(points: np.ndarray) -> int:
 
 
 def load_image(path: str | Path) -> np.ndarray:
-    """An image file as RGB uint8 (H, W, 3)."""
+    """An image file as RGB uint8 (H, W, 3); a truncated or non-JPEG/PNG file is a
+    ``DatasetError`` naming it (OpenCV would decode half a JPEG silently)."""
     p = Path(path)
     if not p.is_file():
         raise DatasetError(f"camera image not found: {p}")
-    bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
+    data = p.read_bytes()
+    try:
+        image_header(data, str(p))
+    except InputError as e:
+        raise DatasetError(f"camera image {p}: {e.got}") from None
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if bgr is None:
         raise DatasetError(f"camera image {p} could not be decoded")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)

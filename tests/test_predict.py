@@ -59,3 +59,39 @@ def test_predict_writes_maps_and_resumes_after_kill(sim_small, tiny_onnx, tmp_pa
     assert not [k for k in fb if k.endswith(".tmp")]
     assert fa.keys() == fb.keys()
     assert all(fa[k] == fb[k] for k in fa), [k for k in fa if fa[k] != fb[k]]
+
+
+def test_predict_survives_broken_inputs_and_outputs(sim_small, tiny_onnx, tmp_path):
+    """Truncated LiDAR / JPEG files are reported and skipped, a corrupt sample file in --out
+    is redone, stale temporaries are removed, and names cannot escape --out."""
+    import shutil
+
+    from superfusion.cli.batch import predict_dataset, safe_name
+    from superfusion.datasets.nuscenes import NuScenesReader
+
+    _, model = tiny_onnx
+    data = tmp_path / "data"
+    shutil.copytree(sim_small, data)
+    r = NuScenesReader(data)
+    toks = r.sample_tokens()
+    lidar = r.path(r.key_sample_data(toks[1], "LIDAR_TOP"))
+    lidar.write_bytes(lidar.read_bytes()[:-8])  # a multiple of 4 bytes, not of 20
+    cam = r.path(r.key_sample_data(toks[2], "CAM_FRONT"))
+    cam.write_bytes(cam.read_bytes()[: len(cam.read_bytes()) // 2])
+    out = tmp_path / "out"
+    logs = []
+    s = predict_dataset(data, model, out, progress=False, log=logs.append)
+    assert set(s["failed"]) == {toks[1], toks[2]}
+    assert "truncated" in s["failed"][toks[1]] and "truncated JPEG" in s["failed"][toks[2]]
+    assert len(json.loads((out / "predictions.json").read_text())["results"]) == 4
+    # a corrupt sample file and a stale temporary, as a crash could leave them
+    victim = out / "samples" / f"{toks[0]}.json"
+    victim.write_text('{"token": "' + toks[0])
+    (out / "samples" / f".{toks[3]}.json.4242.tmp").write_text("partial")
+    logs.clear()
+    s = predict_dataset(data, model, out, progress=False, log=logs.append)
+    text = "\n".join(logs)
+    assert "is corrupt" in text and "temporary file" in text
+    assert json.loads(victim.read_text())["token"] == toks[0]
+    assert not list(out.rglob("*.tmp"))
+    assert safe_name("../../etc/passwd") == "_.._etc_passwd" and safe_name("scene-0061") == "scene-0061"

@@ -133,7 +133,7 @@ def test_points_of_a_bad_pcd_file_are_refused(tmp_path):
     r = NuScenesReader(tmp_path)
     sd = r.key_sample_data("sample_0_0", "LIDAR_TOP")
     np.zeros(7, np.float32).tofile(tmp_path / sd["filename"])
-    with pytest.raises(DatasetError, match="multiple of 5"):
+    with pytest.raises(DatasetError, match="multiple of 20"):
         r.frame("sample_0_0")
 
 
