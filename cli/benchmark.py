@@ -111,6 +111,7 @@ def train_argv(d: dict, root: str | Path, runs: str | Path, variant: str, seed: 
             "--train-scenes", *tr["scenes"], "--val-scenes", *va["scenes"], "--val-stride", str(va.get("stride", 1)),
             "--epochs", str(r["epochs"]), "--batch-size", str(r["batch_size"]), "--workers", str(r.get("workers", 2)),
             "--threads", str(r.get("threads", 1)), "--seed", str(seed), "--checkpoint-every", "100",
+            "--cache-dir", str(Path(runs) / "cache"),  # one sample cache for every arm (its key covers the settings)
             "--out", str(Path(runs) / f"{variant}-s{seed}")]
     if time_limit_min:
         argv += ["--time-limit-min", str(time_limit_min)]
