@@ -20,7 +20,7 @@ COPY models models
 RUN useradd --create-home --uid 10001 superfusion && chown -R superfusion /app
 USER superfusion
 
-ENV SUPERFUSION_MODEL=/app/models/superfusion-small.onnx
+ENV SUPERFUSION_MODEL=/app/models/superfusion-long.onnx
 EXPOSE 8000
 HEALTHCHECK --interval=30s --timeout=5s --start-period=30s --retries=3 \
   CMD python -c "import urllib.request, sys; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=4).status == 200 else 1)"

@@ -1,6 +1,6 @@
 """Service latency and throughput against the raw pipeline, side by side in one run.
 
-    python bench/bench_service.py --model models/superfusion-small.onnx [--dataroot D] [--requests 40]
+    python bench/bench_service.py --model models/superfusion-long.onnx [--dataroot D] [--requests 40]
 
 Raw = MapPipeline.predict in this process (engine + vectorise, no HTTP); service = a real
 uvicorn process on 127.0.0.1, multipart POST /v1/map. Both at concurrency 1 and 4 with the
@@ -63,7 +63,7 @@ def run_load(fn, items, concurrency: int) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--model", default="models/superfusion-small.onnx")
+    ap.add_argument("--model", default="models/superfusion-long.onnx")
     ap.add_argument("--dataroot", default=None, help="simulated dataset (default: simulate 1 scene x 8)")
     ap.add_argument("--requests", type=int, default=40)
     ap.add_argument("--threads", type=int, default=1, help="ORT intra-op threads per inference")

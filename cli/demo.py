@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-BUNDLED = "models/superfusion-small.onnx"
+BUNDLED = "models/superfusion-long.onnx"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

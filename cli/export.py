@@ -2,7 +2,7 @@
 
 Examples::
 
-    superfusion export --checkpoint runs/small-v1/best.pt --out models/superfusion-small.onnx
+    superfusion export --checkpoint runs/small-v1/best.pt --out models/superfusion-long.onnx
     superfusion export --checkpoint C --out m.onnx --quantize int8 --calib-dataroot data/sim
     superfusion export --preset paper --random-init --out /tmp/paper.onnx --no-parity
 

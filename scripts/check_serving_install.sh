@@ -5,7 +5,7 @@
 #   scripts/check_serving_install.sh [MODEL] [DATAROOT]
 set -euo pipefail
 cd "$(dirname "$0")/.."
-MODEL=${1:-models/superfusion-small.onnx}
+MODEL=${1:-models/superfusion-long.onnx}
 DATA=${2:-}
 VENV=$(mktemp -d /tmp/sf-serve-venv.XXXX)
 PORT=${PORT:-8765}

@@ -23,7 +23,7 @@ def test_a_model_is_bundled_and_small():
 @pytest.mark.parametrize("path", BUNDLED, ids=[p.name for p in BUNDLED])
 def test_bundled_model_runs_identically_on_any_thread_count(path, sim_small):
     e1, e2 = Engine(path, threads=1), Engine(path, threads=2)
-    assert e1.config.preset == "small"
+    assert e1.config.preset in ("small", "long")
     assert "superfusion.training_data" in e1.metadata and "superfusion.git_commit" in e1.metadata
     reader = NuScenesReader(sim_small)
     for tok in reader.sample_tokens()[:2]:

@@ -17,7 +17,7 @@ from superfusion.runtime.errors import DatasetError
 
 REPO = Path(__file__).resolve().parents[1]
 REAL = Path(os.environ.get("SUPERFUSION_REAL_NUSCENES", REPO.parent / "shared" / "real-nuscenes"))
-MODEL = REPO / "models" / "superfusion-small.onnx"
+MODEL = REPO / "models" / "superfusion-long.onnx"
 pytestmark = pytest.mark.skipif(not (REAL / "v1.0-mini" / "sample.json").is_file(),
                                 reason=f"no real nuScenes extract at {REAL}")
 
