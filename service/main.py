@@ -12,21 +12,12 @@ from .pipeline import MapPipeline
 from .settings import Settings
 
 
-def settings_from_env() -> Settings:
-    s = Settings()
-    s.model_path = os.environ.get("SUPERFUSION_MODEL", "")
-    s.threads = int(os.environ.get("SUPERFUSION_THREADS", "1"))
-    s.max_concurrency = int(os.environ.get("SUPERFUSION_MAX_CONCURRENCY", "2"))
-    s.max_queue = int(os.environ.get("SUPERFUSION_MAX_QUEUE", "32"))
-    return s
-
-
 def app_from_env():
     """uvicorn factory: ``uvicorn --factory superfusion.service.main:app_from_env``."""
     import cv2
 
     cv2.setNumThreads(1)  # requests run side by side; each vectorises on one core
-    settings = settings_from_env()
+    settings = Settings.from_env()
     holder = {}
 
     def load() -> MapPipeline:

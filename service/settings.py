@@ -1,4 +1,6 @@
-"""Service settings: command-line flags, with environment variables for secrets and limits."""
+"""Service settings, read in ONE place: ``Settings.from_env()`` (what uvicorn's worker
+processes see; ``superfusion serve`` turns its flags into these variables). Limits and the
+token have environment defaults even for a plain ``Settings()`` (tests pass values)."""
 from __future__ import annotations
 
 import os
@@ -22,3 +24,13 @@ class Settings:
     max_image_pixels: int = field(default_factory=lambda: _env_int("SUPERFUSION_MAX_IMAGE_PIXELS", 4 * 1600 * 900))
     #: bearer token; auth is off unless SUPERFUSION_API_TOKEN is set
     api_token: str | None = field(default_factory=lambda: os.environ.get("SUPERFUSION_API_TOKEN") or None)
+
+    @classmethod
+    def from_env(cls) -> "Settings":
+        """Every setting from the environment: SUPERFUSION_MODEL, _THREADS,
+        _MAX_CONCURRENCY, _MAX_QUEUE, _MAX_BODY_BYTES, _MAX_POINTS, _MAX_IMAGE_PIXELS,
+        _API_TOKEN."""
+        return cls(model_path=os.environ.get("SUPERFUSION_MODEL", ""),
+                   threads=_env_int("SUPERFUSION_THREADS", 1),
+                   max_concurrency=_env_int("SUPERFUSION_MAX_CONCURRENCY", 2),
+                   max_queue=_env_int("SUPERFUSION_MAX_QUEUE", 32))
