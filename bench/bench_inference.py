@@ -211,9 +211,9 @@ def main(argv=None) -> int:
 
     import torch
 
-    from superfusion.cli.export import gt_semantic, iou_table
     from superfusion.datasets.nuscenes import NuScenesReader
-    from superfusion.evaluation.iou import IoUAccumulator
+    from superfusion.evaluation.iou import IoUAccumulator, gt_semantic
+    from superfusion.evaluation.quantized import iou_table
     from superfusion.export.metadata import export_metadata
     from superfusion.export.model import build_model
     from superfusion.export.onnx_export import export_onnx

@@ -145,14 +145,8 @@ def depth_bin_target(dense: np.ndarray, out_size: tuple[int, int], dmin: float =
     Each cell takes the nearest valid depth of its block of ``dense`` (metres, 0 = none);
     bin k covers [dmin + k step, dmin + (k+1) step); n_bins = (dmax - dmin) / step is the
     "invalid / out of range / no depth" class."""
-    n = n_depth_bins(dmin, dmax, step)
     m = block_min(np.asarray(dense, dtype=np.float32), out_size)
-    with np.errstate(invalid="ignore"):
-        k = np.floor((m - dmin) / step)
-    ok = (m > 0) & (m >= dmin) & (k < n)
-    out = np.full(m.shape, n, dtype=np.int64)
-    out[ok] = k[ok].astype(np.int64)
-    return out
+    return depth_to_bins(np.where(m > 0, m, np.nan), dmin, dmax, step)
 
 
 def bin_centres(dmin: float = 2.0, dmax: float = 90.0, step: float = 1.0) -> np.ndarray:
@@ -201,17 +195,6 @@ def flat_points_mask(points_ego: np.ndarray, cell_m: float = 0.5, tol_m: float =
     np.maximum.at(hi, inv, p[:, 2])
     rng = np.hypot(p[:, 0], p[:, 1])
     return ((hi - lo)[inv] <= tol_m) & (np.abs(p[:, 2]) <= 0.5 + 0.05 * rng)
-
-
-def centre_rays(K: np.ndarray, image_size: tuple[int, int], feature_stride: int) -> np.ndarray:
-    """Camera-frame rays (h_f, w_f, 3) with z = 1 through the feature cells' centres
-    (input pixel (u s + (s - 1) / 2, v s + (s - 1) / 2), as ``runtime.frustum``)."""
-    w, h = image_size
-    s = int(feature_stride)
-    u = np.arange(w // s) * s + (s - 1) / 2.0
-    v = np.arange(h // s) * s + (s - 1) / 2.0
-    uu, vv = np.meshgrid(u, v)
-    return np.stack([uu, vv, np.ones_like(uu)], -1) @ np.linalg.inv(np.asarray(K, np.float64)).T
 
 
 def depth_to_bins(depth: np.ndarray, dmin: float = 2.0, dmax: float = 90.0, step: float = 1.0,

@@ -10,8 +10,9 @@ from __future__ import annotations
 import numpy as np
 
 from superfusion.runtime.errors import DatasetError
+from superfusion.runtime.frustum import centre_rays
 
-from .depth import centre_rays, target_accuracy
+from .depth import target_accuracy
 from .sim.depth import depth_intrinsics, depth_path, read_depth
 
 BANDS = ((0.0, 30.0), (30.0, 60.0), (60.0, 90.0))
@@ -58,7 +59,7 @@ def measure(reader, tokens: list[str], image_size: tuple[int, int], feature_stri
         for m in methods:
             t = sample_targets(reader, tok, grid=BEVGrid(1.0), image_size=image_size, feature_stride=feature_stride,
                                sweeps=sweeps, depth_sweeps=depth_sweeps, dmin=dmin, dmax=dmax, step=step,
-                               depth_method=m, image_crop=image_crop)
+                               depth_method=m, image_crop=image_crop, complete=m == "ipbasic")
             targets[m].append(t["depth_target"].reshape(-1))
             K = t["intrinsics"]
         assert K is not None  # at least one method

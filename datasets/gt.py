@@ -35,7 +35,9 @@ def sample_targets(reader, sample_token: str, grid: BEVGrid = BEVGrid(0.15),
       gt            GTRasters on ``grid`` (semantic, instance, direction)
       image         (h, w, 3) uint8 resized RGB;  intrinsics  (3, 3) for that size
       sparse_depth  (h, w) float32 metres from the input points (the 4th channel)
-      dense_depth   (h, w) float32 metres, completed from ``depth_sweeps`` sweeps (0 = none)
+      dense_depth   (h, w) float32 metres, completed from ``depth_sweeps`` sweeps (0 = none);
+                    with ``complete=False`` the sparse depth (callers that only need the
+                    "lidar" target skip the IP-Basic completion)
       depth_target  (h / stride, w / stride) int64 bins, n_bins = invalid, -1 = ignored
     """
     if depth_method not in DEPTH_METHODS:

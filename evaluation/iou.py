@@ -15,7 +15,17 @@ from superfusion.runtime.errors import InputError
 from superfusion.runtime.grid import INTERVALS_M, BEVGrid
 from superfusion.runtime.types import CLASSES, LINE_CLASSES
 
-__all__ = ["IoUAccumulator", "LINE_CLASSES", "interval_names"]
+__all__ = ["IoUAccumulator", "LINE_CLASSES", "gt_semantic", "interval_names"]
+
+
+def gt_semantic(reader, token: str, grid: BEVGrid, line_width_m: float | None = None) -> np.ndarray:
+    """The (H, W) GT class raster of a sample on ``grid``, as training rasterises it (the
+    map elements of the grid's patch, lines ``line_width_m`` wide: a model's
+    ``config.line_width_m``; None = the default width)."""
+    from superfusion.datasets.rasterize import DEFAULT_LINE_WIDTH_M, rasterize
+
+    els = reader.map_elements(token, patch=(grid.xmin, grid.xmax, grid.ymin, grid.ymax))
+    return rasterize(els, grid, DEFAULT_LINE_WIDTH_M if line_width_m is None else line_width_m).semantic
 
 
 def interval_names(edges=INTERVALS_M) -> list[str]:

@@ -12,7 +12,7 @@ import math
 
 from superfusion.runtime.preprocess import ablate
 
-from .iou import IoUAccumulator
+from .iou import IoUAccumulator, gt_semantic
 
 MODES = {"both": None, "no_camera": "camera", "no_lidar": "lidar"}
 #: a sensor whose removal costs less than this share of the mean IoU counts as unused
@@ -24,13 +24,12 @@ def modality_check(engine, reader, tokens: list[str], progress: bool = False) ->
     "drop" {sensor: {interval: relative drop of the mean IoU}} and "frames"."""
     from tqdm import tqdm
 
-    from superfusion.datasets.rasterize import rasterize
-
     grid = engine.grid
+    width = getattr(getattr(engine, "config", None), "line_width_m", None)
     acc = {m: IoUAccumulator(grid) for m in MODES}
     for tok in tqdm(tokens, desc="modality check", unit="frame", disable=not progress):
         frame = reader.frame(tok, sweeps=engine.sweeps)
-        gt = rasterize(reader.map_elements(tok), grid).semantic
+        gt = gt_semantic(reader, tok, grid, width)
         for mode, sensor in MODES.items():
             out, _ = engine.infer(ablate(frame, sensor))
             acc[mode].add(out["semantic"].argmax(0), gt)

@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from .iou import IoUAccumulator
+from .iou import IoUAccumulator, gt_semantic
 
 
 def split_tokens(tokens: list[str], calib: int, held_out: int) -> tuple[list[str], list[str]]:
@@ -19,14 +19,6 @@ def split_tokens(tokens: list[str], calib: int, held_out: int) -> tuple[list[str
 
 def sim_feeds(engine, reader, tokens) -> list[dict]:
     return [engine.prepare(reader.frame(t, sweeps=engine.sweeps)) for t in tokens]
-
-
-def gt_semantic(reader, token: str, grid) -> np.ndarray:
-    """The (H, W) GT class raster of a sample on ``grid`` (as training rasterises it)."""
-    from superfusion.datasets.rasterize import rasterize
-
-    els = reader.map_elements(token, patch=(grid.xmin, grid.xmax, grid.ymin, grid.ymax))
-    return rasterize(els, grid).semantic
 
 
 def compare_int8(fp32_path, int8_path, reader, tokens: list[str], threads: int = 2, repeats: int = 3) -> dict:

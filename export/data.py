@@ -86,7 +86,7 @@ def build_sample(reader, token: str, spec: CacheSpec, grid) -> dict:
     t = sample_targets(reader, token, grid=grid, image_size=spec.image_size, feature_stride=spec.feature_stride,
                        sweeps=spec.sweeps, depth_sweeps=spec.depth_sweeps, dmin=spec.depth_min,
                        dmax=spec.depth_max, step=spec.depth_step, depth_method=spec.depth_method,
-                       image_crop=spec.image_crop)
+                       image_crop=spec.image_crop, complete=spec.depth_method == "ipbasic")
     if spec.patch != (grid.xmin, grid.xmax, grid.ymin, grid.ymax):
         elements = reader.map_elements(token, patch=spec.patch)
     else:

@@ -54,6 +54,17 @@ class FrustumIndex:
         }
 
 
+def centre_rays(K: np.ndarray, image_size: tuple[int, int], feature_stride: int) -> np.ndarray:
+    """Camera-frame rays (h_f, w_f, 3) with z = 1 through the feature cells' centres:
+    feature pixel (v, u) at stride s sits at input pixel (u s + (s - 1) / 2, v s + ...)."""
+    w, h = image_size
+    s = int(feature_stride)
+    u = np.arange(w // s) * s + (s - 1) / 2.0
+    v = np.arange(h // s) * s + (s - 1) / 2.0
+    uu, vv = np.meshgrid(u, v)  # (h_f, w_f)
+    return np.stack([uu, vv, np.ones_like(uu)], axis=-1) @ np.linalg.inv(np.asarray(K, np.float64)).T
+
+
 def frustum_points_ego(K: np.ndarray, cam_to_ego: np.ndarray, config: ModelConfig) -> np.ndarray:
     """Ego-frame xyz (D, h_f, w_f, 3) metres of every frustum point.
 
@@ -66,12 +77,7 @@ def frustum_points_ego(K: np.ndarray, cam_to_ego: np.ndarray, config: ModelConfi
         raise CalibrationError("intrinsics", "a finite, invertible 3x3 matrix", f"shape {K.shape}")
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise CalibrationError("cam_to_ego", "a finite 4x4 matrix", f"shape {T.shape}")
-    s = config.feature_stride
-    h_f, w_f = config.feature_size
-    u = np.arange(w_f) * s + (s - 1) / 2.0
-    v = np.arange(h_f) * s + (s - 1) / 2.0
-    uu, vv = np.meshgrid(u, v)  # (h_f, w_f)
-    rays = np.stack([uu, vv, np.ones_like(uu)], axis=-1) @ np.linalg.inv(K).T  # z = 1
+    rays = centre_rays(K, config.image_size, config.feature_stride)  # (h_f, w_f, 3), z = 1
     depths = config.depth_min + (np.arange(config.n_depth_bins) + 0.5) * config.depth_step
     cam = depths[:, None, None, None] * rays[None]  # (D, h_f, w_f, 3)
     return cam @ T[:3, :3].T + T[:3, 3]

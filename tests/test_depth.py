@@ -85,12 +85,12 @@ def test_downsampling_takes_the_nearest_valid_depth_of_each_block():
 
 # ---- depth targets built per feature cell from the LiDAR points ----------------------
 from superfusion.datasets.depth import (  # noqa: E402
-    centre_rays,
     depth_to_bins,
     flat_points_mask,
     lidar_depth_target,
     target_accuracy,
 )
+from superfusion.runtime.frustum import centre_rays  # noqa: E402
 from superfusion.runtime.geometry import CAM_AXES as _CAM_AXES  # noqa: E402
 
 

@@ -146,7 +146,7 @@ def _clip_near(P: np.ndarray, z0: float = 0.3) -> np.ndarray:
 _BOX_FACES = ((0, 1, 2, 3), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7))
 
 
-def _box_corners3(b: np.ndarray) -> np.ndarray:
+def box_corners3(b: np.ndarray) -> np.ndarray:
     """Corners (8, 3) of a box [x, y, z0, yaw, l, w, h]: bottom 0-3, top 4-7."""
     xy = building_corners(np.array([[b[0], b[1], b[3], b[4], b[5]]]))[0]
     bot = np.column_stack([xy, np.full(4, b[2])])

@@ -22,6 +22,7 @@ from superfusion.runtime.errors import DatasetError
 from superfusion.runtime.files import write_atomic
 from superfusion.runtime.preprocess import resize_intrinsics
 
+from .camera import box_corners3
 from .ground import GroundMap
 from .lidar import ground_hits, ray_distances, scene_objects
 from .world import World
@@ -34,10 +35,7 @@ MAX_DEPTH_RANGE = 150.0
 def _object_bbox(kind: str, prm, T_cw: np.ndarray, K: np.ndarray, size: tuple[int, int]):
     """Pixel box (u0, u1, v0, v1) that an object can cover, or None if it is out of view."""
     if kind == "box":
-        x, y, z0, yaw, l, w, h = prm
-        c, s = np.cos(yaw), np.sin(yaw)
-        xy = np.array([[l, w], [-l, w], [-l, -w], [l, -w]]) / 2 @ np.array([[c, s], [-s, c]]) + [x, y]
-        pts = np.vstack([np.column_stack([xy, np.full(4, z0)]), np.column_stack([xy, np.full(4, z0 + h)])])
+        pts = box_corners3(np.asarray(prm, np.float64))
     elif kind == "cyl":
         x, y, r, z0, z1 = prm
         pts = np.array([[x + dx, y + dy, z] for dx in (-r, r) for dy in (-r, r) for z in (z0, z1)])

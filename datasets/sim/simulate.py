@@ -1,10 +1,10 @@
 """``simulate``: write a synthetic driving world in nuScenes format.
 
-Per scene: a procedural world (``sim_world``), an ego drive along its lanes, LiDAR sweeps
-at 20 Hz (``sim_lidar``; key frames every ``sweeps_per_sample`` sweeps = 2 Hz samples),
-CAM_FRONT (and optionally the other five cameras) at the key frames (``sim_camera``),
-vehicle boxes (``sim_annotations``), the 13 tables (``sim_nuscenes``) and, per location,
-the map expansion and basemap (``sim_map``). The calibration written differs from the
+Per scene: a procedural world (``world``), an ego drive along its lanes, LiDAR sweeps
+at 20 Hz (``lidar``; key frames every ``sweeps_per_sample`` sweeps = 2 Hz samples),
+CAM_FRONT (and optionally the other five cameras) at the key frames (``camera``) with
+their true depth (``depth``), vehicle boxes (``annotations``), the 13 tables (``tables``)
+and, per location, the map expansion and basemap (``map``). The calibration written differs from the
 true rig used for rendering by a random error; the true rig, the intrinsics and each
 scene's place in its map are kept in ``<dataroot>/sim/<version>/truth.json``.
 """
