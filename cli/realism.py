@@ -1,6 +1,10 @@
 """``superfusion realism``: how close a simulated dataset is to real sensor data.
 
     superfusion realism --real ../shared/real-nuscenes --sim data/sim --out realism/
+    superfusion realism --real ../shared/real-nuscenes --sim data/old data/new --names physics-1 physics-2
+
+With several --sim dataroots the table gets a column (ratio, verdict) per dataroot and the
+pictures show the last one.
 
 Computes the LiDAR, camera and terrain statistics of ``superfusion.evaluation.realism``
 on both dataroots, prints the table (with sim / real and a verdict per row) and writes
@@ -13,7 +17,8 @@ import argparse
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--real", required=True, help="a real nuScenes-format dataroot (partial tables are fine)")
-    p.add_argument("--sim", required=True, help="a simulated dataroot")
+    p.add_argument("--sim", required=True, nargs="+", help="one or more simulated dataroots")
+    p.add_argument("--names", nargs="+", default=None, help="column names of the --sim dataroots")
     p.add_argument("--version", default="v1.0-mini")
     p.add_argument("--frames", type=int, default=40, help="key frames per dataroot (spread over it)")
     p.add_argument("--out", default=None, help="output folder (default: print only)")
@@ -24,22 +29,36 @@ def run(args) -> int:
     from pathlib import Path
 
     from superfusion.evaluation import realism
+    from superfusion.runtime.errors import InputError
     from superfusion.runtime.files import write_atomic
     from superfusion.runtime.jsonable import jsonable
 
+    sims = list(args.sim)
+    names = args.names or (["simulated"] if len(sims) == 1 else [Path(x).name for x in sims])
+    if len(names) != len(sims):
+        raise InputError("--names", f"{len(sims)} names, one per --sim dataroot", " ".join(names))
     real = realism.dataset_stats(args.real, args.version, args.frames, progress=True)
-    sim = realism.dataset_stats(args.sim, args.version, args.frames, progress=True)
-    rows = realism.compare(real, sim)
-    table = realism.markdown(rows)
-    print(f"real: {real['frames']} frames of {args.real}; simulated: {sim['frames']} frames of {args.sim}\n")
+    stats = [realism.dataset_stats(x, args.version, args.frames, progress=True) for x in sims]
+    tables = [(n, realism.compare(real, st)) for n, st in zip(names, stats)]
+    if len(sims) == 1:
+        table = realism.markdown(tables[0][1])
+    else:
+        table = realism.markdown_multi(tables)
+    print(f"real: {real['frames']} frames of {args.real}; " + "; ".join(
+        f"{n}: {st['frames']} frames of {x}" for n, st, x in zip(names, stats, sims)) + "\n")
     print(table)
-    fails = [r["label"] for r in rows if r["verdict"] == "FAIL"]
-    print(f"\n{len(rows) - len(fails)} of {len(rows)} rows within their bands" + (f"; off: {fails}" if fails else ""))
+    for n, rows in tables:
+        fails = [r["label"] for r in rows if r["verdict"] == "FAIL"]
+        print(f"\n{n}: {len(rows) - len(fails)} of {len(rows)} rows within their bands"
+              + (f"; off: {fails}" if fails else ""))
     if args.out:
         out = Path(args.out)
         write_atomic(out / "realism.md", table + "\n", fsync=False)
-        write_atomic(out / "realism.json", json.dumps(jsonable({"real": real, "sim": sim, "rows": rows}), indent=1),
-                     fsync=False)
-        pics = realism.pictures(args.real, args.sim, out, args.version)
+        doc = {"real": real, "sim": stats[-1], "rows": tables[-1][1]}
+        if len(sims) > 1:
+            doc["sims"] = [{"name": n, "dataroot": str(x), "stats": st, "rows": rows}
+                           for (n, rows), st, x in zip(tables, stats, sims)]
+        write_atomic(out / "realism.json", json.dumps(jsonable(doc), indent=1), fsync=False)
+        pics = realism.pictures(args.real, sims[-1], out, args.version)
         print(f"wrote {out / 'realism.md'}, {out / 'realism.json'}, " + ", ".join(str(p) for p in pics.values()))
     return 0

@@ -256,6 +256,26 @@ def markdown(rows: list[dict], real_name: str = "real", sim_name: str = "simulat
     return "\n".join(lines)
 
 
+def markdown_multi(tables: list[tuple[str, list[dict]]], real_name: str = "real") -> str:
+    """One table with a column, ratio and verdict per simulated dataset: ``tables`` is
+    [(name, ``compare`` rows)] with the same real data."""
+    def fmt(v):
+        if isinstance(v, bool):
+            return "yes" if v else "no"
+        if v is None or (isinstance(v, float) and not math.isfinite(v)):
+            return "n/a"
+        return f"{v:.3g}" if abs(v) < 100 else f"{v:.0f}"
+
+    head = f"| statistic | {real_name} | " + " | ".join(f"{n} | {n}/real | verdict" for n, _ in tables) + " |"
+    lines = [head, "|---|---:|" + "---:|---:|---|" * len(tables)]
+    for i, r in enumerate(tables[0][1]):
+        cells = [fmt(t[i]["sim"]) + " | " + fmt(t[i]["ratio"]) + " | " + t[i]["verdict"] for _, t in tables]
+        lines.append(f"| {r['label']} | {fmt(r['real'])} | " + " | ".join(cells) + " |")
+    lines.append("| rows within their bands | | " + " | ".join(
+        f"{sum(x['verdict'] == 'ok' for x in t)} of {sum(x['verdict'] != '-' for x in t)} | |" for _, t in tables) + " |")
+    return "\n".join(lines)
+
+
 def bev_picture(reader, token: str, size_px: int = 500, extent_m: float = 100.0) -> np.ndarray:
     """BGR top view (forward up) of one key sweep's valid points, coloured by height."""
     from superfusion.datasets.nuscenes import load_pcd_bin

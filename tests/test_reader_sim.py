@@ -74,7 +74,8 @@ def test_poses_drive_along_the_road(data):
     me = r.map_expansion(r.location(toks[0]))
     road = unary_union(me.layer("road_segment")[0] + me.layer("lane")[0])
     for T in poses:
-        assert abs(T[2, 3]) < 1e-6 and road.buffer(0.5).contains(shapely.Point(T[0, 3], T[1, 3]))
+        # the car rides on the terrain (physics 2): its height is the ground's, a few metres at most
+        assert abs(T[2, 3]) < 5.0 and road.buffer(0.5).contains(shapely.Point(T[0, 3], T[1, 3]))
 
 
 def test_sweeps_land_in_the_key_frame_ego_frame(data):
@@ -83,7 +84,8 @@ def test_sweeps_land_in_the_key_frame_ego_frame(data):
     p = r.frame(r.sample_tokens()[2], sweeps=9, min_distance=0).points
 
     def occupancy(pts):
-        m = (pts[:, 2] > 0.5) & (np.abs(pts[:, 0]) < 60) & (np.abs(pts[:, 1]) < 60)
+        # well above the (sloping) ground within 40 m: static structure, not the moving ground rings
+        m = (pts[:, 2] > 2.0) & (np.abs(pts[:, 0]) < 40) & (np.abs(pts[:, 1]) < 40)
         g = np.zeros((240, 240), np.uint8)
         g[((pts[m, 0] + 60) / 0.5).astype(int), ((pts[m, 1] + 60) / 0.5).astype(int)] = 1
         return g

@@ -51,3 +51,21 @@ def test_report_runs_on_two_dataroots_and_writes_table_and_pictures(sim_small, t
     assert len(res["sim"]["ring_counts"]) == 32 and len(res["sim"]["range_hist"]) == 10
     for name in ("realism.md", "realism_bev.png", "realism_camera.jpg"):
         assert (tmp_path / name).stat().st_size > 1000
+
+
+def test_report_compares_several_simulators_in_one_table(sim_small, tmp_path, capsys):
+    real = REAL if (REAL / "v1.0-mini" / "sample.json").is_file() else sim_small
+    assert main(["realism", "--real", str(real), "--sim", str(sim_small), str(sim_small), "--names", "old", "new",
+                 "--frames", "2", "--out", str(tmp_path)]) == 0
+    text = capsys.readouterr().out
+    assert "| old | old/real | verdict | new | new/real | verdict |" in text
+    res = json.loads((tmp_path / "realism.json").read_text())
+    assert [s["name"] for s in res["sims"]] == ["old", "new"]
+    md = (tmp_path / "realism.md").read_text()
+    assert md.count("\n| ") >= len(ROWS) + 1 and "rows within their bands" in md
+
+
+def test_report_names_must_match_the_dataroots(sim_small, capsys):
+    assert main(["realism", "--real", str(sim_small), "--sim", str(sim_small), "--names", "a", "b",
+                 "--frames", "1"]) != 0
+    assert "--names" in capsys.readouterr().err

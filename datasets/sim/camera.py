@@ -73,6 +73,11 @@ _ALBEDO[CURB] = (0.66, 0.66, 0.63)
 _ALBEDO[BUILDING] = (0.4, 0.4, 0.4)
 _WHITE = np.array([0.86, 0.86, 0.84], np.float32)
 _YELLOW = np.array([0.86, 0.66, 0.16], np.float32)
+# physics 2: lighter, more uniform asphalt and dirtier paint (calibrated on real CAM_FRONT)
+_ALBEDO_ISP = _ALBEDO.copy()
+_ALBEDO_ISP[ASPHALT] = (0.40, 0.40, 0.41)
+_WHITE_ISP = np.array([0.58, 0.58, 0.57], np.float32)
+_YELLOW_ISP = np.array([0.62, 0.5, 0.22], np.float32)
 
 
 class TextureMap:
@@ -155,9 +160,13 @@ def box_corners3(b: np.ndarray) -> np.ndarray:
 
 
 def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarray, t: float,
-                  rng: np.random.Generator, tex: TextureMap, size: tuple[int, int] = (1600, 900)) -> np.ndarray:
+                  rng: np.random.Generator, tex: TextureMap, size: tuple[int, int] = (1600, 900),
+                  physics=None) -> np.ndarray:
     """Render the camera with pose ``T_world_cam`` (camera OpenCV axes -> scene-local) at
-    scene time ``t`` s. Returns an (H, W, 3) uint8 RGB image."""
+    scene time ``t`` s. Returns an (H, W, 3) uint8 RGB image. ``physics``
+    (``physics.Physics``; None = version 1) selects the ground (plane or terrain) and the
+    camera's processing."""
+    isp = physics is not None and physics.camera_isp
     W, H = size
     T_cw = np.linalg.inv(T_world_cam)
     cam = T_world_cam[:3, 3]
@@ -178,7 +187,11 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
     sk = (np.clip(el / 0.35, 0, 1) ** 0.7)[..., None]
     sky = look.sky_horizon.astype(np.float32) * (1 - sk) + look.sky_top.astype(np.float32) * sk
     img = cv2.resize(sky, (W, H), interpolation=cv2.INTER_LINEAR)
-    rows_ground = np.nonzero((cv2.resize(dzc, (W, H), interpolation=cv2.INTER_LINEAR) < -1e-4).any(1))[0]
+    if world.terrain is not None:
+        _terrain_ground(world, look, K, T_world_cam, t, tex, img, isp)
+        rows_ground = np.zeros(0, int)
+    else:
+        rows_ground = np.nonzero((cv2.resize(dzc, (W, H), interpolation=cv2.INTER_LINEAR) < -1e-4).any(1))[0]
     if len(rows_ground):
         v0 = max(int(rows_ground[0]) - 8, 0)
         # ground distance per pixel at 1x (for haze and the ground mask)
@@ -252,11 +265,22 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
     sun_cam = T_cw[:3, :3] @ look.sun_dir
     h = world.curb_h
     groups, cols, kinds = [], [], []
+    terr = world.terrain is not None
     if len(world.buildings):
         bl = world.buildings
-        groups.append(np.column_stack([bl[:, 0], bl[:, 1], np.full(len(bl), h), bl[:, 2:6]]))
+        if terr:
+            groups.append(np.column_stack([bl[:, 0], bl[:, 1], world.ground_z(bl[:, 0], bl[:, 1]) + h - 0.6,
+                                           bl[:, 2:5], bl[:, 5] + 0.6]))
+        else:
+            groups.append(np.column_stack([bl[:, 0], bl[:, 1], np.full(len(bl), h), bl[:, 2:6]]))
         cols.append(world.building_colors)
         kinds.append(np.full(len(bl), 1))
+    if terr and len(world.hedges):
+        hg = world.hedges
+        groups.append(np.column_stack([hg[:, 0], hg[:, 1], world.ground_z(hg[:, 0], hg[:, 1]) + h - 0.2,
+                                       hg[:, 2:5], hg[:, 5] + 0.2]))
+        cols.append(np.tile([34.0, 58.0, 26.0], (len(hg), 1)))
+        kinds.append(np.zeros(len(hg)))
     vb, vc = world.vehicle_boxes(t)
     if len(vb):
         clear = 0.32  # ground clearance; the dark box below stands for wheels and shadow
@@ -277,13 +301,15 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
         kinds += [np.zeros(len(vb))] * 3
     if len(world.poles):
         pl = world.poles
-        groups.append(np.column_stack([pl[:, 0], pl[:, 1], np.full(len(pl), h), np.zeros(len(pl)), 2 * pl[:, 2],
+        zb = world.ground_z(pl[:, 0], pl[:, 1]) + h if terr else np.full(len(pl), h)
+        groups.append(np.column_stack([pl[:, 0], pl[:, 1], zb, np.zeros(len(pl)), 2 * pl[:, 2],
                                        2 * pl[:, 2], pl[:, 3]]))
         cols.append(np.tile([120.0, 120.0, 118.0], (len(pl), 1)))
         kinds.append(np.zeros(len(pl)))
     tr = world.trees
     if len(tr):
-        groups.append(np.column_stack([tr[:, 0], tr[:, 1], np.full(len(tr), h), np.zeros(len(tr)), 2 * tr[:, 2],
+        zb = world.ground_z(tr[:, 0], tr[:, 1]) + h if terr else np.full(len(tr), h)
+        groups.append(np.column_stack([tr[:, 0], tr[:, 1], zb, np.zeros(len(tr)), 2 * tr[:, 2],
                                        2 * tr[:, 2], tr[:, 3] + tr[:, 4] * 0.3]))
         cols.append(np.tile([80.0, 60.0, 45.0], (len(tr), 1)))
         kinds.append(np.zeros(len(tr)))
@@ -292,7 +318,8 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
         prims = _box_faces(np.vstack(groups), np.vstack(cols), np.concatenate(kinds), T_cw, K, (W, H), look, sun_cam)
     canopies = []
     if len(tr):
-        c3 = np.column_stack([tr[:, 0], tr[:, 1], h + tr[:, 3] + tr[:, 4] * 0.7])
+        zb = world.ground_z(tr[:, 0], tr[:, 1]) + h if terr else h
+        c3 = np.column_stack([tr[:, 0], tr[:, 1], zb + tr[:, 3] + tr[:, 4] * 0.7])
         cc = c3 @ T_cw[:3, :3].T + T_cw[:3, 3]
         for c_, r_ in zip(cc[cc[:, 2] > tr[:, 4] + 0.3], tr[cc[:, 2] > tr[:, 4] + 0.3, 4]):
             canopies.append((float(np.linalg.norm(c_)) - 0.6 * r_, c_, r_))
@@ -331,12 +358,134 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
 
     # --- exposure, optics, noise ---
     img *= (look.exposure * rng.uniform(0.97, 1.03) * _vignette(W, H))[..., None]  # auto-exposure jitter
+    if isp:
+        return _process(img, look, rng)
     img8 = cv2.LUT(np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8), _GAMMA)
     img8 = cv2.GaussianBlur(img8, (0, 0), 0.7)
     bank = _noise_bank()
     oy, ox = rng.integers(0, 64, 2)
     noisy = img8.astype(np.float32) + bank[oy:oy + H, ox:ox + W] * np.float32(look.noise)
     return np.clip(noisy, 0, 255).astype(np.uint8)
+
+
+def _terrain_ground(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarray, t: float, tex: TextureMap,
+                    img: np.ndarray, isp: bool, step: int = 8) -> None:
+    """Draw the ground on the terrain into ``img`` (H, W, 3 linear RGB) in place.
+
+    Each supersampled row's rays meet the terrain (``Terrain.first_crossing``) on a column
+    grid every ``step`` px, interpolated to every pixel; the tier rasters and the texture
+    are then sampled there (``cv2.remap``) instead of through one ground homography. Rays
+    that meet no ground within 300 m keep the sky (a crest hides what lies behind it)."""
+    H, W = img.shape[:2]
+    cam = T_world_cam[:3, 3]
+    Rwc = T_world_cam[:3, :3]
+    M = Rwc @ np.linalg.inv(K)
+    # rows that can see ground: up to 4 degrees above the horizon (uphill roads)
+    vv = np.arange(H) + 0.5
+    dcen = M @ np.stack([np.full(H, W / 2), vv, np.ones(H)])
+    el = dcen[2] / np.linalg.norm(dcen, axis=0)
+    cand = np.nonzero(el < np.sin(np.deg2rad(4.0)))[0]
+    if not len(cand):
+        return
+    v0 = max(int(cand[0]) - 4, 0)
+    vs = v0 + (np.arange((H - v0) * _SS) + 0.5) / _SS
+    (lam,) = world.terrain.crossings_grid(cam, M, W, vs, 300.0, step=step, row_step=_SS)
+    hit = np.isfinite(lam)
+    lam = np.where(hit, lam, 0.0).astype(np.float32)
+    u = np.arange(W, dtype=np.float32)[None, :] + 0.5
+    v = vs.astype(np.float32)[:, None]
+    M32 = M.astype(np.float32)
+    rx = M32[0, 0] * u + M32[0, 1] * v + M32[0, 2]
+    ry = M32[1, 0] * u + M32[1, 1] * v + M32[1, 2]
+    rz = M32[2, 0] * u + M32[2, 1] * v + M32[2, 2]
+    gx = np.float32(cam[0]) + lam * rx
+    gy = np.float32(cam[1]) + lam * ry
+    gt = np.where(hit, lam * np.sqrt(rx * rx + ry * ry + rz * rz), np.inf)
+    fwd = Rwc[:, 2].copy()
+    fwd[2] = 0
+    fwd /= np.linalg.norm(fwd) + 1e-12
+    left = np.array([-fwd[1], fwd[0], 0.0])
+    fd = (gx - cam[0]) * fwd[0] + (gy - cam[1]) * fwd[1]
+    Hs = len(vs)
+    mat = np.full((Hs, W), GRASS, np.uint8)
+    paint = np.zeros((Hs, W, 3), np.uint8)
+    shadows = shadow_polygons(world, look, t, cam[:2])
+    lo_f = _TIERS[0][0]
+    for k, (f0, f1, hw, res, res_l) in enumerate(_TIERS):
+        hi_f = f1 - 2.0 if k < len(_TIERS) - 1 else f1
+        sel = hit & (fd >= lo_f) & (fd < hi_f)
+        lo_f = hi_f
+        rows = np.nonzero(sel.any(1))[0]
+        if not len(rows):
+            continue
+        r0, r1 = int(rows[0]), int(rows[-1]) + 1
+        A = np.zeros((2, 3))
+        A[0, :2] = -left[:2] / res_l
+        A[1, :2] = -fwd[:2] / res
+        A[0, 2] = hw / res_l - A[0, :2] @ cam[:2]
+        A[1, 2] = f1 / res - A[1, :2] @ cam[:2]
+        shape = (int(round((f1 - f0) / res)), int(round(2 * hw / res_l)))
+        m_r, w_r, y_r = draw_ground(world, A, shape)
+        s_r = np.zeros(shape, np.uint8)
+        if shadows:
+            cv2.fillPoly(s_r, [np.round((q @ A[:, :2].T + A[:, 2]) * 8).astype(np.int32) for q in shadows],
+                         255, cv2.LINE_AA, 3)
+        bx, by = gx[r0:r1], gy[r0:r1]
+        mx = (A[0, 0] * bx + A[0, 1] * by + A[0, 2]).astype(np.float32)
+        my = (A[1, 0] * bx + A[1, 1] * by + A[1, 2]).astype(np.float32)
+        sb = sel[r0:r1]
+        mm = cv2.remap(m_r, mx, my, cv2.INTER_NEAREST, borderValue=GRASS)
+        pp = cv2.remap(np.dstack([w_r, y_r, s_r]), mx, my, cv2.INTER_LINEAR, borderValue=(0, 0, 0))
+        mat[r0:r1][sb] = mm[sb]
+        paint[r0:r1][sb] = pp[sb]
+    tmx = (tex.A[0, 0] * gx + tex.A[0, 1] * gy + tex.A[0, 2]).astype(np.float32)
+    tmy = (tex.A[1, 0] * gx + tex.A[1, 1] * gy + tex.A[1, 2]).astype(np.float32)
+    tw = cv2.remap(tex.img, tmx, tmy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(1.0, 1.0, 0))
+    lut = (_ALBEDO_ISP if isp else _ALBEDO).copy()
+    if not world.median_grass:
+        lut[MEDIAN] = lut[SIDEWALK] * 0.9
+    white, yellow = (_WHITE_ISP, _YELLOW_ISP) if isp else (_WHITE, _YELLOW)
+    light = look.ambient + look.sun * max(look.sun_dir[2], 0.0)
+    col = lut[np.minimum(mat, 7)] * (tw[..., :1] * np.float32(light))
+    py, px = np.nonzero(paint.max(2) > 0)
+    if len(py):
+        wear = tw[py, px, 1:2] ** (1.6 if isp else 1.0)
+        pw = paint[py, px, :2].astype(np.float32) * (wear / 255.0)
+        cp = col[py, px]
+        cp += (white * np.float32(light) - cp) * pw[:, :1]
+        cp += (yellow * np.float32(light) - cp) * pw[:, 1:2]
+        dark = 1.0 - (1.0 - look.ambient / light) * (paint[py, px, 2:3].astype(np.float32) / 255.0)
+        col[py, px] = cp * dark
+    col = col.reshape(H - v0, _SS, W, 3).mean(1)
+    gt1 = gt.reshape(H - v0, _SS, W)
+    isg = np.asarray(np.isfinite(gt1).all(axis=1), dtype=bool)
+    dist = np.where(isg, gt1.mean(1), 1e6)
+    hz = (1.0 - np.exp(-np.minimum(dist, 1e6) / look.visibility))[..., None].astype(np.float32)
+    col += (look.haze.astype(np.float32) - col) * hz
+    img[v0:] = np.where(isg[..., None], col, img[v0:])
+
+
+#: physics 2 camera processing: saturation kept, lens blur sigma (px), noise in linear units
+ISP_SATURATION = 0.5
+ISP_BLUR_PX = 0.8
+ISP_NOISE = 2.2
+
+
+def _process(img: np.ndarray, look: Look, rng: np.random.Generator) -> np.ndarray:
+    """The physics-2 camera: sensor noise on the linear image (before the processing, not on
+    top of it), clipped highlights, gamma, lens blur (MTF) and the image processor's lower
+    saturation. Returns uint8 RGB."""
+    H, W = img.shape[:2]
+    bank = _noise_bank()
+    oy, ox = rng.integers(0, 64, 2)
+    shot = np.sqrt(np.clip(img, 0.0, 1.0) + 0.02)  # brighter pixels are noisier (photon noise)
+    lin = img + bank[oy:oy + H, ox:ox + W] * (np.float32(look.noise * ISP_NOISE / 255.0) * shot)
+    img8 = cv2.LUT(np.clip(lin * 255.0 + 0.5, 0, 255).astype(np.uint8), _GAMMA)
+    img8 = cv2.GaussianBlur(img8, (0, 0), ISP_BLUR_PX)
+    f = img8.astype(np.float32)
+    grey = f @ np.array([0.299, 0.587, 0.114], np.float32)
+    f = grey[..., None] + (f - grey[..., None]) * np.float32(ISP_SATURATION)
+    return np.clip(f + 0.5, 0, 255).astype(np.uint8)
 
 
 def shadow_polygons(world: World, look: Look, t: float, near_xy: np.ndarray, radius: float = 180.0) -> list:

@@ -24,7 +24,7 @@ MIN_RANGE = 1.0
 RANGE_SIGMA = 0.02
 
 # object material ids (after the ground ones)
-VEHICLE, WALL, POLE, TRUNK, CANOPY = 10, 11, 12, 13, 14
+VEHICLE, WALL, POLE, TRUNK, CANOPY, HEDGE = 10, 11, 12, 13, 14, 15
 #: mean intensity (0-255 scale, as nuScenes) and spread per material
 _INTENSITY = {GRASS: (10, 4), ASPHALT: (6, 2.5), SIDEWALK: (22, 6), MEDIAN: (12, 4), CURB: (28, 8),
               BUILDING: (20, 8), VEHICLE: (18, 12), WALL: (22, 10), POLE: (35, 10), TRUNK: (12, 4),
@@ -106,9 +106,11 @@ def _ray_sphere(O, D, c3, r):
 
 def ground_hits(world: World, ground: GroundMap, O: np.ndarray, D: np.ndarray):
     """Ray distances, material ids and paint coverage (0-255) of the ground for rays from
-    ``O`` (3,) along unit directions ``D`` (..., 3) (scene-local): asphalt at z = 0,
-    everything off the road raised by the curb height, the curb face in between. Rays
-    that do not hit it within range get inf / -1 / 0."""
+    ``O`` (3,) along unit directions ``D`` (..., 3) (scene-local): the road surface (the
+    plane z = 0, or the terrain), everything off the road raised by the curb height, the
+    curb face in between. Rays that do not hit it within range get inf / -1 / 0."""
+    if world.terrain is not None:
+        return _terrain_ground_hits(world, ground, O, D)
     h = world.curb_h
     shape = D.shape[:-1]
     tbest = np.full(shape, np.inf)
@@ -133,10 +135,43 @@ def ground_hits(world: World, ground: GroundMap, O: np.ndarray, D: np.ndarray):
     return tbest, mat, paint
 
 
+def _terrain_ground_hits(world: World, ground: GroundMap, O: np.ndarray, D: np.ndarray,
+                         t_cap: float = MAX_RANGE + 5, t01: tuple | None = None):
+    """``ground_hits`` on the terrain: the first crossings of the road-level surface (t0)
+    and of the raised one (t1 <= t0) decide as on the flat world. ``t01`` gives them when
+    the caller has them (``Terrain.crossings_grid``)."""
+    shape = D.shape[:-1]
+    Df = D.reshape(-1, 3)
+    if t01 is None:
+        t0, t1 = world.terrain.first_crossing(O, Df, t_cap, offsets=(0.0, world.curb_h))
+    else:
+        t0, t1 = (np.where(np.asarray(t) < t_cap, t, np.inf).astype(np.float64).ravel() for t in t01)
+    tbest = np.full(len(Df), np.inf)
+    mat = np.full(len(Df), -1, np.int16)
+    paint = np.zeros(len(Df))
+    g1 = np.nonzero(np.isfinite(t1))[0]
+    p1 = O[:2] + t1[g1, None] * Df[g1, :2]
+    m1, _ = ground.lookup(p1[:, 0], p1[:, 1])
+    raised1 = m1 != ASPHALT
+    tbest[g1[raised1]], mat[g1[raised1]] = t1[g1[raised1]], m1[raised1]
+    g0 = g1[~raised1]
+    g0 = g0[np.isfinite(t0[g0])]
+    p0 = O[:2] + t0[g0, None] * Df[g0, :2]
+    m0, c0 = ground.lookup(p0[:, 0], p0[:, 1])
+    raised0 = m0 != ASPHALT
+    tbest[g0] = np.where(raised0, 0.5 * (t0[g0] + t1[g0]), t0[g0])
+    mat[g0] = np.where(raised0, CURB, m0)
+    paint[g0] = np.where(raised0, 0, c0)
+    return tbest.reshape(shape), mat.reshape(shape), paint.reshape(shape)
+
+
 def scene_objects(world: World, O: np.ndarray, t: float, max_range: float = MAX_RANGE) -> list:
     """The solid objects within ``max_range`` m of ``O`` at scene time ``t``:
-    [(kind "box" | "cyl" | "sph", parameters, material id)] (see the ``_ray_*`` helpers)."""
+    [(kind "box" | "cyl" | "sph", parameters, material id)] (see the ``_ray_*`` helpers).
+    On the terrain, objects stand on the ground under them (buildings reach 0.6 m into it,
+    so that a slope does not show a gap under a wall)."""
     h = world.curb_h
+    terr = world.terrain is not None
     boxes, _ = world.vehicle_boxes(t)
     objs = []
 
@@ -145,17 +180,29 @@ def scene_objects(world: World, O: np.ndarray, t: float, max_range: float = MAX_
 
     if len(world.buildings):
         b = world.buildings
-        bb = np.column_stack([b[:, 0], b[:, 1], np.full(len(b), h), b[:, 2], b[:, 3], b[:, 4], b[:, 5]])
+        if terr:
+            z0 = world.ground_z(b[:, 0], b[:, 1]) + h - 0.6
+            bb = np.column_stack([b[:, 0], b[:, 1], z0, b[:, 2], b[:, 3], b[:, 4], b[:, 5] + 0.6])
+        else:
+            bb = np.column_stack([b[:, 0], b[:, 1], np.full(len(b), h), b[:, 2], b[:, 3], b[:, 4], b[:, 5]])
         bb = bb[near(bb[:, 0], bb[:, 1], np.hypot(bb[:, 4], bb[:, 5]) / 2)]
         objs += [("box", row, WALL) for row in bb]
     objs += [("box", row, VEHICLE) for row in boxes]
+    if terr and len(world.hedges):
+        hg = world.hedges
+        z0 = world.ground_z(hg[:, 0], hg[:, 1]) + h - 0.2
+        hb = np.column_stack([hg[:, 0], hg[:, 1], z0, hg[:, 2], hg[:, 3], hg[:, 4], hg[:, 5] + 0.2])
+        hb = hb[near(hb[:, 0], hb[:, 1], np.hypot(hb[:, 4], hb[:, 5]) / 2)]
+        objs += [("box", row, HEDGE) for row in hb]
     tr = world.trees
     for t_ in tr[near(tr[:, 0], tr[:, 1], tr[:, 4])] if len(tr) else []:
-        objs.append(("cyl", (t_[0], t_[1], t_[2], h, h + t_[3]), TRUNK))
-        objs.append(("sph", (t_[0], t_[1], h + t_[3] + t_[4] * 0.7, t_[4]), CANOPY))
+        base = h + float(world.ground_z(t_[0], t_[1])) if terr else h
+        objs.append(("cyl", (t_[0], t_[1], t_[2], base, base + t_[3]), TRUNK))
+        objs.append(("sph", (t_[0], t_[1], base + t_[3] + t_[4] * 0.7, t_[4]), CANOPY))
     pl = world.poles
     for p in pl[near(pl[:, 0], pl[:, 1], pl[:, 2])] if len(pl) else []:
-        objs.append(("cyl", (p[0], p[1], p[2], h, h + p[3]), POLE))
+        base = h + float(world.ground_z(p[0], p[1])) if terr else h
+        objs.append(("cyl", (p[0], p[1], p[2], base, base + p[3]), POLE))
     return objs
 
 
@@ -168,20 +215,15 @@ def ray_distances(kind: str, prm, O: np.ndarray, D: np.ndarray) -> np.ndarray:
     return _ray_sphere(O, D, np.array(prm[:3]), prm[3])
 
 
-def cast_sweep(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: float,
-               rng: np.random.Generator) -> tuple[np.ndarray, dict]:
-    """One revolution from the sensor pose ``T_world_sensor`` (4, 4, scene-local) at scene
-    time ``t`` s. Returns points (N, 5) float32 [x, y, z, intensity, ring] in the sensor
-    frame, and stats {"ground": bool mask (N,) of ground returns}."""
-    R, O = T_world_sensor[:3, :3], T_world_sensor[:3, 3]
-    D = _DIRS @ R.T  # (B, A, 3) world directions
-    dz = D[..., 2]
+def _cast(world: World, ground: GroundMap, O: np.ndarray, D: np.ndarray, t: float):
+    """Nearest hits of the sensor rays D (B, A, 3): distances, material ids, paint coverage,
+    the index of the object hit (-1: ground or nothing) and the objects."""
     tbest, mat, paint = ground_hits(world, ground, O, D)  # the ground with the curb step
-
+    oid = np.full(tbest.shape, -1, np.int32)
     # --- objects, each tested on the azimuth columns it spans ---
     az_col0 = float(np.arctan2(D[N_BEAMS // 2, 0, 1], D[N_BEAMS // 2, 0, 0]))
     objs = scene_objects(world, O, t)
-    for kind, prm, m in objs:
+    for k, (kind, prm, m) in enumerate(objs):
         if kind == "box":
             x, y, _, yaw, l, w, _ = prm
             rad = np.hypot(l, w) / 2
@@ -204,6 +246,22 @@ def cast_sweep(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: f
             tbest[bi, cols[ci]] = tt[bi, ci]
             mat[bi, cols[ci]] = m
             paint[bi, cols[ci]] = 0
+            oid[bi, cols[ci]] = k
+    return tbest, mat, paint, oid, objs
+
+
+def cast_sweep(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: float,
+               rng: np.random.Generator, physics=None) -> tuple[np.ndarray, dict]:
+    """One revolution from the sensor pose ``T_world_sensor`` (4, 4, scene-local) at scene
+    time ``t`` s. Returns points (N, 5) float32 [x, y, z, intensity, ring] in the sensor
+    frame, and stats {"ground": bool mask (N,) of ground returns}. ``physics``
+    (``physics.Physics``; None = version 1) selects the sensor model."""
+    if physics is not None and physics.lidar_detection:
+        return _cast_sweep_v2(world, ground, T_world_sensor, t, rng, physics)
+    R, O = T_world_sensor[:3, :3], T_world_sensor[:3, 3]
+    D = _DIRS @ R.T  # (B, A, 3) world directions
+    dz = D[..., 2]
+    tbest, mat, paint, _, _ = _cast(world, ground, O, D, t)
 
     # --- returns: range limits, grazing-angle dropout, intensity, noise ---
     valid = np.isfinite(tbest) & (tbest < MAX_RANGE) & (tbest > MIN_RANGE)
@@ -226,3 +284,118 @@ def cast_sweep(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: f
     xyz = r[:, None] * _DIRS[bi, ai]
     pts = np.column_stack([xyz, inten, bi]).astype(np.float32)
     return pts, {"ground": is_ground[bi, ai]}
+
+
+# --- physics 2 ----------------------------------------------------------------------
+#: share of each of the lowest rings' firings that the sensor's own mount and the car's
+#: roof stop within 1 m (measured on real LIDAR_TOP files: rings 0-8)
+MOUNT_BLOCKED = np.array([0.81, 0.72, 0.60, 0.53, 0.47, 0.44, 0.26, 0.11, 0.03] + [0.0] * (N_BEAMS - 9))
+#: diffuse reflectivity (0-1) and intensity median (0-255) per material
+_REFLECT = {GRASS: (0.30, 9), ASPHALT: (0.08, 5), SIDEWALK: (0.25, 20), MEDIAN: (0.30, 10), CURB: (0.30, 24),
+            BUILDING: (0.25, 20), VEHICLE: (0.12, 10), WALL: (0.25, 24), POLE: (0.30, 30), TRUNK: (0.15, 12),
+            CANOPY: (0.35, 30), HEDGE: (0.35, 28)}
+_PAINT_MEDIAN = 55.0
+#: range (m) at which a surface of reflectivity 0.2 seen head-on is detected half the time;
+#: it scales with sqrt(reflectivity x cos(incidence)) (received power ~ rho cos / r^2)
+DETECT_R50_M = 50.0
+DETECT_SHARPNESS = 4.0
+#: share of vehicle / pole returns from retro-reflectors (plates, lamps, signs)
+_RETRO = {VEHICLE: 0.03, POLE: 0.12}
+
+
+def _incidence_cos(objs: list, oid: np.ndarray, O: np.ndarray, D: np.ndarray, tbest: np.ndarray) -> np.ndarray:
+    """|cos| of the angle between each object-hitting ray and the surface normal there."""
+    out = np.ones(oid.shape)
+    for k in np.unique(oid[oid >= 0]):
+        sel = oid == k
+        kind, prm, _ = objs[k]
+        d = D[sel]
+        p = O + tbest[sel][:, None] * d
+        if kind == "box":
+            x, y, z0, yaw, l, w, h = prm
+            c, s = np.cos(yaw), np.sin(yaw)
+            lx = c * (p[:, 0] - x) + s * (p[:, 1] - y)
+            ly = -s * (p[:, 0] - x) + c * (p[:, 1] - y)
+            lz = p[:, 2] - (z0 + h / 2)
+            rel = np.abs(np.stack([lx / (l / 2), ly / (w / 2), lz / (h / 2)], 1))
+            ax = np.argmax(rel, 1)
+            ld = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], 1)
+            out[sel] = np.abs(ld[np.arange(len(ld)), ax])
+        elif kind == "cyl":
+            n = np.stack([p[:, 0] - prm[0], p[:, 1] - prm[1]], 1)
+            n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
+            out[sel] = np.abs(n[:, 0] * d[:, 0] + n[:, 1] * d[:, 1])
+        else:
+            n = p - np.asarray(prm[:3])
+            n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
+            out[sel] = np.abs(np.einsum("ij,ij->i", n, d))
+    return out
+
+
+def _cast_sweep_v2(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: float,
+                   rng: np.random.Generator, physics) -> tuple[np.ndarray, dict]:
+    """``cast_sweep`` with the physics-2 sensor: every firing stored (no-returns and mount
+    hits as points within 1 m, as real files hold them), detection by reflectivity,
+    incidence and range, integer intensities with retro-reflectors."""
+    R, O = T_world_sensor[:3, :3], T_world_sensor[:3, 3]
+    D = _DIRS @ R.T
+    tbest, mat, paint, oid, objs = _cast(world, ground, O, D, t)
+    valid = np.isfinite(tbest) & (tbest < MAX_RANGE) & (tbest > MIN_RANGE)
+    is_ground = (mat >= 0) & (mat < VEHICLE)
+    # ground: grazing angle to the local surface (terrain normal), as on the flat world
+    cos_g = np.clip(-D[..., 2], 0, 1)
+    if world.terrain is not None and is_ground.any():
+        gi = np.nonzero(is_ground & valid)
+        p = O + tbest[gi][:, None] * D[gi]
+        gx, gy = world.terrain.gradient(p[:, 0], p[:, 1])
+        n = np.stack([-gx, -gy, np.ones_like(gx)], 1)
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        cos_g[gi] = np.clip(-np.einsum("ij,ij->i", n, D[gi]), 0, 1)
+    graze = np.rad2deg(np.arcsin(cos_g)) + np.where(paint > 128, 0.8, 0.0)
+    p_ground = 1.0 / (1.0 + np.exp(-(graze - 2.8) / 0.45))
+    # objects: received power ~ reflectivity x cos(incidence) / range^2
+    rho = np.zeros(tbest.shape)
+    for k, (r_, _) in _REFLECT.items():
+        rho[mat == k] = r_
+    cos_o = _incidence_cos(objs, oid, O, D, tbest)
+    r50 = DETECT_R50_M * np.sqrt(np.maximum(rho * cos_o, 1e-4) / 0.2)
+    with np.errstate(over="ignore"):
+        p_obj = 0.97 / (1.0 + (np.where(np.isfinite(tbest), tbest, 1e6) / r50) ** DETECT_SHARPNESS)
+    valid &= rng.random(valid.shape) < np.where(is_ground, p_ground, p_obj)
+    blocked = _mount_mask()
+    valid &= ~blocked
+    # returns
+    bi, ai = np.nonzero(valid)
+    r = tbest[bi, ai] + rng.normal(0, RANGE_SIGMA, len(bi))
+    m = mat[bi, ai]
+    med = np.zeros(len(m))
+    for k, (_, mu) in _REFLECT.items():
+        med[m == k] = mu
+    pc = paint[bi, ai] / 255.0
+    med = med * (1 - pc) + _PAINT_MEDIAN * pc
+    cosi = np.where(is_ground[bi, ai], cos_g[bi, ai] ** 0.15, 0.55 + 0.45 * cos_o[bi, ai])
+    inten = med * cosi * np.exp(rng.normal(0.0, 0.55, len(m)))
+    for k, share in _RETRO.items():
+        sel = np.nonzero((m == k) & (rng.random(len(m)) < share))[0]
+        inten[sel] = rng.uniform(120.0, 255.0, len(sel))
+    inten = np.clip(np.round(inten), 0, 255)
+    xyz = r[:, None] * _DIRS[bi, ai]
+    # mount hits and no-returns: stored within 1 m of the sensor, as in real files
+    nb, na = np.nonzero(~valid)
+    near_r = np.where(blocked[nb, na], rng.uniform(0.5, 0.85, len(nb)), rng.uniform(0.06, 0.45, len(nb)))
+    near_i = np.where(blocked[nb, na], rng.integers(1, 5, len(nb)),
+                      np.clip(np.round(np.exp(rng.normal(np.log(6.0), 1.1, len(nb)))), 0, 255))
+    pts = np.concatenate([
+        np.column_stack([xyz, inten, bi]),
+        np.column_stack([near_r[:, None] * _DIRS[nb, na], near_i, nb]),
+    ]).astype(np.float32)
+    ground_mask = np.concatenate([is_ground[bi, ai], np.zeros(len(nb), bool)])
+    order = np.argsort(np.concatenate([bi * N_AZIMUTH + ai, nb * N_AZIMUTH + na]), kind="stable")
+    return pts[order], {"ground": ground_mask[order]}
+
+
+def _mount_mask() -> np.ndarray:
+    """(B, A) firings stopped by the mount: the lowest rings over a sector behind the sensor."""
+    az = np.linspace(0, 2 * np.pi, N_AZIMUTH, endpoint=False)[None, :]
+    behind = np.abs(np.angle(np.exp(1j * (az + np.pi / 2)))) / np.pi  # 0 behind (-y), 1 in front
+    return behind < MOUNT_BLOCKED[:, None]

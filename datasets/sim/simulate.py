@@ -30,7 +30,8 @@ from .lidar import cast_sweep
 from .map import MapBuilder, make_token
 from .scenes import scene_plan
 from .tables import Tables, link_chain
-from .world import generate_world
+from .terrain import Terrain
+from .world import clutter_hedges, generate_world
 
 SAMPLE_DT = 0.5  # s between key frames (2 Hz)
 WEATHERS = ("clear", "overcast", "dusk")
@@ -39,10 +40,7 @@ CAMERA_LAG_S = 0.008  # camera key frame fires this long after the LiDAR key fra
 _T0_US = 1532402927647951  # first timestamp (microseconds)
 
 
-#: sensor / terrain models: 1 = flat world, returns-only LiDAR, clean camera (the first
-#: simulator, benchmarks/sim-v1.json)
-PHYSICS_VERSIONS = (1,)
-PHYSICS = 1
+from .physics import PHYSICS, PHYSICS_MODELS, PHYSICS_VERSIONS  # noqa: E402  (re-exported)
 
 
 def _scene_seed(seed: int, i: int) -> int:
@@ -68,6 +66,7 @@ class _SceneJob:
     weather: str
     image_size: tuple
     true_depth: bool = True
+    physics: int = PHYSICS
 
 
 def _drive_length(n_samples: int, sweeps_per_sample: int) -> float:
@@ -126,7 +125,7 @@ def simulate(dataroot: str | Path, version: str = "v1.0-mini", n_scenes: int = 1
         mb.canvas = [cursors[location], max(mb.canvas[1], world.origin[1] + y1 + 150.0)]
         jobs.append(_SceneJob(si, name, location, s_seed, world.origin, dataroot, version, n_samples,
                               sweeps_per_sample, calib_error_deg, calib_error_m, channels, weather,
-                              tuple(image_size), bool(true_depth)))
+                              tuple(image_size), bool(true_depth), int(physics)))
     t_maps = time.perf_counter() - t0
 
     bar = None
@@ -194,6 +193,11 @@ def _render_scene(job: _SceneJob, bar=None) -> dict:
     sweep_dt = SAMPLE_DT / sps
     world = generate_world(job.seed, drive_length=_drive_length(n_samples, sps))
     world.origin = np.asarray(job.origin, dtype=np.float64)
+    phys = PHYSICS_MODELS[job.physics]
+    if phys.terrain:  # own streams: the terrain and the clutter leave the rest of the world as it was
+        world.terrain = Terrain(world, np.random.default_rng(np.random.SeedSequence([job.seed, 7])))
+    if phys.clutter:
+        world.hedges = clutter_hedges(world, np.random.default_rng(np.random.SeedSequence([job.seed, 8])))
     rng = np.random.default_rng(job.seed + 1)
     ground = GroundMap(world, res=0.1)
     tex = TextureMap(world, np.random.default_rng(job.seed + 3))  # own stream: texture changes leave the rest
@@ -241,15 +245,14 @@ def _render_scene(job: _SceneJob, bar=None) -> dict:
             key = j == 0
             sd_tok = make_token("sample_data", version, name, "LIDAR_TOP", ts)
             fname = f"{'samples' if key else 'sweeps'}/LIDAR_TOP/{logfile}__LIDAR_TOP__{ts}.pcd.bin"
-            x, y, yaw = world.ego_pose(t)
-            T_ego = rig.ego_pose_matrix(x, y, yaw)
+            T_ego = _ego_matrix(world, t)
             t1 = time.perf_counter()
             T_lidar = T_ego @ true_rig["LIDAR_TOP"]
-            pts, st = cast_sweep(world, ground, T_lidar, t, rng)
+            pts, st = cast_sweep(world, ground, T_lidar, t, rng, physics=phys)
             t_lidar += time.perf_counter() - t1
             if key:
                 p_world = pts[:, :3].astype(np.float64) @ T_lidar[:3, :3].T + T_lidar[:3, 3]
-                ann.add_key_frame(s_tok, t, np.array([x, y]), p_world)
+                ann.add_key_frame(s_tok, t, T_ego[:2, 3].copy(), p_world)
             out = dataroot / fname
             out.parent.mkdir(parents=True, exist_ok=True)
             pts.astype(np.float32).tofile(out)
@@ -267,10 +270,9 @@ def _render_scene(job: _SceneJob, bar=None) -> dict:
             ts = base_us + int(round(t * 1e6))
             sd_tok = make_token("sample_data", version, name, ch, ts)
             fname = f"samples/{ch}/{logfile}__{ch}__{ts}.jpg"
-            x, y, yaw = world.ego_pose(t)
-            T_ego = rig.ego_pose_matrix(x, y, yaw)
+            T_ego = _ego_matrix(world, t)
             t1 = time.perf_counter()
-            img = render_camera(world, look, Ks[ch], T_ego @ true_rig[ch], t, rng, tex, image_size)
+            img = render_camera(world, look, Ks[ch], T_ego @ true_rig[ch], t, rng, tex, image_size, physics=phys)
             t_cam += time.perf_counter() - t1
             if job.true_depth:
                 t1 = time.perf_counter()
@@ -281,7 +283,7 @@ def _render_scene(job: _SceneJob, bar=None) -> dict:
                 t_depth += time.perf_counter() - t1
             out = dataroot / fname
             out.parent.mkdir(parents=True, exist_ok=True)
-            _, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
+            _, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, phys.jpeg_quality])
             out.write_bytes(buf.tobytes())
             tables.ego_pose(sd_tok, _global(T_ego, world.origin), ts)
             cam_sd[ch].append({"token": sd_tok, "sample_token": s_tok, "ego_pose_token": sd_tok,
@@ -308,6 +310,15 @@ def _render_scene(job: _SceneJob, bar=None) -> dict:
     }
     return {"tables": tables.t, "truth": truth, "n_points": n_points, "far_share": far_share,
             "t_world": t_world, "t_lidar": t_lidar, "t_cam": t_cam, "t_depth": t_depth}
+
+
+def _ego_matrix(world, t: float) -> np.ndarray:
+    """Ego -> scene-local pose at time ``t``: planar on the flat world, on the terrain (height,
+    pitch, roll) otherwise."""
+    x, y, yaw = world.ego_pose(t)
+    if world.terrain is None:
+        return rig.ego_pose_matrix(x, y, yaw)
+    return world.terrain.ego_matrix(float(x), float(y), float(yaw), t)
 
 
 def _global(T_ego_local: np.ndarray, origin: np.ndarray) -> np.ndarray:

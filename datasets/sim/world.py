@@ -12,6 +12,7 @@ so a world is deterministic for its seed.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import shapely
@@ -160,6 +161,14 @@ class World:
     bounds: tuple  # (xmin, ymin, xmax, ymax) of everything
     origin: np.ndarray = field(default_factory=lambda: np.zeros(2))
     median_grass: bool = True
+    terrain: Any = None  # terrain.Terrain (physics 2) or None: the plane z = 0
+    hedges: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))  # (H, 6) x, y, yaw, l, w, h (physics 2)
+
+    def ground_z(self, x, y) -> np.ndarray:
+        """Road-level ground height at scene-local points (0 on the flat world)."""
+        if self.terrain is None:
+            return np.zeros(np.broadcast(np.asarray(x), np.asarray(y)).shape)
+        return self.terrain.height(x, y)
 
     # --- ego and traffic motion -------------------------------------------------
     def ego_s(self, t) -> np.ndarray:
@@ -188,7 +197,7 @@ class World:
                 continue
             x, y, h = road.pose_at(s, v.offset)
             yaw = h if v.yaw_sign > 0 else h + np.pi
-            out.append([x, y, 0.0, yaw, *v.size])
+            out.append([x, y, float(self.ground_z(x, y)) if self.terrain is not None else 0.0, yaw, *v.size])
             cols.append(v.color)
             idx.append(i)
         boxes = np.asarray(out).reshape(-1, 7)
@@ -551,3 +560,38 @@ def as_polygons(geom) -> list[Polygon]:
     if isinstance(geom, MultiPolygon):
         return list(geom.geoms)
     return [g for g in getattr(geom, "geoms", []) if isinstance(g, Polygon)]
+
+
+def clutter_hedges(world: World, rng: np.random.Generator) -> np.ndarray:
+    """Hedges and bushes just outside the sidewalks, with gaps (physics 2's verge clutter):
+    rows (H, 6) [x, y, yaw, length, width, height]. Drawn from their own stream, so the
+    rest of the world is the same with or without them."""
+    from .ground import building_corners
+
+    busy = unary_union(as_polygons(world.drivable) + as_polygons(world.sidewalks)).buffer(0.15)
+    shapely.prepare(busy)
+    out = []
+    for r in world.roads:
+        for side in (-1, 1):
+            edge = r.right_edge if side < 0 else r.left_edge
+            s_cur = float(r.s[0]) + rng.uniform(0, 12)
+            while s_cur < r.s[-1]:
+                length = float(rng.uniform(3.0, 14.0))
+                if rng.random() < 0.45:
+                    width = float(rng.uniform(0.7, 1.6))
+                    d = edge + side * (r.sidewalk_w + 0.3 + width / 2 + rng.uniform(0, 1.5))
+                    x, y, h = r.pose_at(s_cur + length / 2, d)
+                    row = [float(x), float(y), float(h), length, width, float(rng.uniform(0.6, 1.8))]
+                    foot = building_corners(np.array([row[:5]]))[0]
+                    if not shapely.intersects(busy, Polygon(foot)):
+                        out.append(row)
+                s_cur += length + float(rng.uniform(1.0, 12.0))
+    hedges = np.asarray(out, dtype=np.float64).reshape(-1, 6)
+    if len(hedges) and len(world.buildings):  # not inside buildings
+        keep = np.ones(len(hedges), bool)
+        b = world.buildings
+        for i, (x, y, *_r) in enumerate(hedges):
+            near = np.hypot(b[:, 0] - x, b[:, 1] - y) < np.hypot(b[:, 3], b[:, 4]) / 2 + 2.0
+            keep[i] = not near.any()
+        hedges = hedges[keep]
+    return hedges

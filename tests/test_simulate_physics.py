@@ -1,0 +1,193 @@
+"""Physics 2, the simulator calibrated against real nuScenes: terrain that is not flat, a LiDAR
+that stores every firing with integer intensities and loses far, dark and oblique surfaces,
+a camera saved as real CAM_FRONT files are; version 1 stays as it was (benchmarks pin it)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from superfusion.datasets.sim import rig
+from superfusion.datasets.sim.camera import TextureMap, make_look, render_camera
+from superfusion.datasets.sim.depth import depth_intrinsics, depth_size, render_depth
+from superfusion.datasets.sim.ground import GroundMap
+from superfusion.datasets.sim.lidar import MOUNT_BLOCKED, N_AZIMUTH, N_BEAMS, cast_sweep
+from superfusion.datasets.sim.physics import PHYSICS, PHYSICS_MODELS
+from superfusion.datasets.sim.simulate import _ego_matrix, simulate
+from superfusion.datasets.sim.terrain import Terrain
+from superfusion.datasets.sim.world import clutter_hedges, generate_world
+from superfusion.runtime.geometry import invert_transform, transform_points
+
+P2 = PHYSICS_MODELS[2]
+REAL = Path(__file__).resolve().parents[2] / "shared" / "real-nuscenes"
+
+
+@pytest.fixture(scope="module")
+def hilly():
+    w = generate_world(7, 120.0)
+    w.terrain = Terrain(w, np.random.default_rng(11))
+    w.hedges = clutter_hedges(w, np.random.default_rng(12))
+    return w, GroundMap(w)
+
+
+def test_new_datasets_use_the_newest_physics_and_benchmarks_pin_theirs():
+    assert PHYSICS == max(PHYSICS_MODELS) == 2
+    v1 = json.loads((Path(__file__).resolve().parents[1] / "benchmarks" / "sim-v1.json").read_text())
+    v2 = json.loads((Path(__file__).resolve().parents[1] / "benchmarks" / "sim-v2.json").read_text())
+    assert {w["physics"] for w in v1["worlds"].values()} == {1}
+    assert {w["physics"] for w in v2["worlds"].values()} == {2}
+
+
+def test_terrain_has_grades_crown_and_bounded_slopes(hilly):
+    w, _ = hilly
+    T = w.terrain
+    gy, gx = np.gradient(T.z.astype(np.float64), T.res)
+    slope = np.hypot(gx, gy)
+    assert 0.01 < np.median(slope) < 0.06 and slope.max() < 0.3  # a few per cent, no cliffs
+    assert T.z.max() - T.z.min() > 0.5  # not a plane
+    # the crown: the road's centre line stands above its edges (cross-fall)
+    road = w.roads[0]
+    s = np.linspace(road.s[0] + 20, road.s[-1] - 20, 40)
+    mid = (road.left_edge + road.right_edge) / 2 if road.divider != "median" else road.left_edge / 2
+    edge = road.left_edge - 0.3
+    c = np.array([road.pose_at(si, mid)[:2] for si in s])
+    e = np.array([road.pose_at(si, edge)[:2] for si in s])
+    drop = T.height(c[:, 0], c[:, 1]) - T.height(e[:, 0], e[:, 1])
+    assert np.median(drop) > 0.02
+
+
+def test_rays_meet_the_terrain_where_a_fine_march_does(hilly):
+    w, _ = hilly
+    T = w.terrain
+    rng = np.random.default_rng(0)
+    x, y, _ = w.ego_pose(2.0)
+    O = np.array([x, y, float(T.height(x, y)) + 1.84])
+    D = rng.normal(size=(400, 3))
+    D[:, 2] = -np.abs(D[:, 2]) * 0.15
+    D /= np.linalg.norm(D, axis=1, keepdims=True)
+    (t,) = T.first_crossing(O, D, 105.0)
+    ts = np.linspace(0, 105, 8000)
+    agree = 0
+    for i in range(len(D)):
+        P = O + ts[:, None] * D[i]
+        below = P[:, 2] < T.height(P[:, 0], P[:, 1])
+        ref = ts[np.argmax(below)] if below.any() else np.inf
+        agree += (np.isinf(ref) and np.isinf(t[i])) or abs(ref - t[i]) < 0.1
+    assert agree >= 0.98 * len(D)  # grazing rays may skim a bump between samples
+
+
+def test_the_car_rides_on_the_terrain(hilly):
+    w, _ = hilly
+    T = _ego_matrix(w, 3.0)
+    x, y = T[0, 3], T[1, 3]
+    assert T[2, 3] == pytest.approx(float(w.terrain.height(x, y)), abs=1e-6)
+    pitch = np.degrees(np.arcsin(-T[2, 0]))
+    roll = np.degrees(np.arctan2(T[2, 1], T[2, 2]))
+    assert abs(pitch) < 5 and abs(roll) < 5 and (abs(pitch) > 1e-3 or abs(roll) > 1e-3)
+
+
+def _sweep(w, ground, t=1.0, physics=P2):
+    T = _ego_matrix(w, t) @ rig.lidar_to_ego()
+    return cast_sweep(w, ground, T, t, np.random.default_rng(3), physics=physics), T
+
+
+def test_lidar_stores_every_firing_with_integer_intensities(hilly):
+    w, ground = hilly
+    (pts, st), _ = _sweep(w, ground)
+    assert pts.shape == (N_BEAMS * N_AZIMUTH, 5) and len(st["ground"]) == len(pts)
+    r = np.linalg.norm(pts[:, :3], axis=1)
+    near = r < 1.0
+    assert 0.15 < near.mean() < 0.45  # real files: about 30 % of the firings within 1 m
+    i = pts[:, 3]
+    assert np.all(i == np.round(i)) and i.min() >= 0 and i.max() <= 255 and i.max() > 150  # retro-reflectors
+    # the mount stops the lowest rings' firings as on the real sensor
+    ring = pts[:, 4].astype(int)
+    valid0 = ((ring == 0) & ~near).sum() / N_AZIMUTH
+    assert valid0 <= 1.0 - MOUNT_BLOCKED[0] + 0.02
+    assert not st["ground"][near].any()
+
+
+def test_lidar_loses_far_and_oblique_surfaces_like_the_real_sensor(hilly):
+    w, ground = hilly
+    (p2, _), T = _sweep(w, ground)
+    (p1, _), _ = _sweep(w, ground, physics=None)
+
+    def far(p):
+        p = p[np.linalg.norm(p[:, :3], axis=1) > 1.0]
+        e = transform_points(rig.lidar_to_ego(), p[:, :3].astype(np.float64))
+        return int(((e[:, 0] > 60) & (e[:, 0] < 90) & (np.abs(e[:, 1]) < 15)).sum())
+
+    assert far(p2) < 0.6 * far(p1)
+    r2 = np.linalg.norm(p2[:, :3], axis=1)
+    assert (r2 > 1.0).sum() < 0.85 * (np.linalg.norm(p1[:, :3], axis=1) > 1.0).sum()
+    # far returns are the bright ones (power ~ reflectivity / r^2): intensity rises with range
+    med_far = np.median(p2[(r2 > 50) & (r2 < 100), 3])
+    med_mid = np.median(p2[(r2 > 10) & (r2 < 20), 3])
+    assert med_far > med_mid
+
+
+def test_camera_depth_and_lidar_agree_on_the_terrain(hilly):
+    """A ground point of the LiDAR projects into the true depth image at its own depth: the
+    camera, its depth truth and the LiDAR see one and the same terrain."""
+    w, ground = hilly
+    (pts, st), T_l = _sweep(w, ground, t=2.0)
+    T_c = _ego_matrix(w, 2.0) @ rig.camera_to_ego("CAM_FRONT")
+    size = (480, 270)
+    K = rig.intrinsics("CAM_FRONT") * np.array([[0.3], [0.3], [1.0]])
+    dsize = depth_size(size)
+    Kd = depth_intrinsics(K, size)
+    depth = render_depth(w, ground, Kd, T_c, 2.0, dsize)
+    g = pts[st["ground"], :3].astype(np.float64)
+    pw = transform_points(T_l, g)
+    pc = transform_points(invert_transform(T_c), pw)
+    pc = pc[(pc[:, 2] > 4) & (pc[:, 2] < 40)]
+    uv = pc @ Kd.T
+    u = np.round(uv[:, 0] / uv[:, 2]).astype(int)
+    v = np.round(uv[:, 1] / uv[:, 2]).astype(int)
+    ok = (u >= 0) & (u < dsize[0]) & (v >= 0) & (v < dsize[1])
+    assert ok.sum() > 100
+    d = depth[v[ok], u[ok]]
+    rel = np.abs(d - pc[ok, 2]) / pc[ok, 2]
+    assert np.median(rel) < 0.03
+    img = render_camera(w, make_look("clear", np.random.default_rng(1)), K, T_c, 2.0, np.random.default_rng(2),
+                        TextureMap(w, np.random.default_rng(3)), size, physics=P2)
+    assert img.shape == (270, 480, 3) and img.dtype == np.uint8 and img[200:].std() > 3
+
+
+def test_simulate_physics_2_is_deterministic_and_saved_like_real_files(tmp_path):
+    from superfusion.datasets.nuscenes import NuScenesReader
+    from superfusion.evaluation.realism import jpeg_quality
+
+    kw = dict(n_scenes=1, n_samples=2, seed=3, sweeps_per_sample=1, progress=False, image_size=(480, 270),
+              physics=2)
+    simulate(tmp_path / "a", **kw)
+    simulate(tmp_path / "b", **kw)
+    files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
+    assert files and all((tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes() for f in files)
+    r = NuScenesReader(tmp_path / "a", "v1.0-mini")
+    tok = r.sample_tokens()[0]
+    cam = r.key_sample_data(tok, "CAM_FRONT")
+    assert jpeg_quality(r.path(cam).read_bytes()) == 80
+    truth = json.loads((tmp_path / "a" / "sim" / "v1.0-mini" / "truth.json").read_text())
+    assert truth["physics"] == 2
+
+
+@pytest.mark.skipif(not (REAL / "v1.0-mini" / "sample.json").is_file(), reason="../shared/real-nuscenes absent")
+def test_physics_2_is_closer_to_real_nuscenes_than_physics_1(tmp_path):
+    """The realism report on small worlds of each version: physics 2 has more rows within
+    their bands, and the rows it was built for (far points, intensities, JPEG) pass."""
+    from superfusion.evaluation.realism import compare, dataset_stats
+
+    real = dataset_stats(REAL, max_frames=12)
+    passed = {}
+    for version in (1, 2):
+        root = tmp_path / f"p{version}"
+        simulate(root, n_scenes=2, n_samples=4, seed=4242, sweeps_per_sample=1, progress=False, physics=version)
+        rows = {r["key"]: r for r in compare(real, dataset_stats(root, max_frames=8))}
+        passed[version] = rows
+    ok = {v: sum(r["verdict"] == "ok" for r in rows.values()) for v, rows in passed.items()}
+    assert ok[2] >= ok[1] + 4 and ok[2] >= 14
+    for key in ("lidar_far_60_90", "intensity_integer", "intensity_max", "jpeg_quality", "noise_sigma"):
+        assert passed[2][key]["verdict"] == "ok", passed[2][key]
