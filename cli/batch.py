@@ -4,7 +4,9 @@
 Layout of ``out``:
   samples/<token>.json     one frame's vector map (written atomically, the resume unit)
   predictions.json         submission layout (SuperFusion / HDMapNet) of every sample done
-  geojson/<scene>.geojson  each scene's frames in global coordinates
+  geojson/<scene>.geojson  each scene's frames in global coordinates: WGS84 longitude /
+                           latitude where the map location is known (``crs="local"``:
+                           nuScenes map metres)
   render/<token>.png       camera view + BEV pictures (with ``render``)
   stitched/<scene>.geojson each scene's frames merged into ONE map in global coordinates,
                            with the ego path and poses (with ``stitch``; postprocess.stitch)
@@ -76,7 +78,12 @@ def _work_one(token: str) -> tuple[dict, list[str]]:
     pred = pipeline.predict(frame)
     g = pipeline.grid
     pose = frame.ego_pose
-    record = {"token": token, "scene": frame.scene, "ego_pose": None if pose is None else pose.round(6).tolist(),
+    try:
+        location = reader.location(token)
+    except (DatasetError, KeyError):  # partial tables without a log: GeoJSON stays in map metres
+        location = None
+    record = {"token": token, "scene": frame.scene, "location": location,
+              "ego_pose": None if pose is None else pose.round(6).tolist(),
               "grid": [g.resolution, g.xmin, g.xmax, g.ymin, g.ymax],
               "results": submission_results(pred)}
     if pred.warnings:
@@ -103,11 +110,12 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
                     split: str | None = None, scenes: list[str] | None = None, workers: int = 1, threads: int = 1,
                     render: bool = False, limit: int | None = None, stitch: bool = False,
                     stitch_resolution: float | None = None, stitch_min_share: float = 0.3,
-                    ablate: str | None = None, progress: bool = True, log=print) -> dict:
+                    ablate: str | None = None, crs: str = "wgs84", progress: bool = True, log=print) -> dict:
     """Map every sample of a nuScenes-format dataset (or a split / scenes of it) with an
     ONNX model and write the outputs of the module docstring under ``out``. Resumable:
     samples already written are skipped, and a rerun after a crash leaves the same files
-    as an uninterrupted run. Returns {"samples", "done_before", "frames_per_s",
+    as an uninterrupted run. GeoJSON is WGS84 longitude / latitude (``crs="wgs84"``, where the
+    map location is known) or map metres (``crs="local"``). Returns {"samples", "done_before", "frames_per_s",
     "median_ms" (per stage), "scenes", "stitch_scores" (with ``stitch``)}."""
     from tqdm import tqdm
 
@@ -119,6 +127,8 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
         raise ModelError(f"--model: no such file {str(model)!r}")
     if ablate is not None and ablate not in ABLATIONS:
         raise InputError("ablate", f"one of {ABLATIONS}", repr(ablate))
+    if crs not in ("wgs84", "local"):
+        raise InputError("crs", '"wgs84" or "local"', repr(crs))
     out = Path(out)
     reader = NuScenesReader(dataroot, version)
     tokens = reader.sample_tokens(split=split, scenes=scenes)
@@ -162,11 +172,12 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
     for tok, err in failed.items():
         log(f"predict: skipped sample {tok}: {err}")
     done = [t for t in tokens if t not in failed]
-    by_scene = write_outputs(out, done, str(dataroot), version, str(model), ablate)
+    by_scene = write_outputs(out, done, str(dataroot), version, str(model), ablate, crs)
     summary: dict = {"samples": len(tokens), "done_before": len(tokens) - len(todo), "scenes": sorted(by_scene),
                      "warnings": warned, "failed": failed}
     if stitch:
-        summary["stitch_scores"] = write_stitched(out, by_scene, reader, stitch_resolution, stitch_min_share, log)
+        summary["stitch_scores"] = write_stitched(out, by_scene, reader, stitch_resolution, stitch_min_share, log,
+                                                  crs=crs)
     if timings:
         import numpy as np
 
@@ -236,7 +247,7 @@ def check_ablation(out: Path, ablate: str | None) -> None:
 
 
 def write_outputs(out: Path, tokens: list[str], dataroot: str, version: str, model: str,
-                  ablated: str | None = None) -> dict[str, list]:
+                  ablated: str | None = None, crs: str = "wgs84") -> dict[str, list]:
     """The aggregate files, rebuilt from the per-sample files (so a resumed run equals
     an uninterrupted one). Returns {scene: [(record, prediction with its ego pose)]}."""
     import numpy as np
@@ -256,7 +267,7 @@ def write_outputs(out: Path, tokens: list[str], dataroot: str, version: str, mod
     for scene, frames in by_scene.items():
         features = []
         for r, pred in frames:
-            for f in to_geojson(pred, frame="global")["features"]:
+            for f in to_geojson(pred, frame="global", location=r.get("location"), crs=crs)["features"]:
                 f["properties"]["sample_token"] = r["token"]
                 features.append(f)
         write_atomic(out / "geojson" / f"{safe_name(scene)}.geojson",
@@ -268,7 +279,7 @@ def write_outputs(out: Path, tokens: list[str], dataroot: str, version: str, mod
 
 
 def write_stitched(out: Path, scenes: dict[str, list], reader, resolution: float | None = None,
-                   min_share: float = 0.3, log=print) -> dict:
+                   min_share: float = 0.3, log=print, crs: str = "wgs84") -> dict:
     """Merge each scene's frames (``write_outputs``' result) into one map; GeoJSON and a
     picture per scene, and scores against the GT map where the dataset has one."""
     import numpy as np
@@ -287,7 +298,8 @@ def write_stitched(out: Path, scenes: dict[str, list], reader, resolution: float
         t0 = time.perf_counter()
         m = stitch(preds, grid, resolution=resolution, min_share=min_share)
         ms = (time.perf_counter() - t0) * 1e3
-        write_atomic(out / "stitched" / f"{safe_name(scene)}.geojson", _dumps(m.to_geojson(scene)))
+        write_atomic(out / "stitched" / f"{safe_name(scene)}.geojson",
+                     _dumps(m.to_geojson(scene, location=first.get("location"), crs=crs)))
         gt = None
         try:
             o, g = m.origin, m.grid

@@ -26,6 +26,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="cell size of the merged map in metres (default: the model's grid, at most 0.25)")
     p.add_argument("--stitch-min-share", type=float, default=0.3,
                    help="share of the frames that saw a cell which must agree on its class")
+    p.add_argument("--crs", choices=("wgs84", "local"), default="wgs84",
+                   help="GeoJSON coordinates: WGS84 longitude/latitude (default; GIS tools place them) or "
+                        "nuScenes map metres (local)")
     p.add_argument("--ablate", choices=("camera", "lidar"), default=None,
                    help="test-time modality check: predict with an all-black camera image or without LiDAR "
                         "points (use a fresh --out)")
@@ -37,5 +40,5 @@ def run(args) -> int:
     predict_dataset(args.dataroot, args.model, args.out, version=args.version, split=args.split,
                     scenes=args.scenes, workers=args.workers, threads=args.threads, render=args.render,
                     limit=args.limit, stitch=args.stitch, stitch_resolution=args.stitch_resolution,
-                    stitch_min_share=args.stitch_min_share, ablate=args.ablate)
+                    stitch_min_share=args.stitch_min_share, ablate=args.ablate, crs=args.crs)
     return 0

@@ -18,9 +18,10 @@ REST (``to_rest``, the service's ``POST /v1/map`` body): {"token", "model_sha256
 "elements": [{"type", "cls", "pts" (ego metres, mm), "pts_global" (global metres, when
 the ego pose is known), "confidence_level"}], "timings_ms", "rendering_png_b64"}.
 
-GeoJSON: a FeatureCollection of LineString features, coordinates [x, y] in metres in
-the ego frame, or in the global (map) frame when the ego pose is known; properties
-``class`` (name), ``class_id``, ``confidence``, ``token`` and ``frame``.
+GeoJSON: a FeatureCollection of LineString features; in the global frame (ego pose known)
+coordinates are WGS84 [longitude, latitude] when the map location is known (``runtime.geo``),
+else map metres; in the ego frame, ego metres. Properties ``class`` (name), ``class_id``,
+``confidence``, ``token``, ``frame``, ``crs`` ("EPSG:4326" or "local") and ``location``.
 """
 from __future__ import annotations
 
@@ -31,6 +32,7 @@ import numpy as np
 
 from superfusion.runtime.errors import InputError
 from superfusion.runtime.files import write_atomic
+from superfusion.runtime.geo import from_wgs84, lonlat_list
 from superfusion.runtime.geometry import ego_xy_to_global
 from superfusion.runtime.types import CLASSES, MapElement, MapPrediction
 
@@ -112,35 +114,51 @@ def to_rest(pred: MapPrediction, model_sha256: str = "", png: bytes | None = Non
             "rendering_png_b64": base64.b64encode(png).decode() if png is not None else None}
 
 
-def to_geojson(pred: MapPrediction, frame: str = "ego") -> dict:
+def to_geojson(pred: MapPrediction, frame: str = "ego", location: str | None = None, crs: str = "wgs84") -> dict:
     """One frame's elements as a GeoJSON FeatureCollection in the ``"ego"`` or the
-    ``"global"`` frame (needs ``pred.ego_pose``, 4x4 ego -> global)."""
+    ``"global"`` frame (needs ``pred.ego_pose``, 4x4 ego -> global).
+
+    Global coordinates are WGS84 [longitude, latitude] (RFC 7946) when the frame's map
+    ``location`` is known and ``crs`` is ``"wgs84"``; with ``crs="local"``, or without a
+    location, they stay nuScenes map metres and each feature says so (``crs: "local"``):
+    GIS tools would misread them as degrees. Ego-frame coordinates are always metres."""
     if frame not in ("ego", "global"):
         raise InputError("frame", '"ego" or "global"', repr(frame))
+    if crs not in ("wgs84", "local"):
+        raise InputError("crs", '"wgs84" or "local"', repr(crs))
     T = None
     if frame == "global":
         if pred.ego_pose is None:
             raise InputError("ego_pose", "a known 4x4 ego -> global pose for frame='global'", "None")
         T = np.asarray(pred.ego_pose, float)
+    geo = frame == "global" and crs == "wgs84" and location is not None
     feats = []
     for e in pred.elements:
         xy = np.asarray(e.points, float)
         if T is not None:
             xy = ego_xy_to_global(T, xy)
-        feats.append({
-            "type": "Feature",
-            "geometry": {"type": "LineString", "coordinates": xy.round(4).tolist()},
-            "properties": {"class": e.class_name, "class_id": e.cls, "confidence": float(e.confidence),
-                           "token": pred.token, "frame": frame},
-        })
+        coords = lonlat_list(location, xy) if geo and location is not None else xy.round(4).tolist()
+        props = {"class": e.class_name, "class_id": e.cls, "confidence": float(e.confidence),
+                 "token": pred.token, "frame": frame, "crs": "EPSG:4326" if geo else "local"}
+        if location is not None:
+            props["location"] = location
+        feats.append({"type": "Feature", "geometry": {"type": "LineString", "coordinates": coords},
+                      "properties": props})
     return {"type": "FeatureCollection", "features": feats}
 
 
 def from_geojson(obj: dict) -> list[MapElement]:
-    """Elements of a FeatureCollection written by ``to_geojson`` (coordinates as stored)."""
+    """Elements of a FeatureCollection written by ``to_geojson``: map metres (converted back
+    from longitude / latitude where the features are WGS84)."""
     try:
-        return [MapElement(int(f["properties"]["class_id"]), f["geometry"]["coordinates"],
-                           float(f["properties"].get("confidence", 1.0))) for f in obj["features"]]
+        out = []
+        for f in obj["features"]:
+            p = f["properties"]
+            pts = f["geometry"]["coordinates"]
+            if p.get("crs") == "EPSG:4326":
+                pts = from_wgs84(p["location"], pts)
+            out.append(MapElement(int(p["class_id"]), pts, float(p.get("confidence", 1.0))))
+        return out
     except (KeyError, TypeError, ValueError) as e:
         raise InputError("geojson", "a FeatureCollection of LineStrings with class_id properties", str(e)) from None
 

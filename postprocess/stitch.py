@@ -57,27 +57,41 @@ class StitchedMap:
     tokens: list[str] = field(default_factory=list)
     poses: list[np.ndarray] = field(default_factory=list)
 
-    def to_geojson(self, name: str = "") -> dict:
-        """The merged map plus the ego trajectory as a GeoJSON FeatureCollection (global
-        metres): one LineString per map element, one LineString ``ego_path`` through
-        the frames' ego positions (``sample_tokens`` in frame order), one Point per frame."""
+    def to_geojson(self, name: str = "", location: str | None = None, crs: str = "wgs84") -> dict:
+        """The merged map plus the ego trajectory as a GeoJSON FeatureCollection: one
+        LineString per map element, one LineString ``ego_path`` through the frames' ego
+        positions (``sample_tokens`` in frame order), one Point per frame. WGS84 longitude /
+        latitude when ``location`` is known and ``crs`` is "wgs84", else global metres (each
+        feature's ``crs`` property says which)."""
+        from superfusion.runtime.errors import InputError
+        from superfusion.runtime.geo import lonlat_list
+
+        if crs not in ("wgs84", "local"):
+            raise InputError("crs", '"wgs84" or "local"', repr(crs))
+        geo = crs == "wgs84" and location is not None
+
+        def pts(xy):
+            xy = np.asarray(xy, float).reshape(-1, 2)
+            return lonlat_list(location, xy) if geo and location is not None else xy.round(4).tolist()
+
+        tag = {"crs": "EPSG:4326" if geo else "local", **({"location": location} if location else {})}
         feats = [{
             "type": "Feature",
-            "geometry": {"type": "LineString", "coordinates": np.asarray(e.points).round(4).tolist()},
+            "geometry": {"type": "LineString", "coordinates": pts(e.points)},
             "properties": {"class": e.class_name, "class_id": e.cls, "confidence": round(float(e.confidence), 4),
-                           "frame": "global", "scene": name},
+                           "frame": "global", "scene": name, **tag},
         } for e in self.elements]
         xy = np.array([np.asarray(T, float)[:2, 3] for T in self.poses]).reshape(-1, 2)
         if len(xy) >= 2:
             feats.append({"type": "Feature",
-                          "geometry": {"type": "LineString", "coordinates": xy.round(4).tolist()},
-                          "properties": {"kind": "ego_path", "scene": name, "sample_tokens": list(self.tokens)}})
+                          "geometry": {"type": "LineString", "coordinates": pts(xy)},
+                          "properties": {"kind": "ego_path", "scene": name, "sample_tokens": list(self.tokens), **tag}})
         for tok, T in zip(self.tokens, self.poses):
             T = np.asarray(T, float)
             feats.append({"type": "Feature",
-                          "geometry": {"type": "Point", "coordinates": T[:2, 3].round(4).tolist()},
+                          "geometry": {"type": "Point", "coordinates": pts(T[:2, 3])[0]},
                           "properties": {"kind": "ego_pose", "scene": name, "sample_token": tok,
-                                         "yaw_deg": round(float(np.degrees(np.arctan2(T[1, 0], T[0, 0]))), 3)}})
+                                         "yaw_deg": round(float(np.degrees(np.arctan2(T[1, 0], T[0, 0]))), 3), **tag}})
         return {"type": "FeatureCollection", "features": feats}
 
 

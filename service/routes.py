@@ -12,6 +12,7 @@ from fastapi.responses import JSONResponse, Response
 
 from superfusion.postprocess.formats import to_geojson, to_rest
 from superfusion.runtime.errors import InputError
+from superfusion.runtime.geo import MAP_ORIGINS
 
 from .inputs import build_frame, decode_image, decode_points, parse_calibration
 from .pipeline import MapPipeline
@@ -22,6 +23,10 @@ router = APIRouter()
 
 FORMAT_Q = Query("json", pattern="^(json|geojson|png)$", description="json (the vector map), geojson, or png")
 RENDER_Q = Query(False, description="add a PNG rendering (base64) to the JSON response")
+LOCATION_Q = Query(None, pattern="^(" + "|".join(sorted(MAP_ORIGINS)) + ")$",
+                   description="the nuScenes map location of ego_pose's global frame: with it, format=geojson "
+                               "answers WGS84 longitude / latitude (else map metres, crs 'local')")
+CRS_Q = Query("wgs84", pattern="^(wgs84|local)$", description="GeoJSON coordinates: wgs84 (needs location) or local")
 
 
 @router.get("/healthz", summary="liveness")
@@ -49,7 +54,8 @@ async def prom(state: ServiceState = Depends(get_state)):
     return Response(state.metrics.render(), media_type="text/plain; version=0.0.4")
 
 
-async def run_frame(state: ServiceState, pipeline: MapPipeline, decode, fmt: str, render: bool):
+async def run_frame(state: ServiceState, pipeline: MapPipeline, decode, fmt: str, render: bool,
+                    location: str | None = None, crs: str = "wgs84"):
     """One request: admitted (or 503) BEFORE any heavy work, then the decoding (``decode()``
     -> Frame) and the inference run in worker threads, never on the event loop, so /healthz
     answers whatever the requests carry; the response is shaped last."""
@@ -67,7 +73,8 @@ async def run_frame(state: ServiceState, pipeline: MapPipeline, decode, fmt: str
         state.waiting -= 1
     state.metrics.observe_stages(pred.timings_ms)
     if fmt == "geojson":
-        return JSONResponse(to_geojson(pred, frame="global" if pred.ego_pose is not None else "ego"))
+        return JSONResponse(to_geojson(pred, frame="global" if pred.ego_pose is not None else "ego",
+                                       location=location, crs=crs))
     png = None
     if render or fmt == "png":
         from .render import encode_png, render_bev
@@ -87,7 +94,7 @@ async def map_multipart(
                                                           "(curl -F calibration=@calib.json)",
                                          examples=[json.dumps(EXAMPLE_CALIBRATION)]),
     sweeps: list[UploadFile] = File(default=[], description="previous sweeps, one per calibration.sweeps entry"),
-    format: str = FORMAT_Q, render: bool = RENDER_Q,
+    format: str = FORMAT_Q, render: bool = RENDER_Q, location: str | None = LOCATION_Q, crs: str = CRS_Q,
     state: ServiceState = Depends(get_state), pipeline: MapPipeline = Depends(get_pipeline),
 ):
     state.admit()  # refuse early, before reading the parts
@@ -104,12 +111,13 @@ async def map_multipart(
               for i, (data, name) in enumerate(sweep_parts)]
         return build_frame(img, pts, meta, sw, max_points=settings.max_points)
 
-    return await run_frame(state, pipeline, decode, format, render)
+    return await run_frame(state, pipeline, decode, format, render, location, crs)
 
 
 @router.post("/v1/map/json", response_model=MapResponse, responses=ERROR_RESPONSES,
              summary="vector map of one frame (JSON with base64 buffers)")
 async def map_json(req: MapJSONRequest, format: str = FORMAT_Q, render: bool = RENDER_Q,
+                   location: str | None = LOCATION_Q, crs: str = CRS_Q,
                    state: ServiceState = Depends(get_state), pipeline: MapPipeline = Depends(get_pipeline)):
     settings = state.settings
 
@@ -122,7 +130,7 @@ async def map_json(req: MapJSONRequest, format: str = FORMAT_Q, render: bool = R
               for i, s in enumerate(req.sweeps_b64)]
         return build_frame(img, pts, meta, sw, max_points=settings.max_points)
 
-    return await run_frame(state, pipeline, decode, format, render)
+    return await run_frame(state, pipeline, decode, format, render, location, crs)
 
 
 def _b64(s: str, field: str) -> bytes:
