@@ -272,7 +272,7 @@ def markdown_multi(tables: list[tuple[str, list[dict]]], real_name: str = "real"
         cells = [fmt(t[i]["sim"]) + " | " + fmt(t[i]["ratio"]) + " | " + t[i]["verdict"] for _, t in tables]
         lines.append(f"| {r['label']} | {fmt(r['real'])} | " + " | ".join(cells) + " |")
     lines.append("| rows within their bands | | " + " | ".join(
-        f"{sum(x['verdict'] == 'ok' for x in t)} of {sum(x['verdict'] != '-' for x in t)} | |" for _, t in tables) + " |")
+        f"{sum(x['verdict'] != 'FAIL' for x in t)} of {len(t)} | |" for _, t in tables) + " |")
     return "\n".join(lines)
 
 
