@@ -225,11 +225,21 @@ def epoch_order(n: int, seed: int, epoch: int, shuffle: bool = True) -> np.ndarr
 
 
 def make_loader(dataset: MapDataset, batch_size: int, epoch: int, shuffle: bool, workers: int,
-                seed: int = 0, skip_batches: int = 0, drop_last: bool = False) -> DataLoader:
+                seed: int = 0, skip_batches: int = 0, drop_last: bool = False, shard=None) -> DataLoader:
     """A DataLoader over one epoch in a fixed order, optionally skipping the first batches
-    (to resume mid-epoch)."""
+    (to resume mid-epoch). ``shard`` (``distributed.DistInfo``) gives this rank's part of
+    every global batch of ``batch_size`` instead (data-parallel training)."""
     dataset.set_epoch(epoch)
     order = epoch_order(len(dataset), seed, epoch, shuffle)
+    if shard is not None and shard.enabled:
+        from .distributed import shard_batches
+
+        kw_s: dict[str, Any] = {}
+        if workers > 0:
+            kw_s = dict(num_workers=workers, worker_init_fn=_worker_init(seed + 1000 * epoch + 7919 * shard.rank),
+                        multiprocessing_context="fork", prefetch_factor=2)
+        return DataLoader(dataset, batch_sampler=shard_batches(order, batch_size, shard, skip_batches),
+                          collate_fn=Collate(dataset.config), **kw_s)
     n_batches = len(order) // batch_size if drop_last else -(-len(order) // batch_size)
     order = order[: n_batches * batch_size] if drop_last else order
     order = order[skip_batches * batch_size:]

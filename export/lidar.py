@@ -44,10 +44,12 @@ class PointPillars(nn.Module):
         self.H, self.W = cfg.bev_shape
 
     def forward(self, point_features: Tensor, bounds: Tensor, cell_map: Tensor, batch: int) -> Tensor:
-        if self.training and point_features.shape[0] == 1:
-            # BatchNorm cannot take batch statistics of one point: use the running ones
+        bn_sync = isinstance(self.pointnet[1], nn.SyncBatchNorm) or type(self.pointnet[1]).__name__ == "SyncBatchNormCPU"
+        if self.training and point_features.shape[0] == 1 and not bn_sync:
+            # BatchNorm cannot take batch statistics of one point: use the running ones (a
+            # synchronised BatchNorm takes them over every rank's points instead)
             lin, bn, act = self.pointnet
-            assert isinstance(bn, nn.BatchNorm1d)
+            assert isinstance(bn, nn.modules.batchnorm._BatchNorm)
             p = act(F.batch_norm(lin(point_features), bn.running_mean, bn.running_var, bn.weight, bn.bias,
                                  False, 0.0, bn.eps))
         else:

@@ -45,6 +45,24 @@ class LossConfig:
     focal_alpha: float = 0.25
 
 
+#: how a loss term's data-dependent denominator (a count of valid pixels, a sum of class
+#: weights) is taken: as is in one process; under data-parallel training the mean over the
+#: ranks (``set_denominator_reducer``), so that the gradient DDP averages equals that of one
+#: process on the whole global batch
+_DEN = None
+
+
+def set_denominator_reducer(fn) -> None:
+    """Install (or with None remove) the function applied to every count-normalised loss
+    term's denominator (``export.distributed`` sets the all-reduce mean)."""
+    global _DEN
+    _DEN = fn
+
+
+def _den(x: Tensor) -> Tensor:
+    return x if _DEN is None else _DEN(x)
+
+
 def segmentation_loss(logits: Tensor, semantic: Tensor, kind: str = "ce", pos_weight: float = 2.13,
                       class_weights: tuple[float, ...] | None = None) -> Tensor:
     """logits (B, C, H, W), semantic (B, H, W) int64 class ids; ``class_weights``
@@ -54,7 +72,12 @@ def segmentation_loss(logits: Tensor, semantic: Tensor, kind: str = "ce", pos_we
             return F.cross_entropy(logits, semantic)
         if len(class_weights) != logits.shape[1]:
             raise ValueError(f"seg_class_weights: expected {logits.shape[1]} values, got {len(class_weights)}")
-        return F.cross_entropy(logits, semantic, weight=logits.new_tensor(class_weights))
+        w = logits.new_tensor(class_weights)
+        if _DEN is None:
+            return F.cross_entropy(logits, semantic, weight=w)
+        # the weighted mean with its denominator (the targets' weights) taken over all ranks
+        num = F.cross_entropy(logits, semantic, weight=w, reduction="sum")
+        return num / _den(w[semantic].sum().detach())
     if kind == "bce":
         target = F.one_hot(semantic, logits.shape[1]).permute(0, 3, 1, 2).to(logits.dtype)
         return F.binary_cross_entropy_with_logits(logits, target, pos_weight=logits.new_tensor(pos_weight))
@@ -96,7 +119,7 @@ def direction_loss(logits: Tensor, two_hot: Tensor, mask: Tensor) -> Tensor:
     """Soft cross-entropy over the 37 bins on pixels where ``mask`` (B, H, W) is true."""
     ce = -(two_hot * F.log_softmax(logits, dim=1)).sum(1)
     m = mask.to(ce.dtype)
-    return (ce * m).sum() / m.sum().clamp(min=1.0)
+    return (ce * m).sum() / _den(m.sum()).clamp(min=1.0)
 
 
 def depth_focal_loss(logits: Tensor, target: Tensor, gamma: float = 2.0, alpha: float = 0.25) -> Tensor:
@@ -106,7 +129,7 @@ def depth_focal_loss(logits: Tensor, target: Tensor, gamma: float = 2.0, alpha: 
     logp = F.log_softmax(logits, dim=1).gather(1, t[:, None])[:, 0]
     loss = -alpha * (1 - logp.exp()).pow(gamma) * logp
     v = valid.to(loss.dtype)
-    return (loss * v).sum() / v.sum().clamp(min=1.0)
+    return (loss * v).sum() / _den(v.sum()).clamp(min=1.0)
 
 
 class SuperFusionLoss(nn.Module):

@@ -267,6 +267,10 @@ class Precision:
         return model.to(memory_format=torch.channels_last) if self.channels_last else model  # type: ignore[call-overload]
 
 
+def _silent(*_a, **_k) -> None:
+    """The log of the ranks other than 0."""
+
+
 def recalibrate_bn(model, loader, batches: int, device, precision: "Precision | None" = None) -> int:
     """Re-estimate every BatchNorm's running mean / var as the plain average over
     ``batches`` batches (train-mode forward, no gradients, weights untouched).
@@ -331,8 +335,10 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
         cfg: TrainConfig | None = None, make_metrics: Callable | None = None, resume: bool = False,
         log: Callable[[str], None] = print) -> dict:
     """Train (or resume) and return a summary: epochs, steps, last and best validation,
-    wall time. See the module docstring for the files written to ``out``."""
-    from tqdm import tqdm
+    wall time. See the module docstring for the files written to ``out``. Launched by
+    ``torchrun`` (WORLD_SIZE > 1) it trains data-parallel (``export.distributed``): the
+    batch is the global one, rank 0 validates and writes."""
+    from . import distributed as ddp
 
     cfg = (cfg or TrainConfig()).validate()
     out = Path(out)
@@ -340,11 +346,37 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     device = resolve_device(cfg.device)
+    info = ddp.from_env()
+    if info.enabled and device.type == "cuda":
+        device = torch.device("cuda", info.local_rank)
+        torch.cuda.set_device(device)
+    if info.enabled and cfg.batch_size < info.world:
+        raise ConfigError(f"--batch-size {cfg.batch_size} is the global batch: it must be at least the "
+                          f"{info.world} processes")
+    backend = ddp.setup(info, device)
+    try:
+        return _fit(model_cfg, train_set, val_set, out, cfg, make_metrics, resume, log, device, info, backend)
+    finally:
+        ddp.teardown(info)
+
+
+def _fit(model_cfg, train_set, val_set, out: Path, cfg: TrainConfig, make_metrics, resume: bool, log, device,
+         info, backend) -> dict:
+    from tqdm import tqdm
+
+    from . import distributed as ddp
+
+    main = info.main
+    if not main:
+        log = _silent
     ck_path = out / "checkpoint.pt"
 
     prec = Precision(resolve_precision(cfg.precision, device), device)
     seed_everything(cfg.seed)
-    model = prec.prepare(build_model(model_cfg).to(device))
+    model = build_model(model_cfg).to(device)
+    if info.enabled:
+        model = ddp.convert_sync_batchnorm(model, device)
+    model = prec.prepare(model)
     if cfg.optimizer == "adam":
         opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     else:
@@ -366,13 +398,25 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
         set_rng_state(ck["rng"])
         log(f"resumed from {ck_path}: epoch {start_epoch + 1}, step {step} ({skip} steps into the epoch)")
 
+    net = model
+    if info.enabled:
+        from torch.nn.parallel import DistributedDataParallel
+
+        net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+        per = -(-cfg.batch_size // info.world)
+        log(f"data-parallel: {info.world} processes ({backend}), global batch {cfg.batch_size} "
+            f"(up to {per} per process), learning rate {cfg.lr} for that global batch (no scaling: "
+            "the steps are those of one process on the same batch); BatchNorm synchronised")
+
     # the cache first (all workers busy with it, one progress bar), then the epochs
     t0 = time.time()
-    for ds in (train_set, val_set):
-        if ds is not None and cfg.prebuild_cache:
-            built = build_cache(ds, cfg.workers, cfg.progress)
-            if built:
-                log(f"cached {built} samples in {ds.folder} ({time.time() - t0:.0f} s)")
+    if main:
+        for ds in (train_set, val_set):
+            if ds is not None and cfg.prebuild_cache:
+                built = build_cache(ds, cfg.workers, cfg.progress)
+                if built:
+                    log(f"cached {built} samples in {ds.folder} ({time.time() - t0:.0f} s)")
+    ddp.barrier(info)
 
     steps_per_epoch = -(-len(train_set) // cfg.batch_size)
     summary = {"out": str(out), "epochs": cfg.epochs, "steps_per_epoch": steps_per_epoch, "device": str(device),
@@ -390,20 +434,22 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
     for epoch in range(start_epoch, cfg.epochs):
         model.train()
         t_epoch = time.time()
-        loader = make_loader(train_set, cfg.batch_size, epoch, True, cfg.workers, cfg.seed, skip_batches=skip)
+        loader = make_loader(train_set, cfg.batch_size, epoch, True, cfg.workers, cfg.seed, skip_batches=skip,
+                             shard=info)
         sums: dict[str, float] = {}
         n = 0
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", total=steps_per_epoch, initial=skip,
-                   disable=not cfg.progress, dynamic_ncols=True)
+                   disable=not (cfg.progress and main), dynamic_ncols=True)
         k_in_epoch = skip
         for inputs, targets, meta in bar:
             for g in opt.param_groups:
                 g["lr"] = cfg.lr * lr_factor(cfg.schedule, step, steps_per_epoch * cfg.epochs, cfg.warmup_steps)
             with prec:
-                outputs = model(**prec.inputs(inputs))
+                outputs = net(**prec.inputs(inputs))
             total, terms = criterion(prec.outputs(outputs), _to(targets, device))
             opt.zero_grad(set_to_none=True)
-            if torch.isfinite(total):
+            terms = ddp.mean_terms(terms, info)
+            if ddp.all_finite(total, info):
                 total.backward()
                 gnorm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
                 opt.step()
@@ -420,30 +466,32 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
             if cfg.max_steps is not None and step >= cfg.max_steps:
                 stopped = True
                 break
-            if cfg.time_limit_s and time.time() - t0 > cfg.time_limit_s:
+            if cfg.time_limit_s and ddp.any_rank(time.time() - t0 > cfg.time_limit_s, info):
                 log(f"time limit of {cfg.time_limit_s:.0f} s reached at step {step}")
                 stopped = timed_out = True
                 break
-            if cfg.checkpoint_every and step % cfg.checkpoint_every == 0 and k_in_epoch < steps_per_epoch:
+            if cfg.checkpoint_every and step % cfg.checkpoint_every == 0 and k_in_epoch < steps_per_epoch and main:
                 save_atomic(checkpoint(epoch, k_in_epoch), ck_path)
         bar.close()
         train_terms = {k: v / max(n, 1) for k, v in sums.items()}
         skip = 0
         partial = stopped and k_in_epoch < steps_per_epoch
         if partial and not timed_out:  # --max-steps: checkpoint only (a time limit validates too)
-            save_atomic(checkpoint(epoch, k_in_epoch), ck_path)
+            if main:
+                save_atomic(checkpoint(epoch, k_in_epoch), ck_path)
+            ddp.barrier(info)
             log(f"stopped at step {step}; resumable checkpoint {ck_path}")
             summary.update(stopped_at_step=step, train=train_terms)
             break
         record = {"epoch": epoch + 1, "partial": partial, "step": step, "lr": opt.param_groups[0]["lr"],
                   "train": train_terms, "train_time_s": time.time() - t_epoch}
-        if cfg.bn_recalibrate > 0:
-            rl = make_loader(train_set, cfg.batch_size, epoch, True, cfg.workers, cfg.seed)
+        if cfg.bn_recalibrate > 0:  # every rank (synchronised BatchNorm), on its shards
+            rl = make_loader(train_set, cfg.batch_size, epoch, True, cfg.workers, cfg.seed, shard=info)
             t_bn = time.time()
             used = recalibrate_bn(model, rl, cfg.bn_recalibrate, device, prec)
             record["bn_recalibrated_batches"] = used
             log(f"BatchNorm statistics re-estimated over {used} train batches ({time.time() - t_bn:.0f} s)")
-        if val_set is not None:
+        if val_set is not None and main:
             vl = make_loader(val_set, cfg.batch_size, 0, False, cfg.workers, cfg.seed)
             last_val = evaluate(model, vl, criterion, device, make_metrics, cfg.progress, prec)
             record["val"] = last_val
@@ -456,18 +504,20 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
         log(f"epoch {epoch + 1}: train " + ", ".join(f"{k} {v:.4f}" for k, v in train_terms.items())
             + (f"; val total {last_val['loss']['total']:.4f}" if last_val else "")
             + f" ({record['time_s']:.0f} s)")
-        with open(out / "metrics.jsonl", "a") as f:
-            f.write(json.dumps(jsonable(record)) + "\n")
-        (out / f"val_epoch_{epoch + 1}.json").write_text(json.dumps(jsonable(record), indent=2))
         miou = record.get("mean_iou_all")
         miou = float("nan") if miou is None else float(miou)
         is_best = math.isfinite(miou) and miou > best
         if is_best:
             best = float(miou)
-        state = checkpoint(epoch, k_in_epoch) if partial else checkpoint(epoch + 1, 0)
-        save_atomic(state, ck_path)
-        if is_best:
-            save_atomic(state, out / "best.pt")
+        if main:
+            with open(out / "metrics.jsonl", "a") as f:
+                f.write(json.dumps(jsonable(record)) + "\n")
+            (out / f"val_epoch_{epoch + 1}.json").write_text(json.dumps(jsonable(record), indent=2))
+            state = checkpoint(epoch, k_in_epoch) if partial else checkpoint(epoch + 1, 0)
+            save_atomic(state, ck_path)
+            if is_best:
+                save_atomic(state, out / "best.pt")
+        ddp.barrier(info)
         if stopped:
             summary.update(stopped_at_step=step)
             break
