@@ -41,6 +41,17 @@ def frames_and_parts(dataroot: str, n: int):
     return out
 
 
+def start_serve(model: str, threads: int, max_concurrency: int):
+    """A ``superfusion serve`` process on a free 127.0.0.1 port: (process, base URL)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, "-m", "superfusion.cli.main", "serve", "--model", model,
+                             "--port", str(port), "--threads", str(threads), "--max-concurrency", str(max_concurrency),
+                             "--log-level", "warning"])
+    return proc, f"http://127.0.0.1:{port}"
+
+
 def summarize(lat_s: list[float], wall: float) -> dict:
     a = np.asarray(lat_s) * 1e3
     return {"p50_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)), "mean_ms": float(a.mean()),
@@ -87,13 +98,7 @@ def main() -> int:
     for f, _ in items:
         pipe.predict(f)  # warm the per-calibration caches
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    proc = subprocess.Popen([sys.executable, "-m", "superfusion.cli.main", "serve", "--model", args.model,
-                             "--port", str(port), "--threads", str(args.threads), "--max-concurrency", "4",
-                             "--log-level", "warning"])
-    base = f"http://127.0.0.1:{port}"
+    proc, base = start_serve(args.model, args.threads, 4)
     results = {"model": args.model, "threads": args.threads, "requests": args.requests,
                "loadavg_start": os.getloadavg(), "raw": {}, "service": {}}
     try:

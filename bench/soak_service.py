@@ -15,8 +15,6 @@ import collections
 import json
 import os
 import random
-import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -24,7 +22,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_service import frames_and_parts  # noqa: E402
+from bench_service import frames_and_parts, start_serve  # noqa: E402
 
 
 def rss_mb(pid: int) -> float:
@@ -72,13 +70,7 @@ def main() -> int:
     data = tempfile.mkdtemp(prefix="sf-soak-")
     simulate(data, n_scenes=1, n_samples=8, seed=11, progress=False)
     items = [parts for _, parts in frames_and_parts(data, 8)]
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    proc = subprocess.Popen([sys.executable, "-m", "superfusion.cli.main", "serve", "--model", args.model,
-                             "--port", str(port), "--threads", str(args.threads), "--max-concurrency", "2",
-                             "--log-level", "warning"])
-    base = f"http://127.0.0.1:{port}"
+    proc, base = start_serve(args.model, args.threads, 2)
     statuses: collections.Counter = collections.Counter()
     bad: list = []
     lat: list[float] = []

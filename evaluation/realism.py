@@ -242,14 +242,16 @@ def compare(real: dict, sim: dict) -> list[dict]:
     return out
 
 
-def markdown(rows: list[dict], real_name: str = "real", sim_name: str = "simulated") -> str:
-    def fmt(v):
-        if isinstance(v, bool):
-            return "yes" if v else "no"
-        if v is None or (isinstance(v, float) and not math.isfinite(v)):
-            return "n/a"
-        return f"{v:.3g}" if abs(v) < 100 else f"{v:.0f}"
+def _fmt(v) -> str:
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "n/a"
+    return f"{v:.3g}" if abs(v) < 100 else f"{v:.0f}"
 
+
+def markdown(rows: list[dict], real_name: str = "real", sim_name: str = "simulated") -> str:
+    fmt = _fmt
     lines = [f"| statistic | {real_name} | {sim_name} | sim/real | verdict |", "|---|---:|---:|---:|---|"]
     for r in rows:
         lines.append(f"| {r['label']} | {fmt(r['real'])} | {fmt(r['sim'])} | {fmt(r['ratio'])} | {r['verdict']} |")
@@ -259,12 +261,7 @@ def markdown(rows: list[dict], real_name: str = "real", sim_name: str = "simulat
 def markdown_multi(tables: list[tuple[str, list[dict]]], real_name: str = "real") -> str:
     """One table with a column, ratio and verdict per simulated dataset: ``tables`` is
     [(name, ``compare`` rows)] with the same real data."""
-    def fmt(v):
-        if isinstance(v, bool):
-            return "yes" if v else "no"
-        if v is None or (isinstance(v, float) and not math.isfinite(v)):
-            return "n/a"
-        return f"{v:.3g}" if abs(v) < 100 else f"{v:.0f}"
+    fmt = _fmt
 
     head = f"| statistic | {real_name} | " + " | ".join(f"{n} | {n}/real | verdict" for n, _ in tables) + " |"
     lines = [head, "|---|---:|" + "---:|---:|---|" * len(tables)]

@@ -224,17 +224,7 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
             if not len(band):
                 continue
             r0, r1 = int(band[0]), int(band[-1]) + 1
-            A = np.zeros((2, 3))
-            A[0, :2] = -left[:2] / res_l
-            A[1, :2] = -fwd[:2] / res
-            A[0, 2] = hw / res_l - A[0, :2] @ cam[:2]
-            A[1, 2] = f1 / res - A[1, :2] @ cam[:2]
-            shape = (int(round((f1 - f0) / res)), int(round(2 * hw / res_l)))
-            m_r, w_r, y_r = draw_ground(world, A, shape)
-            s_r = np.zeros(shape, np.uint8)
-            if shadows:
-                cv2.fillPoly(s_r, [np.round((q @ A[:, :2].T + A[:, 2]) * 8).astype(np.int32) for q in shadows],
-                             255, cv2.LINE_AA, 3)
+            A, m_r, w_r, y_r, s_r = _tier_rasters(world, (f0, f1, hw, res, res_l), cam, fwd, left, shadows)
             Hk = np.array([[1.0, 0, 0], [0, 1, -r0], [0, 0, 1]]) @ S @ Hg @ np.linalg.inv(np.vstack([A, [0, 0, 1]]))
             mat[r0:r1] = cv2.warpPerspective(m_r, Hk, (W, r1 - r0), flags=cv2.INTER_NEAREST, borderValue=GRASS)
             paint[r0:r1] = cv2.warpPerspective(np.dstack([w_r, y_r, s_r]), Hk, (W, r1 - r0), flags=cv2.INTER_LINEAR)
@@ -246,15 +236,7 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
         light = look.ambient + look.sun * max(look.sun_dir[2], 0.0)
         col = lut[np.minimum(mat, 7)] * (tw[..., :1] * np.float32(light))
         # paint only where there is some (a few per cent of the pixels)
-        py, px = np.nonzero(paint.max(2) > 0)
-        if len(py):
-            pw = paint[py, px, :2].astype(np.float32) * (tw[py, px, 1:2] / 255.0)
-            cp = col[py, px]
-            cp += (_WHITE * np.float32(light) - cp) * pw[:, :1]
-            cp += (_YELLOW * np.float32(light) - cp) * pw[:, 1:2]
-            # cast shadows: only the ambient part of the light reaches the ground there
-            dark = 1.0 - (1.0 - look.ambient / light) * (paint[py, px, 2:3].astype(np.float32) / 255.0)
-            col[py, px] = cp * dark
+        _blend_paint(col, paint, tw, look, light, _WHITE, _YELLOW)
         col = col.reshape(H - v0, _SS, W, 3).mean(1)
         hz = (1.0 - np.exp(-np.minimum(dist, 1e6) / np.float32(look.visibility)))[..., None]
         col += (look.haze.astype(np.float32) - col) * hz
@@ -368,6 +350,42 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
     return np.clip(noisy, 0, 255).astype(np.uint8)
 
 
+def _tier_rasters(world: World, tier: tuple, cam: np.ndarray, fwd: np.ndarray, left: np.ndarray, shadows: list):
+    """One ground tier's top-down rasters around the camera: (affine A world -> raster,
+    material, white paint, yellow paint, shadow coverage)."""
+    f0, f1, hw, res, res_l = tier
+    A = np.zeros((2, 3))
+    A[0, :2] = -left[:2] / res_l
+    A[1, :2] = -fwd[:2] / res
+    A[0, 2] = hw / res_l - A[0, :2] @ cam[:2]
+    A[1, 2] = f1 / res - A[1, :2] @ cam[:2]
+    shape = (int(round((f1 - f0) / res)), int(round(2 * hw / res_l)))
+    m_r, w_r, y_r = draw_ground(world, A, shape)
+    s_r = np.zeros(shape, np.uint8)
+    if shadows:
+        cv2.fillPoly(s_r, [np.round((q @ A[:, :2].T + A[:, 2]) * 8).astype(np.int32) for q in shadows],
+                     255, cv2.LINE_AA, 3)
+    return A, m_r, w_r, y_r, s_r
+
+
+def _blend_paint(col: np.ndarray, paint: np.ndarray, tw: np.ndarray, look: Look, light: float, white: np.ndarray,
+                 yellow: np.ndarray, wear_power: float | None = None) -> None:
+    """Lay the paint (white, yellow coverage, worn by the texture's wear, raised to
+    ``wear_power`` if given) and the cast shadows onto the ground colours ``col`` in place;
+    only where there is some (a few per cent of the pixels)."""
+    py, px = np.nonzero(paint.max(2) > 0)
+    if not len(py):
+        return
+    wear = tw[py, px, 1:2] if wear_power is None else tw[py, px, 1:2] ** wear_power
+    pw = paint[py, px, :2].astype(np.float32) * (wear / 255.0)
+    cp = col[py, px]
+    cp += (white * np.float32(light) - cp) * pw[:, :1]
+    cp += (yellow * np.float32(light) - cp) * pw[:, 1:2]
+    # cast shadows: only the ambient part of the light reaches the ground there
+    dark = 1.0 - (1.0 - look.ambient / light) * (paint[py, px, 2:3].astype(np.float32) / 255.0)
+    col[py, px] = cp * dark
+
+
 def _terrain_ground(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarray, t: float, tex: TextureMap,
                     img: np.ndarray, isp: bool, step: int = 8) -> None:
     """Draw the ground on the terrain into ``img`` (H, W, 3 linear RGB) in place.
@@ -419,17 +437,7 @@ def _terrain_ground(world: World, look: Look, K: np.ndarray, T_world_cam: np.nda
         if not len(rows):
             continue
         r0, r1 = int(rows[0]), int(rows[-1]) + 1
-        A = np.zeros((2, 3))
-        A[0, :2] = -left[:2] / res_l
-        A[1, :2] = -fwd[:2] / res
-        A[0, 2] = hw / res_l - A[0, :2] @ cam[:2]
-        A[1, 2] = f1 / res - A[1, :2] @ cam[:2]
-        shape = (int(round((f1 - f0) / res)), int(round(2 * hw / res_l)))
-        m_r, w_r, y_r = draw_ground(world, A, shape)
-        s_r = np.zeros(shape, np.uint8)
-        if shadows:
-            cv2.fillPoly(s_r, [np.round((q @ A[:, :2].T + A[:, 2]) * 8).astype(np.int32) for q in shadows],
-                         255, cv2.LINE_AA, 3)
+        A, m_r, w_r, y_r, s_r = _tier_rasters(world, (f0, f1, hw, res, res_l), cam, fwd, left, shadows)
         bx, by = gx[r0:r1], gy[r0:r1]
         mx = (A[0, 0] * bx + A[0, 1] * by + A[0, 2]).astype(np.float32)
         my = (A[1, 0] * bx + A[1, 1] * by + A[1, 2]).astype(np.float32)
@@ -447,15 +455,7 @@ def _terrain_ground(world: World, look: Look, K: np.ndarray, T_world_cam: np.nda
     white, yellow = (_WHITE_ISP, _YELLOW_ISP) if isp else (_WHITE, _YELLOW)
     light = look.ambient + look.sun * max(look.sun_dir[2], 0.0)
     col = lut[np.minimum(mat, 7)] * (tw[..., :1] * np.float32(light))
-    py, px = np.nonzero(paint.max(2) > 0)
-    if len(py):
-        wear = tw[py, px, 1:2] ** (1.6 if isp else 1.0)
-        pw = paint[py, px, :2].astype(np.float32) * (wear / 255.0)
-        cp = col[py, px]
-        cp += (white * np.float32(light) - cp) * pw[:, :1]
-        cp += (yellow * np.float32(light) - cp) * pw[:, 1:2]
-        dark = 1.0 - (1.0 - look.ambient / light) * (paint[py, px, 2:3].astype(np.float32) / 255.0)
-        col[py, px] = cp * dark
+    _blend_paint(col, paint, tw, look, light, white, yellow, wear_power=1.6 if isp else None)
     col = col.reshape(H - v0, _SS, W, 3).mean(1)
     gt1 = gt.reshape(H - v0, _SS, W)
     isg = np.asarray(np.isfinite(gt1).all(axis=1), dtype=bool)
