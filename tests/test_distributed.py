@@ -103,3 +103,50 @@ def test_two_gloo_processes_equal_one_and_resume_across_world_sizes(sim_small, t
     ck4, w4 = _weights(cont2 / "checkpoint.pt")
     assert ck3["step"] == ck4["step"] == 2
     _same_updates(w1, w3, w4)  # the second step, taken by one process and by two
+
+
+def _workers(out) -> list[int]:
+    """PIDs of the training processes (not torchrun itself) writing to ``out``."""
+    pids = []
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            cmd = open(f"/proc/{d}/cmdline", "rb").read().split(b"\0")
+        except OSError:
+            continue
+        if str(out).encode() in cmd and b"superfusion.cli.main" in cmd and b"torch.distributed.run" not in cmd:
+            pids.append(int(d))
+    return pids
+
+
+@pytest.mark.slow
+def test_one_rank_dying_takes_the_others_down_and_leaves_a_good_checkpoint(sim_small, tmp_path):
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    argv = _train_argv(sim_small, out, 400)
+    argv[argv.index("--epochs") + 1] = "200"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                             "-m", "superfusion.cli.main", *argv], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            env=env, cwd=tmp_path)
+    try:
+        deadline = time.time() + 300
+        while not (out / "val_epoch_2.json").is_file() and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.5)
+        assert (out / "val_epoch_2.json").is_file(), "training did not start"
+        pids = _workers(out)
+        assert len(pids) == 2, pids
+        os.kill(pids[-1], signal.SIGKILL)
+        t0 = time.time()
+        rc = proc.wait(timeout=60)
+        assert rc != 0 and time.time() - t0 < 30
+        time.sleep(1.0)
+        assert not _workers(out)  # no rank left behind
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    ck = torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=False)  # written atomically: whole
+    assert ck["step"] >= 2
