@@ -231,22 +231,21 @@ def make_loader(dataset: MapDataset, batch_size: int, epoch: int, shuffle: bool,
     every global batch of ``batch_size`` instead (data-parallel training)."""
     dataset.set_epoch(epoch)
     order = epoch_order(len(dataset), seed, epoch, shuffle)
-    if shard is not None and shard.enabled:
+    if shard is not None and not shard.enabled:
+        shard = None  # one process: the plain order
+    kw: dict[str, Any] = {}
+    if workers > 0:
+        rank = shard.rank if shard is not None else 0
+        kw = dict(num_workers=workers, worker_init_fn=_worker_init(seed + 1000 * epoch + 7919 * rank),
+                  multiprocessing_context="fork", prefetch_factor=2)
+    if shard is not None:
         from .distributed import shard_batches
 
-        kw_s: dict[str, Any] = {}
-        if workers > 0:
-            kw_s = dict(num_workers=workers, worker_init_fn=_worker_init(seed + 1000 * epoch + 7919 * shard.rank),
-                        multiprocessing_context="fork", prefetch_factor=2)
         return DataLoader(dataset, batch_sampler=shard_batches(order, batch_size, shard, skip_batches),
-                          collate_fn=Collate(dataset.config), **kw_s)
+                          collate_fn=Collate(dataset.config), **kw)
     n_batches = len(order) // batch_size if drop_last else -(-len(order) // batch_size)
     order = order[: n_batches * batch_size] if drop_last else order
     order = order[skip_batches * batch_size:]
-    kw: dict[str, Any] = {}
-    if workers > 0:
-        kw = dict(num_workers=workers, worker_init_fn=_worker_init(seed + 1000 * epoch),
-                  multiprocessing_context="fork", prefetch_factor=2)
     return DataLoader(dataset, batch_size=batch_size, sampler=order.tolist(), collate_fn=Collate(dataset.config),
                       drop_last=False, **kw)
 

@@ -44,12 +44,10 @@ class PointPillars(nn.Module):
         self.H, self.W = cfg.bev_shape
 
     def forward(self, point_features: Tensor, bounds: Tensor, cell_map: Tensor, batch: int) -> Tensor:
-        bn_sync = isinstance(self.pointnet[1], nn.SyncBatchNorm) or type(self.pointnet[1]).__name__ == "SyncBatchNormCPU"
-        if self.training and point_features.shape[0] == 1 and not bn_sync:
+        lin, bn, act = self.pointnet
+        if self.training and point_features.shape[0] == 1 and type(bn) is nn.BatchNorm1d:
             # BatchNorm cannot take batch statistics of one point: use the running ones (a
-            # synchronised BatchNorm takes them over every rank's points instead)
-            lin, bn, act = self.pointnet
-            assert isinstance(bn, nn.modules.batchnorm._BatchNorm)
+            # synchronised BatchNorm, data-parallel training, takes them over every rank's points)
             p = act(F.batch_norm(lin(point_features), bn.running_mean, bn.running_var, bn.weight, bn.bias,
                                  False, 0.0, bn.eps))
         else:

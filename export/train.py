@@ -42,6 +42,7 @@ from superfusion.runtime.errors import ConfigError, ModelError
 from superfusion.runtime.files import atomic_path
 from superfusion.runtime.jsonable import jsonable
 
+from . import distributed as ddp
 from .augment import AugmentConfig
 from .data import MapDataset, build_cache, make_loader
 from .losses import LossConfig, SuperFusionLoss
@@ -338,8 +339,6 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
     wall time. See the module docstring for the files written to ``out``. Launched by
     ``torchrun`` (WORLD_SIZE > 1) it trains data-parallel (``export.distributed``): the
     batch is the global one, rank 0 validates and writes."""
-    from . import distributed as ddp
-
     cfg = (cfg or TrainConfig()).validate()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -363,8 +362,6 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
 def _fit(model_cfg, train_set, val_set, out: Path, cfg: TrainConfig, make_metrics, resume: bool, log, device,
          info, backend) -> dict:
     from tqdm import tqdm
-
-    from . import distributed as ddp
 
     main = info.main
     if not main:

@@ -92,9 +92,9 @@ def _check(status: int, body: bytes, what) -> None:
         assert err["field"] and err["expected"] and err["message"], (what, err)
 
 
-def _schema_cases(schema, call) -> dict:
-    """Run every operation of ``schema`` on ``MAX_EXAMPLES`` generated cases; returns the
-    status counts per operation."""
+def _schema_cases(schema) -> dict:
+    """Run every operation of ``schema`` on ``MAX_EXAMPLES`` generated cases, sent by the
+    schema's own transport (ASGI or HTTP); returns the status counts per operation."""
     from hypothesis import given
 
     counts: dict = {}
@@ -106,9 +106,9 @@ def _schema_cases(schema, call) -> dict:
         @settings(max_examples=MAX_EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck),
                   database=None, derandomize=True)
         def run(case):
-            status, body = call(case)
-            _check(status, body, op.label)
-            seen[status] += 1
+            r = case.call()
+            _check(r.status_code, r.content, op.label)
+            seen[r.status_code] += 1
 
         run()
         counts[op.label] = dict(seen)
@@ -119,21 +119,13 @@ MAX_EXAMPLES = 15
 
 
 def test_schema_cases_through_testclient(asgi_schema):
-    def call(case):
-        r = case.call()
-        return r.status_code, r.content
-
-    counts = _schema_cases(asgi_schema, call)
+    counts = _schema_cases(asgi_schema)
     print(json.dumps({"schemathesis": "testclient", "cases": counts}))
     assert "POST /v1/map" in counts and sum(counts["POST /v1/map"].values()) >= 5
 
 
 def test_schema_cases_through_uvicorn(live_schema):
-    def call(case):
-        r = case.call()
-        return r.status_code, r.content
-
-    counts = _schema_cases(live_schema, call)
+    counts = _schema_cases(live_schema)
     print(json.dumps({"schemathesis": "uvicorn", "cases": counts}))
     assert "POST /v1/map/json" in counts and sum(counts["POST /v1/map/json"].values()) >= 5
 

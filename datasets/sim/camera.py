@@ -245,24 +245,15 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
 
     # --- vertical objects, far to near ---
     sun_cam = T_cw[:3, :3] @ look.sun_dir
-    h = world.curb_h
     groups, cols, kinds = [], [], []
-    terr = world.terrain is not None
     if len(world.buildings):
-        bl = world.buildings
-        if terr:
-            groups.append(np.column_stack([bl[:, 0], bl[:, 1], world.ground_z(bl[:, 0], bl[:, 1]) + h - 0.6,
-                                           bl[:, 2:5], bl[:, 5] + 0.6]))
-        else:
-            groups.append(np.column_stack([bl[:, 0], bl[:, 1], np.full(len(bl), h), bl[:, 2:6]]))
+        groups.append(world.building_boxes())
         cols.append(world.building_colors)
-        kinds.append(np.full(len(bl), 1))
-    if terr and len(world.hedges):
-        hg = world.hedges
-        groups.append(np.column_stack([hg[:, 0], hg[:, 1], world.ground_z(hg[:, 0], hg[:, 1]) + h - 0.2,
-                                       hg[:, 2:5], hg[:, 5] + 0.2]))
-        cols.append(np.tile([34.0, 58.0, 26.0], (len(hg), 1)))
-        kinds.append(np.zeros(len(hg)))
+        kinds.append(np.full(len(world.buildings), 1))
+    if len(world.hedges):
+        groups.append(world.hedge_boxes())
+        cols.append(np.tile([34.0, 58.0, 26.0], (len(world.hedges), 1)))
+        kinds.append(np.zeros(len(world.hedges)))
     vb, vc = world.vehicle_boxes(t)
     if len(vb):
         clear = 0.32  # ground clearance; the dark box below stands for wheels and shadow
@@ -283,15 +274,15 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
         kinds += [np.zeros(len(vb))] * 3
     if len(world.poles):
         pl = world.poles
-        zb = world.ground_z(pl[:, 0], pl[:, 1]) + h if terr else np.full(len(pl), h)
-        groups.append(np.column_stack([pl[:, 0], pl[:, 1], zb, np.zeros(len(pl)), 2 * pl[:, 2],
-                                       2 * pl[:, 2], pl[:, 3]]))
+        base = world.object_base(pl[:, 0], pl[:, 1])
+        groups.append(np.column_stack([pl[:, 0], pl[:, 1], base, np.zeros(len(pl)), 2 * pl[:, 2], 2 * pl[:, 2],
+                                       pl[:, 3]]))
         cols.append(np.tile([120.0, 120.0, 118.0], (len(pl), 1)))
         kinds.append(np.zeros(len(pl)))
     tr = world.trees
+    tb = world.object_base(tr[:, 0], tr[:, 1])  # where the trunks stand
     if len(tr):
-        zb = world.ground_z(tr[:, 0], tr[:, 1]) + h if terr else np.full(len(tr), h)
-        groups.append(np.column_stack([tr[:, 0], tr[:, 1], zb, np.zeros(len(tr)), 2 * tr[:, 2],
+        groups.append(np.column_stack([tr[:, 0], tr[:, 1], tb, np.zeros(len(tr)), 2 * tr[:, 2],
                                        2 * tr[:, 2], tr[:, 3] + tr[:, 4] * 0.3]))
         cols.append(np.tile([80.0, 60.0, 45.0], (len(tr), 1)))
         kinds.append(np.zeros(len(tr)))
@@ -300,8 +291,7 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
         prims = _box_faces(np.vstack(groups), np.vstack(cols), np.concatenate(kinds), T_cw, K, (W, H), look, sun_cam)
     canopies = []
     if len(tr):
-        zb = world.ground_z(tr[:, 0], tr[:, 1]) + h if terr else h
-        c3 = np.column_stack([tr[:, 0], tr[:, 1], zb + tr[:, 3] + tr[:, 4] * 0.7])
+        c3 = np.column_stack([tr[:, 0], tr[:, 1], tb + tr[:, 3] + tr[:, 4] * 0.7])
         cc = c3 @ T_cw[:3, :3].T + T_cw[:3, 3]
         for c_, r_ in zip(cc[cc[:, 2] > tr[:, 4] + 0.3], tr[cc[:, 2] > tr[:, 4] + 0.3, 4]):
             canopies.append((float(np.linalg.norm(c_)) - 0.6 * r_, c_, r_))

@@ -24,7 +24,7 @@ from superfusion.runtime.preprocess import resize_intrinsics
 
 from .camera import box_corners3
 from .ground import GroundMap
-from .lidar import MAX_RANGE, _terrain_ground_hits, ground_hits, ray_distances, scene_objects
+from .lidar import MAX_RANGE, ground_hits, ray_distances, scene_objects
 from .world import World
 
 #: resolution of the stored depth image relative to the camera image
@@ -69,12 +69,12 @@ def render_depth(world: World, ground: GroundMap, K: np.ndarray, T_world_cam: np
     rays_cam = np.stack([uu, vv, np.ones_like(uu)], -1) @ np.linalg.inv(K).T  # z = 1
     norm = np.linalg.norm(rays_cam, axis=-1)
     D = (rays_cam / norm[..., None]) @ R.T  # unit world directions (H, W, 3)
-    if world.terrain is None:
-        tbest, _, _ = ground_hits(world, ground, O, D)
-    else:  # the smooth terrain on a column grid, the curb step and materials per pixel
+    t01 = None
+    if world.terrain is not None:  # the smooth terrain on a column grid; the curb step and materials per pixel
         lam = world.terrain.crossings_grid(O, R @ np.linalg.inv(K), W, np.arange(H, dtype=np.float64),
                                            MAX_RANGE + 5, offsets=(0.0, world.curb_h), u0=0.0)
-        tbest, _, _ = _terrain_ground_hits(world, ground, O, D, t01=tuple(lm * norm for lm in lam))
+        t01 = tuple(lm * norm for lm in lam)
+    tbest, _, _ = ground_hits(world, ground, O, D, t01=t01)
     T_cw = np.linalg.inv(T_world_cam)
     for kind, prm, _m in scene_objects(world, O, t, max_range):
         box = _object_bbox(kind, prm, T_cw, K, size)

@@ -104,13 +104,15 @@ def _ray_sphere(O, D, c3, r):
     return np.where((disc >= 0) & (t > 0), t, np.inf)
 
 
-def ground_hits(world: World, ground: GroundMap, O: np.ndarray, D: np.ndarray):
+def ground_hits(world: World, ground: GroundMap, O: np.ndarray, D: np.ndarray, t01: tuple | None = None):
     """Ray distances, material ids and paint coverage (0-255) of the ground for rays from
     ``O`` (3,) along unit directions ``D`` (..., 3) (scene-local): the road surface (the
     plane z = 0, or the terrain), everything off the road raised by the curb height, the
-    curb face in between. Rays that do not hit it within range get inf / -1 / 0."""
+    curb face in between. Rays that do not hit it within range get inf / -1 / 0. On the
+    terrain, ``t01`` may give the rays' crossings of the road-level and the raised surface
+    (``Terrain.crossings_grid``) instead of searching them ray by ray."""
     if world.terrain is not None:
-        return _terrain_ground_hits(world, ground, O, D)
+        return _terrain_ground_hits(world, ground, O, D, t01=t01)
     h = world.curb_h
     shape = D.shape[:-1]
     tbest = np.full(shape, np.inf)
@@ -170,39 +172,29 @@ def scene_objects(world: World, O: np.ndarray, t: float, max_range: float = MAX_
     [(kind "box" | "cyl" | "sph", parameters, material id)] (see the ``_ray_*`` helpers).
     On the terrain, objects stand on the ground under them (buildings reach 0.6 m into it,
     so that a slope does not show a gap under a wall)."""
-    h = world.curb_h
-    terr = world.terrain is not None
     boxes, _ = world.vehicle_boxes(t)
     objs = []
 
     def near(x, y, r):
         return np.hypot(x - O[0], y - O[1]) - r < max_range
 
-    if len(world.buildings):
-        b = world.buildings
-        if terr:
-            z0 = world.ground_z(b[:, 0], b[:, 1]) + h - 0.6
-            bb = np.column_stack([b[:, 0], b[:, 1], z0, b[:, 2], b[:, 3], b[:, 4], b[:, 5] + 0.6])
-        else:
-            bb = np.column_stack([b[:, 0], b[:, 1], np.full(len(b), h), b[:, 2], b[:, 3], b[:, 4], b[:, 5]])
-        bb = bb[near(bb[:, 0], bb[:, 1], np.hypot(bb[:, 4], bb[:, 5]) / 2)]
-        objs += [("box", row, WALL) for row in bb]
+    def boxes_near(bb, m):
+        return [("box", row, m) for row in bb[near(bb[:, 0], bb[:, 1], np.hypot(bb[:, 4], bb[:, 5]) / 2)]]
+
+    objs += boxes_near(world.building_boxes(), WALL)
     objs += [("box", row, VEHICLE) for row in boxes]
-    if terr and len(world.hedges):
-        hg = world.hedges
-        z0 = world.ground_z(hg[:, 0], hg[:, 1]) + h - 0.2
-        hb = np.column_stack([hg[:, 0], hg[:, 1], z0, hg[:, 2], hg[:, 3], hg[:, 4], hg[:, 5] + 0.2])
-        hb = hb[near(hb[:, 0], hb[:, 1], np.hypot(hb[:, 4], hb[:, 5]) / 2)]
-        objs += [("box", row, HEDGE) for row in hb]
+    objs += boxes_near(world.hedge_boxes(), HEDGE)
     tr = world.trees
-    for t_ in tr[near(tr[:, 0], tr[:, 1], tr[:, 4])] if len(tr) else []:
-        base = h + float(world.ground_z(t_[0], t_[1])) if terr else h
-        objs.append(("cyl", (t_[0], t_[1], t_[2], base, base + t_[3]), TRUNK))
-        objs.append(("sph", (t_[0], t_[1], base + t_[3] + t_[4] * 0.7, t_[4]), CANOPY))
+    if len(tr):
+        keep = near(tr[:, 0], tr[:, 1], tr[:, 4])
+        for t_, base in zip(tr[keep], world.object_base(tr[keep, 0], tr[keep, 1])):
+            objs.append(("cyl", (t_[0], t_[1], t_[2], base, base + t_[3]), TRUNK))
+            objs.append(("sph", (t_[0], t_[1], base + t_[3] + t_[4] * 0.7, t_[4]), CANOPY))
     pl = world.poles
-    for p in pl[near(pl[:, 0], pl[:, 1], pl[:, 2])] if len(pl) else []:
-        base = h + float(world.ground_z(p[0], p[1])) if terr else h
-        objs.append(("cyl", (p[0], p[1], p[2], base, base + p[3]), POLE))
+    if len(pl):
+        keep = near(pl[:, 0], pl[:, 1], pl[:, 2])
+        for p, base in zip(pl[keep], world.object_base(pl[keep, 0], pl[keep, 1])):
+            objs.append(("cyl", (p[0], p[1], p[2], base, base + p[3]), POLE))
     return objs
 
 
@@ -256,8 +248,8 @@ def cast_sweep(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: f
     time ``t`` s. Returns points (N, 5) float32 [x, y, z, intensity, ring] in the sensor
     frame, and stats {"ground": bool mask (N,) of ground returns}. ``physics``
     (``physics.Physics``; None = version 1) selects the sensor model."""
-    if physics is not None and physics.lidar_detection:
-        return _cast_sweep_v2(world, ground, T_world_sensor, t, rng, physics)
+    if physics is not None and physics.lidar_calibrated:
+        return _cast_sweep_v2(world, ground, T_world_sensor, t, rng)
     R, O = T_world_sensor[:3, :3], T_world_sensor[:3, 3]
     D = _DIRS @ R.T  # (B, A, 3) world directions
     dz = D[..., 2]
@@ -333,7 +325,7 @@ def _incidence_cos(objs: list, oid: np.ndarray, O: np.ndarray, D: np.ndarray, tb
 
 
 def _cast_sweep_v2(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: float,
-                   rng: np.random.Generator, physics) -> tuple[np.ndarray, dict]:
+                   rng: np.random.Generator) -> tuple[np.ndarray, dict]:
     """``cast_sweep`` with the physics-2 sensor: every firing stored (no-returns and mount
     hits as points within 1 m, as real files hold them), detection by reflectivity,
     incidence and range, integer intensities with retro-reflectors."""
@@ -362,7 +354,7 @@ def _cast_sweep_v2(world: World, ground: GroundMap, T_world_sensor: np.ndarray, 
     with np.errstate(over="ignore"):
         p_obj = 0.97 / (1.0 + (np.where(np.isfinite(tbest), tbest, 1e6) / r50) ** DETECT_SHARPNESS)
     valid &= rng.random(valid.shape) < np.where(is_ground, p_ground, p_obj)
-    blocked = _mount_mask()
+    blocked = _MOUNT
     valid &= ~blocked
     # returns
     bi, ai = np.nonzero(valid)
@@ -399,3 +391,6 @@ def _mount_mask() -> np.ndarray:
     az = np.linspace(0, 2 * np.pi, N_AZIMUTH, endpoint=False)[None, :]
     behind = np.abs(np.angle(np.exp(1j * (az + np.pi / 2)))) / np.pi  # 0 behind (-y), 1 in front
     return behind < MOUNT_BLOCKED[:, None]
+
+
+_MOUNT = _mount_mask()  # fixed hardware: the same firings every sweep

@@ -20,19 +20,18 @@ class Physics:
 
     version: int
     terrain: bool  # grades, crown, undulation (else the ground is the plane z = 0)
-    lidar_all_firings: bool  # store no-return firings near the origin, as real LIDAR_TOP files
-    lidar_detection: bool  # objects detected by reflectivity x incidence / range (else 97 %)
-    lidar_integer_intensity: bool  # 0-255 integers with retro-reflectors (else floats 0-64)
+    #: the calibrated LiDAR: every firing stored (no-returns near the origin, as real LIDAR_TOP
+    #: files), the mount, detection by reflectivity x incidence / range, integer 0-255
+    #: intensities with retro-reflectors (else: returns only, 97 % detection, floats 0-64)
+    lidar_calibrated: bool
     camera_isp: bool  # noise before the processing, lens blur, saturation, worn paint
     jpeg_quality: int
     clutter: bool  # hedges and bushes along the verges
 
 
 PHYSICS_MODELS = {
-    1: Physics(1, terrain=False, lidar_all_firings=False, lidar_detection=False, lidar_integer_intensity=False,
-               camera_isp=False, jpeg_quality=90, clutter=False),
-    2: Physics(2, terrain=True, lidar_all_firings=True, lidar_detection=True, lidar_integer_intensity=True,
-               camera_isp=True, jpeg_quality=80, clutter=True),
+    1: Physics(1, terrain=False, lidar_calibrated=False, camera_isp=False, jpeg_quality=90, clutter=False),
+    2: Physics(2, terrain=True, lidar_calibrated=True, camera_isp=True, jpeg_quality=80, clutter=True),
 }
 PHYSICS_VERSIONS = tuple(sorted(PHYSICS_MODELS))
 #: the default for new datasets

@@ -28,6 +28,7 @@ from .depth import depth_intrinsics, depth_path, depth_size, render_depth, write
 from .ground import GroundMap
 from .lidar import cast_sweep
 from .map import MapBuilder, make_token
+from .physics import PHYSICS, PHYSICS_MODELS, PHYSICS_VERSIONS  # PHYSICS_VERSIONS re-exported
 from .scenes import scene_plan
 from .tables import Tables, link_chain
 from .terrain import Terrain
@@ -38,9 +39,6 @@ WEATHERS = ("clear", "overcast", "dusk")
 WEATHER_P = (0.5, 0.3, 0.2)  # how often "random" picks each (mostly daylight, as nuScenes)
 CAMERA_LAG_S = 0.008  # camera key frame fires this long after the LiDAR key frame
 _T0_US = 1532402927647951  # first timestamp (microseconds)
-
-
-from .physics import PHYSICS, PHYSICS_MODELS, PHYSICS_VERSIONS  # noqa: E402  (re-exported)
 
 
 def _scene_seed(seed: int, i: int) -> int:

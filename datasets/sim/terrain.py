@@ -19,7 +19,8 @@ import numpy as np
 
 from superfusion.runtime.geometry import euler_to_rot, make_transform
 
-from .world import World
+from .ground import _px, _rings
+from .world import World, as_polygons
 
 WHEELBASE_M = 2.8
 TRACK_M = 1.6
@@ -59,9 +60,7 @@ class Terrain:
         z += float(rng.uniform(0.02, 0.05)) * _smooth_noise(rng, (H, W), 12.0 / res)
         road = np.zeros((H, W), np.uint8)
         A = np.array([[1 / res, 0, -self.x0 / res], [0, 1 / res, -self.y0 / res]])
-        from .ground import _as_list, _px, _rings
-
-        ext, holes = _rings(_as_list(world.drivable))
+        ext, _holes = _rings(as_polygons(world.drivable))  # the road's outline (islands stay road level)
         cv2.fillPoly(road, [_px(A, e) for e in ext], 1, cv2.LINE_8, 3)
         off = cv2.GaussianBlur(1.0 - road.astype(np.float32), (0, 0), 4.0 / res)
         rough = float(rng.uniform(0.06, 0.18)) * _smooth_noise(rng, (H, W), 3.0 / res)

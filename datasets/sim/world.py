@@ -170,6 +170,26 @@ class World:
             return np.zeros(np.broadcast(np.asarray(x), np.asarray(y)).shape)
         return self.terrain.height(x, y)
 
+    def object_base(self, x, y) -> np.ndarray:
+        """Height of the raised ground (sidewalks, verges) that poles and trees stand on."""
+        return self.ground_z(x, y) + self.curb_h
+
+    def building_boxes(self) -> np.ndarray:
+        """Buildings as boxes (B, 7) [x, y, z_bottom, yaw, length, width, height] on the raised
+        ground; on the terrain they reach 0.6 m into it, so a slope shows no gap under a wall.
+        The camera, the LiDAR and the true depth all see these."""
+        b, h = self.buildings, self.curb_h
+        if self.terrain is None:
+            return np.column_stack([b[:, 0], b[:, 1], np.full(len(b), h), b[:, 2:6]])
+        return np.column_stack([b[:, 0], b[:, 1], self.ground_z(b[:, 0], b[:, 1]) + h - 0.6, b[:, 2:5],
+                                b[:, 5] + 0.6])
+
+    def hedge_boxes(self) -> np.ndarray:
+        """Hedges as boxes (H, 7) like ``building_boxes``, reaching 0.2 m into the ground."""
+        g = self.hedges
+        return np.column_stack([g[:, 0], g[:, 1], self.object_base(g[:, 0], g[:, 1]) - 0.2, g[:, 2:5],
+                                g[:, 5] + 0.2]).reshape(-1, 7)
+
     # --- ego and traffic motion -------------------------------------------------
     def ego_s(self, t) -> np.ndarray:
         """Arclength of the ego along the main road at time ``t`` seconds (array ok)."""
@@ -197,7 +217,7 @@ class World:
                 continue
             x, y, h = road.pose_at(s, v.offset)
             yaw = h if v.yaw_sign > 0 else h + np.pi
-            out.append([x, y, float(self.ground_z(x, y)) if self.terrain is not None else 0.0, yaw, *v.size])
+            out.append([x, y, float(self.ground_z(x, y)), yaw, *v.size])
             cols.append(v.color)
             idx.append(i)
         boxes = np.asarray(out).reshape(-1, 7)
