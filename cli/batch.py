@@ -120,6 +120,7 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
     from tqdm import tqdm
 
     from superfusion.datasets.nuscenes import NuScenesReader
+    from superfusion.postprocess.formats import check_crs
     from superfusion.runtime.errors import InputError, ModelError
     from superfusion.runtime.preprocess import ABLATIONS
 
@@ -127,8 +128,7 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
         raise ModelError(f"--model: no such file {str(model)!r}")
     if ablate is not None and ablate not in ABLATIONS:
         raise InputError("ablate", f"one of {ABLATIONS}", repr(ablate))
-    if crs not in ("wgs84", "local"):
-        raise InputError("crs", '"wgs84" or "local"', repr(crs))
+    check_crs(crs)
     out = Path(out)
     reader = NuScenesReader(dataroot, version)
     tokens = reader.sample_tokens(split=split, scenes=scenes)

@@ -114,6 +114,30 @@ def to_rest(pred: MapPrediction, model_sha256: str = "", png: bytes | None = Non
             "rendering_png_b64": base64.b64encode(png).decode() if png is not None else None}
 
 
+CRS_CHOICES = ("wgs84", "local")
+
+
+def check_crs(crs: str) -> None:
+    if crs not in CRS_CHOICES:
+        raise InputError("crs", '"wgs84" or "local"', repr(crs))
+
+
+def coordinate_writer(location: str | None, crs: str = "wgs84", georeferenced: bool = True):
+    """(write, tag): ``write`` turns (N, 2) metres into GeoJSON coordinates, WGS84
+    [longitude, latitude] when the points are georeferenced global metres, the ``location``
+    is known and ``crs`` is "wgs84", else metres rounded to 0.1 mm; ``tag`` are the feature
+    properties that say which (``crs``, and ``location`` when known)."""
+    check_crs(crs)
+    geo = georeferenced and crs == "wgs84" and location is not None
+
+    def write(xy) -> list:
+        xy = np.asarray(xy, float).reshape(-1, 2)
+        return lonlat_list(location, xy) if geo and location is not None else xy.round(4).tolist()
+
+    tag = {"crs": "EPSG:4326" if geo else "local", **({"location": location} if location is not None else {})}
+    return write, tag
+
+
 def to_geojson(pred: MapPrediction, frame: str = "ego", location: str | None = None, crs: str = "wgs84") -> dict:
     """One frame's elements as a GeoJSON FeatureCollection in the ``"ego"`` or the
     ``"global"`` frame (needs ``pred.ego_pose``, 4x4 ego -> global).
@@ -124,25 +148,20 @@ def to_geojson(pred: MapPrediction, frame: str = "ego", location: str | None = N
     GIS tools would misread them as degrees. Ego-frame coordinates are always metres."""
     if frame not in ("ego", "global"):
         raise InputError("frame", '"ego" or "global"', repr(frame))
-    if crs not in ("wgs84", "local"):
-        raise InputError("crs", '"wgs84" or "local"', repr(crs))
+    write, tag = coordinate_writer(location, crs, georeferenced=frame == "global")
     T = None
     if frame == "global":
         if pred.ego_pose is None:
             raise InputError("ego_pose", "a known 4x4 ego -> global pose for frame='global'", "None")
         T = np.asarray(pred.ego_pose, float)
-    geo = frame == "global" and crs == "wgs84" and location is not None
     feats = []
     for e in pred.elements:
         xy = np.asarray(e.points, float)
         if T is not None:
             xy = ego_xy_to_global(T, xy)
-        coords = lonlat_list(location, xy) if geo and location is not None else xy.round(4).tolist()
         props = {"class": e.class_name, "class_id": e.cls, "confidence": float(e.confidence),
-                 "token": pred.token, "frame": frame, "crs": "EPSG:4326" if geo else "local"}
-        if location is not None:
-            props["location"] = location
-        feats.append({"type": "Feature", "geometry": {"type": "LineString", "coordinates": coords},
+                 "token": pred.token, "frame": frame, **tag}
+        feats.append({"type": "Feature", "geometry": {"type": "LineString", "coordinates": write(xy)},
                       "properties": props})
     return {"type": "FeatureCollection", "features": feats}
 

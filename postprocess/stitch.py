@@ -34,6 +34,7 @@ from superfusion.runtime.geometry import ego_xy_to_global
 from superfusion.runtime.grid import BEVGrid
 from superfusion.runtime.types import CLASSES, LINE_CLASSES, MapElement, MapPrediction
 
+from .formats import coordinate_writer
 from .vectorize import DEFAULTS as VECTORIZE_DEFAULTS
 from .vectorize import vectorize
 
@@ -63,18 +64,7 @@ class StitchedMap:
         positions (``sample_tokens`` in frame order), one Point per frame. WGS84 longitude /
         latitude when ``location`` is known and ``crs`` is "wgs84", else global metres (each
         feature's ``crs`` property says which)."""
-        from superfusion.runtime.errors import InputError
-        from superfusion.runtime.geo import lonlat_list
-
-        if crs not in ("wgs84", "local"):
-            raise InputError("crs", '"wgs84" or "local"', repr(crs))
-        geo = crs == "wgs84" and location is not None
-
-        def pts(xy):
-            xy = np.asarray(xy, float).reshape(-1, 2)
-            return lonlat_list(location, xy) if geo and location is not None else xy.round(4).tolist()
-
-        tag = {"crs": "EPSG:4326" if geo else "local", **({"location": location} if location else {})}
+        pts, tag = coordinate_writer(location, crs)
         feats = [{
             "type": "Feature",
             "geometry": {"type": "LineString", "coordinates": pts(e.points)},
