@@ -3,7 +3,8 @@
 The model's whole configuration comes from the file's metadata (key
 ``superfusion.config``, a ``ModelConfig`` JSON, ``runtime.config.METADATA_KEY``), so any
 exported preset or variant runs without code changes. Preprocessing is the training code path (``runtime.inputs``);
-per-calibration pooling indices are cached (``runtime.frustum.FrustumCache``).
+per-calibration pooling indices are cached (``runtime.frustum.FrustumCache``). The network
+runs on one of the backends of ``runtime.backends`` (onnxruntime by default, OpenVINO).
 """
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .backends import BACKENDS, PRECISIONS, OpenVinoBackend, OrtBackend, read_openvino_model
 from .config import METADATA_KEY, ModelConfig
 from .errors import ModelError
 from .frustum import FrustumCache
@@ -30,60 +32,130 @@ def file_sha256(path: str | Path) -> str:
     return h.hexdigest()
 
 
-class Engine:
-    """An onnxruntime session for one SuperFusion model.
+#: ``backend="auto"`` picks OpenVINO only when its semantic argmax agrees with
+#: onnxruntime's on at least this share of the trial frames' BEV cells
+AUTO_MIN_AGREEMENT = 0.99
 
-    threads: intra-op threads (results are identical for any count: the graph has no
-    racy scatter). optimized_cache: a path where onnxruntime saves the optimised graph
-    (loaded from there next time when it is newer than the model)."""
+
+class Engine:
+    """One SuperFusion model behind one interface (``prepare`` -> ``run`` -> ``infer``).
+
+    backend: "ort" (onnxruntime, the default and the reference), "openvino" (the optional
+    extra ``superfusion[openvino]``, ``runtime.backends``) or "auto": a short timed trial at
+    load (``auto_trial_rounds`` interleaved passes over ``auto_frames``, by default three
+    seeded synthetic frames, the first pass a warm-up) that takes the fastest of onnxruntime,
+    OpenVINO fp32 and OpenVINO bf16 among those whose semantic argmax agrees with
+    onnxruntime's on >= ``AUTO_MIN_AGREEMENT`` of the cells; never OpenVINO for an int8
+    (QDQ) model, whose int8 kernels round differently from onnxruntime's (bench/README.md);
+    onnxruntime when openvino is not installed. ``auto_trial`` records what it measured.
+    precision: None / "fp32", or "bf16" (OpenVINO only).
+    threads: intra-op threads (onnxruntime's results are identical for any count: the graph
+    has no racy scatter). optimized_cache (onnxruntime): a path where it saves the
+    optimised graph (loaded from there next time when it is newer than the model)."""
 
     def __init__(self, path: str | Path, threads: int = 1, graph_optimization: str = "all",
-                 optimized_cache: str | Path | None = None, providers: list[str] | None = None):
-        import onnxruntime as ort
-
+                 optimized_cache: str | Path | None = None, providers: list[str] | None = None,
+                 backend: str = "ort", precision: str | None = None, auto_frames: list[Frame] | None = None,
+                 auto_trial_rounds: int = 3):
         path = Path(path)
+        if backend not in BACKENDS:
+            raise ModelError(f"backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
+        if precision not in PRECISIONS:
+            raise ModelError(f"precision: expected None, 'fp32' or 'bf16', got {precision!r}")
+        if backend == "ort" and precision == "bf16":
+            raise ModelError("precision: the ort backend runs fp32 only; bf16 needs backend='openvino'")
+        if backend == "auto" and precision is not None:
+            raise ModelError(f"precision: backend='auto' chooses the precision itself; got {precision!r}")
         if not path.is_file():
             raise ModelError(f"model: no such file {str(path)!r}")
         self.path = path
         self.sha256 = file_sha256(path)
-        levels = {"none": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
-                  "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
-                  "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
-                  "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL}
-        if graph_optimization not in levels:
-            raise ModelError(f"graph_optimization: expected one of {sorted(levels)}, got {graph_optimization!r}")
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = int(threads)
-        so.inter_op_num_threads = 1
-        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        so.graph_optimization_level = levels[graph_optimization]
-        # point and frustum counts vary per frame: memory patterns would grow without bound
-        so.enable_mem_pattern = False
-        load_from = str(path)
-        if optimized_cache is not None:
-            cache = Path(optimized_cache)
-            if cache.is_file() and cache.stat().st_mtime >= path.stat().st_mtime:
-                load_from = str(cache)
-                so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
-            else:
-                cache.parent.mkdir(parents=True, exist_ok=True)
-                so.optimized_model_filepath = str(cache)
-        try:
-            self.session = ort.InferenceSession(load_from, so, providers=providers or ["CPUExecutionProvider"])
-        except Exception as e:
-            raise ModelError(f"model {str(path)!r}: onnxruntime cannot load it ({e})") from None
-        # (an optimised model saved by onnxruntime keeps the custom metadata)
-        self.metadata: dict[str, str] = dict(self.session.get_modelmeta().custom_metadata_map)
+        self.threads = int(threads)
+        impl: OrtBackend | OpenVinoBackend
+        if backend == "openvino":
+            impl = OpenVinoBackend(path, threads, precision or "fp32")
+        else:
+            impl = OrtBackend(path, threads, graph_optimization, optimized_cache, providers)
+        self.metadata: dict[str, str] = dict(impl.metadata)
         if METADATA_KEY not in self.metadata:
             raise ModelError(f"model {str(path)!r}: no '{METADATA_KEY}' metadata; export it with `superfusion export`")
         self.config = ModelConfig.from_metadata(self.metadata)
-        self.input_names = [i.name for i in self.session.get_inputs()]
-        self.output_names = [o.name for o in self.session.get_outputs()]
-        missing = [n for n in ("semantic", "embedding", "direction") if n not in self.output_names]
+        missing = [n for n in ("semantic", "embedding", "direction") if n not in impl.output_names]
         if missing:
-            raise ModelError(f"model {str(path)!r}: outputs {self.output_names} lack {missing}")
-        self.threads = int(threads)
+            raise ModelError(f"model {str(path)!r}: outputs {impl.output_names} lack {missing}")
         self.frustums = FrustumCache(self.config)
+        self._impl = impl
+        self.auto_trial: dict | None = None
+        if backend == "auto":
+            self.auto_trial = self._auto(auto_frames, auto_trial_rounds)
+
+    @property
+    def backend(self) -> str:
+        """The backend running the model: "ort", "openvino-fp32" or "openvino-bf16"."""
+        return self._impl.name
+
+    @property
+    def precision(self) -> str:
+        return self._impl.precision
+
+    @property
+    def input_names(self) -> list[str]:
+        return self._impl.input_names
+
+    @property
+    def output_names(self) -> list[str]:
+        return self._impl.output_names
+
+    def _auto(self, frames: list[Frame] | None, rounds: int) -> dict:
+        """Time and compare the candidates on the trial frames; switch to the chosen one."""
+        ref = self._impl
+        trial: dict = {"min_agreement": AUTO_MIN_AGREEMENT, "rounds": int(rounds), "candidates": {}, "skipped": {}}
+        try:
+            loaded = read_openvino_model(self.path, backend="auto")
+        except ModelError as e:
+            trial.update(chosen=ref.name, skipped={"openvino": str(e)})
+            return trial
+        candidates: list = []
+        if loaded[2]["quantized"]:
+            trial["skipped"]["openvino"] = ("int8 (QDQ) model: OpenVINO's int8 kernels round differently from "
+                                            "onnxruntime's (argmax agreement at the threshold), not chosen")
+        else:
+            for precision in ("fp32", "bf16"):
+                cand = OpenVinoBackend(self.path, self.threads, precision, loaded=loaded)
+                if cand.precision_in_effect != precision:
+                    trial["skipped"][cand.name] = f"this CPU runs it as {cand.precision_in_effect}"
+                    continue
+                candidates.append(cand)
+        if not candidates:
+            trial["chosen"] = ref.name
+            return trial
+        synthetic = frames is None
+        feeds = [self.prepare(f) for f in (frames or synthetic_frames(self.config, 3))]
+        if synthetic:
+            self.frustums = FrustumCache(self.config)  # drop the synthetic rigs
+        backends = [ref, *candidates]
+        ms: dict[str, list[float]] = {b.name: [] for b in backends}
+        agree: dict[str, list[float]] = {b.name: [] for b in candidates}
+        for r in range(max(2, int(rounds))):
+            for feed in feeds:  # interleaved: every backend on the frame, then the next frame
+                outs = {}
+                for b in backends:
+                    t0 = time.perf_counter()
+                    outs[b.name] = b.run(feed)
+                    if r > 0:  # the first pass warms up
+                        ms[b.name].append((time.perf_counter() - t0) * 1e3)
+                if r == 0:
+                    a = outs[ref.name]["semantic"].argmax(1)
+                    for b in candidates:
+                        agree[b.name].append(float((outs[b.name]["semantic"].argmax(1) == a).mean()))
+        for b in backends:
+            trial["candidates"][b.name] = {"median_ms": float(np.median(ms[b.name])),
+                                           "argmax_agreement": float(np.mean(agree[b.name])) if b is not ref else 1.0}
+        ok = [b for b in backends if trial["candidates"][b.name]["argmax_agreement"] >= AUTO_MIN_AGREEMENT]
+        chosen = min(ok, key=lambda b: trial["candidates"][b.name]["median_ms"])
+        trial.update(chosen=chosen.name, frames=len(feeds), synthetic_frames=synthetic)
+        self._impl = chosen
+        return trial
 
     @property
     def grid(self):
@@ -105,8 +177,7 @@ class Engine:
 
     def run(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Raw session run: batched outputs by name."""
-        outs = self.session.run(self.output_names, inputs)
-        return {name: np.asarray(v) for name, v in zip(self.output_names, outs)}
+        return self._impl.run(inputs)
 
     def infer(self, frame: Frame) -> tuple[dict[str, np.ndarray], dict[str, float]]:
         """Per-frame head outputs (batch dimension removed) and timings in ms."""
@@ -119,19 +190,40 @@ class Engine:
 
     def warmup(self, runs: int = 2) -> None:
         """Run a synthetic frame so the first request does not pay for allocation."""
-        from .geometry import CAM_AXES, make_transform
-        from .types import Calibration
-
         w, h = self.config.image_size
-        K = np.array([[w * 0.8, 0, w / 2], [0, w * 0.8, h / 2], [0, 0, 1]])
-        cam = make_transform(CAM_AXES, [1.5, 0, 1.5])
-        rng = np.random.default_rng(0)
-        pts = np.c_[rng.uniform(0, 60, (2000, 1)), rng.uniform(-15, 15, (2000, 1)), np.zeros((2000, 3))]
-        frame = Frame(np.zeros((h, w, 3), np.uint8), pts.astype(np.float32), Calibration(K, cam, np.eye(4), (w, h)),
-                      points_frame="ego")
+        frame = _synthetic_frame(w, h, np.zeros((h, w, 3), np.uint8), np.random.default_rng(0))
         for _ in range(runs):
             self.infer(frame)
         self.frustums = FrustumCache(self.config)  # drop the synthetic rig
+
+
+def _synthetic_frame(w: int, h: int, image: np.ndarray, rng: np.random.Generator, points: int = 2000) -> Frame:
+    """A frame at the network's input size from a camera 1.5 m up, with ``points`` LiDAR
+    returns spread over 0-60 m on the ground (ego frame)."""
+    from .geometry import CAM_AXES, make_transform
+    from .types import Calibration
+
+    K = np.array([[w * 0.8, 0, w / 2], [0, w * 0.8, h / 2], [0, 0, 1]])
+    cam = make_transform(CAM_AXES, [1.5, 0, 1.5])
+    pts = np.c_[rng.uniform(0, 60, (points, 1)), rng.uniform(-15, 15, (points, 1)), rng.uniform(0, 0.3, (points, 1)),
+                rng.uniform(0, 1, (points, 1)), np.zeros((points, 1))]
+    return Frame(image, pts.astype(np.float32), Calibration(K, cam, np.eye(4), (w, h)), points_frame="ego")
+
+
+def synthetic_frames(config: ModelConfig, n: int = 3, seed: int = 0) -> list[Frame]:
+    """``n`` seeded frames with textured images (smoothed noise) and scattered points, for
+    comparing backends when no recorded frame is at hand."""
+    import cv2
+
+    w, h = config.image_size
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        noise = rng.uniform(0, 255, (h // 8 + 1, w // 8 + 1, 3)).astype(np.float32)
+        image = cv2.resize(noise, (w, h), interpolation=cv2.INTER_CUBIC)
+        image = np.clip(image + rng.normal(0, 12, image.shape), 0, 255).astype(np.uint8)
+        out.append(_synthetic_frame(w, h, image, rng, points=int(rng.integers(2000, 6000))))
+    return out
 
 
 def default_threads() -> int:
