@@ -4,7 +4,7 @@ TEST_VENV := .venv
 DEMO_VENV := .venv-demo
 DEMO_OUT ?= demo_out
 
-.PHONY: test lint demo clean
+.PHONY: test lint demo clean browser
 
 # the test path pins the CPU build of torch (a range would pull a multi-GB CUDA build)
 $(TEST_VENV)/.stamp: pyproject.toml
@@ -26,7 +26,14 @@ lint: $(TEST_VENV)/.stamp
 	$(TEST_VENV)/bin/ruff check .
 	$(TEST_VENV)/bin/pyright
 
-test: lint
+# the viewer's test drives a headless Chromium (Debian's package; Playwright's own browser
+# download is not used)
+browser:
+	@command -v chromium >/dev/null || command -v chromium-browser >/dev/null || \
+	  (apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium) || \
+	  (echo "make test: the viewer test needs Chromium: apt-get install chromium" >&2; false)
+
+test: lint browser
 	$(TEST_VENV)/bin/python -m pytest -q
 
 demo: $(DEMO_VENV)/.stamp

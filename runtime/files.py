@@ -43,3 +43,12 @@ def write_atomic(path: str | Path, data: bytes | str, fsync: bool = True) -> Pat
     with atomic_path(path, fsync=fsync) as tmp:
         tmp.write_bytes(data.encode() if isinstance(data, str) else data)
     return path
+
+
+def safe_name(name: str) -> str:
+    """A scene name or sample token as a file name: letters, digits, '.', '_' and '-'
+    only, no leading dot (so "../x" cannot write outside the output folder)."""
+    import re
+
+    s = re.sub(r"[^A-Za-z0-9._-]", "_", str(name)).lstrip(".")
+    return s or "_"

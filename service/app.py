@@ -4,7 +4,8 @@ a frame's vector map; health, readiness, model metadata and Prometheus metrics b
 Layout (FastAPI's "bigger applications"): ``schemas`` (request / response models),
 ``middleware`` (body limit, auth, metrics, error handlers), ``state`` (what an instance
 holds, and the ``Depends`` that hand it to the routes), ``routes`` (an ``APIRouter``),
-and ``create_app`` here, which wires them together.
+and ``create_app`` here, which wires them together. The map viewer's page is served at
+``/viewer/`` (``viewer``).
 
 Inference runs in a thread pool, at most ``Settings.max_concurrency`` at once, with at
 most ``max_queue`` requests waiting (then 503). Every malformed input is a 4xx with a JSON
@@ -24,6 +25,7 @@ from .routes import router
 from .schemas import EXAMPLE_CALIBRATION  # noqa: F401 - re-exported for clients and tests
 from .settings import Settings
 from .state import ServiceState
+from .viewer import mount_viewer
 
 
 def _declare_bearer_auth(app: FastAPI) -> None:
@@ -68,6 +70,7 @@ def create_app(pipeline_factory: Callable[[], MapPipeline], settings: Settings |
     add_auth_and_metrics(app, settings, state.metrics)
     add_error_handlers(app)
     app.include_router(router)
+    mount_viewer(app, "service")
     _declare_bearer_auth(app)
     app.state.service = state
     app.state.settings = settings

@@ -71,7 +71,9 @@ async def _too_large(send, limit):
 
 
 #: paths that stay open when bearer-token auth is on (liveness and readiness probes)
-OPEN_PATHS = ("/healthz", "/readyz")
+OPEN_PATHS = ("/healthz", "/readyz", "/viewer", "/api/viewer")
+#: the viewer's static files (no data in them; the page sends the token with its requests)
+OPEN_PREFIXES = ("/docs", "/openapi.json", "/viewer/")
 UNMATCHED = "unmatched"
 
 
@@ -106,7 +108,7 @@ def add_auth_and_metrics(app: FastAPI, settings: Settings, metrics: Metrics) -> 
         path = request.url.path
         metrics.in_flight.inc()
         try:
-            if settings.api_token and path not in OPEN_PATHS and not path.startswith(("/docs", "/openapi.json")):
+            if settings.api_token and path not in OPEN_PATHS and not path.startswith(OPEN_PREFIXES):
                 if not bearer_ok(request.headers.get("authorization", ""), settings.api_token):
                     response = JSONResponse(status_code=401, headers={"WWW-Authenticate": "Bearer"},
                                             content=error_body("Authorization", "Bearer <token>",

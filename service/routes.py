@@ -26,6 +26,8 @@ RENDER_Q = Query(False, description="add a PNG rendering (base64) to the JSON re
 LOCATION_Q = Query(None, pattern="^(" + "|".join(sorted(MAP_ORIGINS)) + ")$",
                    description="the nuScenes map location of ego_pose's global frame: with it, format=geojson "
                                "answers WGS84 longitude / latitude (else map metres, crs 'local')")
+VIEW_Q = Query(False, description="add what the map viewer draws: the calibration as matrices and the LiDAR points "
+                                   "in ego metres (at most 20000, inside the grid)")
 CRS_Q = Query("wgs84", pattern="^(wgs84|local)$", description="GeoJSON coordinates: wgs84 (needs location) or local")
 
 
@@ -55,7 +57,7 @@ async def prom(state: ServiceState = Depends(get_state)):
 
 
 async def run_frame(state: ServiceState, pipeline: MapPipeline, decode, fmt: str, render: bool,
-                    location: str | None = None, crs: str = "wgs84"):
+                    location: str | None = None, crs: str = "wgs84", view: bool = False):
     """One request: admitted (or 503) BEFORE any heavy work, then the decoding (``decode()``
     -> Frame) and the inference run in worker threads, never on the event loop, so /healthz
     answers whatever the requests carry; the response is shaped last."""
@@ -82,7 +84,12 @@ async def run_frame(state: ServiceState, pipeline: MapPipeline, decode, fmt: str
         png = encode_png(render_bev(pred.elements, pipeline.grid, frame=frame))
         if fmt == "png":
             return Response(png, media_type="image/png")
-    return to_rest(pred, getattr(pipeline.engine, "sha256", ""), png)
+    body = to_rest(pred, getattr(pipeline.engine, "sha256", ""), png)
+    if view:
+        from .viewer import frame_view
+
+        body["view"] = frame_view(frame, pipeline.grid)
+    return body
 
 
 @router.post("/v1/map", response_model=MapResponse, responses=ERROR_RESPONSES,
@@ -95,7 +102,7 @@ async def map_multipart(
                                          examples=[json.dumps(EXAMPLE_CALIBRATION)]),
     sweeps: list[UploadFile] = File(default=[], description="previous sweeps, one per calibration.sweeps entry"),
     format: str = FORMAT_Q, render: bool = RENDER_Q, location: str | None = LOCATION_Q, crs: str = CRS_Q,
-    state: ServiceState = Depends(get_state), pipeline: MapPipeline = Depends(get_pipeline),
+    view: bool = VIEW_Q, state: ServiceState = Depends(get_state), pipeline: MapPipeline = Depends(get_pipeline),
 ):
     state.admit()  # refuse early, before reading the parts
     settings = state.settings
@@ -111,13 +118,13 @@ async def map_multipart(
               for i, (data, name) in enumerate(sweep_parts)]
         return build_frame(img, pts, meta, sw, max_points=settings.max_points)
 
-    return await run_frame(state, pipeline, decode, format, render, location, crs)
+    return await run_frame(state, pipeline, decode, format, render, location, crs, view)
 
 
 @router.post("/v1/map/json", response_model=MapResponse, responses=ERROR_RESPONSES,
              summary="vector map of one frame (JSON with base64 buffers)")
 async def map_json(req: MapJSONRequest, format: str = FORMAT_Q, render: bool = RENDER_Q,
-                   location: str | None = LOCATION_Q, crs: str = CRS_Q,
+                   location: str | None = LOCATION_Q, crs: str = CRS_Q, view: bool = VIEW_Q,
                    state: ServiceState = Depends(get_state), pipeline: MapPipeline = Depends(get_pipeline)):
     settings = state.settings
 
@@ -130,7 +137,7 @@ async def map_json(req: MapJSONRequest, format: str = FORMAT_Q, render: bool = R
               for i, s in enumerate(req.sweeps_b64)]
         return build_frame(img, pts, meta, sw, max_points=settings.max_points)
 
-    return await run_frame(state, pipeline, decode, format, render, location, crs)
+    return await run_frame(state, pipeline, decode, format, render, location, crs, view)
 
 
 def _b64(s: str, field: str) -> bytes:

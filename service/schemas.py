@@ -30,6 +30,8 @@ class MapResponse(BaseModel):
     warnings: list[str] = Field(default_factory=list, description="what degraded this prediction, e.g. fewer "
                                                                    "LiDAR sweeps than the model was trained with")
     rendering_png_b64: str | None = None
+    view: dict[str, Any] | None = Field(None, description="with ?view=true: what the map viewer draws (calibration "
+                                                            "matrices, LiDAR points in ego metres, the grid)")
 
 
 class ErrorBody(BaseModel):

@@ -1,0 +1,82 @@
+"""``superfusion view OUT``: the map viewer over a ``superfusion predict`` output folder.
+
+The page (``superfusion.service.viewer``) lists the scenes and frames of OUT, shows each
+frame on its camera image and in BEV with the LiDAR points and the GT map, and the
+stitched scene maps (``predict --stitch``) on a pan / zoom canvas in global metres. The
+camera, LiDAR and GT come from the dataset the run mapped (``summary.json`` names it;
+``--dataroot`` when it moved); without it the page shows the predicted maps only.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("out", help="a `superfusion predict` output folder")
+    p.add_argument("--dataroot", default=None, help="the dataset it mapped (default: the one summary.json names)")
+    p.add_argument("--version", default=None, help="its table version (default: summary.json's, else v1.0-mini)")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default loopback only)")
+    p.add_argument("--port", type=int, default=8001)
+
+
+class DatasetFrames:
+    """``service.viewer.FrameSource`` over the nuScenes-format dataset a run mapped."""
+
+    def __init__(self, dataroot: str | Path, version: str):
+        from superfusion.datasets.nuscenes import NuScenesReader
+
+        self.reader = NuScenesReader(dataroot, version)
+
+    def camera(self, token: str) -> tuple[bytes, str]:
+        path = self.reader.path(self.reader.key_sample_data(token, "CAM_FRONT"))
+        media = "image/png" if path.suffix.lower() == ".png" else "image/jpeg"
+        return path.read_bytes(), media
+
+    def frame(self, token: str):
+        from superfusion.runtime.errors import DatasetError
+
+        frame = self.reader.frame(token, skip_missing_sweeps=True)
+        try:
+            gt = self.reader.map_elements(token)
+        except DatasetError:  # no map expansion for this location
+            gt = None
+        return frame, gt
+
+    def gt_global(self, location: str, box: tuple[float, float, float, float]):
+        import numpy as np
+
+        from superfusion.runtime.errors import DatasetError
+
+        try:
+            return self.reader.map_expansion(location).elements_in_patch(np.eye(4), box)
+        except DatasetError:
+            return None
+
+
+def view_app(out: str | Path, dataroot: str | Path | None = None, version: str | None = None):
+    """The viewer app over ``out`` (what ``run`` serves; tests build it directly)."""
+    from superfusion.runtime.errors import SuperfusionError
+    from superfusion.service.viewer import BatchOutput, create_view_app
+
+    summary = BatchOutput(out).summary
+    root = dataroot or summary.get("dataroot")
+    version = str(version or summary.get("version") or "v1.0-mini")
+    source, why = None, None
+    if root is None:
+        why = "summary.json names no dataset; pass --dataroot"
+    else:
+        try:
+            source = DatasetFrames(root, version)
+        except (SuperfusionError, OSError) as e:
+            why = f"{root}: {e}"
+    return create_view_app(out, source, source_error=lambda: why)
+
+
+def run(args) -> int:
+    import uvicorn
+
+    app = view_app(args.out, args.dataroot, args.version)
+    print(f"superfusion view: http://{args.host}:{args.port}/viewer/  (Ctrl-C to stop)", flush=True)
+    uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
+    return 0

@@ -1,0 +1,482 @@
+// superfusion map viewer: plain JavaScript, no libraries, no build step.
+// The server tells the mode at /api/viewer: "service" (superfusion serve: upload a frame,
+// POST /v1/map/json?view=true) or "batch" (superfusion view OUT: /api/batch/...).
+// ?demo=1 opens the bundled example.json. Every drawing is in ego metres (x forward,
+// y left) for frames and in global metres (x east, y north) for stitched scene maps.
+"use strict";
+
+const $ = (id) => document.getElementById(id);
+const state = {
+  mode: null, classes: {}, frame: null, image: null, scene: null,
+  show: { gt: true, lidar: true, cls: {} }, highlight: -1,
+  view: { cx: 0, cy: 0, zoom: 1 },
+};
+
+function setStatus(text, error) {
+  const el = $("status");
+  el.textContent = text;
+  el.classList.toggle("error", !!error);
+}
+
+function colour(cls, alpha) {
+  const c = (state.classes[cls] || { colour: [200, 200, 200] }).colour;
+  return `rgba(${c[0]},${c[1]},${c[2]},${alpha === undefined ? 1 : alpha})`;
+}
+
+async function getJSON(url, options) {
+  const r = await fetch(url, options);
+  let body = null;
+  try { body = await r.json(); } catch (e) { body = null; }
+  if (!r.ok) {
+    const err = body && body.error ? `${body.error.field}: ${body.error.message} (expected ${body.error.expected})`
+      : `HTTP ${r.status}`;
+    throw new Error(err);
+  }
+  return body;
+}
+
+function classToggles() {
+  const box = $("tg-classes");
+  box.innerHTML = "";
+  for (const [id, c] of Object.entries(state.classes)) {
+    state.show.cls[id] = true;
+    const label = document.createElement("label");
+    label.innerHTML = `<input type="checkbox" checked data-cls="${id}"> <span class="swatch" style="background:${colour(id)}"></span>${c.label}`;
+    label.querySelector("input").addEventListener("change", (ev) => {
+      state.show.cls[id] = ev.target.checked;
+      redraw();
+    });
+    box.appendChild(label);
+  }
+}
+
+// ---- geometry ---------------------------------------------------------------------------
+function invertRigid(T) {
+  // inverse of a 4x4 rigid transform [R t; 0 1]
+  const R = [[T[0][0], T[1][0], T[2][0]], [T[0][1], T[1][1], T[2][1]], [T[0][2], T[1][2], T[2][2]]];
+  const t = [0, 1, 2].map((i) => -(R[i][0] * T[0][3] + R[i][1] * T[1][3] + R[i][2] * T[2][3]));
+  return [[...R[0], t[0]], [...R[1], t[1]], [...R[2], t[2]], [0, 0, 0, 1]];
+}
+
+function densify(pts, step) {
+  const out = [];
+  for (let i = 0; i + 1 < pts.length; i++) {
+    const [x0, y0] = pts[i], [x1, y1] = pts[i + 1];
+    const n = Math.max(1, Math.ceil(Math.hypot(x1 - x0, y1 - y0) / step));
+    for (let k = 0; k < n; k++) out.push([x0 + (x1 - x0) * k / n, y0 + (y1 - y0) * k / n]);
+  }
+  if (pts.length) out.push(pts[pts.length - 1]);
+  return out;
+}
+
+function lengthOf(pts) {
+  let s = 0;
+  for (let i = 0; i + 1 < pts.length; i++) s += Math.hypot(pts[i + 1][0] - pts[i][0], pts[i + 1][1] - pts[i][1]);
+  return s;
+}
+
+// ego ground point -> image pixel (or null behind / too close to the camera)
+function projector(calib, scale) {
+  const E = invertRigid(calib.cam_to_ego), K = calib.K;
+  return ([x, y]) => {
+    const X = E[0][0] * x + E[0][1] * y + E[0][3], Y = E[1][0] * x + E[1][1] * y + E[1][3];
+    const Z = E[2][0] * x + E[2][1] * y + E[2][3];
+    if (Z < 1.0) return null;
+    return [(K[0][0] * X + K[0][1] * Y + K[0][2] * Z) / Z * scale, (K[1][1] * Y + K[1][2] * Z) / Z * scale];
+  };
+}
+
+// ---- frame view ---------------------------------------------------------------------------
+function visible(e) { return state.show.cls[e.cls] !== false; }
+
+function drawCamera() {
+  const f = state.frame, cv = $("camera-canvas"), g = cv.getContext("2d");
+  const img = state.image;
+  const w = 800;
+  const iw = img ? img.naturalWidth : (f.calibration ? f.calibration.image_size[0] : 1600);
+  const ih = img ? img.naturalHeight : (f.calibration ? f.calibration.image_size[1] : 900);
+  const s = w / iw;
+  cv.width = w;
+  cv.height = Math.round(ih * s);
+  g.fillStyle = "#181818";
+  g.fillRect(0, 0, cv.width, cv.height);
+  if (img) g.drawImage(img, 0, 0, cv.width, cv.height);
+  else {
+    g.fillStyle = "#888";
+    g.fillText("no camera image for this frame", 20, 30);
+  }
+  if (!f.calibration) return;
+  const cal = { K: f.calibration.K, cam_to_ego: f.calibration.cam_to_ego };
+  // intrinsics refer to calibration.image_size; the drawn image may have another size
+  const proj = projector(cal, w / f.calibration.image_size[0]);
+  const line = (pts, style, width, dash) => {
+    g.strokeStyle = style;
+    g.lineWidth = width;
+    g.setLineDash(dash || []);
+    g.beginPath();
+    let open = false;
+    for (const p of densify(pts, 1.0)) {
+      const q = proj(p);
+      if (!q) { open = false; continue; }
+      if (open) g.lineTo(q[0], q[1]); else g.moveTo(q[0], q[1]);
+      open = true;
+    }
+    g.stroke();
+    g.setLineDash([]);
+  };
+  if (state.show.gt && f.gt) for (const e of f.gt) if (visible(e)) line(e.pts, "rgba(255,255,255,0.8)", 1, [4, 4]);
+  f.elements.forEach((e, i) => {
+    if (visible(e)) line(e.pts, colour(e.cls), i === state.highlight ? 5 : 2.5);
+  });
+}
+
+function drawBEV() {
+  const f = state.frame, cv = $("bev-canvas"), g = cv.getContext("2d");
+  const [, xmin, xmax, ymin, ymax] = f.grid;
+  const s = 6; // pixels per metre
+  cv.width = Math.round((ymax - ymin) * s);
+  cv.height = Math.round((xmax - xmin) * s);
+  const px = ([x, y]) => [(ymax - y) * s, (xmax - x) * s];
+  g.fillStyle = "#181818";
+  g.fillRect(0, 0, cv.width, cv.height);
+  g.strokeStyle = "#333";
+  g.fillStyle = "#777";
+  g.font = "10px sans-serif";
+  for (let x = 10; x < xmax; x += 10) {
+    const v = (xmax - x) * s;
+    g.beginPath(); g.moveTo(0, v); g.lineTo(cv.width, v); g.stroke();
+    g.fillText(`${x} m`, 2, v - 2);
+  }
+  const P = f.points_dm || [];
+  if (state.show.lidar && P.length) {
+    g.fillStyle = "rgba(150,150,150,0.7)";
+    for (let i = 0; i + 1 < P.length; i += 2) {
+      const [u, v] = px([P[i] / 10, P[i + 1] / 10]);
+      g.fillRect(u, v, 1, 1);
+    }
+  }
+  const line = (pts, style, width, dash) => {
+    g.strokeStyle = style;
+    g.lineWidth = width;
+    g.setLineDash(dash || []);
+    g.beginPath();
+    pts.forEach((p, k) => { const [u, v] = px(p); if (k) g.lineTo(u, v); else g.moveTo(u, v); });
+    g.stroke();
+    g.setLineDash([]);
+  };
+  if (state.show.gt && f.gt) for (const e of f.gt) if (visible(e)) line(e.pts, "rgba(255,255,255,0.85)", 1, [3, 3]);
+  f.elements.forEach((e, i) => { if (visible(e)) line(e.pts, colour(e.cls), i === state.highlight ? 4 : 2); });
+  // the ego car at the bottom edge
+  g.fillStyle = "#4fc3f7";
+  const [u0, v0] = px([Math.max(xmin, 0), 0]);
+  g.beginPath(); g.moveTo(u0, v0 - 8); g.lineTo(u0 - 4, v0); g.lineTo(u0 + 4, v0); g.fill();
+}
+
+function fillTables() {
+  const f = state.frame, body = $("elements-table").querySelector("tbody");
+  body.innerHTML = "";
+  f.elements.forEach((e, i) => {
+    const tr = document.createElement("tr");
+    const xs = e.pts.map((p) => p[0]);
+    const label = (state.classes[e.cls] || { label: e.type }).label;
+    tr.innerHTML = `<td>${i + 1}</td><td><span class="swatch" style="background:${colour(e.cls)}"></span>${label}</td>` +
+      `<td>${e.confidence_level === null || e.confidence_level === undefined ? "-" : e.confidence_level.toFixed(2)}</td>` +
+      `<td>${e.pts.length}</td><td>${lengthOf(e.pts).toFixed(1)}</td>` +
+      `<td>${Math.min(...xs).toFixed(0)}–${Math.max(...xs).toFixed(0)}</td>`;
+    tr.addEventListener("mouseenter", () => { state.highlight = i; tr.classList.add("hl"); drawFrame(); });
+    tr.addEventListener("mouseleave", () => { state.highlight = -1; tr.classList.remove("hl"); drawFrame(); });
+    body.appendChild(tr);
+  });
+  const tb = $("timings-table").querySelector("tbody");
+  tb.innerHTML = "";
+  const t = f.timings_ms || {};
+  const keys = Object.keys(t).filter((k) => !k.includes("."));
+  if (!keys.length) tb.innerHTML = "<tr><td colspan=2>not recorded (batch outputs keep no timings; predict prints them)</td></tr>";
+  for (const k of keys) tb.insertAdjacentHTML("beforeend", `<tr><td>${k}</td><td>${t[k].toFixed(1)} ms</td></tr>`);
+  const w = $("warnings");
+  w.innerHTML = "";
+  for (const m of f.warnings || []) w.insertAdjacentHTML("beforeend", `<li>${m.replace(/</g, "&lt;")}</li>`);
+}
+
+function drawFrame() {
+  if (!state.frame) return;
+  drawCamera();
+  drawBEV();
+}
+
+function showFrame(frame, imageUrl) {
+  state.frame = frame;
+  state.highlight = -1;
+  $("empty").hidden = true;
+  $("scene-view").hidden = true;
+  $("frame-view").hidden = false;
+  const n = frame.elements.length;
+  $("frame-title").textContent = `${frame.scene ? frame.scene + " · " : ""}${frame.token || "frame"} · ${n} element${n === 1 ? "" : "s"}` +
+    (frame.gt ? ` · GT ${frame.gt.length}` : "");
+  fillTables();
+  document.querySelectorAll("#scene-list .frames a").forEach((a) => a.classList.toggle("current", a.dataset.token === frame.token));
+  return new Promise((resolve) => {
+    if (!imageUrl) { state.image = null; drawFrame(); resolve(); return; }
+    const img = new Image();
+    img.onload = () => { state.image = img; drawFrame(); resolve(); };
+    img.onerror = () => { state.image = null; drawFrame(); resolve(); };
+    img.src = imageUrl;
+  });
+}
+
+// ---- stitched scene map -------------------------------------------------------------------
+function drawScene() {
+  const m = state.scene, cv = $("scene-canvas"), g = cv.getContext("2d"), v = state.view;
+  const W = cv.width, H = cv.height;
+  const px = ([x, y]) => [(x - v.cx) * v.zoom + W / 2, H / 2 - (y - v.cy) * v.zoom];
+  g.fillStyle = "#181818";
+  g.fillRect(0, 0, W, H);
+  // a 10 m / 50 m grid in global metres
+  const step = v.zoom > 4 ? 10 : 50;
+  g.strokeStyle = "#262626";
+  g.lineWidth = 1;
+  const x0 = v.cx - W / 2 / v.zoom, x1 = v.cx + W / 2 / v.zoom, y0 = v.cy - H / 2 / v.zoom, y1 = v.cy + H / 2 / v.zoom;
+  for (let x = Math.ceil(x0 / step) * step; x < x1; x += step) { const [u] = px([x, 0]); g.beginPath(); g.moveTo(u, 0); g.lineTo(u, H); g.stroke(); }
+  for (let y = Math.ceil(y0 / step) * step; y < y1; y += step) { const [, w] = px([0, y]); g.beginPath(); g.moveTo(0, w); g.lineTo(W, w); g.stroke(); }
+  const line = (pts, style, width, dash) => {
+    g.strokeStyle = style; g.lineWidth = width; g.setLineDash(dash || []);
+    g.beginPath();
+    pts.forEach((p, k) => { const [a, b] = px(p); if (k) g.lineTo(a, b); else g.moveTo(a, b); });
+    g.stroke(); g.setLineDash([]);
+  };
+  if (state.show.gt && m.gt) for (const e of m.gt) if (visible(e)) line(e.pts, "rgba(255,255,255,0.7)", 1, [4, 3]);
+  for (const e of m.elements) if (visible(e)) line(e.pts, colour(e.cls), 2);
+  if (m.ego_path.length) line(m.ego_path, "#4fc3f7", 1.5);
+  g.fillStyle = "#4fc3f7";
+  for (const p of m.poses) { const [a, b] = px(p.xy); g.beginPath(); g.arc(a, b, 3, 0, 2 * Math.PI); g.fill(); }
+  g.fillStyle = "#aaa";
+  g.font = "11px sans-serif";
+  g.fillText(`${step} m grid · north up · ${m.elements.length} polylines`, 8, H - 8);
+}
+
+function fitScene() {
+  const b = state.scene.box, cv = $("scene-canvas");
+  state.view.cx = (b[0] + b[1]) / 2;
+  state.view.cy = (b[2] + b[3]) / 2;
+  state.view.zoom = 0.9 * Math.min(cv.width / Math.max(1, b[1] - b[0]), cv.height / Math.max(1, b[3] - b[2]));
+}
+
+function fillScores(scores) {
+  const t = $("scores-table");
+  t.querySelector("thead").innerHTML = "";
+  const body = t.querySelector("tbody");
+  body.innerHTML = "";
+  if (!scores) { body.innerHTML = "<tr><td>no scores (no GT map for this scene)</td></tr>"; return; }
+  const rows = Object.entries(scores).filter(([, v]) => v && typeof v === "object");
+  const cols = [...new Set(rows.flatMap(([, v]) => Object.keys(v).filter((k) => typeof v[k] === "number" || v[k] === null)))];
+  t.querySelector("thead").innerHTML = `<tr><th></th><th>class</th>${cols.map((c) => `<th>${c}</th>`).join("")}</tr>`;
+  for (const [name, v] of rows) {
+    const cells = cols.map((c) => {
+      const x = v[c];
+      if (x === null || x === undefined) return "<td>-</td>";
+      return `<td>${c.match(/f1|precision|recall/) ? (100 * x).toFixed(1) + " %" : Number(x).toFixed(2)}</td>`;
+    });
+    body.insertAdjacentHTML("beforeend", `<tr><td></td><td>${name}</td>${cells.join("")}</tr>`);
+  }
+}
+
+async function showScene(name) {
+  setStatus(`loading the stitched map of ${name}…`);
+  const m = await getJSON(`/api/batch/stitched/${encodeURIComponent(name)}`);
+  state.scene = m;
+  $("empty").hidden = true;
+  $("frame-view").hidden = true;
+  $("scene-view").hidden = false;
+  $("scene-title").textContent = `${name} · stitched map · ${m.poses.length} frames` + (m.gt ? ` · GT ${m.gt.length}` : "");
+  fitScene();
+  drawScene();
+  fillScores(m.scores);
+  setStatus(`${name}: ${m.elements.length} polylines in global metres${m.location ? " (" + m.location + ")" : ""}`);
+}
+
+function sceneInteraction() {
+  const cv = $("scene-canvas");
+  let drag = null;
+  const canvasXY = (ev) => {
+    const r = cv.getBoundingClientRect();
+    return [(ev.clientX - r.left) * cv.width / r.width, (ev.clientY - r.top) * cv.height / r.height];
+  };
+  cv.addEventListener("mousedown", (ev) => { drag = { xy: canvasXY(ev), cx: state.view.cx, cy: state.view.cy, moved: false }; });
+  window.addEventListener("mouseup", (ev) => {
+    if (drag && !drag.moved && state.scene) {
+      // a click: the nearest ego pose within 8 px opens its frame
+      const [a, b] = drag.xy, v = state.view;
+      let best = null, bestD = 8;
+      for (const p of state.scene.poses) {
+        const u = (p.xy[0] - v.cx) * v.zoom + cv.width / 2, w = cv.height / 2 - (p.xy[1] - v.cy) * v.zoom;
+        const d = Math.hypot(u - a, w - b);
+        if (d < bestD) { best = p; bestD = d; }
+      }
+      if (best) openBatchFrame(best.token);
+    }
+    drag = null;
+  });
+  cv.addEventListener("mousemove", (ev) => {
+    if (!drag || !state.scene) return;
+    const [a, b] = canvasXY(ev);
+    if (Math.hypot(a - drag.xy[0], b - drag.xy[1]) > 3) drag.moved = true;
+    state.view.cx = drag.cx - (a - drag.xy[0]) / state.view.zoom;
+    state.view.cy = drag.cy + (b - drag.xy[1]) / state.view.zoom;
+    drawScene();
+  });
+  cv.addEventListener("wheel", (ev) => {
+    if (!state.scene) return;
+    ev.preventDefault();
+    const [a, b] = canvasXY(ev), v = state.view;
+    const wx = v.cx + (a - cv.width / 2) / v.zoom, wy = v.cy - (b - cv.height / 2) / v.zoom;
+    v.zoom *= Math.exp(-ev.deltaY * 0.0015);
+    v.zoom = Math.min(200, Math.max(0.05, v.zoom));
+    v.cx = wx - (a - cv.width / 2) / v.zoom;
+    v.cy = wy + (b - cv.height / 2) / v.zoom;
+    drawScene();
+  }, { passive: false });
+}
+
+// ---- modes ----------------------------------------------------------------------------------
+async function openBatchFrame(token) {
+  setStatus(`loading ${token}…`);
+  const f = await getJSON(`/api/batch/frame/${encodeURIComponent(token)}`);
+  await showFrame(f, f.camera ? `/api/batch/camera/${encodeURIComponent(token)}` : null);
+  setStatus(`${token}: ${f.elements.length} elements` + (f.camera ? "" : " (dataset not available: no camera / LiDAR)"));
+}
+
+async function startBatch() {
+  $("batch").hidden = false;
+  const b = await getJSON("/api/batch");
+  $("batch-info").textContent = `${b.out}: ${b.scenes.length} scene(s)` + (b.dataset ? "" : ` — dataset not available (${b.dataset_error || "?"})`);
+  const list = $("scene-list");
+  list.innerHTML = "";
+  for (const s of b.scenes) {
+    const li = document.createElement("li");
+    li.innerHTML = `<div class="scene-name">${s.name}</div><div class="frames"></div>`;
+    if (s.stitched) {
+      const a = document.createElement("a");
+      a.className = "scene-map";
+      a.textContent = "scene map";
+      a.addEventListener("click", () => showScene(s.name).catch((e) => setStatus(e.message, true)));
+      li.querySelector(".scene-name").append(" ", a);
+    }
+    s.frames.forEach((tok, i) => {
+      const a = document.createElement("a");
+      a.textContent = String(i + 1);
+      a.title = tok;
+      a.dataset.token = tok;
+      a.addEventListener("click", () => openBatchFrame(tok).catch((e) => setStatus(e.message, true)));
+      li.querySelector(".frames").appendChild(a);
+    });
+    list.appendChild(li);
+  }
+  setStatus(`${b.scenes.length} scene(s), ${b.scenes.reduce((n, s) => n + s.frames.length, 0)} frames`);
+  if (b.scenes.length) {
+    const first = b.scenes[0];
+    if (first.stitched) await showScene(first.name);
+    else if (first.frames.length) await openBatchFrame(first.frames[0]);
+  }
+}
+
+function fileB64(file) {
+  return new Promise((resolve, reject) => {
+    const r = new FileReader();
+    r.onload = () => resolve(String(r.result).split(",", 2)[1] || "");
+    r.onerror = () => reject(new Error(`cannot read ${file.name}`));
+    r.readAsDataURL(file);
+  });
+}
+
+async function mapRequest(body) {
+  const headers = { "Content-Type": "application/json" };
+  const token = $("in-token").value.trim();
+  if (token) headers.Authorization = `Bearer ${token}`;
+  return getJSON("/v1/map/json?view=true", { method: "POST", headers, body: JSON.stringify(body) });
+}
+
+function frameFromResponse(r, gt) {
+  const v = r.view || {};
+  return { token: r.token, scene: v.scene, grid: v.grid, calibration: v.calibration, points_dm: v.points_dm || [],
+    elements: r.elements, gt: gt || null, timings_ms: r.timings_ms, warnings: r.warnings };
+}
+
+async function submitUpload(ev) {
+  ev.preventDefault();
+  const img = $("in-image").files[0], pts = $("in-points").files[0];
+  if (!img) { setStatus("image: choose the camera image (JPEG or PNG)", true); return; }
+  if (!pts) { setStatus("points: choose the LiDAR file (.pcd.bin or .npy)", true); return; }
+  let calibText = $("in-calib").value.trim();
+  if ($("in-calib-file").files[0]) calibText = await $("in-calib-file").files[0].text();
+  let calibration;
+  try { calibration = JSON.parse(calibText); } catch (e) { setStatus("calibration: expected a JSON object", true); return; }
+  $("btn-map").disabled = true;
+  setStatus("mapping…");
+  try {
+    const body = { image_b64: await fileB64(img), points_b64: await fileB64(pts),
+      points_format: pts.name.endsWith(".npy") ? "npy" : "pcd.bin", calibration };
+    const r = await mapRequest(body);
+    await showFrame(frameFromResponse(r, null), URL.createObjectURL(img));
+    setStatus(`${r.elements.length} elements in ${Object.values(r.timings_ms).reduce((a, b) => a + b, 0).toFixed(0)} ms (server)`);
+  } catch (e) {
+    setStatus(e.message, true);
+  } finally {
+    $("btn-map").disabled = false;
+  }
+}
+
+async function loadExample() {
+  return getJSON("example.json");
+}
+
+async function sendExample() {
+  $("btn-example").disabled = true;
+  setStatus("sending the example frame to the model…");
+  try {
+    const ex = await loadExample();
+    const r = await mapRequest(ex.request);
+    await showFrame(frameFromResponse(r, ex.gt), `data:image/jpeg;base64,${ex.request.image_b64}`);
+    setStatus(`example frame: ${r.elements.length} elements from the served model (GT: the simulator's map)`);
+  } catch (e) {
+    setStatus(e.message, true);
+  } finally {
+    $("btn-example").disabled = false;
+  }
+}
+
+async function showDemo() {
+  const ex = await loadExample();
+  const f = Object.assign({}, ex.view, { elements: ex.response.elements, gt: ex.gt, timings_ms: ex.response.timings_ms,
+    warnings: ex.response.warnings, token: ex.view.token });
+  await showFrame(f, `data:image/jpeg;base64,${ex.request.image_b64}`);
+  setStatus(`bundled example: ${ex.response.elements.length} elements predicted by ${ex.model}, GT from the simulator`);
+}
+
+function redraw() {
+  if (!$("frame-view").hidden) drawFrame();
+  if (!$("scene-view").hidden && state.scene) drawScene();
+}
+
+async function main() {
+  $("tg-gt").addEventListener("change", (ev) => { state.show.gt = ev.target.checked; redraw(); });
+  $("tg-lidar").addEventListener("change", (ev) => { state.show.lidar = ev.target.checked; redraw(); });
+  sceneInteraction();
+  const params = new URLSearchParams(location.search);
+  let cfg = { mode: "static", classes: {} };
+  try { cfg = await getJSON("/api/viewer"); } catch (e) { /* a plain file server: the demo only */ }
+  state.mode = cfg.mode;
+  state.classes = cfg.classes || {};
+  classToggles();
+  document.body.dataset.mode = state.mode;
+  if (state.mode === "service") {
+    $("upload").hidden = false;
+    $("upload-form").addEventListener("submit", (ev) => submitUpload(ev));
+    $("btn-example").addEventListener("click", () => sendExample());
+    setStatus(cfg.model ? `service ready · model ${cfg.model}` : "service (model loading…)");
+  }
+  if (params.get("demo") === "1") await showDemo();
+  else if (state.mode === "batch") await startBatch();
+  document.body.dataset.ready = "1";
+}
+
+main().catch((e) => { setStatus(e.message, true); document.body.dataset.ready = "1"; });
