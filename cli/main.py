@@ -18,6 +18,7 @@ COMMANDS = {
     "demo": "simulate a short drive, map it with the bundled model, score it",
     "benchmark": "the fixed simulated benchmark: build its worlds, train its arms",
     "realism": "compare a simulated dataset's LiDAR and camera statistics with real data",
+    "bench": "time the pipeline per stage and the inference backends side by side on a dataset's frames",
 }
 
 

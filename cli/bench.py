@@ -1,0 +1,348 @@
+"""``superfusion bench``: where a frame's time goes, and the inference backends side by side.
+
+On N frames of a nuScenes-format dataset it times every stage of the pipeline -- decode
+(the JPEG and the LiDAR files into a ``Frame``: ``NuScenesReader.frame``), preprocess
+(``Engine.prepare``), inference, vectorise (``postprocess.vectorize`` with the
+``MapPipeline``'s parameters), serialise (the REST body as JSON) -- and runs every backend
+asked for on each frame's same inputs, interleaved frame by frame (the order rotates), so
+that on a shared machine the ratios stay comparable. The reference is onnxruntime on
+``--model`` ("ort", always run): every backend is scored by its max abs error on the
+semantic / embedding / direction heads and its semantic argmax agreement with it.
+
+Backends: ort, openvino-fp32, openvino-bf16 (``--model`` on that backend), ort-int8,
+openvino-int8 (``--int8-model`` on onnxruntime / on OpenVINO, whose fp32 hint runs the
+quantised convolutions in int8 and the rest in fp32).
+
+FLOPs per frame: 2 x the multiply-accumulates of every Conv / ConvTranspose / MatMul / Gemm
+of ``--model``'s ONNX graph, with shapes from ONNX shape inference on the first frame's
+input shapes (elementwise ops, pooling, resizing and the segment sums are not counted;
+needs the ``onnx`` package, else not reported). Peak: threads x clock x FLOPs per cycle and
+core for the widest unit lscpu lists for the backend's precision (``cpu_peak``); an
+assumption, stated in the output.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+BACKEND_CHOICES = ("ort", "openvino-fp32", "openvino-bf16", "ort-int8", "openvino-int8")
+DEFAULT_BACKENDS = "ort,openvino-fp32,openvino-bf16"
+STAGES = ("decode", "preprocess", "inference", "vectorize", "serialize")
+HEADS = ("semantic", "embedding", "direction")
+MAC_OPS = ("Conv", "ConvTranspose", "MatMul", "Gemm")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", required=True, help="the .onnx model (its onnxruntime run is the reference)")
+    p.add_argument("--dataroot", required=True, help="nuScenes-format dataset folder")
+    p.add_argument("--version", default="v1.0-mini")
+    p.add_argument("--frames", type=int, default=20, help="frames to time (the first N sample tokens)")
+    p.add_argument("--threads", type=int, default=1, help="intra-op threads of every backend")
+    p.add_argument("--backends", default=DEFAULT_BACKENDS,
+                   help=f"comma-separated, from {', '.join(BACKEND_CHOICES)} (ort is always run: the reference)")
+    p.add_argument("--int8-model", default=None, help="the int8 .onnx of the same network, for ort-int8 / openvino-int8")
+    p.add_argument("--warmup", type=int, default=2, help="untimed runs of every backend on the first frame")
+    p.add_argument("--json", default=None, help="write the results here")
+
+
+def run(args) -> int:
+    result = bench(args.model, args.dataroot, version=args.version, frames=args.frames, threads=args.threads,
+                   backends=args.backends, int8_model=args.int8_model, warmup=args.warmup)
+    print(table(result))
+    if args.json:
+        out = Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=2) + "\n")
+        print(f"\nwrote {out}")
+    return 0
+
+
+def parse_backends(spec: str, int8_model: str | None) -> list[str]:
+    from superfusion.runtime.errors import InputError
+
+    names = [s.strip() for s in str(spec).split(",") if s.strip()]
+    bad = [n for n in names if n not in BACKEND_CHOICES]
+    if bad or not names:
+        raise InputError("--backends", f"a comma-separated list of {', '.join(BACKEND_CHOICES)}", repr(spec))
+    if any(n.endswith("-int8") for n in names) and not int8_model:
+        raise InputError("--int8-model", "an int8 .onnx path for the backends "
+                         + ", ".join(n for n in names if n.endswith("-int8")), "none")
+    return ["ort"] + [n for n in dict.fromkeys(names) if n != "ort"]
+
+
+def _engine(name: str, model: str, int8_model: str | None, threads: int):
+    from superfusion.runtime.engine import Engine
+
+    path = int8_model if name.endswith("-int8") and int8_model else model
+    if name.startswith("openvino"):
+        precision = "bf16" if name == "openvino-bf16" else "fp32"
+        return Engine(path, threads=threads, backend="openvino", precision=precision)
+    return Engine(path, threads=threads)
+
+
+def _stats(ms: list[float]) -> dict:
+    import numpy as np
+
+    a = np.asarray(ms, float)
+    return {"median_ms": float(np.median(a)), "p95_ms": float(np.percentile(a, 95)), "runs": int(a.size)}
+
+
+def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", frames: int = 20, threads: int = 1,
+          backends: str = DEFAULT_BACKENDS, int8_model: str | None = None, warmup: int = 2,
+          progress: bool = True) -> dict:
+    """Run the benchmark of the module docstring; returns the JSON-able result."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from superfusion.datasets.nuscenes import NuScenesReader
+    from superfusion.postprocess.formats import to_rest
+    from superfusion.postprocess.vectorize import vectorize
+    from superfusion.runtime.engine import AUTO_MIN_AGREEMENT
+    from superfusion.runtime.errors import DatasetError, InputError, ModelError
+    from superfusion.service.pipeline import MapPipeline
+
+    if not isinstance(frames, int) or frames < 1:
+        raise InputError("--frames", "an integer >= 1", repr(frames))
+    if not isinstance(threads, int) or threads < 1:
+        raise InputError("--threads", "an integer >= 1", repr(threads))
+    if not isinstance(warmup, int) or warmup < 0:
+        raise InputError("--warmup", "an integer >= 0", repr(warmup))
+    names = parse_backends(backends, int8_model)
+    for flag, path in (("--model", model), ("--int8-model", int8_model)):
+        if path is not None and not os.path.isfile(path):
+            raise ModelError(f"{flag}: no such file {str(path)!r}")
+    try:
+        reader = NuScenesReader(dataroot, version)
+        tokens = reader.sample_tokens()[:frames]
+    except DatasetError as e:
+        raise InputError("--dataroot", f"a nuScenes-format dataset with version {version}", str(e)) from None
+    if not tokens:
+        raise InputError("--dataroot", "a dataset with at least one sample", f"no samples in {dataroot}")
+    load_before = os.getloadavg()
+    t_start = time.perf_counter()
+    engines = {}
+    for n in names:
+        try:
+            engines[n] = _engine(n, str(model), int8_model, threads)
+        except ModelError as e:
+            raise ModelError(f"--backends {n}: {e}") from None
+    ref = engines["ort"]
+    for n, e in engines.items():
+        if e.config != ref.config:
+            raise InputError("--int8-model", "the int8 model of the same network as --model (same config)", n)
+    pipeline = MapPipeline(ref)
+    default = "ort"  # Engine's default backend
+    stage_ms: dict[str, list[float]] = {s: [] for s in STAGES}
+    run_ms: dict[str, list[float]] = {n: [] for n in names}
+    err: dict[str, float] = {n: 0.0 for n in names}
+    agree: dict[str, list[float]] = {n: [] for n in names}
+    points: list[int] = []
+    flops = None
+    for i, tok in enumerate(tqdm(tokens, unit="frame", file=sys.stderr, disable=not progress, desc="bench")):
+        t0 = time.perf_counter()
+        frame = reader.frame(tok, sweeps=ref.sweeps, skip_missing_sweeps=True)
+        t1 = time.perf_counter()
+        feed = ref.prepare(frame)
+        t2 = time.perf_counter()
+        stage_ms["decode"].append((t1 - t0) * 1e3)
+        stage_ms["preprocess"].append((t2 - t1) * 1e3)
+        points.append(int(len(feed["point_features"])))
+        if i == 0:
+            flops = graph_flops(model, feed)
+            for _ in range(warmup):
+                for e in engines.values():
+                    e.run(feed)
+        k = i % len(names)
+        outs = {}
+        for n in names[k:] + names[:k]:  # rotate who runs first
+            t = time.perf_counter()
+            outs[n] = engines[n].run(feed)
+            run_ms[n].append((time.perf_counter() - t) * 1e3)
+        a = outs["ort"]
+        for n in names:
+            err[n] = max(err[n], *(float(np.abs(outs[n][h] - a[h]).max()) for h in HEADS))
+            agree[n].append(float((outs[n]["semantic"].argmax(1) == a["semantic"].argmax(1)).mean()))
+        o = outs[default]
+        t3 = time.perf_counter()
+        pred = vectorize(o["semantic"][0], o["embedding"][0], o["direction"][0], ref.grid, token=frame.token,
+                         ego_pose=frame.ego_pose, **pipeline.vectorize_params)
+        t4 = time.perf_counter()
+        json.dumps(to_rest(pred, model_sha256=ref.sha256))
+        t5 = time.perf_counter()
+        stage_ms["inference"].append(run_ms[default][-1])
+        stage_ms["vectorize"].append((t4 - t3) * 1e3)
+        stage_ms["serialize"].append((t5 - t4) * 1e3)
+    cpu = cpu_peak()
+    ref_ms = float(np.median(run_ms["ort"]))
+    per_backend = {}
+    for n in names:
+        e = engines[n]
+        s = _stats(run_ms[n])
+        precision = "int8" if n.endswith("-int8") else e.precision
+        peak = cpu["peak_gflops_per_core"][precision] * threads
+        per_backend[n] = {
+            **s, "max_abs_err_vs_ort_fp32": err[n], "argmax_agreement": float(np.mean(agree[n])),
+            "argmax_agreement_min": float(np.min(agree[n])), "speedup_vs_ort_fp32": ref_ms / s["median_ms"],
+            "model": str(int8_model if n.endswith("-int8") else model), "precision": precision,
+            "precision_in_effect": getattr(e._impl, "precision_in_effect", e.precision),
+            "peak_gflops": peak,
+            "fraction_of_peak": (flops["flops"] / (s["median_ms"] * 1e-3) / (peak * 1e9)) if flops else None}
+    # what Engine(backend="auto") would take, by its rule, on these frames' measurements
+    auto_pool = [n for n in ("ort", "openvino-fp32", "openvino-bf16") if n in per_backend]
+    if "superfusion.quantization" in ref.metadata or any(getattr(engines[n]._impl, "quantized", False)
+                                                          for n in auto_pool):
+        auto_pool = ["ort"]  # never OpenVINO for an int8 model
+    ok = [n for n in auto_pool if per_backend[n]["argmax_agreement"] >= AUTO_MIN_AGREEMENT]
+    auto = min(ok, key=lambda n: per_backend[n]["median_ms"])
+    try:
+        import openvino
+
+        ov_version = openvino.__version__
+    except ImportError:
+        ov_version = None
+    return {
+        "model": str(model), "int8_model": str(int8_model) if int8_model else None,
+        "dataroot": str(dataroot), "version": version, "frames": len(tokens), "threads": threads,
+        "warmup_runs": warmup, "points_per_frame_median": float(np.median(points)),
+        "default_backend": default,
+        "stages_ms": {s: float(np.median(v)) for s, v in stage_ms.items()},
+        "stages_p95_ms": {s: float(np.percentile(v, 95)) for s, v in stage_ms.items()},
+        "backends": per_backend,
+        "speedup_default_vs_ort_fp32": ref_ms / per_backend[default]["median_ms"],
+        "auto_choice": auto, "speedup_auto_vs_ort_fp32": ref_ms / per_backend[auto]["median_ms"],
+        "auto_min_agreement": AUTO_MIN_AGREEMENT,
+        "reference": "onnxruntime on --model (for an int8 --model that is onnxruntime's int8 execution)",
+        "flops_per_frame": flops, "cpu": cpu,
+        "timed": "interleaved frame by frame, the backend order rotating; inference = the network call on "
+                 "prepared inputs; the stages' inference is the default backend's",
+        "load_avg_before": list(load_before), "load_avg_after": list(os.getloadavg()),
+        "wall_s": time.perf_counter() - t_start, "python": platform.python_version(),
+        "onnxruntime": __import__("onnxruntime").__version__, "openvino": ov_version,
+    }
+
+
+def graph_flops(model: str | Path, feed: dict) -> dict | None:
+    """2 x MACs of the MAC_OPS nodes of the ONNX graph, shapes by ONNX shape inference with
+    the graph inputs fixed to ``feed``'s shapes; None without the ``onnx`` package."""
+    try:
+        import onnx
+        from onnx import shape_inference
+    except ImportError:
+        return None
+    import numpy as np
+
+    m = onnx.load(str(model))
+    for i in m.graph.input:
+        if i.name in feed:
+            for d, n in zip(i.type.tensor_type.shape.dim, feed[i.name].shape):
+                d.ClearField("dim_param")
+                d.dim_value = int(n)
+    m = shape_inference.infer_shapes(m, data_prop=True)
+    shapes: dict[str, list[int]] = {t.name: list(t.dims) for t in m.graph.initializer}
+    for vi in [*m.graph.value_info, *m.graph.input, *m.graph.output]:
+        tt = vi.type.tensor_type
+        if tt.HasField("shape") and all(d.HasField("dim_value") for d in tt.shape.dim):
+            shapes[vi.name] = [d.dim_value for d in tt.shape.dim]
+    by_op: dict[str, int] = {}
+    unknown = 0
+    for n in m.graph.node:
+        if n.op_type not in MAC_OPS:
+            continue
+        try:
+            out, a, w = shapes[n.output[0]], shapes[n.input[0]], shapes[n.input[1]]
+        except KeyError:
+            unknown += 1
+            continue
+        if n.op_type == "Conv":  # w (Cout, Cin/g, kh, kw)
+            macs = int(np.prod(out)) * int(np.prod(w[1:]))
+        elif n.op_type == "ConvTranspose":  # w (Cin, Cout/g, kh, kw)
+            macs = int(np.prod(a)) * int(np.prod(w[1:]))
+        elif n.op_type == "MatMul":
+            macs = int(np.prod(out)) * int(a[-1])
+        else:  # Gemm
+            trans_a = any(x.name == "transA" and x.i for x in n.attribute)
+            macs = int(np.prod(out)) * int(a[0] if trans_a else a[-1])
+        by_op[n.op_type] = by_op.get(n.op_type, 0) + 2 * macs
+    return {"flops": int(sum(by_op.values())), "by_op": by_op, "nodes_without_shapes": unknown,
+            "how": "2 x MACs of Conv/ConvTranspose/MatMul/Gemm in --model's ONNX graph, shapes from ONNX shape "
+                   "inference on the first frame's inputs"}
+
+
+def cpu_peak() -> dict:
+    """Estimated peak GFLOP/s per core for fp32, bf16 and int8 work: clock x FLOPs per cycle
+    of the widest unit in lscpu's flags (numbers: Intel's per-core figures)."""
+    try:
+        text = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+    except (OSError, subprocess.SubprocessError):
+        text = ""
+    m = re.search(r"Flags:\s*(.*)", text)
+    flags = set(m.group(1).split()) if m else set()
+    m = re.search(r"CPU max MHz:\s*([\d.]+)", text)
+    ghz, clock = (float(m.group(1)) / 1e3, "lscpu 'CPU max MHz'") if m else (None, "")
+    if ghz is None:
+        try:
+            m = re.search(r"cpu MHz\s*:\s*([\d.]+)", Path("/proc/cpuinfo").read_text())
+        except OSError:
+            m = None
+        ghz, clock = (float(m.group(1)) / 1e3, "/proc/cpuinfo 'cpu MHz'") if m else (2.0, "assumed 2.0 GHz")
+    if "avx512f" in flags:
+        fp32 = (64, "AVX-512: 2 FMA units x 16 fp32 lanes x 2")
+    elif "avx2" in flags and "fma" in flags:
+        fp32 = (32, "AVX2: 2 FMA units x 8 fp32 lanes x 2")
+    else:
+        fp32 = (8, "SSE (assumed 8)")
+    if "amx_bf16" in flags:
+        bf16 = (1024, "AMX-BF16: 1024 bf16 FLOPs/cycle")
+    elif "avx512_bf16" in flags:
+        bf16 = (128, "AVX512-BF16: 2 units x 32 bf16 pairs x 2")
+    else:
+        bf16 = (fp32[0], "no bf16 unit: the fp32 peak")
+    if "amx_int8" in flags:
+        int8 = (2048, "AMX-INT8: 2048 int8 ops/cycle")
+    elif "avx512_vnni" in flags:
+        int8 = (256, "AVX512-VNNI: 2 units x 64 int8 MACs x 2")
+    else:
+        int8 = (fp32[0], "no int8 dot-product unit: the fp32 peak")
+    units = {"fp32": fp32, "bf16": bf16, "int8": int8}
+    model = re.search(r"Model name:\s*(.*)", text)
+    return {"cpu": model.group(1).strip() if model else platform.processor(), "cores": os.cpu_count(),
+            "ghz": ghz, "flops_per_cycle_per_core": {k: v[0] for k, v in units.items()},
+            "units": {k: v[1] for k, v in units.items()},
+            "peak_gflops_per_core": {k: v[0] * ghz for k, v in units.items()},
+            "assumption": f"peak = threads x {ghz:.2f} GHz ({clock}) x FLOPs/cycle/core of the widest unit in "
+                          "lscpu's flags for the backend's precision: "
+                          + "; ".join(f"{k} {v[0]} ({v[1]})" for k, v in units.items())
+                          + "; int8 backends are scored against the int8 peak with the same FLOP count"}
+
+
+def table(r: dict) -> str:
+    """The readable summary printed by ``superfusion bench``."""
+    fl = r["flops_per_frame"]
+    lines = [f"superfusion bench: {r['model']} on {r['dataroot']} ({r['frames']} frames, {r['threads']} thread(s), "
+             f"median {r['points_per_frame_median']:.0f} points in the network's view)",
+             f"CPU: {r['cpu']['cpu']}, {r['cpu']['cores']} cores; load average {r['load_avg_before'][0]:.1f} -> "
+             f"{r['load_avg_after'][0]:.1f}",
+             "", "| stage | median ms | p95 ms |", "|---|---:|---:|"]
+    for s, v in r["stages_ms"].items():
+        lines.append(f"| {s}{' (' + r['default_backend'] + ')' if s == 'inference' else ''} | {v:.1f} | "
+                     f"{r['stages_p95_ms'][s]:.1f} |")
+    lines += ["", "| backend | median ms | p95 ms | vs ort | max abs err vs ort | argmax agreement | % of peak |",
+              "|---|---:|---:|---:|---:|---:|---:|"]
+    for n, b in r["backends"].items():
+        frac = f"{100 * b['fraction_of_peak']:.1f} % of {b['peak_gflops']:.0f}" if b["fraction_of_peak"] else "-"
+        lines.append(f"| {n} | {b['median_ms']:.1f} | {b['p95_ms']:.1f} | x{b['speedup_vs_ort_fp32']:.2f} | "
+                     f"{b['max_abs_err_vs_ort_fp32']:.2g} | {100 * b['argmax_agreement']:.2f} % | {frac} |")
+    lines.append("")
+    if fl:
+        lines.append(f"FLOPs per frame: {fl['flops'] / 1e9:.2f} G ({fl['how']})")
+    lines.append(f"peak: {r['cpu']['assumption']}")
+    lines.append(f"default backend: {r['default_backend']}; backend='auto' would take {r['auto_choice']} "
+                 f"(x{r['speedup_auto_vs_ort_fp32']:.2f} vs ort, argmax agreement >= {r['auto_min_agreement']})")
+    return "\n".join(lines)

@@ -1,0 +1,54 @@
+"""``superfusion bench`` on a small simulated drive and the exported tiny model: it times
+every stage and the backends side by side and writes the JSON a reader relies on; bad
+flags are named with what was expected."""
+import json
+
+import pytest
+
+from superfusion.cli.main import main
+
+KEYS = {"median_ms", "p95_ms", "max_abs_err_vs_ort_fp32", "argmax_agreement"}
+
+
+def test_bench_writes_stage_and_backend_timings(tiny_onnx, sim_small, tmp_path, capsys):
+    _, model = tiny_onnx
+    out = tmp_path / "res" / "backends.json"
+    rc = main(["bench", "--model", str(model), "--dataroot", str(sim_small), "--frames", "2", "--warmup", "1",
+               "--backends", "openvino-fp32,openvino-bf16,ort-int8", "--int8-model", str(model),
+               "--json", str(out)])
+    assert rc == 0
+    r = json.loads(out.read_text())
+    assert r["default_backend"] == "ort" and r["frames"] == 2
+    assert set(r["stages_ms"]) == {"decode", "preprocess", "inference", "vectorize", "serialize"}
+    assert all(v > 0 for v in r["stages_ms"].values())
+    assert list(r["backends"]) == ["ort", "openvino-fp32", "openvino-bf16", "ort-int8"]  # ort: the reference
+    for name, b in r["backends"].items():
+        assert KEYS <= set(b), name
+        assert b["median_ms"] > 0 and b["p95_ms"] >= b["median_ms"] and b["runs"] == 2
+    assert r["backends"]["ort"]["max_abs_err_vs_ort_fp32"] == 0 and r["backends"]["ort"]["argmax_agreement"] == 1
+    assert r["backends"]["ort-int8"]["max_abs_err_vs_ort_fp32"] == 0  # (the same file here: plumbing only)
+    assert r["backends"]["openvino-fp32"]["max_abs_err_vs_ort_fp32"] <= 1e-4
+    assert r["speedup_default_vs_ort_fp32"] == pytest.approx(1.0)
+    assert r["auto_choice"] in ("ort", "openvino-fp32", "openvino-bf16")
+    assert r["flops_per_frame"]["flops"] > 0 and r["flops_per_frame"]["nodes_without_shapes"] == 0
+    assert 0 < r["backends"]["ort"]["fraction_of_peak"] < 1
+    assert "GHz" in r["cpu"]["assumption"]
+    text = capsys.readouterr().out
+    assert "| backend | median ms |" in text and "| decode |" in text and "openvino-bf16" in text
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--backends", "ort,tensorrt"], "--backends: expected a comma-separated list of ort, openvino-fp32"),
+    (["--backends", "openvino-int8"], "--int8-model: expected an int8 .onnx path"),
+    (["--frames", "0"], "--frames: expected an integer >= 1, got 0"),
+    (["--dataroot", "/nonexistent/data"], "--dataroot: expected a nuScenes-format dataset"),
+    (["--model", "/nonexistent/m.onnx"], "--model: no such file"),
+])
+def test_bench_names_the_bad_flag(flags, message, tiny_onnx, sim_small, capsys):
+    _, model = tiny_onnx
+    base = {"--model": str(model), "--dataroot": str(sim_small)}
+    for k, v in zip(flags[::2], flags[1::2]):
+        base[k] = v
+    argv = ["bench"] + [x for kv in base.items() for x in kv]
+    assert main(argv) == 1
+    assert message in capsys.readouterr().err
