@@ -46,12 +46,13 @@ def _dumps(obj) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"))
 
 
-def _init(dataroot, version, model, threads, render, out, ablate=None):
+def _init(dataroot, version, model, threads, render, out, ablate=None, backend="ort"):
     from superfusion.datasets.nuscenes import NuScenesReader
     from superfusion.runtime.engine import Engine
     from superfusion.service.pipeline import MapPipeline
 
-    engine = Engine(model, threads=threads)
+    backend, _, precision = backend.partition("-")  # "openvino-bf16": OpenVINO at bf16
+    engine = Engine(model, threads=threads, backend=backend, precision=precision or None)
     _STATE.update(reader=NuScenesReader(dataroot, version), pipeline=MapPipeline(engine), engine=engine,
                   render=render, out=Path(out), ablate=ablate)
 
@@ -110,7 +111,8 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
                     split: str | None = None, scenes: list[str] | None = None, workers: int = 1, threads: int = 1,
                     render: bool = False, limit: int | None = None, stitch: bool = False,
                     stitch_resolution: float | None = None, stitch_min_share: float = 0.3,
-                    ablate: str | None = None, crs: str = "wgs84", progress: bool = True, log=print) -> dict:
+                    ablate: str | None = None, crs: str = "wgs84", progress: bool = True, log=print,
+                    backend: str = "ort") -> dict:
     """Map every sample of a nuScenes-format dataset (or a split / scenes of it) with an
     ONNX model and write the outputs of the module docstring under ``out``. Resumable:
     samples already written are skipped, and a rerun after a crash leaves the same files
@@ -145,7 +147,7 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
     if ablate:
         log(f"predict: --ablate {ablate}: every frame without its {ablate} "
             f"({'an all-black image' if ablate == 'camera' else 'no LiDAR points'})")
-    init = (str(dataroot), version, str(model), threads, render, str(out), ablate)
+    init = (str(dataroot), version, str(model), threads, render, str(out), ablate, backend)
     timings: list[dict] = []
     warned: dict[str, int] = {}
     failed: dict[str, str] = {}

@@ -18,6 +18,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--scenes", nargs="+", help="scene names")
     p.add_argument("--workers", type=int, default=1, help="worker processes, one model each")
     p.add_argument("--threads", type=int, default=1, help="onnxruntime threads per worker")
+    p.add_argument("--backend", choices=("ort", "openvino", "openvino-bf16", "auto"), default="ort",
+                   help="inference backend (openvino*: pip install 'superfusion[openvino]'; auto: a trial at load)")
     p.add_argument("--render", action="store_true", help="write PNG pictures per sample")
     p.add_argument("--limit", type=int, default=None, help="at most this many samples")
     p.add_argument("--stitch", action="store_true",
@@ -40,5 +42,5 @@ def run(args) -> int:
     predict_dataset(args.dataroot, args.model, args.out, version=args.version, split=args.split,
                     scenes=args.scenes, workers=args.workers, threads=args.threads, render=args.render,
                     limit=args.limit, stitch=args.stitch, stitch_resolution=args.stitch_resolution,
-                    stitch_min_share=args.stitch_min_share, ablate=args.ablate, crs=args.crs)
+                    stitch_min_share=args.stitch_min_share, ablate=args.ablate, crs=args.crs, backend=args.backend)
     return 0

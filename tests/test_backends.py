@@ -129,3 +129,24 @@ def test_bad_backend_and_precision_are_named(tiny_onnx):
         Engine(path, backend="auto", precision="fp32")
     with pytest.raises(ModelError, match="no such file"):
         Engine(path.with_name("missing.onnx"), backend="openvino")
+
+
+def test_predict_runs_on_the_backend_asked_for(tiny_onnx, sim_small, tmp_path):
+    """``superfusion predict --backend openvino`` maps the frames as the onnxruntime run does."""
+    import json
+
+    from superfusion.cli.main import main
+
+    _, path = tiny_onnx
+    runs = {}
+    for backend in ("ort", "openvino"):
+        out = tmp_path / backend
+        assert main(["predict", "--dataroot", str(sim_small), "--model", str(path), "--out", str(out),
+                     "--limit", "2", "--backend", backend]) == 0
+        runs[backend] = {p.name: json.loads(p.read_text()) for p in sorted((out / "samples").glob("*.json"))}
+    assert len(runs["ort"]) == 2 and runs["ort"].keys() == runs["openvino"].keys()
+    for name, a in runs["ort"].items():
+        b = runs["openvino"][name]
+        assert [(e["type"], e["pts"]) for e in a["results"]] == [(e["type"], e["pts"]) for e in b["results"]]
+        assert np.allclose([e["confidence_level"] for e in a["results"]],
+                           [e["confidence_level"] for e in b["results"]], atol=1e-6)
