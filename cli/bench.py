@@ -185,13 +185,14 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
     for n in names:
         e = engines[n]
         s = _stats(run_ms[n])
-        precision = "int8" if n.endswith("-int8") else e.precision
+        quantized = "superfusion.quantization" in e.metadata or getattr(e._impl, "quantized", False)
+        precision = "int8" if quantized or n.endswith("-int8") else e.precision
         peak = cpu["peak_gflops_per_core"][precision] * threads
         per_backend[n] = {
             **s, "max_abs_err_vs_ort_fp32": err[n], "argmax_agreement": float(np.mean(agree[n])),
             "argmax_agreement_min": float(np.min(agree[n])), "speedup_vs_ort_fp32": ref_ms / s["median_ms"],
             "model": str(int8_model if n.endswith("-int8") else model), "precision": precision,
-            "precision_in_effect": getattr(e._impl, "precision_in_effect", e.precision),
+            "precision_in_effect": getattr(e._impl, "precision_in_effect", precision),
             "peak_gflops": peak,
             "fraction_of_peak": (flops["flops"] / (s["median_ms"] * 1e-3) / (peak * 1e9)) if flops else None}
     # what Engine(backend="auto") would take, by its rule, on these frames' measurements
@@ -219,6 +220,7 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
         "auto_choice": auto, "speedup_auto_vs_ort_fp32": ref_ms / per_backend[auto]["median_ms"],
         "auto_min_agreement": AUTO_MIN_AGREEMENT,
         "reference": "onnxruntime on --model (for an int8 --model that is onnxruntime's int8 execution)",
+        "reference_quantized": "superfusion.quantization" in ref.metadata,
         "flops_per_frame": flops, "cpu": cpu,
         "timed": "interleaved frame by frame, the backend order rotating; inference = the network call on "
                  "prepared inputs; the stages' inference is the default backend's",
