@@ -45,42 +45,51 @@ class PillarIndex:
 
 
 def pillarize(points_ego: np.ndarray, config: ModelConfig) -> PillarIndex:
-    """Assign ego-frame points (N, 5) to pillars and build their features (see module doc)."""
+    """Assign ego-frame points (N, 5) to pillars and build their features (see module doc).
+
+    The arithmetic is float64 per point, cast to float32 once (the features equal those of
+    the plain "convert everything, filter, sort, concatenate" formulation bit for bit,
+    tests/test_pillars.py); the speed comes from testing only the columns that decide,
+    sorting 16-bit cell ids (numpy's radix sort) and writing feature columns in place."""
     pts = np.asarray(points_ego)
     if pts.ndim != 2 or pts.shape[1] != 5:
         raise InputError("points", "an (N, 5) array [x, y, z, intensity, dt] in the ego frame", f"shape {pts.shape}")
-    pts = pts.astype(np.float64)
     grid = config.grid
     H, W = grid.shape
-    ok = np.isfinite(pts).all(axis=1)
-    ok &= (pts[:, 2] >= config.z_range[0]) & (pts[:, 2] < config.z_range[1])
-    ok &= np.hypot(pts[:, 0], pts[:, 1]) >= config.lidar_min_distance
-    row, col = grid.cell_index(pts[:, :2])
-    ok &= row >= 0
-    pts, row, col = pts[ok], row[ok], col[ok]
-    cell = (row * W + col).astype(np.int64)
+    x = pts[:, 0].astype(np.float64)
+    y = pts[:, 1].astype(np.float64)
+    z = pts[:, 2].astype(np.float64)
+    col = np.floor((x - grid.xmin) / grid.resolution)
+    row = np.floor((y - grid.ymin) / grid.resolution)
+    ok = (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    ok &= (z >= config.z_range[0]) & (z < config.z_range[1])
+    ok &= np.hypot(x, y) >= config.lidar_min_distance
+    idx = np.flatnonzero(ok)  # NaN / inf x, y, z fail the tests above
+    idx = idx[np.isfinite(pts[idx, 3]) & np.isfinite(pts[idx, 4])]
+    cdt = np.int16 if H * W < 2 ** 15 else np.int32 if H * W < 2 ** 31 else np.int64
+    cell = (row[idx].astype(np.int64) * W + col[idx].astype(np.int64)).astype(cdt)
     order = np.argsort(cell, kind="stable")
-    pts, cell, row, col = pts[order], cell[order], row[order], col[order]
-    n = len(pts)
-    feats = np.zeros((n, len(POINT_FEATURES)), dtype=np.float32)
+    sel = idx[order]
+    cell = cell[order].astype(np.int64)
+    n = len(sel)
+    feats = np.empty((n, len(POINT_FEATURES)), dtype=np.float32)
     cell_map = np.zeros(H * W, dtype=np.int64)
     if n == 0:
         return PillarIndex(feats, np.zeros(1, np.int64), cell_map)
+    p = pts[sel].astype(np.float64)
     starts = np.flatnonzero(np.r_[True, cell[1:] != cell[:-1]])
     bounds = np.r_[starts, n].astype(np.int64)
     counts = np.diff(bounds)
     pillar = np.repeat(np.arange(len(starts)), counts)
-    mean = np.add.reduceat(pts[:, :3], starts, axis=0) / counts[:, None]
-    centre = np.stack([
-        grid.xmin + (col + 0.5) * grid.resolution,
-        grid.ymin + (row + 0.5) * grid.resolution,
-        np.full(n, 0.5 * (config.z_range[0] + config.z_range[1])),
-    ], axis=1)
-    out = np.concatenate([
-        pts[:, :5], counts[pillar, None].astype(np.float64), pts[:, :3] - mean[pillar], mean[pillar],
-        pts[:, :3] - centre,
-    ], axis=1)
-    feats[:] = out
+    mean = np.add.reduceat(p[:, :3], starts, axis=0) / counts[:, None]
+    mp = mean[pillar]
+    feats[:, 0:5] = pts[sel] if pts.dtype == np.float32 else p
+    feats[:, 5] = counts[pillar]
+    feats[:, 6:9] = p[:, :3] - mp
+    feats[:, 9:12] = mp
+    feats[:, 12] = p[:, 0] - (grid.xmin + (cell % W + 0.5) * grid.resolution)
+    feats[:, 13] = p[:, 1] - (grid.ymin + (cell // W + 0.5) * grid.resolution)
+    feats[:, 14] = p[:, 2] - 0.5 * (config.z_range[0] + config.z_range[1])
     cell_map[:] = len(starts)
     cell_map[cell[starts]] = np.arange(len(starts))
     return PillarIndex(feats, bounds, cell_map)
