@@ -16,16 +16,28 @@ Layout of ``out``:
 Resumable: samples whose file exists are skipped, so a rerun after a crash (even kill -9)
 finishes the rest and leaves the same files as an uninterrupted run.
 
+Engines (where the per-frame work runs; the files are the same, byte for byte):
+  local  in this process (workers <= 1) or in ``workers`` spawned processes
+  ray    a Ray Data actor pool of ``workers`` actors (the optional ``ray`` extra), on a Ray
+         started for the run on this machine or on an existing cluster (``address``). The
+         actors write the sample files themselves, so on a cluster every node must see the
+         dataroot, the model and ``out`` at the same absolute paths (a shared filesystem)
+         and have superfusion installed.
+The driver (this process) always writes the aggregate files from the sample files.
+
 This lives in ``cli`` because it joins the reader (datasets), the pipeline (service),
 stitching (postprocess) and the stitched-map scores (evaluation), and only ``cli`` may
 import them all (docs/design.md).
 """
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import os
 import sys
 import time
+import traceback
 from pathlib import Path
 
 from superfusion.runtime.files import write_atomic
@@ -112,13 +124,17 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
                     render: bool = False, limit: int | None = None, stitch: bool = False,
                     stitch_resolution: float | None = None, stitch_min_share: float = 0.3,
                     ablate: str | None = None, crs: str = "wgs84", progress: bool = True, log=print,
-                    backend: str = "ort") -> dict:
+                    engine: str = "local", address: str | None = None, backend: str = "ort") -> dict:
     """Map every sample of a nuScenes-format dataset (or a split / scenes of it) with an
     ONNX model and write the outputs of the module docstring under ``out``. Resumable:
     samples already written are skipped, and a rerun after a crash leaves the same files
     as an uninterrupted run. GeoJSON is WGS84 longitude / latitude (``crs="wgs84"``, where the
-    map location is known) or map metres (``crs="local"``). Returns {"samples", "done_before", "frames_per_s",
-    "median_ms" (per stage), "scenes", "stitch_scores" (with ``stitch``)}."""
+    map location is known) or map metres (``crs="local"``). ``engine`` "local" runs the frames in this
+    process or ``workers`` processes, "ray" on ``workers`` Ray actors (one model each, ``threads``
+    onnxruntime threads each) of a Ray started here and stopped afterwards, or of the running
+    cluster at ``address`` (the module docstring says what its nodes must share). Returns
+    {"samples", "done_before", "frames_per_s", "median_ms" (per stage), "scenes", "stitch_scores"
+    (with ``stitch``)}."""
     from tqdm import tqdm
 
     from superfusion.datasets.nuscenes import NuScenesReader
@@ -130,6 +146,7 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
         raise ModelError(f"--model: no such file {str(model)!r}")
     if ablate is not None and ablate not in ABLATIONS:
         raise InputError("ablate", f"one of {ABLATIONS}", repr(ablate))
+    check_engine(engine, address)
     check_crs(crs)
     out = Path(out)
     reader = NuScenesReader(dataroot, version)
@@ -147,27 +164,19 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
     if ablate:
         log(f"predict: --ablate {ablate}: every frame without its {ablate} "
             f"({'an all-black image' if ablate == 'camera' else 'no LiDAR points'})")
-    init = (str(dataroot), version, str(model), threads, render, str(out), ablate, backend)
+    # absolute paths: a Ray worker does not run in this process's working directory
+    init = (os.path.abspath(dataroot), version, os.path.abspath(model), threads, render, os.path.abspath(out),
+            ablate, backend)
     timings: list[dict] = []
     warned: dict[str, int] = {}
     failed: dict[str, str] = {}
     t0 = time.perf_counter()
     if todo:
-        if workers <= 1:
-            _init(*init)
-            results = map(_work, todo)
+        with _results(engine, todo, init, workers, address, log) as results:
             for tok, tm, warns, err in tqdm(results, total=len(todo), unit="frame", file=sys.stderr,
                                             disable=not progress):
                 _collect(tok, tm, warns, err, timings, warned, failed)
-        else:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor
-
-            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init,
-                                     initargs=init) as ex:
-                for tok, tm, warns, err in tqdm(ex.map(_work, todo, chunksize=2), total=len(todo), unit="frame",
-                                                file=sys.stderr, disable=not progress):
-                    _collect(tok, tm, warns, err, timings, warned, failed)
+        failed = {t: failed[t] for t in todo if t in failed}  # the Ray engine returns samples in any order
     wall = time.perf_counter() - t0
     for w, n in sorted(warned.items()):
         log(f"predict: warning on {n} of {len(todo)} frames: {w}")
@@ -190,6 +199,163 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
         log(f"{len(timings)} frames in {wall:.1f} s ({len(timings) / wall:.2f} frames/s)")
     log(f"wrote {out / 'predictions.json'} and {out / 'geojson'}/")
     return summary
+
+
+ENGINES = ("local", "ray")
+
+
+def check_engine(engine: str, address: str | None) -> None:
+    """Refuse an unknown engine, an ``address`` without the Ray engine, and the Ray engine
+    where Ray Data is not installed (it is the optional ``ray`` extra)."""
+    from superfusion.runtime.errors import InputError
+
+    if engine not in ENGINES:
+        raise InputError("--engine", f"one of {ENGINES}", repr(engine))
+    if address is not None and engine != "ray":
+        raise InputError("--address", "--engine ray alongside it (it names the Ray cluster to run on)",
+                         f"{address!r} with --engine {engine}")
+    if engine == "ray":
+        try:
+            import ray.data  # noqa: F401
+        except ImportError as e:
+            raise InputError("--engine", "'local', or 'ray' with Ray Data installed (pip install 'superfusion[ray]')",
+                             f"'ray', which cannot be imported here ({e})") from None
+
+
+@contextlib.contextmanager
+def _results(engine: str, todo: list[str], init: tuple, workers: int, address: str | None, log):
+    """An iterator of ``_work``'s (token, timings, warnings, error) for every sample of
+    ``todo`` from the chosen engine; the workers are gone when the block ends, also on an
+    error or KeyboardInterrupt."""
+    if engine == "ray":
+        with _ray_session(address, workers, log):
+            rows = _ray_results(todo, init, workers)
+            try:
+                yield rows
+            finally:
+                rows.close()
+    elif workers <= 1:
+        _init(*init)
+        yield map(_work, todo)
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init,
+                                 initargs=init) as ex:
+            yield ex.map(_work, todo, chunksize=2)
+
+
+@contextlib.contextmanager
+def _ray_session(address: str | None, workers: int, log):
+    """Ray for the block: the cluster at ``address``, else a local Ray with ``workers`` CPUs
+    and no dashboard, started here and shut down (all its processes) when the block ends.
+    A Ray the caller already initialised is used as it is and left running. Ray's own
+    logging is kept off the console (worker output, Ray Data's progress and INFO lines)."""
+    import ray
+
+    from superfusion.runtime.errors import InputError
+
+    started = not ray.is_initialized()
+    data_log = logging.getLogger("ray.data")
+    level = data_log.level
+    try:
+        if started:
+            quiet = {"log_to_driver": False, "logging_level": logging.WARNING}
+            if address is None:
+                ray.init(address="local", num_cpus=max(1, workers), include_dashboard=False, **quiet)
+            else:
+                try:
+                    ray.init(address=address, **quiet)
+                except (ConnectionError, ValueError, RuntimeError) as e:
+                    raise InputError("--address", "a running Ray cluster (host:port, ray://host:port or auto)",
+                                     f"{address!r} ({e})") from None
+        where = ("the Ray this process had initialised" if not started else
+                 "a local Ray started for this run" if address is None else f"the Ray cluster at {address}")
+        log(f"predict: --engine ray: {max(1, workers)} actor(s) on {where}")
+        data_log.setLevel(logging.ERROR)
+        yield
+    finally:
+        data_log.setLevel(level)
+        if started:
+            ray.shutdown()
+
+
+_RAY_COLUMNS = ("token", "timings", "warnings", "error", "fatal")
+
+
+def _ray_results(todo: list[str], init: tuple, workers: int):
+    """``_work``'s tuples of ``todo`` from a Ray Data actor pool (``_RayWorker``), in the
+    order they finish. A worker's unexpected exception ends the run here, on the driver."""
+    import ray.data
+
+    # one block per sample, so that each actor takes samples one by one as it gets free
+    ds = ray.data.from_items([{"token": t} for t in todo], override_num_blocks=min(len(todo), 4096))
+    ds.context.enable_progress_bars = False  # predict_dataset shows its own progress bar
+    ds = ds.map_batches(_RayWorker, fn_constructor_args=(init,), batch_size=1, batch_format="numpy", num_cpus=1,
+                        compute=ray.data.ActorPoolStrategy(size=max(1, min(workers, len(todo)))))
+    rows = iter(ds.iter_rows())
+    try:
+        for row in rows:
+            if row["fatal"]:
+                _raise_worker_error(str(row["token"]), str(row["fatal"]))
+            yield (str(row["token"]), json.loads(row["timings"]), json.loads(row["warnings"]),
+                   str(row["error"]) or None)
+    finally:
+        close = getattr(rows, "close", None)
+        if close is not None:
+            close()
+
+
+class _RayWorker:
+    """One actor of the Ray engine: ``_init`` once (one model), then ``_work`` per sample,
+    exactly as a local worker process. Each result is a row of JSON text columns
+    (``_RAY_COLUMNS``); an exception that is not a broken sample is handed to the driver
+    in the ``fatal`` column (Ray would otherwise restart the actor and retry without end)."""
+
+    def __init__(self, init: tuple):
+        self.fatal = ""
+        try:
+            _init(*init)
+        except Exception as e:
+            self.fatal = _describe(e)
+
+    def __call__(self, batch: dict) -> dict:
+        import numpy as np
+
+        rows = []
+        for token in batch["token"]:
+            tok, tm, warns, err, fatal = str(token), None, [], None, self.fatal
+            if not fatal:
+                try:
+                    tok, tm, warns, err = _work(tok)
+                except Exception as e:
+                    fatal = _describe(e)
+            rows.append((tok, json.dumps(tm), json.dumps(warns), err or "", fatal))
+        return {k: np.array([r[i] for r in rows], dtype=object) for i, k in enumerate(_RAY_COLUMNS)}
+
+
+def _describe(e: Exception) -> str:
+    attrs = {k: v for k, v in vars(e).items() if isinstance(v, (str, int, float, type(None)))}
+    return json.dumps({"module": type(e).__module__, "type": type(e).__name__, "message": str(e), "attrs": attrs,
+                       "traceback": traceback.format_exc()})
+
+
+def _raise_worker_error(token: str, fatal: str):
+    """Raise on the driver what a Ray worker raised: the project's own errors as themselves
+    (so the command reports them as it does for the local engine), anything else as a
+    RuntimeError carrying the worker's traceback."""
+    from superfusion.runtime import errors
+
+    f = json.loads(fatal)
+    cls = getattr(errors, f["type"], None)
+    where = f"sample {token} in a Ray worker"
+    if isinstance(cls, type) and issubclass(cls, errors.SuperfusionError) and cls.__module__ == f["module"]:
+        e = cls.__new__(cls)
+        Exception.__init__(e, f["message"])
+        e.__dict__.update(f["attrs"])
+        raise e from RuntimeError(f"{where}:\n{f['traceback']}")
+    raise RuntimeError(f"{where} failed:\n{f['traceback']}")
 
 
 def _collect(tok, tm, warns, err, timings, warned, failed) -> None:

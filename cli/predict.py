@@ -16,10 +16,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--split", help="official split name (mini_val, val, ...) or a text file of scene names")
     g.add_argument("--scenes", nargs="+", help="scene names")
-    p.add_argument("--workers", type=int, default=1, help="worker processes, one model each")
+    p.add_argument("--workers", type=int, default=1,
+                   help="workers, one model each: processes (--engine local) or Ray actors (--engine ray)")
     p.add_argument("--threads", type=int, default=1, help="onnxruntime threads per worker")
     p.add_argument("--backend", choices=("ort", "openvino", "openvino-bf16", "auto"), default="ort",
                    help="inference backend (openvino*: pip install 'superfusion[openvino]'; auto: a trial at load)")
+    p.add_argument("--engine", choices=("local", "ray"), default="local",
+                   help="where the frames run: this machine's processes (local, default) or a Ray Data actor pool "
+                        "(ray; pip install 'superfusion[ray]'). The Ray actors write the sample files themselves: "
+                        "they run on this machine or on cluster nodes that see --dataroot, --model and --out at "
+                        "the same absolute paths (a shared filesystem), with superfusion installed")
+    p.add_argument("--address", default=None,
+                   help="with --engine ray: the running Ray cluster to use (host:port, ray://host:port or auto); "
+                        "default: start a local Ray with --workers CPUs and stop it afterwards")
     p.add_argument("--render", action="store_true", help="write PNG pictures per sample")
     p.add_argument("--limit", type=int, default=None, help="at most this many samples")
     p.add_argument("--stitch", action="store_true",
@@ -42,5 +51,6 @@ def run(args) -> int:
     predict_dataset(args.dataroot, args.model, args.out, version=args.version, split=args.split,
                     scenes=args.scenes, workers=args.workers, threads=args.threads, render=args.render,
                     limit=args.limit, stitch=args.stitch, stitch_resolution=args.stitch_resolution,
-                    stitch_min_share=args.stitch_min_share, ablate=args.ablate, crs=args.crs, backend=args.backend)
+                    stitch_min_share=args.stitch_min_share, ablate=args.ablate, crs=args.crs, engine=args.engine,
+                    address=args.address, backend=args.backend)
     return 0
