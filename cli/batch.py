@@ -40,18 +40,9 @@ import time
 import traceback
 from pathlib import Path
 
-from superfusion.runtime.files import write_atomic
+from superfusion.runtime.files import safe_name, write_atomic
 
 _STATE: dict = {}
-
-
-def safe_name(name: str) -> str:
-    """A scene name or sample token as a file name: letters, digits, '.', '_' and '-'
-    only, no leading dot (so "../x" cannot write outside the output folder)."""
-    import re
-
-    s = re.sub(r"[^A-Za-z0-9._-]", "_", str(name)).lstrip(".")
-    return s or "_"
 
 
 def _dumps(obj) -> str:
