@@ -3,11 +3,19 @@
     superfusion benchmark build --root data/bench                 # simulate every world (skips done ones)
     superfusion benchmark train --root data/bench --runs runs/bench --variant superfusion --seed 0
     superfusion benchmark commands                                # the train command of every arm and seed
+    superfusion benchmark score --root data/bench --runs runs/bench [--variant V --seed S]   # finished runs on TEST
+    superfusion benchmark report --runs runs/bench                # docs/results.md tables + docs/results/fidelity.json
 
 A definition names its worlds (``superfusion simulate`` seeds and flags), the splits
 (scene lists of a world), one training recipe for every arm and the arms (variants) and
 seeds of the study. ``train`` runs that recipe for one arm into ``<runs>/<variant>-s<seed>``
-(``--time-limit-min`` and ``--resume`` carry a run across sessions).
+(``--time-limit-min`` and ``--resume`` carry a run across sessions). ``score`` takes a
+FINISHED run's last checkpoint (no selection), exports it (fp32 ONNX), maps the held-out
+TEST world with it and evaluates the maps and the network (``evaluate --model``: IoU with
+both sensors, without camera, without LiDAR) into ``<run>/test/``; without ``--variant``
+it scores every finished, unscored run. ``report`` gathers the scored runs into the
+paper's tables (``evaluation.fidelity``) between the markers of ``docs/results.md`` and
+into ``docs/results/fidelity.json``.
 """
 from __future__ import annotations
 
@@ -15,18 +23,20 @@ import argparse
 import json
 from pathlib import Path
 
-DEFAULT_DEF = "benchmarks/sim-v1.json"
+DEFAULT_DEF = "benchmarks/sim-v2.json"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("action", choices=("build", "train", "commands"))
+    p.add_argument("action", choices=("build", "train", "commands", "score", "report"))
     p.add_argument("--def", dest="definition", default=None, help=f"benchmark definition (default {DEFAULT_DEF})")
     p.add_argument("--root", default="data/bench", help="folder of the simulated worlds")
     p.add_argument("--runs", default="runs/bench", help="folder of the training runs")
     p.add_argument("--worlds", nargs="+", default=None, help="build only these worlds")
     p.add_argument("--workers", type=int, default=2, help="simulate with this many processes")
-    p.add_argument("--variant", default="superfusion")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--variant", default=None, help="train / score: the arm (train default: superfusion)")
+    p.add_argument("--seed", type=int, default=None, help="train / score: the seed (train default: 0)")
+    p.add_argument("--threads", type=int, default=1, help="score: onnxruntime threads")
+    p.add_argument("--results", default="docs/results.md", help="report: the Markdown file whose tables it rewrites")
     p.add_argument("--time-limit-min", type=float, default=None)
     p.add_argument("--resume", action="store_true")
     p.add_argument("--no-progress", action="store_true")
@@ -122,8 +132,97 @@ def train_argv(d: dict, root: str | Path, runs: str | Path, variant: str, seed: 
     return argv
 
 
+def finished(d: dict, runs: str | Path, variant: str, seed: int) -> bool:
+    return (Path(runs) / f"{variant}-s{seed}" / f"val_epoch_{int(d['recipe']['epochs'])}.json").is_file()
+
+
+def score(d: dict, root: str | Path, runs: str | Path, variant: str, seed: int, threads: int = 1,
+          log=print) -> Path:
+    """Score one finished run on the TEST world (see the module docstring); returns the
+    results.json path. A run scored after its last checkpoint was written is not redone."""
+    from superfusion.runtime.errors import InputError
+
+    from .batch import predict_dataset
+    from .evaluate import evaluate_predictions
+    from .main import main
+
+    run = Path(runs) / f"{variant}-s{seed}"
+    if not finished(d, runs, variant, seed):
+        raise InputError("--variant/--seed", f"a finished run (val_epoch_{d['recipe']['epochs']}.json in {run})",
+                         "a run that has not finished")
+    out = run / "test"
+    results = out / "eval" / "results.json"
+    ckpt = run / "checkpoint.pt"
+    if results.is_file() and results.stat().st_mtime > ckpt.stat().st_mtime:
+        log(f"{run.name}: scored already ({results})")
+        return results
+    test = world_root(root, d["splits"]["test"]["world"])
+    model = out / "model.onnx"
+    log(f"{run.name}: exporting the last checkpoint -> {model}")
+    if main(["export", "--checkpoint", str(ckpt), "--out", str(model), "--no-parity"]) != 0:
+        raise InputError("export", "a checkpoint that exports", str(ckpt))
+    predict_dataset(test, model, out / "pred", threads=threads, progress=False, log=log)
+    evaluate_predictions(out / "pred" / "predictions.json", test, out=out / "eval", model=model, threads=threads, log=log)
+    return results
+
+
+def arms(d: dict) -> list[tuple[str, str, int]]:
+    """(table, variant, seed) of every arm of the study."""
+    return [(t, v, int(s)) for t in ("table1", "table4") for v in d["arms"][t] for s in d["arms"]["seeds"]]
+
+
+def report(d: dict, runs: str | Path, results_md: str | Path = "docs/results.md", log=print) -> dict:
+    """Gather every scored run into the tables: rewrites the part of ``results_md`` between
+    its table markers (the prose around them stays) and writes ``fidelity.json`` beside it
+    in ``results/``."""
+    import subprocess
+
+    from superfusion.evaluation.fidelity import fidelity, markdown
+    from superfusion.runtime.errors import InputError
+    from superfusion.runtime.files import write_atomic
+
+    runs_by: dict[str, dict] = {"table1": {}, "table4": {}}
+    for table, variant, seed in arms(d):
+        p = Path(runs) / f"{variant}-s{seed}" / "test" / "eval" / "results.json"
+        if p.is_file():
+            runs_by[table].setdefault(variant, {})[str(seed)] = json.loads(p.read_text())
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                cwd=Path(__file__).resolve().parent, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        commit = "unknown"
+    f = fidelity(runs_by["table1"], runs_by["table4"], benchmark=f"{Path(d['_path']).as_posix()} @ {commit}")
+    md_path = Path(results_md)
+    text = md_path.read_text() if md_path.is_file() else f"# Results on {d['name']}\n\n{TABLES_BEGIN}\n{TABLES_END}\n"
+    if TABLES_BEGIN not in text or TABLES_END not in text:
+        raise InputError("--results", f"a Markdown file with the markers {TABLES_BEGIN} and {TABLES_END}", str(md_path))
+    head, rest = text.split(TABLES_BEGIN, 1)
+    _, tail = rest.split(TABLES_END, 1)
+    n = sum(len(r) for t in runs_by.values() for r in t.values())
+    write_atomic(md_path, f"{head}{TABLES_BEGIN}\n<!-- {n} scored runs, {f['benchmark']}; regenerate with "
+                          f"`superfusion benchmark report` -->\n\n{markdown(f)}\n{TABLES_END}{tail}")
+    write_atomic(md_path.parent / "results" / "fidelity.json", json.dumps(f, indent=1, sort_keys=True))
+    log(f"report: {n} scored runs -> {md_path} and {md_path.parent / 'results' / 'fidelity.json'}")
+    return f
+
+
+TABLES_BEGIN = "<!-- tables: superfusion benchmark report -->"
+TABLES_END = "<!-- end of tables -->"
+
+
 def run(args) -> int:
     d = load_definition(args.definition)
+    if args.action == "score":
+        todo = ([(args.variant, args.seed if args.seed is not None else 0)] if args.variant
+                else [(v, s) for _, v, s in arms(d) if finished(d, args.runs, v, s)])
+        for variant, seed in todo:
+            score(d, args.root, args.runs, variant, seed, args.threads)
+        if not todo:
+            print("score: no finished run yet")
+        return 0
+    if args.action == "report":
+        report(d, args.runs, args.results)
+        return 0
     if args.action == "build":
         build(d, args.root, args.worlds, args.workers)
         return 0
@@ -135,5 +234,6 @@ def run(args) -> int:
         return 0
     from .main import main
 
-    return main(train_argv(d, args.root, args.runs, args.variant, args.seed, args.time_limit_min, args.resume,
+    return main(train_argv(d, args.root, args.runs, args.variant or "superfusion",
+                           args.seed if args.seed is not None else 0, args.time_limit_min, args.resume,
                            not args.no_progress))

@@ -10,7 +10,7 @@ from superfusion.runtime.errors import InputError
 
 def test_the_repository_definition_is_complete_and_keeps_test_apart():
     d = load_definition()
-    assert d["name"] == "sim-v1"
+    assert d["name"] == "sim-v2"  # the study benchmark, on the realistic simulator (physics 2)
     seeds = {name: w["seed"] for name, w in d["worlds"].items()}
     assert len(set(seeds.values())) == len(seeds)  # every world its own seed, so its own roads
     test = d["worlds"]["test"]

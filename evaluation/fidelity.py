@@ -1,0 +1,318 @@
+"""The paper's comparisons on the project's benchmark: tables, spreads and claims.
+
+Input: each scored run's ``results.json`` (``superfusion evaluate --model``: vector IoU /
+AP / planning of the predicted maps, and under "modality" the network's raster IoU with
+both sensors, without camera, without LiDAR), grouped {variant: {seed: results}}.
+Output: ``fidelity(...)`` -> the dict of ``docs/results/fidelity.json`` and
+``markdown(...)`` -> the tables of ``docs/results.md``: every cell the mean over seeds
+with its min-max, the paper's number beside it, and each of the paper's claims judged
+"reproduced" / "not reproduced" / "not resolvable at this noise" (the seed ranges of the
+two sides overlap).
+
+IoU in the tables is the network's semantic IoU (the paper's Table I measures the
+segmentation output), in percent; AP is of the vectorised map under the project's
+protocol ("superfusion") and the public code's ("superfusion-public"), docs/metrics.md,
+averaged over each protocol's Chamfer thresholds.
+"""
+from __future__ import annotations
+
+import math
+
+INTERVALS = ("0-30", "30-60", "60-90", "all")
+CLASS_NAMES = ("divider", "ped_crossing", "boundary")
+
+#: the paper's rows for our variants: Table I (IoU), Table II (AP, the public protocol),
+#: Table IV (average IoU of the ablations), Table VI (planning success, %)
+PAPER_NAMES = {"camera_only": "LSS", "lidar_only": "PointPillars", "hdmapnet_fusion": "HDMapNet",
+               "bevfusion": "BEVFusion (MIT)", "superfusion": "SuperFusion"}
+_T1 = {  # divider, ped, boundary per interval (0-30, 30-60, 60-90, average)
+    "camera_only": [(35.1, 16.0, 33.1), (28.5, 6.5, 26.7), (22.2, 2.7, 20.7), (28.9, 9.4, 27.2)],
+    "lidar_only": [(41.5, 26.4, 53.6), (18.4, 9.1, 25.1), (4.4, 1.7, 6.2), (23.7, 14.5, 30.7)],
+    "hdmapnet_fusion": [(44.3, 28.9, 55.4), (26.9, 10.4, 31.0), (18.1, 5.3, 18.3), (30.5, 16.6, 35.7)],
+    "bevfusion": [(45.9, 31.2, 57.0), (30.6, 13.7, 34.3), (22.4, 5.0, 21.7), (33.9, 18.8, 38.8)],
+    "superfusion": [(47.9, 37.4, 58.4), (35.6, 22.8, 39.4), (29.2, 12.2, 28.1), (38.0, 26.2, 42.7)],
+}
+_T2 = {
+    "camera_only": [(24.0, 9.9, 39.3), (23.9, 5.7, 38.1), (19.2, 2.2, 26.2), (22.5, 6.2, 34.8)],
+    "lidar_only": [(24.6, 18.7, 49.3), (15.9, 7.8, 36.8), (4.1, 1.9, 9.2), (15.6, 10.1, 32.7)],
+    "hdmapnet_fusion": [(30.5, 20.0, 54.5), (23.7, 9.2, 46.3), (15.2, 4.2, 26.4), (23.6, 11.7, 43.1)],
+    "bevfusion": [(29.7, 22.5, 53.6), (25.1, 11.5, 46.1), (17.9, 4.8, 26.9), (24.7, 13.6, 42.8)],
+    "superfusion": [(33.2, 26.4, 58.0), (30.7, 18.4, 52.7), (24.1, 10.7, 38.2), (29.7, 19.2, 50.1)],
+}
+_T4 = {"no_depth_supervision": (25.4, 13.3, 30.8), "no_depth_prior": (34.3, 20.5, 39.3),
+       "no_lidar_prediction": (33.4, 17.6, 38.6), "no_cross_attention": (32.4, 15.2, 37.6),
+       "no_bev_alignment": (33.4, 21.8, 39.1), "superfusion": (38.0, 26.2, 42.7)}
+PAPER_PLANNING = {"hdmapnet_fusion": 45.0, "bevfusion": 49.0, "superfusion": 72.0}
+
+
+def _paper_table(rows: dict) -> dict:
+    out = {}
+    for v, per_interval in rows.items():
+        cells: dict = {c: {} for c in (*CLASS_NAMES, "mean")}
+        for interval, vals in zip(INTERVALS, per_interval):
+            for c, x in zip(CLASS_NAMES, vals):
+                cells[c][interval] = x
+            cells["mean"][interval] = round(sum(vals) / 3, 2)
+        out[v] = cells
+    return out
+
+
+PAPER = {"table1_iou": _paper_table(_T1), "table1_ap": _paper_table(_T2),
+         "table4_iou": {v: {**dict(zip(CLASS_NAMES, vals)), "mean": round(sum(vals) / 3, 2)} for v, vals in _T4.items()},
+         "table6": PAPER_PLANNING}
+
+
+# -- reading one run's results ------------------------------------------------------------------
+def _pct(x) -> float | None:
+    if isinstance(x, dict):  # an AP cell per Chamfer threshold: its mean over the thresholds
+        x = x.get("mean")
+    return None if x is None or not math.isfinite(float(x)) else 100.0 * float(x)
+
+
+def _cells(per_class: dict) -> dict:
+    """{class or mean: {interval: fraction}} -> the same in percent (missing -> None)."""
+    return {c: {k: _pct(per_class.get(c, {}).get(k)) for k in INTERVALS} for c in (*CLASS_NAMES, "mean")}
+
+
+def run_numbers(results: dict) -> dict:
+    """One run's numbers in percent: iou (network raster IoU, both sensors), iou_no_camera,
+    iou_no_lidar, vector_iou, ap (project protocol), ap_public, planning, planning_map."""
+    mod = results.get("modality") or {}
+    ap = results.get("ap", {})
+    plan = results.get("planning") or {}
+    return {
+        "iou": _cells(mod["both"]) if "both" in mod else None,
+        "iou_no_camera": _cells(mod["no_camera"]) if "no_camera" in mod else None,
+        "iou_no_lidar": _cells(mod["no_lidar"]) if "no_lidar" in mod else None,
+        "vector_iou": _cells(results.get("iou", {})),
+        "ap": _cells(ap.get("superfusion", {})),
+        "ap_public": _cells(ap.get("superfusion-public", {})),
+        "planning": _pct(plan.get("success_rate")),
+        "planning_map": _pct(plan.get("success_rate_map_dependent")),
+    }
+
+
+# -- aggregating seeds --------------------------------------------------------------------------
+def _agg(values: list[float | None]) -> dict | None:
+    vals = [v for v in values if v is not None]
+    if not vals:
+        return None
+    return {"mean": round(sum(vals) / len(vals), 2), "min": round(min(vals), 2), "max": round(max(vals), 2),
+            "n": len(vals)}
+
+
+def _agg_cells(runs: list[dict], key: str) -> tuple[dict | None, dict | None]:
+    """(means, spreads) over seeds of a {class: {interval: %}} entry."""
+    tables = [r[key] for r in runs if r.get(key)]
+    if not tables:
+        return None, None
+    mean: dict = {}
+    spread: dict = {}
+    for c in (*CLASS_NAMES, "mean"):
+        mean[c], spread[c] = {}, {}
+        for k in INTERVALS:
+            a = _agg([t[c][k] for t in tables])
+            mean[c][k] = None if a is None else a["mean"]
+            spread[c][k] = None if a is None else [a["min"], a["max"]]
+    return mean, spread
+
+
+def variant_entry(seed_results: dict) -> dict:
+    """{seed: results.json} of one variant -> its fidelity entry."""
+    seeds = sorted(seed_results, key=int)
+    runs = [run_numbers(seed_results[s]) for s in seeds]
+    entry: dict = {"seeds": [int(s) for s in seeds]}
+    for key in ("iou", "iou_no_camera", "iou_no_lidar", "vector_iou", "ap", "ap_public"):
+        m, s = _agg_cells(runs, key)
+        if m is not None:
+            entry[key], entry[key + "_spread"] = m, s
+    for key in ("planning", "planning_map"):
+        a = _agg([r[key] for r in runs])
+        if a is not None:
+            entry[key], entry[key + "_spread"] = a["mean"], [a["min"], a["max"]]
+    return entry
+
+
+# -- claims -------------------------------------------------------------------------------------
+REPRODUCED, NOT_REPRODUCED, UNRESOLVED = "reproduced", "not reproduced", "not resolvable at this noise"
+
+
+def _range(entry: dict, key: str, cls: str, interval: str) -> tuple[float, float] | None:
+    s = (entry.get(key + "_spread") or {}).get(cls, {}).get(interval)
+    return None if s is None else (float(s[0]), float(s[1]))
+
+
+def compare(a: tuple[float, float] | None, b: tuple[float, float] | None, margin: float = 0.0) -> str | None:
+    """Is a above b by more than ``margin``? Seed ranges (min, max): a's worst above b's best
+    plus the margin -> reproduced; a's best at or below b's worst plus the margin -> not
+    reproduced; else unresolved. None where a side has no runs."""
+    if a is None or b is None:
+        return None
+    if a[0] > b[1] + margin:
+        return REPRODUCED
+    if a[1] <= b[0] + margin:
+        return NOT_REPRODUCED
+    return UNRESOLVED
+
+
+def _combine(verdicts: list[str | None]) -> str | None:
+    v = [x for x in verdicts if x is not None]
+    if not v:
+        return None
+    if all(x == REPRODUCED for x in v):
+        return REPRODUCED
+    if any(x == NOT_REPRODUCED for x in v):
+        return NOT_REPRODUCED
+    return UNRESOLVED
+
+
+def claims(t1: dict, t4: dict, t6: dict) -> list[dict]:
+    """The paper's orderings, each judged on the seed ranges (see ``compare``)."""
+    out = []
+
+    def add(text, verdict, detail=""):
+        out.append({"claim": text, "verdict": verdict or "no runs yet", "detail": detail})
+
+    sf = t1.get("superfusion")
+    baselines = [v for v in ("camera_only", "lidar_only", "hdmapnet_fusion", "bevfusion") if v in t1]
+    for k in INTERVALS:
+        if sf is None or not baselines:
+            add(f"SuperFusion has the best mean IoU at {k} m", None)
+            continue
+        best = max(baselines, key=lambda v: (t1[v].get("iou") or {}).get("mean", {}).get(k) or -1)
+        add(f"SuperFusion has the best mean IoU at {k} m" if k != "all" else "SuperFusion has the best mean IoU overall",
+            _combine([compare(_range(sf, "iou", "mean", k), _range(t1[v], "iou", "mean", k)) for v in baselines]),
+            f"best baseline {best}: {t1[best]['iou']['mean'][k]:.1f} vs {sf['iou']['mean'][k]:.1f}"
+            if t1[best].get("iou") and sf.get("iou") else "")
+    fusion_baselines = [v for v in ("hdmapnet_fusion", "bevfusion") if v in t1]
+    if sf is not None and fusion_baselines + [v for v in ("camera_only", "lidar_only") if v in t1]:
+        cands = [v for v in baselines]
+        best = max(cands, key=lambda v: (t1[v].get("iou") or {}).get("mean", {}).get("60-90") or -1)
+        paper_margin = PAPER["table1_iou"]["superfusion"]["mean"]["60-90"] - max(
+            PAPER["table1_iou"][v]["mean"]["60-90"] for v in PAPER_NAMES if v != "superfusion")
+        add(f"SuperFusion's 60-90 m mean IoU beats the best baseline by at least the paper's margin "
+            f"(+{paper_margin:.1f} points)",
+            compare(_range(sf, "iou", "mean", "60-90"), _range(t1[best], "iou", "mean", "60-90"), paper_margin),
+            f"margin over {best}: {sf['iou']['mean']['60-90'] - t1[best]['iou']['mean']['60-90']:+.1f} points"
+            if sf.get("iou") and t1[best].get("iou") else "")
+    for fusion in fusion_baselines:
+        for single in ("camera_only", "lidar_only"):
+            if single in t1:
+                add(f"{fusion} beats {single} in mean IoU overall",
+                    compare(_range(t1[fusion], "iou", "mean", "all"), _range(t1[single], "iou", "mean", "all")))
+    if "camera_only" in t1 and "lidar_only" in t1:
+        add("LiDAR-only beats camera-only at 0-30 m (paper: +8.1 points mean IoU)",
+            compare(_range(t1["lidar_only"], "iou", "mean", "0-30"), _range(t1["camera_only"], "iou", "mean", "0-30")))
+        add("camera-only beats LiDAR-only at 60-90 m (paper: +11.1 points mean IoU)",
+            compare(_range(t1["camera_only"], "iou", "mean", "60-90"), _range(t1["lidar_only"], "iou", "mean", "60-90")))
+    full = t4.get("superfusion") or sf
+    for v in ("no_depth_supervision", "no_depth_prior", "no_lidar_prediction", "no_cross_attention", "no_bev_alignment"):
+        if v in t4 and full is not None:
+            add(f"removing {v[3:].replace('_', ' ')} lowers the mean IoU ({v} below the full model)",
+                compare(_range(full, "iou", "mean", "all"), _range(t4[v], "iou", "mean", "all")))
+    order = [v for v in ("superfusion", "bevfusion", "hdmapnet_fusion") if v in t6]
+    for hi, lo in zip(order, order[1:]):
+        a, b = t6[hi].get("planning_spread"), t6[lo].get("planning_spread")
+        add(f"planning success: {hi} above {lo} (paper: {PAPER_PLANNING[hi]:.0f} % vs {PAPER_PLANNING[lo]:.0f} %)",
+            compare(None if a is None else tuple(a), None if b is None else tuple(b)))
+    return out
+
+
+def fidelity(table1_runs: dict, table4_runs: dict, benchmark: str) -> dict:
+    """docs/results/fidelity.json: {"table1": {variant: entry}, "table4": {variant: entry},
+    "table6": {variant: {"planning", "planning_map", spreads}}, "modality": {variant: drop %},
+    "claims": [...], "paper": PAPER, "benchmark": ...}."""
+    t1 = {v: variant_entry(r) for v, r in table1_runs.items() if r}
+    t4 = {v: variant_entry(r) for v, r in table4_runs.items() if r}
+    if "superfusion" in t1:
+        t4.setdefault("superfusion", t1["superfusion"])
+    t6 = {v: {k: e[k] for k in ("planning", "planning_spread", "planning_map", "planning_map_spread") if k in e}
+          for v, e in t1.items()}
+    modality = {}
+    for v, e in {**t1, **t4}.items():
+        if e.get("iou") and e.get("iou_no_camera") and e.get("iou_no_lidar"):
+            modality[v] = {f"drop_without_{s}": {k: _drop(e["iou"]["mean"][k], e[f"iou_no_{s}"]["mean"][k])
+                                                 for k in INTERVALS} for s in ("camera", "lidar")}
+    return {"table1": t1, "table4": t4, "table6": t6, "modality": modality, "claims": claims(t1, t4, t6),
+            "paper": PAPER, "benchmark": benchmark}
+
+
+def _drop(both: float | None, without: float | None) -> float | None:
+    if both is None or without is None or both <= 0:
+        return None
+    return round(100.0 * (both - without) / both, 1)
+
+
+# -- Markdown -----------------------------------------------------------------------------------
+def _cell(entry: dict, key: str, cls: str, k: str) -> str:
+    m = (entry.get(key) or {}).get(cls, {}).get(k)
+    s = (entry.get(key + "_spread") or {}).get(cls, {}).get(k)
+    if m is None:
+        return "-"
+    if s is None or len(entry.get("seeds", [])) < 2:
+        return f"{m:.1f}"
+    return f"{m:.1f} ({s[0]:.1f}-{s[1]:.1f})"
+
+
+def _table(rows: dict, key: str, paper: dict | None, names: dict) -> list[str]:
+    head = ["| method | seeds | " + " | ".join(f"{k} m" if k != "all" else "all" for k in INTERVALS) + " |",
+            "|---|---|" + "---:|" * len(INTERVALS)]
+    lines = head
+    for v, e in rows.items():
+        lines.append(f"| {names.get(v, v)} | {len(e['seeds'])} | "
+                     + " | ".join(_cell(e, key, "mean", k) for k in INTERVALS) + " |")
+        if paper and v in paper:
+            lines.append(f"| *paper: {PAPER_NAMES.get(v, v)}* | | "
+                         + " | ".join(f"*{paper[v]['mean'][k]:.1f}*" for k in INTERVALS) + " |")
+    return lines
+
+
+def _class_table(rows: dict, key: str) -> list[str]:
+    lines = ["| method | " + " | ".join(f"{c} {k}" for c in CLASS_NAMES for k in ("0-30", "30-60", "60-90")) + " |",
+             "|---|" + "---:|" * 9]
+    for v, e in rows.items():
+        lines.append(f"| {v} | " + " | ".join(_cell(e, key, c, k) for c in CLASS_NAMES for k in ("0-30", "30-60", "60-90"))
+                     + " |")
+    return lines
+
+
+def markdown(f: dict) -> str:
+    """The tables and claims of ``fidelity`` as Markdown (the body of docs/results.md)."""
+    names = {v: v for v in f["table1"]}
+    out = ["### Table I: network IoU (%) on the held-out test world, mean over classes",
+           "", "Cells: mean over seeds (min-max over seeds). Italic rows: the paper's nuScenes numbers.", ""]
+    out += _table(f["table1"], "iou", f["paper"]["table1_iou"], names)
+    out += ["", "Per class (network IoU %):", ""] + _class_table(f["table1"], "iou")
+    out += ["", "### Table I (AP): vectorised map AP (%), project protocol; public-code protocol below", ""]
+    out += _table(f["table1"], "ap", f["paper"]["table1_ap"], names)
+    out += [""] + _table(f["table1"], "ap_public", None, names)
+    out += ["", "### Table IV: ablations, network IoU (%)", ""]
+    t4 = f["table4"]
+    out += _table(t4, "iou", None, {v: v for v in t4})
+    out += ["", "| paper (average IoU) | divider | ped | boundary | mean |", "|---|---:|---:|---:|---:|"]
+    for v, row in f["paper"]["table4_iou"].items():
+        out.append(f"| *{v}* | *{row['divider']:.1f}* | *{row['ped_crossing']:.1f}* | *{row['boundary']:.1f}* | "
+                   f"*{row['mean']:.1f}* |")
+    out += ["", "### Table VI: planning success (%) on the predicted maps", "",
+            "| method | seeds | all goals | map-dependent goals | paper |", "|---|---|---:|---:|---:|"]
+    for v, e in f["table6"].items():
+        def fmt(k):
+            m, s = e.get(k), e.get(k + "_spread")
+            return "-" if m is None else (f"{m:.1f}" if s is None or s[0] == s[1] else f"{m:.1f} ({s[0]:.1f}-{s[1]:.1f})")
+        paper = PAPER_PLANNING.get(v)
+        out.append(f"| {v} | {len(f['table1'][v]['seeds'])} | {fmt('planning')} | {fmt('planning_map')} | "
+                   f"{'-' if paper is None else f'{paper:.0f}'} |")
+    if f["modality"]:
+        out += ["", "### Modality checks: relative drop of the mean network IoU (%)", "",
+                "| method | no camera 0-30 | no camera 60-90 | no camera all | no LiDAR 0-30 | no LiDAR 60-90 | no LiDAR all |",
+                "|---|---:|---:|---:|---:|---:|---:|"]
+        for v, d in f["modality"].items():
+            def g(s, k):
+                x = d[f"drop_without_{s}"][k]
+                return "-" if x is None else f"{x:.0f}"
+            out.append(f"| {v} | {g('camera', '0-30')} | {g('camera', '60-90')} | {g('camera', 'all')} | "
+                       f"{g('lidar', '0-30')} | {g('lidar', '60-90')} | {g('lidar', 'all')} |")
+    out += ["", "### The paper's claims on this benchmark", "", "| claim | verdict | detail |", "|---|---|---|"]
+    for c in f["claims"]:
+        out.append(f"| {c['claim']} | **{c['verdict']}** | {c['detail']} |")
+    return "\n".join(out) + "\n"

@@ -1,0 +1,107 @@
+"""The paper's tables on the benchmark: seeds aggregated with their spread, the claims
+judged on the seed ranges, and `superfusion benchmark score / report` end to end."""
+import json
+
+import pytest
+
+from superfusion.evaluation.fidelity import NOT_REPRODUCED, PAPER, REPRODUCED, UNRESOLVED, compare, fidelity, markdown
+
+INTERVALS = ("0-30", "30-60", "60-90", "all")
+
+
+def fake_results(mean_iou: dict, no_camera: float = 0.8, planning: float = 0.5) -> dict:
+    """A results.json with network IoU `mean_iou` {interval: fraction} for every class."""
+    def cells(scale=1.0):
+        row = {k: v * scale for k, v in mean_iou.items()}
+        return {c: dict(row) for c in ("divider", "ped_crossing", "boundary", "mean")}
+    return {"iou": cells(0.5), "ap": {"superfusion": cells(0.4), "superfusion-public": cells(0.45)},
+            "planning": {"success_rate": planning, "success_rate_map_dependent": planning / 2},
+            "modality": {"both": cells(), "no_camera": cells(no_camera), "no_lidar": cells(0.3)}}
+
+
+def flat(x):
+    return {k: x for k in INTERVALS}
+
+
+def test_seeds_are_averaged_with_their_range_and_claims_follow_the_ranges():
+    t1 = {"superfusion": {"0": fake_results(flat(0.30), planning=0.8), "1": fake_results(flat(0.34), planning=0.9)},
+          "bevfusion": {"0": fake_results(flat(0.20), planning=0.5), "1": fake_results(flat(0.22), planning=0.6)},
+          "lidar_only": {"0": fake_results(flat(0.31)), "1": fake_results(flat(0.33))}}
+    t4 = {"no_cross_attention": {"0": fake_results(flat(0.25)), "1": fake_results(flat(0.26))},
+          "no_depth_prior": {"0": fake_results(flat(0.36)), "1": fake_results(flat(0.40))}}
+    f = fidelity(t1, t4, benchmark="benchmarks/x.json @ abc")
+    sf = f["table1"]["superfusion"]
+    assert sf["seeds"] == [0, 1]
+    assert sf["iou"]["mean"]["60-90"] == pytest.approx(32.0) and sf["iou_spread"]["mean"]["60-90"] == [30.0, 34.0]
+    assert sf["vector_iou"]["divider"]["all"] == pytest.approx(16.0) and sf["ap_public"]["mean"]["0-30"] == pytest.approx(14.4)
+    assert f["table6"]["superfusion"]["planning"] == pytest.approx(85.0)
+    assert f["modality"]["superfusion"]["drop_without_camera"]["60-90"] == pytest.approx(20.0)
+    verdicts = {c["claim"]: c["verdict"] for c in f["claims"]}
+    # SF 30-34 vs LiDAR-only 31-33: the ranges overlap -> unresolved
+    assert verdicts["SuperFusion has the best mean IoU at 60-90 m"] == UNRESOLVED
+    assert verdicts["bevfusion beats lidar_only in mean IoU overall"] == NOT_REPRODUCED
+    assert verdicts["removing cross attention lowers the mean IoU (no_cross_attention below the full model)"] == REPRODUCED
+    assert verdicts["removing depth prior lowers the mean IoU (no_depth_prior below the full model)"] == NOT_REPRODUCED
+    assert verdicts["planning success: superfusion above bevfusion (paper: 72 % vs 49 %)"] == REPRODUCED
+    md = markdown(f)
+    assert "| superfusion | 2 | 32.0 (30.0-34.0) |" in md
+    assert "*paper: SuperFusion*" in md and f"*{PAPER['table1_iou']['superfusion']['mean']['60-90']:.1f}*" in md
+    assert "not resolvable at this noise" in md
+    json.dumps(f)  # the fidelity file is plain JSON
+
+
+def test_compare_margin_and_missing_sides():
+    assert compare((10.5, 12), (3, 4), margin=6) == REPRODUCED
+    assert compare((10, 12), (5, 6), margin=6) == UNRESOLVED
+    assert compare((10, 11), (5, 6), margin=6) == NOT_REPRODUCED
+    assert compare(None, (1, 2)) is None
+
+
+def test_paper_numbers_are_the_published_ones():
+    assert PAPER["table1_iou"]["superfusion"]["divider"]["60-90"] == 29.2
+    assert PAPER["table1_iou"]["lidar_only"]["mean"]["60-90"] == pytest.approx((4.4 + 1.7 + 6.2) / 3, abs=0.01)
+    assert PAPER["table1_ap"]["bevfusion"]["boundary"]["all"] == 42.8
+    assert PAPER["table4_iou"]["no_depth_supervision"]["divider"] == 25.4
+    assert PAPER["table6"] == {"hdmapnet_fusion": 45.0, "bevfusion": 49.0, "superfusion": 72.0}
+
+
+def test_score_and_report_end_to_end(tmp_path, sim_small):
+    """A finished (tiny) run is exported, maps the test world and is evaluated; the report
+    rewrites only the part of results.md between its markers."""
+    import shutil
+
+    import torch
+
+    from superfusion.cli.benchmark import TABLES_BEGIN, TABLES_END, report, score
+    from superfusion.export.model import build_model
+    from superfusion.runtime.config import preset
+    from superfusion.runtime.errors import InputError
+
+    root = tmp_path / "worlds"
+    shutil.copytree(sim_small, root / "test")
+    d = {"name": "t", "_path": "benchmarks/t.json", "recipe": {"epochs": 1},
+         "splits": {"test": {"world": "test"}}, "arms": {"table1": ["superfusion"], "table4": [], "seeds": [0]}}
+    runs = tmp_path / "runs"
+    run = runs / "superfusion-s0"
+    run.mkdir(parents=True)
+    with pytest.raises(InputError, match="finished run"):
+        score(d, root, runs, "superfusion", 0, log=lambda *a: None)
+    torch.manual_seed(0)
+    cfg = preset("tiny")
+    torch.save({"config": cfg.to_json(), "model": build_model(cfg).state_dict()}, run / "checkpoint.pt")
+    (run / "val_epoch_1.json").write_text("{}")
+    res = score(d, root, runs, "superfusion", 0, log=lambda *a: None)
+    r = json.loads(res.read_text())
+    assert r["frames"] == 6 and set(r["modality"]) >= {"both", "no_camera", "no_lidar"}
+    mtime = res.stat().st_mtime
+    assert score(d, root, runs, "superfusion", 0, log=lambda *a: None) == res and res.stat().st_mtime == mtime
+    md = tmp_path / "docs" / "results.md"
+    md.parent.mkdir()
+    md.write_text(f"# Results\n\nprose before\n\n{TABLES_BEGIN}\nold tables\n{TABLES_END}\n\nprose after\n")
+    f = report(d, runs, md, log=lambda *a: None)
+    text = md.read_text()
+    assert "prose before" in text and "prose after" in text and "old tables" not in text
+    assert "### Table I" in text and "| superfusion | 1 |" in text
+    saved = json.loads((md.parent / "results" / "fidelity.json").read_text())
+    assert saved["table1"]["superfusion"]["seeds"] == [0] and saved == json.loads(json.dumps(f, sort_keys=True))
+    assert saved["benchmark"].startswith("benchmarks/t.json @ ")
