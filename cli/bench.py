@@ -13,6 +13,13 @@ Backends: ort, openvino-fp32, openvino-bf16 (``--model`` on that backend), ort-i
 openvino-int8 (``--int8-model`` on onnxruntime / on OpenVINO, whose fp32 hint runs the
 quantised convolutions in int8 and the rest in fp32).
 
+``--compare-model`` (repeatable): other exports of the same network, e.g. ``superfusion
+export --pooling scatter-add``; every fp32 / bf16 backend also runs each of them in the
+same interleaved loop, so the two poolings are timed side by side on each backend. Their
+rows are named ``backend[label]``, the label being the file's pooling (metadata
+``superfusion.pooling``, "segment-sum" when absent) or, when that is not unique, its
+file name; every row records its model and pooling.
+
 FLOPs per frame: 2 x the multiply-accumulates of every Conv / ConvTranspose / MatMul / Gemm
 of ``--model``'s ONNX graph, with shapes from ONNX shape inference on the first frame's
 input shapes (elementwise ops, pooling, resizing and the segment sums are not counted;
@@ -37,6 +44,9 @@ DEFAULT_BACKENDS = "ort,openvino-fp32,openvino-bf16"
 STAGES = ("decode", "preprocess", "inference", "vectorize", "serialize")
 HEADS = ("semantic", "embedding", "direction")
 MAC_OPS = ("Conv", "ConvTranspose", "MatMul", "Gemm")
+#: metadata key of an export's pooling (``export.onnx_export.POOLING_KEY``; absent: the default)
+POOLING_KEY = "superfusion.pooling"
+DEFAULT_POOLING = "segment-sum"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -48,13 +58,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backends", default=DEFAULT_BACKENDS,
                    help=f"comma-separated, from {', '.join(BACKEND_CHOICES)} (ort is always run: the reference)")
     p.add_argument("--int8-model", default=None, help="the int8 .onnx of the same network, for ort-int8 / openvino-int8")
+    p.add_argument("--compare-model", action="append", default=None, metavar="ONNX",
+                   help="another export of the same network (e.g. --pooling scatter-add), run on every "
+                        "fp32 / bf16 backend beside --model; repeatable")
     p.add_argument("--warmup", type=int, default=2, help="untimed runs of every backend on the first frame")
     p.add_argument("--json", default=None, help="write the results here")
 
 
 def run(args) -> int:
     result = bench(args.model, args.dataroot, version=args.version, frames=args.frames, threads=args.threads,
-                   backends=args.backends, int8_model=args.int8_model, warmup=args.warmup)
+                   backends=args.backends, int8_model=args.int8_model, warmup=args.warmup,
+                   compare_models=args.compare_model)
     print(table(result))
     if args.json:
         out = Path(args.json)
@@ -77,10 +91,10 @@ def parse_backends(spec: str, int8_model: str | None) -> list[str]:
     return ["ort"] + [n for n in dict.fromkeys(names) if n != "ort"]
 
 
-def _engine(name: str, model: str, int8_model: str | None, threads: int):
+def _engine(name: str, model: str, int8_model: str | None, threads: int, path: str | None = None):
     from superfusion.runtime.engine import Engine
 
-    path = int8_model if name.endswith("-int8") and int8_model else model
+    path = path or (int8_model if name.endswith("-int8") and int8_model else model)
     if name.startswith("openvino"):
         precision = "bf16" if name == "openvino-bf16" else "fp32"
         return Engine(path, threads=threads, backend="openvino", precision=precision)
@@ -94,9 +108,26 @@ def _stats(ms: list[float]) -> dict:
     return {"median_ms": float(np.median(a)), "p95_ms": float(np.percentile(a, 95)), "runs": int(a.size)}
 
 
+def pooling_of(metadata: dict[str, str]) -> str:
+    """An export's pooling from its ONNX metadata ("segment-sum" for files without the key)."""
+    return metadata.get(POOLING_KEY, DEFAULT_POOLING)
+
+
+def _compare_labels(paths: list[str], poolings: list[str], main_pooling: str) -> list[str]:
+    """Row label of each --compare-model: its pooling when unique (and not --model's), else its file name."""
+    labels = []
+    for path, pool in zip(paths, poolings):
+        unique = poolings.count(pool) == 1 and pool != main_pooling
+        label = pool if unique else Path(path).name
+        while label in labels:
+            label += "'"
+        labels.append(label)
+    return labels
+
+
 def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", frames: int = 20, threads: int = 1,
           backends: str = DEFAULT_BACKENDS, int8_model: str | None = None, warmup: int = 2,
-          progress: bool = True) -> dict:
+          progress: bool = True, compare_models: list[str] | None = None) -> dict:
     """Run the benchmark of the module docstring; returns the JSON-able result."""
     import numpy as np
     from tqdm import tqdm
@@ -115,7 +146,9 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
     if not isinstance(warmup, int) or warmup < 0:
         raise InputError("--warmup", "an integer >= 0", repr(warmup))
     names = parse_backends(backends, int8_model)
-    for flag, path in (("--model", model), ("--int8-model", int8_model)):
+    compare_models = [str(c) for c in compare_models or []]
+    for flag, path in (("--model", model), ("--int8-model", int8_model), *(("--compare-model", c)
+                                                                           for c in compare_models)):
         if path is not None and not os.path.isfile(path):
             raise ModelError(f"{flag}: no such file {str(path)!r}")
     try:
@@ -137,6 +170,23 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
     for n, e in engines.items():
         if e.config != ref.config:
             raise InputError("--int8-model", "the int8 model of the same network as --model (same config)", n)
+    row_model = {n: str(int8_model if n.endswith("-int8") else model) for n in names}
+    if compare_models:
+        from superfusion.runtime.engine import Engine
+
+        firsts = [Engine(c, threads=threads) for c in compare_models]  # (their ort runs, and their metadata)
+        for c, e in zip(compare_models, firsts):
+            if e.config != ref.config:
+                raise InputError("--compare-model", "an export of the same network as --model (same config)", c)
+        labels = _compare_labels(compare_models, [pooling_of(e.metadata) for e in firsts], pooling_of(ref.metadata))
+        for c, label, first in zip(compare_models, labels, firsts):
+            for n in [n for n in names if not n.endswith("-int8")]:
+                try:
+                    engines[f"{n}[{label}]"] = first if n == "ort" else _engine(n, str(model), None, threads, path=c)
+                except ModelError as e:
+                    raise ModelError(f"--compare-model {c} on {n}: {e}") from None
+                row_model[f"{n}[{label}]"] = c
+        names = list(engines)
     pipeline = MapPipeline(ref)
     default = "ort"  # Engine's default backend
     stage_ms: dict[str, list[float]] = {s: [] for s in STAGES}
@@ -191,7 +241,7 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
         per_backend[n] = {
             **s, "max_abs_err_vs_ort_fp32": err[n], "argmax_agreement": float(np.mean(agree[n])),
             "argmax_agreement_min": float(np.min(agree[n])), "speedup_vs_ort_fp32": ref_ms / s["median_ms"],
-            "model": str(int8_model if n.endswith("-int8") else model), "precision": precision,
+            "model": row_model[n], "pooling": pooling_of(e.metadata), "precision": precision,
             "precision_in_effect": getattr(e._impl, "precision_in_effect", precision),
             "peak_gflops": peak,
             "fraction_of_peak": (flops["flops"] / (s["median_ms"] * 1e-3) / (peak * 1e9)) if flops else None}
@@ -210,6 +260,7 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
         ov_version = None
     return {
         "model": str(model), "int8_model": str(int8_model) if int8_model else None,
+        "compare_models": compare_models,
         "dataroot": str(dataroot), "version": version, "frames": len(tokens), "threads": threads,
         "warmup_runs": warmup, "points_per_frame_median": float(np.median(points)),
         "default_backend": default,
@@ -335,12 +386,13 @@ def table(r: dict) -> str:
     for s, v in r["stages_ms"].items():
         lines.append(f"| {s}{' (' + r['default_backend'] + ')' if s == 'inference' else ''} | {v:.1f} | "
                      f"{r['stages_p95_ms'][s]:.1f} |")
-    lines += ["", "| backend | median ms | p95 ms | vs ort | max abs err vs ort | argmax agreement | % of peak |",
-              "|---|---:|---:|---:|---:|---:|---:|"]
+    lines += ["", "| backend | median ms | p95 ms | vs ort | max abs err vs ort | argmax agreement | % of peak "
+              "| pooling |", "|---|---:|---:|---:|---:|---:|---:|---|"]
     for n, b in r["backends"].items():
         frac = f"{100 * b['fraction_of_peak']:.1f} % of {b['peak_gflops']:.0f}" if b["fraction_of_peak"] else "-"
         lines.append(f"| {n} | {b['median_ms']:.1f} | {b['p95_ms']:.1f} | x{b['speedup_vs_ort_fp32']:.2f} | "
-                     f"{b['max_abs_err_vs_ort_fp32']:.2g} | {100 * b['argmax_agreement']:.2f} % | {frac} |")
+                     f"{b['max_abs_err_vs_ort_fp32']:.2g} | {100 * b['argmax_agreement']:.2f} % | {frac} | "
+                     f"{b['pooling']} |")
     lines.append("")
     if fl:
         lines.append(f"FLOPs per frame: {fl['flops'] / 1e9:.2f} G ({fl['how']})")

@@ -5,6 +5,7 @@ Examples::
     superfusion export --checkpoint runs/small-v1/best.pt --out models/superfusion-long.onnx
     superfusion export --checkpoint C --out m.onnx --quantize int8 --calib-dataroot data/sim
     superfusion export --preset paper --random-init --out /tmp/paper.onnx --no-parity
+    superfusion export --checkpoint C --out m-scatter.onnx --pooling scatter-add
 
 Steps: rebuild the network from the config stored in the checkpoint, export it with
 ``export.onnx_export.export_onnx`` (onnx.checker + the reducing-scatter guard run
@@ -14,6 +15,11 @@ onnxruntime at 1 and ``--threads`` intra-op threads on toy frames (three rigs, 0
 preprocessing. It prints the max abs error per output, the semantic argmax agreement
 and whether repeated runs were bit-identical, and exits 1 when parity fails
 (error > ``--tol``, agreement < 99.9 % or non-identical repeats).
+
+``--pooling scatter-add`` exports the BEV pooling as ``ScatterElements(reduction=add)``
+(float32) instead of the default race-free float64 prefix segment sums, for runtimes
+that fuse scatters (OpenVINO, TensorRT); the same inputs, the same parity check
+(``export.pooling``).
 
 ``--quantize int8`` also writes ``<out stem>.int8.onnx`` (``export.quantize``),
 calibrated on the first ``--calib-frames`` frames of the dataset, and reports, on the
@@ -42,6 +48,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--variant", default="superfusion", help="with --preset: baseline / ablation switch set")
     p.add_argument("--seed", type=int, default=0, help="with --random-init: torch seed")
     p.add_argument("--out", required=True, help="output .onnx path")
+    p.add_argument("--pooling", choices=("segment-sum", "scatter-add"), default="segment-sum",
+                   help="BEV pooling in the graph: race-free float64 prefix segment sums (default) or "
+                        "ScatterElements(reduction=add), float32, for runtimes that fuse scatters")
     p.add_argument("--quantize", choices=("none", "int8"), default="none",
                    help="int8: also write <out stem>.int8.onnx (static QDQ S8S8, needs --calib-dataroot)")
     p.add_argument("--int8-activations", choices=("int8", "uint8"), default="int8",
@@ -129,12 +138,15 @@ def run(args) -> int:
     model, ck = load_model(args)
     cfg = model.cfg
     t0 = time.perf_counter()
-    export_onnx(model, out, metadata=export_metadata(ck, args.checkpoint))
+    export_onnx(model, out, metadata=export_metadata(ck, args.checkpoint), pooling=args.pooling)
     _drop_stale_external_data(out)
     size = out.stat().st_size
+    guard = ("no reducing scatter" if args.pooling == "segment-sum"
+             else "pooling: ScatterElements(reduction=add), no reducing ScatterND")
     print(f"exported {cfg.preset}/{cfg.variant} -> {out} ({size / 2 ** 20:.1f} MiB, "
-          f"{time.perf_counter() - t0:.0f} s); onnx.checker passed; no reducing scatter")
-    report: dict = {"model": str(out), "bytes": size, "preset": cfg.preset, "variant": cfg.variant}
+          f"{time.perf_counter() - t0:.0f} s); onnx.checker passed; {guard}")
+    report: dict = {"model": str(out), "bytes": size, "preset": cfg.preset, "variant": cfg.variant,
+                    "pooling": args.pooling}
 
     reader = None
     tokens: list[str] = []

@@ -1,6 +1,11 @@
 """Export a SuperFusion model to ONE ONNX graph, with its config in the metadata, and
 check it: no reducing scatter, onnx.checker, and torch-vs-onnxruntime parity.
 
+``pooling`` (``export.pooling.POOLINGS``): the default "segment-sum" graph has no scatter
+with a reduction at all; "scatter-add" pools with ``ScatterElements(reduction=add)``
+(exact and race-free in onnxruntime), is recorded as ``superfusion.pooling`` in the
+metadata, and the guard still refuses any reducing ``ScatterND`` (racy on > 1 thread).
+
 The graph's inputs are ``SuperFusion.INPUTS`` with dynamic point (N), pillar (P + 1),
 frustum-point (M) and frustum-segment (U + 1) counts, so one file serves any rig and any
 point count (0 included); the image size, BEV grid and batch (1) are fixed by the config.
@@ -17,9 +22,12 @@ from superfusion.runtime.config import METADATA_KEY
 
 from .inputs import network_inputs
 from .model import OUTPUTS, ExportWrapper, SuperFusion
+from .pooling import POOLINGS, pooling_mode
 from .toy import toy_sample
 
 OPSET = 18
+#: metadata key of a non-default pooling (absent: "segment-sum", the files exported before it)
+POOLING_KEY = "superfusion.pooling"
 
 
 def example_inputs(cfg) -> dict[str, np.ndarray]:
@@ -33,12 +41,16 @@ def output_names(cfg) -> list[str]:
 
 
 def export_onnx(model: SuperFusion, path: str | Path, example: dict[str, np.ndarray] | None = None,
-                metadata: dict[str, str] | None = None):
+                metadata: dict[str, str] | None = None, pooling: str = "segment-sum"):
     """Write ``model`` (put in eval mode) to ``path``; returns the checked ``onnx.ModelProto``.
 
     Metadata: ``superfusion.config`` (the ModelConfig JSON), ``superfusion.inputs`` /
-    ``superfusion.outputs`` (JSON lists), plus ``metadata`` (e.g. training data, commit)."""
+    ``superfusion.outputs`` (JSON lists), ``superfusion.pooling`` when ``pooling`` is not
+    the default, plus ``metadata`` (e.g. training data, commit)."""
     import onnx
+
+    if pooling not in POOLINGS:
+        raise ValueError(f"pooling: expected one of {', '.join(POOLINGS)}, got {pooling!r}")
 
     model = model.eval()
     cfg = model.cfg
@@ -47,17 +59,19 @@ def export_onnx(model: SuperFusion, path: str | Path, example: dict[str, np.ndar
     dyn = (None, None, {0: N}, {0: P1}, None, {0: M}, {0: M}, {0: U1}, None)
     args = tuple(torch.from_numpy(np.ascontiguousarray(example[k])) for k in SuperFusion.INPUTS)
     path = Path(path)
-    torch.onnx.export(ExportWrapper(model).eval(), args, str(path), input_names=list(SuperFusion.INPUTS),
-                      output_names=output_names(cfg), opset_version=OPSET, dynamic_shapes=dyn,
-                      dynamo=True, verbose=False)
+    with pooling_mode(pooling):
+        torch.onnx.export(ExportWrapper(model).eval(), args, str(path), input_names=list(SuperFusion.INPUTS),
+                          output_names=output_names(cfg), opset_version=OPSET, dynamic_shapes=dyn,
+                          dynamo=True, verbose=False)
     proto = onnx.load(str(path))
     meta = {METADATA_KEY: cfg.to_json(), "superfusion.inputs": json.dumps(list(SuperFusion.INPUTS)),
-            "superfusion.outputs": json.dumps(output_names(cfg)), **(metadata or {})}
+            "superfusion.outputs": json.dumps(output_names(cfg)),
+            **({POOLING_KEY: pooling} if pooling != "segment-sum" else {}), **(metadata or {})}
     del proto.metadata_props[:]
     for k, v in meta.items():
         proto.metadata_props.add(key=k, value=str(v))
     onnx.checker.check_model(proto)
-    bad = reducing_scatters(proto)
+    bad = racy_scatters(proto, pooling)
     if bad:
         raise RuntimeError(f"exported graph has scatter(s) with a reduction (racy in onnxruntime): {bad}")
     onnx.save(proto, str(path))
@@ -65,7 +79,8 @@ def export_onnx(model: SuperFusion, path: str | Path, example: dict[str, np.ndar
 
 
 def reducing_scatters(proto) -> list[str]:
-    """Names of Scatter* nodes with a reduction attribute other than none (should be [])."""
+    """"op(reduction):name" of the Scatter* nodes with a reduction other than none ([] for the
+    default pooling; only ScatterElements(add) ones for "scatter-add")."""
     out = []
     for n in proto.graph.node:
         if n.op_type.startswith("Scatter"):
@@ -73,6 +88,16 @@ def reducing_scatters(proto) -> list[str]:
             if red and red[0] not in (b"", b"none"):
                 out.append(f"{n.op_type}({red[0].decode()}):{n.name}")
     return out
+
+
+def racy_scatters(proto, pooling: str = "segment-sum") -> list[str]:
+    """The reducing scatters ``export_onnx`` refuses for ``pooling``: all of them for the
+    default; for "scatter-add" all but ``ScatterElements(add)`` (onnxruntime adds its
+    updates in order on one thread; ``ScatterND``'s add races on > 1 thread)."""
+    bad = reducing_scatters(proto)
+    if pooling == "scatter-add":
+        bad = [b for b in bad if not b.startswith("ScatterElements(add):")]
+    return bad
 
 
 def parity(model: SuperFusion, path: str | Path, feeds: list[dict[str, np.ndarray]],

@@ -26,8 +26,25 @@ cumsum over every row, twice flipped) cost 20 % of a `small` training step here,
 with autograd on the segment sums are a float32 ``index_add`` (deterministic on CPU;
 its backward is one gather). Inference, export and the parity tests keep the prefix
 path above.
+
+Scatter-add export (``POOLING = "scatter-add"``, ``superfusion export --pooling
+scatter-add``, recorded as ``superfusion.pooling`` in the ONNX metadata): for runtimes
+that fuse scatters (OpenVINO, TensorRT) each segment sum is instead one
+``ScatterElements(reduction=add)`` of the float32 rows into (U, C), never ``ScatterND``.
+The inputs stay the same; the row -> segment ids are built in the graph from ``bounds``
+by a cumulative count (a ScatterElements add of ones at the inner bounds, then an
+int64 CumSum: exact integers). onnxruntime's ScatterElements adds the updates in index
+order on one thread, so with the rows sorted every segment is a sequential float32 sum
+of its own rows, the same on any thread count (tests/test_pooling_scatter.py). float32,
+not float64: the runtimes it is for have no float64, and the sum of one segment's rows
+(hundreds at most, not the M of a prefix) has no prefix to cancel, so it stays at
+float32 rounding (as OpenVINO's EmbeddingBag rewrite of the default graph).
+Its cost is the index tensor ScatterElements needs, (M, C) int64.
 """
 from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
 
 import torch
 from torch import Tensor, nn
@@ -36,13 +53,34 @@ from torch import Tensor, nn
 #: (False: what training ran before; ``bench/bench_train.py`` times both)
 AUTOGRAD_INDEX_ADD = True
 
+#: the pooling formulations: the race-free prefix segment sums (the default), or one
+#: ScatterElements add per pooling step (module docstring)
+POOLINGS = ("segment-sum", "scatter-add")
+#: the formulation in effect outside autograd (eager inference and export); set it with
+#: ``pooling_mode``
+POOLING = "segment-sum"
+
+
+@contextlib.contextmanager
+def pooling_mode(mode: str) -> Iterator[None]:
+    """Run the enclosed code (an export, an eager forward) with ``POOLING = mode``."""
+    global POOLING
+    if mode not in POOLINGS:
+        raise ValueError(f"pooling: expected one of {', '.join(POOLINGS)}, got {mode!r}")
+    before, POOLING = POOLING, mode
+    try:
+        yield
+    finally:
+        POOLING = before
+
 
 def _exporting() -> bool:
     return bool(torch.compiler.is_exporting() or torch.onnx.is_in_onnx_export())
 
 
 def segment_sum(values: Tensor, bounds: Tensor) -> Tensor:
-    """Sums (U, C) float64 of the row segments values[bounds[k]:bounds[k+1]] of (M, C) rows.
+    """Sums (U, C) float64 of the row segments values[bounds[k]:bounds[k+1]] of (M, C) rows
+    (float32 under autograd and under ``POOLING = "scatter-add"``).
 
     ``bounds`` (U + 1,) int64 is non-decreasing with bounds[0] = 0 and bounds[-1] = M."""
     if AUTOGRAD_INDEX_ADD and not _exporting() and torch.is_grad_enabled() and values.requires_grad:
@@ -51,6 +89,8 @@ def segment_sum(values: Tensor, bounds: Tensor) -> Tensor:
                                       output_size=values.shape[0])
         v = values.to(torch.float32)
         return v.new_zeros((len(counts), values.shape[1])).index_add_(0, ids, v)
+    if POOLING == "scatter-add":
+        return scatter_segment_sum(values, bounds)
     v = values.to(torch.float64)
     if _exporting():
         prefix = torch.cumsum(v, dim=0)  # ONNX CumSum along axis 0: the fast layout in onnxruntime
@@ -60,6 +100,26 @@ def segment_sum(values: Tensor, bounds: Tensor) -> Tensor:
     prefix = torch.cat([prefix.new_zeros((1, values.shape[1])), prefix], dim=0)
     at = prefix.index_select(0, bounds)
     return at[1:] - at[:-1]
+
+
+def segment_ids(bounds: Tensor, n_rows: int) -> Tensor:
+    """(M,) int64: the segment of each row, row r in [bounds[k], bounds[k + 1]) -> k.
+
+    k is the number of inner bounds (bounds[1:-1]) at or before r, so: one at each inner
+    bound (a ScatterElements add into M + 1 slots: repeated bounds of empty segments add
+    up, bounds equal to M land in the extra slot), then a running count (int64 CumSum)."""
+    inner = bounds[1:-1]
+    marks = bounds.new_zeros(n_rows + 1).scatter_add(0, inner, torch.ones_like(inner))
+    return torch.cumsum(marks[:n_rows], dim=0)
+
+
+def scatter_segment_sum(values: Tensor, bounds: Tensor) -> Tensor:
+    """``segment_sum`` as one scatter-add of the float32 rows into (U, C) (module docstring):
+    ONNX ScatterElements(reduction=add) along axis 0, each segment summed in row order."""
+    M, C = values.shape[0], values.shape[1]
+    ids = segment_ids(bounds, M)
+    v = values.to(torch.float32)
+    return v.new_zeros((bounds.shape[0] - 1, C)).scatter_add(0, ids.unsqueeze(1).expand(M, C), v)
 
 
 def segments_to_grid(segments: Tensor, cell_map: Tensor, batch: int, H: int, W: int) -> Tensor:
@@ -88,7 +148,9 @@ def pillar_mean(point_features: Tensor, bounds: Tensor, cell_map: Tensor, batch:
     """Mean of the (sorted) per-point features (N, C) per pillar, placed on the (B, C, H, W)
     grid (zeros in empty cells). ``bounds`` / ``cell_map`` from ``runtime.pillars``."""
     seg = segment_sum(point_features, bounds)
-    counts = (bounds[1:] - bounds[:-1]).clamp(min=1).to(torch.float64)
+    # float64 counts, except for float32 scatter-add sums (a graph without float64)
+    counts = (bounds[1:] - bounds[:-1]).clamp(min=1).to(
+        torch.float32 if seg.dtype == torch.float32 and POOLING == "scatter-add" else torch.float64)
     mean = (seg / counts.unsqueeze(1)).to(point_features.dtype)
     return segments_to_grid(mean, cell_map, batch, H, W)
 

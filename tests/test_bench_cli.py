@@ -2,6 +2,7 @@
 every stage and the backends side by side and writes the JSON a reader relies on; bad
 flags are named with what was expected."""
 import json
+from pathlib import Path
 
 import pytest
 
@@ -52,3 +53,45 @@ def test_bench_names_the_bad_flag(flags, message, tiny_onnx, sim_small, capsys):
     argv = ["bench"] + [x for kv in base.items() for x in kv]
     assert main(argv) == 1
     assert message in capsys.readouterr().err
+
+
+def test_bench_times_a_compare_model_on_every_backend(tiny_onnx, sim_small, tmp_path, capsys):
+    """``--compare-model``: the scatter-add export of the same weights beside the default one,
+    on each fp32 / bf16 backend, rows labelled by pooling (by file name when not unique)."""
+    from superfusion.cli.bench import POOLING_KEY
+    from superfusion.export.onnx_export import POOLING_KEY as EXPORT_KEY
+    from superfusion.export.onnx_export import export_onnx
+
+    assert POOLING_KEY == EXPORT_KEY
+    model, path = tiny_onnx
+    scatter = tmp_path / "tiny-scatter.onnx"
+    export_onnx(model, scatter, pooling="scatter-add")
+    out = tmp_path / "pooling.json"
+    rc = main(["bench", "--model", str(path), "--dataroot", str(sim_small), "--frames", "2", "--warmup", "1",
+               "--backends", "ort,openvino-fp32,ort-int8", "--int8-model", str(path),
+               "--compare-model", str(scatter), "--compare-model", str(path), "--json", str(out)])
+    assert rc == 0
+    r = json.loads(out.read_text())
+    assert r["compare_models"] == [str(scatter), str(path)]
+    assert list(r["backends"]) == ["ort", "openvino-fp32", "ort-int8", "ort[scatter-add]",
+                                   "openvino-fp32[scatter-add]", "ort[tiny.onnx]", "openvino-fp32[tiny.onnx]"]
+    b = r["backends"]
+    for name in ("ort[scatter-add]", "openvino-fp32[scatter-add]"):
+        assert b[name]["pooling"] == "scatter-add" and b[name]["model"] == str(scatter)
+        assert b[name]["runs"] == 2 and b[name]["max_abs_err_vs_ort_fp32"] <= 1e-4
+        assert b[name]["argmax_agreement"] >= 0.999
+    assert b["ort"]["pooling"] == b["ort[tiny.onnx]"]["pooling"] == "segment-sum"
+    assert b["ort[tiny.onnx]"]["max_abs_err_vs_ort_fp32"] == 0  # the same file: the same bits
+    assert r["auto_choice"] in ("ort", "openvino-fp32")  # auto weighs --model's backends only
+    text = capsys.readouterr().out
+    assert "| ort[scatter-add] |" in text and "| scatter-add |" in text
+
+
+def test_bench_refuses_a_compare_model_of_another_network(tiny_onnx, sim_small, capsys):
+    _, model = tiny_onnx
+    other = Path(__file__).resolve().parents[1] / "models" / "superfusion-long.onnx"
+    assert main(["bench", "--model", str(model), "--dataroot", str(sim_small), "--frames", "1",
+                 "--backends", "ort", "--compare-model", str(other)]) == 1
+    assert "--compare-model: expected an export of the same network as --model" in capsys.readouterr().err
+    assert main(["bench", "--model", str(model), "--dataroot", str(sim_small), "--compare-model", "/no/m.onnx"]) == 1
+    assert "--compare-model: no such file" in capsys.readouterr().err
