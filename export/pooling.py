@@ -39,7 +39,7 @@ of its own rows, the same on any thread count (tests/test_pooling_scatter.py). f
 not float64: the runtimes it is for have no float64, and the sum of one segment's rows
 (hundreds at most, not the M of a prefix) has no prefix to cancel, so it stays at
 float32 rounding (as OpenVINO's EmbeddingBag rewrite of the default graph).
-Its cost is the index tensor ScatterElements needs, (M, C) int64.
+Its cost is the index tensor ScatterElements needs, M x C int64.
 """
 from __future__ import annotations
 
@@ -115,11 +115,18 @@ def segment_ids(bounds: Tensor, n_rows: int) -> Tensor:
 
 def scatter_segment_sum(values: Tensor, bounds: Tensor) -> Tensor:
     """``segment_sum`` as one scatter-add of the float32 rows into (U, C) (module docstring):
-    ONNX ScatterElements(reduction=add) along axis 0, each segment summed in row order."""
+    ONNX ScatterElements(reduction=add), each segment summed in row order.
+
+    Flattened: element (r, c) adds into k * C + c of a (U * C,) vector, then a reshape. The
+    same sums, bit for bit, as a 2-D scatter along axis 0 with (M, C) indices, but
+    onnxruntime's kernel runs a rank-1 scatter ~4x faster (13 vs 57 ms on the `long`
+    frustum, 44.5k x 64 rows, 1 thread)."""
     M, C = values.shape[0], values.shape[1]
     ids = segment_ids(bounds, M)
-    v = values.to(torch.float32)
-    return v.new_zeros((bounds.shape[0] - 1, C)).scatter_add(0, ids.unsqueeze(1).expand(M, C), v)
+    flat = (ids.unsqueeze(1) * C + torch.arange(C, device=values.device)).reshape(-1)
+    v = values.to(torch.float32).reshape(-1)
+    U = bounds.shape[0] - 1
+    return v.new_zeros(U * C).scatter_add(0, flat, v).reshape(U, C)
 
 
 def segments_to_grid(segments: Tensor, cell_map: Tensor, batch: int, H: int, W: int) -> Tensor:
