@@ -30,7 +30,8 @@ path above.
 Scatter-add export (``POOLING = "scatter-add"``, ``superfusion export --pooling
 scatter-add``, recorded as ``superfusion.pooling`` in the ONNX metadata): for runtimes
 that fuse scatters (OpenVINO, TensorRT) each segment sum is instead one
-``ScatterElements(reduction=add)`` of the float32 rows into (U, C), never ``ScatterND``.
+``ScatterElements(reduction=add)`` of the float32 rows into (U, C) (flattened to rank 1:
+``scatter_segment_sum``), never ``ScatterND``.
 The inputs stay the same; the row -> segment ids are built in the graph from ``bounds``
 by a cumulative count (a ScatterElements add of ones at the inner bounds, then an
 int64 CumSum: exact integers). onnxruntime's ScatterElements adds the updates in index
