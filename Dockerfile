@@ -1,4 +1,5 @@
-# The serving image: runtime + postprocess + service, no torch.
+# The serving image: runtime + postprocess + service and the OpenVINO backend (about 180 MB;
+# `--backend auto` serves on it where it agrees with onnxruntime), no torch.
 #   docker build -t superfusion .
 #   docker run -p 8000:8000 superfusion
 FROM python:3.11-slim
@@ -14,7 +15,7 @@ COPY evaluation evaluation
 COPY export export
 COPY service service
 COPY cli cli
-RUN pip install ".[serve]" && pip check && python -c "import sys, superfusion.service.main; assert 'torch' not in sys.modules"
+RUN pip install ".[serve,openvino]" && pip check && python -c "import sys, superfusion.service.main; assert 'torch' not in sys.modules"
 
 COPY models models
 RUN useradd --create-home --uid 10001 superfusion && chown -R superfusion /app

@@ -49,14 +49,34 @@ def _dumps(obj) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"))
 
 
-def _init(dataroot, version, model, threads, render, out, ablate=None, backend="ort"):
+#: frames of the dataset that ``--backend auto``'s trial runs on (the first ones of the
+#: whole sample list, not of what is left to do, so a resumed run chooses the same backend)
+AUTO_TRIAL_FRAMES = 3  # (broken ones among them are left out)
+
+
+def _init(dataroot, version, model, threads, render, out, ablate=None, backend="auto", trial_tokens=()):
     from superfusion.datasets.nuscenes import NuScenesReader
     from superfusion.runtime.engine import Engine
     from superfusion.service.pipeline import MapPipeline
 
+    reader = NuScenesReader(dataroot, version)
     backend, _, precision = backend.partition("-")  # "openvino-bf16": OpenVINO at bf16
-    engine = Engine(model, threads=threads, backend=backend, precision=precision or None)
-    _STATE.update(reader=NuScenesReader(dataroot, version), pipeline=MapPipeline(engine), engine=engine,
+
+    def trial_frames(config):
+        from superfusion.runtime.errors import DatasetError
+
+        sweeps = max(0, int(config.lidar_sweeps) - 1)
+        frames = []
+        for t in trial_tokens:
+            try:
+                frames.append(reader.frame(t, sweeps=sweeps, skip_missing_sweeps=True))
+            except DatasetError:  # a broken sample: the batch reports it; the trial does without it
+                pass
+        return frames or None
+
+    engine = Engine(model, threads=threads, backend=backend, precision=precision or None,
+                    auto_frames=trial_frames if backend == "auto" else None)
+    _STATE.update(reader=reader, pipeline=MapPipeline(engine), engine=engine,
                   render=render, out=Path(out), ablate=ablate)
 
 
@@ -115,7 +135,7 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
                     render: bool = False, limit: int | None = None, stitch: bool = False,
                     stitch_resolution: float | None = None, stitch_min_share: float = 0.3,
                     ablate: str | None = None, crs: str = "wgs84", progress: bool = True, log=print,
-                    engine: str = "local", address: str | None = None, backend: str = "ort") -> dict:
+                    engine: str = "local", address: str | None = None, backend: str = "auto") -> dict:
     """Map every sample of a nuScenes-format dataset (or a split / scenes of it) with an
     ONNX model and write the outputs of the module docstring under ``out``. Resumable:
     samples already written are skipped, and a rerun after a crash leaves the same files
@@ -157,7 +177,7 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
             f"({'an all-black image' if ablate == 'camera' else 'no LiDAR points'})")
     # absolute paths: a Ray worker does not run in this process's working directory
     init = (os.path.abspath(dataroot), version, os.path.abspath(model), threads, render, os.path.abspath(out),
-            ablate, backend)
+            ablate, backend, tuple(tokens[:AUTO_TRIAL_FRAMES]))
     timings: list[dict] = []
     warned: dict[str, int] = {}
     failed: dict[str, str] = {}
@@ -227,6 +247,12 @@ def _results(engine: str, todo: list[str], init: tuple, workers: int, address: s
                 rows.close()
     elif workers <= 1:
         _init(*init)
+        e = _STATE["engine"]
+        trial = e.auto_trial
+        log(f"predict: inference on {e.backend}" + (f" (auto: argmax agreement with onnxruntime "
+                                                   f"{100 * trial['candidates'][e.backend]['argmax_agreement']:.1f} %"
+                                                   f" on {trial.get('frames', 0)} frames)"
+                                                   if trial and e.backend in trial.get("candidates", {}) else ""))
         yield map(_work, todo)
     else:
         import multiprocessing as mp

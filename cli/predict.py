@@ -19,8 +19,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=1,
                    help="workers, one model each: processes (--engine local) or Ray actors (--engine ray)")
     p.add_argument("--threads", type=int, default=1, help="onnxruntime threads per worker")
-    p.add_argument("--backend", choices=("ort", "openvino", "openvino-bf16", "auto"), default="ort",
-                   help="inference backend (openvino*: pip install 'superfusion[openvino]'; auto: a trial at load)")
+    p.add_argument("--backend", choices=("ort", "openvino", "openvino-bf16", "auto"), default="auto",
+                   help="inference backend (openvino*: pip install 'superfusion[openvino]'); auto (default): "
+                        "OpenVINO where it is installed and agrees with onnxruntime on the dataset's first "
+                        "frames (int8 >= 98 %% of the cells, float >= 99 %%), else onnxruntime")
     p.add_argument("--engine", choices=("local", "ray"), default="local",
                    help="where the frames run: this machine's processes (local, default) or a Ray Data actor pool "
                         "(ray; pip install 'superfusion[ray]'). The Ray actors write the sample files themselves: "

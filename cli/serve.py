@@ -11,6 +11,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--workers", type=int, default=1, help="worker processes (each loads the model)")
     p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads per inference")
+    p.add_argument("--backend", choices=("auto", "ort", "openvino", "openvino-bf16"), default="auto",
+                   help="inference backend; auto (default): OpenVINO where it is installed and agrees with "
+                        "onnxruntime on the bundled example frame, else onnxruntime")
     p.add_argument("--max-concurrency", type=int, default=2, help="inferences at once per worker")
     p.add_argument("--log-level", default="info")
     p.add_argument("--allow-no-auth", action="store_true",
@@ -45,6 +48,7 @@ def run(args) -> int:
 
     os.environ["SUPERFUSION_MODEL"] = os.path.abspath(args.model)
     os.environ["SUPERFUSION_THREADS"] = str(args.threads)
+    os.environ["SUPERFUSION_BACKEND"] = args.backend
     os.environ["SUPERFUSION_MAX_CONCURRENCY"] = str(args.max_concurrency)
     uvicorn.run("superfusion.service.main:app_from_env", factory=True, host=args.host, port=args.port,
                 workers=args.workers, log_level=args.log_level)

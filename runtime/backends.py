@@ -189,7 +189,8 @@ class OpenVinoBackend:
         except Exception as e:
             raise ModelError(f"model {str(path)!r}: openvino cannot compile it for the CPU ({e})") from None
         self.precision = precision
-        self.name = f"openvino-{precision}"
+        # an int8 (QDQ) graph runs its quantised nodes as OpenVINO int8 kernels
+        self.name = "openvino-int8" if self.quantized else f"openvino-{precision}"
         in_effect = self.compiled.get_property("INFERENCE_PRECISION_HINT")
         in_effect = getattr(in_effect, "get_type_name", lambda: str(in_effect))()
         self.precision_in_effect = {"f32": "fp32"}.get(in_effect, in_effect)

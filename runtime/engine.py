@@ -12,6 +12,7 @@ import hashlib
 import os
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -35,19 +36,30 @@ def file_sha256(path: str | Path) -> str:
 #: ``backend="auto"`` picks OpenVINO only when its semantic argmax agrees with
 #: onnxruntime's on at least this share of the trial frames' BEV cells
 AUTO_MIN_AGREEMENT = 0.99
+#: the same for an int8 (QDQ) model, whose int8 kernels round differently in the two
+#: runtimes: on the bundled model they agree on 99.2-99.4 % of the cells, each agrees with
+#: the fp32 network on 98.6 %, and the held-out vector IoU of the two differs by 0.02
+#: points (docs in bench/README.md), so the bar is the fp32-vs-int8 agreement, not 0.99
+AUTO_MIN_AGREEMENT_INT8 = 0.98
+#: the order ``auto`` prefers among the candidates that are exact enough: OpenVINO ran
+#: 1.5-3.4x faster than onnxruntime on the same file in every measurement here; the
+#: choice is by this rule, not by the trial's timings, so that it does not change from run
+#: to run (a batch run resumed after a crash must write the same files)
+AUTO_PREFERENCE = ("openvino-int8", "openvino-bf16", "openvino-fp32", "ort")
 
 
 class Engine:
     """One SuperFusion model behind one interface (``prepare`` -> ``run`` -> ``infer``).
 
     backend: "ort" (onnxruntime, the default and the reference), "openvino" (the optional
-    extra ``superfusion[openvino]``, ``runtime.backends``) or "auto": a short timed trial at
-    load (``auto_trial_rounds`` interleaved passes over ``auto_frames``, by default three
-    seeded synthetic frames, the first pass a warm-up) that takes the fastest of onnxruntime,
-    OpenVINO fp32 and OpenVINO bf16 among those whose semantic argmax agrees with
-    onnxruntime's on >= ``AUTO_MIN_AGREEMENT`` of the cells; never OpenVINO for an int8
-    (QDQ) model, whose int8 kernels round differently from onnxruntime's (bench/README.md);
-    onnxruntime when openvino is not installed. ``auto_trial`` records what it measured.
+    extra ``superfusion[openvino]``, ``runtime.backends``) or "auto": a short trial at load
+    (``auto_trial_rounds`` interleaved passes over ``auto_frames`` - frames, or a function of
+    the ModelConfig returning them - by default three seeded synthetic frames, the first
+    pass a warm-up) that takes, in the order
+    ``AUTO_PREFERENCE``, the first of OpenVINO bf16, OpenVINO fp32 and onnxruntime whose
+    semantic argmax agrees with onnxruntime's on >= ``AUTO_MIN_AGREEMENT`` of the cells
+    (an int8 model: OpenVINO's int8 kernels, >= ``AUTO_MIN_AGREEMENT_INT8``); onnxruntime
+    when openvino is not installed. ``auto_trial`` records what it measured.
     precision: None / "fp32", or "bf16" (OpenVINO only).
     threads: intra-op threads (onnxruntime's results are identical for any count: the graph
     has no racy scatter). optimized_cache (onnxruntime): a path where it saves the
@@ -55,7 +67,8 @@ class Engine:
 
     def __init__(self, path: str | Path, threads: int = 1, graph_optimization: str = "all",
                  optimized_cache: str | Path | None = None, providers: list[str] | None = None,
-                 backend: str = "ort", precision: str | None = None, auto_frames: list[Frame] | None = None,
+                 backend: str = "ort", precision: str | None = None,
+                 auto_frames: "list[Frame] | Callable[[ModelConfig], list[Frame] | None] | None" = None,
                  auto_trial_rounds: int = 3):
         path = Path(path)
         if backend not in BACKENDS:
@@ -91,7 +104,8 @@ class Engine:
 
     @property
     def backend(self) -> str:
-        """The backend running the model: "ort", "openvino-fp32" or "openvino-bf16"."""
+        """The backend running the model: "ort", "openvino-fp32", "openvino-bf16" or
+        "openvino-int8" (an int8 model on OpenVINO)."""
         return self._impl.name
 
     @property
@@ -106,7 +120,7 @@ class Engine:
     def output_names(self) -> list[str]:
         return self._impl.output_names
 
-    def _auto(self, frames: list[Frame] | None, rounds: int) -> dict:
+    def _auto(self, frames: "list[Frame] | Callable[[ModelConfig], list[Frame] | None] | None", rounds: int) -> dict:
         """Time and compare the candidates on the trial frames; switch to the chosen one."""
         ref = self._impl
         trial: dict = {"min_agreement": AUTO_MIN_AGREEMENT, "rounds": int(rounds), "candidates": {}, "skipped": {}}
@@ -116,9 +130,11 @@ class Engine:
             trial.update(chosen=ref.name, skipped={"openvino": str(e)})
             return trial
         candidates: list = []
-        if loaded[2]["quantized"]:
-            trial["skipped"]["openvino"] = ("int8 (QDQ) model: OpenVINO's int8 kernels round differently from "
-                                            "onnxruntime's (argmax agreement at the threshold), not chosen")
+        quantized = bool(loaded[2]["quantized"])
+        bar = AUTO_MIN_AGREEMENT_INT8 if quantized else AUTO_MIN_AGREEMENT
+        trial["min_agreement"] = bar
+        if quantized:  # its QDQ nodes run as OpenVINO int8 kernels, the rest at the fp32 hint
+            candidates.append(OpenVinoBackend(self.path, self.threads, "fp32", loaded=loaded))
         else:
             for precision in ("fp32", "bf16"):
                 cand = OpenVinoBackend(self.path, self.threads, precision, loaded=loaded)
@@ -129,8 +145,10 @@ class Engine:
         if not candidates:
             trial["chosen"] = ref.name
             return trial
-        synthetic = frames is None
-        feeds = [self.prepare(f) for f in (frames or synthetic_frames(self.config, 3))]
+        # frames, or a function of the configuration returning them (e.g. with its LiDAR sweeps)
+        given: list[Frame] | None = frames(self.config) if callable(frames) else frames
+        synthetic = not given
+        feeds = [self.prepare(f) for f in (given or synthetic_frames(self.config, 3))]
         if synthetic:
             self.frustums = FrustumCache(self.config)  # drop the synthetic rigs
         backends = [ref, *candidates]
@@ -151,8 +169,8 @@ class Engine:
         for b in backends:
             trial["candidates"][b.name] = {"median_ms": float(np.median(ms[b.name])),
                                            "argmax_agreement": float(np.mean(agree[b.name])) if b is not ref else 1.0}
-        ok = [b for b in backends if trial["candidates"][b.name]["argmax_agreement"] >= AUTO_MIN_AGREEMENT]
-        chosen = min(ok, key=lambda b: trial["candidates"][b.name]["median_ms"])
+        ok = [b for b in backends if trial["candidates"][b.name]["argmax_agreement"] >= bar]
+        chosen = min(ok, key=lambda b: AUTO_PREFERENCE.index(b.name))
         trial.update(chosen=chosen.name, frames=len(feeds), synthetic_frames=synthetic)
         self._impl = chosen
         return trial

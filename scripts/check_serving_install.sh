@@ -11,7 +11,7 @@ VENV=$(mktemp -d /tmp/sf-serve-venv.XXXX)
 PORT=${PORT:-8765}
 python3 -m venv "$VENV"
 "$VENV/bin/pip" install -q --upgrade pip
-"$VENV/bin/pip" install -q ".[serve]"
+"$VENV/bin/pip" install -q ".[serve,openvino]"
 "$VENV/bin/pip" check
 if "$VENV/bin/python" -c "import torch" 2>/dev/null; then echo "FAIL: torch is installed"; exit 1; fi
 echo "serving install: ok, no torch ($(du -sh "$VENV" | cut -f1))"
@@ -38,5 +38,8 @@ out = subprocess.run(["curl", "-s", "-F", f"image=@{r.path(cam)}", "-F", f"point
                      capture_output=True, text=True, check=True).stdout
 body = json.loads(out)
 print("POST /v1/map ->", len(body["elements"]), "elements; timings_ms", body["timings_ms"])
+model = json.loads(subprocess.run(["curl", "-s", f"http://127.0.0.1:{port}/v1/model"], capture_output=True, text=True,
+                                  check=True).stdout)
+print("backend:", model["backend"])
 PY
 rm -rf "$VENV"

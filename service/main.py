@@ -23,7 +23,12 @@ def app_from_env():
     def load() -> MapPipeline:
         from superfusion.runtime.engine import Engine
 
-        engine = Engine(settings.model_path, threads=settings.threads)
+        from .viewer import example_frame
+
+        backend, _, precision = settings.backend.partition("-")  # "openvino-bf16": OpenVINO at bf16
+        # auto's trial runs on the viewer's bundled example (a real frame, not noise)
+        engine = Engine(settings.model_path, threads=settings.threads, backend=backend, precision=precision or None,
+                        auto_frames=(lambda config: [example_frame()]) if backend == "auto" else None)
         engine.warmup()
         holder["engine"] = engine
         return MapPipeline(engine)
@@ -32,7 +37,7 @@ def app_from_env():
         e = holder.get("engine")
         # the file's name, not its absolute path on the server
         return {} if e is None else {"model": os.path.basename(settings.model_path), "sha256": e.sha256,
-                                     "metadata": e.metadata}
+                                     "backend": e.backend, "metadata": e.metadata}
 
     return create_app(load, settings, model_info=info)
 

@@ -66,6 +66,21 @@ def frame_view(frame: Frame, grid: BEVGrid, max_points: int = MAX_VIEW_POINTS, m
             "points_dm": np.round(p * 10).astype(np.int32).ravel().tolist()}
 
 
+def example_frame() -> Frame:
+    """The bundled example frame (``example.json``'s request) decoded as the service
+    decodes a request: a real simulated frame with its earlier sweeps."""
+    import base64
+
+    from .inputs import build_frame, decode_image, decode_points, parse_calibration
+
+    req = json.loads((STATIC / "example.json").read_text())["request"]
+    img = decode_image(base64.b64decode(req["image_b64"]))
+    pts = decode_points(base64.b64decode(req["points_b64"]), "points.npy")
+    meta = parse_calibration(req["calibration"], (img.shape[1], img.shape[0]))
+    sweeps = [decode_points(base64.b64decode(s), "points.npy") for s in req["sweeps_b64"]]
+    return build_frame(img, pts, meta, sweeps)
+
+
 def _static_files():
     from starlette.staticfiles import StaticFiles
 

@@ -16,7 +16,7 @@ from test_engine import _frame
 
 from superfusion.postprocess.formats import to_submission
 from superfusion.runtime.backends import INSTALL_HINT
-from superfusion.runtime.engine import AUTO_MIN_AGREEMENT, Engine
+from superfusion.runtime.engine import AUTO_MIN_AGREEMENT, AUTO_MIN_AGREEMENT_INT8, AUTO_PREFERENCE, Engine
 from superfusion.runtime.errors import ModelError
 from superfusion.runtime.types import Frame
 from superfusion.service.pipeline import MapPipeline
@@ -85,14 +85,16 @@ def test_each_backend_is_identical_at_1_and_2_threads(name, frames, engines):
         assert all(np.array_equal(b[k], again[k]) for k in b)
 
 
-def test_auto_takes_the_fastest_backend_that_agrees(tiny_onnx, frames):
+def test_auto_takes_the_preferred_backend_that_agrees_and_always_the_same(tiny_onnx, frames):
     _, path = tiny_onnx
     eng = Engine(path, backend="auto", auto_frames=frames[:2], auto_trial_rounds=2)
     trial = eng.auto_trial
     assert trial is not None and set(trial["candidates"]) == {"ort", "openvino-fp32", "openvino-bf16"}
     assert trial["chosen"] == eng.backend and trial["frames"] == 2 and not trial["synthetic_frames"]
-    ok = {n: c for n, c in trial["candidates"].items() if c["argmax_agreement"] >= AUTO_MIN_AGREEMENT}
-    assert eng.backend == min(ok, key=lambda n: ok[n]["median_ms"])
+    ok = [n for n, c in trial["candidates"].items() if c["argmax_agreement"] >= AUTO_MIN_AGREEMENT]
+    assert eng.backend == min(ok, key=AUTO_PREFERENCE.index)  # by the rule, not by the timings
+    again = Engine(path, backend="auto", auto_frames=frames[:2], auto_trial_rounds=2)
+    assert again.backend == eng.backend  # the same choice on every load (resumed batch runs)
     out, _ = eng.infer(frames[0])
     assert out["semantic"].shape[0] == 4
     synthetic = Engine(path, backend="auto", auto_trial_rounds=2)  # no frames given: seeded synthetic ones
@@ -100,11 +102,18 @@ def test_auto_takes_the_fastest_backend_that_agrees(tiny_onnx, frames):
     assert not synthetic.frustums._store  # the synthetic rigs are not kept in the cache
 
 
-def test_auto_never_runs_an_int8_model_on_openvino():
-    eng = Engine(BUNDLED, backend="auto")
-    assert eng.backend == "ort"
-    assert eng.auto_trial is not None and "int8" in eng.auto_trial["skipped"]["openvino"]
-    assert eng.auto_trial["candidates"] == {}
+def test_auto_runs_an_int8_model_on_openvino_int8_when_it_agrees(sim_small):
+    from superfusion.datasets.nuscenes import NuScenesReader
+
+    reader = NuScenesReader(sim_small, "v1.0-mini")
+    real = [reader.frame(t, sweeps=2) for t in reader.sample_tokens()[:2]]
+    eng = Engine(BUNDLED, backend="auto", auto_frames=real, auto_trial_rounds=2)
+    trial = eng.auto_trial
+    assert trial is not None and trial["min_agreement"] == AUTO_MIN_AGREEMENT_INT8
+    assert set(trial["candidates"]) == {"ort", "openvino-int8"}  # the QDQ nodes run as OpenVINO int8
+    agree = trial["candidates"]["openvino-int8"]["argmax_agreement"]
+    assert agree > 0.97
+    assert eng.backend == ("openvino-int8" if agree >= AUTO_MIN_AGREEMENT_INT8 else "ort")
 
 
 def test_missing_openvino_names_the_backend_and_the_extra(tiny_onnx, monkeypatch):

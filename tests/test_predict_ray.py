@@ -85,13 +85,16 @@ def _assert_no_ray_left(seen: set[int]) -> None:
 
     assert not ray.is_initialized()
     assert seen, "saw no Ray process during the run"
-    deadline = time.time() + 20
+    # workers that loaded OpenVINO take longer to exit on a loaded machine
+    t0 = time.time()
     while True:
         alive = {p for p in seen | _ray_descendants() if (_stat(p) or ("Z", 0))[0] != "Z"}
-        if not alive or time.time() > deadline:
+        if not alive or time.time() > t0 + 60:
             break
         time.sleep(0.2)
-    assert not alive, alive
+    names = {p: open(f"/proc/{p}/cmdline", "rb").read()[:120] for p in alive if os.path.exists(f"/proc/{p}")}
+    assert not alive, names
+    print(f"Ray processes gone {time.time() - t0:.1f} s after the run")
 
 
 @pytest.fixture(scope="module")
