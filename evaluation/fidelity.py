@@ -7,7 +7,7 @@ Output: ``fidelity(...)`` -> the dict of ``docs/results/fidelity.json`` and
 ``markdown(...)`` -> the tables of ``docs/results.md``: every cell the mean over seeds
 with its min-max, the paper's number beside it, and each of the paper's claims judged
 "reproduced" / "not reproduced" / "not resolvable at this noise" (the seed ranges of the
-two sides overlap).
+two sides overlap, or a side has a single seed).
 
 IoU in the tables is the network's semantic IoU (the paper's Table I measures the
 segmentation output), in percent; AP is of the vectorised map under the project's
@@ -137,17 +137,24 @@ def variant_entry(seed_results: dict) -> dict:
 REPRODUCED, NOT_REPRODUCED, UNRESOLVED = "reproduced", "not reproduced", "not resolvable at this noise"
 
 
-def _range(entry: dict, key: str, cls: str, interval: str) -> tuple[float, float] | None:
+def _range(entry: dict, key: str, cls: str, interval: str) -> tuple[float, float, int] | None:
     s = (entry.get(key + "_spread") or {}).get(cls, {}).get(interval)
-    return None if s is None else (float(s[0]), float(s[1]))
+    return None if s is None else (float(s[0]), float(s[1]), len(entry.get("seeds", [])))
 
 
-def compare(a: tuple[float, float] | None, b: tuple[float, float] | None, margin: float = 0.0) -> str | None:
-    """Is a above b by more than ``margin``? Seed ranges (min, max): a's worst above b's best
-    plus the margin -> reproduced; a's best at or below b's worst plus the margin -> not
-    reproduced; else unresolved. None where a side has no runs."""
+#: seeds a side needs before a claim is judged at all (one run says nothing about the noise)
+MIN_SEEDS = 2
+
+
+def compare(a: tuple | None, b: tuple | None, margin: float = 0.0) -> str | None:
+    """Is a above b by more than ``margin``? Seed ranges (min, max[, seeds]): a's worst above
+    b's best plus the margin -> reproduced; a's best at or below b's worst plus the margin ->
+    not reproduced; else, or with fewer than ``MIN_SEEDS`` seeds on a side, unresolved.
+    None where a side has no runs."""
     if a is None or b is None:
         return None
+    if min(a[2] if len(a) > 2 else MIN_SEEDS, b[2] if len(b) > 2 else MIN_SEEDS) < MIN_SEEDS:
+        return UNRESOLVED
     if a[0] > b[1] + margin:
         return REPRODUCED
     if a[1] <= b[0] + margin:
@@ -213,8 +220,10 @@ def claims(t1: dict, t4: dict, t6: dict) -> list[dict]:
     order = [v for v in ("superfusion", "bevfusion", "hdmapnet_fusion") if v in t6]
     for hi, lo in zip(order, order[1:]):
         a, b = t6[hi].get("planning_spread"), t6[lo].get("planning_spread")
+        na, nb = len(t1.get(hi, {}).get("seeds", [])), len(t1.get(lo, {}).get("seeds", []))
         add(f"planning success: {hi} above {lo} (paper: {PAPER_PLANNING[hi]:.0f} % vs {PAPER_PLANNING[lo]:.0f} %)",
-            compare(None if a is None else tuple(a), None if b is None else tuple(b)))
+            compare(None if a is None else (*a, na), None if b is None else (*b, nb)),
+            "" if a is None or b is None else f"{t6[hi]['planning']:.1f} vs {t6[lo]['planning']:.1f} %")
     return out
 
 

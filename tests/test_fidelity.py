@@ -55,6 +55,8 @@ def test_compare_margin_and_missing_sides():
     assert compare((10, 12), (5, 6), margin=6) == UNRESOLVED
     assert compare((10, 11), (5, 6), margin=6) == NOT_REPRODUCED
     assert compare(None, (1, 2)) is None
+    assert compare((50, 50, 1), (10, 10, 1)) == UNRESOLVED  # one seed a side says nothing about the noise
+    assert compare((50, 52, 2), (10, 11, 2)) == REPRODUCED
 
 
 def test_paper_numbers_are_the_published_ones():
