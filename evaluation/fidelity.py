@@ -146,7 +146,7 @@ def _range(entry: dict, key: str, cls: str, interval: str) -> tuple[float, float
 MIN_SEEDS = 2
 
 
-def compare(a: tuple | None, b: tuple | None, margin: float = 0.0) -> str | None:
+def compare(a: tuple[float, ...] | None, b: tuple[float, ...] | None, margin: float = 0.0) -> str | None:
     """Is a above b by more than ``margin``? Seed ranges (min, max[, seeds]): a's worst above
     b's best plus the margin -> reproduced; a's best at or below b's worst plus the margin ->
     not reproduced; else, or with fewer than ``MIN_SEEDS`` seeds on a side, unresolved.
