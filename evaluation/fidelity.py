@@ -153,11 +153,12 @@ def compare(a: tuple[float, ...] | None, b: tuple[float, ...] | None, margin: fl
     None where a side has no runs."""
     if a is None or b is None:
         return None
-    if min(a[2] if len(a) > 2 else MIN_SEEDS, b[2] if len(b) > 2 else MIN_SEEDS) < MIN_SEEDS:
+    (a_lo, a_hi, *a_n), (b_lo, b_hi, *b_n) = a, b
+    if min(a_n[0] if a_n else MIN_SEEDS, b_n[0] if b_n else MIN_SEEDS) < MIN_SEEDS:
         return UNRESOLVED
-    if a[0] > b[1] + margin:
+    if a_lo > b_hi + margin:
         return REPRODUCED
-    if a[1] <= b[0] + margin:
+    if a_hi <= b_lo + margin:
         return NOT_REPRODUCED
     return UNRESOLVED
 
