@@ -13,6 +13,16 @@ Backends: ort, openvino-fp32, openvino-bf16 (``--model`` on that backend), ort-i
 openvino-int8 (``--int8-model`` on onnxruntime / on OpenVINO, whose fp32 hint runs the
 quantised convolutions in int8 and the rest in fp32).
 
+``--torch-checkpoint C`` adds "torch-eager": the training checkpoint of the same network
+run by torch in eager mode (fp32, no autograd, ``torch.set_num_threads(threads)``) on the
+same inputs (needs the train extra).
+
+The default backend is what ``--backend auto`` (the CLI default) takes, by its rule
+(``runtime.engine.AUTO_PREFERENCE`` among the candidates that agree with onnxruntime on
+these frames): for ``--int8-model`` (what ships) OpenVINO int8 when it agrees with
+onnxruntime int8 on >= ``AUTO_MIN_AGREEMENT_INT8`` of the cells, else onnxruntime int8; for
+``--model`` alone the first of OpenVINO bf16 / fp32 agreeing on >= ``AUTO_MIN_AGREEMENT``.
+
 ``--compare-model`` (repeatable): other exports of the same network, e.g. ``superfusion
 export --pooling scatter-add``; every fp32 / bf16 backend also runs each of them in the
 same interleaved loop, so the two poolings are timed side by side on each backend. Their
@@ -61,6 +71,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compare-model", action="append", default=None, metavar="ONNX",
                    help="another export of the same network (e.g. --pooling scatter-add), run on every "
                         "fp32 / bf16 backend beside --model; repeatable")
+    p.add_argument("--torch-checkpoint", default=None,
+                   help="the training checkpoint of --model's network: adds torch eager (needs the train extra)")
     p.add_argument("--warmup", type=int, default=2, help="untimed runs of every backend on the first frame")
     p.add_argument("--json", default=None, help="write the results here")
 
@@ -68,7 +80,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     result = bench(args.model, args.dataroot, version=args.version, frames=args.frames, threads=args.threads,
                    backends=args.backends, int8_model=args.int8_model, warmup=args.warmup,
-                   compare_models=args.compare_model)
+                   compare_models=args.compare_model, torch_checkpoint=args.torch_checkpoint)
     print(table(result))
     if args.json:
         out = Path(args.json)
@@ -127,7 +139,8 @@ def _compare_labels(paths: list[str], poolings: list[str], main_pooling: str) ->
 
 def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", frames: int = 20, threads: int = 1,
           backends: str = DEFAULT_BACKENDS, int8_model: str | None = None, warmup: int = 2,
-          progress: bool = True, compare_models: list[str] | None = None) -> dict:
+          progress: bool = True, compare_models: list[str] | None = None,
+          torch_checkpoint: str | None = None) -> dict:
     """Run the benchmark of the module docstring; returns the JSON-able result."""
     import numpy as np
     from tqdm import tqdm
@@ -135,7 +148,7 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
     from superfusion.datasets.nuscenes import NuScenesReader
     from superfusion.postprocess.formats import to_rest
     from superfusion.postprocess.vectorize import vectorize
-    from superfusion.runtime.engine import AUTO_MIN_AGREEMENT
+    from superfusion.runtime.engine import AUTO_MIN_AGREEMENT, AUTO_MIN_AGREEMENT_INT8, AUTO_PREFERENCE
     from superfusion.runtime.errors import DatasetError, InputError, ModelError
     from superfusion.service.pipeline import MapPipeline
 
@@ -187,13 +200,19 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
                     raise ModelError(f"--compare-model {c} on {n}: {e}") from None
                 row_model[f"{n}[{label}]"] = c
         names = list(engines)
+    if torch_checkpoint is not None:
+        engines["torch-eager"] = _TorchEager(torch_checkpoint, threads)
+        if engines["torch-eager"].config != ref.config:
+            raise InputError("--torch-checkpoint", "a checkpoint of --model's network (same config)", torch_checkpoint)
+        row_model["torch-eager"] = str(torch_checkpoint)
+        names = list(engines)
     pipeline = MapPipeline(ref)
-    default = "ort"  # Engine's default backend
     stage_ms: dict[str, list[float]] = {s: [] for s in STAGES}
     run_ms: dict[str, list[float]] = {n: [] for n in names}
     err: dict[str, float] = {n: 0.0 for n in names}
     agree: dict[str, list[float]] = {n: [] for n in names}
     points: list[int] = []
+    int8_agree: list[float] = []
     flops = None
     for i, tok in enumerate(tqdm(tokens, unit="frame", file=sys.stderr, disable=not progress, desc="bench")):
         t0 = time.perf_counter()
@@ -219,14 +238,17 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
         for n in names:
             err[n] = max(err[n], *(float(np.abs(outs[n][h] - a[h]).max()) for h in HEADS))
             agree[n].append(float((outs[n]["semantic"].argmax(1) == a["semantic"].argmax(1)).mean()))
-        o = outs[default]
+        if "ort-int8" in outs and "openvino-int8" in outs:  # what auto compares for the int8 file
+            int8_agree.append(float((outs["openvino-int8"]["semantic"].argmax(1)
+                                     == outs["ort-int8"]["semantic"].argmax(1)).mean()))
+        o = outs["ort"]
         t3 = time.perf_counter()
         pred = vectorize(o["semantic"][0], o["embedding"][0], o["direction"][0], ref.grid, token=frame.token,
                          ego_pose=frame.ego_pose, **pipeline.vectorize_params)
         t4 = time.perf_counter()
         json.dumps(to_rest(pred, model_sha256=ref.sha256))
         t5 = time.perf_counter()
-        stage_ms["inference"].append(run_ms[default][-1])
+        stage_ms["inference"].append(run_ms["ort"][-1])
         stage_ms["vectorize"].append((t4 - t3) * 1e3)
         stage_ms["serialize"].append((t5 - t4) * 1e3)
     cpu = cpu_peak()
@@ -245,13 +267,19 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
             "precision_in_effect": getattr(e._impl, "precision_in_effect", precision),
             "peak_gflops": peak,
             "fraction_of_peak": (flops["flops"] / (s["median_ms"] * 1e-3) / (peak * 1e9)) if flops else None}
-    # what Engine(backend="auto") would take, by its rule, on these frames' measurements
-    auto_pool = [n for n in ("ort", "openvino-fp32", "openvino-bf16") if n in per_backend]
-    if "superfusion.quantization" in ref.metadata or any(getattr(engines[n]._impl, "quantized", False)
-                                                          for n in auto_pool):
-        auto_pool = ["ort"]  # never OpenVINO for an int8 model
-    ok = [n for n in auto_pool if per_backend[n]["argmax_agreement"] >= AUTO_MIN_AGREEMENT]
-    auto = min(ok, key=lambda n: per_backend[n]["median_ms"])
+    # what --backend auto (the CLI default) takes, by its rule, on these frames
+    fp_pool = [n for n in ("openvino-bf16", "openvino-fp32") if n in per_backend
+               and per_backend[n]["argmax_agreement"] >= AUTO_MIN_AGREEMENT]
+    auto = min(fp_pool, key=AUTO_PREFERENCE.index) if fp_pool else "ort"
+    if "superfusion.quantization" in ref.metadata:  # --model is itself int8: OpenVINO's int8 kernels on it
+        auto = ("openvino-fp32" if "openvino-fp32" in per_backend
+                and per_backend["openvino-fp32"]["argmax_agreement"] >= AUTO_MIN_AGREEMENT_INT8 else "ort")
+    auto_int8 = None
+    if "ort-int8" in per_backend:
+        auto_int8 = ("openvino-int8" if int8_agree and float(np.mean(int8_agree)) >= AUTO_MIN_AGREEMENT_INT8
+                     else "ort-int8")
+    default = auto_int8 or auto
+    per_backend[default]["default"] = True
     try:
         import openvino
 
@@ -264,21 +292,50 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
         "dataroot": str(dataroot), "version": version, "frames": len(tokens), "threads": threads,
         "warmup_runs": warmup, "points_per_frame_median": float(np.median(points)),
         "default_backend": default,
+        "default_rule": "--backend auto on " + ("--int8-model (what ships)" if auto_int8 else "--model"),
+        "openvino_int8_vs_ort_int8_agreement": float(np.mean(int8_agree)) if int8_agree else None,
         "stages_ms": {s: float(np.median(v)) for s, v in stage_ms.items()},
         "stages_p95_ms": {s: float(np.percentile(v, 95)) for s, v in stage_ms.items()},
         "backends": per_backend,
         "speedup_default_vs_ort_fp32": ref_ms / per_backend[default]["median_ms"],
         "auto_choice": auto, "speedup_auto_vs_ort_fp32": ref_ms / per_backend[auto]["median_ms"],
-        "auto_min_agreement": AUTO_MIN_AGREEMENT,
+        "auto_choice_int8": auto_int8, "auto_min_agreement": AUTO_MIN_AGREEMENT,
+        "auto_min_agreement_int8": AUTO_MIN_AGREEMENT_INT8,
+        "speedup_default_vs_torch_eager": (per_backend["torch-eager"]["median_ms"] / per_backend[default]["median_ms"]
+                                           if "torch-eager" in per_backend else None),
         "reference": "onnxruntime on --model (for an int8 --model that is onnxruntime's int8 execution)",
         "reference_quantized": "superfusion.quantization" in ref.metadata,
         "flops_per_frame": flops, "cpu": cpu,
         "timed": "interleaved frame by frame, the backend order rotating; inference = the network call on "
-                 "prepared inputs; the stages' inference is the default backend's",
+                 "prepared inputs; the stages' inference is onnxruntime's on --model",
         "load_avg_before": list(load_before), "load_avg_after": list(os.getloadavg()),
         "wall_s": time.perf_counter() - t_start, "python": platform.python_version(),
         "onnxruntime": __import__("onnxruntime").__version__, "openvino": ov_version,
     }
+
+
+class _TorchEager:
+    """A training checkpoint run by torch in eager mode, with an engine's ``run`` (numpy
+    feeds in, numpy outputs out)."""
+
+    def __init__(self, checkpoint: str | Path, threads: int):
+        import torch
+
+        from superfusion.export.train import model_from_checkpoint
+
+        torch.set_num_threads(int(threads))
+        self.model, self.config = model_from_checkpoint(checkpoint)
+        self.metadata: dict[str, str] = {}
+        self.precision = "fp32"
+        self._impl = None
+
+    def run(self, feed: dict) -> dict:
+        import numpy as np
+        import torch
+
+        with torch.inference_mode():
+            out = self.model(**{k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in feed.items()})
+        return {k: v.float().numpy() for k, v in out.items()}
 
 
 def graph_flops(model: str | Path, feed: dict) -> dict | None:
@@ -384,7 +441,7 @@ def table(r: dict) -> str:
              f"{r['load_avg_after'][0]:.1f}",
              "", "| stage | median ms | p95 ms |", "|---|---:|---:|"]
     for s, v in r["stages_ms"].items():
-        lines.append(f"| {s}{' (' + r['default_backend'] + ')' if s == 'inference' else ''} | {v:.1f} | "
+        lines.append(f"| {s}{' (ort)' if s == 'inference' else ''} | {v:.1f} | "
                      f"{r['stages_p95_ms'][s]:.1f} |")
     lines += ["", "| backend | median ms | p95 ms | vs ort | max abs err vs ort | argmax agreement | % of peak "
               "| pooling |", "|---|---:|---:|---:|---:|---:|---:|---|"]
@@ -397,6 +454,12 @@ def table(r: dict) -> str:
     if fl:
         lines.append(f"FLOPs per frame: {fl['flops'] / 1e9:.2f} G ({fl['how']})")
     lines.append(f"peak: {r['cpu']['assumption']}")
-    lines.append(f"default backend: {r['default_backend']}; backend='auto' would take {r['auto_choice']} "
-                 f"(x{r['speedup_auto_vs_ort_fp32']:.2f} vs ort, argmax agreement >= {r['auto_min_agreement']})")
+    extra = (f", x{r['speedup_default_vs_torch_eager']:.2f} vs torch eager"
+             if r.get("speedup_default_vs_torch_eager") else "")
+    lines.append(f"default backend ({r['default_rule']}): {r['default_backend']}, "
+                 f"x{r['speedup_default_vs_ort_fp32']:.2f} vs ort fp32{extra}")
+    if r.get("openvino_int8_vs_ort_int8_agreement") is not None:
+        lines.append(f"OpenVINO int8 vs onnxruntime int8 argmax agreement: "
+                     f"{100 * r['openvino_int8_vs_ort_int8_agreement']:.2f} % (auto needs "
+                     f"{100 * r['auto_min_agreement_int8']:.0f} %)")
     return "\n".join(lines)

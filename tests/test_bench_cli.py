@@ -19,7 +19,8 @@ def test_bench_writes_stage_and_backend_timings(tiny_onnx, sim_small, tmp_path, 
                "--json", str(out)])
     assert rc == 0
     r = json.loads(out.read_text())
-    assert r["default_backend"] == "ort" and r["frames"] == 2
+    # the default is what --backend auto takes for the --int8-model (no openvino-int8 row here)
+    assert r["default_backend"] == "ort-int8" and r["frames"] == 2 and r["backends"]["ort-int8"]["default"]
     assert set(r["stages_ms"]) == {"decode", "preprocess", "inference", "vectorize", "serialize"}
     assert all(v > 0 for v in r["stages_ms"].values())
     assert list(r["backends"]) == ["ort", "openvino-fp32", "openvino-bf16", "ort-int8"]  # ort: the reference
@@ -29,13 +30,29 @@ def test_bench_writes_stage_and_backend_timings(tiny_onnx, sim_small, tmp_path, 
     assert r["backends"]["ort"]["max_abs_err_vs_ort_fp32"] == 0 and r["backends"]["ort"]["argmax_agreement"] == 1
     assert r["backends"]["ort-int8"]["max_abs_err_vs_ort_fp32"] == 0  # (the same file here: plumbing only)
     assert r["backends"]["openvino-fp32"]["max_abs_err_vs_ort_fp32"] <= 1e-4
-    assert r["speedup_default_vs_ort_fp32"] == pytest.approx(1.0)
+    assert r["speedup_default_vs_ort_fp32"] > 0 and r["auto_choice_int8"] == "ort-int8"
     assert r["auto_choice"] in ("ort", "openvino-fp32", "openvino-bf16")
     assert r["flops_per_frame"]["flops"] > 0 and r["flops_per_frame"]["nodes_without_shapes"] == 0
     assert 0 < r["backends"]["ort"]["fraction_of_peak"] < 1
     assert "GHz" in r["cpu"]["assumption"]
     text = capsys.readouterr().out
     assert "| backend | median ms |" in text and "| decode |" in text and "openvino-bf16" in text
+
+
+def test_bench_adds_torch_eager_from_the_checkpoint(tiny_onnx, sim_small, tmp_path, capsys):
+    import torch
+
+    model, path = tiny_onnx
+    ck = tmp_path / "tiny.pt"
+    torch.save({"config": model.cfg.to_json(), "model": model.state_dict()}, ck)
+    out = tmp_path / "b.json"
+    assert main(["bench", "--model", str(path), "--dataroot", str(sim_small), "--frames", "2", "--warmup", "1",
+                 "--backends", "ort,openvino-bf16", "--torch-checkpoint", str(ck), "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert list(r["backends"]) == ["ort", "openvino-bf16", "torch-eager"]
+    assert r["backends"]["torch-eager"]["max_abs_err_vs_ort_fp32"] <= 1e-4  # the same network, eager
+    assert r["default_backend"] in ("ort", "openvino-bf16") and r["speedup_default_vs_torch_eager"] > 0
+    assert "vs torch eager" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("flags, message", [
