@@ -218,6 +218,8 @@ def test_viewer_in_headless_chromium(predicted, tmp_path):
             # 1. ?demo=1: the bundled example with no input and no server inference
             pg = page(f"http://127.0.0.1:{sport}/viewer/?demo=1")
             assert pg.is_visible("#frame-view") and pg.is_visible("#upload")
+            # names and messages from the server reach the page escaped
+            assert pg.evaluate("esc('<img src=x onerror=alert(1)>')") == "&lt;img src=x onerror=alert(1)&gt;"
             assert pg.locator("#elements-table tbody tr").count() >= 3
             assert _drawn_pixels(pg, "camera-canvas") > 50_000 and _drawn_pixels(pg, "bev-canvas") > 1_000
             lidar_on = _drawn_pixels(pg, "bev-canvas")

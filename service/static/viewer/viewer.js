@@ -6,6 +6,8 @@
 "use strict";
 
 const $ = (id) => document.getElementById(id);
+// text from the server or a file (scene names, tokens, warnings) goes into HTML escaped
+const esc = (x) => String(x).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c]));
 const state = {
   mode: null, classes: {}, frame: null, image: null, scene: null,
   show: { gt: true, lidar: true, cls: {} }, highlight: -1,
@@ -41,7 +43,7 @@ function classToggles() {
   for (const [id, c] of Object.entries(state.classes)) {
     state.show.cls[id] = true;
     const label = document.createElement("label");
-    label.innerHTML = `<input type="checkbox" checked data-cls="${id}"> <span class="swatch" style="background:${colour(id)}"></span>${c.label}`;
+    label.innerHTML = `<input type="checkbox" checked data-cls="${id}"> <span class="swatch" style="background:${colour(id)}"></span>${esc(c.label)}`;
     label.querySelector("input").addEventListener("change", (ev) => {
       state.show.cls[id] = ev.target.checked;
       redraw();
@@ -179,7 +181,7 @@ function fillTables() {
     const tr = document.createElement("tr");
     const xs = e.pts.map((p) => p[0]);
     const label = (state.classes[e.cls] || { label: e.type }).label;
-    tr.innerHTML = `<td>${i + 1}</td><td><span class="swatch" style="background:${colour(e.cls)}"></span>${label}</td>` +
+    tr.innerHTML = `<td>${i + 1}</td><td><span class="swatch" style="background:${colour(e.cls)}"></span>${esc(label)}</td>` +
       `<td>${e.confidence_level === null || e.confidence_level === undefined ? "-" : e.confidence_level.toFixed(2)}</td>` +
       `<td>${e.pts.length}</td><td>${lengthOf(e.pts).toFixed(1)}</td>` +
       `<td>${Math.min(...xs).toFixed(0)}–${Math.max(...xs).toFixed(0)}</td>`;
@@ -192,10 +194,10 @@ function fillTables() {
   const t = f.timings_ms || {};
   const keys = Object.keys(t).filter((k) => !k.includes("."));
   if (!keys.length) tb.innerHTML = "<tr><td colspan=2>not recorded (batch outputs keep no timings; predict prints them)</td></tr>";
-  for (const k of keys) tb.insertAdjacentHTML("beforeend", `<tr><td>${k}</td><td>${t[k].toFixed(1)} ms</td></tr>`);
+  for (const k of keys) tb.insertAdjacentHTML("beforeend", `<tr><td>${esc(k)}</td><td>${Number(t[k]).toFixed(1)} ms</td></tr>`);
   const w = $("warnings");
   w.innerHTML = "";
-  for (const m of f.warnings || []) w.insertAdjacentHTML("beforeend", `<li>${m.replace(/</g, "&lt;")}</li>`);
+  for (const m of f.warnings || []) w.insertAdjacentHTML("beforeend", `<li>${esc(m)}</li>`);
 }
 
 function drawFrame() {
@@ -269,14 +271,14 @@ function fillScores(scores) {
   if (!scores) { body.innerHTML = "<tr><td>no scores (no GT map for this scene)</td></tr>"; return; }
   const rows = Object.entries(scores).filter(([, v]) => v && typeof v === "object");
   const cols = [...new Set(rows.flatMap(([, v]) => Object.keys(v).filter((k) => typeof v[k] === "number" || v[k] === null)))];
-  t.querySelector("thead").innerHTML = `<tr><th></th><th>class</th>${cols.map((c) => `<th>${c}</th>`).join("")}</tr>`;
+  t.querySelector("thead").innerHTML = `<tr><th></th><th>class</th>${cols.map((c) => `<th>${esc(c)}</th>`).join("")}</tr>`;
   for (const [name, v] of rows) {
     const cells = cols.map((c) => {
       const x = v[c];
       if (x === null || x === undefined) return "<td>-</td>";
       return `<td>${c.match(/f1|precision|recall/) ? (100 * x).toFixed(1) + " %" : Number(x).toFixed(2)}</td>`;
     });
-    body.insertAdjacentHTML("beforeend", `<tr><td></td><td>${name}</td>${cells.join("")}</tr>`);
+    body.insertAdjacentHTML("beforeend", `<tr><td></td><td>${esc(name)}</td>${cells.join("")}</tr>`);
   }
 }
 
@@ -353,7 +355,7 @@ async function startBatch() {
   list.innerHTML = "";
   for (const s of b.scenes) {
     const li = document.createElement("li");
-    li.innerHTML = `<div class="scene-name">${s.name}</div><div class="frames"></div>`;
+    li.innerHTML = `<div class="scene-name">${esc(s.name)}</div><div class="frames"></div>`;
     if (s.stitched) {
       const a = document.createElement("a");
       a.className = "scene-map";
