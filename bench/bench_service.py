@@ -90,11 +90,9 @@ def main() -> int:
     import httpx
 
     from superfusion.postprocess.formats import to_rest
-    from superfusion.runtime.engine import Engine
     from superfusion.service.inputs import build_frame, decode_image, decode_points, parse_calibration
-    from superfusion.service.main import wait_until_ready
+    from superfusion.service.main import service_engine, wait_until_ready
     from superfusion.service.pipeline import MapPipeline
-    from superfusion.service.viewer import example_frame
 
     data = args.dataroot
     if data is None:
@@ -104,9 +102,7 @@ def main() -> int:
         simulate(data, n_scenes=1, n_samples=8, seed=11, progress=False)
     items = frames_and_parts(data, 8)
     work = [items[i % len(items)] for i in range(args.requests)]
-    backend, _, precision = args.backend.partition("-")
-    engine = Engine(args.model, threads=args.threads, backend=backend, precision=precision or None,
-                    auto_frames=(lambda config: [example_frame()]) if backend == "auto" else None)
+    engine = service_engine(args.model, args.threads, args.backend)  # the service's own engine
     pipe = MapPipeline(engine)
     for f, _ in items:
         pipe.predict(f)  # warm the per-calibration caches

@@ -56,11 +56,11 @@ AUTO_TRIAL_FRAMES = 3  # (broken ones among them are left out)
 
 def _init(dataroot, version, model, threads, render, out, ablate=None, backend="auto", trial_tokens=()):
     from superfusion.datasets.nuscenes import NuScenesReader
-    from superfusion.runtime.engine import Engine
+    from superfusion.runtime.engine import Engine, split_backend
     from superfusion.service.pipeline import MapPipeline
 
     reader = NuScenesReader(dataroot, version)
-    backend, _, precision = backend.partition("-")  # "openvino-bf16": OpenVINO at bf16
+    backend, precision = split_backend(backend)
 
     def trial_frames(config):
         from superfusion.runtime.errors import DatasetError
@@ -74,7 +74,7 @@ def _init(dataroot, version, model, threads, render, out, ablate=None, backend="
                 pass
         return frames or None
 
-    engine = Engine(model, threads=threads, backend=backend, precision=precision or None,
+    engine = Engine(model, threads=threads, backend=backend, precision=precision,
                     auto_frames=trial_frames if backend == "auto" else None)
     _STATE.update(reader=reader, pipeline=MapPipeline(engine), engine=engine,
                   render=render, out=Path(out), ablate=ablate)

@@ -244,5 +244,12 @@ def synthetic_frames(config: ModelConfig, n: int = 3, seed: int = 0) -> list[Fra
     return out
 
 
+def split_backend(spec: str) -> tuple[str, str | None]:
+    """A backend as the command line names it ("auto", "ort", "openvino", "openvino-bf16")
+    -> ``Engine``'s (backend, precision)."""
+    backend, _, precision = spec.partition("-")
+    return backend, precision or None
+
+
 def default_threads() -> int:
     return max(1, min(4, os.cpu_count() or 1))

@@ -12,6 +12,18 @@ from .pipeline import MapPipeline
 from .settings import Settings
 
 
+def service_engine(path: str, threads: int, backend: str):
+    """The service's engine: ``backend`` as the command line names it; ``auto``'s trial runs
+    on the viewer's bundled example frame (a real frame, not noise)."""
+    from superfusion.runtime.engine import Engine, split_backend
+
+    from .viewer import example_frame
+
+    name, precision = split_backend(backend)
+    return Engine(path, threads=threads, backend=name, precision=precision,
+                  auto_frames=(lambda config: [example_frame()]) if name == "auto" else None)
+
+
 def app_from_env():
     """uvicorn factory: ``uvicorn --factory superfusion.service.main:app_from_env``."""
     import cv2
@@ -21,14 +33,7 @@ def app_from_env():
     holder = {}
 
     def load() -> MapPipeline:
-        from superfusion.runtime.engine import Engine
-
-        from .viewer import example_frame
-
-        backend, _, precision = settings.backend.partition("-")  # "openvino-bf16": OpenVINO at bf16
-        # auto's trial runs on the viewer's bundled example (a real frame, not noise)
-        engine = Engine(settings.model_path, threads=settings.threads, backend=backend, precision=precision or None,
-                        auto_frames=(lambda config: [example_frame()]) if backend == "auto" else None)
+        engine = service_engine(settings.model_path, settings.threads, settings.backend)
         engine.warmup()
         holder["engine"] = engine
         return MapPipeline(engine)
