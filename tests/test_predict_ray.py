@@ -1,21 +1,29 @@
 """`superfusion predict --engine ray`: a Ray Data actor pool writes the local engine's files
 byte for byte, resumes like it, reports a missing Ray or a misplaced --address, and leaves
-no Ray process behind (also after a failed worker or a Ctrl-C)."""
+no Ray process behind (also after a failed worker or a Ctrl-C).
+
+Each Ray session runs in a spawned process of its own, as it does under the command (one
+``superfusion predict``, one Ray): a Ray that ends its driver (its core worker exits the
+process where it loses the raylet) then fails that test with the driver's output, instead
+of ending the whole test run with nothing printed."""
+import contextlib
+import io
+import multiprocessing as mp
 import os
+import queue
 import shutil
 import sys
 import time
+import traceback
 from pathlib import Path
 
 import pytest
 
 from superfusion.cli.main import main
 
-# Ray Data's own DataContext warns about its deprecated settings each time it is copied
-pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning:ray.data.context")
-
 MODEL = Path(__file__).resolve().parents[1] / "models" / "superfusion-long.onnx"
 LIMIT = 5  # samples of sim_small's one scene
+CHILD_LIMIT_S = 600
 
 
 def _args(sim, out, *extra, model=MODEL):
@@ -61,9 +69,11 @@ def _ray_descendants() -> set[int]:
     return {p for p in found if _is_ray(p)}
 
 
-def _watch(monkeypatch, name: str, seen: set[int]) -> list:
+def _watch(name: str, seen: set[int], then=None) -> list:
     """Note the Ray processes alive when the driver calls ``cli.batch.<name>`` (mid-run);
-    returns the list of the first arguments of those calls (the sample token)."""
+    returns the list of the first arguments of those calls (the sample token). ``then``
+    replaces the call (after the note) where given. Only in a child process: nothing puts
+    the function back."""
     import superfusion.cli.batch as batch
 
     fn = getattr(batch, name)
@@ -72,19 +82,22 @@ def _watch(monkeypatch, name: str, seen: set[int]) -> list:
     def spy(*a, **k):
         seen.update(_ray_descendants())
         calls.append(a[0])
-        return fn(*a, **k)
+        return (then or fn)(*a, **k)
 
-    monkeypatch.setattr(batch, name, spy)
+    setattr(batch, name, spy)
     return calls
 
 
-def _assert_no_ray_left(seen: set[int]) -> None:
-    """Ray is shut down: not initialised here, every Ray process seen during the run has
-    exited (a zombie counts as exited), and no Ray process is left below this one."""
+def _no_ray_left(seen: set[int]) -> str:
+    """'' when Ray is shut down: not initialised here, every Ray process seen during the run
+    has exited (a zombie counts as exited), and no Ray process is left below this one;
+    else what is wrong."""
     import ray
 
-    assert not ray.is_initialized()
-    assert seen, "saw no Ray process during the run"
+    if ray.is_initialized():
+        return "Ray is still initialised in the driver"
+    if not seen:
+        return "saw no Ray process during the run"
     # workers that loaded OpenVINO take longer to exit on a loaded machine
     t0 = time.time()
     while True:
@@ -93,9 +106,80 @@ def _assert_no_ray_left(seen: set[int]) -> None:
             break
         time.sleep(0.2)
     names = {p: open(f"/proc/{p}/cmdline", "rb").read()[:120] for p in alive if os.path.exists(f"/proc/{p}")}
-    assert not alive, names
-    print(f"Ray processes gone {time.time() - t0:.1f} s after the run")
+    return f"Ray processes left: {names}" if alive else ""
 
+
+def _child_main(job: str, kwargs: dict, log: str, results) -> None:
+    """Run ``job`` (a function of this module) in this spawned process, its fd 1/2 output to
+    ``log``; put ("ok", value) or ("error", traceback) on ``results``."""
+    fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    try:
+        results.put(("ok", globals()[job](**kwargs)))
+    except BaseException:
+        results.put(("error", traceback.format_exc()))
+
+
+def _isolated(tmp_path: Path, job: str, **kwargs) -> dict:
+    """What ``job(**kwargs)`` returns, run in a spawned process; a failure there (an
+    exception, or the process ending without an answer) fails the test with its output."""
+    ctx = mp.get_context("spawn")
+    results = ctx.Queue()
+    log = tmp_path / f"{job}.log"
+    p = ctx.Process(target=_child_main, args=(job, kwargs, str(log), results))
+    p.start()
+    status, value, t0 = "hung", {}, time.time()
+    while time.time() < t0 + CHILD_LIMIT_S:
+        alive = p.is_alive()
+        try:
+            status, value = results.get(timeout=1)
+            break
+        except queue.Empty:
+            if not alive:  # ended without an answer
+                status = "died"
+                break
+    p.join(timeout=60)
+    if p.is_alive():
+        p.kill()
+    out = log.read_text(errors="replace") if log.exists() else ""
+    if status != "ok":
+        pytest.fail(f"{job} in its own process: {status} (exit code {p.exitcode})\n{value or ''}\n"
+                    f"--- its output (last 6000 characters) ---\n{out[-6000:]}")
+    return value
+
+
+# --- the jobs, each in a child process (module-level, so that spawn can find them) ------
+
+def _job_predict(argv: list[str], watch: str, interrupt: bool = False) -> dict:
+    """``main(argv)`` with Ray processes noted at each ``cli.batch.<watch>`` call (a Ctrl-C
+    there instead of the call where ``interrupt``): rc, stdout, stderr, the watched calls and
+    what ``_no_ray_left`` finds."""
+    seen: set[int] = set()
+
+    def ctrl_c(*_):
+        raise KeyboardInterrupt
+
+    calls = _watch(watch, seen, then=ctrl_c if interrupt else None)
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main(argv)
+    return {"rc": rc, "out": out.getvalue(), "err": err.getvalue(), "calls": [str(c) for c in calls],
+            "left": _no_ray_left(seen)}
+
+
+def _job_resume(sim: str, out: str) -> dict:
+    from superfusion.cli.batch import predict_dataset
+
+    seen: set[int] = set()
+    ran = _watch("_collect", seen)
+    s = predict_dataset(Path(sim), MODEL, Path(out), limit=LIMIT, workers=2, engine="ray", progress=False,
+                        log=lambda *_: None)
+    return {"summary": (s["samples"], s["done_before"], s["failed"]), "ran": [str(t) for t in ran],
+            "left": _no_ray_left(seen)}
+
+
+# --- the tests ---------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
 def local_out(sim_small, tmp_path_factory):
@@ -105,35 +189,30 @@ def local_out(sim_small, tmp_path_factory):
     return out
 
 
-def test_ray_engine_writes_the_local_engines_files(sim_small, local_out, tmp_path, capsys, monkeypatch):
-    seen: set[int] = set()
-    _watch(monkeypatch, "_collect", seen)
+def test_ray_engine_writes_the_local_engines_files(sim_small, local_out, tmp_path):
     out = tmp_path / "ray"
-    assert main(_args(sim_small, out, "--engine", "ray", "--workers", "2")) == 0
-    assert "--engine ray: 2 actor(s) on a local Ray started for this run" in capsys.readouterr().out
-    _assert_no_ray_left(seen)
+    r = _isolated(tmp_path, "_job_predict", argv=_args(sim_small, out, "--engine", "ray", "--workers", "2"),
+                  watch="_collect")
+    assert r["rc"] == 0, r["err"]
+    assert "--engine ray: 2 actor(s) on a local Ray started for this run" in r["out"]
+    assert r["left"] == ""
     local, ray_ = _files(local_out), _files(out)
     assert len([k for k in local if k.startswith("samples/")]) == LIMIT
     assert local.keys() == ray_.keys()
     assert [k for k in local if local[k] != ray_[k]] == []
 
 
-def test_ray_engine_resumes_where_a_run_stopped(sim_small, local_out, tmp_path, monkeypatch):
-    from superfusion.cli.batch import predict_dataset
-
-    seen: set[int] = set()
-    ran = _watch(monkeypatch, "_collect", seen)
+def test_ray_engine_resumes_where_a_run_stopped(sim_small, local_out, tmp_path):
     out = tmp_path / "resumed"
     done = sorted((local_out / "samples").glob("*.json"))[:2]
     (out / "samples").mkdir(parents=True)
     for p in done:
         shutil.copy(p, out / "samples" / p.name)
-    s = predict_dataset(sim_small, MODEL, out, limit=LIMIT, workers=2, engine="ray", progress=False,
-                        log=lambda *_: None)
-    assert (s["samples"], s["done_before"], s["failed"]) == (LIMIT, 2, {})
+    r = _isolated(tmp_path, "_job_resume", sim=str(sim_small), out=str(out))
+    assert r["summary"] == (LIMIT, 2, {})
     every = sorted(p.stem for p in (local_out / "samples").glob("*.json"))
-    assert sorted(ran) == [t for t in every if t not in {p.stem for p in done}]  # only the others ran
-    _assert_no_ray_left(seen)
+    assert sorted(r["ran"]) == [t for t in every if t not in {p.stem for p in done}]  # only the others ran
+    assert r["left"] == ""
     assert _files(out) == _files(local_out)
 
 
@@ -150,23 +229,16 @@ def test_missing_ray_and_misplaced_address_are_clear_errors(sim_small, tmp_path,
     assert not out.exists()  # refused before anything was written
 
 
-def test_no_ray_process_remains_after_a_failed_worker_or_ctrl_c(sim_small, tmp_path, monkeypatch, capsys):
-    import superfusion.cli.batch as batch
-
-    seen: set[int] = set()
-    _watch(monkeypatch, "_raise_worker_error", seen)
+def test_no_ray_process_remains_after_a_failed_worker_or_ctrl_c(sim_small, tmp_path):
     bad = tmp_path / "bad.onnx"
     bad.write_bytes(b"not an onnx model")  # passes the driver's file check, fails in each actor
-    assert main(_args(sim_small, tmp_path / "a", "--engine", "ray", "--workers", "2", model=bad)) == 1
-    assert "onnxruntime cannot load it" in capsys.readouterr().err  # the worker's ModelError, as itself
-    _assert_no_ray_left(seen)
-
-    seen = set()
-
-    def ctrl_c(*_):
-        seen.update(_ray_descendants())
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(batch, "_collect", ctrl_c)  # Ctrl-C when the first frame arrives
-    assert main(_args(sim_small, tmp_path / "b", "--engine", "ray", "--workers", "2")) == 130
-    _assert_no_ray_left(seen)
+    r = _isolated(tmp_path, "_job_predict", watch="_raise_worker_error",
+                  argv=_args(sim_small, tmp_path / "a", "--engine", "ray", "--workers", "2", model=bad))
+    assert r["rc"] == 1
+    assert "onnxruntime cannot load it" in r["err"]  # the worker's ModelError, as itself
+    assert r["left"] == ""
+    # Ctrl-C when the first frame arrives
+    r = _isolated(tmp_path, "_job_predict", watch="_collect", interrupt=True,
+                  argv=_args(sim_small, tmp_path / "b", "--engine", "ray", "--workers", "2"))
+    assert r["rc"] == 130, r["err"]
+    assert r["left"] == ""
