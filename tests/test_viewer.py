@@ -51,8 +51,16 @@ def test_static_files_ship_with_the_package():
     assert {"index.html", "viewer.js", "viewer.css", "example.json"} <= names
     html = (STATIC / "index.html").read_text()
     assert "http://" not in html and "https://" not in html  # no CDN: everything is local
-    pyproject = (ROOT / "pyproject.toml").read_text()
-    assert '"static/viewer/*"' in pyproject
+    import fnmatch
+    import re
+
+    pyproject = (ROOT / "pyproject.toml").read_text()  # (tomllib is Python 3.11+; the project runs on 3.10)
+    assert re.search(r'^packages = \[[^]]*"superfusion\.service\.static\.viewer"', pyproject, re.M)
+    data = re.search(r'^"superfusion\.service\.static\.viewer" = \[([^]]*)\]', pyproject, re.M)
+    assert data, "the viewer's files need a package-data entry"
+    patterns = re.findall(r'"([^"]+)"', data.group(1))
+    unshipped = [n for n in names if not any(fnmatch.fnmatch(n, pat) for pat in patterns)]
+    assert unshipped == []  # every file of the page goes into the wheel
 
 
 def test_bundled_example_matches_the_bundled_model(example):
