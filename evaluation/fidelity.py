@@ -7,7 +7,8 @@ Output: ``fidelity(...)`` -> the dict of ``docs/results/fidelity.json`` and
 ``markdown(...)`` -> the tables of ``docs/results.md``: every cell the mean over seeds
 with its min-max, the paper's number beside it, and each of the paper's claims judged
 "reproduced" / "not reproduced" / "not resolvable at this noise" (the seed ranges of the
-two sides overlap, or a side has a single seed).
+two sides overlap, the gap of the means is within the benchmark's seed noise, or a side
+has a single seed; ``compare``).
 
 IoU in the tables is the network's semantic IoU (the paper's Table I measures the
 segmentation output), in percent; AP is of the vectorised map under the project's
@@ -137,28 +138,46 @@ def variant_entry(seed_results: dict) -> dict:
 REPRODUCED, NOT_REPRODUCED, UNRESOLVED = "reproduced", "not reproduced", "not resolvable at this noise"
 
 
-def _range(entry: dict, key: str, cls: str, interval: str) -> tuple[float, float, int] | None:
+def _range(entry: dict, key: str, cls: str, interval: str) -> tuple[float, float, int, float] | None:
+    """(min, max, seeds, mean) of a cell over seeds, None where missing."""
     s = (entry.get(key + "_spread") or {}).get(cls, {}).get(interval)
-    return None if s is None else (float(s[0]), float(s[1]), len(entry.get("seeds", [])))
+    if s is None:
+        return None
+    mean = (entry.get(key) or {}).get(cls, {}).get(interval)
+    return (float(s[0]), float(s[1]), len(entry.get("seeds", [])),
+            float(mean) if mean is not None else 0.5 * (float(s[0]) + float(s[1])))
+
+
+def seed_noise(ranges: list[tuple | None]) -> float:
+    """The benchmark's seed-to-seed noise of one cell: the mean min-max range over seeds of
+    every arm with at least ``MIN_SEEDS`` seeds there (0 where none has). One arm's range
+    from two seeds can be zero by chance (two seeds with the same planning score); the
+    pooled range is what a gap must beat."""
+    rs = [r[1] - r[0] for r in ranges if r is not None and (len(r) < 3 or r[2] >= MIN_SEEDS)]
+    return float(sum(rs) / len(rs)) if rs else 0.0
 
 
 #: seeds a side needs before a claim is judged at all (one run says nothing about the noise)
 MIN_SEEDS = 2
 
 
-def compare(a: tuple[float, ...] | None, b: tuple[float, ...] | None, margin: float = 0.0) -> str | None:
-    """Is a above b by more than ``margin``? Seed ranges (min, max[, seeds]): a's worst above
-    b's best plus the margin -> reproduced; a's best at or below b's worst plus the margin ->
-    not reproduced; else, or with fewer than ``MIN_SEEDS`` seeds on a side, unresolved.
-    None where a side has no runs."""
+def compare(a: tuple[float, ...] | None, b: tuple[float, ...] | None, margin: float = 0.0,
+            noise: float = 0.0) -> str | None:
+    """Is a above b by more than ``margin``? Seed ranges (min, max[, seeds[, mean]]; the mean
+    defaults to the midpoint): a's worst above b's best plus the margin AND a's mean above
+    b's by more than the margin plus ``noise`` (``seed_noise``) -> reproduced; a's best at
+    or below b's worst plus the margin AND a's mean at least ``noise`` below b's plus the
+    margin -> not reproduced; else, or with fewer than ``MIN_SEEDS`` seeds on a side,
+    unresolved. None where a side has no runs."""
     if a is None or b is None:
         return None
-    (a_lo, a_hi, *a_n), (b_lo, b_hi, *b_n) = a, b
-    if min(a_n[0] if a_n else MIN_SEEDS, b_n[0] if b_n else MIN_SEEDS) < MIN_SEEDS:
+    (a_lo, a_hi, *a_x), (b_lo, b_hi, *b_x) = a, b
+    if min(a_x[0] if a_x else MIN_SEEDS, b_x[0] if b_x else MIN_SEEDS) < MIN_SEEDS:
         return UNRESOLVED
-    if a_lo > b_hi + margin:
+    gap = (a_x[1] if len(a_x) > 1 else 0.5 * (a_lo + a_hi)) - (b_x[1] if len(b_x) > 1 else 0.5 * (b_lo + b_hi))
+    if a_lo > b_hi + margin and gap > margin + noise:
         return REPRODUCED
-    if a_hi <= b_lo + margin:
+    if a_hi <= b_lo + margin and gap <= margin - noise:
         return NOT_REPRODUCED
     return UNRESOLVED
 
@@ -183,13 +202,19 @@ def claims(t1: dict, t4: dict, t6: dict) -> list[dict]:
 
     sf = t1.get("superfusion")
     baselines = [v for v in ("camera_only", "lidar_only", "hdmapnet_fusion", "bevfusion") if v in t1]
+    arms = {**t4, **t1}
+
+    def noise(k: str) -> float:
+        return seed_noise([_range(e, "iou", "mean", k) for e in arms.values()])
+
     for k in INTERVALS:
         if sf is None or not baselines:
             add(f"SuperFusion has the best mean IoU at {k} m", None)
             continue
         best = max(baselines, key=lambda v: (t1[v].get("iou") or {}).get("mean", {}).get(k) or -1)
         add(f"SuperFusion has the best mean IoU at {k} m" if k != "all" else "SuperFusion has the best mean IoU overall",
-            _combine([compare(_range(sf, "iou", "mean", k), _range(t1[v], "iou", "mean", k)) for v in baselines]),
+            _combine([compare(_range(sf, "iou", "mean", k), _range(t1[v], "iou", "mean", k), noise=noise(k))
+                      for v in baselines]),
             f"best baseline {best}: {t1[best]['iou']['mean'][k]:.1f} vs {sf['iou']['mean'][k]:.1f}"
             if t1[best].get("iou") and sf.get("iou") else "")
     fusion_baselines = [v for v in ("hdmapnet_fusion", "bevfusion") if v in t1]
@@ -200,30 +225,39 @@ def claims(t1: dict, t4: dict, t6: dict) -> list[dict]:
             PAPER["table1_iou"][v]["mean"]["60-90"] for v in PAPER_NAMES if v != "superfusion")
         add(f"SuperFusion's 60-90 m mean IoU beats the best baseline by at least the paper's margin "
             f"(+{paper_margin:.1f} points)",
-            compare(_range(sf, "iou", "mean", "60-90"), _range(t1[best], "iou", "mean", "60-90"), paper_margin),
+            compare(_range(sf, "iou", "mean", "60-90"), _range(t1[best], "iou", "mean", "60-90"), paper_margin,
+                    noise("60-90")),
             f"margin over {best}: {sf['iou']['mean']['60-90'] - t1[best]['iou']['mean']['60-90']:+.1f} points"
             if sf.get("iou") and t1[best].get("iou") else "")
     for fusion in fusion_baselines:
         for single in ("camera_only", "lidar_only"):
             if single in t1:
                 add(f"{fusion} beats {single} in mean IoU overall",
-                    compare(_range(t1[fusion], "iou", "mean", "all"), _range(t1[single], "iou", "mean", "all")))
+                    compare(_range(t1[fusion], "iou", "mean", "all"), _range(t1[single], "iou", "mean", "all"),
+                            noise=noise("all")))
     if "camera_only" in t1 and "lidar_only" in t1:
         add("LiDAR-only beats camera-only at 0-30 m (paper: +8.1 points mean IoU)",
-            compare(_range(t1["lidar_only"], "iou", "mean", "0-30"), _range(t1["camera_only"], "iou", "mean", "0-30")))
+            compare(_range(t1["lidar_only"], "iou", "mean", "0-30"), _range(t1["camera_only"], "iou", "mean", "0-30"),
+                    noise=noise("0-30")))
         add("camera-only beats LiDAR-only at 60-90 m (paper: +11.1 points mean IoU)",
-            compare(_range(t1["camera_only"], "iou", "mean", "60-90"), _range(t1["lidar_only"], "iou", "mean", "60-90")))
+            compare(_range(t1["camera_only"], "iou", "mean", "60-90"), _range(t1["lidar_only"], "iou", "mean", "60-90"),
+                    noise=noise("60-90")))
     full = t4.get("superfusion") or sf
     for v in ("no_depth_supervision", "no_depth_prior", "no_lidar_prediction", "no_cross_attention", "no_bev_alignment"):
         if v in t4 and full is not None:
             add(f"removing {v[3:].replace('_', ' ')} lowers the mean IoU ({v} below the full model)",
-                compare(_range(full, "iou", "mean", "all"), _range(t4[v], "iou", "mean", "all")))
+                compare(_range(full, "iou", "mean", "all"), _range(t4[v], "iou", "mean", "all"), noise=noise("all")))
     order = [v for v in ("superfusion", "bevfusion", "hdmapnet_fusion") if v in t6]
+
+    def plan(v: str) -> tuple | None:
+        s = t6.get(v, {}).get("planning_spread")
+        return None if s is None else (*s, len(t1.get(v, {}).get("seeds", [])), t6[v]["planning"])
+
+    plan_noise = seed_noise([plan(v) for v in t6])
     for hi, lo in zip(order, order[1:]):
-        a, b = t6[hi].get("planning_spread"), t6[lo].get("planning_spread")
-        na, nb = len(t1.get(hi, {}).get("seeds", [])), len(t1.get(lo, {}).get("seeds", []))
+        a, b = plan(hi), plan(lo)
         add(f"planning success: {hi} above {lo} (paper: {PAPER_PLANNING[hi]:.0f} % vs {PAPER_PLANNING[lo]:.0f} %)",
-            compare(None if a is None else (*a, na), None if b is None else (*b, nb)),
+            compare(a, b, noise=plan_noise),
             "" if a is None or b is None else f"{t6[hi]['planning']:.1f} vs {t6[lo]['planning']:.1f} %")
     return out
 

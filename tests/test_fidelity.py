@@ -59,6 +59,22 @@ def test_compare_margin_and_missing_sides():
     assert compare((50, 52, 2), (10, 11, 2)) == REPRODUCED
 
 
+def test_a_gap_within_the_seed_noise_is_not_resolvable():
+    from superfusion.evaluation.fidelity import seed_noise
+
+    # two seeds of one arm with the same score (a zero range) and 0.4 points between the arms:
+    # the ranges do not overlap, but the other arms' seeds differ by 2 points
+    sf, bev = (85.4, 86.0, 2, 85.7), (85.3, 85.3, 2, 85.3)
+    noise = seed_noise([sf, bev, (55.7, 64.2, 2, 59.9), (86.9, 87.2, 2, 87.1), (83.3, 83.3, 1, 83.3)])
+    assert noise == pytest.approx((0.6 + 0.0 + 8.5 + 0.3) / 4)  # the one-seed arm does not count
+    assert compare(sf, bev) == REPRODUCED  # ranges alone
+    assert compare(sf, bev, noise=noise) == UNRESOLVED
+    assert compare((60, 61, 2, 60.5), (10, 11, 2, 10.5), noise=noise) == REPRODUCED
+    assert compare((10, 11, 2, 10.5), (60, 61, 2, 60.5), noise=noise) == NOT_REPRODUCED
+    assert compare((10, 11, 2, 10.5), (10.8, 12, 2, 11.4), noise=noise) == UNRESOLVED  # below, within noise
+    assert seed_noise([None, (1, 1, 1, 1)]) == 0.0
+
+
 def test_paper_numbers_are_the_published_ones():
     assert PAPER["table1_iou"]["superfusion"]["divider"]["60-90"] == 29.2
     assert PAPER["table1_iou"]["lidar_only"]["mean"]["60-90"] == pytest.approx((4.4 + 1.7 + 6.2) / 3, abs=0.01)
