@@ -208,20 +208,26 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
         names = list(engines)
     pipeline = MapPipeline(ref)
     stage_ms: dict[str, list[float]] = {s: [] for s in STAGES}
+    # CPU time of the process beside the wall time: on a shared machine the wall time of a
+    # stage also counts the time other jobs held the core
+    stage_cpu: dict[str, list[float]] = {s: [] for s in ("decode", "preprocess")}
     run_ms: dict[str, list[float]] = {n: [] for n in names}
+    run_cpu: dict[str, list[float]] = {n: [] for n in names}
     err: dict[str, float] = {n: 0.0 for n in names}
     agree: dict[str, list[float]] = {n: [] for n in names}
     points: list[int] = []
     int8_agree: list[float] = []
     flops = None
     for i, tok in enumerate(tqdm(tokens, unit="frame", file=sys.stderr, disable=not progress, desc="bench")):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         frame = reader.frame(tok, sweeps=ref.sweeps, skip_missing_sweeps=True)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         feed = ref.prepare(frame)
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.process_time()
         stage_ms["decode"].append((t1 - t0) * 1e3)
         stage_ms["preprocess"].append((t2 - t1) * 1e3)
+        stage_cpu["decode"].append((c1 - c0) * 1e3)
+        stage_cpu["preprocess"].append((c2 - c1) * 1e3)
         points.append(int(len(feed["point_features"])))
         if i == 0:
             flops = graph_flops(model, feed)
@@ -231,9 +237,10 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
         k = i % len(names)
         outs = {}
         for n in names[k:] + names[:k]:  # rotate who runs first
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             outs[n] = engines[n].run(feed)
             run_ms[n].append((time.perf_counter() - t) * 1e3)
+            run_cpu[n].append((time.process_time() - c) * 1e3)
         a = outs["ort"]
         for n in names:
             err[n] = max(err[n], *(float(np.abs(outs[n][h] - a[h]).max()) for h in HEADS))
@@ -261,7 +268,8 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
         precision = "int8" if quantized or n.endswith("-int8") else e.precision
         peak = cpu["peak_gflops_per_core"][precision] * threads
         per_backend[n] = {
-            **s, "max_abs_err_vs_ort_fp32": err[n], "argmax_agreement": float(np.mean(agree[n])),
+            **s, "median_cpu_ms": float(np.median(run_cpu[n])), "max_abs_err_vs_ort_fp32": err[n],
+            "argmax_agreement": float(np.mean(agree[n])),
             "argmax_agreement_min": float(np.min(agree[n])), "speedup_vs_ort_fp32": ref_ms / s["median_ms"],
             "model": row_model[n], "pooling": pooling_of(e.metadata), "precision": precision,
             "precision_in_effect": getattr(e._impl, "precision_in_effect", precision),
@@ -296,6 +304,10 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
         "openvino_int8_vs_ort_int8_agreement": float(np.mean(int8_agree)) if int8_agree else None,
         "stages_ms": {s: float(np.median(v)) for s, v in stage_ms.items()},
         "stages_p95_ms": {s: float(np.percentile(v, 95)) for s, v in stage_ms.items()},
+        "stages_cpu_ms": {s: float(np.median(v)) for s, v in stage_cpu.items()},
+        "preprocess_share_of_default_inference": {
+            "wall": float(np.median(stage_ms["preprocess"])) / per_backend[default]["median_ms"],
+            "cpu": float(np.median(stage_cpu["preprocess"])) / per_backend[default]["median_cpu_ms"]},
         "backends": per_backend,
         "speedup_default_vs_ort_fp32": ref_ms / per_backend[default]["median_ms"],
         "auto_choice": auto, "speedup_auto_vs_ort_fp32": ref_ms / per_backend[auto]["median_ms"],
@@ -439,15 +451,17 @@ def table(r: dict) -> str:
              f"median {r['points_per_frame_median']:.0f} points in the network's view)",
              f"CPU: {r['cpu']['cpu']}, {r['cpu']['cores']} cores; load average {r['load_avg_before'][0]:.1f} -> "
              f"{r['load_avg_after'][0]:.1f}",
-             "", "| stage | median ms | p95 ms |", "|---|---:|---:|"]
+             "", "| stage | median ms | p95 ms | CPU ms |", "|---|---:|---:|---:|"]
+    cpu_ms = r.get("stages_cpu_ms", {})
     for s, v in r["stages_ms"].items():
         lines.append(f"| {s}{' (ort)' if s == 'inference' else ''} | {v:.1f} | "
-                     f"{r['stages_p95_ms'][s]:.1f} |")
-    lines += ["", "| backend | median ms | p95 ms | vs ort | max abs err vs ort | argmax agreement | % of peak "
-              "| pooling |", "|---|---:|---:|---:|---:|---:|---:|---|"]
+                     f"{r['stages_p95_ms'][s]:.1f} | {f'{cpu_ms[s]:.1f}' if s in cpu_ms else '-'} |")
+    lines += ["", "| backend | median ms | p95 ms | CPU ms | vs ort | max abs err vs ort | argmax agreement "
+              "| % of peak | pooling |", "|---|---:|---:|---:|---:|---:|---:|---:|---|"]
     for n, b in r["backends"].items():
         frac = f"{100 * b['fraction_of_peak']:.1f} % of {b['peak_gflops']:.0f}" if b["fraction_of_peak"] else "-"
-        lines.append(f"| {n} | {b['median_ms']:.1f} | {b['p95_ms']:.1f} | x{b['speedup_vs_ort_fp32']:.2f} | "
+        lines.append(f"| {n} | {b['median_ms']:.1f} | {b['p95_ms']:.1f} | {b['median_cpu_ms']:.1f} | "
+                     f"x{b['speedup_vs_ort_fp32']:.2f} | "
                      f"{b['max_abs_err_vs_ort_fp32']:.2g} | {100 * b['argmax_agreement']:.2f} % | {frac} | "
                      f"{b['pooling']} |")
     lines.append("")
@@ -458,6 +472,9 @@ def table(r: dict) -> str:
              if r.get("speedup_default_vs_torch_eager") else "")
     lines.append(f"default backend ({r['default_rule']}): {r['default_backend']}, "
                  f"x{r['speedup_default_vs_ort_fp32']:.2f} vs ort fp32{extra}")
+    share = r["preprocess_share_of_default_inference"]
+    lines.append(f"preprocess / default inference: {100 * share['wall']:.0f} % of the wall time, "
+                 f"{100 * share['cpu']:.0f} % of the CPU time")
     if r.get("openvino_int8_vs_ort_int8_agreement") is not None:
         lines.append(f"OpenVINO int8 vs onnxruntime int8 argmax agreement: "
                      f"{100 * r['openvino_int8_vs_ort_int8_agreement']:.2f} % (auto needs "

@@ -33,6 +33,7 @@ from superfusion.runtime.config import ModelConfig
 from superfusion.runtime.errors import DatasetError
 from superfusion.runtime.files import atomic_path
 from superfusion.runtime.frustum import FrustumCache
+from superfusion.runtime.preprocess import one_thread_numpy_blas
 from superfusion.runtime.types import MapElement
 
 from .augment import AugmentConfig, augment
@@ -210,6 +211,7 @@ class Collate:
 def _worker_init(base_seed: int):
     def init(worker_id: int) -> None:
         torch.set_num_threads(1)
+        one_thread_numpy_blas()  # the sample's (N, 3) x (3, 3) products gain nothing from BLAS threads
         s = (base_seed + 7919 * (worker_id + 1)) % (2 ** 32)
         np.random.seed(s)
         random.seed(s)

@@ -21,7 +21,7 @@ from .config import METADATA_KEY, ModelConfig
 from .errors import ModelError
 from .frustum import FrustumCache
 from .inputs import network_inputs
-from .preprocess import network_image, points_in_ego
+from .preprocess import network_image, one_thread_numpy_blas, points_in_ego
 from .types import Frame
 
 
@@ -84,6 +84,7 @@ class Engine:
         self.path = path
         self.sha256 = file_sha256(path)
         self.threads = int(threads)
+        one_thread_numpy_blas()
         impl: OrtBackend | OpenVinoBackend
         if backend == "openvino":
             impl = OpenVinoBackend(path, threads, precision or "fp32")

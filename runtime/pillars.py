@@ -56,40 +56,52 @@ def pillarize(points_ego: np.ndarray, config: ModelConfig) -> PillarIndex:
         raise InputError("points", "an (N, 5) array [x, y, z, intensity, dt] in the ego frame", f"shape {pts.shape}")
     grid = config.grid
     H, W = grid.shape
-    x = pts[:, 0].astype(np.float64)
-    y = pts[:, 1].astype(np.float64)
-    z = pts[:, 2].astype(np.float64)
-    col = np.floor((x - grid.xmin) / grid.resolution)
-    row = np.floor((y - grid.ymin) / grid.resolution)
+    res = grid.resolution
+    # a cheap first cut in the input's own precision, a cell wider than the grid on every
+    # side (NaN and inf fail it); the exact float64 tests below decide
+    with np.errstate(invalid="ignore"):
+        xs, ys = pts[:, 0], pts[:, 1]
+        cand = np.flatnonzero((xs > grid.xmin - res) & (xs < grid.xmax + res)
+                              & (ys > grid.ymin - res) & (ys < grid.ymax + res))
+    x = pts[cand, 0].astype(np.float64)
+    y = pts[cand, 1].astype(np.float64)
+    z = pts[cand, 2].astype(np.float64)
+    col = np.floor((x - grid.xmin) / res)
+    row = np.floor((y - grid.ymin) / res)
     ok = (col >= 0) & (col < W) & (row >= 0) & (row < H)
     ok &= (z >= config.z_range[0]) & (z < config.z_range[1])
     ok &= np.hypot(x, y) >= config.lidar_min_distance
-    idx = np.flatnonzero(ok)  # NaN / inf x, y, z fail the tests above
-    idx = idx[np.isfinite(pts[idx, 3]) & np.isfinite(pts[idx, 4])]
+    loc = np.flatnonzero(ok)  # NaN / inf x, y, z fail the tests above
+    loc = loc[np.isfinite(pts[cand[loc], 3]) & np.isfinite(pts[cand[loc], 4])]
     cdt = np.int16 if H * W < 2 ** 15 else np.int32 if H * W < 2 ** 31 else np.int64
-    cell = (row[idx].astype(np.int64) * W + col[idx].astype(np.int64)).astype(cdt)
+    cell = (row[loc].astype(np.int64) * W + col[loc].astype(np.int64)).astype(cdt)
     order = np.argsort(cell, kind="stable")
-    sel = idx[order]
+    loc = loc[order]
+    sel = cand[loc]
     cell = cell[order].astype(np.int64)
     n = len(sel)
-    feats = np.empty((n, len(POINT_FEATURES)), dtype=np.float32)
     cell_map = np.zeros(H * W, dtype=np.int64)
     if n == 0:
-        return PillarIndex(feats, np.zeros(1, np.int64), cell_map)
-    p = pts[sel].astype(np.float64)
+        return PillarIndex(np.empty((0, len(POINT_FEATURES)), np.float32), np.zeros(1, np.int64), cell_map)
+    px, py, pz = x[loc], y[loc], z[loc]
     starts = np.flatnonzero(np.r_[True, cell[1:] != cell[:-1]])
     bounds = np.r_[starts, n].astype(np.int64)
     counts = np.diff(bounds)
     pillar = np.repeat(np.arange(len(starts)), counts)
-    mean = np.add.reduceat(p[:, :3], starts, axis=0) / counts[:, None]
-    mp = mean[pillar]
-    feats[:, 0:5] = pts[sel] if pts.dtype == np.float32 else p
-    feats[:, 5] = counts[pillar]
-    feats[:, 6:9] = p[:, :3] - mp
-    feats[:, 9:12] = mp
-    feats[:, 12] = p[:, 0] - (grid.xmin + (cell % W + 0.5) * grid.resolution)
-    feats[:, 13] = p[:, 1] - (grid.ymin + (cell // W + 0.5) * grid.resolution)
-    feats[:, 14] = p[:, 2] - 0.5 * (config.z_range[0] + config.z_range[1])
+    mean = np.add.reduceat(np.stack([px, py, pz], axis=1), starts, axis=0) / counts[:, None]
+    # features column by column into a (15, n) block (contiguous writes), one transpose
+    ft = np.empty((len(POINT_FEATURES), n), dtype=np.float32)
+    for k in range(5):
+        ft[k] = pts[sel, k]
+    ft[5] = counts[pillar]
+    for k, pk in enumerate((px, py, pz)):
+        mk = mean[pillar, k]
+        ft[6 + k] = pk - mk
+        ft[9 + k] = mk
+    ft[12] = px - (grid.xmin + (cell % W + 0.5) * res)
+    ft[13] = py - (grid.ymin + (cell // W + 0.5) * res)
+    ft[14] = pz - 0.5 * (config.z_range[0] + config.z_range[1])
+    feats = np.ascontiguousarray(ft.T)
     cell_map[:] = len(starts)
     cell_map[cell[starts]] = np.arange(len(starts))
     return PillarIndex(feats, bounds, cell_map)

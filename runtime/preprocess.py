@@ -16,6 +16,17 @@ IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 
 
+def one_thread_numpy_blas() -> None:
+    """Run numpy's BLAS (OpenBLAS) on one thread in this process. Preprocessing's matrix
+    products are (N, 3) x (3, 3): extra BLAS threads only spin-wait, and on a loaded 2-core
+    machine they doubled to quadrupled the CPU time of ``Engine.prepare`` (bench/README.md).
+    The results are the same for any thread count (OpenBLAS splits the rows, not the sums).
+    Torch's own BLAS (MKL) and the inference backends' threads are left as they are."""
+    from threadpoolctl import ThreadpoolController
+
+    ThreadpoolController().select(internal_api="openblas").limit(limits=1)
+
+
 def resize_intrinsics(K: np.ndarray, src_size: tuple[int, int], dst_size: tuple[int, int]) -> np.ndarray:
     """Intrinsics (3, 3) of an image resized (no crop) from src (w, h) to dst (w, h) pixels.
 
@@ -59,10 +70,23 @@ def network_image(image: np.ndarray, K: np.ndarray, size: tuple[int, int],
     return resize_image(image, size), resize_intrinsics(K, src, size)
 
 
+def _normalize_lut() -> np.ndarray:
+    """(1, 256, 3) float32: the normalised value of each uint8 level per channel, computed
+    with the same float32 operations as the formula, so a lookup equals it bit for bit."""
+    levels = np.repeat(np.arange(256, dtype=np.float32)[:, None], 3, axis=1)
+    return ((levels / 255.0 - IMAGENET_MEAN) / IMAGENET_STD).astype(np.float32)[None]
+
+
+_NORMALIZE_LUT = _normalize_lut()
+
+
 def normalize_image(image: np.ndarray) -> np.ndarray:
-    """uint8 (H, W, 3) RGB -> float32 (3, H, W), ImageNet mean/std."""
-    x = image.astype(np.float32) / 255.0
-    x = (x - IMAGENET_MEAN) / IMAGENET_STD
+    """uint8 (H, W, 3) RGB -> float32 (3, H, W), ImageNet mean/std: ((x / 255) - mean) / std
+    in float32, as one table lookup per pixel (cv2.LUT)."""
+    image = np.asarray(image)
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        raise InputError("image", "an RGB uint8 array (H, W, 3)", f"{image.dtype} {image.shape}")
+    x = cv2.LUT(np.ascontiguousarray(image), _NORMALIZE_LUT)
     return np.ascontiguousarray(x.transpose(2, 0, 1))
 
 
@@ -100,10 +124,22 @@ def sparse_depth_image(
     out = np.zeros((h, w), dtype=np.float32)
     if len(points_ego) == 0:
         return out
+    T_ce = invert_transform(cam_to_ego)
+    p = np.asarray(points_ego)[:, :3]
+    if p.dtype == np.float32:
+        # a cheap first cut in float32: in front and within 2 pixels of the image (float32
+        # errors stay far below these margins); the exact float64 tests below decide
+        P = (np.asarray(K, dtype=np.float64) @ T_ce[:3, :]).astype(np.float32)
+        q = p @ P[:, :3].T + P[:, 3]
+        qz = q[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            near = (qz > min_depth - 0.05) & (qz < max_depth + 0.05)
+            near &= (q[:, 0] > -2.0 * qz) & (q[:, 0] < (w + 2.0) * qz)
+            near &= (q[:, 1] > -2.0 * qz) & (q[:, 1] < (h + 2.0) * qz)
+        p = p[near]
+    p = p.astype(np.float64)
     # depth first (one dot product a point), then project only the points in front: the
     # same arithmetic per kept point as projecting them all, at a third of the cost
-    T_ce = invert_transform(cam_to_ego)
-    p = np.asarray(points_ego, dtype=np.float64)[:, :3]
     z = p @ T_ce[2, :3] + T_ce[2, 3]
     front = np.flatnonzero((z > min_depth - 1e-3) & (z < max_depth + 1e-3))  # exact test below
     uv, depth = project_to_image(p[front], K, cam_to_ego)
