@@ -148,12 +148,18 @@ def _range(entry: dict, key: str, cls: str, interval: str) -> tuple[float, float
             float(mean) if mean is not None else 0.5 * (float(s[0]) + float(s[1])))
 
 
-def seed_noise(ranges: list[tuple | None]) -> float:
+def seed_noise(ranges: "list[tuple[float, ...] | None]") -> float:
     """The benchmark's seed-to-seed noise of one cell: the mean min-max range over seeds of
     every arm with at least ``MIN_SEEDS`` seeds there (0 where none has). One arm's range
     from two seeds can be zero by chance (two seeds with the same planning score); the
     pooled range is what a gap must beat."""
-    rs = [r[1] - r[0] for r in ranges if r is not None and (len(r) < 3 or r[2] >= MIN_SEEDS)]
+    rs = []
+    for r in ranges:
+        if r is None:
+            continue
+        lo, hi, *rest = r
+        if not rest or rest[0] >= MIN_SEEDS:
+            rs.append(float(hi) - float(lo))
     return float(sum(rs) / len(rs)) if rs else 0.0
 
 
