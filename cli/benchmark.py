@@ -4,6 +4,7 @@
     superfusion benchmark train --root data/bench --runs runs/bench --variant superfusion --seed 0
     superfusion benchmark commands                                # the train command of every arm and seed
     superfusion benchmark score --root data/bench --runs runs/bench [--variant V --seed S]   # finished runs on TEST
+    superfusion benchmark score ... --world stress_calibration    # the same on a stress world
     superfusion benchmark report --runs runs/bench                # docs/results.md tables + docs/results/fidelity.json
 
 A definition names its worlds (``superfusion simulate`` seeds and flags), the splits
@@ -13,9 +14,14 @@ seeds of the study. ``train`` runs that recipe for one arm into ``<runs>/<varian
 FINISHED run's last checkpoint (no selection), exports it (fp32 ONNX), maps the held-out
 TEST world with it and evaluates the maps and the network (``evaluate --model``: IoU with
 both sensors, without camera, without LiDAR) into ``<run>/test/``; without ``--variant``
-it scores every finished, unscored run. ``report`` gathers the scored runs into the
-paper's tables (``evaluation.fidelity``) between the markers of ``docs/results.md`` and
-into ``docs/results/fidelity.json``.
+it scores every finished, unscored run. ``score --world W`` scores on another world of the
+definition instead, into ``<run>/<W>/`` (the model exported for the test world is reused);
+without ``--variant`` on a stress world it scores the full model and the ablation of the
+module that world stresses (``evaluation.fidelity.STRESS_CLAIMS``: BEV alignment under a
+2-degree calibration error, the depth prior at dusk). ``report`` gathers the scored runs
+into the paper's tables (``evaluation.fidelity``) between the markers of
+``docs/results.md`` and into ``docs/results/fidelity.json``, the stress worlds as tables
+of their own.
 """
 from __future__ import annotations
 
@@ -36,6 +42,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--variant", default=None, help="train / score: the arm (train default: superfusion)")
     p.add_argument("--seed", type=int, default=None, help="train / score: the seed (train default: 0)")
     p.add_argument("--threads", type=int, default=1, help="score: onnxruntime threads")
+    p.add_argument("--world", default=None, help="score: the world to score on (default: the test split's world)")
     p.add_argument("--results", default="docs/results.md", help="report: the Markdown file whose tables it rewrites")
     p.add_argument("--time-limit-min", type=float, default=None)
     p.add_argument("--resume", action="store_true")
@@ -137,9 +144,10 @@ def finished(d: dict, runs: str | Path, variant: str, seed: int) -> bool:
 
 
 def score(d: dict, root: str | Path, runs: str | Path, variant: str, seed: int, threads: int = 1,
-          log=print) -> Path:
-    """Score one finished run on the TEST world (see the module docstring); returns the
-    results.json path. A run scored after its last checkpoint was written is not redone."""
+          log=print, world: str | None = None) -> Path:
+    """Score one finished run on the TEST world, or on ``world`` (see the module docstring);
+    returns the results.json path. A run scored after its last checkpoint was written is
+    not redone."""
     from superfusion.runtime.errors import InputError
 
     from .batch import predict_dataset
@@ -150,17 +158,27 @@ def score(d: dict, root: str | Path, runs: str | Path, variant: str, seed: int, 
     if not finished(d, runs, variant, seed):
         raise InputError("--variant/--seed", f"a finished run (val_epoch_{d['recipe']['epochs']}.json in {run})",
                          "a run that has not finished")
-    out = run / "test"
+    test_world = d["splits"]["test"]["world"]
+    world = world or test_world
+    if world != test_world and world not in d.get("worlds", {}):
+        raise InputError("--world", f"one of the definition's worlds {sorted(d.get('worlds', {}))}", repr(world))
+    out = run / ("test" if world == test_world else world)
     results = out / "eval" / "results.json"
     ckpt = run / "checkpoint.pt"
     if results.is_file() and results.stat().st_mtime > ckpt.stat().st_mtime:
         log(f"{run.name}: scored already ({results})")
         return results
-    test = world_root(root, d["splits"]["test"]["world"])
+    test = world_root(root, world)
+    if world != test_world and not (test / "benchmark-world.json").is_file():
+        raise InputError("--world", f"a built world (superfusion benchmark build --worlds {world})", str(test))
     model = out / "model.onnx"
-    log(f"{run.name}: exporting the last checkpoint -> {model}")
-    if main(["export", "--checkpoint", str(ckpt), "--out", str(model), "--no-parity"]) != 0:
-        raise InputError("export", "a checkpoint that exports", str(ckpt))
+    exported = run / "test" / "model.onnx"  # the test world's export of the same checkpoint
+    if world != test_world and exported.is_file() and exported.stat().st_mtime > ckpt.stat().st_mtime:
+        model = exported
+    else:
+        log(f"{run.name}: exporting the last checkpoint -> {model}")
+        if main(["export", "--checkpoint", str(ckpt), "--out", str(model), "--no-parity"]) != 0:
+            raise InputError("export", "a checkpoint that exports", str(ckpt))
     predict_dataset(test, model, out / "pred", threads=threads, progress=False, log=log)
     evaluate_predictions(out / "pred" / "predictions.json", test, out=out / "eval", model=model, threads=threads, log=log)
     return results
@@ -182,16 +200,22 @@ def report(d: dict, runs: str | Path, results_md: str | Path = "docs/results.md"
     from superfusion.runtime.files import write_atomic
 
     runs_by: dict[str, dict] = {"table1": {}, "table4": {}}
+    stress: dict[str, dict] = {}
     for table, variant, seed in arms(d):
         p = Path(runs) / f"{variant}-s{seed}" / "test" / "eval" / "results.json"
         if p.is_file():
             runs_by[table].setdefault(variant, {})[str(seed)] = json.loads(p.read_text())
+        for world in stress_worlds(d):
+            p = Path(runs) / f"{variant}-s{seed}" / world / "eval" / "results.json"
+            if p.is_file():
+                stress.setdefault(world, {}).setdefault(variant, {})[str(seed)] = json.loads(p.read_text())
     try:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                                 cwd=Path(__file__).resolve().parent, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         commit = "unknown"
-    f = fidelity(runs_by["table1"], runs_by["table4"], benchmark=f"{Path(d['_path']).as_posix()} @ {commit}")
+    f = fidelity(runs_by["table1"], runs_by["table4"], benchmark=f"{Path(d['_path']).as_posix()} @ {commit}",
+                 stress_runs=stress)
     md_path = Path(results_md)
     text = md_path.read_text() if md_path.is_file() else f"# Results on {d['name']}\n\n{TABLES_BEGIN}\n{TABLES_END}\n"
     if TABLES_BEGIN not in text or TABLES_END not in text:
@@ -199,11 +223,19 @@ def report(d: dict, runs: str | Path, results_md: str | Path = "docs/results.md"
     head, rest = text.split(TABLES_BEGIN, 1)
     _, tail = rest.split(TABLES_END, 1)
     n = sum(len(r) for t in runs_by.values() for r in t.values())
-    write_atomic(md_path, f"{head}{TABLES_BEGIN}\n<!-- {n} scored runs, {f['benchmark']}; regenerate with "
+    n_stress = sum(len(r) for t in stress.values() for r in t.values())
+    write_atomic(md_path, f"{head}{TABLES_BEGIN}\n<!-- {n} scored runs"
+                          f"{f' (+ {n_stress} on stress worlds)' if n_stress else ''}, {f['benchmark']}; regenerate with "
                           f"`superfusion benchmark report` -->\n\n{markdown(f)}\n{TABLES_END}{tail}")
     write_atomic(md_path.parent / "results" / "fidelity.json", json.dumps(f, indent=1, sort_keys=True))
     log(f"report: {n} scored runs -> {md_path} and {md_path.parent / 'results' / 'fidelity.json'}")
     return f
+
+
+def stress_worlds(d: dict) -> list[str]:
+    """The definition's worlds that are neither the training nor the test world."""
+    used = {d["splits"][k]["world"] for k in ("train", "val", "test") if k in d["splits"]}
+    return [w for w in d.get("worlds", {}) if w not in used]
 
 
 TABLES_BEGIN = "<!-- tables: superfusion benchmark report -->"
@@ -213,10 +245,14 @@ TABLES_END = "<!-- end of tables -->"
 def run(args) -> int:
     d = load_definition(args.definition)
     if args.action == "score":
+        from superfusion.evaluation.fidelity import STRESS_CLAIMS
+
+        wanted = (None if args.world in (None, d["splits"]["test"]["world"]) or args.world not in STRESS_CLAIMS
+                  else {"superfusion", STRESS_CLAIMS[args.world][0]})
         todo = ([(args.variant, args.seed if args.seed is not None else 0)] if args.variant
-                else [(v, s) for _, v, s in arms(d) if finished(d, args.runs, v, s)])
+                else [(v, s) for _, v, s in arms(d) if finished(d, args.runs, v, s) and (wanted is None or v in wanted)])
         for variant, seed in todo:
-            score(d, args.root, args.runs, variant, seed, args.threads)
+            score(d, args.root, args.runs, variant, seed, args.threads, world=args.world)
         if not todo:
             print("score: no finished run yet")
         return 0

@@ -268,10 +268,18 @@ def claims(t1: dict, t4: dict, t6: dict) -> list[dict]:
     return out
 
 
-def fidelity(table1_runs: dict, table4_runs: dict, benchmark: str) -> dict:
+#: what each stress world tests: the ablation whose module should matter most there
+STRESS_CLAIMS = {"stress_calibration": ("no_bev_alignment", "BEV alignment",
+                                        "a 2-degree camera calibration error"),
+                 "stress_dusk": ("no_depth_prior", "the LiDAR depth prior", "dusk light")}
+
+
+def fidelity(table1_runs: dict, table4_runs: dict, benchmark: str, stress_runs: dict | None = None) -> dict:
     """docs/results/fidelity.json: {"table1": {variant: entry}, "table4": {variant: entry},
     "table6": {variant: {"planning", "planning_map", spreads}}, "modality": {variant: drop %},
-    "claims": [...], "paper": PAPER, "benchmark": ...}."""
+    "stress": {world: {variant: entry}}, "claims": [...], "paper": PAPER, "benchmark": ...}.
+    ``stress_runs`` {world: {variant: {seed: results}}}: the same arms scored on a stress
+    world (``superfusion benchmark score --world``)."""
     t1 = {v: variant_entry(r) for v, r in table1_runs.items() if r}
     t4 = {v: variant_entry(r) for v, r in table4_runs.items() if r}
     if "superfusion" in t1:
@@ -283,8 +291,30 @@ def fidelity(table1_runs: dict, table4_runs: dict, benchmark: str) -> dict:
         if e.get("iou") and e.get("iou_no_camera") and e.get("iou_no_lidar"):
             modality[v] = {f"drop_without_{s}": {k: _drop(e["iou"]["mean"][k], e[f"iou_no_{s}"]["mean"][k])
                                                  for k in INTERVALS} for s in ("camera", "lidar")}
-    return {"table1": t1, "table4": t4, "table6": t6, "modality": modality, "claims": claims(t1, t4, t6),
-            "paper": PAPER, "benchmark": benchmark}
+    stress = {w: {v: variant_entry(r) for v, r in arms.items() if r} for w, arms in (stress_runs or {}).items()}
+    stress = {w: a for w, a in stress.items() if a}
+    return {"table1": t1, "table4": t4, "table6": t6, "modality": modality, "stress": stress,
+            "claims": claims(t1, t4, t6) + stress_claims(stress), "paper": PAPER, "benchmark": benchmark}
+
+
+def stress_claims(stress: dict) -> list[dict]:
+    """On each stress world: the full model above the ablation of the module built for that
+    condition (mean network IoU overall), judged as ``compare`` judges the others."""
+    out = []
+    for world, arms in stress.items():
+        if world not in STRESS_CLAIMS or "superfusion" not in arms:
+            continue
+        ablation, module, condition = STRESS_CLAIMS[world]
+        if ablation not in arms:
+            continue
+        noise = seed_noise([_range(e, "iou", "mean", "all") for e in arms.values()])
+        verdict = compare(_range(arms["superfusion"], "iou", "mean", "all"), _range(arms[ablation], "iou", "mean", "all"),
+                          noise=noise)
+        full, abl = arms["superfusion"].get("iou"), arms[ablation].get("iou")
+        out.append({"claim": f"with {condition} ({world}), removing {module} lowers the mean IoU",
+                    "verdict": verdict or "no runs yet",
+                    "detail": f"{full['mean']['all']:.1f} vs {abl['mean']['all']:.1f}" if full and abl else ""})
+    return out
 
 
 def _drop(both: float | None, without: float | None) -> float | None:
@@ -362,6 +392,10 @@ def markdown(f: dict) -> str:
                 return "-" if x is None else f"{x:.0f}"
             out.append(f"| {v} | {g('camera', '0-30')} | {g('camera', '60-90')} | {g('camera', 'all')} | "
                        f"{g('lidar', '0-30')} | {g('lidar', '60-90')} | {g('lidar', 'all')} |")
+    for world, arms in f.get("stress", {}).items():
+        what = STRESS_CLAIMS.get(world)
+        out += ["", f"### Stress world `{world}`: network IoU (%)" + (f", {what[2]}" if what else ""), ""]
+        out += _table(arms, "iou", None, {v: v for v in arms})
     out += ["", "### The paper's claims on this benchmark", "", "| claim | verdict | detail |", "|---|---|---|"]
     for c in f["claims"]:
         out.append(f"| {c['claim']} | **{c['verdict']}** | {c['detail']} |")

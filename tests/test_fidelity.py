@@ -123,3 +123,39 @@ def test_score_and_report_end_to_end(tmp_path, sim_small):
     saved = json.loads((md.parent / "results" / "fidelity.json").read_text())
     assert saved["table1"]["superfusion"]["seeds"] == [0] and saved == json.loads(json.dumps(f, sort_keys=True))
     assert saved["benchmark"].startswith("benchmarks/t.json @ ")
+
+    # a stress world: the full model and the ablation that world stresses, the test world's
+    # export reused; the report gives it a table and a claim of its own
+    shutil.copytree(sim_small, root / "stress_calibration")
+    d["worlds"] = {"test": {}, "stress_calibration": {}}
+    d["arms"]["table4"] = ["no_bev_alignment"]
+    abl = runs / "no_bev_alignment-s0"
+    shutil.copytree(run, abl, ignore=shutil.ignore_patterns("test"))
+    with pytest.raises(InputError, match="built world"):
+        score(d, root, runs, "superfusion", 0, log=lambda *a: None, world="stress_calibration")
+    (root / "stress_calibration" / "benchmark-world.json").write_text("{}")
+    with pytest.raises(InputError, match="--world"):
+        score(d, root, runs, "superfusion", 0, log=lambda *a: None, world="nowhere")
+    for r_ in (run, abl):
+        res = score(d, root, runs, r_.name.split("-s")[0], 0, log=lambda *a: None, world="stress_calibration")
+        assert res == r_ / "stress_calibration" / "eval" / "results.json" and res.is_file()
+    assert not (run / "stress_calibration" / "model.onnx").exists()  # the test world's export, reused
+    f = report(d, runs, md, log=lambda *a: None)
+    text = md.read_text()
+    assert "### Stress world `stress_calibration`" in text and "(+ 2 on stress worlds)" in text
+    assert set(f["stress"]["stress_calibration"]) == {"superfusion", "no_bev_alignment"}
+    claim = [c for c in f["claims"] if "stress_calibration" in c["claim"]]
+    assert len(claim) == 1 and claim[0]["verdict"] == UNRESOLVED  # one seed a side
+
+
+def test_stress_claims_follow_the_seed_ranges():
+    from superfusion.evaluation.fidelity import stress_claims, variant_entry
+
+    def arm(*levels):
+        return variant_entry({str(i): fake_results(flat(x)) for i, x in enumerate(levels)})
+
+    stress = {"stress_calibration": {"superfusion": arm(0.40, 0.41), "no_bev_alignment": arm(0.30, 0.31)},
+              "stress_dusk": {"superfusion": arm(0.30, 0.31), "no_depth_prior": arm(0.40, 0.41)},
+              "elsewhere": {"superfusion": arm(0.3, 0.3)}}
+    verdicts = {c["claim"].split("(")[1].split(")")[0]: c["verdict"] for c in stress_claims(stress)}
+    assert verdicts == {"stress_calibration": REPRODUCED, "stress_dusk": NOT_REPRODUCED}
