@@ -130,9 +130,9 @@ def sparse_depth_image(
         # a cheap first cut in float32: in front and within 2 pixels of the image (float32
         # errors stay far below these margins); the exact float64 tests below decide
         P = (np.asarray(K, dtype=np.float64) @ T_ce[:3, :]).astype(np.float32)
-        q = p @ P[:, :3].T + P[:, 3]
-        qz = q[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # NaN / inf points fail the tests
+            q = p @ P[:, :3].T + P[:, 3]
+            qz = q[:, 2]
             near = (qz > min_depth - 0.05) & (qz < max_depth + 0.05)
             near &= (q[:, 0] > -2.0 * qz) & (q[:, 0] < (w + 2.0) * qz)
             near &= (q[:, 1] > -2.0 * qz) & (q[:, 1] < (h + 2.0) * qz)

@@ -15,8 +15,8 @@ def reference_sparse_depth(points_ego, K, cam_to_ego, size, min_depth=0.5, max_d
     out = np.zeros((h, w), np.float32)
     p = np.asarray(points_ego, dtype=np.float64)[:, :3]
     T = invert_transform(cam_to_ego)
-    cam = p @ T[:3, :3].T + T[:3, 3]
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        cam = p @ T[:3, :3].T + T[:3, 3]
         uvw = cam @ np.asarray(K, np.float64).T
         uv = uvw[:, :2] / uvw[:, 2:3]
     d = cam[:, 2]
