@@ -49,8 +49,9 @@ def pillarize(points_ego: np.ndarray, config: ModelConfig) -> PillarIndex:
 
     The arithmetic is float64 per point, cast to float32 once (the features equal those of
     the plain "convert everything, filter, sort, concatenate" formulation bit for bit,
-    tests/test_pillars.py); the speed comes from testing only the columns that decide,
-    sorting 16-bit cell ids (numpy's radix sort) and writing feature columns in place."""
+    tests/test_pillars.py); the speed comes from a cheap first cut of the points far outside
+    the grid, testing only the columns that decide, sorting 16-bit cell ids (numpy's radix
+    sort) and writing the features column by column."""
     pts = np.asarray(points_ego)
     if pts.ndim != 2 or pts.shape[1] != 5:
         raise InputError("points", "an (N, 5) array [x, y, z, intensity, dt] in the ego frame", f"shape {pts.shape}")
