@@ -92,10 +92,7 @@ def frustum_index(K: np.ndarray, cam_to_ego: np.ndarray, config: ModelConfig) ->
     keep = (row >= 0) & (pts[:, 2] >= config.z_range[0]) & (pts[:, 2] < config.z_range[1])
     flat = np.flatnonzero(keep)  # index into (D, h_f, w_f) flattened
     cell = (row[keep] * W + col[keep]).astype(np.int64)
-    # a stable sort of 16-bit cell ids (numpy's radix sort) where the grid allows: the same
-    # order as sorting the int64 ids, 4x faster
-    small = np.int16 if H * W < 2 ** 15 else np.int32 if H * W < 2 ** 31 else np.int64
-    order = np.argsort(cell.astype(small), kind="stable")
+    order = np.argsort(cell.astype(grid.cell_dtype), kind="stable")  # the int64 ids' order, faster
     cell, flat = cell[order], flat[order].astype(np.int64)
     hw = config.feature_size[0] * config.feature_size[1]
     starts = np.flatnonzero(np.r_[True, cell[1:] != cell[:-1]]) if len(cell) else np.zeros(0, np.int64)

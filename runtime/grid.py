@@ -51,6 +51,14 @@ class BEVGrid:
         y = self.ymin + (uv[..., 1] + 0.5) * self.resolution
         return np.stack([x, y], axis=-1)
 
+    @property
+    def cell_dtype(self) -> type:
+        """The narrowest signed integer type holding every flat cell id (row * W + col): a
+        stable argsort of 16-bit ids is numpy's radix sort, several times faster than on
+        int64 ids and in the same order."""
+        n = self.H * self.W
+        return np.int16 if n < 2 ** 15 else np.int32 if n < 2 ** 31 else np.int64
+
     def cell_index(self, xy) -> tuple[np.ndarray, np.ndarray]:
         """Integer (row, col) of the cells holding ego points (N, 2); -1 where outside."""
         xy = np.asarray(xy, dtype=np.float64)

@@ -74,8 +74,7 @@ def pillarize(points_ego: np.ndarray, config: ModelConfig) -> PillarIndex:
     ok &= np.hypot(x, y) >= config.lidar_min_distance
     loc = np.flatnonzero(ok)  # NaN / inf x, y, z fail the tests above
     loc = loc[np.isfinite(pts[cand[loc], 3]) & np.isfinite(pts[cand[loc], 4])]
-    cdt = np.int16 if H * W < 2 ** 15 else np.int32 if H * W < 2 ** 31 else np.int64
-    cell = (row[loc].astype(np.int64) * W + col[loc].astype(np.int64)).astype(cdt)
+    cell = (row[loc].astype(np.int64) * W + col[loc].astype(np.int64)).astype(grid.cell_dtype)
     order = np.argsort(cell, kind="stable")
     loc = loc[order]
     sel = cand[loc]
