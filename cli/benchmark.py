@@ -160,20 +160,21 @@ def score(d: dict, root: str | Path, runs: str | Path, variant: str, seed: int, 
                          "a run that has not finished")
     test_world = d["splits"]["test"]["world"]
     world = world or test_world
-    if world != test_world and world not in d.get("worlds", {}):
+    other = world != test_world  # a stress world: checked, scored beside the test world's scores
+    if other and world not in d.get("worlds", {}):
         raise InputError("--world", f"one of the definition's worlds {sorted(d.get('worlds', {}))}", repr(world))
-    out = run / ("test" if world == test_world else world)
+    out = run / (world if other else "test")
     results = out / "eval" / "results.json"
     ckpt = run / "checkpoint.pt"
     if results.is_file() and results.stat().st_mtime > ckpt.stat().st_mtime:
         log(f"{run.name}: scored already ({results})")
         return results
     test = world_root(root, world)
-    if world != test_world and not (test / "benchmark-world.json").is_file():
+    if other and not (test / "benchmark-world.json").is_file():
         raise InputError("--world", f"a built world (superfusion benchmark build --worlds {world})", str(test))
     model = out / "model.onnx"
     exported = run / "test" / "model.onnx"  # the test world's export of the same checkpoint
-    if world != test_world and exported.is_file() and exported.stat().st_mtime > ckpt.stat().st_mtime:
+    if other and exported.is_file() and exported.stat().st_mtime > ckpt.stat().st_mtime:
         model = exported
     else:
         log(f"{run.name}: exporting the last checkpoint -> {model}")
@@ -247,8 +248,8 @@ def run(args) -> int:
     if args.action == "score":
         from superfusion.evaluation.fidelity import STRESS_CLAIMS
 
-        wanted = (None if args.world in (None, d["splits"]["test"]["world"]) or args.world not in STRESS_CLAIMS
-                  else {"superfusion", STRESS_CLAIMS[args.world][0]})
+        # on a stress world, by default the full model and the ablation that world stresses
+        wanted = {"superfusion", STRESS_CLAIMS[args.world][0]} if args.world in STRESS_CLAIMS else None
         todo = ([(args.variant, args.seed if args.seed is not None else 0)] if args.variant
                 else [(v, s) for _, v, s in arms(d) if finished(d, args.runs, v, s) and (wanted is None or v in wanted)])
         for variant, seed in todo:

@@ -209,9 +209,7 @@ def claims(t1: dict, t4: dict, t6: dict) -> list[dict]:
     sf = t1.get("superfusion")
     baselines = [v for v in ("camera_only", "lidar_only", "hdmapnet_fusion", "bevfusion") if v in t1]
     arms = {**t4, **t1}
-
-    def noise(k: str) -> float:
-        return seed_noise([_range(e, "iou", "mean", k) for e in arms.values()])
+    noise = {k: seed_noise([_range(e, "iou", "mean", k) for e in arms.values()]) for k in INTERVALS}
 
     for k in INTERVALS:
         if sf is None or not baselines:
@@ -219,7 +217,7 @@ def claims(t1: dict, t4: dict, t6: dict) -> list[dict]:
             continue
         best = max(baselines, key=lambda v: (t1[v].get("iou") or {}).get("mean", {}).get(k) or -1)
         add(f"SuperFusion has the best mean IoU at {k} m" if k != "all" else "SuperFusion has the best mean IoU overall",
-            _combine([compare(_range(sf, "iou", "mean", k), _range(t1[v], "iou", "mean", k), noise=noise(k))
+            _combine([compare(_range(sf, "iou", "mean", k), _range(t1[v], "iou", "mean", k), noise=noise[k])
                       for v in baselines]),
             f"best baseline {best}: {t1[best]['iou']['mean'][k]:.1f} vs {sf['iou']['mean'][k]:.1f}"
             if t1[best].get("iou") and sf.get("iou") else "")
@@ -232,7 +230,7 @@ def claims(t1: dict, t4: dict, t6: dict) -> list[dict]:
         add(f"SuperFusion's 60-90 m mean IoU beats the best baseline by at least the paper's margin "
             f"(+{paper_margin:.1f} points)",
             compare(_range(sf, "iou", "mean", "60-90"), _range(t1[best], "iou", "mean", "60-90"), paper_margin,
-                    noise("60-90")),
+                    noise["60-90"]),
             f"margin over {best}: {sf['iou']['mean']['60-90'] - t1[best]['iou']['mean']['60-90']:+.1f} points"
             if sf.get("iou") and t1[best].get("iou") else "")
     for fusion in fusion_baselines:
@@ -240,19 +238,19 @@ def claims(t1: dict, t4: dict, t6: dict) -> list[dict]:
             if single in t1:
                 add(f"{fusion} beats {single} in mean IoU overall",
                     compare(_range(t1[fusion], "iou", "mean", "all"), _range(t1[single], "iou", "mean", "all"),
-                            noise=noise("all")))
+                            noise=noise["all"]))
     if "camera_only" in t1 and "lidar_only" in t1:
         add("LiDAR-only beats camera-only at 0-30 m (paper: +8.1 points mean IoU)",
             compare(_range(t1["lidar_only"], "iou", "mean", "0-30"), _range(t1["camera_only"], "iou", "mean", "0-30"),
-                    noise=noise("0-30")))
+                    noise=noise["0-30"]))
         add("camera-only beats LiDAR-only at 60-90 m (paper: +11.1 points mean IoU)",
             compare(_range(t1["camera_only"], "iou", "mean", "60-90"), _range(t1["lidar_only"], "iou", "mean", "60-90"),
-                    noise=noise("60-90")))
+                    noise=noise["60-90"]))
     full = t4.get("superfusion") or sf
     for v in ("no_depth_supervision", "no_depth_prior", "no_lidar_prediction", "no_cross_attention", "no_bev_alignment"):
         if v in t4 and full is not None:
             add(f"removing {v[3:].replace('_', ' ')} lowers the mean IoU ({v} below the full model)",
-                compare(_range(full, "iou", "mean", "all"), _range(t4[v], "iou", "mean", "all"), noise=noise("all")))
+                compare(_range(full, "iou", "mean", "all"), _range(t4[v], "iou", "mean", "all"), noise=noise["all"]))
     order = [v for v in ("superfusion", "bevfusion", "hdmapnet_fusion") if v in t6]
 
     def plan(v: str) -> tuple | None:
