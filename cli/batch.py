@@ -295,6 +295,14 @@ def _ray_session(address: str | None, workers: int, log):
     finally:
         data_log.setLevel(level)
         if started:
+            # let Ray Data's executor threads finish first: one still running after
+            # ray.shutdown() touches the shut-down core worker, which then ends this process
+            # (exit 1, the run's own error message lost; seen after a worker's failure)
+            import threading
+
+            for t in threading.enumerate():
+                if t.name.startswith("StreamingExecutor") and t is not threading.current_thread():
+                    t.join(timeout=30)
             ray.shutdown()
 
 
