@@ -187,7 +187,7 @@ def score(d: dict, root: str | Path, runs: str | Path, variant: str, seed: int, 
 
 def arms(d: dict) -> list[tuple[str, str, int]]:
     """(table, variant, seed) of every arm of the study."""
-    return [(t, v, int(s)) for t in ("table1", "table4") for v in d["arms"][t] for s in d["arms"]["seeds"]]
+    return [(t, v, int(s)) for t in TABLES for v in d["arms"].get(t, []) for s in d["arms"]["seeds"]]
 
 
 def report(d: dict, runs: str | Path, results_md: str | Path = "docs/results.md", log=print) -> dict:
@@ -200,7 +200,7 @@ def report(d: dict, runs: str | Path, results_md: str | Path = "docs/results.md"
     from superfusion.runtime.errors import InputError
     from superfusion.runtime.files import write_atomic
 
-    runs_by: dict[str, dict] = {"table1": {}, "table4": {}}
+    runs_by: dict[str, dict] = {t: {} for t in TABLES}
     stress: dict[str, dict] = {}
     for table, variant, seed in arms(d):
         p = Path(runs) / f"{variant}-s{seed}" / "test" / "eval" / "results.json"
@@ -216,7 +216,7 @@ def report(d: dict, runs: str | Path, results_md: str | Path = "docs/results.md"
     except (OSError, subprocess.CalledProcessError):
         commit = "unknown"
     f = fidelity(runs_by["table1"], runs_by["table4"], benchmark=f"{Path(d['_path']).as_posix()} @ {commit}",
-                 stress_runs=stress)
+                 stress_runs=stress, table5_runs=runs_by["table5"])
     md_path = Path(results_md)
     text = md_path.read_text() if md_path.is_file() else f"# Results on {d['name']}\n\n{TABLES_BEGIN}\n{TABLES_END}\n"
     if TABLES_BEGIN not in text or TABLES_END not in text:
@@ -239,6 +239,8 @@ def stress_worlds(d: dict) -> list[str]:
     return [w for w in d.get("worlds", {}) if w not in used]
 
 
+#: the definition's lists of arms: Table I (methods), IV (ablations), V (module alternatives)
+TABLES = ("table1", "table4", "table5")
 TABLES_BEGIN = "<!-- tables: superfusion benchmark report -->"
 TABLES_END = "<!-- end of tables -->"
 
@@ -264,8 +266,8 @@ def run(args) -> int:
         build(d, args.root, args.worlds, args.workers)
         return 0
     if args.action == "commands":
-        for table in ("table1", "table4"):
-            for variant in d["arms"][table]:
+        for table in TABLES:
+            for variant in d["arms"].get(table, []):
                 for seed in d["arms"]["seeds"]:
                     print("superfusion " + " ".join(train_argv(d, args.root, args.runs, variant, seed)))
         return 0

@@ -23,7 +23,8 @@ INTERVALS = ("0-30", "30-60", "60-90", "all")
 CLASS_NAMES = ("divider", "ped_crossing", "boundary")
 
 #: the paper's rows for our variants: Table I (IoU), Table II (AP, the public protocol),
-#: Table IV (average IoU of the ablations), Table VI (planning success, %)
+#: Table IV (average IoU of the ablations), Table V (average IoU of the module
+#: alternatives), Table VI (planning success, %)
 PAPER_NAMES = {"camera_only": "LSS", "lidar_only": "PointPillars", "hdmapnet_fusion": "HDMapNet",
                "bevfusion": "BEVFusion (MIT)", "superfusion": "SuperFusion"}
 _T1 = {  # divider, ped, boundary per interval (0-30, 30-60, 60-90, average)
@@ -43,6 +44,16 @@ _T2 = {
 _T4 = {"no_depth_supervision": (25.4, 13.3, 30.8), "no_depth_prior": (34.3, 20.5, 39.3),
        "no_lidar_prediction": (33.4, 17.6, 38.6), "no_cross_attention": (32.4, 15.2, 37.6),
        "no_bev_alignment": (33.4, 21.8, 39.1), "superfusion": (38.0, 26.2, 42.7)}
+_T5 = {"align_dynamic": (33.8, 19.8, 38.8), "align_conv": (33.5, 22.9, 39.1),
+       "depth_encoder_bin": (31.2, 18.5, 36.1), "depth_encoder": (34.6, 20.5, 38.5),
+       "depth_channel_bin": (31.3, 16.5, 37.0), "superfusion": (38.0, 26.2, 42.7)}
+#: Table V's rows in our variants' words: (module, the paper's name of the alternative)
+TABLE5_ROWS = {"align_dynamic": ("alignment", "DynamicAlign (BEVFusion-PKU)"),
+               "align_conv": ("alignment", "ConvAlign (BEVFusion-MIT)"),
+               "depth_encoder_bin": ("depth prior", "depth encoder (bin)"),
+               "depth_encoder": ("depth prior", "depth encoder"),
+               "depth_channel_bin": ("depth prior", "depth channel (bin)"),
+               "superfusion": ("both", "BEVAlign + depth channel (SuperFusion)")}
 PAPER_PLANNING = {"hdmapnet_fusion": 45.0, "bevfusion": 49.0, "superfusion": 72.0}
 
 
@@ -60,6 +71,7 @@ def _paper_table(rows: dict) -> dict:
 
 PAPER = {"table1_iou": _paper_table(_T1), "table1_ap": _paper_table(_T2),
          "table4_iou": {v: {**dict(zip(CLASS_NAMES, vals)), "mean": round(sum(vals) / 3, 2)} for v, vals in _T4.items()},
+         "table5_iou": {v: {**dict(zip(CLASS_NAMES, vals)), "mean": round(sum(vals) / 3, 2)} for v, vals in _T5.items()},
          "table6": PAPER_PLANNING}
 
 
@@ -199,8 +211,9 @@ def _combine(verdicts: list[str | None]) -> str | None:
     return UNRESOLVED
 
 
-def claims(t1: dict, t4: dict, t6: dict) -> list[dict]:
+def claims(t1: dict, t4: dict, t6: dict, t5: dict | None = None) -> list[dict]:
     """The paper's orderings, each judged on the seed ranges (see ``compare``)."""
+    t5 = t5 or {}
     out = []
 
     def add(text, verdict, detail=""):
@@ -208,7 +221,7 @@ def claims(t1: dict, t4: dict, t6: dict) -> list[dict]:
 
     sf = t1.get("superfusion")
     baselines = [v for v in ("camera_only", "lidar_only", "hdmapnet_fusion", "bevfusion") if v in t1]
-    arms = {**t4, **t1}
+    arms = {**t5, **t4, **t1}
     noise = {k: seed_noise([_range(e, "iou", "mean", k) for e in arms.values()]) for k in INTERVALS}
 
     for k in INTERVALS:
@@ -251,6 +264,11 @@ def claims(t1: dict, t4: dict, t6: dict) -> list[dict]:
         if v in t4 and full is not None:
             add(f"removing {v[3:].replace('_', ' ')} lowers the mean IoU ({v} below the full model)",
                 compare(_range(full, "iou", "mean", "all"), _range(t4[v], "iou", "mean", "all"), noise=noise["all"]))
+    for v, (module, name) in TABLE5_ROWS.items():
+        if v in t5 and v != "superfusion" and full is not None:
+            ours = "BEVAlign" if module == "alignment" else "the depth channel with raw depths"
+            add(f"{ours} beats {name} in mean IoU ({v} below the full model)",
+                compare(_range(full, "iou", "mean", "all"), _range(t5[v], "iou", "mean", "all"), noise=noise["all"]))
     order = [v for v in ("superfusion", "bevfusion", "hdmapnet_fusion") if v in t6]
 
     def plan(v: str) -> tuple | None:
@@ -272,27 +290,32 @@ STRESS_CLAIMS = {"stress_calibration": ("no_bev_alignment", "BEV alignment",
                  "stress_dusk": ("no_depth_prior", "the LiDAR depth prior", "dusk light")}
 
 
-def fidelity(table1_runs: dict, table4_runs: dict, benchmark: str, stress_runs: dict | None = None) -> dict:
+def fidelity(table1_runs: dict, table4_runs: dict, benchmark: str, stress_runs: dict | None = None,
+             table5_runs: dict | None = None) -> dict:
     """docs/results/fidelity.json: {"table1": {variant: entry}, "table4": {variant: entry},
+    "table5": {variant: entry} (the module alternatives),
     "table6": {variant: {"planning", "planning_map", spreads}}, "modality": {variant: drop %},
     "stress": {world: {variant: entry}}, "claims": [...], "paper": PAPER, "benchmark": ...}.
     ``stress_runs`` {world: {variant: {seed: results}}}: the same arms scored on a stress
     world (``superfusion benchmark score --world``)."""
     t1 = {v: variant_entry(r) for v, r in table1_runs.items() if r}
     t4 = {v: variant_entry(r) for v, r in table4_runs.items() if r}
+    t5 = {v: variant_entry(r) for v, r in (table5_runs or {}).items() if r}
     if "superfusion" in t1:
         t4.setdefault("superfusion", t1["superfusion"])
+        if t5:
+            t5.setdefault("superfusion", t1["superfusion"])
     t6 = {v: {k: e[k] for k in ("planning", "planning_spread", "planning_map", "planning_map_spread") if k in e}
           for v, e in t1.items()}
     modality = {}
-    for v, e in {**t1, **t4}.items():
+    for v, e in {**t1, **t4, **t5}.items():
         if e.get("iou") and e.get("iou_no_camera") and e.get("iou_no_lidar"):
             modality[v] = {f"drop_without_{s}": {k: _drop(e["iou"]["mean"][k], e[f"iou_no_{s}"]["mean"][k])
                                                  for k in INTERVALS} for s in ("camera", "lidar")}
     stress = {w: {v: variant_entry(r) for v, r in arms.items() if r} for w, arms in (stress_runs or {}).items()}
     stress = {w: a for w, a in stress.items() if a}
-    return {"table1": t1, "table4": t4, "table6": t6, "modality": modality, "stress": stress,
-            "claims": claims(t1, t4, t6) + stress_claims(stress), "paper": PAPER, "benchmark": benchmark}
+    return {"table1": t1, "table4": t4, "table5": t5, "table6": t6, "modality": modality, "stress": stress,
+            "claims": claims(t1, t4, t6, t5) + stress_claims(stress), "paper": PAPER, "benchmark": benchmark}
 
 
 def stress_claims(stress: dict) -> list[dict]:
@@ -371,6 +394,14 @@ def markdown(f: dict) -> str:
     for v, row in f["paper"]["table4_iou"].items():
         out.append(f"| *{v}* | *{row['divider']:.1f}* | *{row['ped_crossing']:.1f}* | *{row['boundary']:.1f}* | "
                    f"*{row['mean']:.1f}* |")
+    t5 = f.get("table5") or {}
+    if t5:
+        out += ["", "### Table V: module alternatives, network IoU (%)", ""]
+        out += _table(t5, "iou", None, {v: f"{v} ({TABLE5_ROWS[v][1]})" if v in TABLE5_ROWS else v for v in t5})
+        out += ["", "| paper (average IoU) | divider | ped | boundary | mean |", "|---|---:|---:|---:|---:|"]
+        for v, row in f["paper"]["table5_iou"].items():
+            out.append(f"| *{TABLE5_ROWS[v][1]}* | *{row['divider']:.1f}* | *{row['ped_crossing']:.1f}* | "
+                       f"*{row['boundary']:.1f}* | *{row['mean']:.1f}* |")
     out += ["", "### Table VI: planning success (%) on the predicted maps", "",
             "| method | seeds | all goals | map-dependent goals | paper |", "|---|---|---:|---:|---:|"]
     for v, e in f["table6"].items():

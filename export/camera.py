@@ -3,6 +3,10 @@
 Data-level fusion: with ``config.depth_prior`` the trunk's first conv takes a 4th
 channel, the sparse LiDAR depth scaled to clip(depth_m / depth_prior_scale, 0, 1)
 (0 = no LiDAR return; the network input is metres, the scaling happens in the graph).
+The paper's alternatives (its Table V): ``depth_prior_values="bin"`` puts the centre of
+each return's depth bin there instead of its depth; ``depth_prior_input="encoder"`` runs
+the RGB image and the scaled depth through a small conv encoder each (3x3 conv + BN +
+ReLU) and feeds the trunk their concatenation instead of a 4-channel image.
 """
 from __future__ import annotations
 
@@ -54,7 +58,14 @@ class CameraBranch(nn.Module):
         self.cfg = cfg
         self.depth_prior = cfg.depth_prior
         self.scale = float(cfg.depth_prior_scale)
-        self.trunk = ResNet(cfg.camera_backbone, 4 if cfg.depth_prior else 3, cfg.camera_width, cfg.camera_dilated)
+        self.prior_bins = cfg.depth_prior and cfg.depth_prior_values == "bin"
+        self.depth_min, self.depth_step = float(cfg.depth_min), float(cfg.depth_step)
+        encoders = cfg.depth_prior and cfg.depth_prior_input == "encoder"
+        c_enc = cfg.depth_encoder_channels
+        self.rgb_encoder = conv_bn_relu(3, c_enc, 3) if encoders else None
+        self.depth_encoder = conv_bn_relu(1, c_enc, 3) if encoders else None
+        c_in = 2 * c_enc if encoders else 4 if cfg.depth_prior else 3
+        self.trunk = ResNet(cfg.camera_backbone, c_in, cfg.camera_width, cfg.camera_dilated)
         if cfg.feature_stride not in self.trunk.strides:
             raise ConfigError(f"feature_stride: expected one of the trunk's strides {self.trunk.strides}, "
                               f"got {cfg.feature_stride}")
@@ -82,7 +93,15 @@ class CameraBranch(nn.Module):
                 bounds: Tensor, cell_map: Tensor):
         x = image
         if self.depth_prior:
-            x = torch.cat([image, (sparse_depth / self.scale).clamp(0.0, 1.0)], dim=1)
+            d = sparse_depth
+            if self.prior_bins:  # the centre of the depth bin of each return (0 stays 0: no return)
+                k = torch.floor((d - self.depth_min) / self.depth_step).clamp(0.0, float(self.D - 1))
+                d = (self.depth_min + (k + 0.5) * self.depth_step) * (d > 0).to(d.dtype)
+            prior = (d / self.scale).clamp(0.0, 1.0)
+            if self.rgb_encoder is not None and self.depth_encoder is not None:
+                x = torch.cat([self.rgb_encoder(image), self.depth_encoder(prior)], dim=1)
+            else:
+                x = torch.cat([image, prior], dim=1)
         feats = self.trunk(x)
         f, deep = feats[self.feature_stage], feats[-1]
         ctx = self.context(f)

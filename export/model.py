@@ -29,6 +29,21 @@ from .lidar import BEVPrediction, PointPillars
 OUTPUTS = ("semantic", "embedding", "direction", "depth")
 
 
+class DynamicFuser(nn.Module):
+    """BEVFusion-PKU's dynamic fusion: a 3x3 conv + BN + ReLU over the concatenated BEVs
+    (static fusion), then each channel scaled by a sigmoid gate computed from the global
+    average of the fused map (adaptive feature selection)."""
+
+    def __init__(self, channels: int):
+        super().__init__()
+        self.static = conv_bn_relu(channels, channels, 3)
+        self.gate = nn.Conv2d(channels, channels, 1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        f = self.static(x)
+        return f * torch.sigmoid(self.gate(f.mean(dim=(2, 3), keepdim=True)))
+
+
 class SuperFusion(nn.Module):
     INPUTS = ("image", "sparse_depth", "point_features", "pillar_bounds", "pillar_cell_map",
               "frustum_depth_index", "frustum_feature_index", "frustum_bounds", "frustum_cell_map")
@@ -46,7 +61,9 @@ class SuperFusion(nn.Module):
         self.align = (BEVAlign(cfg.context_channels, cfg.lidar_out_channels, H, W,
                                hidden=cfg.lidar_out_channels) if cfg.bev_alignment else None)
         # BEVFusion's ConvFuser: a 3x3 conv + BN + ReLU over the concatenated BEVs
-        self.fuser = conv_bn_relu(c_bev, c_bev, 3) if cfg.fuser == "conv" else None
+        # (or BEVFusion-PKU's dynamic fuser, the paper's DynamicAlign)
+        self.fuser = (conv_bn_relu(c_bev, c_bev, 3) if cfg.fuser == "conv"
+                      else DynamicFuser(c_bev) if cfg.fuser == "dynamic" else None)
         self.decoder = BEVDecoder(cfg, c_bev)
 
     def forward(self, image: Tensor, sparse_depth: Tensor, point_features: Tensor, pillar_bounds: Tensor,

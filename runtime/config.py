@@ -22,7 +22,14 @@ LiDAR prediction, no alignment), ``hdmapnet_fusion`` (HDMapNet's fusion: its MLP
 transformer for the camera instead of LSS, concatenated with PointPillars),
 ``bevfusion`` (BEVFusion-MIT: LSS without depth supervision, a conv fuser over the
 concatenation), ``no_depth_supervision``,
-``no_depth_prior``, ``no_lidar_prediction``, ``no_cross_attention``, ``no_bev_alignment``.
+``no_depth_prior``, ``no_lidar_prediction``, ``no_cross_attention``, ``no_bev_alignment``;
+and the paper's Table V module alternatives, each SuperFusion with one module swapped:
+``align_conv`` (BEVFusion-MIT's ConvAlign: a conv fuser over the concatenation instead of
+the flow warp), ``align_dynamic`` (BEVFusion-PKU's DynamicAlign: that conv fuser followed by
+a channel gate from the global average), ``depth_channel_bin`` (the depth channel holds the
+centre of each return's depth bin instead of its depth), ``depth_encoder`` (RGB and sparse
+depth each through a small conv encoder, the two feature maps concatenated as the trunk's
+input, instead of a 4th input channel) and ``depth_encoder_bin`` (both).
 """
 from __future__ import annotations
 
@@ -49,9 +56,12 @@ POINT_FEATURES = (
 VARIANTS = (
     "superfusion", "camera_only", "lidar_only", "concat", "hdmapnet_fusion", "bevfusion", "no_depth_supervision",
     "no_depth_prior", "no_lidar_prediction", "no_cross_attention", "no_bev_alignment",
+    "align_conv", "align_dynamic", "depth_channel_bin", "depth_encoder", "depth_encoder_bin",
 )
 CAMERA_VIEWS = ("lss", "mlp")
-FUSERS = ("concat", "conv")
+FUSERS = ("concat", "conv", "dynamic")
+DEPTH_PRIOR_VALUES = ("raw", "bin")
+DEPTH_PRIOR_INPUTS = ("channel", "encoder")
 
 _BACKBONES = {"resnet18", "resnet34", "resnet50", "resnet101"}
 
@@ -88,6 +98,9 @@ class ModelConfig:
     depth_max: float = 90.0
     depth_step: float = 1.0
     depth_prior_scale: float = 90.0  # 4th image channel = clip(depth_m / scale, 0, 1); 0 = no return
+    depth_prior_values: str = "raw"  # raw: each return's depth | bin: the centre of its depth bin
+    depth_prior_input: str = "channel"  # channel: a 4th input channel | encoder: a conv encoder per input
+    depth_encoder_channels: int = 8  # channels of each of the two encoders (depth_prior_input "encoder")
     # LiDAR branch
     lidar_sweeps: int = 3
     lidar_min_distance: float = 2.2  # points closer than this (xy, ego) are dropped
@@ -113,6 +126,7 @@ class ModelConfig:
     camera_view: str = "lss"  # lss (lift-splat with depth) | mlp (HDMapNet's view transformer, no depth)
     mlp_view_size: tuple[int, int] = (8, 22)  # (h, w) the front view is pooled to before the MLP
     fuser: str = "concat"  # concat | conv (BEVFusion's 3x3 conv + BN + ReLU over the concatenation)
+    #        | dynamic (BEVFusion-PKU: that conv, then a channel gate from the global average)
     use_camera: bool = True
     use_lidar: bool = True
     depth_prior: bool = True
@@ -174,6 +188,12 @@ class ModelConfig:
             raise ConfigError(f"camera_view: expected one of {CAMERA_VIEWS}, got {self.camera_view!r}")
         if self.fuser not in FUSERS:
             raise ConfigError(f"fuser: expected one of {FUSERS}, got {self.fuser!r}")
+        if self.depth_prior_values not in DEPTH_PRIOR_VALUES:
+            raise ConfigError(f"depth_prior_values: expected one of {DEPTH_PRIOR_VALUES}, got {self.depth_prior_values!r}")
+        if self.depth_prior_input not in DEPTH_PRIOR_INPUTS:
+            raise ConfigError(f"depth_prior_input: expected one of {DEPTH_PRIOR_INPUTS}, got {self.depth_prior_input!r}")
+        if self.depth_encoder_channels < 1:
+            raise ConfigError(f"depth_encoder_channels: expected >= 1, got {self.depth_encoder_channels}")
         if self.camera_view == "mlp" and (self.depth_supervision or self.depth_prior or self.bev_alignment
                                           or self.lidar_prediction):
             raise ConfigError("camera_view: 'mlp' has no depth and no camera BEV geometry to align; use it "
@@ -221,7 +241,8 @@ class ModelConfig:
         if variant not in VARIANTS:
             raise ConfigError(f"variant: expected one of {VARIANTS}, got {variant!r}")
         on = dict(use_camera=True, use_lidar=True, depth_prior=True, depth_supervision=True,
-                  lidar_prediction=True, cross_attention=True, bev_alignment=True, camera_view="lss", fuser="concat")
+                  lidar_prediction=True, cross_attention=True, bev_alignment=True, camera_view="lss", fuser="concat",
+                  depth_prior_values="raw", depth_prior_input="channel")
         off = {
             "superfusion": {},
             "camera_only": dict(use_lidar=False, depth_prior=False, depth_supervision=False,
@@ -239,6 +260,11 @@ class ModelConfig:
             "no_lidar_prediction": dict(lidar_prediction=False, cross_attention=False),
             "no_cross_attention": dict(cross_attention=False),
             "no_bev_alignment": dict(bev_alignment=False),
+            "align_conv": dict(bev_alignment=False, fuser="conv"),
+            "align_dynamic": dict(bev_alignment=False, fuser="dynamic"),
+            "depth_channel_bin": dict(depth_prior_values="bin"),
+            "depth_encoder": dict(depth_prior_input="encoder"),
+            "depth_encoder_bin": dict(depth_prior_input="encoder", depth_prior_values="bin"),
         }[variant]
         on.update(off)
         return dataclasses.replace(self, variant=variant, **on).validate()

@@ -55,5 +55,7 @@ def test_commands_lists_every_arm_and_seed(capsys):
     assert main(["benchmark", "commands", "--root", "B", "--runs", "R"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     d = load_definition()
-    assert len(lines) == (len(d["arms"]["table1"]) + len(d["arms"]["table4"])) * len(d["arms"]["seeds"])
+    n_arms = sum(len(d["arms"].get(t, [])) for t in ("table1", "table4", "table5"))
+    assert n_arms == 15 and len(lines) == n_arms * len(d["arms"]["seeds"])
+    assert any("--variant depth_encoder_bin" in line for line in lines)
     assert all(line.startswith("superfusion train --preset long") for line in lines)

@@ -50,6 +50,23 @@ def test_seeds_are_averaged_with_their_range_and_claims_follow_the_ranges():
     json.dumps(f)  # the fidelity file is plain JSON
 
 
+def test_module_alternatives_table_and_claims():
+    t1 = {"superfusion": {"0": fake_results(flat(0.30)), "1": fake_results(flat(0.31))}}
+    t5 = {"align_conv": {"0": fake_results(flat(0.20)), "1": fake_results(flat(0.21))},
+          "depth_channel_bin": {"0": fake_results(flat(0.305)), "1": fake_results(flat(0.31))}}
+    f = fidelity(t1, {}, benchmark="b", table5_runs=t5)
+    assert set(f["table5"]) == {"align_conv", "depth_channel_bin", "superfusion"}  # the full model as the reference row
+    assert f["table5"]["align_conv"]["iou"]["mean"]["all"] == pytest.approx(20.5)
+    verdicts = {c["claim"]: c["verdict"] for c in f["claims"]}
+    assert verdicts["BEVAlign beats ConvAlign (BEVFusion-MIT) in mean IoU (align_conv below the full model)"] == REPRODUCED
+    assert verdicts["the depth channel with raw depths beats depth channel (bin) in mean IoU "
+                    "(depth_channel_bin below the full model)"] == UNRESOLVED
+    md = markdown(f)
+    assert "### Table V" in md and "| align_conv (ConvAlign (BEVFusion-MIT)) | 2 | 20.5 (20.0-21.0) |" in md
+    assert f"*{PAPER['table5_iou']['depth_encoder']['mean']:.1f}*" in md
+    assert "### Table V:" not in markdown(fidelity(t1, {}, benchmark="b"))  # no runs, no table
+
+
 def test_compare_margin_and_missing_sides():
     assert compare((10.5, 12), (3, 4), margin=6) == REPRODUCED
     assert compare((10, 12), (5, 6), margin=6) == UNRESOLVED

@@ -127,6 +127,9 @@ def _modules_that_must_learn(model: SuperFusion):
             mods["camera.depth"] = model.camera.depth_out
         if model.camera.tokens is not None:
             mods["camera.tokens"] = model.camera.tokens
+        if model.camera.depth_encoder is not None:
+            mods["camera.depth_encoder"] = model.camera.depth_encoder
+            mods["camera.rgb_encoder"] = model.camera.rgb_encoder
     if model.lidar is not None:
         mods.update({"lidar.pointnet": model.lidar.pointnet, "lidar.backbone": model.lidar.block3})
     if model.prediction is not None:
@@ -157,7 +160,46 @@ def test_tiny_variants_forward_backward_and_gradients(variant):
     # the disabled parts really are absent
     assert (model.camera is None) == (not cfg.use_camera) and (model.lidar is None) == (not cfg.use_lidar)
     assert (model.align is None) == (not cfg.bev_alignment)
-    assert (model.camera is None or model.camera.trunk.stem[0][0].in_channels == (4 if cfg.depth_prior else 3))
+    stem_in = (2 * cfg.depth_encoder_channels if cfg.depth_prior and cfg.depth_prior_input == "encoder"
+               else 4 if cfg.depth_prior else 3)
+    assert (model.camera is None or model.camera.trunk.stem[0][0].in_channels == stem_in)
+
+
+def test_module_alternatives_swap_one_module_of_superfusion():
+    """The paper's Table V rows: each is the full model with one module replaced."""
+    full = preset("tiny")
+    for variant, changed in [("align_conv", {"bev_alignment": False, "fuser": "conv"}),
+                             ("align_dynamic", {"bev_alignment": False, "fuser": "dynamic"}),
+                             ("depth_channel_bin", {"depth_prior_values": "bin"}),
+                             ("depth_encoder", {"depth_prior_input": "encoder"}),
+                             ("depth_encoder_bin", {"depth_prior_input": "encoder", "depth_prior_values": "bin"})]:
+        cfg = preset("tiny", variant)
+        diff = {k: v for k, v in cfg.to_dict().items() if k != "variant" and v != full.to_dict()[k]}
+        assert diff == changed, variant
+    with pytest.raises(ConfigError, match="depth_prior_values"):
+        preset("tiny", depth_prior_values="log")
+    with pytest.raises(ConfigError, match="fuser"):
+        preset("tiny", fuser="attention")
+
+
+def test_binned_depth_prior_is_the_bin_centre_and_keeps_no_return_at_zero():
+    cfg = preset("tiny", "depth_channel_bin")
+    cam = build_model(cfg).camera
+    seen = {}
+    cam.trunk.register_forward_pre_hook(lambda m, a: seen.setdefault("x", a[0]))
+    d = torch.tensor([0.0, 1.0, 2.0, 2.99, 17.4, 89.9, 200.0]).reshape(1, 1, 1, 7).expand(1, 1, 8, 7)
+    H, W = cfg.image_size[1], cfg.image_size[0]
+    sparse = torch.zeros(1, 1, H, W)
+    sparse[..., :8, :7] = d
+    with torch.no_grad():
+        try:
+            cam(torch.zeros(1, 3, H, W), sparse, *[torch.zeros(1, dtype=torch.int64)] * 2,
+                torch.zeros(2, dtype=torch.int64), torch.zeros(1, dtype=torch.int64))
+        except Exception:  # noqa: BLE001 - only the trunk's input is checked here
+            pass
+    got = seen["x"][0, 3, 0, :7] * cfg.depth_prior_scale
+    want = torch.tensor([0.0, 2.5, 2.5, 2.5, 17.5, 89.5, 89.5])
+    assert torch.allclose(got, want, atol=1e-4)
 
 
 def test_sizes_follow_the_config_not_one_input_size():

@@ -89,8 +89,8 @@ def test_parity_helper_reports_exact_runs(tiny_onnx):
     assert rep["bit_identical"] and max(rep["max_abs_err"].values()) <= 1e-4 and rep["argmax_agreement"] >= 0.999
 
 
-@pytest.mark.parametrize("variant", ["hdmapnet_fusion", "bevfusion"])
-def test_fusion_baselines_export_and_run_exactly(variant, tmp_path):
+@pytest.mark.parametrize("variant", ["hdmapnet_fusion", "bevfusion", "align_dynamic", "depth_encoder_bin"])
+def test_baselines_and_module_alternatives_export_and_run_exactly(variant, tmp_path):
     from superfusion.cli.export import toy_feeds
 
     cfg = preset("tiny", variant)
