@@ -10,6 +10,9 @@ import argparse
 from pathlib import Path
 
 BUNDLED = "models/superfusion-long.onnx"
+#: the simulator version the bundled model was trained on (benchmarks/sim-v2.json): the demo
+#: drive is made with it, so the demo shows the model on the data it was built for
+BUNDLED_PHYSICS = 2
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -19,6 +22,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--samples", type=int, default=12, help="key frames per scene (2 Hz)")
     p.add_argument("--seed", type=int, default=2024, help="seed of the simulated drive (not a training seed)")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
+    p.add_argument("--physics", type=int, default=BUNDLED_PHYSICS,
+                   help=f"simulator version of the drive (default {BUNDLED_PHYSICS}, the bundled model's)")
 
 
 def bundled_model() -> Path | None:
@@ -37,7 +42,7 @@ def run(args) -> int:
     version = "v1.0-mini"
     if not (data / version / "sample.json").is_file():
         print(f"demo: simulating {args.scenes} scene(s) x {args.samples} key frames (seed {args.seed}) -> {data}")
-        simulate(data, version, n_scenes=args.scenes, n_samples=args.samples, seed=args.seed)
+        simulate(data, version, n_scenes=args.scenes, n_samples=args.samples, seed=args.seed, physics=args.physics)
     else:
         print(f"demo: reusing the simulated drive in {data}")
     previews = write_previews(data, version, out / "preview", max_samples=3)

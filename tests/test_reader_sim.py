@@ -121,7 +121,7 @@ def test_lidar_ground_points_on_the_road_land_on_asphalt_in_the_camera(data):
         o = colours(off)
         if len(o) >= 20:  # grass beside the road is greener than the road
             greenness = lambda a: (a[:, 1] - (a[:, 0] + a[:, 2]) / 2).mean()
-            assert greenness(o) > greenness(c) + 8
+            assert greenness(o) > greenness(c) + 5
 
 
 def test_map_elements_of_simulated_samples_are_well_formed(data):

@@ -1,6 +1,8 @@
 """Physics 2, the simulator calibrated against real nuScenes: terrain that is not flat, a LiDAR
 that stores every firing with integer intensities and loses far, dark and oblique surfaces,
-a camera saved as real CAM_FRONT files are; version 1 stays as it was (benchmarks pin it)."""
+a camera saved as real CAM_FRONT files are; version 1 stays as it was (benchmarks pin it).
+Physics 3 corrects what physics 2 missed on held-out worlds: a smooth carriageway under the
+car, gentler grades and roll, far ground detected a little more often, lit vehicles."""
 from __future__ import annotations
 
 import json
@@ -21,6 +23,7 @@ from superfusion.datasets.sim.world import clutter_hedges, generate_world
 from superfusion.runtime.geometry import invert_transform, transform_points
 
 P2 = PHYSICS_MODELS[2]
+P3 = PHYSICS_MODELS[3]
 REAL = Path(__file__).resolve().parents[2] / "shared" / "real-nuscenes"
 
 
@@ -33,7 +36,12 @@ def hilly():
 
 
 def test_new_datasets_use_the_newest_physics_and_benchmarks_pin_theirs():
-    assert PHYSICS == max(PHYSICS_MODELS) == 2
+    from superfusion.cli.demo import BUNDLED_PHYSICS
+
+    assert PHYSICS == max(PHYSICS_MODELS) == 3
+    # the demo drive is made with the physics the bundled model was trained on
+    model_card = (Path(__file__).resolve().parents[1] / "models" / "README.md").read_text()
+    assert BUNDLED_PHYSICS == 2 and "sim-v2" in model_card
     v1 = json.loads((Path(__file__).resolve().parents[1] / "benchmarks" / "sim-v1.json").read_text())
     v2 = json.loads((Path(__file__).resolve().parents[1] / "benchmarks" / "sim-v2.json").read_text())
     assert {w["physics"] for w in v1["worlds"].values()} == {1}
@@ -91,6 +99,56 @@ def test_the_car_rides_on_the_terrain(hilly):
 def _sweep(w, ground, t=1.0, physics=P2):
     T = _ego_matrix(w, t) @ rig.lidar_to_ego()
     return cast_sweep(w, ground, T, t, np.random.default_rng(3), physics=physics), T
+
+
+def _attitude_steps(w: object, terrain: Terrain) -> np.ndarray:
+    """|change| of the car's pitch and roll (deg) from one key frame (0.5 s) to the next."""
+    w.terrain = terrain  # type: ignore[attr-defined]
+    att = []
+    for t in np.arange(0.0, 12.0, 0.5):
+        T = _ego_matrix(w, float(t))
+        att.append((np.degrees(np.arcsin(-T[2, 0])), np.degrees(np.arctan2(T[2, 1], T[2, 2]))))
+    return np.abs(np.diff(np.array(att), axis=0))
+
+
+def test_physics_3_keeps_the_car_steady_on_a_smooth_carriageway():
+    """Physics 2 let the verges' roughness reach metres onto the road, so the car's pitch and
+    roll jumped by up to 1-2 degrees between key frames (real drives: smooth); physics 3 keeps
+    the carriageway smooth and its grades and cross-fall gentler, with the same random draws."""
+    w = generate_world(7, 120.0)
+    kw = dict(roll_scale=P3.roll_scale, grade_scale=P3.grade_scale, verge_blur_m=P3.verge_blur_m)
+    t2 = Terrain(w, np.random.default_rng(11))
+    t3 = Terrain(w, np.random.default_rng(11), **kw)
+    assert t3.cross_fall == pytest.approx(t2.cross_fall * P3.roll_scale)
+    assert t3.grades == pytest.approx([g * P3.grade_scale for g in t2.grades])
+    s2, s3 = _attitude_steps(w, t2), _attitude_steps(w, t3)
+    assert s3.max() < 0.5 and np.percentile(s3, 90) < np.percentile(s2, 90)
+
+
+def test_physics_3_detects_more_far_ground_and_lights_the_vehicles(hilly):
+    w, ground = hilly
+    (p2, st2), _ = _sweep(w, ground, physics=P2)
+    (p3, st3), _ = _sweep(w, ground, physics=P3)
+
+    def far_ground(p, st):
+        e = transform_points(rig.lidar_to_ego(), p[:, :3].astype(np.float64))
+        return int((st["ground"] & (e[:, 0] > 30) & (np.abs(e[:, 1]) < 15)).sum())
+
+    assert far_ground(p3, st3) > far_ground(p2, st2)
+    # lamps and plates at both ends of every vehicle, 2 cm proud of them; tail lights red
+    from superfusion.datasets.sim.camera import vehicle_lights
+
+    vb, _ = w.vehicle_boxes(1.0)
+    boxes, cols, lit = vehicle_lights(vb, 0.32)
+    V = len(vb)
+    assert V and boxes.shape == (6 * V, 7) and cols.shape == (6 * V, 3) and lit.sum() == 4 * V
+    heading = np.stack([np.cos(vb[:, 3]), np.sin(vb[:, 3])], 1)
+    along = np.einsum("vk,vk->v", boxes[:V, :2] - vb[:, :2], heading)  # the first box of each: a head lamp
+    assert np.allclose(along, vb[:, 4] / 2 + 0.01)
+    rear = boxes[3 * V:4 * V]
+    assert np.allclose(np.einsum("vk,vk->v", rear[:, :2] - vb[:, :2], heading), -(vb[:, 4] / 2 + 0.01))
+    assert (cols[3 * V:4 * V, 0] > 3 * cols[3 * V:4 * V, 1]).all()  # red
+    assert ((boxes[:, 2] > vb[:, 2].min()) & (boxes[:, 2] + boxes[:, 6] < (vb[:, 2] + vb[:, 6]).max())).all()
 
 
 def test_lidar_stores_every_firing_with_integer_intensities(hilly):
@@ -175,14 +233,15 @@ def test_simulate_physics_2_is_deterministic_and_saved_like_real_files(tmp_path)
 
 
 @pytest.mark.skipif(not (REAL / "v1.0-mini" / "sample.json").is_file(), reason="../shared/real-nuscenes absent")
-def test_physics_2_is_closer_to_real_nuscenes_than_physics_1(tmp_path):
+def test_physics_2_and_3_are_closer_to_real_nuscenes_than_physics_1(tmp_path):
     """The realism report on small worlds of each version: physics 2 has more rows within
-    their bands, and the rows it was built for (far points, intensities, JPEG) pass."""
+    their bands, and the rows it was built for (far points, intensities, JPEG) pass; so does
+    physics 3, with the ground at 30-50 m."""
     from superfusion.evaluation.realism import compare, dataset_stats
 
     real = dataset_stats(REAL, max_frames=12)
     passed = {}
-    for version in (1, 2):
+    for version in (1, 2, 3):
         root = tmp_path / f"p{version}"
         simulate(root, n_scenes=2, n_samples=4, seed=4242, sweeps_per_sample=1, progress=False, physics=version)
         rows = {r["key"]: r for r in compare(real, dataset_stats(root, max_frames=8))}
@@ -191,3 +250,5 @@ def test_physics_2_is_closer_to_real_nuscenes_than_physics_1(tmp_path):
     assert ok[2] >= ok[1] + 4 and ok[2] >= 14
     for key in ("lidar_far_60_90", "intensity_integer", "intensity_max", "jpeg_quality", "noise_sigma"):
         assert passed[2][key]["verdict"] == "ok", passed[2][key]
+    # physics 3 keeps that and adds the near-range ground that physics 2 thinned out too much
+    assert ok[3] >= 15 and passed[3]["ground_30_50"]["verdict"] == "ok", passed[3]["ground_30_50"]

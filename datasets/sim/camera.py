@@ -272,6 +272,11 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
         groups += [under, lower, cab]
         cols += [np.full_like(vc, 22.0), vc, vc * 0.3 + 18]
         kinds += [np.zeros(len(vb))] * 3
+        if physics is not None and physics.vehicle_lights:
+            lb, lc, lit = vehicle_lights(vb, clear)
+            groups.append(lb)
+            cols.append(lc)
+            kinds.append(np.where(lit, 2, 0))  # lamps (kind 2) are lit, not shaded by the sun
     if len(world.poles):
         pl = world.poles
         base = world.object_base(pl[:, 0], pl[:, 1])
@@ -311,7 +316,7 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
                 continue
             color = color * (1 - hz) + look.haze * hz
             cv2.fillPoly(img, [np.round(uv * (1 << sh)).astype(np.int32)], color.tolist(), cv2.LINE_AA, sh)
-            if is_bld and d < 160 and len(P) == 4 and (P0[:, 2] > 0.3).all():
+            if is_bld == 1 and d < 160 and len(P) == 4 and (P0[:, 2] > 0.3).all():
                 win = _windows(P0, K)
                 if win is not None:
                     glass = (0.25 * look.sky_horizon + 0.08) * (1 - hz) + look.haze * hz
@@ -520,6 +525,26 @@ def shadow_polygons(world: World, look: Look, t: float, near_xy: np.ndarray, rad
 _GAMMA = np.clip(((np.arange(256) / 255.0) ** (1 / 1.15)) * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
+def vehicle_lights(vb: np.ndarray, clear: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Boxes (6 V, 7), colours (0-255) and a lit flag (lamps; the plates are sun-shaded) of
+    each vehicle's head lights (front, warm white), tail lights (rear, red) and its two
+    number plates, standing 2 cm proud of its ends."""
+    x, y, z0, yaw, ln, w, h = (vb[:, k] for k in range(7))
+    c, s = np.cos(yaw), np.sin(yaw)
+    boxes, cols, lit = [], [], []
+    for end, lamp in ((1.0, (235.0, 230.0, 205.0)), (-1.0, (205.0, 30.0, 25.0))):
+        along = end * (ln / 2 + 0.01)
+        for side, size, zc, col in ((1.0, (0.32, 0.14), 0.62, lamp), (-1.0, (0.32, 0.14), 0.62, lamp),
+                                    (0.0, (0.52, 0.12), 0.28, (225.0, 225.0, 212.0))):
+            lat = side * (w / 2 - 0.24)
+            z = z0 + clear + zc * (h * 0.58 - clear)
+            boxes.append(np.column_stack([x + c * along - s * lat, y + s * along + c * lat, z, yaw,
+                                          np.full_like(x, 0.04), np.full_like(x, size[0]), np.full_like(x, size[1])]))
+            cols.append(np.tile(col, (len(vb), 1)))
+            lit.append(np.full(len(vb), side != 0.0))
+    return np.vstack(boxes), np.vstack(cols), np.concatenate(lit)
+
+
 def rays_coarse(M: np.ndarray, W: int, H: int, step: int = 16):
     """World ray direction components on a coarse grid (every ``step`` px) of the image."""
     us = np.linspace(0.5, W - 0.5, W // step + 2, dtype=np.float32)[None, :]
@@ -584,6 +609,7 @@ def _box_faces(boxes: np.ndarray, colors: np.ndarray, kinds: np.ndarray, T_cw: n
     n[flip] *= -1
     vis = np.einsum("nfk,nfk->nf", n, fc) < 0
     shade = look.ambient + look.sun * np.clip(n @ sun_cam, 0, None) * 0.9
+    shade = np.where((kinds[idx] == 2)[:, None], 1.0, shade)  # lamps and plates: lit, not sun-shaded
     depth = np.linalg.norm(fc, axis=-1)
     out = []
     for bi, fi in zip(*np.nonzero(vis)):

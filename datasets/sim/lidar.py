@@ -249,7 +249,8 @@ def cast_sweep(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: f
     frame, and stats {"ground": bool mask (N,) of ground returns}. ``physics``
     (``physics.Physics``; None = version 1) selects the sensor model."""
     if physics is not None and physics.lidar_calibrated:
-        return _cast_sweep_v2(world, ground, T_world_sensor, t, rng)
+        return _cast_sweep_v2(world, ground, T_world_sensor, t, rng, physics.ground_graze_width,
+                              physics.ground_graze_centre)
     R, O = T_world_sensor[:3, :3], T_world_sensor[:3, 3]
     D = _DIRS @ R.T  # (B, A, 3) world directions
     dz = D[..., 2]
@@ -325,7 +326,8 @@ def _incidence_cos(objs: list, oid: np.ndarray, O: np.ndarray, D: np.ndarray, tb
 
 
 def _cast_sweep_v2(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: float,
-                   rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+                   rng: np.random.Generator, graze_width: float = 0.45,
+                   graze_centre: float = 2.8) -> tuple[np.ndarray, dict]:
     """``cast_sweep`` with the physics-2 sensor: every firing stored (no-returns and mount
     hits as points within 1 m, as real files hold them), detection by reflectivity,
     incidence and range, integer intensities with retro-reflectors."""
@@ -344,7 +346,7 @@ def _cast_sweep_v2(world: World, ground: GroundMap, T_world_sensor: np.ndarray, 
         n /= np.linalg.norm(n, axis=1, keepdims=True)
         cos_g[gi] = np.clip(-np.einsum("ij,ij->i", n, D[gi]), 0, 1)
     graze = np.rad2deg(np.arcsin(cos_g)) + np.where(paint > 128, 0.8, 0.0)
-    p_ground = 1.0 / (1.0 + np.exp(-(graze - 2.8) / 0.45))
+    p_ground = 1.0 / (1.0 + np.exp(-(graze - graze_centre) / graze_width))
     # objects: received power ~ reflectivity x cos(incidence) / range^2
     rho = np.zeros(tbest.shape)
     for k, (r_, _) in _REFLECT.items():

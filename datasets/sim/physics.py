@@ -7,7 +7,13 @@ against real nuScenes with ``superfusion realism`` (docs/realism.md): terrain wi
 crown and undulation; a LiDAR that stores every firing as the real files do, loses the
 lowest beams to its own mount, detects surfaces by reflectivity, incidence and range, and
 reports integer 0-255 intensities; a camera with sensor noise before its processing, lens
-blur, lower saturation, worn paint and JPEG quality 80.
+blur, lower saturation, worn paint and JPEG quality 80. Version 3 keeps version 2 and
+corrects the rows it still missed on held-out worlds: a smooth carriageway (the verges'
+roughness reached metres onto the road and shook the car's pitch and roll by 1-2 degrees
+from one key frame to the next), gentler grades, cross-fall and roll sway, ground detected a
+little more often at grazing incidence (the real sensor keeps about one ground return at
+50-90 m a sweep), and a camera whose far road is as contrasted as the real one: less haze
+at range and vehicles with lights and number plates (in real images the bright details of cars ahead dominate the far road).
 """
 from __future__ import annotations
 
@@ -27,11 +33,21 @@ class Physics:
     camera_isp: bool  # noise before the processing, lens blur, saturation, worn paint
     jpeg_quality: int
     clutter: bool  # hedges and bushes along the verges
+    roll_scale: float = 1.0  # scales the terrain's cross-fall and the car's roll sway
+    grade_scale: float = 1.0  # scales the terrain's grades (and so its vertical curvature)
+    verge_blur_m: float = 4.0  # how far (Gaussian sigma, m) the verges' roughness reaches onto the road
+    ground_graze_width: float = 0.45  # deg: width of the calibrated LiDAR's grazing-angle sigmoid
+    ground_graze_centre: float = 2.8  # deg: grazing angle at which half the ground returns are detected
+    vehicle_lights: bool = False  # head / tail lights and number plates on the vehicles (camera)
+    haze_scale: float = 1.0  # haze density relative to the scene's look (camera)
 
 
 PHYSICS_MODELS = {
     1: Physics(1, terrain=False, lidar_calibrated=False, camera_isp=False, jpeg_quality=90, clutter=False),
     2: Physics(2, terrain=True, lidar_calibrated=True, camera_isp=True, jpeg_quality=80, clutter=True),
+    3: Physics(3, terrain=True, lidar_calibrated=True, camera_isp=True, jpeg_quality=80, clutter=True,
+               roll_scale=0.6, grade_scale=0.35, verge_blur_m=1.0, ground_graze_width=0.5, ground_graze_centre=2.4,
+               vehicle_lights=True, haze_scale=0.5),
 }
 PHYSICS_VERSIONS = tuple(sorted(PHYSICS_MODELS))
 #: the default for new datasets

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -193,13 +193,17 @@ def _render_scene(job: _SceneJob, bar=None) -> dict:
     world.origin = np.asarray(job.origin, dtype=np.float64)
     phys = PHYSICS_MODELS[job.physics]
     if phys.terrain:  # own streams: the terrain and the clutter leave the rest of the world as it was
-        world.terrain = Terrain(world, np.random.default_rng(np.random.SeedSequence([job.seed, 7])))
+        world.terrain = Terrain(world, np.random.default_rng(np.random.SeedSequence([job.seed, 7])),
+                                roll_scale=phys.roll_scale, grade_scale=phys.grade_scale,
+                                verge_blur_m=phys.verge_blur_m)
     if phys.clutter:
         world.hedges = clutter_hedges(world, np.random.default_rng(np.random.SeedSequence([job.seed, 8])))
     rng = np.random.default_rng(job.seed + 1)
     ground = GroundMap(world, res=0.1)
     tex = TextureMap(world, np.random.default_rng(job.seed + 3))  # own stream: texture changes leave the rest
     look = make_look(str(rng.choice(WEATHERS, p=WEATHER_P)) if job.weather == "random" else job.weather, rng)
+    if phys.haze_scale != 1.0:
+        look = replace(look, visibility=look.visibility / phys.haze_scale)
     t_world = time.perf_counter() - t0
     t_lidar = t_cam = t_depth = 0.0
     tables = Tables(version)

@@ -37,7 +37,8 @@ class Terrain:
     """Ground height z(x, y) in scene-local metres (road surface level; the curb step and the
     raised sidewalks are added by the ray casters)."""
 
-    def __init__(self, world: World, rng: np.random.Generator, res: float = 0.5, margin: float = 140.0):
+    def __init__(self, world: World, rng: np.random.Generator, res: float = 0.5, margin: float = 140.0,
+                 roll_scale: float = 1.0, grade_scale: float = 1.0, verge_blur_m: float = 4.0):
         x0, y0, x1, y1 = world.bounds
         self.res = res
         self.x0, self.y0 = x0 - margin, y0 - margin
@@ -50,7 +51,7 @@ class Terrain:
         # grades and vertical curves: two long waves, each at most a few per cent steep
         self.grades = []
         for _ in range(2):
-            slope = float(rng.uniform(0.006, 0.03))
+            slope = float(rng.uniform(0.006, 0.03)) * grade_scale
             length = float(rng.uniform(180.0, 420.0))
             theta, phase = float(rng.uniform(0, np.pi)), float(rng.uniform(0, 2 * np.pi))
             amp = slope * length / (2 * np.pi)
@@ -62,7 +63,7 @@ class Terrain:
         A = np.array([[1 / res, 0, -self.x0 / res], [0, 1 / res, -self.y0 / res]])
         ext, _holes = _rings(as_polygons(world.drivable))  # the road's outline (islands stay road level)
         cv2.fillPoly(road, [_px(A, e) for e in ext], 1, cv2.LINE_8, 3)
-        off = cv2.GaussianBlur(1.0 - road.astype(np.float32), (0, 0), 4.0 / res)
+        off = cv2.GaussianBlur(1.0 - road.astype(np.float32), (0, 0), verge_blur_m / res)
         rough = float(rng.uniform(0.06, 0.18)) * _smooth_noise(rng, (H, W), 3.0 / res)
         z += off * rough
         # road crown: the surface falls off from each carriageway's crown line (cross-fall)
@@ -73,14 +74,15 @@ class Terrain:
             for d in lines:
                 cv2.polylines(crown, [_px(A, r.offset_line(d))], False, 0, 1, cv2.LINE_8, 3)
         dist = cv2.distanceTransform(crown, cv2.DIST_L2, 5) * res
-        self.cross_fall = float(rng.uniform(0.015, 0.028))
+        self.cross_fall = float(rng.uniform(0.015, 0.028)) * roll_scale
         z -= cv2.GaussianBlur((self.cross_fall * np.minimum(dist, 9.0)).astype(np.float32), (0, 0), 1.0 / res)
         self.z = z.astype(np.float32)
         gy, gx = np.gradient(self.z.astype(np.float64), res)
         self.max_slope = float(np.hypot(gx, gy).max()) * 1.05 + 1e-3
         # the car's suspension sway (pitch, roll in degrees) as slow sums of sines in time
-        self._sway = [(float(rng.uniform(a0, a1)), float(rng.uniform(0.15, 0.6)), float(rng.uniform(0, 6.3)))
-                      for a0, a1 in ((0.03, 0.1), (0.03, 0.1), (0.1, 0.3), (0.1, 0.3))]
+        self._sway = [(float(rng.uniform(a0, a1)) * k, float(rng.uniform(0.15, 0.6)), float(rng.uniform(0, 6.3)))
+                      for (a0, a1), k in zip(((0.03, 0.1), (0.03, 0.1), (0.1, 0.3), (0.1, 0.3)),
+                                             (1.0, 1.0, roll_scale, roll_scale))]
 
     # --- look-ups -------------------------------------------------------------------
     def height(self, x, y) -> np.ndarray:
