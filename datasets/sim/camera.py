@@ -291,7 +291,7 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
                                        2 * tr[:, 2], tr[:, 3] + tr[:, 4] * 0.3]))
         cols.append(np.tile([80.0, 60.0, 45.0], (len(tr), 1)))
         kinds.append(np.zeros(len(tr)))
-    prims = []  # (depth, polygon (K, 3) camera coords, colour 0-1, is building)
+    prims = []  # (depth, polygon (K, 3) camera coords, colour 0-1, kind: 0 plain, 1 building, 2 lamp)
     if groups:
         prims = _box_faces(np.vstack(groups), np.vstack(cols), np.concatenate(kinds), T_cw, K, (W, H), look, sun_cam)
     canopies = []
@@ -306,7 +306,7 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
     for d, kind, i in order:
         hz = 1.0 - np.exp(-d / look.visibility)
         if kind == 0:
-            _, P0, color, is_bld = prims[i]
+            _, P0, color, kind_ = prims[i]
             P = _clip_near(P0)
             if len(P) < 3:
                 continue
@@ -316,7 +316,7 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
                 continue
             color = color * (1 - hz) + look.haze * hz
             cv2.fillPoly(img, [np.round(uv * (1 << sh)).astype(np.int32)], color.tolist(), cv2.LINE_AA, sh)
-            if is_bld == 1 and d < 160 and len(P) == 4 and (P0[:, 2] > 0.3).all():
+            if kind_ == 1 and d < 160 and len(P) == 4 and (P0[:, 2] > 0.3).all():  # buildings: windows
                 win = _windows(P0, K)
                 if win is not None:
                     glass = (0.25 * look.sky_horizon + 0.08) * (1 - hz) + look.haze * hz
@@ -609,7 +609,7 @@ def _box_faces(boxes: np.ndarray, colors: np.ndarray, kinds: np.ndarray, T_cw: n
     n[flip] *= -1
     vis = np.einsum("nfk,nfk->nf", n, fc) < 0
     shade = look.ambient + look.sun * np.clip(n @ sun_cam, 0, None) * 0.9
-    shade = np.where((kinds[idx] == 2)[:, None], 1.0, shade)  # lamps and plates: lit, not sun-shaded
+    shade = np.where((kinds[idx] == 2)[:, None], 1.0, shade)  # lamps (kind 2): lit, not sun-shaded
     depth = np.linalg.norm(fc, axis=-1)
     out = []
     for bi, fi in zip(*np.nonzero(vis)):
