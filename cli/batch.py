@@ -295,14 +295,19 @@ def _ray_session(address: str | None, workers: int, log):
     finally:
         data_log.setLevel(level)
         if started:
-            # let Ray Data's executor threads finish first: one still running after
-            # ray.shutdown() touches the shut-down core worker, which then ends this process
-            # (exit 1, the run's own error message lost; seen after a worker's failure)
+            # let Ray Data's executor and prefetch ("iter_threaded") threads finish first:
+            # one still running after ray.shutdown() touches the shut-down core worker,
+            # which then ends this process (exit 1, the run's own error message lost; seen
+            # after a worker's failure, when the driver stops reading mid-stream)
+            import gc
             import threading
 
+            gc.collect()  # dataset iterators left unreferenced close (and stop their threads) now
+            deadline = time.monotonic() + 30
             for t in threading.enumerate():
-                if t.name.startswith("StreamingExecutor") and t is not threading.current_thread():
-                    t.join(timeout=30)
+                if t is not threading.current_thread() and (t.name.startswith("StreamingExecutor")
+                                                             or t.name == "iter_threaded"):
+                    t.join(timeout=max(0.0, deadline - time.monotonic()))
             ray.shutdown()
 
 
