@@ -69,10 +69,13 @@ def _paper_table(rows: dict) -> dict:
     return out
 
 
+def _average_rows(rows: dict) -> dict:
+    """{variant: (divider, ped, boundary)} -> {variant: {class: IoU, "mean": IoU}}."""
+    return {v: {**dict(zip(CLASS_NAMES, vals)), "mean": round(sum(vals) / 3, 2)} for v, vals in rows.items()}
+
+
 PAPER = {"table1_iou": _paper_table(_T1), "table1_ap": _paper_table(_T2),
-         "table4_iou": {v: {**dict(zip(CLASS_NAMES, vals)), "mean": round(sum(vals) / 3, 2)} for v, vals in _T4.items()},
-         "table5_iou": {v: {**dict(zip(CLASS_NAMES, vals)), "mean": round(sum(vals) / 3, 2)} for v, vals in _T5.items()},
-         "table6": PAPER_PLANNING}
+         "table4_iou": _average_rows(_T4), "table5_iou": _average_rows(_T5), "table6": PAPER_PLANNING}
 
 
 # -- reading one run's results ------------------------------------------------------------------
@@ -377,6 +380,15 @@ def _class_table(rows: dict, key: str) -> list[str]:
     return lines
 
 
+def _paper_average_table(rows: dict, names: dict) -> list[str]:
+    """The paper's average-IoU rows (Tables IV and V) in italics, named by ``names``."""
+    lines = ["", "| paper (average IoU) | divider | ped | boundary | mean |", "|---|---:|---:|---:|---:|"]
+    for v, row in rows.items():
+        lines.append(f"| *{names.get(v, v)}* | *{row['divider']:.1f}* | *{row['ped_crossing']:.1f}* | "
+                     f"*{row['boundary']:.1f}* | *{row['mean']:.1f}* |")
+    return lines
+
+
 def markdown(f: dict) -> str:
     """The tables and claims of ``fidelity`` as Markdown (the body of docs/results.md)."""
     names = {v: v for v in f["table1"]}
@@ -390,18 +402,12 @@ def markdown(f: dict) -> str:
     out += ["", "### Table IV: ablations, network IoU (%)", ""]
     t4 = f["table4"]
     out += _table(t4, "iou", None, {v: v for v in t4})
-    out += ["", "| paper (average IoU) | divider | ped | boundary | mean |", "|---|---:|---:|---:|---:|"]
-    for v, row in f["paper"]["table4_iou"].items():
-        out.append(f"| *{v}* | *{row['divider']:.1f}* | *{row['ped_crossing']:.1f}* | *{row['boundary']:.1f}* | "
-                   f"*{row['mean']:.1f}* |")
+    out += _paper_average_table(f["paper"]["table4_iou"], {})
     t5 = f.get("table5") or {}
     if t5:
         out += ["", "### Table V: module alternatives, network IoU (%)", ""]
         out += _table(t5, "iou", None, {v: f"{v} ({TABLE5_ROWS[v][1]})" if v in TABLE5_ROWS else v for v in t5})
-        out += ["", "| paper (average IoU) | divider | ped | boundary | mean |", "|---|---:|---:|---:|---:|"]
-        for v, row in f["paper"]["table5_iou"].items():
-            out.append(f"| *{TABLE5_ROWS[v][1]}* | *{row['divider']:.1f}* | *{row['ped_crossing']:.1f}* | "
-                       f"*{row['boundary']:.1f}* | *{row['mean']:.1f}* |")
+        out += _paper_average_table(f["paper"]["table5_iou"], {v: name for v, (_, name) in TABLE5_ROWS.items()})
     out += ["", "### Table VI: planning success (%) on the predicted maps", "",
             "| method | seeds | all goals | map-dependent goals | paper |", "|---|---|---:|---:|---:|"]
     for v, e in f["table6"].items():

@@ -184,14 +184,10 @@ class ModelConfig:
         """Raise ``ConfigError`` naming the first inconsistent field."""
         if self.variant not in VARIANTS:
             raise ConfigError(f"variant: expected one of {VARIANTS}, got {self.variant!r}")
-        if self.camera_view not in CAMERA_VIEWS:
-            raise ConfigError(f"camera_view: expected one of {CAMERA_VIEWS}, got {self.camera_view!r}")
-        if self.fuser not in FUSERS:
-            raise ConfigError(f"fuser: expected one of {FUSERS}, got {self.fuser!r}")
-        if self.depth_prior_values not in DEPTH_PRIOR_VALUES:
-            raise ConfigError(f"depth_prior_values: expected one of {DEPTH_PRIOR_VALUES}, got {self.depth_prior_values!r}")
-        if self.depth_prior_input not in DEPTH_PRIOR_INPUTS:
-            raise ConfigError(f"depth_prior_input: expected one of {DEPTH_PRIOR_INPUTS}, got {self.depth_prior_input!r}")
+        for name, choices in (("camera_view", CAMERA_VIEWS), ("fuser", FUSERS),
+                              ("depth_prior_values", DEPTH_PRIOR_VALUES), ("depth_prior_input", DEPTH_PRIOR_INPUTS)):
+            if getattr(self, name) not in choices:
+                raise ConfigError(f"{name}: expected one of {choices}, got {getattr(self, name)!r}")
         if self.depth_encoder_channels < 1:
             raise ConfigError(f"depth_encoder_channels: expected >= 1, got {self.depth_encoder_channels}")
         if self.camera_view == "mlp" and (self.depth_supervision or self.depth_prior or self.bev_alignment

@@ -326,8 +326,7 @@ def _incidence_cos(objs: list, oid: np.ndarray, O: np.ndarray, D: np.ndarray, tb
 
 
 def _cast_sweep_v2(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: float,
-                   rng: np.random.Generator, graze_width: float = 0.45,
-                   graze_centre: float = 2.8) -> tuple[np.ndarray, dict]:
+                   rng: np.random.Generator, graze_width: float, graze_centre: float) -> tuple[np.ndarray, dict]:
     """``cast_sweep`` with the physics-2 sensor: every firing stored (no-returns and mount
     hits as points within 1 m, as real files hold them), detection by reflectivity,
     incidence and range, integer intensities with retro-reflectors."""

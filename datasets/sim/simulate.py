@@ -202,8 +202,7 @@ def _render_scene(job: _SceneJob, bar=None) -> dict:
     ground = GroundMap(world, res=0.1)
     tex = TextureMap(world, np.random.default_rng(job.seed + 3))  # own stream: texture changes leave the rest
     look = make_look(str(rng.choice(WEATHERS, p=WEATHER_P)) if job.weather == "random" else job.weather, rng)
-    if phys.haze_scale != 1.0:
-        look = replace(look, visibility=look.visibility / phys.haze_scale)
+    look = replace(look, visibility=look.visibility / phys.haze_scale)
     t_world = time.perf_counter() - t0
     t_lidar = t_cam = t_depth = 0.0
     tables = Tables(version)
