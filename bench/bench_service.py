@@ -87,6 +87,7 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=4, help="alternating raw / service rounds per concurrency")
     ap.add_argument("--out", default="bench/results/service.json")
     args = ap.parse_args()
+    import cv2
     import httpx
 
     from superfusion.postprocess.formats import to_rest
@@ -94,6 +95,7 @@ def main() -> int:
     from superfusion.service.main import service_engine, wait_until_ready
     from superfusion.service.pipeline import MapPipeline
 
+    cv2.setNumThreads(1)  # as the service's app (service.main.app_from_env): the same code path
     data = args.dataroot
     if data is None:
         from superfusion.datasets.sim.simulate import simulate

@@ -59,6 +59,14 @@ POOLING_KEY = "superfusion.pooling"
 DEFAULT_POOLING = "segment-sum"
 
 
+#: with more than one thread, the pause before each backend's timed run: onnxruntime's
+#: intra-op threads keep spinning after a run returns, and measured here (2 threads, a quiet
+#: 2-core machine) an OpenVINO run right after one took 38.6 ms instead of 29.7 (37.1 after
+#: a 10 ms pause, 30.8 after 50 ms), which made every backend look slower at 2 threads (and the
+#: stages timed after a run)
+SETTLE_S = 0.05
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", required=True, help="the .onnx model (its onnxruntime run is the reference)")
     p.add_argument("--dataroot", required=True, help="nuScenes-format dataset folder")
@@ -219,6 +227,8 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
     int8_agree: list[float] = []
     flops = None
     for i, tok in enumerate(tqdm(tokens, unit="frame", file=sys.stderr, disable=not progress, desc="bench")):
+        if threads > 1:
+            time.sleep(SETTLE_S)  # nor during the stages timed here
         t0, c0 = time.perf_counter(), time.process_time()
         frame = reader.frame(tok, sweeps=ref.sweeps, skip_missing_sweeps=True)
         t1, c1 = time.perf_counter(), time.process_time()
@@ -237,6 +247,8 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
         k = i % len(names)
         outs = {}
         for n in names[k:] + names[:k]:  # rotate who runs first
+            if threads > 1:
+                time.sleep(SETTLE_S)  # the previous backend's pool threads stop spinning first
             t, c = time.perf_counter(), time.process_time()
             outs[n] = engines[n].run(feed)
             run_ms[n].append((time.perf_counter() - t) * 1e3)
@@ -249,6 +261,8 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
             int8_agree.append(float((outs["openvino-int8"]["semantic"].argmax(1)
                                      == outs["ort-int8"]["semantic"].argmax(1)).mean()))
         o = outs["ort"]
+        if threads > 1:
+            time.sleep(SETTLE_S)
         t3 = time.perf_counter()
         pred = vectorize(o["semantic"][0], o["embedding"][0], o["direction"][0], ref.grid, token=frame.token,
                          ego_pose=frame.ego_pose, **pipeline.vectorize_params)
@@ -319,7 +333,9 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
         "reference_quantized": "superfusion.quantization" in ref.metadata,
         "flops_per_frame": flops, "cpu": cpu,
         "timed": "interleaved frame by frame, the backend order rotating; inference = the network call on "
-                 "prepared inputs; the stages' inference is onnxruntime's on --model",
+                 "prepared inputs; the stages' inference is onnxruntime's on --model"
+                 + (f"; a {SETTLE_S * 1e3:.0f} ms pause (untimed) before each backend's run, so that the "
+                    "previous one's spinning threads have stopped" if threads > 1 else ""),
         "load_avg_before": list(load_before), "load_avg_after": list(os.getloadavg()),
         "wall_s": time.perf_counter() - t_start, "python": platform.python_version(),
         "onnxruntime": __import__("onnxruntime").__version__, "openvino": ov_version,

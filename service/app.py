@@ -19,7 +19,7 @@ from typing import Callable
 from fastapi import FastAPI
 
 from .metrics import Metrics
-from .middleware import BodyLimit, add_auth_and_metrics, add_error_handlers
+from .middleware import AuthAndMetrics, BodyLimit, add_error_handlers
 from .pipeline import MapPipeline
 from .routes import router
 from .schemas import EXAMPLE_CALIBRATION  # noqa: F401 - re-exported for clients and tests
@@ -67,7 +67,7 @@ def create_app(pipeline_factory: Callable[[], MapPipeline], settings: Settings |
     app = FastAPI(title="superfusion", version="0.1.0", lifespan=lifespan,
                   description="Long-range vector HD maps from one front camera and a LiDAR.")
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
-    add_auth_and_metrics(app, settings, state.metrics)
+    app.add_middleware(AuthAndMetrics, settings=settings, metrics=state.metrics)  # outside BodyLimit
     add_error_handlers(app)
     app.include_router(router)
     mount_viewer(app, "service")

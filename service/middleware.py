@@ -99,25 +99,44 @@ def bearer_ok(header: str, token: str) -> bool:
     return scheme.lower() == "bearer" and hmac.compare_digest(given.strip().encode(), token.encode())
 
 
-def add_auth_and_metrics(app: FastAPI, settings: Settings, metrics: Metrics) -> None:
-    """Bearer-token auth on everything but the probes (when a token is set; /metrics too)
-    and per-request counters labelled by route template."""
+class AuthAndMetrics:
+    """ASGI middleware: bearer-token auth on everything but the probes (when a token is
+    set; /metrics too) and per-request counters labelled by route template.
 
-    @app.middleware("http")
-    async def auth_and_count(request: Request, call_next):
-        path = request.url.path
+    A plain ASGI class rather than ``@app.middleware("http")`` (Starlette's
+    BaseHTTPMiddleware), which runs every request through an extra task and memory
+    streams for the body and the response; here the messages pass straight through."""
+
+    def __init__(self, app, settings: Settings, metrics: Metrics):
+        self.app, self.settings, self.metrics = app, settings, metrics
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        metrics, token = self.metrics, self.settings.api_token
+        path = scope["path"]
+        status = "500"  # what the counter says when the app raises before answering
+
+        async def send_status(message):
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = str(message["status"])
+            await send(message)
+
         metrics.in_flight.inc()
         try:
-            if settings.api_token and path not in OPEN_PATHS and not path.startswith(OPEN_PREFIXES):
-                if not bearer_ok(request.headers.get("authorization", ""), settings.api_token):
+            if token and path not in OPEN_PATHS and not path.startswith(OPEN_PREFIXES):
+                request = Request(scope)
+                if not bearer_ok(request.headers.get("authorization", ""), token):
                     response = JSONResponse(status_code=401, headers={"WWW-Authenticate": "Bearer"},
                                             content=error_body("Authorization", "Bearer <token>",
                                                                "missing or wrong token"))
                     metrics.requests.labels(route_label(request), "401").inc()
-                    return response
-            response = await call_next(request)
-            metrics.requests.labels(route_label(request), str(response.status_code)).inc()
-            return response
+                    return await response(scope, receive, send)
+            try:
+                await self.app(scope, receive, send_status)
+            finally:
+                metrics.requests.labels(route_label(Request(scope)), status).inc()
         finally:
             metrics.in_flight.dec()
 

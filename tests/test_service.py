@@ -394,3 +394,32 @@ def test_every_4xx_has_the_documented_body_chunked_over_limit_is_413():
         assert r.status_code == status, (name, r.status_code, r.text)
         err = r.json()["error"]
         assert err["field"] == field and err["expected"] and err["message"], (name, err)
+
+
+def test_errors_inside_the_app_are_counted_and_the_server_uses_the_c_parser(monkeypatch):
+    """The metrics middleware counts a request whose handler raised (500) and its status
+    codes as sent; uvicorn picks the serve extra's C HTTP parser and event loop."""
+    import uvicorn
+
+    class Broken(FakePipeline):
+        def predict(self, frame):
+            raise RuntimeError("boom")
+
+    app = create_app(lambda: Broken(), Settings())
+    with TestClient(app, raise_server_exceptions=False) as c:
+        for _ in range(100):
+            if c.get("/readyz").status_code == 200:
+                break
+            time.sleep(0.02)
+        files = {"image": ("cam.jpg", _jpeg(), "image/jpeg"), "points": ("l.pcd.bin", _pcd(), "x")}
+        r = c.post("/v1/map", files=files, data={"calibration": json.dumps(EXAMPLE_CALIBRATION)})
+        assert r.status_code == 500
+        assert c.get("/nope").status_code == 404
+        text = c.get("/metrics").text
+    assert 'endpoint="/v1/map",status="500"' in text and 'endpoint="unmatched",status="404"' in text
+    assert "superfusion_in_flight 1.0" in text  # the /metrics request itself: the 500 left none behind
+
+    config = uvicorn.Config(app)
+    config.load()
+    assert config.http_protocol_class.__name__ == "HttpToolsProtocol"
+    assert config.loop == "auto" and __import__("importlib").util.find_spec("uvloop") is not None
