@@ -65,33 +65,75 @@ def centre_rays(K: np.ndarray, image_size: tuple[int, int], feature_stride: int)
     return np.stack([uu, vv, np.ones_like(uu)], axis=-1) @ np.linalg.inv(np.asarray(K, np.float64)).T
 
 
-def frustum_points_ego(K: np.ndarray, cam_to_ego: np.ndarray, config: ModelConfig) -> np.ndarray:
-    """Ego-frame xyz (D, h_f, w_f, 3) metres of every frustum point.
-
-    ``K`` is the (3, 3) intrinsics of the network input image (``config.image_size``).
-    Feature pixel (v, u) at stride s sits at input pixel (u s + (s - 1) / 2, v s + ...);
-    depth bin k at depth_min + (k + 0.5) depth_step metres along the optical axis."""
+def _checked(K: np.ndarray, cam_to_ego: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     K = np.asarray(K, dtype=np.float64)
     T = np.asarray(cam_to_ego, dtype=np.float64)
     if K.shape != (3, 3) or not np.all(np.isfinite(K)) or abs(np.linalg.det(K)) < 1e-12:
         raise CalibrationError("intrinsics", "a finite, invertible 3x3 matrix", f"shape {K.shape}")
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise CalibrationError("cam_to_ego", "a finite 4x4 matrix", f"shape {T.shape}")
+    return K, T
+
+
+def _depth_centres(config: ModelConfig) -> np.ndarray:
+    return config.depth_min + (np.arange(config.n_depth_bins) + 0.5) * config.depth_step
+
+
+def frustum_points_ego(K: np.ndarray, cam_to_ego: np.ndarray, config: ModelConfig) -> np.ndarray:
+    """Ego-frame xyz (D, h_f, w_f, 3) metres of every frustum point.
+
+    ``K`` is the (3, 3) intrinsics of the network input image (``config.image_size``).
+    Feature pixel (v, u) at stride s sits at input pixel (u s + (s - 1) / 2, v s + ...);
+    depth bin k at depth_min + (k + 0.5) depth_step metres along the optical axis. This is
+    the definition ``frustum_index`` reproduces bit for bit."""
+    K, T = _checked(K, cam_to_ego)
     rays = centre_rays(K, config.image_size, config.feature_stride)  # (h_f, w_f, 3), z = 1
-    depths = config.depth_min + (np.arange(config.n_depth_bins) + 0.5) * config.depth_step
-    cam = depths[:, None, None, None] * rays[None]  # (D, h_f, w_f, 3)
+    cam = _depth_centres(config)[:, None, None, None] * rays[None]  # (D, h_f, w_f, 3)
     return cam @ T[:3, :3].T + T[:3, 3]
 
 
+#: how close (in cells, and in metres for the z limits) to a cell border or a z limit a
+#: frustum point's cheap coordinate must be for ``frustum_index`` to compute it the exact
+#: way; the two ways differ by ~1e-13 m
+_NEAR = 1e-7
+
+
 def frustum_index(K: np.ndarray, cam_to_ego: np.ndarray, config: ModelConfig) -> FrustumIndex:
-    """Pooling indices (see module docstring) for one camera calibration; deterministic."""
+    """Pooling indices (see module docstring) for one camera calibration; deterministic.
+
+    The cells are those of ``frustum_points_ego``'s points bit for bit, without computing
+    every point that way: each point is first placed by the cheaper d * (R ray) + t (one
+    product per coordinate instead of a 3 x 3 matrix product, ~1e-13 m off); only where that
+    lands within ``_NEAR`` of a cell border or a z limit -- where the difference could
+    matter -- are the points of its image row computed exactly as ``frustum_points_ego``
+    does (the same per-row matrix products)."""
+    K, T = _checked(K, cam_to_ego)
     grid = config.grid
     H, W = grid.shape
-    pts = frustum_points_ego(K, cam_to_ego, config).reshape(-1, 3)
-    row, col = grid.cell_index(pts[:, :2])
-    keep = (row >= 0) & (pts[:, 2] >= config.z_range[0]) & (pts[:, 2] < config.z_range[1])
+    res = grid.resolution
+    z0, z1 = config.z_range
+    rays = centre_rays(K, config.image_size, config.feature_stride)  # (h_f, w_f, 3)
+    depths = _depth_centres(config)
+    R, t = T[:3, :3], T[:3, 3]
+    dirs = rays @ R.T  # (h_f, w_f, 3): the rays in the ego frame
+    d = depths[:, None, None]
+    cx = (d * dirs[..., 0] + t[0] - grid.xmin) / res  # (D, h_f, w_f): cell coordinates
+    cy = (d * dirs[..., 1] + t[1] - grid.ymin) / res
+    z = d * dirs[..., 2] + t[2]
+    col, row = np.floor(cx), np.floor(cy)
+    near = (cx - col < _NEAR) | (cx - col > 1 - _NEAR) | (cy - row < _NEAR) | (cy - row > 1 - _NEAR)
+    near |= (np.abs(z - z0) < _NEAR) | (np.abs(z - z1) < _NEAR)
+    kv = np.flatnonzero(near.any(axis=2))  # the (depth bin, image row) slices to redo exactly
+    if len(kv):
+        k, v = np.divmod(kv, rays.shape[0])
+        exact = (depths[k, None, None] * rays[v]) @ R.T + t  # as frustum_points_ego, row by row
+        cx[k, v] = (exact[..., 0] - grid.xmin) / res
+        cy[k, v] = (exact[..., 1] - grid.ymin) / res
+        z[k, v] = exact[..., 2]
+        col[k, v], row[k, v] = np.floor(cx[k, v]), np.floor(cy[k, v])
+    keep = (col >= 0) & (col < W) & (row >= 0) & (row < H) & (z >= z0) & (z < z1)
     flat = np.flatnonzero(keep)  # index into (D, h_f, w_f) flattened
-    cell = (row[keep] * W + col[keep]).astype(np.int64)
+    cell = row.ravel()[flat].astype(np.int64) * W + col.ravel()[flat].astype(np.int64)
     order = np.argsort(cell.astype(grid.cell_dtype), kind="stable")  # the int64 ids' order, faster
     cell, flat = cell[order], flat[order].astype(np.int64)
     hw = config.feature_size[0] * config.feature_size[1]

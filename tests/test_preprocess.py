@@ -99,22 +99,59 @@ def test_numpy_blas_threads_change_nothing_and_the_engine_uses_one(tiny_onnx):
     assert blas.info() and all(i["num_threads"] == 1 for i in blas.info())
 
 
-@pytest.mark.parametrize("name", ["tiny", "long"])
-def test_frustum_index_equals_the_int64_sort(name):
-    from superfusion.runtime.config import preset
-    from superfusion.runtime.frustum import frustum_index, frustum_points_ego
+def _rigs(config):
+    """Camera rigs (network-input intrinsics, cam_to_ego) for the frustum index: the
+    simulator's, centred ones whose middle column of feature rays runs exactly along the
+    cell border y = 0 (principal point on that column's centre, axes exact), and seeded
+    random ones."""
+    from scipy.spatial.transform import Rotation
+
+    from superfusion.runtime.geometry import CAM_AXES, make_transform
     from superfusion.runtime.preprocess import network_image
 
-    config = preset(name)
+    def net(K0):
+        return network_image(np.zeros((IMAGE_SIZE[1], IMAGE_SIZE[0], 3), np.uint8), K0, config.image_size,
+                             config.image_crop)[1]
+
     K0, cam_to_ego = _camera()
-    _, K = network_image(np.zeros((IMAGE_SIZE[1], IMAGE_SIZE[0], 3), np.uint8), K0, config.image_size,
-                         config.image_crop)
-    fi = frustum_index(K, cam_to_ego, config)
-    pts = frustum_points_ego(K, cam_to_ego, config).reshape(-1, 3)
-    row, col = config.grid.cell_index(pts[:, :2])
-    keep = (row >= 0) & (pts[:, 2] >= config.z_range[0]) & (pts[:, 2] < config.z_range[1])
-    cell = row[keep] * config.grid.W + col[keep]
-    order = np.argsort(cell, kind="stable")
-    assert len(order) > 1000
-    assert np.array_equal(fi.depth_index, np.flatnonzero(keep)[order])
-    assert np.array_equal(fi.cell_map[cell[order]], np.searchsorted(fi.bounds, np.arange(len(order)), "right") - 1)
+    rigs = [(net(K0), cam_to_ego)]
+    (w, h), st = config.image_size, config.feature_stride
+    u = (w // st // 2) * st + (st - 1) / 2
+    Kc = np.array([[0.8 * w, 0, u], [0, 0.8 * w, h / 2], [0, 0, 1]])
+    rigs += [(Kc, make_transform(CAM_AXES, [x, 0.0, z])) for x in (0.0, 1.5) for z in (0.0, 1.5)]
+    rng = np.random.default_rng(5)
+    for _ in range(4):
+        T = make_transform(CAM_AXES, rng.normal([1.5, 0, 1.6], 0.3))
+        T[:3, :3] = Rotation.from_euler("xyz", rng.normal(0, [0.05, 0.05, 0.3])).as_matrix() @ T[:3, :3]
+        K0 = np.array([[rng.uniform(800, 1500), 0, 800.0], [0, rng.uniform(800, 1500), 450.0], [0, 0, 1]])
+        rigs.append((net(K0), T))
+    return rigs
+
+
+@pytest.mark.parametrize("name,near", [("tiny", None), ("long", None), ("small", None), ("long", 1.0)])
+def test_frustum_index_equals_the_plain_formulation(name, near, monkeypatch):
+    """The index places every frustum point in the cell of ``frustum_points_ego``'s point,
+    bit for bit, also where rays run exactly along cell borders (the cheap coordinates are
+    redone exactly there; with every point redone, too)."""
+    from superfusion.runtime import frustum
+    from superfusion.runtime.config import preset
+    from superfusion.runtime.frustum import frustum_index, frustum_points_ego
+
+    if near is not None:  # every point counts as near a border: all of them take the exact path
+        monkeypatch.setattr(frustum, "_NEAR", near)
+    config = preset(name)
+    on_border = 0
+    for K, cam_to_ego in _rigs(config):
+        fi = frustum_index(K, cam_to_ego, config)
+        pts = frustum_points_ego(K, cam_to_ego, config).reshape(-1, 3)
+        row, col = config.grid.cell_index(pts[:, :2])
+        keep = (row >= 0) & (pts[:, 2] >= config.z_range[0]) & (pts[:, 2] < config.z_range[1])
+        cell = row[keep] * config.grid.W + col[keep]
+        order = np.argsort(cell, kind="stable")
+        assert len(order) > 1000
+        assert np.array_equal(fi.depth_index, np.flatnonzero(keep)[order])
+        assert np.array_equal(fi.feature_index, fi.depth_index % (config.feature_size[0] * config.feature_size[1]))
+        assert np.array_equal(fi.cell_map[cell[order]], np.searchsorted(fi.bounds, np.arange(len(order)), "right") - 1)
+        c = (pts[:, 1] - config.grid.ymin) / config.grid.resolution
+        on_border += int((c == np.floor(c)).sum())
+    assert on_border > 100  # the centred rigs really put points on cell borders
