@@ -2,7 +2,8 @@
 that stores every firing with integer intensities and loses far, dark and oblique surfaces,
 a camera saved as real CAM_FRONT files are; version 1 stays as it was (benchmarks pin it).
 Physics 3 corrects what physics 2 missed on held-out worlds: a smooth carriageway under the
-car, gentler grades and roll, far ground detected a little more often, lit vehicles."""
+car, gentler grades and roll, far ground detected a little more often, lit vehicles.
+Physics 4 adds traffic on the main road (the far road of real images is full of cars)."""
 from __future__ import annotations
 
 import json
@@ -19,11 +20,12 @@ from superfusion.datasets.sim.lidar import MOUNT_BLOCKED, N_AZIMUTH, N_BEAMS, ca
 from superfusion.datasets.sim.physics import PHYSICS, PHYSICS_MODELS
 from superfusion.datasets.sim.simulate import _ego_matrix, simulate
 from superfusion.datasets.sim.terrain import Terrain
-from superfusion.datasets.sim.world import clutter_hedges, generate_world
+from superfusion.datasets.sim.world import clutter_hedges, extra_traffic, generate_world
 from superfusion.runtime.geometry import invert_transform, transform_points
 
 P2 = PHYSICS_MODELS[2]
 P3 = PHYSICS_MODELS[3]
+P4 = PHYSICS_MODELS[4]
 REAL = Path(__file__).resolve().parents[2] / "shared" / "real-nuscenes"
 
 
@@ -38,7 +40,7 @@ def hilly():
 def test_new_datasets_use_the_newest_physics_and_benchmarks_pin_theirs():
     from superfusion.cli.demo import BUNDLED_PHYSICS
 
-    assert PHYSICS == max(PHYSICS_MODELS) == 3
+    assert PHYSICS == max(PHYSICS_MODELS) == 4
     # the demo drive is made with the physics the bundled model was trained on
     model_card = (Path(__file__).resolve().parents[1] / "models" / "README.md").read_text()
     assert BUNDLED_PHYSICS == 2 and "sim-v2" in model_card
@@ -252,3 +254,32 @@ def test_physics_2_and_3_are_closer_to_real_nuscenes_than_physics_1(tmp_path):
         assert passed[2][key]["verdict"] == "ok", passed[2][key]
     # physics 3 keeps that and adds the near-range ground that physics 2 thinned out too much
     assert ok[3] >= 15 and passed[3]["ground_30_50"]["verdict"] == "ok", passed[3]["ground_30_50"]
+
+
+def test_physics_4_adds_traffic_that_never_overlaps_and_leaves_the_rest_alone():
+    """Denser traffic on the main road, appended from its own stream: the world's own vehicles
+    stay as they were, every added vehicle keeps >= 12 m to the others in its lane at every time (same
+    speed per lane), and cars queue ahead of the one the ego follows."""
+    added = 0
+    for seed in (7, 21, 33):
+        w = generate_world(seed, 150.0)
+        before = list(w.vehicles)
+        extra = extra_traffic(w, np.random.default_rng(np.random.SeedSequence([seed, 9])), P4.extra_traffic_per_100m)
+        assert generate_world(seed, 150.0).vehicles == before  # no draw from the world's stream
+        added += len(extra)
+        w.vehicles = before + extra
+        lead = [v for v in before if v.follow_gap is not None]
+        queued = [v for v in extra if v.follow_gap is not None]
+        assert bool(queued) == bool(lead)
+        if lead:
+            assert min(v.follow_gap for v in queued) >= lead[0].follow_gap + lead[0].size[0] + 12
+        for t in np.arange(0.0, 20.0, 0.5):
+            boxes, _, idx = w.vehicle_boxes(float(t), with_index=True)
+            for k in range(len(idx)):
+                for m in range(k + 1, len(idx)):
+                    a, b = w.vehicles[idx[k]], w.vehicles[idx[m]]
+                    if a.road or b.road or a.offset != b.offset or (idx[k] < len(before) and idx[m] < len(before)):
+                        continue  # (the world's own parked cars stand closer)
+                    gap = np.hypot(*(boxes[k, :2] - boxes[m, :2])) - (a.size[0] + b.size[0]) / 2
+                    assert gap > 11.0, (seed, t, a, b)
+    assert added >= 6

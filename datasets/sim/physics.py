@@ -14,6 +14,9 @@ from one key frame to the next), gentler grades, cross-fall and roll sway, groun
 little more often at grazing incidence (the real sensor keeps about one ground return at
 50-90 m a sweep), and a camera whose far road is as contrasted as the real one: less haze
 at range and vehicles with lights and number plates (in real images the bright details of cars ahead dominate the far road).
+Version 4 keeps version 3 and adds traffic: about 1.5 more moving vehicles per lane and
+100 m of the main road and a queue of one or two cars ahead of the one the ego follows
+(``world.extra_traffic``), since the far road of real images is full of cars.
 """
 from __future__ import annotations
 
@@ -40,6 +43,7 @@ class Physics:
     ground_graze_centre: float = 2.8  # deg: grazing angle at which half the ground returns are detected
     vehicle_lights: bool = False  # head / tail lights and number plates on the vehicles (camera)
     haze_scale: float = 1.0  # haze density relative to the scene's look (camera)
+    extra_traffic_per_100m: float = 0.0  # more vehicles per lane and 100 m of the main road (world.extra_traffic)
 
 
 PHYSICS_MODELS = {
@@ -48,6 +52,9 @@ PHYSICS_MODELS = {
     3: Physics(3, terrain=True, lidar_calibrated=True, camera_isp=True, jpeg_quality=80, clutter=True,
                roll_scale=0.6, grade_scale=0.35, verge_blur_m=1.0, ground_graze_width=0.5, ground_graze_centre=2.4,
                vehicle_lights=True, haze_scale=0.5),
+    4: Physics(4, terrain=True, lidar_calibrated=True, camera_isp=True, jpeg_quality=80, clutter=True,
+               roll_scale=0.6, grade_scale=0.35, verge_blur_m=1.0, ground_graze_width=0.5, ground_graze_centre=2.4,
+               vehicle_lights=True, haze_scale=0.5, extra_traffic_per_100m=1.5),
 }
 PHYSICS_VERSIONS = tuple(sorted(PHYSICS_MODELS))
 #: the default for new datasets

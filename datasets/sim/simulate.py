@@ -32,7 +32,7 @@ from .physics import PHYSICS, PHYSICS_MODELS, PHYSICS_VERSIONS  # PHYSICS_VERSIO
 from .scenes import scene_plan
 from .tables import Tables, link_chain
 from .terrain import Terrain
-from .world import clutter_hedges, generate_world
+from .world import clutter_hedges, extra_traffic, generate_world
 
 SAMPLE_DT = 0.5  # s between key frames (2 Hz)
 WEATHERS = ("clear", "overcast", "dusk")
@@ -198,6 +198,9 @@ def _render_scene(job: _SceneJob, bar=None) -> dict:
                                 verge_blur_m=phys.verge_blur_m)
     if phys.clutter:
         world.hedges = clutter_hedges(world, np.random.default_rng(np.random.SeedSequence([job.seed, 8])))
+    if phys.extra_traffic_per_100m > 0:
+        world.vehicles += extra_traffic(world, np.random.default_rng(np.random.SeedSequence([job.seed, 9])),
+                                        phys.extra_traffic_per_100m)
     rng = np.random.default_rng(job.seed + 1)
     ground = GroundMap(world, res=0.1)
     tex = TextureMap(world, np.random.default_rng(job.seed + 3))  # own stream: texture changes leave the rest

@@ -615,3 +615,48 @@ def clutter_hedges(world: World, rng: np.random.Generator) -> np.ndarray:
             keep[i] = not near.any()
         hedges = hedges[keep]
     return hedges
+
+
+def extra_traffic(world: World, rng: np.random.Generator, per_100m: float) -> list:
+    """More moving vehicles on the main road (physics 4's denser traffic): about
+    ``per_100m`` more per lane and 100 m of road around the drive, at the lane's speed and
+    at least 12 m (bumper to bumper) from every vehicle already in it, so none overlap
+    while they move; in the ego's lane one or two more cars ahead of the one it follows (at
+    the same speed, when it follows one). Drawn from their own stream and appended, so the
+    rest of the world is the same with or without them."""
+    main = world.roads[0]
+    mine = [v for v in world.vehicles if v.road == 0]
+
+    def size():
+        if rng.random() < 0.1:
+            return (float(rng.uniform(7, 11)), float(rng.uniform(2.4, 2.6)), float(rng.uniform(2.8, 3.6)))
+        return (float(rng.uniform(4.0, 5.2)), float(rng.uniform(1.75, 2.0)), float(rng.uniform(1.4, 1.9)))
+
+    def color():
+        base = [[220, 220, 225], [30, 30, 35], [120, 120, 125], [160, 20, 25], [20, 40, 120], [190, 190, 180]]
+        return tuple(np.asarray(base[rng.integers(len(base))], float) * rng.uniform(0.85, 1.1))
+
+    out = []
+    lead = [v for v in mine if v.follow_gap is not None]
+    if lead:
+        gap = float(lead[0].follow_gap) + lead[0].size[0]
+        for _ in range(int(rng.integers(1, 3))):
+            gap += float(rng.uniform(12, 40))
+            s = size()
+            out.append(Vehicle(0, lead[0].offset, 0, 0, 1, s, color(), follow_gap=gap))
+            gap += s[0]
+    span = (world.ego_s0 - 40.0, float(main.s[-1]) - 5.0)
+    lanes = [(lane, 1) for lane in range(main.n_fwd) if lane != world.ego_lane]
+    lanes += [(-(k + 1), -1) for k in range(main.n_bwd)]
+    for lane, sign in lanes:
+        offset = main.lane_offset(lane)
+        there = [v for v in mine if v.follow_gap is None and v.offset == offset and v.yaw_sign == sign]
+        v_lane = float(there[0].v) if there else float(rng.uniform(5, 14))
+        taken = [(v.s0, v.size[0]) for v in there]
+        n = int(rng.poisson(per_100m * (span[1] - span[0]) / 100.0))
+        for s0 in np.sort(rng.uniform(span[0], span[1], n)):
+            s = size()
+            if all(abs(float(s0) - t0) >= 12.0 + (ln + s[0]) / 2 for t0, ln in taken):
+                out.append(Vehicle(0, offset, float(s0), v_lane, sign, s, color()))
+                taken.append((float(s0), s[0]))
+    return out
