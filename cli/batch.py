@@ -92,14 +92,53 @@ def _work(token: str) -> tuple[str, dict | None, list[str], str | None]:
     return token, tm, warns, None
 
 
-def _work_one(token: str) -> tuple[dict, list[str]]:
-    from superfusion.postprocess.formats import submission_results
-    from superfusion.runtime.errors import DatasetError
+def _read(token: str):
+    """Stage one of a sample: its frame (read and decoded) and the network's inputs."""
     from superfusion.runtime.preprocess import ablate
 
+    engine = _STATE["engine"]
+    t0 = time.perf_counter()
+    frame = ablate(_STATE["reader"].frame(token, sweeps=engine.sweeps, skip_missing_sweeps=True), _STATE.get("ablate"))
+    t1 = time.perf_counter()
+    inputs = engine.prepare(frame)
+    return frame, (inputs, {"decode": (t1 - t0) * 1e3, "preprocess": (time.perf_counter() - t1) * 1e3})
+
+
+def _work_prefetched(todo: list[str]):
+    """``_work`` of every token, in order, with the next sample's reading and preprocessing
+    (``_read``) running in a thread while this one's network runs: the decoders, numpy and
+    both runtimes release the GIL, so on two cores a 1-thread engine hides most of a
+    frame's decode and preprocess behind the previous frame's inference."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from superfusion.runtime.errors import DatasetError
+
+    if not todo:
+        return
+    with ThreadPoolExecutor(1, thread_name_prefix="predict-read") as ex:
+        nxt = ex.submit(_read, todo[0])
+        try:
+            for i, token in enumerate(todo):
+                cur = nxt
+                if i + 1 < len(todo):
+                    nxt = ex.submit(_read, todo[i + 1])
+                try:
+                    tm, warns = _work_one(token, cur.result())
+                except DatasetError as e:
+                    yield token, None, [], str(e)
+                    continue
+                yield token, tm, warns, None
+        finally:
+            nxt.cancel()
+
+
+def _work_one(token: str, read=None) -> tuple[dict, list[str]]:
+    from superfusion.postprocess.formats import submission_results
+    from superfusion.runtime.errors import DatasetError
+
     reader, pipeline, out = _STATE["reader"], _STATE["pipeline"], _STATE["out"]
-    frame = ablate(reader.frame(token, sweeps=_STATE["engine"].sweeps, skip_missing_sweeps=True), _STATE.get("ablate"))
-    pred = pipeline.predict(frame)
+    frame, prepared = read if read is not None else _read(token)
+    pred = pipeline.predict(frame, prepared=prepared)
     g = pipeline.grid
     pose = frame.ego_pose
     try:
@@ -253,7 +292,11 @@ def _results(engine: str, todo: list[str], init: tuple, workers: int, address: s
                                                    f"{100 * trial['candidates'][e.backend]['argmax_agreement']:.1f} %"
                                                    f" on {trial.get('frames', 0)} frames)"
                                                    if trial and e.backend in trial.get("candidates", {}) else ""))
-        yield map(_work, todo)
+        rows = _work_prefetched(todo)
+        try:
+            yield rows
+        finally:
+            rows.close()
     else:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor

@@ -46,15 +46,23 @@ class MapPipeline:
     def grid(self) -> BEVGrid:
         return self.engine.grid
 
-    def predict(self, frame: Frame) -> MapPrediction:
-        """Vector map of a frame (timings per stage in ``timings_ms``)."""
-        return self.predict_with_rasters(frame)[0]
+    def predict(self, frame: Frame, prepared: tuple[dict, dict] | None = None) -> MapPrediction:
+        """Vector map of a frame (timings per stage in ``timings_ms``). ``prepared``: the
+        engine's inputs for this frame made beforehand (``Engine.prepare``) and the timings
+        (ms) of that work, e.g. by a thread that reads ahead."""
+        return self.predict_with_rasters(frame, prepared)[0]
 
-    def predict_with_rasters(self, frame: Frame) -> tuple[MapPrediction, dict]:
+    def predict_with_rasters(self, frame: Frame, prepared: tuple[dict, dict] | None = None) -> tuple[MapPrediction, dict]:
         """The vector map and the network's head outputs (numpy, no batch dimension)."""
         from superfusion.postprocess.vectorize import vectorize
 
-        outputs, timings = self.engine.infer(frame)
+        if prepared is None:
+            outputs, timings = self.engine.infer(frame)
+        else:
+            inputs, timings = prepared
+            t0 = time.perf_counter()
+            outputs = {k: v[0] for k, v in self.engine.run(inputs).items()}  # type: ignore[attr-defined]
+            timings = {**timings, "inference": (time.perf_counter() - t0) * 1000.0}
         t0 = time.perf_counter()
         pred = vectorize(outputs["semantic"], outputs["embedding"], outputs["direction"], self.grid,
                          token=frame.token, ego_pose=frame.ego_pose, **self.vectorize_params)

@@ -95,3 +95,19 @@ def test_predict_survives_broken_inputs_and_outputs(sim_small, tiny_onnx, tmp_pa
     assert json.loads(victim.read_text())["token"] == toks[0]
     assert not list(out.rglob("*.tmp"))
     assert safe_name("../../etc/passwd") == "_.._etc_passwd" and safe_name("scene-0061") == "scene-0061"
+
+
+def test_reading_ahead_writes_what_one_frame_at_a_time_writes(sim_small, tiny_onnx, tmp_path, monkeypatch):
+    """One worker reads and preprocesses the next sample in a thread while the current one's
+    network runs; the files are those of the plain one-after-the-other loop, and every
+    frame's stages are timed."""
+    from superfusion.cli import batch
+
+    _, model = tiny_onnx
+    fast = batch.predict_dataset(sim_small, model, tmp_path / "ahead", progress=False, log=lambda *a: None)
+    assert {"decode", "preprocess", "inference", "vectorize"} <= set(fast["median_ms"])
+    monkeypatch.setattr(batch, "_work_prefetched", lambda todo: (batch._work(t) for t in todo))
+    batch.predict_dataset(sim_small, model, tmp_path / "plain", progress=False, log=lambda *a: None)
+    fa, fb = _files(tmp_path / "ahead"), _files(tmp_path / "plain")
+    assert fa.keys() == fb.keys() and len([k for k in fa if k.startswith("samples")]) == 6
+    assert all(fa[k] == fb[k] for k in fa if k != "summary.json"), [k for k in fa if fa[k] != fb[k]]
