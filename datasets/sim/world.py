@@ -520,6 +520,19 @@ def _static_objects(rng: np.random.Generator, roads: list[Road], surf: dict):
     return blds, bcols, trees, poles
 
 
+def _vehicle_size(rng: np.random.Generator, p_large: float) -> tuple:
+    """(length, width, height) metres: a bus or truck with probability ``p_large``, else a car."""
+    if rng.random() < p_large:
+        return (float(rng.uniform(7, 11)), float(rng.uniform(2.4, 2.6)), float(rng.uniform(2.8, 3.6)))
+    return (float(rng.uniform(4.0, 5.2)), float(rng.uniform(1.75, 2.0)), float(rng.uniform(1.4, 1.9)))
+
+
+def _vehicle_color(rng: np.random.Generator) -> tuple:
+    """An RGB body colour: white, black, grey, red, blue or beige, its brightness varied."""
+    base = [[220, 220, 225], [30, 30, 35], [120, 120, 125], [160, 20, 25], [20, 40, 120], [190, 190, 180]]
+    return tuple(np.asarray(base[rng.integers(len(base))], float) * rng.uniform(0.85, 1.1))
+
+
 def _vehicles(rng: np.random.Generator, main: Road, roads: list[Road], ego_s0: float, clip_zone, box_union):
     """The ego's lane and speed, traffic in the main road's lanes, parked cars and cars
     waiting on cross roads. Returns (ego lane, ego speed (2,), vehicles)."""
@@ -529,13 +542,10 @@ def _vehicles(rng: np.random.Generator, main: Road, roads: list[Road], ego_s0: f
     vehicles = []
 
     def vsize():
-        if rng.random() < 0.12:
-            return (float(rng.uniform(7, 11)), float(rng.uniform(2.4, 2.6)), float(rng.uniform(2.8, 3.6)))
-        return (float(rng.uniform(4.0, 5.2)), float(rng.uniform(1.75, 2.0)), float(rng.uniform(1.4, 1.9)))
+        return _vehicle_size(rng, 0.12)
 
     def vcolor():
-        base = [[220, 220, 225], [30, 30, 35], [120, 120, 125], [160, 20, 25], [20, 40, 120], [190, 190, 180]]
-        return tuple(np.asarray(base[rng.integers(len(base))], float) * rng.uniform(0.85, 1.1))
+        return _vehicle_color(rng)
 
     for lane in range(main.n_fwd):
         if lane == ego_lane:
@@ -628,13 +638,10 @@ def extra_traffic(world: World, rng: np.random.Generator, per_100m: float) -> li
     mine = [v for v in world.vehicles if v.road == 0]
 
     def size():
-        if rng.random() < 0.1:
-            return (float(rng.uniform(7, 11)), float(rng.uniform(2.4, 2.6)), float(rng.uniform(2.8, 3.6)))
-        return (float(rng.uniform(4.0, 5.2)), float(rng.uniform(1.75, 2.0)), float(rng.uniform(1.4, 1.9)))
+        return _vehicle_size(rng, 0.1)
 
     def color():
-        base = [[220, 220, 225], [30, 30, 35], [120, 120, 125], [160, 20, 25], [20, 40, 120], [190, 190, 180]]
-        return tuple(np.asarray(base[rng.integers(len(base))], float) * rng.uniform(0.85, 1.1))
+        return _vehicle_color(rng)
 
     out = []
     lead = [v for v in mine if v.follow_gap is not None]
