@@ -16,12 +16,12 @@ and reports GFLOP/s; the ratios are what matter (the machine may be shared).
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing as mp
 import os
 import sys
 import time
-from pathlib import Path
+
+from _results import write_results  # bench/_results.py (this folder is on the path)
 
 N = 1024  # matrix side: 2.1 GFLOP per product, inside the L2 + L3 of one core's share
 
@@ -103,10 +103,7 @@ def main() -> int:
               f"(each at {100 * r['per_process_speed_side_by_side_vs_solo']:.0f} % of solo, together "
               f"x{r['two_processes_total_vs_solo']:.2f}); one process on 2 threads "
               f"{r['one_process_2_threads_gflops']:.0f} (x{r['two_threads_vs_one']:.2f})")
-    out["loadavg_end"] = os.getloadavg()
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(out, indent=1))
-    print(f"wrote {args.json}")
+    write_results(args.json, out)
     return 0
 
 

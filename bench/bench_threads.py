@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _results import write_results  # bench/_results.py (this folder is on the path)
 
 
 def ort_profile(path: str, feeds: list[dict], threads: int, rounds: int) -> tuple[float, dict[str, float]]:
@@ -123,10 +124,7 @@ def main() -> int:
              "speedup": res[1][0] / res[2][0]}
         out["runs"][name] = r
         print(table(name, r) + "\n")
-    out["loadavg_end"] = os.getloadavg()
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(out, indent=1))
-    print(f"wrote {args.json}")
+    write_results(args.json, out)
     return 0
 
 

@@ -226,9 +226,13 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
     points: list[int] = []
     int8_agree: list[float] = []
     flops = None
-    for i, tok in enumerate(tqdm(tokens, unit="frame", file=sys.stderr, disable=not progress, desc="bench")):
+
+    def settle():  # at 2+ threads: the previous run's pool threads stop spinning (SETTLE_S)
         if threads > 1:
-            time.sleep(SETTLE_S)  # nor during the stages timed here
+            time.sleep(SETTLE_S)
+
+    for i, tok in enumerate(tqdm(tokens, unit="frame", file=sys.stderr, disable=not progress, desc="bench")):
+        settle()  # before the stages timed here too
         t0, c0 = time.perf_counter(), time.process_time()
         frame = reader.frame(tok, sweeps=ref.sweeps, skip_missing_sweeps=True)
         t1, c1 = time.perf_counter(), time.process_time()
@@ -247,8 +251,7 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
         k = i % len(names)
         outs = {}
         for n in names[k:] + names[:k]:  # rotate who runs first
-            if threads > 1:
-                time.sleep(SETTLE_S)  # the previous backend's pool threads stop spinning first
+            settle()
             t, c = time.perf_counter(), time.process_time()
             outs[n] = engines[n].run(feed)
             run_ms[n].append((time.perf_counter() - t) * 1e3)
@@ -261,8 +264,7 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
             int8_agree.append(float((outs["openvino-int8"]["semantic"].argmax(1)
                                      == outs["ort-int8"]["semantic"].argmax(1)).mean()))
         o = outs["ort"]
-        if threads > 1:
-            time.sleep(SETTLE_S)
+        settle()
         t3 = time.perf_counter()
         pred = vectorize(o["semantic"][0], o["embedding"][0], o["direction"][0], ref.grid, token=frame.token,
                          ego_pose=frame.ego_pose, **pipeline.vectorize_params)

@@ -198,14 +198,20 @@ class Engine:
         """Raw session run: batched outputs by name."""
         return self._impl.run(inputs)
 
-    def infer(self, frame: Frame) -> tuple[dict[str, np.ndarray], dict[str, float]]:
-        """Per-frame head outputs (batch dimension removed) and timings in ms."""
-        t0 = time.perf_counter()
-        inputs = self.prepare(frame)
+    def infer(self, frame: Frame, prepared: tuple[dict[str, np.ndarray], dict[str, float]] | None = None
+              ) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+        """Per-frame head outputs (batch dimension removed) and timings in ms. ``prepared``:
+        this frame's ``prepare`` output made beforehand (e.g. by a thread reading ahead) and
+        the timings of that work, which are passed on instead of preparing again."""
+        if prepared is None:
+            t0 = time.perf_counter()
+            inputs = self.prepare(frame)
+            timings = {"preprocess": (time.perf_counter() - t0) * 1e3}
+        else:
+            inputs, timings = prepared
         t1 = time.perf_counter()
         out = self.run(inputs)
-        t2 = time.perf_counter()
-        return {k: v[0] for k, v in out.items()}, {"preprocess": (t1 - t0) * 1e3, "inference": (t2 - t1) * 1e3}
+        return {k: v[0] for k, v in out.items()}, {**timings, "inference": (time.perf_counter() - t1) * 1e3}
 
     def warmup(self, runs: int = 2) -> None:
         """Run a synthetic frame so the first request does not pay for allocation."""

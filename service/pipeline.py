@@ -1,7 +1,7 @@
 """One frame in, one vector map out: engine inference, then vectorisation.
 
 Shared by the REST service and the batch ``predict`` job. The engine is anything with
-``grid`` (a BEVGrid) and ``infer(frame) -> (outputs, timings_ms)`` where ``outputs`` holds
+``grid`` (a BEVGrid) and ``infer(frame[, prepared]) -> (outputs, timings_ms)`` where ``outputs`` holds
 the per-frame head rasters "semantic" (4, H, W), "embedding" (16, H, W) and
 "direction" (37, H, W) -- ``superfusion.runtime.engine.Engine`` is the real one.
 """
@@ -20,7 +20,8 @@ class EngineLike(Protocol):
     @property
     def grid(self) -> BEVGrid: ...
 
-    def infer(self, frame: Frame) -> tuple[dict[str, np.ndarray], dict[str, float]]: ...
+    def infer(self, frame: Frame, prepared: tuple[dict, dict] | None = None
+              ) -> tuple[dict[str, np.ndarray], dict[str, float]]: ...
 
 
 def frame_warnings(frame: Frame, expected_sweeps: int | None) -> list[str]:
@@ -56,13 +57,8 @@ class MapPipeline:
         """The vector map and the network's head outputs (numpy, no batch dimension)."""
         from superfusion.postprocess.vectorize import vectorize
 
-        if prepared is None:
-            outputs, timings = self.engine.infer(frame)
-        else:
-            inputs, timings = prepared
-            t0 = time.perf_counter()
-            outputs = {k: v[0] for k, v in self.engine.run(inputs).items()}  # type: ignore[attr-defined]
-            timings = {**timings, "inference": (time.perf_counter() - t0) * 1000.0}
+        # (an engine is called with ``prepared`` only when there is one: test doubles take the frame alone)
+        outputs, timings = self.engine.infer(frame) if prepared is None else self.engine.infer(frame, prepared)
         t0 = time.perf_counter()
         pred = vectorize(outputs["semantic"], outputs["embedding"], outputs["direction"], self.grid,
                          token=frame.token, ego_pose=frame.ego_pose, **self.vectorize_params)
