@@ -1,5 +1,6 @@
-# The serving image: runtime + postprocess + service and the OpenVINO backend (about 180 MB;
-# `--backend auto` serves on it where it agrees with onnxruntime), no torch.
+# The serving image: runtime + postprocess + service, the OpenVINO backend (about 180 MB;
+# `--backend auto` serves on it where it agrees with onnxruntime) and the compiled
+# preprocessing kernels (numba, about 210 MB), no torch.
 #   docker build -t superfusion .
 #   docker run -p 8000:8000 superfusion
 FROM python:3.11-slim
@@ -15,7 +16,10 @@ COPY evaluation evaluation
 COPY export export
 COPY service service
 COPY cli cli
-RUN pip install ".[serve,openvino]" && pip check && python -c "import sys, superfusion.service.main; assert 'torch' not in sys.modules"
+# `fast`: the compiled preprocessing kernels; compiled here once (as root, into the package's
+# cache) so that the server's processes only load them
+RUN pip install ".[serve,openvino,fast]" && pip check && python -c "import sys, superfusion.service.main; assert 'torch' not in sys.modules" \
+ && python -c "from superfusion.runtime import kernels; assert kernels.available(); kernels.warm()"
 
 COPY models models
 RUN useradd --create-home --uid 10001 superfusion && chown -R superfusion /app

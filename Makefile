@@ -10,7 +10,7 @@ DEMO_OUT ?= demo_out
 $(TEST_VENV)/.stamp: pyproject.toml
 	test -x $(TEST_VENV)/bin/python || $(PYTHON) -m venv $(TEST_VENV)
 	$(TEST_VENV)/bin/pip install -q --upgrade pip
-	$(TEST_VENV)/bin/pip install -q "torch==2.13.0" -e ".[train,serve,dev,ray,openvino]"
+	$(TEST_VENV)/bin/pip install -q "torch==2.13.0" -e ".[train,serve,dev,ray,openvino,fast]"
 	touch $@
 
 # the demo path installs the runtime dependencies only: no torch

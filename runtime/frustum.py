@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import kernels
 from .config import ModelConfig
 from .errors import CalibrationError
 
@@ -106,8 +107,11 @@ def frustum_index(K: np.ndarray, cam_to_ego: np.ndarray, config: ModelConfig) ->
     product per coordinate instead of a 3 x 3 matrix product, ~1e-13 m off); only where that
     lands within ``_NEAR`` of a cell border or a z limit -- where the difference could
     matter -- are the points of its image row computed exactly as ``frustum_points_ego``
-    does (the same per-row matrix products)."""
+    does (the same per-row matrix products). With numba (the ``fast`` extra) the placement
+    and the sort are compiled loops (``runtime.kernels``), the same arrays."""
     K, T = _checked(K, cam_to_ego)
+    if kernels.available():
+        return _frustum_index_compiled(K, T, config)
     grid = config.grid
     H, W = grid.shape
     res = grid.resolution
@@ -142,6 +146,37 @@ def frustum_index(K: np.ndarray, cam_to_ego: np.ndarray, config: ModelConfig) ->
     cell_map = np.full(H * W, len(starts), dtype=np.int64)
     cell_map[cell[starts]] = np.arange(len(starts), dtype=np.int64)
     return FrustumIndex(flat, flat % hw, bounds, cell_map)
+
+
+def _frustum_index_compiled(K: np.ndarray, T: np.ndarray, config: ModelConfig) -> FrustumIndex:
+    """``frustum_index`` with the compiled kernels (``runtime.kernels``): the same arrays.
+    The cheap placement and the counting sort run compiled; the rows near a border are
+    redone with the same numpy matrix products as the numpy path."""
+    grid = config.grid
+    H, W = grid.shape
+    res = grid.resolution
+    z0, z1 = config.z_range
+    rays = centre_rays(K, config.image_size, config.feature_stride)  # (h_f, w_f, 3)
+    depths = _depth_centres(config)
+    R, t = T[:3, :3], T[:3, 3]
+    dirs = np.ascontiguousarray(rays @ R.T)
+    k = kernels.compiled()
+    cell, near = k.frustum_cells(depths, dirs, np.ascontiguousarray(t), grid.xmin, grid.ymin, res, W, H,
+                                       float(z0), float(z1), _NEAR)
+    kv = np.flatnonzero(near)
+    if len(kv):
+        kk, v = np.divmod(kv, rays.shape[0])
+        exact = (depths[kk, None, None] * rays[v]) @ R.T + t  # (rows, w_f, 3), as frustum_points_ego
+        col = np.floor((exact[..., 0] - grid.xmin) / res)
+        row = np.floor((exact[..., 1] - grid.ymin) / res)
+        z = exact[..., 2]
+        keep = (col >= 0) & (col < W) & (row >= 0) & (row < H) & (z >= z0) & (z < z1)
+        ids = np.where(keep, row * W + col, -1).astype(np.int64)  # exact: integers below 2^53
+        w_f = rays.shape[1]
+        cell.reshape(-1, w_f)[kv] = ids
+    order, bounds, cell_map = k.segments(cell, H * W)
+    hw = config.feature_size[0] * config.feature_size[1]
+    return FrustumIndex(order, order % hw, bounds, cell_map)
 
 
 def batch_frustum(items: list[FrustumIndex], config: ModelConfig) -> FrustumIndex:

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import kernels
 from .config import POINT_FEATURES, ModelConfig
 from .errors import InputError
 
@@ -49,12 +50,37 @@ def pillarize(points_ego: np.ndarray, config: ModelConfig) -> PillarIndex:
 
     The arithmetic is float64 per point, cast to float32 once (the features equal those of
     the plain "convert everything, filter, sort, concatenate" formulation bit for bit,
-    tests/test_pillars.py); the speed comes from a cheap first cut of the points far outside
-    the grid, testing only the columns that decide, sorting 16-bit cell ids (numpy's radix
+    tests/test_pillars.py). With numba installed (the ``fast`` extra) the work is two
+    compiled loops and a counting sort (``runtime.kernels``), ~4x faster, the same arrays;
+    the numpy path gets its speed from a cheap first cut of the points far outside the
+    grid, testing only the columns that decide, sorting 16-bit cell ids (numpy's radix
     sort) and writing the features column by column."""
     pts = np.asarray(points_ego)
     if pts.ndim != 2 or pts.shape[1] != 5:
         raise InputError("points", "an (N, 5) array [x, y, z, intensity, dt] in the ego frame", f"shape {pts.shape}")
+    if kernels.available() and pts.dtype in (np.float32, np.float64):
+        return _pillarize_compiled(np.ascontiguousarray(pts), config)
+    return _pillarize_numpy(pts, config)
+
+
+def _pillarize_compiled(pts: np.ndarray, config: ModelConfig) -> PillarIndex:
+    """``pillarize`` with the compiled kernels (``runtime.kernels``): the same arrays."""
+    grid = config.grid
+    H, W = grid.shape
+    z0, z1 = config.z_range
+    k = kernels.compiled()
+    cell = k.pillar_cells(pts, grid.xmin, grid.ymin, grid.resolution, W, H, z0, z1, config.lidar_min_distance)
+    order, bounds, cell_map = k.segments(cell, H * W)
+    if len(order) == 0:
+        return PillarIndex(np.empty((0, len(POINT_FEATURES)), np.float32), np.zeros(1, np.int64),
+                           np.zeros(H * W, np.int64))
+    feats = k.pillar_features(pts, cell, order, bounds, W, grid.xmin, grid.ymin, grid.resolution,
+                                    0.5 * (z0 + z1))
+    return PillarIndex(feats, bounds, cell_map)
+
+
+def _pillarize_numpy(pts: np.ndarray, config: ModelConfig) -> PillarIndex:
+    """``pillarize`` in numpy (the path without numba, and the reference of the kernels)."""
     grid = config.grid
     H, W = grid.shape
     res = grid.resolution
@@ -111,6 +137,8 @@ def batch_pillars(items: list[PillarIndex]) -> PillarIndex:
     """Concatenate per-sample pillars into one batch; empty cells share the zero row P_total."""
     if not items:
         raise InputError("pillar batch", "at least one frame", "an empty list")
+    if len(items) == 1:  # the same arrays (bounds start at 0, empty cells already map to P)
+        return items[0]
     total_p = sum(it.n_pillars for it in items)
     bnd, cmap = [np.zeros(1, np.int64)], []
     n_off = p_off = 0

@@ -8,6 +8,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from . import kernels
 from .errors import InputError
 from .geometry import invert_transform, transform_points
 from .types import Calibration, Frame
@@ -126,7 +127,12 @@ def sparse_depth_image(
         return out
     T_ce = invert_transform(cam_to_ego)
     p = np.asarray(points_ego)[:, :3]
-    if p.dtype == np.float32:
+    if kernels.available() and p.dtype in (np.float32, np.float64):
+        # the same first cut, compiled (one pass, no temporaries), for float64 points too
+        P = np.asarray(K, dtype=np.float64) @ T_ce[:3, :]
+        pts = np.asarray(points_ego)
+        p = pts[kernels.compiled().image_candidates(np.ascontiguousarray(pts), P, min_depth, max_depth, w, h), :3]
+    elif p.dtype == np.float32:
         # a cheap first cut in float32: in front and within 2 pixels of the image (float32
         # errors stay far below these margins); the exact float64 tests below decide
         P = (np.asarray(K, dtype=np.float64) @ T_ce[:3, :]).astype(np.float32)
@@ -147,6 +153,8 @@ def sparse_depth_image(
     u = np.floor(uv[ok, 0] + 0.5).astype(np.int64)
     v = np.floor(uv[ok, 1] + 0.5).astype(np.int64)
     d = depth[ok]
+    if kernels.available():  # the nearest per pixel in one compiled pass, the same image
+        return kernels.compiled().nearest_depth(u, v, d, w, h)
     inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
     u, v, d = u[inside], v[inside], d[inside]
     # nearest wins: write far-to-near so the last write per pixel is the nearest

@@ -34,14 +34,26 @@ def class_colour_bgr(cls: int) -> tuple[int, int, int]:
 POINT_COLUMNS = ("x", "y", "z", "intensity", "dt")
 
 
+def _close(a: np.ndarray, b, atol: float = 1e-8) -> bool:
+    """``np.allclose(a, b, atol=atol)`` for finite ``a`` (rtol 1e-5), without its ~60 us of
+    generic machinery: checked on every frame, these small matrices cost more there than
+    the arithmetic."""
+    b = np.asarray(b, dtype=np.float64)
+    return bool((np.abs(a - b) <= atol + 1e-5 * np.abs(b)).all())
+
+
+_EYE3 = np.eye(3)
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+
+
 def _check_transform(name: str, T) -> np.ndarray:
     T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+    if T.shape != (4, 4) or not np.isfinite(T).all():
         raise CalibrationError(name, "a finite 4x4 matrix", f"shape {T.shape}")
     R = T[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or abs(np.linalg.det(R) - 1) > 1e-4:
+    if not _close(R @ R.T, _EYE3, atol=1e-4) or abs(np.linalg.det(R) - 1) > 1e-4:
         raise CalibrationError(name, "a rigid transform (orthonormal rotation, det +1)")
-    if not np.allclose(T[3], [0, 0, 0, 1]):
+    if not _close(T[3], _LAST_ROW):
         raise CalibrationError(name, "a last row of [0, 0, 0, 1]")
     return T
 
@@ -68,9 +80,9 @@ class Calibration:
     def validate(self) -> "Calibration":
         """Raise ``CalibrationError`` naming the field that is malformed or singular."""
         K = self.intrinsics
-        if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        if K.shape != (3, 3) or not np.isfinite(K).all():
             raise CalibrationError("intrinsics", "a finite 3x3 matrix", f"shape {K.shape}")
-        if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
+        if K[0, 0] <= 0 or K[1, 1] <= 0 or not _close(K[2], _LAST_ROW[1:]) or K[1, 0] != 0:
             raise CalibrationError("intrinsics", "[[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
         _check_transform("cam_to_ego", self.cam_to_ego)
         _check_transform("lidar_to_ego", self.lidar_to_ego)
@@ -131,7 +143,7 @@ class Frame:
         pts = self.points
         if not isinstance(pts, np.ndarray) or pts.ndim != 2 or pts.shape[1] != 5:
             raise InputError("points", "an (N, 5) array [x, y, z, intensity, dt]", f"shape {getattr(pts, 'shape', None)}")
-        if not np.all(np.isfinite(pts)):
+        if not np.isfinite(pts).all():
             raise InputError("points", "finite values", "NaN or inf")
         if self.points_frame not in ("lidar", "ego"):
             raise InputError("points_frame", '"lidar" or "ego"', repr(self.points_frame))

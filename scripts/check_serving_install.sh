@@ -11,7 +11,8 @@ VENV=$(mktemp -d /tmp/sf-serve-venv.XXXX)
 PORT=${PORT:-8765}
 python3 -m venv "$VENV"
 "$VENV/bin/pip" install -q --upgrade pip
-"$VENV/bin/pip" install -q ".[serve,openvino]"
+"$VENV/bin/pip" install -q ".[serve,openvino,fast]"
+"$VENV/bin/python" -c "from superfusion.runtime import kernels; assert kernels.available(); kernels.warm()"
 "$VENV/bin/pip" check
 if "$VENV/bin/python" -c "import torch" 2>/dev/null; then echo "FAIL: torch is installed"; exit 1; fi
 echo "serving install: ok, no torch ($(du -sh "$VENV" | cut -f1))"

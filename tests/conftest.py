@@ -27,3 +27,17 @@ def tiny_onnx(tmp_path_factory):
     path = tmp_path_factory.mktemp("tiny_onnx") / "tiny.onnx"
     export_onnx(model, path, metadata={"superfusion.training_data": "none (random weights)"})
     return model, path
+
+
+@pytest.fixture(params=["compiled", "numpy"])
+def index_path(request, monkeypatch):
+    """Run a test on both paths of the per-frame index work (runtime.kernels): the compiled
+    kernels (numba, which the test install has) and the numpy path they must equal."""
+    from superfusion.runtime import kernels
+
+    if request.param == "numpy":
+        monkeypatch.setenv(kernels.ENV, "numpy")
+    else:
+        monkeypatch.delenv(kernels.ENV, raising=False)
+        assert kernels.available(), "the test install has numba (the `fast` extra)"
+    return request.param

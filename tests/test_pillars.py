@@ -61,7 +61,7 @@ def _clouds():
 
 @pytest.mark.parametrize("name", list(_clouds()))
 @pytest.mark.parametrize("preset_name", ["long", "paper"])
-def test_pillarize_equals_the_plain_formulation_bit_for_bit(name, preset_name):
+def test_pillarize_equals_the_plain_formulation_bit_for_bit(name, preset_name, index_path):
     config = preset(preset_name)
     pts = _clouds()[name]
     got = pillarize(pts, config)

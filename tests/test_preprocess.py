@@ -56,7 +56,7 @@ def _clouds(K, cam_to_ego, size):
 
 
 @pytest.mark.parametrize("size", [IMAGE_SIZE, (352, 224)])
-def test_sparse_depth_equals_the_plain_projection(size):
+def test_sparse_depth_equals_the_plain_projection(size, index_path):
     K0, cam_to_ego = _camera()
     sx, sy = size[0] / IMAGE_SIZE[0], size[1] / IMAGE_SIZE[1]
     K = np.diag([sx, sy, 1.0]) @ K0
@@ -129,7 +129,7 @@ def _rigs(config):
 
 
 @pytest.mark.parametrize("name,near", [("tiny", None), ("long", None), ("small", None), ("long", 1.0)])
-def test_frustum_index_equals_the_plain_formulation(name, near, monkeypatch):
+def test_frustum_index_equals_the_plain_formulation(name, near, monkeypatch, index_path):
     """The index places every frustum point in the cell of ``frustum_points_ego``'s point,
     bit for bit, also where rays run exactly along cell borders (the cheap coordinates are
     redone exactly there; with every point redone, too)."""
@@ -155,3 +155,34 @@ def test_frustum_index_equals_the_plain_formulation(name, near, monkeypatch):
         c = (pts[:, 1] - config.grid.ymin) / config.grid.resolution
         on_border += int((c == np.floor(c)).sum())
     assert on_border > 100  # the centred rigs really put points on cell borders
+
+
+def test_compiled_kernels_give_the_numpy_paths_inputs_on_simulated_frames(sim_small, monkeypatch):
+    """Every network input of real reader frames (sweeps, float32 and float64 points) is the
+    same array, dtype and bytes, whether runtime.kernels' compiled loops or numpy build it;
+    SUPERFUSION_KERNELS=numpy switches them off."""
+    from superfusion.datasets.nuscenes import NuScenesReader
+    from superfusion.runtime import kernels
+    from superfusion.runtime.config import preset
+    from superfusion.runtime.inputs import network_inputs
+    from superfusion.runtime.preprocess import camera_inputs, points_in_ego
+
+    assert kernels.available()
+    reader = NuScenesReader(sim_small)
+    for name in ("long", "tiny"):
+        config = preset(name)
+        for tok in reader.sample_tokens()[:3]:
+            f = reader.frame(tok, sweeps=2)
+            image, K, _ = camera_inputs(f, config.image_size, config.image_crop)
+            for pts in (points_in_ego(f), points_in_ego(f).astype(np.float64)):
+                sample = [(image, K, f.calibration.cam_to_ego, pts)]
+                monkeypatch.delenv(kernels.ENV, raising=False)
+                fast = network_inputs(sample, config)
+                monkeypatch.setenv(kernels.ENV, "numpy")
+                assert not kernels.available()
+                plain = network_inputs(sample, config)
+                assert fast.keys() == plain.keys()
+                for k in plain:
+                    assert fast[k].dtype == plain[k].dtype and fast[k].shape == plain[k].shape, k
+                    assert fast[k].tobytes() == plain[k].tobytes(), k
+                assert len(plain["point_features"]) > 1000
