@@ -391,6 +391,10 @@ def _fit(model_cfg, train_set, val_set, out: Path, cfg: TrainConfig, make_metric
                               f"({saved.preset}/{saved.variant}); use a new --out")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
+        if ck.get("precision", prec.name) != prec.name:  # (checkpoints before this field: not checked)
+            raise ConfigError(f"--resume: {ck_path} was trained in {ck['precision']}, this run would train in "
+                              f"{prec.name} (--precision {cfg.precision} on this machine); pass --precision "
+                              f"{ck['precision']} to continue the same run")
         start_epoch, step, skip, best = ck["epoch"], ck["step"], ck["step_in_epoch"], ck.get("best", -1.0)
         set_rng_state(ck["rng"])
         log(f"resumed from {ck_path}: epoch {start_epoch + 1}, step {step} ({skip} steps into the epoch)")
@@ -418,6 +422,10 @@ def _fit(model_cfg, train_set, val_set, out: Path, cfg: TrainConfig, make_metric
     steps_per_epoch = -(-len(train_set) // cfg.batch_size)
     summary = {"out": str(out), "epochs": cfg.epochs, "steps_per_epoch": steps_per_epoch, "device": str(device),
                "precision": prec.name}
+    if prec.name == "bf16" and not bf16_supported(device):
+        log("warning: this CPU has no bf16 matrix units (AMX / AVX512-BF16): bf16 autocast is emulated here, "
+            "about 10x slower than fp32 (bench/bench_train.py: 39.5 vs 4.2 s a long-preset step on a 2-core "
+            "AMD EPYC)")
     log(f"precision {prec.name}" + (" (autocast, channels-last)" if prec.name == "bf16" else "")
         + f", {cfg.optimizer} lr {cfg.lr}, schedule {cfg.schedule}, batch {cfg.batch_size}")
     last_val = None
@@ -425,7 +433,7 @@ def _fit(model_cfg, train_set, val_set, out: Path, cfg: TrainConfig, make_metric
     def checkpoint(epoch: int, step_in_epoch: int) -> dict:
         return {"model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch, "step": step,
                 "step_in_epoch": step_in_epoch, "rng": rng_state(), "config": model_cfg.to_json(),
-                "train_config": jsonable(cfg.to_dict()), "best": best}
+                "train_config": jsonable(cfg.to_dict()), "best": best, "precision": prec.name}
 
     stopped = timed_out = False
     for epoch in range(start_epoch, cfg.epochs):

@@ -92,6 +92,12 @@ def test_resume_continues_to_the_same_weights_bit_for_bit(simroot, cache_root, t
             log=lambda s: None)
     with pytest.raises(ModelError, match="no checkpoint"):
         fit(cfg, train, val, tmp_path / "none", TrainConfig(**tc), resume=True, log=lambda s: None)
+    # nor another precision (e.g. --precision auto resumed on a machine with other bf16 support)
+    assert wb["precision"] in ("fp32", "bf16")
+    other = "fp32" if wb["precision"] == "bf16" else "bf16"
+    with pytest.raises(ConfigError, match=f"trained in {wb['precision']}, this run would train in {other}"):
+        fit(cfg, train, val, tmp_path / "b", TrainConfig(**{**tc, "precision": other}), resume=True,
+            log=lambda s: None)
 
 
 def test_batches_do_not_depend_on_workers_and_cache_round_trips(simroot, cache_root):
