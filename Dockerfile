@@ -16,8 +16,9 @@ COPY evaluation evaluation
 COPY export export
 COPY service service
 COPY cli cli
-# `fast`: the compiled preprocessing kernels; compiled here once (as root, into the package's
-# cache) so that the server's processes only load them
+# `fast`: the compiled preprocessing kernels, compiled here once into a cache folder that the
+# server's user owns (below), so that its processes only load them
+ENV NUMBA_CACHE_DIR=/app/.numba-cache
 RUN pip install ".[serve,openvino,fast]" && pip check && python -c "import sys, superfusion.service.main; assert 'torch' not in sys.modules" \
  && python -c "from superfusion.runtime import kernels; assert kernels.available(); kernels.warm()"
 
