@@ -26,6 +26,7 @@ from superfusion.runtime.geometry import invert_transform, transform_points
 P2 = PHYSICS_MODELS[2]
 P3 = PHYSICS_MODELS[3]
 P4 = PHYSICS_MODELS[4]
+P5 = PHYSICS_MODELS[5]
 REAL = Path(__file__).resolve().parents[2] / "shared" / "real-nuscenes"
 
 
@@ -40,7 +41,7 @@ def hilly():
 def test_new_datasets_use_the_newest_physics_and_benchmarks_pin_theirs():
     from superfusion.cli.demo import BUNDLED_PHYSICS
 
-    assert PHYSICS == max(PHYSICS_MODELS) == 4
+    assert PHYSICS == max(PHYSICS_MODELS) == 5
     # the demo drive is made with the physics the bundled model was trained on
     model_card = (Path(__file__).resolve().parents[1] / "models" / "README.md").read_text()
     assert BUNDLED_PHYSICS == 2 and "sim-v2" in model_card
@@ -283,3 +284,32 @@ def test_physics_4_adds_traffic_that_never_overlaps_and_leaves_the_rest_alone():
                     gap = np.hypot(*(boxes[k, :2] - boxes[m, :2])) - (a.size[0] + b.size[0]) / 2
                     assert gap > 11.0, (seed, t, a, b)
     assert added >= 6
+
+
+def test_physics_5_sharpens_the_processed_image_and_denoises_it_first(hilly):
+    """Physics 5's image processor (denoise, then an unsharp mask, less haze): the same
+    world, look and draws as physics 4 give a crisper image of the same brightness, with more
+    contrast on the far road (thin markings and cars at 60-90 m are where the real images had
+    more)."""
+    import cv2
+
+    w, _ = hilly
+    T_c = _ego_matrix(w, 2.0) @ rig.camera_to_ego("CAM_FRONT")
+    size = (800, 450)
+    K = rig.intrinsics("CAM_FRONT") * np.array([[0.5], [0.5], [1.0]])
+
+    def render(physics):
+        return render_camera(w, make_look("clear", np.random.default_rng(1)), K, T_c, 2.0, np.random.default_rng(2),
+                             TextureMap(w, np.random.default_rng(3)), size, physics=physics)
+
+    a, b = render(P4), render(P5)
+    ya = cv2.cvtColor(a, cv2.COLOR_RGB2GRAY).astype(np.float64)
+    yb = cv2.cvtColor(b, cv2.COLOR_RGB2GRAY).astype(np.float64)
+    assert abs(ya.mean() - yb.mean()) < 2.0
+    sobel = [np.abs(cv2.Sobel(y, cv2.CV_64F, 1, 0)).mean() + np.abs(cv2.Sobel(y, cv2.CV_64F, 0, 1)).mean()
+             for y in (ya, yb)]
+    assert sobel[1] > 1.05 * sobel[0]
+    # the horizon band (the far road): a wider spread of grey levels
+    band = slice(int(0.47 * size[1]), int(0.55 * size[1]))
+    assert np.percentile(yb[band], 98) - np.percentile(yb[band], 50) > np.percentile(ya[band], 98) - np.percentile(ya[band], 50)
+    assert (P5.isp_sharpen, P4.isp_sharpen) == (1.0, 0.0) and P5.haze_scale < P4.haze_scale

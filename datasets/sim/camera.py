@@ -336,7 +336,8 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
     # --- exposure, optics, noise ---
     img *= (look.exposure * rng.uniform(0.97, 1.03) * _vignette(W, H))[..., None]  # auto-exposure jitter
     if isp:
-        return _process(img, look, rng)
+        assert physics is not None
+        return _process(img, look, rng, physics.isp_sharpen, physics.isp_sharpen_sigma, physics.isp_noise_scale)
     img8 = cv2.LUT(np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8), _GAMMA)
     img8 = cv2.GaussianBlur(img8, (0, 0), 0.7)
     bank = _noise_bank()
@@ -466,18 +467,22 @@ ISP_BLUR_PX = 0.8
 ISP_NOISE = 2.2
 
 
-def _process(img: np.ndarray, look: Look, rng: np.random.Generator) -> np.ndarray:
+def _process(img: np.ndarray, look: Look, rng: np.random.Generator, sharpen: float = 0.0,
+             sharpen_sigma: float = 1.0, noise_scale: float = 1.0) -> np.ndarray:
     """The physics-2 camera: sensor noise on the linear image (before the processing, not on
-    top of it), clipped highlights, gamma, lens blur (MTF) and the image processor's lower
-    saturation. Returns uint8 RGB."""
+    top of it; ``noise_scale`` of it is left after denoising), clipped highlights, gamma,
+    lens blur (MTF), the image processor's sharpening (an unsharp mask of amount
+    ``sharpen``, none at 0, as physics 2-4) and its lower saturation. Returns uint8 RGB."""
     H, W = img.shape[:2]
     bank = _noise_bank()
     oy, ox = rng.integers(0, 64, 2)
     shot = np.sqrt(np.clip(img, 0.0, 1.0) + 0.02)  # brighter pixels are noisier (photon noise)
-    lin = img + bank[oy:oy + H, ox:ox + W] * (np.float32(look.noise * ISP_NOISE / 255.0) * shot)
+    lin = img + bank[oy:oy + H, ox:ox + W] * (np.float32(look.noise * ISP_NOISE * noise_scale / 255.0) * shot)
     img8 = cv2.LUT(np.clip(lin * 255.0 + 0.5, 0, 255).astype(np.uint8), _GAMMA)
     img8 = cv2.GaussianBlur(img8, (0, 0), ISP_BLUR_PX)
     f = img8.astype(np.float32)
+    if sharpen > 0:
+        f += np.float32(sharpen) * (f - cv2.GaussianBlur(f, (0, 0), sharpen_sigma))
     grey = f @ np.array([0.299, 0.587, 0.114], np.float32)
     f = grey[..., None] + (f - grey[..., None]) * np.float32(ISP_SATURATION)
     return np.clip(f + 0.5, 0, 255).astype(np.uint8)
