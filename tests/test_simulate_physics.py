@@ -287,7 +287,8 @@ def test_physics_4_adds_traffic_that_never_overlaps_and_leaves_the_rest_alone():
 
 
 def test_physics_5_sharpens_the_processed_image_and_denoises_it_first(hilly):
-    """Physics 5's image processor (denoise, then an unsharp mask, less haze): the same
+    """Physics 5's image processor (denoise, then an unsharp mask on the luminance, less
+    colour kept, less haze): the same
     world, look and draws as physics 4 give a crisper image of the same brightness, with more
     contrast on the far road (thin markings and cars at 60-90 m are where the real images had
     more)."""
@@ -312,4 +313,7 @@ def test_physics_5_sharpens_the_processed_image_and_denoises_it_first(hilly):
     # the horizon band (the far road): a wider spread of grey levels
     band = slice(int(0.47 * size[1]), int(0.55 * size[1]))
     assert np.percentile(yb[band], 98) - np.percentile(yb[band], 50) > np.percentile(ya[band], 98) - np.percentile(ya[band], 50)
+    # sharpened on the luminance only, with less colour kept: a less saturated image
+    sat = [cv2.cvtColor(x, cv2.COLOR_RGB2HSV)[..., 1].mean() for x in (a, b)]
+    assert sat[1] < 0.95 * sat[0]
     assert (P5.isp_sharpen, P4.isp_sharpen) == (1.0, 0.0) and P5.haze_scale < P4.haze_scale

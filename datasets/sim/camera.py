@@ -337,7 +337,8 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
     img *= (look.exposure * rng.uniform(0.97, 1.03) * _vignette(W, H))[..., None]  # auto-exposure jitter
     if isp:
         assert physics is not None
-        return _process(img, look, rng, physics.isp_sharpen, physics.isp_sharpen_sigma, physics.isp_noise_scale)
+        return _process(img, look, rng, physics.isp_sharpen, physics.isp_sharpen_sigma, physics.isp_noise_scale,
+                        physics.isp_saturation)
     img8 = cv2.LUT(np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8), _GAMMA)
     img8 = cv2.GaussianBlur(img8, (0, 0), 0.7)
     bank = _noise_bank()
@@ -468,11 +469,12 @@ ISP_NOISE = 2.2
 
 
 def _process(img: np.ndarray, look: Look, rng: np.random.Generator, sharpen: float = 0.0,
-             sharpen_sigma: float = 1.0, noise_scale: float = 1.0) -> np.ndarray:
+             sharpen_sigma: float = 1.0, noise_scale: float = 1.0, saturation: float = ISP_SATURATION) -> np.ndarray:
     """The physics-2 camera: sensor noise on the linear image (before the processing, not on
     top of it; ``noise_scale`` of it is left after denoising), clipped highlights, gamma,
     lens blur (MTF), the image processor's sharpening (an unsharp mask of amount
-    ``sharpen``, none at 0, as physics 2-4) and its lower saturation. Returns uint8 RGB."""
+    ``sharpen`` on the luminance, none at 0, as physics 2-4) and its lower saturation (the
+    share ``saturation`` of the colour kept). Returns uint8 RGB."""
     H, W = img.shape[:2]
     bank = _noise_bank()
     oy, ox = rng.integers(0, 64, 2)
@@ -481,10 +483,12 @@ def _process(img: np.ndarray, look: Look, rng: np.random.Generator, sharpen: flo
     img8 = cv2.LUT(np.clip(lin * 255.0 + 0.5, 0, 255).astype(np.uint8), _GAMMA)
     img8 = cv2.GaussianBlur(img8, (0, 0), ISP_BLUR_PX)
     f = img8.astype(np.float32)
-    if sharpen > 0:
-        f += np.float32(sharpen) * (f - cv2.GaussianBlur(f, (0, 0), sharpen_sigma))
     grey = f @ np.array([0.299, 0.587, 0.114], np.float32)
-    f = grey[..., None] + (f - grey[..., None]) * np.float32(ISP_SATURATION)
+    if sharpen > 0:  # on the luminance only, as image processors sharpen: colour edges stay as they were
+        detail = np.float32(sharpen) * (grey - cv2.GaussianBlur(grey, (0, 0), sharpen_sigma))
+        f += detail[..., None]
+        grey = grey + detail
+    f = grey[..., None] + (f - grey[..., None]) * np.float32(saturation)
     return np.clip(f + 0.5, 0, 255).astype(np.uint8)
 
 

@@ -18,9 +18,10 @@ Version 4 keeps version 3 and adds traffic: about 1.5 more moving vehicles per l
 100 m of the main road and a queue of one or two cars ahead of the one the ego follows
 (``world.extra_traffic``), since the far road of real images is full of cars.
 Version 5 keeps version 4 and processes the camera image as a real image processor does:
-it denoises (half the noise of physics 2 is left), then sharpens (an unsharp mask, amount
-1.0 at sigma 1.5 px), and the haze is thinner (0.2 of physics 2's density); the far road's
-thin markings and cars were too faint (their contrast 0.6 x real) and the image too flat.
+it denoises (half the noise of physics 2 is left), then sharpens the luminance (an unsharp
+mask, amount 1.0 at sigma 1.5 px) and keeps less colour (0.42 instead of 0.5), and the haze
+is thinner (0.2 of physics 2's density); the far road's thin markings and cars were too
+faint (their contrast 0.6 x real) and the image too flat.
 """
 from __future__ import annotations
 
@@ -51,6 +52,7 @@ class Physics:
     isp_sharpen: float = 0.0  # the image processor's unsharp-mask amount (0: none; camera)
     isp_sharpen_sigma: float = 1.0  # px: its Gaussian's sigma
     isp_noise_scale: float = 1.0  # sensor noise left after the processor's denoising, relative to physics 2
+    isp_saturation: float = 0.5  # the processor's saturation: the share of the colour (chroma) it keeps
 
 
 PHYSICS_MODELS = {
@@ -65,7 +67,7 @@ PHYSICS_MODELS = {
     5: Physics(5, terrain=True, lidar_calibrated=True, camera_isp=True, jpeg_quality=80, clutter=True,
                roll_scale=0.6, grade_scale=0.35, verge_blur_m=1.0, ground_graze_width=0.5, ground_graze_centre=2.4,
                vehicle_lights=True, haze_scale=0.2, extra_traffic_per_100m=1.5,
-               isp_sharpen=1.0, isp_sharpen_sigma=1.5, isp_noise_scale=0.5),
+               isp_sharpen=1.0, isp_sharpen_sigma=1.5, isp_noise_scale=0.5, isp_saturation=0.42),
 }
 PHYSICS_VERSIONS = tuple(sorted(PHYSICS_MODELS))
 #: the default for new datasets
