@@ -110,8 +110,6 @@ def frustum_index(K: np.ndarray, cam_to_ego: np.ndarray, config: ModelConfig) ->
     does (the same per-row matrix products). With numba (the ``fast`` extra) the placement
     and the sort are compiled loops (``runtime.kernels``), the same arrays."""
     K, T = _checked(K, cam_to_ego)
-    if kernels.available():
-        return _frustum_index_compiled(K, T, config)
     grid = config.grid
     H, W = grid.shape
     res = grid.resolution
@@ -120,6 +118,8 @@ def frustum_index(K: np.ndarray, cam_to_ego: np.ndarray, config: ModelConfig) ->
     depths = _depth_centres(config)
     R, t = T[:3, :3], T[:3, 3]
     dirs = rays @ R.T  # (h_f, w_f, 3): the rays in the ego frame
+    if kernels.available():
+        return _frustum_index_compiled(config, rays, depths, R, t, dirs)
     d = depths[:, None, None]
     cx = (d * dirs[..., 0] + t[0] - grid.xmin) / res  # (D, h_f, w_f): cell coordinates
     cy = (d * dirs[..., 1] + t[1] - grid.ymin) / res
@@ -148,21 +148,19 @@ def frustum_index(K: np.ndarray, cam_to_ego: np.ndarray, config: ModelConfig) ->
     return FrustumIndex(flat, flat % hw, bounds, cell_map)
 
 
-def _frustum_index_compiled(K: np.ndarray, T: np.ndarray, config: ModelConfig) -> FrustumIndex:
-    """``frustum_index`` with the compiled kernels (``runtime.kernels``): the same arrays.
-    The cheap placement and the counting sort run compiled; the rows near a border are
-    redone with the same numpy matrix products as the numpy path."""
+def _frustum_index_compiled(config: ModelConfig, rays: np.ndarray, depths: np.ndarray, R: np.ndarray,
+                            t: np.ndarray, dirs: np.ndarray) -> FrustumIndex:
+    """``frustum_index`` with the compiled kernels (``runtime.kernels``), from its rays and
+    their ego-frame directions: the same arrays. The cheap placement and the counting sort
+    run compiled; the rows near a border are redone with the same numpy matrix products as
+    the numpy path."""
     grid = config.grid
     H, W = grid.shape
     res = grid.resolution
     z0, z1 = config.z_range
-    rays = centre_rays(K, config.image_size, config.feature_stride)  # (h_f, w_f, 3)
-    depths = _depth_centres(config)
-    R, t = T[:3, :3], T[:3, 3]
-    dirs = np.ascontiguousarray(rays @ R.T)
     k = kernels.compiled()
-    cell, near = k.frustum_cells(depths, dirs, np.ascontiguousarray(t), grid.xmin, grid.ymin, res, W, H,
-                                       float(z0), float(z1), _NEAR)
+    cell, near = k.frustum_cells(depths, np.ascontiguousarray(dirs), np.ascontiguousarray(t), grid.xmin, grid.ymin,
+                                 res, W, H, float(z0), float(z1), _NEAR)
     kv = np.flatnonzero(near)
     if len(kv):
         kk, v = np.divmod(kv, rays.shape[0])
