@@ -314,6 +314,7 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
         "model": str(model), "int8_model": str(int8_model) if int8_model else None,
         "compare_models": compare_models,
         "dataroot": str(dataroot), "version": version, "frames": len(tokens), "threads": threads,
+        "preprocess_kernels": _kernels_name(),
         "warmup_runs": warmup, "points_per_frame_median": float(np.median(points)),
         "default_backend": default,
         "default_rule": "--backend auto on " + ("--int8-model (what ships)" if auto_int8 else "--model"),
@@ -462,13 +463,24 @@ def cpu_peak() -> dict:
                           + "; int8 backends are scored against the int8 peak with the same FLOP count"}
 
 
+def _kernels_name() -> str:
+    """Which path built the preprocessing's indices: "numba <version>" (runtime.kernels) or "numpy"."""
+    from superfusion.runtime import kernels
+
+    if not kernels.available():
+        return "numpy"
+    from importlib.metadata import version
+
+    return f"numba {version('numba')}"
+
+
 def table(r: dict) -> str:
     """The readable summary printed by ``superfusion bench``."""
     fl = r["flops_per_frame"]
     lines = [f"superfusion bench: {r['model']} on {r['dataroot']} ({r['frames']} frames, {r['threads']} thread(s), "
              f"median {r['points_per_frame_median']:.0f} points in the network's view)",
              f"CPU: {r['cpu']['cpu']}, {r['cpu']['cores']} cores; load average {r['load_avg_before'][0]:.1f} -> "
-             f"{r['load_avg_after'][0]:.1f}",
+             f"{r['load_avg_after'][0]:.1f}; preprocessing kernels: {r.get('preprocess_kernels', '?')}",
              "", "| stage | median ms | p95 ms | CPU ms |", "|---|---:|---:|---:|"]
     cpu_ms = r.get("stages_cpu_ms", {})
     for s, v in r["stages_ms"].items():

@@ -37,6 +37,7 @@ def test_bench_writes_stage_and_backend_timings(tiny_onnx, sim_small, tmp_path, 
     assert "GHz" in r["cpu"]["assumption"]
     text = capsys.readouterr().out
     assert "| backend | median ms |" in text and "| decode |" in text and "openvino-bf16" in text
+    assert r["preprocess_kernels"].startswith("numba ") and f"preprocessing kernels: {r['preprocess_kernels']}" in text
 
 
 def test_bench_adds_torch_eager_from_the_checkpoint(tiny_onnx, sim_small, tmp_path, capsys):
