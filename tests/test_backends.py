@@ -89,7 +89,14 @@ def test_auto_takes_the_preferred_backend_that_agrees_and_always_the_same(tiny_o
     _, path = tiny_onnx
     eng = Engine(path, backend="auto", auto_frames=frames[:2], auto_trial_rounds=2)
     trial = eng.auto_trial
-    assert trial is not None and set(trial["candidates"]) == {"ort", "openvino-fp32", "openvino-bf16"}
+    assert trial is not None
+    # OpenVINO's bf16 is a candidate where the CPU has bf16 units (AMX / AVX512-BF16); elsewhere
+    # it would run as fp32 and the trial says it skipped it
+    if "openvino-bf16" in trial["skipped"]:
+        assert trial["skipped"]["openvino-bf16"] == "this CPU runs it as fp32"
+        assert set(trial["candidates"]) == {"ort", "openvino-fp32"}
+    else:
+        assert set(trial["candidates"]) == {"ort", "openvino-fp32", "openvino-bf16"}
     assert trial["chosen"] == eng.backend and trial["frames"] == 2 and not trial["synthetic_frames"]
     ok = [n for n, c in trial["candidates"].items() if c["argmax_agreement"] >= AUTO_MIN_AGREEMENT]
     assert eng.backend == min(ok, key=AUTO_PREFERENCE.index)  # by the rule, not by the timings

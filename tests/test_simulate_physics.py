@@ -317,3 +317,19 @@ def test_physics_5_sharpens_the_processed_image_and_denoises_it_first(hilly):
     sat = [cv2.cvtColor(x, cv2.COLOR_RGB2HSV)[..., 1].mean() for x in (a, b)]
     assert sat[1] < 0.95 * sat[0]
     assert (P5.isp_sharpen, P4.isp_sharpen) == (1.0, 0.0) and P5.haze_scale < P4.haze_scale
+
+
+def test_physics_5_lidar_returns_are_brighter_by_its_gain_and_otherwise_the_same(hilly):
+    """Physics 5's LiDAR is physics 4's with the diffuse intensities x lidar_intensity_gain
+    (the calibration world's median and p99 were ~0.84 x real): the same points, rings and
+    draws; the diffuse returns brighter by about the gain (rounded to integers, capped at 255)."""
+    w, ground = hilly
+    (p4, st4), _ = _sweep(w, ground, physics=P4)
+    (p5, st5), _ = _sweep(w, ground, physics=P5)
+    assert np.array_equal(p4[:, [0, 1, 2, 4]], p5[:, [0, 1, 2, 4]]) and np.array_equal(st4["ground"], st5["ground"])
+    far = np.linalg.norm(p4[:, :3], axis=1) > 1.0
+    diffuse = far & (p4[:, 3] >= 10) & (p4[:, 3] < 100)
+    ratio = p5[diffuse, 3] / p4[diffuse, 3]
+    assert P5.lidar_intensity_gain == 1.2 and abs(np.median(ratio) - 1.2) < 0.05
+    assert np.all(p5[:, 3] == np.round(p5[:, 3])) and p5[:, 3].max() <= 255
+    assert np.median(p5[far, 3]) > np.median(p4[far, 3])

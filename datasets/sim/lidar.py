@@ -250,7 +250,7 @@ def cast_sweep(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: f
     (``physics.Physics``; None = version 1) selects the sensor model."""
     if physics is not None and physics.lidar_calibrated:
         return _cast_sweep_v2(world, ground, T_world_sensor, t, rng, physics.ground_graze_width,
-                              physics.ground_graze_centre)
+                              physics.ground_graze_centre, physics.lidar_intensity_gain)
     R, O = T_world_sensor[:3, :3], T_world_sensor[:3, 3]
     D = _DIRS @ R.T  # (B, A, 3) world directions
     dz = D[..., 2]
@@ -326,10 +326,12 @@ def _incidence_cos(objs: list, oid: np.ndarray, O: np.ndarray, D: np.ndarray, tb
 
 
 def _cast_sweep_v2(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: float,
-                   rng: np.random.Generator, graze_width: float, graze_centre: float) -> tuple[np.ndarray, dict]:
+                   rng: np.random.Generator, graze_width: float, graze_centre: float,
+                   intensity_gain: float = 1.0) -> tuple[np.ndarray, dict]:
     """``cast_sweep`` with the physics-2 sensor: every firing stored (no-returns and mount
     hits as points within 1 m, as real files hold them), detection by reflectivity,
-    incidence and range, integer intensities with retro-reflectors."""
+    incidence and range, integer intensities with retro-reflectors (``intensity_gain``
+    scales the diffuse returns' intensities, not the retro-reflectors')."""
     R, O = T_world_sensor[:3, :3], T_world_sensor[:3, 3]
     D = _DIRS @ R.T
     tbest, mat, paint, oid, objs = _cast(world, ground, O, D, t)
@@ -368,6 +370,8 @@ def _cast_sweep_v2(world: World, ground: GroundMap, T_world_sensor: np.ndarray, 
     med = med * (1 - pc) + _PAINT_MEDIAN * pc
     cosi = np.where(is_ground[bi, ai], cos_g[bi, ai] ** 0.15, 0.55 + 0.45 * cos_o[bi, ai])
     inten = med * cosi * np.exp(rng.normal(0.0, 0.55, len(m)))
+    if intensity_gain != 1.0:
+        inten *= intensity_gain
     for k, share in _RETRO.items():
         sel = np.nonzero((m == k) & (rng.random(len(m)) < share))[0]
         inten[sel] = rng.uniform(120.0, 255.0, len(sel))

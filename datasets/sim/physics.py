@@ -21,7 +21,8 @@ Version 5 keeps version 4 and processes the camera image as a real image process
 it denoises (half the noise of physics 2 is left), then sharpens the luminance (an unsharp
 mask, amount 1.0 at sigma 1.5 px) and keeps less colour (0.42 instead of 0.5), and the haze
 is thinner (0.2 of physics 2's density); the far road's thin markings and cars were too
-faint (their contrast 0.6 x real) and the image too flat.
+faint (their contrast 0.6 x real) and the image too flat. Its LiDAR reports the diffuse
+returns' intensities 1.2 x brighter (they were ~0.84 x real on the calibration world).
 """
 from __future__ import annotations
 
@@ -53,6 +54,7 @@ class Physics:
     isp_sharpen_sigma: float = 1.0  # px: its Gaussian's sigma
     isp_noise_scale: float = 1.0  # sensor noise left after the processor's denoising, relative to physics 2
     isp_saturation: float = 0.5  # the processor's saturation: the share of the colour (chroma) it keeps
+    lidar_intensity_gain: float = 1.0  # scales the calibrated LiDAR's diffuse intensities (not the retro-reflectors')
 
 
 PHYSICS_MODELS = {
@@ -67,7 +69,8 @@ PHYSICS_MODELS = {
     5: Physics(5, terrain=True, lidar_calibrated=True, camera_isp=True, jpeg_quality=80, clutter=True,
                roll_scale=0.6, grade_scale=0.35, verge_blur_m=1.0, ground_graze_width=0.5, ground_graze_centre=2.4,
                vehicle_lights=True, haze_scale=0.2, extra_traffic_per_100m=1.5,
-               isp_sharpen=1.0, isp_sharpen_sigma=1.5, isp_noise_scale=0.5, isp_saturation=0.42),
+               isp_sharpen=1.0, isp_sharpen_sigma=1.5, isp_noise_scale=0.5, isp_saturation=0.42,
+               lidar_intensity_gain=1.2),
 }
 PHYSICS_VERSIONS = tuple(sorted(PHYSICS_MODELS))
 #: the default for new datasets
