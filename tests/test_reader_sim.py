@@ -119,9 +119,10 @@ def test_lidar_ground_points_on_the_road_land_on_asphalt_in_the_camera(data):
         grey = (c.max(1) - c.min(1)) < 30  # asphalt (a little paint) is grey; grass and sky are not
         assert grey.mean() > 0.95
         o = colours(off)
-        if len(o) >= 20:  # grass beside the road is greener than the road
+        if len(o) >= 20:  # grass beside the road is greener than the road (physics 5, which
+            # keeps 0.42 of the colour: 4.6 grey levels here; physics 3-4 with 0.5: 7.4)
             greenness = lambda a: (a[:, 1] - (a[:, 0] + a[:, 2]) / 2).mean()
-            assert greenness(o) > greenness(c) + 5
+            assert greenness(o) > greenness(c) + 3
 
 
 def test_map_elements_of_simulated_samples_are_well_formed(data):
