@@ -130,11 +130,7 @@ def frustum_index(K: np.ndarray, cam_to_ego: np.ndarray, config: ModelConfig) ->
     kv = np.flatnonzero(near.any(axis=2))  # the (depth bin, image row) slices to redo exactly
     if len(kv):
         k, v = np.divmod(kv, rays.shape[0])
-        exact = (depths[k, None, None] * rays[v]) @ R.T + t  # as frustum_points_ego, row by row
-        cx[k, v] = (exact[..., 0] - grid.xmin) / res
-        cy[k, v] = (exact[..., 1] - grid.ymin) / res
-        z[k, v] = exact[..., 2]
-        col[k, v], row[k, v] = np.floor(cx[k, v]), np.floor(cy[k, v])
+        col[k, v], row[k, v], z[k, v] = _exact_rows(k, v, rays, depths, R, t, config)
     keep = (col >= 0) & (col < W) & (row >= 0) & (row < H) & (z >= z0) & (z < z1)
     flat = np.flatnonzero(keep)  # index into (D, h_f, w_f) flattened
     cell = row.ravel()[flat].astype(np.int64) * W + col.ravel()[flat].astype(np.int64)
@@ -146,6 +142,17 @@ def frustum_index(K: np.ndarray, cam_to_ego: np.ndarray, config: ModelConfig) ->
     cell_map = np.full(H * W, len(starts), dtype=np.int64)
     cell_map[cell[starts]] = np.arange(len(starts), dtype=np.int64)
     return FrustumIndex(flat, flat % hw, bounds, cell_map)
+
+
+def _exact_rows(k: np.ndarray, v: np.ndarray, rays: np.ndarray, depths: np.ndarray, R: np.ndarray, t: np.ndarray,
+                config: ModelConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(col, row, z), each (rows, w_f), of the frustum points of depth bins ``k`` on image
+    rows ``v``, computed exactly as ``frustum_points_ego`` does (the same per-row matrix
+    products): where the cheap placement lands near a border."""
+    grid = config.grid
+    exact = (depths[k, None, None] * rays[v]) @ R.T + t
+    return (np.floor((exact[..., 0] - grid.xmin) / grid.resolution),
+            np.floor((exact[..., 1] - grid.ymin) / grid.resolution), exact[..., 2])
 
 
 def _frustum_index_compiled(config: ModelConfig, rays: np.ndarray, depths: np.ndarray, R: np.ndarray,
@@ -163,11 +170,7 @@ def _frustum_index_compiled(config: ModelConfig, rays: np.ndarray, depths: np.nd
                                  res, W, H, float(z0), float(z1), _NEAR)
     kv = np.flatnonzero(near)
     if len(kv):
-        kk, v = np.divmod(kv, rays.shape[0])
-        exact = (depths[kk, None, None] * rays[v]) @ R.T + t  # (rows, w_f, 3), as frustum_points_ego
-        col = np.floor((exact[..., 0] - grid.xmin) / res)
-        row = np.floor((exact[..., 1] - grid.ymin) / res)
-        z = exact[..., 2]
+        col, row, z = _exact_rows(*np.divmod(kv, rays.shape[0]), rays, depths, R, t, config)
         keep = (col >= 0) & (col < W) & (row >= 0) & (row < H) & (z >= z0) & (z < z1)
         ids = np.where(keep, row * W + col, -1).astype(np.int64)  # exact: integers below 2^53
         w_f = rays.shape[1]

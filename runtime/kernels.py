@@ -5,8 +5,9 @@ thousands of points followed by a sort by BEV cell. numpy does them as ~20-40 wh
 passes with their temporaries; here each is one loop and a counting sort (stable, so the
 same order as numpy's stable argsort). Every kernel repeats the numpy path's float64
 operations in the same order, without fused multiply-adds or fast-math reordering, so the
-outputs are the same bit for bit (tests/test_kernels.py checks every kernel against the
-numpy path). Matrix products stay in numpy (their BLAS kernels choose their own summation
+outputs are the same bit for bit (tests/test_pillars.py and tests/test_preprocess.py run
+their plain-formulation checks on both paths and compare every network input of simulated
+frames). Matrix products stay in numpy (their BLAS kernels choose their own summation
 order), only elementwise arithmetic, comparisons and sorting move here.
 
 ``available()`` says whether the kernels are used: numba importable and the environment
@@ -14,7 +15,7 @@ variable ``SUPERFUSION_KERNELS`` not set to ``numpy`` (which forces the numpy pa
 to time both). numba is imported and the kernels compiled on first use; the compiled code
 is cached beside this file (numba's ``cache=True``, or numba's user cache folder where
 this one is read-only), so only the first process after an install pays the compilation
-(5-12 s on this machine) and later ones about 1.5 s to import numba and load it.
+(6-13 s here, bench/bench_kernels.py) and later ones 1.2-2.5 s to import numba and load it.
 """
 from __future__ import annotations
 

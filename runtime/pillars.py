@@ -70,12 +70,8 @@ def _pillarize_compiled(pts: np.ndarray, config: ModelConfig) -> PillarIndex:
     z0, z1 = config.z_range
     k = kernels.compiled()
     cell = k.pillar_cells(pts, grid.xmin, grid.ymin, grid.resolution, W, H, z0, z1, config.lidar_min_distance)
-    order, bounds, cell_map = k.segments(cell, H * W)
-    if len(order) == 0:
-        return PillarIndex(np.empty((0, len(POINT_FEATURES)), np.float32), np.zeros(1, np.int64),
-                           np.zeros(H * W, np.int64))
-    feats = k.pillar_features(pts, cell, order, bounds, W, grid.xmin, grid.ymin, grid.resolution,
-                                    0.5 * (z0 + z1))
+    order, bounds, cell_map = k.segments(cell, H * W)  # no points: bounds [0], every cell -> row 0
+    feats = k.pillar_features(pts, cell, order, bounds, W, grid.xmin, grid.ymin, grid.resolution, 0.5 * (z0 + z1))
     return PillarIndex(feats, bounds, cell_map)
 
 

@@ -126,16 +126,16 @@ def sparse_depth_image(
     if len(points_ego) == 0:
         return out
     T_ce = invert_transform(cam_to_ego)
-    p = np.asarray(points_ego)[:, :3]
+    pts = np.asarray(points_ego)
+    p = pts[:, :3]
+    P = np.asarray(K, dtype=np.float64) @ T_ce[:3, :]  # the projection, for the first cut
     if kernels.available() and p.dtype in (np.float32, np.float64):
         # the same first cut, compiled (one pass, no temporaries), for float64 points too
-        P = np.asarray(K, dtype=np.float64) @ T_ce[:3, :]
-        pts = np.asarray(points_ego)
         p = pts[kernels.compiled().image_candidates(np.ascontiguousarray(pts), P, min_depth, max_depth, w, h), :3]
     elif p.dtype == np.float32:
         # a cheap first cut in float32: in front and within 2 pixels of the image (float32
         # errors stay far below these margins); the exact float64 tests below decide
-        P = (np.asarray(K, dtype=np.float64) @ T_ce[:3, :]).astype(np.float32)
+        P = P.astype(np.float32)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # NaN / inf points fail the tests
             q = p @ P[:, :3].T + P[:, 3]
             qz = q[:, 2]

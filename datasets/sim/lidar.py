@@ -369,9 +369,7 @@ def _cast_sweep_v2(world: World, ground: GroundMap, T_world_sensor: np.ndarray, 
     pc = paint[bi, ai] / 255.0
     med = med * (1 - pc) + _PAINT_MEDIAN * pc
     cosi = np.where(is_ground[bi, ai], cos_g[bi, ai] ** 0.15, 0.55 + 0.45 * cos_o[bi, ai])
-    inten = med * cosi * np.exp(rng.normal(0.0, 0.55, len(m)))
-    if intensity_gain != 1.0:
-        inten *= intensity_gain
+    inten = med * cosi * np.exp(rng.normal(0.0, 0.55, len(m))) * intensity_gain  # (x 1.0 is exact)
     for k, share in _RETRO.items():
         sel = np.nonzero((m == k) & (rng.random(len(m)) < share))[0]
         inten[sel] = rng.uniform(120.0, 255.0, len(sel))
