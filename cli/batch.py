@@ -80,13 +80,15 @@ def _init(dataroot, version, model, threads, render, out, ablate=None, backend="
                   render=render, out=Path(out), ablate=ablate)
 
 
-def _work(token: str) -> tuple[str, dict | None, list[str], str | None]:
+def _work(token: str, read=None) -> tuple[str, dict | None, list[str], str | None]:
     """One sample; a sample whose files are broken (truncated LiDAR or image) is reported
-    (4th item) and skipped, not fatal for the batch, and has no sample file afterwards."""
+    (4th item) and skipped, not fatal for the batch, and has no sample file afterwards.
+    ``read``: a function giving the sample's ``_read`` result (e.g. a read-ahead's), instead
+    of reading it here."""
     from superfusion.runtime.errors import DatasetError
 
     try:
-        tm, warns = _work_one(token)
+        tm, warns = _work_one(token, read)
     except DatasetError as e:
         return token, None, [], str(e)
     return token, tm, warns, None
@@ -111,8 +113,6 @@ def _work_prefetched(todo: list[str]):
     frame's decode and preprocess behind the previous frame's inference."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from superfusion.runtime.errors import DatasetError
-
     if not todo:
         return
     with ThreadPoolExecutor(1, thread_name_prefix="predict-read") as ex:
@@ -122,12 +122,7 @@ def _work_prefetched(todo: list[str]):
                 cur = nxt
                 if i + 1 < len(todo):
                     nxt = ex.submit(_read, todo[i + 1])
-                try:
-                    tm, warns = _work_one(token, cur.result())
-                except DatasetError as e:
-                    yield token, None, [], str(e)
-                    continue
-                yield token, tm, warns, None
+                yield _work(token, cur.result)  # a broken sample's error comes out of result()
         finally:
             nxt.cancel()
 
@@ -137,7 +132,7 @@ def _work_one(token: str, read=None) -> tuple[dict, list[str]]:
     from superfusion.runtime.errors import DatasetError
 
     reader, pipeline, out = _STATE["reader"], _STATE["pipeline"], _STATE["out"]
-    frame, prepared = read if read is not None else _read(token)
+    frame, prepared = read() if read is not None else _read(token)
     pred = pipeline.predict(frame, prepared=prepared)
     g = pipeline.grid
     pose = frame.ego_pose
