@@ -21,7 +21,8 @@ module that world stresses (``evaluation.fidelity.STRESS_CLAIMS``: BEV alignment
 2-degree calibration error, the depth prior at dusk). ``report`` gathers the scored runs
 into the paper's tables (``evaluation.fidelity``) between the markers of
 ``docs/results.md`` and into ``docs/results/fidelity.json``, the stress worlds as tables
-of their own.
+of their own; every run's numbers are kept in ``docs/results/runs.json``, so the tables
+outlive the checkpoints (a run lost with its machine still counts, a new seed adds to it).
 """
 from __future__ import annotations
 
@@ -193,44 +194,126 @@ def arms(d: dict) -> list[tuple[str, str, int]]:
 def report(d: dict, runs: str | Path, results_md: str | Path = "docs/results.md", log=print) -> dict:
     """Gather every scored run into the tables: rewrites the part of ``results_md`` between
     its table markers (the prose around them stays) and writes ``fidelity.json`` beside it
-    in ``results/``."""
+    in ``results/``. The runs' numbers are kept in ``results/runs.json`` too (one record per
+    arm, seed and world, ``store_records``), and the records there whose runs are not in
+    ``runs`` any more count as before: the tables never depend on checkpoints surviving."""
     import subprocess
 
-    from superfusion.evaluation.fidelity import fidelity, markdown
+    from superfusion.evaluation.fidelity import from_entries, markdown, merge_records
     from superfusion.runtime.errors import InputError
     from superfusion.runtime.files import write_atomic
 
-    runs_by: dict[str, dict] = {t: {} for t in TABLES}
+    md_path = Path(results_md)
+    text = md_path.read_text() if md_path.is_file() else f"# Results on {d['name']}\n\n{TABLES_BEGIN}\n{TABLES_END}\n"
+    if TABLES_BEGIN not in text or TABLES_END not in text:
+        raise InputError("--results", f"a Markdown file with the markers {TABLES_BEGIN} and {TABLES_END}", str(md_path))
+    store = md_path.parent / "results" / "runs.json"
+    records = store_records(d, runs, json.loads(store.read_text())["worlds"] if store.is_file() else {}, log)
+    test_world = d["splits"]["test"]["world"]
+    tables: dict[str, dict] = {t: {} for t in TABLES}
     stress: dict[str, dict] = {}
-    for table, variant, seed in arms(d):
-        p = Path(runs) / f"{variant}-s{seed}" / "test" / "eval" / "results.json"
-        if p.is_file():
-            runs_by[table].setdefault(variant, {})[str(seed)] = json.loads(p.read_text())
-        for world in stress_worlds(d):
-            p = Path(runs) / f"{variant}-s{seed}" / world / "eval" / "results.json"
-            if p.is_file():
-                stress.setdefault(world, {}).setdefault(variant, {})[str(seed)] = json.loads(p.read_text())
+    for table, variant, _ in arms(d):
+        for world, by_variant in records.items():
+            recs = by_variant.get(variant)
+            if not recs:
+                continue
+            target = tables[table] if world == test_world else stress.setdefault(world, {})
+            target[variant] = merge_records(recs)
     try:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                                 cwd=Path(__file__).resolve().parent, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         commit = "unknown"
-    f = fidelity(runs_by["table1"], runs_by["table4"], benchmark=f"{Path(d['_path']).as_posix()} @ {commit}",
-                 stress_runs=stress, table5_runs=runs_by["table5"])
-    md_path = Path(results_md)
-    text = md_path.read_text() if md_path.is_file() else f"# Results on {d['name']}\n\n{TABLES_BEGIN}\n{TABLES_END}\n"
-    if TABLES_BEGIN not in text or TABLES_END not in text:
-        raise InputError("--results", f"a Markdown file with the markers {TABLES_BEGIN} and {TABLES_END}", str(md_path))
+    f = from_entries(tables["table1"], tables["table4"], benchmark=f"{Path(d['_path']).as_posix()} @ {commit}",
+                     stress=stress, t5=tables["table5"])
     head, rest = text.split(TABLES_BEGIN, 1)
     _, tail = rest.split(TABLES_END, 1)
-    n = sum(len(r) for t in runs_by.values() for r in t.values())
-    n_stress = sum(len(r) for t in stress.values() for r in t.values())
+    n = sum(len(e["seeds"]) for t in tables.values() for e in t.values())
+    n_stress = sum(len(e["seeds"]) for t in stress.values() for e in t.values())
     write_atomic(md_path, f"{head}{TABLES_BEGIN}\n<!-- {n} scored runs"
                           f"{f' (+ {n_stress} on stress worlds)' if n_stress else ''}, {f['benchmark']}; regenerate with "
                           f"`superfusion benchmark report` -->\n\n{markdown(f)}\n{TABLES_END}{tail}")
+    write_atomic(store, json.dumps({"about": RECORDS_ABOUT, "worlds": records}, indent=1, sort_keys=True))
     write_atomic(md_path.parent / "results" / "fidelity.json", json.dumps(f, indent=1, sort_keys=True))
     log(f"report: {n} scored runs -> {md_path} and {md_path.parent / 'results' / 'fidelity.json'}")
     return f
+
+
+RECORDS_ABOUT = ("superfusion benchmark report: every scored run's numbers (evaluation.fidelity.run_numbers, "
+                 "percent), {world: {variant: [record]}}; a record is one seed ({seeds: [s], numbers}) or an "
+                 "aggregate carried from an earlier report whose per-seed numbers are gone ({seeds, entry}); "
+                 "source says where it came from")
+
+
+def store_records(d: dict, runs: str | Path, kept: dict, log=print) -> dict:
+    """The records of ``results/runs.json`` ``kept`` updated with the scored runs found in
+    ``runs``: a run's seed not recorded yet is added; one recorded on its own is replaced by
+    the run (the log says by how much its numbers moved); one inside a carried aggregate
+    stays there, and the run is logged as a reproduction check of it (how many of its cells
+    equal one end of the aggregate's range)."""
+    from superfusion.evaluation.fidelity import run_numbers
+
+    out = {w: {v: [dict(r) for r in recs] for v, recs in by.items()} for w, by in kept.items()}
+    test_world = d["splits"]["test"]["world"]
+    for _, variant, seed in arms(d):
+        for world in (test_world, *stress_worlds(d)):
+            p = Path(runs) / f"{variant}-s{seed}" / ("test" if world == test_world else world) / "eval" / "results.json"
+            if not p.is_file():
+                continue
+            fresh = {"seeds": [seed], "numbers": run_numbers(json.loads(p.read_text())),
+                     "source": f"{p.as_posix()}, scored {_date(p)}"}
+            recs = out.setdefault(world, {}).setdefault(variant, [])
+            old = next((r for r in recs if seed in r["seeds"]), None)
+            name = f"{variant}-s{seed} on {world}"
+            if old is None:
+                recs.append(fresh)
+            elif "numbers" in old:
+                moved = _max_change(old["numbers"], fresh["numbers"])
+                if moved:
+                    log(f"report: {name} replaces its record; numbers moved by up to {moved:.2f} points")
+                recs[recs.index(old)] = fresh
+            else:
+                same, total = _ends_matched(old["entry"], fresh["numbers"])
+                log(f"report: {name} checked against the carried aggregate of seeds {old['seeds']}: "
+                    f"{same} of {total} cells equal an end of its range")
+    return out
+
+
+def _cells_of(numbers: dict):
+    from superfusion.evaluation.fidelity import CELL_KEYS, SCALAR_KEYS
+
+    for key in CELL_KEYS:
+        for c, row in (numbers.get(key) or {}).items():
+            for k, v in row.items():
+                yield (key, c, k), v
+    for key in SCALAR_KEYS:
+        yield (key,), numbers.get(key)
+
+
+def _max_change(a: dict, b: dict) -> float:
+    ca, cb = dict(_cells_of(a)), dict(_cells_of(b))
+    return max((abs(cb[k] - v) for k, v in ca.items() if v is not None and cb.get(k) is not None), default=0.0)
+
+
+def _ends_matched(entry: dict, numbers: dict) -> tuple[int, int]:
+    same = total = 0
+    for key, v in _cells_of(numbers):
+        if v is None:
+            continue
+        sp = entry.get(key[0] + "_spread")
+        for part in key[1:]:
+            sp = None if sp is None else sp.get(part)
+        if sp is None:
+            continue
+        total += 1
+        same += min(abs(v - sp[0]), abs(v - sp[1])) <= 0.005 + 1e-9
+    return same, total
+
+
+def _date(p: Path) -> str:
+    import datetime
+
+    return datetime.datetime.fromtimestamp(p.stat().st_mtime, datetime.timezone.utc).strftime("%Y-%m-%d")
 
 
 def stress_worlds(d: dict) -> list[str]:

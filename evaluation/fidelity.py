@@ -109,43 +109,71 @@ def run_numbers(results: dict) -> dict:
 
 
 # -- aggregating seeds --------------------------------------------------------------------------
-def _agg(values: list[float | None]) -> dict | None:
-    vals = [v for v in values if v is not None]
-    if not vals:
-        return None
-    return {"mean": round(sum(vals) / len(vals), 2), "min": round(min(vals), 2), "max": round(max(vals), 2),
-            "n": len(vals)}
-
-
-def _agg_cells(runs: list[dict], key: str) -> tuple[dict | None, dict | None]:
-    """(means, spreads) over seeds of a {class: {interval: %}} entry."""
-    tables = [r[key] for r in runs if r.get(key)]
-    if not tables:
-        return None, None
-    mean: dict = {}
-    spread: dict = {}
-    for c in (*CLASS_NAMES, "mean"):
-        mean[c], spread[c] = {}, {}
-        for k in INTERVALS:
-            a = _agg([t[c][k] for t in tables])
-            mean[c][k] = None if a is None else a["mean"]
-            spread[c][k] = None if a is None else [a["min"], a["max"]]
-    return mean, spread
+CELL_KEYS = ("iou", "iou_no_camera", "iou_no_lidar", "vector_iou", "ap", "ap_public")
+SCALAR_KEYS = ("planning", "planning_map")
 
 
 def variant_entry(seed_results: dict) -> dict:
     """{seed: results.json} of one variant -> its fidelity entry."""
-    seeds = sorted(seed_results, key=int)
-    runs = [run_numbers(seed_results[s]) for s in seeds]
-    entry: dict = {"seeds": [int(s) for s in seeds]}
-    for key in ("iou", "iou_no_camera", "iou_no_lidar", "vector_iou", "ap", "ap_public"):
-        m, s = _agg_cells(runs, key)
-        if m is not None:
-            entry[key], entry[key + "_spread"] = m, s
-    for key in ("planning", "planning_map"):
-        a = _agg([r[key] for r in runs])
-        if a is not None:
-            entry[key], entry[key + "_spread"] = a["mean"], [a["min"], a["max"]]
+    return merge_records([{"seeds": [int(s)], "numbers": run_numbers(r)} for s, r in seed_results.items()])
+
+
+def merge_records(records: list[dict]) -> dict:
+    """One arm's records -> its fidelity entry. A record is one scored seed,
+    {"seeds": [s], "numbers": run_numbers(results)}, or an aggregate of several seeds carried
+    from an earlier report, {"seeds": [..], "entry": <a fidelity entry>} (its per-seed
+    numbers are gone). The seeds must not repeat. Every cell: the mean over all seeds (an
+    aggregate counts with its number of seeds; its mean is rounded to 0.01, so a merged mean
+    can be off by that much), the min and max over all of them. With per-seed records only
+    this is the plain mean and range over the seeds."""
+    seeds = [int(s) for r in records for s in r["seeds"]]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds repeat across the records: {sorted(seeds)}")
+
+    def parts(value, spread, n):  # one cell of one record -> (sum, min, max, seeds) or None
+        if value is None:
+            return None
+        lo, hi = (value, value) if spread is None else spread
+        return float(value) * n, float(lo), float(hi), n
+
+    def total(ps) -> tuple[float, float, float] | None:
+        ps = [q for q in ps if q is not None]
+        if not ps:
+            return None
+        acc = 0.0
+        for q in ps:  # left to right, as sum() over the per-seed values
+            acc += q[0]
+        return (round(acc / sum(q[3] for q in ps), 2), round(min(q[1] for q in ps), 2),
+                round(max(q[2] for q in ps), 2))
+
+    def cell(r: dict, key: str, c: str | None = None, k: str | None = None):
+        if "numbers" in r:
+            v = r["numbers"].get(key)
+            v = v if c is None or v is None else v[c][k]
+            return parts(v, None, 1)
+        e = r["entry"]
+        v, sp = e.get(key), e.get(key + "_spread")
+        if c is not None:
+            v = None if v is None else v.get(c, {}).get(k)
+            sp = None if sp is None else sp.get(c, {}).get(k)
+        return parts(v, sp, len(r["seeds"]))
+
+    ordered = sorted(records, key=lambda r: min(int(s) for s in r["seeds"]))
+    entry: dict = {"seeds": sorted(seeds)}
+    for key in CELL_KEYS:
+        mean: dict = {}
+        spread: dict = {}
+        for c in (*CLASS_NAMES, "mean"):
+            mean[c], spread[c] = {}, {}
+            for k in INTERVALS:
+                t = total([cell(r, key, c, k) for r in ordered])
+                mean[c][k], spread[c][k] = (None, None) if t is None else (t[0], [t[1], t[2]])
+        if any((r["numbers"] if "numbers" in r else r["entry"]).get(key) for r in ordered):
+            entry[key], entry[key + "_spread"] = mean, spread
+    for key in SCALAR_KEYS:
+        t = total([cell(r, key) for r in ordered])
+        if t is not None:
+            entry[key], entry[key + "_spread"] = t[0], [t[1], t[2]]
     return entry
 
 
@@ -301,9 +329,18 @@ def fidelity(table1_runs: dict, table4_runs: dict, benchmark: str, stress_runs: 
     "stress": {world: {variant: entry}}, "claims": [...], "paper": PAPER, "benchmark": ...}.
     ``stress_runs`` {world: {variant: {seed: results}}}: the same arms scored on a stress
     world (``superfusion benchmark score --world``)."""
-    t1 = {v: variant_entry(r) for v, r in table1_runs.items() if r}
-    t4 = {v: variant_entry(r) for v, r in table4_runs.items() if r}
-    t5 = {v: variant_entry(r) for v, r in (table5_runs or {}).items() if r}
+    def entries(runs):
+        return {v: variant_entry(r) for v, r in (runs or {}).items() if r}
+
+    stress = {w: entries(arms) for w, arms in (stress_runs or {}).items()}
+    return from_entries(entries(table1_runs), entries(table4_runs), benchmark, stress, entries(table5_runs))
+
+
+def from_entries(t1: dict, t4: dict, benchmark: str, stress: dict | None = None, t5: dict | None = None) -> dict:
+    """``fidelity`` from the arms' entries ({variant: entry}, ``merge_records``) instead of
+    their runs: what ``superfusion benchmark report`` calls with the runs it finds and the
+    records it carries."""
+    t4, t5 = dict(t4), dict(t5 or {})
     if "superfusion" in t1:
         t4.setdefault("superfusion", t1["superfusion"])
         if t5:
@@ -315,8 +352,7 @@ def fidelity(table1_runs: dict, table4_runs: dict, benchmark: str, stress_runs: 
         if e.get("iou") and e.get("iou_no_camera") and e.get("iou_no_lidar"):
             modality[v] = {f"drop_without_{s}": {k: _drop(e["iou"]["mean"][k], e[f"iou_no_{s}"]["mean"][k])
                                                  for k in INTERVALS} for s in ("camera", "lidar")}
-    stress = {w: {v: variant_entry(r) for v, r in arms.items() if r} for w, arms in (stress_runs or {}).items()}
-    stress = {w: a for w, a in stress.items() if a}
+    stress = {w: a for w, a in (stress or {}).items() if a}
     return {"table1": t1, "table4": t4, "table5": t5, "table6": t6, "modality": modality, "stress": stress,
             "claims": claims(t1, t4, t6, t5) + stress_claims(stress), "paper": PAPER, "benchmark": benchmark}
 

@@ -67,6 +67,28 @@ def test_module_alternatives_table_and_claims():
     assert "### Table V:" not in markdown(fidelity(t1, {}, benchmark="b"))  # no runs, no table
 
 
+def test_a_carried_aggregate_merges_with_new_seeds_like_the_seeds_themselves():
+    """An arm whose per-seed numbers are gone (only its aggregate of seeds 0-1 survives)
+    merges with a new seed 2 into the same entry as the three seeds' own results."""
+    from superfusion.evaluation.fidelity import merge_records, run_numbers, variant_entry
+
+    res = {"0": fake_results(flat(0.30), planning=0.8), "1": fake_results(flat(0.3411), planning=0.9),
+           "2": fake_results(flat(0.25), planning=0.7)}
+    carried = {"seeds": [0, 1], "entry": variant_entry({k: res[k] for k in ("0", "1")})}
+    merged = merge_records([{"seeds": [2], "numbers": run_numbers(res["2"])}, carried])
+    direct = variant_entry(res)
+    assert merged["seeds"] == [0, 1, 2] == direct["seeds"]
+    assert merged["iou_spread"] == direct["iou_spread"] and merged["planning_spread"] == direct["planning_spread"]
+    for key in ("iou", "ap", "vector_iou", "iou_no_lidar"):
+        for c, row in direct[key].items():
+            for k, v in row.items():  # the aggregate's mean is rounded to 0.01
+                assert merged[key][c][k] == pytest.approx(v, abs=0.01)
+    assert merged["planning"] == pytest.approx(direct["planning"], abs=0.01)
+    assert merge_records([carried]) == carried["entry"]
+    with pytest.raises(ValueError, match="repeat"):
+        merge_records([carried, {"seeds": [1], "numbers": run_numbers(res["1"])}])
+
+
 def test_compare_margin_and_missing_sides():
     assert compare((10.5, 12), (3, 4), margin=6) == REPRODUCED
     assert compare((10, 12), (5, 6), margin=6) == UNRESOLVED
@@ -140,6 +162,7 @@ def test_score_and_report_end_to_end(tmp_path, sim_small):
     saved = json.loads((md.parent / "results" / "fidelity.json").read_text())
     assert saved["table1"]["superfusion"]["seeds"] == [0] and saved == json.loads(json.dumps(f, sort_keys=True))
     assert saved["benchmark"].startswith("benchmarks/t.json @ ")
+    shutil.copytree(run, tmp_path / "saved-run")
 
     # a stress world: the full model and the ablation that world stresses, the test world's
     # export reused; the report gives it a table and a claim of its own
@@ -163,6 +186,25 @@ def test_score_and_report_end_to_end(tmp_path, sim_small):
     assert set(f["stress"]["stress_calibration"]) == {"superfusion", "no_bev_alignment"}
     claim = [c for c in f["claims"] if "stress_calibration" in c["claim"]]
     assert len(claim) == 1 and claim[0]["verdict"] == UNRESOLVED  # one seed a side
+
+    # the runs' numbers are kept beside the tables: with the runs gone (a lost machine) the
+    # report gives the same tables; a run scored again replaces its seed's record, and one
+    # inside a carried aggregate is checked against it
+    store = md.parent / "results" / "runs.json"
+    kept = json.loads(store.read_text())
+    assert set(kept["worlds"]) == {"test", "stress_calibration"}
+    assert kept["worlds"]["test"]["superfusion"][0]["seeds"] == [0]
+    shutil.rmtree(runs)
+    runs.mkdir()
+    assert report(d, runs, md, log=lambda *a: None) == f and md.read_text() == text
+    entry = f["table1"]["superfusion"]
+    kept["worlds"]["test"]["superfusion"] = [{"seeds": [0, 1], "entry": {**entry, "seeds": [0, 1]}, "source": "s"}]
+    store.write_text(json.dumps(kept))
+    shutil.copytree(tmp_path / "saved-run", runs / "superfusion-s0")
+    logs: list[str] = []
+    f2 = report(d, runs, md, log=logs.append)
+    assert f2["table1"]["superfusion"]["seeds"] == [0, 1]  # the aggregate stays; the run checks it
+    assert any("checked against the carried aggregate of seeds [0, 1]" in m for m in logs)
 
 
 def test_stress_claims_follow_the_seed_ranges():
