@@ -72,7 +72,8 @@ def world_root(root: str | Path, name: str) -> Path:
     return Path(root) / name
 
 
-def build(d: dict, root: str | Path, worlds: list[str] | None = None, workers: int = 2, log=print) -> list[str]:
+def build(d: dict, root: str | Path, worlds: list[str] | None = None, workers: int = 2, log=print,
+          progress: bool = True) -> list[str]:
     """Simulate the worlds of a definition under ``root``; a world whose stamp matches its
     definition is kept. Returns the names simulated now."""
     from superfusion.datasets.sim.simulate import simulate
@@ -94,7 +95,7 @@ def build(d: dict, root: str | Path, worlds: list[str] | None = None, workers: i
         kw = _simulate_kwargs(w.get("args", []))
         log(f"{name}: simulating {w['scenes']} scenes x {w['samples']} key frames, seed {w['seed']} {kw} -> {out}")
         simulate(out, n_scenes=int(w["scenes"]), n_samples=int(w["samples"]), seed=int(w["seed"]), workers=workers,
-                 physics=int(w.get("physics", 1)), **kw)
+                 physics=int(w.get("physics", 1)), progress=progress, **kw)
         write_atomic(stamp, json.dumps(want, indent=1))
         done.append(name)
     return done
@@ -346,7 +347,7 @@ def run(args) -> int:
         report(d, args.runs, args.results)
         return 0
     if args.action == "build":
-        build(d, args.root, args.worlds, args.workers)
+        build(d, args.root, args.worlds, args.workers, progress=not args.no_progress)
         return 0
     if args.action == "commands":
         for table in TABLES:

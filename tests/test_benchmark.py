@@ -29,7 +29,8 @@ def test_the_repository_definition_is_complete_and_keeps_test_apart():
 def test_build_simulates_once_and_names_bad_worlds(tmp_path, capsys):
     d = {"name": "t", "worlds": {"w": {"seed": 3, "scenes": 1, "samples": 1, "args": ["--sweeps", "1"]}},
          "splits": {}, "recipe": {}, "arms": {}}
-    assert build(d, tmp_path, workers=1, log=lambda s: None) == ["w"]
+    assert build(d, tmp_path, workers=1, log=lambda s: None, progress=False) == ["w"]
+    assert "simulate" not in capsys.readouterr().err  # --no-progress silences the simulator's bar
     assert (tmp_path / "w" / "v1.0-mini" / "sample.json").is_file()
     stamp = json.loads((tmp_path / "w" / "benchmark-world.json").read_text())
     assert stamp["seed"] == 3 and stamp["benchmark"] == "t"
