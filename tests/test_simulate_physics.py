@@ -27,6 +27,7 @@ P2 = PHYSICS_MODELS[2]
 P3 = PHYSICS_MODELS[3]
 P4 = PHYSICS_MODELS[4]
 P5 = PHYSICS_MODELS[5]
+P6 = PHYSICS_MODELS[6]
 REAL = Path(__file__).resolve().parents[2] / "shared" / "real-nuscenes"
 
 
@@ -41,7 +42,7 @@ def hilly():
 def test_new_datasets_use_the_newest_physics_and_benchmarks_pin_theirs():
     from superfusion.cli.demo import BUNDLED_PHYSICS
 
-    assert PHYSICS == max(PHYSICS_MODELS) == 5
+    assert PHYSICS == max(PHYSICS_MODELS) == 6
     # the demo drive is made with the physics the bundled model was trained on
     model_card = (Path(__file__).resolve().parents[1] / "models" / "README.md").read_text()
     assert BUNDLED_PHYSICS == 2 and "sim-v2" in model_card
@@ -333,3 +334,30 @@ def test_physics_5_lidar_returns_are_brighter_by_its_gain_and_otherwise_the_same
     assert P5.lidar_intensity_gain == 1.2 and abs(np.median(ratio) - 1.2) < 0.05
     assert np.all(p5[:, 3] == np.round(p5[:, 3])) and p5[:, 3].max() <= 255
     assert np.median(p5[far, 3]) > np.median(p4[far, 3])
+
+
+def test_physics_6_darkens_only_the_kerbs_in_the_camera(hilly):
+    """Physics 6 is physics 5 with weathered kerbs (their camera albedo x 0.7; they were the
+    brightest pixels of the road 10-30 m ahead): the same LiDAR sweep, and the same image
+    except a few per cent of the pixels - the kerbs and the processor's halo around them -
+    which are darker."""
+    import cv2
+
+    w, ground = hilly
+    (p5, _), _ = _sweep(w, ground, physics=P5)
+    (p6, _), _ = _sweep(w, ground, physics=P6)
+    assert np.array_equal(p5, p6)
+    T_c = _ego_matrix(w, 2.0) @ rig.camera_to_ego("CAM_FRONT")
+    size = (800, 450)
+    K = rig.intrinsics("CAM_FRONT") * np.array([[0.5], [0.5], [1.0]])
+
+    def render(physics):
+        img = render_camera(w, make_look("clear", np.random.default_rng(1)), K, T_c, 2.0, np.random.default_rng(2),
+                            TextureMap(w, np.random.default_rng(3)), size, physics=physics)
+        return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float64)
+
+    y5, y6 = render(P5), render(P6)
+    changed = np.abs(y6 - y5) > 2
+    assert 0.001 < changed.mean() < 0.05
+    assert (y6 - y5)[changed].mean() < -5  # darker where it changed
+    assert P6.curb_albedo_scale == 0.7 and P5.curb_albedo_scale == 1.0

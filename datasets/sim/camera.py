@@ -188,7 +188,8 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
     sky = look.sky_horizon.astype(np.float32) * (1 - sk) + look.sky_top.astype(np.float32) * sk
     img = cv2.resize(sky, (W, H), interpolation=cv2.INTER_LINEAR)
     if world.terrain is not None:
-        _terrain_ground(world, look, K, T_world_cam, t, tex, img, isp)
+        _terrain_ground(world, look, K, T_world_cam, t, tex, img, isp,
+                        curb_scale=physics.curb_albedo_scale if physics is not None else 1.0)
         rows_ground = np.zeros(0, int)
     else:
         rows_ground = np.nonzero((cv2.resize(dzc, (W, H), interpolation=cv2.INTER_LINEAR) < -1e-4).any(1))[0]
@@ -384,7 +385,7 @@ def _blend_paint(col: np.ndarray, paint: np.ndarray, tw: np.ndarray, look: Look,
 
 
 def _terrain_ground(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarray, t: float, tex: TextureMap,
-                    img: np.ndarray, isp: bool, step: int = 8) -> None:
+                    img: np.ndarray, isp: bool, step: int = 8, curb_scale: float = 1.0) -> None:
     """Draw the ground on the terrain into ``img`` (H, W, 3 linear RGB) in place.
 
     Each supersampled row's rays meet the terrain (``Terrain.first_crossing``) on a column
@@ -447,6 +448,8 @@ def _terrain_ground(world: World, look: Look, K: np.ndarray, T_world_cam: np.nda
     tmy = (tex.A[1, 0] * gx + tex.A[1, 1] * gy + tex.A[1, 2]).astype(np.float32)
     tw = cv2.remap(tex.img, tmx, tmy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(1.0, 1.0, 0))
     lut = (_ALBEDO_ISP if isp else _ALBEDO).copy()
+    if curb_scale != 1.0:  # physics 6: weathered kerbs (1.0 leaves physics 2-5 as they were)
+        lut[CURB] *= np.float32(curb_scale)
     if not world.median_grass:
         lut[MEDIAN] = lut[SIDEWALK] * 0.9
     white, yellow = (_WHITE_ISP, _YELLOW_ISP) if isp else (_WHITE, _YELLOW)

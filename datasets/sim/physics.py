@@ -23,6 +23,10 @@ mask, amount 1.0 at sigma 1.5 px) and keeps less colour (0.42 instead of 0.5), a
 is thinner (0.2 of physics 2's density); the far road's thin markings and cars were too
 faint (their contrast 0.6 x real) and the image too flat. Its LiDAR reports the diffuse
 returns' intensities 1.2 x brighter (they were ~0.84 x real on the calibration world).
+Version 6 keeps version 5 with weathered kerbs: their albedo in the camera is 0.7 x (0.46
+instead of 0.66, brighter than the paint before); in the real images the brightest pixels
+of the road 10-30 m ahead are paint and car lights, in physics 5's they were the kerb's
+bright strip (that band's contrast was 1.3-1.6 x real on every world).
 """
 from __future__ import annotations
 
@@ -55,6 +59,7 @@ class Physics:
     isp_noise_scale: float = 1.0  # sensor noise left after the processor's denoising, relative to physics 2
     isp_saturation: float = 0.5  # the processor's saturation: the share of the colour (chroma) it keeps
     lidar_intensity_gain: float = 1.0  # scales the calibrated LiDAR's diffuse intensities (not the retro-reflectors')
+    curb_albedo_scale: float = 1.0  # scales the kerbs' albedo in the camera (weathered concrete; the LiDAR's unchanged)
 
 
 PHYSICS_MODELS = {
@@ -71,6 +76,11 @@ PHYSICS_MODELS = {
                vehicle_lights=True, haze_scale=0.2, extra_traffic_per_100m=1.5,
                isp_sharpen=1.0, isp_sharpen_sigma=1.5, isp_noise_scale=0.5, isp_saturation=0.42,
                lidar_intensity_gain=1.2),
+    6: Physics(6, terrain=True, lidar_calibrated=True, camera_isp=True, jpeg_quality=80, clutter=True,
+               roll_scale=0.6, grade_scale=0.35, verge_blur_m=1.0, ground_graze_width=0.5, ground_graze_centre=2.4,
+               vehicle_lights=True, haze_scale=0.2, extra_traffic_per_100m=1.5,
+               isp_sharpen=1.0, isp_sharpen_sigma=1.5, isp_noise_scale=0.5, isp_saturation=0.42,
+               lidar_intensity_gain=1.2, curb_albedo_scale=0.7),
 }
 PHYSICS_VERSIONS = tuple(sorted(PHYSICS_MODELS))
 #: the default for new datasets
