@@ -218,3 +218,37 @@ def test_stress_claims_follow_the_seed_ranges():
               "elsewhere": {"superfusion": arm(0.3, 0.3)}}
     verdicts = {c["claim"].split("(")[1].split(")")[0]: c["verdict"] for c in stress_claims(stress)}
     assert verdicts == {"stress_calibration": REPRODUCED, "stress_dusk": NOT_REPRODUCED}
+
+
+def test_store_records_adds_replaces_and_checks_runs(tmp_path):
+    """The records the report keeps: a new seed is added, a seed recorded on its own is
+    replaced by its run (the log says how far its numbers moved), a seed inside a carried
+    aggregate stays there and its run is checked against the aggregate's range."""
+    from superfusion.cli.benchmark import store_records
+    from superfusion.evaluation.fidelity import run_numbers, variant_entry
+
+    d = {"splits": {"test": {"world": "test"}}, "worlds": {"test": {}},
+         "arms": {"table1": ["superfusion", "lidar_only"], "table4": [], "seeds": [0, 1]}}
+    runs = tmp_path / "runs"
+    fresh = {("superfusion", 0): fake_results(flat(0.30)), ("superfusion", 1): fake_results(flat(0.32)),
+             ("lidar_only", 0): fake_results(flat(0.28))}
+    for (v, s), r in fresh.items():
+        p = runs / f"{v}-s{s}" / "test" / "eval" / "results.json"
+        p.parent.mkdir(parents=True)
+        p.write_text(json.dumps(r))
+    kept = {"test": {"superfusion": [{"seeds": [0], "numbers": run_numbers(fake_results(flat(0.29))), "source": "old"}],
+                     "lidar_only": [{"seeds": [0, 1], "source": "carried",
+                                     "entry": variant_entry({"0": fake_results(flat(0.28)),
+                                                             "1": fake_results(flat(0.26))})}]}}
+    logs: list[str] = []
+    out = store_records(d, runs, kept, log=logs.append)
+    sf = {r["seeds"][0]: r for r in out["test"]["superfusion"]}
+    assert set(sf) == {0, 1} and sf[0]["numbers"] == run_numbers(fresh[("superfusion", 0)])
+    assert sf[0]["source"].endswith(", scored " + sf[0]["source"].rsplit(" ", 1)[1])
+    assert any("superfusion-s0 on test replaces its record; numbers moved by up to 1.00 points" in m for m in logs)
+    assert out["test"]["lidar_only"] == kept["test"]["lidar_only"]  # the aggregate stays
+    check = [m for m in logs if "lidar_only-s0" in m]
+    assert len(check) == 1 and "seeds [0, 1]" in check[0]
+    n, total = (int(x) for x in check[0].split(": ")[-1].split(" cells")[0].split(" of "))
+    assert n == total > 0  # the run is one end of the aggregate's range in every cell
+    assert kept["test"]["superfusion"][0]["source"] == "old"  # the input is not modified
