@@ -22,6 +22,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--version", default="v1.0-mini")
     p.add_argument("--frames", type=int, default=40, help="key frames per dataroot (spread over it)")
     p.add_argument("--out", default=None, help="output folder (default: print only)")
+    p.add_argument("--sim-weather", nargs="+", default=None, metavar="WEATHER",
+                   help="compare only the simulated scenes of these weathers (clear, overcast, dusk, ...; the "
+                        "real scene's conditions), as the simulator names them in scene.json")
 
 
 def run(args) -> int:
@@ -38,14 +41,16 @@ def run(args) -> int:
     if len(names) != len(sims):
         raise InputError("--names", f"{len(sims)} names, one per --sim dataroot", " ".join(names))
     real = realism.dataset_stats(args.real, args.version, args.frames, progress=True)
-    stats = [realism.dataset_stats(x, args.version, args.frames, progress=True) for x in sims]
+    stats = [realism.dataset_stats(x, args.version, args.frames, progress=True, weather=args.sim_weather)
+             for x in sims]
     tables = [(n, realism.compare(real, st)) for n, st in zip(names, stats)]
     if len(sims) == 1:
         table = realism.markdown(tables[0][1])
     else:
         table = realism.markdown_multi(tables)
     print(f"real: {real['frames']} frames of {args.real}; " + "; ".join(
-        f"{n}: {st['frames']} frames of {x}" for n, st, x in zip(names, stats, sims)) + "\n")
+        f"{n}: {st['frames']} frames of {x}" for n, st, x in zip(names, stats, sims))
+        + (f" (only its {', '.join(args.sim_weather)} scenes)" if args.sim_weather else "") + "\n")
     print(table)
     for n, rows in tables:
         fails = [r["label"] for r in rows if r["verdict"] == "FAIL"]

@@ -185,20 +185,37 @@ def frame_stats(reader, token: str) -> dict:
     return out
 
 
-def dataset_stats(dataroot, version: str = "v1.0-mini", max_frames: int = 40, progress: bool = False) -> dict:
+def dataset_stats(dataroot, version: str = "v1.0-mini", max_frames: int = 40, progress: bool = False,
+                  weather: list[str] | None = None) -> dict:
     """Per-frame statistics of up to ``max_frames`` key frames spread over the dataroot,
-    and their summary: medians, pitch / roll spreads, mean histograms."""
+    and their summary: medians, pitch / roll spreads, mean histograms. ``weather``: only
+    the scenes whose description names one of these words (the simulator writes
+    "simulated, <weather>, seed N"), to compare like with like against a real scene."""
     from tqdm import tqdm
 
     from superfusion.datasets.nuscenes import NuScenesReader
+    from superfusion.runtime.errors import InputError
 
     reader = NuScenesReader(dataroot, version)
     tokens = reader.sample_tokens()
+    if weather:
+        words = {w.lower() for w in weather}
+
+        def matches(t: str) -> bool:
+            desc = str(reader.scene_of(t).get("description", "")).lower()
+            return bool(words & {w.strip() for w in desc.replace(",", " ").split()})
+
+        tokens = [t for t in tokens if matches(t)]
+        if not tokens:
+            raise InputError("--sim-weather", f"weather words found in the scene descriptions of {dataroot}",
+                             " ".join(sorted(words)))
     step = max(1, len(tokens) // max(1, max_frames))
     tokens = tokens[::step][:max_frames]
     frames = [frame_stats(reader, t) for t in tqdm(tokens, desc=f"realism {Path(dataroot).name}",
                                                       disable=not progress)]
     summary: dict = {"frames": len(frames), "dataroot": str(dataroot)}
+    if weather:
+        summary["weather"] = sorted({w.lower() for w in weather})
     scalar = [k for k, val in frames[0].items() if not isinstance(val, list)] if frames else []
     for k in scalar:
         vals = np.array([f[k] for f in frames], dtype=np.float64)

@@ -69,3 +69,21 @@ def test_report_names_must_match_the_dataroots(sim_small, capsys):
     assert main(["realism", "--real", str(sim_small), "--sim", str(sim_small), "--names", "a", "b",
                  "--frames", "1"]) != 0
     assert "--names" in capsys.readouterr().err
+
+
+def test_simulated_scenes_can_be_matched_to_the_real_scenes_weather(sim_small, capsys):
+    """--sim-weather keeps the simulated scenes of the named weathers (the real scene is one
+    sunny day; a dusk world measured against it fails its camera rows for that alone); a
+    weather no scene has is an error naming the option."""
+    from superfusion.datasets.nuscenes import NuScenesReader
+    from superfusion.evaluation.realism import dataset_stats
+
+    r = NuScenesReader(sim_small, "v1.0-mini")
+    weather = r.scene_of(r.sample_tokens()[0])["description"].split(", ")[1]  # "simulated, <weather>, seed N"
+    st = dataset_stats(sim_small, max_frames=2, weather=[weather.upper()])
+    assert st["frames"] == 2 and st["weather"] == [weather]
+    other = "dusk" if weather != "dusk" else "clear"
+    assert main(["realism", "--real", str(sim_small), "--sim", str(sim_small), "--sim-weather", other,
+                 "--frames", "1"]) != 0
+    err = capsys.readouterr().err
+    assert "--sim-weather" in err and other in err
