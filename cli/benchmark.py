@@ -182,9 +182,15 @@ def score(d: dict, root: str | Path, runs: str | Path, variant: str, seed: int, 
         log(f"{run.name}: exporting the last checkpoint -> {model}")
         if main(["export", "--checkpoint", str(ckpt), "--out", str(model), "--no-parity"]) != 0:
             raise InputError("export", "a checkpoint that exports", str(ckpt))
-    predict_dataset(test, model, out / "pred", threads=threads, progress=False, log=log)
+    # onnxruntime fp32, as the modality check: the scores must not depend on which backend
+    # `auto` finds on the scoring machine (OpenVINO bf16 where AMX is, another elsewhere)
+    predict_dataset(test, model, out / "pred", threads=threads, progress=False, log=log, backend=SCORE_BACKEND)
     evaluate_predictions(out / "pred" / "predictions.json", test, out=out / "eval", model=model, threads=threads, log=log)
     return results
+
+
+#: the backend every run is scored with (``superfusion predict --backend``)
+SCORE_BACKEND = "ort"
 
 
 def arms(d: dict) -> list[tuple[str, str, int]]:

@@ -147,7 +147,10 @@ def test_score_and_report_end_to_end(tmp_path, sim_small):
     cfg = preset("tiny")
     torch.save({"config": cfg.to_json(), "model": build_model(cfg).state_dict()}, run / "checkpoint.pt")
     (run / "val_epoch_1.json").write_text("{}")
-    res = score(d, root, runs, "superfusion", 0, log=lambda *a: None)
+    logs: list[str] = []
+    res = score(d, root, runs, "superfusion", 0, log=logs.append)
+    # scored on onnxruntime whatever `auto` would find on this machine
+    assert [m for m in logs if m.startswith("predict: inference on")] == ["predict: inference on ort"]
     r = json.loads(res.read_text())
     assert r["frames"] == 6 and set(r["modality"]) >= {"both", "no_camera", "no_lidar"}
     mtime = res.stat().st_mtime
