@@ -254,10 +254,11 @@ RECORDS_ABOUT = ("superfusion benchmark report: every scored run's numbers (eval
 
 def store_records(d: dict, runs: str | Path, kept: dict, log=print) -> dict:
     """The records of ``results/runs.json`` ``kept`` updated with the scored runs found in
-    ``runs``: a run's seed not recorded yet is added; one recorded on its own is replaced by
-    the run (the log says by how much its numbers moved); one inside a carried aggregate
-    stays there, and the run is logged as a reproduction check of it (how many of its cells
-    equal one end of the aggregate's range)."""
+    ``runs``: a run's seed not recorded yet is added; one recorded on its own (or carried as
+    a one-seed aggregate) is replaced by the run (the log says by how much its numbers
+    moved); one inside a carried aggregate of several seeds stays there, and the run is
+    logged as a reproduction check of it (how many of its cells equal one end of the
+    aggregate's range)."""
     from superfusion.evaluation.fidelity import run_numbers
 
     out = {w: {v: [dict(r) for r in recs] for v, recs in by.items()} for w, by in kept.items()}
@@ -274,8 +275,8 @@ def store_records(d: dict, runs: str | Path, kept: dict, log=print) -> dict:
             name = f"{variant}-s{seed} on {world}"
             if old is None:
                 recs.append(fresh)
-            elif "numbers" in old:
-                moved = _max_change(old["numbers"], fresh["numbers"])
+            elif "numbers" in old or len(old["seeds"]) == 1:  # a one-seed aggregate is that seed's record
+                moved = _max_change(old.get("numbers") or old["entry"], fresh["numbers"])
                 if moved:
                     log(f"report: {name} replaces its record; numbers moved by up to {moved:.2f} points")
                 recs[recs.index(old)] = fresh

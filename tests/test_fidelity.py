@@ -231,15 +231,17 @@ def test_store_records_adds_replaces_and_checks_runs(tmp_path):
     from superfusion.evaluation.fidelity import run_numbers, variant_entry
 
     d = {"splits": {"test": {"world": "test"}}, "worlds": {"test": {}},
-         "arms": {"table1": ["superfusion", "lidar_only"], "table4": [], "seeds": [0, 1]}}
+         "arms": {"table1": ["superfusion", "lidar_only", "bevfusion"], "table4": [], "seeds": [0, 1]}}
     runs = tmp_path / "runs"
     fresh = {("superfusion", 0): fake_results(flat(0.30)), ("superfusion", 1): fake_results(flat(0.32)),
-             ("lidar_only", 0): fake_results(flat(0.28))}
+             ("lidar_only", 0): fake_results(flat(0.28)), ("bevfusion", 0): fake_results(flat(0.21))}
     for (v, s), r in fresh.items():
         p = runs / f"{v}-s{s}" / "test" / "eval" / "results.json"
         p.parent.mkdir(parents=True)
         p.write_text(json.dumps(r))
     kept = {"test": {"superfusion": [{"seeds": [0], "numbers": run_numbers(fake_results(flat(0.29))), "source": "old"}],
+                     "bevfusion": [{"seeds": [0], "source": "carried", "entry": variant_entry(
+                         {"0": fake_results(flat(0.2))})}],
                      "lidar_only": [{"seeds": [0, 1], "source": "carried",
                                      "entry": variant_entry({"0": fake_results(flat(0.28)),
                                                              "1": fake_results(flat(0.26))})}]}}
@@ -250,6 +252,10 @@ def test_store_records_adds_replaces_and_checks_runs(tmp_path):
     assert sf[0]["source"].endswith(", scored " + sf[0]["source"].rsplit(" ", 1)[1])
     assert any("superfusion-s0 on test replaces its record; numbers moved by up to 1.00 points" in m for m in logs)
     assert out["test"]["lidar_only"] == kept["test"]["lidar_only"]  # the aggregate stays
+    # a one-seed aggregate is that seed's record: the run replaces it
+    assert out["test"]["bevfusion"] == [{"seeds": [0], "numbers": run_numbers(fresh[("bevfusion", 0)]),
+                                         "source": out["test"]["bevfusion"][0]["source"]}]
+    assert any("bevfusion-s0 on test replaces its record; numbers moved by up to" in m for m in logs)
     check = [m for m in logs if "lidar_only-s0" in m]
     assert len(check) == 1 and "seeds [0, 1]" in check[0]
     n, total = (int(x) for x in check[0].split(": ")[-1].split(" cells")[0].split(" of "))
