@@ -145,6 +145,10 @@ def finished(d: dict, runs: str | Path, variant: str, seed: int) -> bool:
     return (Path(runs) / f"{variant}-s{seed}" / f"val_epoch_{int(d['recipe']['epochs'])}.json").is_file()
 
 
+#: the backend every run is scored with (``superfusion predict --backend``)
+SCORE_BACKEND = "ort"
+
+
 def score(d: dict, root: str | Path, runs: str | Path, variant: str, seed: int, threads: int = 1,
           log=print, world: str | None = None) -> Path:
     """Score one finished run on the TEST world, or on ``world`` (see the module docstring);
@@ -189,10 +193,6 @@ def score(d: dict, root: str | Path, runs: str | Path, variant: str, seed: int, 
     return results
 
 
-#: the backend every run is scored with (``superfusion predict --backend``)
-SCORE_BACKEND = "ort"
-
-
 def arms(d: dict) -> list[tuple[str, str, int]]:
     """(table, variant, seed) of every arm of the study."""
     return [(t, v, int(s)) for t in TABLES for v in d["arms"].get(t, []) for s in d["arms"]["seeds"]]
@@ -219,7 +219,7 @@ def report(d: dict, runs: str | Path, results_md: str | Path = "docs/results.md"
     test_world = d["splits"]["test"]["world"]
     tables: dict[str, dict] = {t: {} for t in TABLES}
     stress: dict[str, dict] = {}
-    for table, variant, _ in arms(d):
+    for table, variant in dict.fromkeys((t, v) for t, v, _ in arms(d)):
         for world, by_variant in records.items():
             recs = by_variant.get(variant)
             if not recs:
@@ -259,7 +259,7 @@ def store_records(d: dict, runs: str | Path, kept: dict, log=print) -> dict:
     moved); one inside a carried aggregate of several seeds stays there, and the run is
     logged as a reproduction check of it (how many of its cells equal one end of the
     aggregate's range)."""
-    from superfusion.evaluation.fidelity import run_numbers
+    from superfusion.evaluation.fidelity import ends_matched, max_change, run_numbers
 
     out = {w: {v: [dict(r) for r in recs] for v, recs in by.items()} for w, by in kept.items()}
     test_world = d["splits"]["test"]["world"]
@@ -276,46 +276,15 @@ def store_records(d: dict, runs: str | Path, kept: dict, log=print) -> dict:
             if old is None:
                 recs.append(fresh)
             elif "numbers" in old or len(old["seeds"]) == 1:  # a one-seed aggregate is that seed's record
-                moved = _max_change(old.get("numbers") or old["entry"], fresh["numbers"])
+                moved = max_change(old.get("numbers") or old["entry"], fresh["numbers"])
                 if moved:
                     log(f"report: {name} replaces its record; numbers moved by up to {moved:.2f} points")
                 recs[recs.index(old)] = fresh
             else:
-                same, total = _ends_matched(old["entry"], fresh["numbers"])
+                same, total = ends_matched(old["entry"], fresh["numbers"])
                 log(f"report: {name} checked against the carried aggregate of seeds {old['seeds']}: "
                     f"{same} of {total} cells equal an end of its range")
     return out
-
-
-def _cells_of(numbers: dict):
-    from superfusion.evaluation.fidelity import CELL_KEYS, SCALAR_KEYS
-
-    for key in CELL_KEYS:
-        for c, row in (numbers.get(key) or {}).items():
-            for k, v in row.items():
-                yield (key, c, k), v
-    for key in SCALAR_KEYS:
-        yield (key,), numbers.get(key)
-
-
-def _max_change(a: dict, b: dict) -> float:
-    ca, cb = dict(_cells_of(a)), dict(_cells_of(b))
-    return max((abs(cb[k] - v) for k, v in ca.items() if v is not None and cb.get(k) is not None), default=0.0)
-
-
-def _ends_matched(entry: dict, numbers: dict) -> tuple[int, int]:
-    same = total = 0
-    for key, v in _cells_of(numbers):
-        if v is None:
-            continue
-        sp = entry.get(key[0] + "_spread")
-        for part in key[1:]:
-            sp = None if sp is None else sp.get(part)
-        if sp is None:
-            continue
-        total += 1
-        same += min(abs(v - sp[0]), abs(v - sp[1])) <= 0.005 + 1e-9
-    return same, total
 
 
 def _date(p: Path) -> str:

@@ -140,11 +140,11 @@ def merge_records(records: list[dict]) -> dict:
         ps = [q for q in ps if q is not None]
         if not ps:
             return None
-        acc = 0.0
-        for q in ps:  # left to right, as sum() over the per-seed values
-            acc += q[0]
-        return (round(acc / sum(q[3] for q in ps), 2), round(min(q[1] for q in ps), 2),
+        return (round(sum(q[0] for q in ps) / sum(q[3] for q in ps), 2), round(min(q[1] for q in ps), 2),
                 round(max(q[2] for q in ps), 2))
+
+    def body(r: dict) -> dict:  # a seed's numbers or an aggregate's entry: the same cell layout
+        return r["numbers"] if "numbers" in r else r["entry"]
 
     def cell(r: dict, key: str, c: str | None = None, k: str | None = None):
         if "numbers" in r:
@@ -168,13 +168,47 @@ def merge_records(records: list[dict]) -> dict:
             for k in INTERVALS:
                 t = total([cell(r, key, c, k) for r in ordered])
                 mean[c][k], spread[c][k] = (None, None) if t is None else (t[0], [t[1], t[2]])
-        if any((r["numbers"] if "numbers" in r else r["entry"]).get(key) for r in ordered):
+        if any(body(r).get(key) for r in ordered):
             entry[key], entry[key + "_spread"] = mean, spread
     for key in SCALAR_KEYS:
         t = total([cell(r, key) for r in ordered])
         if t is not None:
             entry[key], entry[key + "_spread"] = t[0], [t[1], t[2]]
     return entry
+
+
+def cells_of(numbers: dict):
+    """((key, class, interval) or (key,), value) of every cell of a seed's numbers or an
+    entry's means."""
+    for key in CELL_KEYS:
+        for c, row in (numbers.get(key) or {}).items():
+            for k, v in row.items():
+                yield (key, c, k), v
+    for key in SCALAR_KEYS:
+        yield (key,), numbers.get(key)
+
+
+def max_change(a: dict, b: dict) -> float:
+    """The largest difference between two sets of numbers (or entries' means), cell by cell."""
+    ca, cb = dict(cells_of(a)), dict(cells_of(b))
+    return max((abs(cb[k] - v) for k, v in ca.items() if v is not None and cb.get(k) is not None), default=0.0)
+
+
+def ends_matched(entry: dict, numbers: dict) -> tuple[int, int]:
+    """(cells of ``numbers`` equal to an end of ``entry``'s range to its 0.01 rounding, cells
+    compared): a seed inside an aggregate matches in every cell."""
+    same = total = 0
+    for key, v in cells_of(numbers):
+        if v is None:
+            continue
+        sp = entry.get(key[0] + "_spread")
+        for part in key[1:]:
+            sp = None if sp is None else sp.get(part)
+        if sp is None:
+            continue
+        total += 1
+        same += min(abs(v - sp[0]), abs(v - sp[1])) <= 0.005 + 1e-9
+    return same, total
 
 
 # -- claims -------------------------------------------------------------------------------------

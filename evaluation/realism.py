@@ -203,7 +203,7 @@ def dataset_stats(dataroot, version: str = "v1.0-mini", max_frames: int = 40, pr
 
         def matches(t: str) -> bool:
             desc = str(reader.scene_of(t).get("description", "")).lower()
-            return bool(words & {w.strip() for w in desc.replace(",", " ").split()})
+            return bool(words & set(desc.replace(",", " ").split()))
 
         tokens = [t for t in tokens if matches(t)]
         if not tokens:
@@ -215,7 +215,7 @@ def dataset_stats(dataroot, version: str = "v1.0-mini", max_frames: int = 40, pr
                                                       disable=not progress)]
     summary: dict = {"frames": len(frames), "dataroot": str(dataroot)}
     if weather:
-        summary["weather"] = sorted({w.lower() for w in weather})
+        summary["weather"] = sorted(words)
     scalar = [k for k, val in frames[0].items() if not isinstance(val, list)] if frames else []
     for k in scalar:
         vals = np.array([f[k] for f in frames], dtype=np.float64)

@@ -448,8 +448,7 @@ def _terrain_ground(world: World, look: Look, K: np.ndarray, T_world_cam: np.nda
     tmy = (tex.A[1, 0] * gx + tex.A[1, 1] * gy + tex.A[1, 2]).astype(np.float32)
     tw = cv2.remap(tex.img, tmx, tmy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(1.0, 1.0, 0))
     lut = (_ALBEDO_ISP if isp else _ALBEDO).copy()
-    if curb_scale != 1.0:  # physics 6: weathered kerbs (1.0 leaves physics 2-5 as they were)
-        lut[CURB] *= np.float32(curb_scale)
+    lut[CURB] *= np.float32(curb_scale)  # physics 6: weathered kerbs (x 1.0 is exact: physics 2-5 unchanged)
     if not world.median_grass:
         lut[MEDIAN] = lut[SIDEWALK] * 0.9
     white, yellow = (_WHITE_ISP, _YELLOW_ISP) if isp else (_WHITE, _YELLOW)
