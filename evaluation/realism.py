@@ -97,15 +97,27 @@ def noise_sigma(grey: np.ndarray) -> float:
     return float(np.sqrt(np.pi / 2) * np.abs(conv).sum() / (6.0 * (W - 2) * (H - 2)))
 
 
-def ground_plane(points_ego: np.ndarray) -> tuple[float, float]:
+def ground_plane(points_ego: np.ndarray, refits: int = 3) -> tuple[float, float]:
     """(pitch, roll) in degrees of the plane z = a + b x + c y fitted to the near ground
-    (x 5-25 m, |y| < 10 m, |z| < 0.5 m); NaN with too few points."""
+    (x 5-25 m, |y| < 10 m, |z| < 0.5 m); NaN with too few points. The least-squares plane is
+    refitted ``refits`` times to the points within max(5 cm, 3 x the median |residual|) of it,
+    so that kerbs, raised sidewalks, low objects and vegetation near the ground (about 15 %
+    of those points, real or simulated) do not tilt it (``refits=0``: the plain fit, which
+    the tables of physics 1-6 in docs/realism.md used)."""
     p = points_ego
     m = (p[:, 0] > 5) & (p[:, 0] < 25) & (np.abs(p[:, 1]) < 10) & (np.abs(p[:, 2]) < 0.5)
     if m.sum() < 50:
         return float("nan"), float("nan")
     A = np.c_[np.ones(int(m.sum())), p[m, 0], p[m, 1]]
-    coef, *_ = np.linalg.lstsq(A, p[m, 2], rcond=None)
+    z = p[m, 2]
+    keep = np.ones(len(z), bool)
+    coef, *_ = np.linalg.lstsq(A, z, rcond=None)
+    for _ in range(refits):
+        res = np.abs(z - A @ coef)
+        keep = res < max(0.05, 3.0 * float(np.median(res[keep])))
+        if keep.sum() < 50:
+            break
+        coef, *_ = np.linalg.lstsq(A[keep], z[keep], rcond=None)
     return float(np.degrees(np.arctan(coef[1]))), float(np.degrees(np.arctan(coef[2])))
 
 

@@ -29,6 +29,19 @@ def test_noise_and_ground_plane_estimates():
     z = np.tan(np.radians(1.0)) * x - np.tan(np.radians(0.5)) * y + rng.normal(0, 0.01, 2000)
     pitch, roll = ground_plane(np.c_[x, y, z])
     assert pitch == pytest.approx(1.0, abs=0.05) and roll == pytest.approx(-0.5, abs=0.05)
+    # a raised sidewalk on one side and low objects ahead (15 % of the points within 0.5 m of
+    # the ground) tilt the plain least-squares plane, not the refitted one
+    side = rng.uniform(5, 25, 200), rng.uniform(6, 10, 200)
+    obj = rng.uniform(18, 25, 150), rng.uniform(-3, 3, 150)
+    xc = np.r_[x, side[0], obj[0]]
+    yc = np.r_[y, side[1], obj[1]]
+    zc = np.tan(np.radians(0.3)) * xc - np.tan(np.radians(0.5)) * yc + rng.normal(0, 0.01, len(xc))
+    zc[2000:2200] += 0.15
+    zc[2200:] += rng.uniform(0.1, 0.3, 150)
+    cloud = np.c_[xc, yc, zc]
+    plain, refit = ground_plane(cloud, refits=0), ground_plane(cloud)
+    assert abs(plain[0] - 0.3) > 0.1 and abs(plain[1] + 0.5) > 0.1
+    assert refit[0] == pytest.approx(0.3, abs=0.03) and refit[1] == pytest.approx(-0.5, abs=0.03)
 
 
 def test_verdicts_follow_the_bands():

@@ -3,7 +3,10 @@ that stores every firing with integer intensities and loses far, dark and obliqu
 a camera saved as real CAM_FRONT files are; version 1 stays as it was (benchmarks pin it).
 Physics 3 corrects what physics 2 missed on held-out worlds: a smooth carriageway under the
 car, gentler grades and roll, far ground detected a little more often, lit vehicles.
-Physics 4 adds traffic on the main road (the far road of real images is full of cars)."""
+Physics 4 adds traffic on the main road (the far road of real images is full of cars).
+Physics 7 writes the LiDAR's calibration 5 x more accurately than the cameras' (its error had
+tilted every sweep's far ground out of the real sensor's band) and keeps fewer ground returns
+at the shallowest grazing angles."""
 from __future__ import annotations
 
 import json
@@ -28,6 +31,7 @@ P3 = PHYSICS_MODELS[3]
 P4 = PHYSICS_MODELS[4]
 P5 = PHYSICS_MODELS[5]
 P6 = PHYSICS_MODELS[6]
+P7 = PHYSICS_MODELS[7]
 REAL = Path(__file__).resolve().parents[2] / "shared" / "real-nuscenes"
 
 
@@ -42,7 +46,7 @@ def hilly():
 def test_new_datasets_use_the_newest_physics_and_benchmarks_pin_theirs():
     from superfusion.cli.demo import BUNDLED_PHYSICS
 
-    assert PHYSICS == max(PHYSICS_MODELS) == 6
+    assert PHYSICS == max(PHYSICS_MODELS) == 7
     # the demo drive is made with the physics the bundled model was trained on
     model_card = (Path(__file__).resolve().parents[1] / "models" / "README.md").read_text()
     assert BUNDLED_PHYSICS == 2 and "sim-v2" in model_card
@@ -361,3 +365,61 @@ def test_physics_6_darkens_only_the_kerbs_in_the_camera(hilly):
     assert 0.001 < changed.mean() < 0.05
     assert (y6 - y5)[changed].mean() < -5  # darker where it changed
     assert P6.curb_albedo_scale == 0.7 and P5.curb_albedo_scale == 1.0
+
+
+def _rotation_error_deg(T: np.ndarray, T_true: np.ndarray) -> float:
+    R = T[:3, :3].T @ T_true[:3, :3]
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
+
+
+def test_physics_7_calibrates_the_lidar_better_than_the_cameras(tmp_path):
+    """Physics 7 writes the LiDAR's extrinsic with 0.2 x the cameras' calibration error (the
+    same random draws, so every camera's written calibration is physics 6's), detects fewer
+    ground returns at the shallowest grazing angles, and leaves everything else as physics 6."""
+    from superfusion.datasets.nuscenes import NuScenesReader
+
+    kw = dict(n_scenes=2, n_samples=1, seed=5, sweeps_per_sample=1, progress=False, image_size=(320, 180),
+              true_depth=False)
+    simulate(tmp_path / "p6", physics=6, **kw)
+    simulate(tmp_path / "p7", physics=7, **kw)
+    cs6 = json.loads((tmp_path / "p6" / "v1.0-mini" / "calibrated_sensor.json").read_text())
+    cs7 = json.loads((tmp_path / "p7" / "v1.0-mini" / "calibrated_sensor.json").read_text())
+    sensors = {s["token"]: s["channel"] for s in json.loads((tmp_path / "p7" / "v1.0-mini" / "sensor.json").read_text())}
+    lidar7 = [c for c in cs7 if sensors[c["sensor_token"]] == "LIDAR_TOP"]
+    assert len(lidar7) == 2
+    cams6 = [c for c in cs6 if sensors[c["sensor_token"]] != "LIDAR_TOP"]
+    cams7 = [c for c in cs7 if sensors[c["sensor_token"]] != "LIDAR_TOP"]
+    assert len(cams7) == 2 and cams6 == cams7  # the cameras' errors are physics 6's
+    r6, r7 = NuScenesReader(tmp_path / "p6", "v1.0-mini"), NuScenesReader(tmp_path / "p7", "v1.0-mini")
+    truth = rig.lidar_to_ego()
+    for tok6, tok7 in zip(r6.sample_tokens(), r7.sample_tokens()):
+        T6 = r6.sensor_to_ego(r6.key_sample_data(tok6, "LIDAR_TOP"))
+        T7 = r7.sensor_to_ego(r7.key_sample_data(tok7, "LIDAR_TOP"))
+        e6, e7 = _rotation_error_deg(T6, truth), _rotation_error_deg(T7, truth)
+        assert 0.25 - 1e-6 <= e6 <= 0.5 + 1e-6 and 0.05 - 1e-6 <= e7 <= 0.1 + 1e-6
+        assert abs(e7 - 0.2 * e6) < 1e-6  # the same draw, scaled
+        assert 0.005 - 1e-9 <= np.linalg.norm(T7[:3, 3] - truth[:3, 3]) <= 0.01 + 1e-9
+    changed = [f for f in vars(P6) if getattr(P6, f) != getattr(P7, f)]
+    assert sorted(changed) == ["ground_graze_width", "lidar_calib_scale", "version"]
+
+
+def test_physics_7_keeps_fewer_ground_returns_at_grazing_angles():
+    """On flat ground each ring meets the road at one range: the ring 1.33 degrees below the
+    horizon at 79 m loses most of its returns, the one at 2.67 degrees (39 m) keeps about as
+    many, the steeper rings all of theirs."""
+    w = generate_world(7, 120.0)
+    ground = GroundMap(w)
+    (p6, st6), _ = _sweep(w, ground, physics=P6)
+    (p7, st7), _ = _sweep(w, ground, physics=P7)
+
+    def ground_in(p, st, lo, hi):
+        e = transform_points(rig.lidar_to_ego(), p[:, :3].astype(np.float64))
+        r = np.hypot(e[:, 0], e[:, 1])
+        return int((st["ground"] & (r >= lo) & (r < hi)).sum())
+
+    far6, far7 = ground_in(p6, st6, 60, 100), ground_in(p7, st7, 60, 100)
+    mid6, mid7 = ground_in(p6, st6, 30, 50), ground_in(p7, st7, 30, 50)
+    near6, near7 = ground_in(p6, st6, 2, 25), ground_in(p7, st7, 2, 25)
+    assert far6 > 20 and far7 < 0.6 * far6
+    assert 0.8 * mid6 <= mid7 <= 1.3 * mid6
+    assert near7 == pytest.approx(near6, rel=0.02)

@@ -27,6 +27,13 @@ Version 6 keeps version 5 with weathered kerbs: their albedo in the camera is 0.
 instead of 0.66, brighter than the paint before); in the real images the brightest pixels
 of the road 10-30 m ahead are paint and car lights, in physics 5's they were the kerb's
 bright strip (that band's contrast was 1.3-1.6 x real on every world).
+Version 7 keeps version 6 with a LiDAR whose written calibration is 5 x more accurate than
+the cameras' (0.05-0.1 deg, 0.5-1 cm: the LiDAR is the rig's reference; the cameras keep their
+0.25-0.5 deg error, so the fusion's misalignment stays) and fewer ground returns at the
+shallowest grazing angles (the sigmoid's width 0.3 instead of 0.5 deg). The LiDAR's 0.25-0.5
+deg error of physics 2-6 tilted the whole sweep: at 80 m it moved the ground by 0.35-0.7 m,
+out of the real sensor's far-ground band in most frames, and it added its own pitch and roll to
+the terrain's.
 """
 from __future__ import annotations
 
@@ -59,6 +66,7 @@ class Physics:
     isp_noise_scale: float = 1.0  # sensor noise left after the processor's denoising, relative to physics 2
     isp_saturation: float = 0.5  # the processor's saturation: the share of the colour (chroma) it keeps
     lidar_intensity_gain: float = 1.0  # scales the calibrated LiDAR's diffuse intensities (not the retro-reflectors')
+    lidar_calib_scale: float = 1.0  # scales the LiDAR's written calibration error (the cameras' is unchanged)
     curb_albedo_scale: float = 1.0  # scales the kerbs' albedo in the camera (weathered concrete; the LiDAR's unchanged)
 
 
@@ -81,6 +89,11 @@ PHYSICS_MODELS = {
                vehicle_lights=True, haze_scale=0.2, extra_traffic_per_100m=1.5,
                isp_sharpen=1.0, isp_sharpen_sigma=1.5, isp_noise_scale=0.5, isp_saturation=0.42,
                lidar_intensity_gain=1.2, curb_albedo_scale=0.7),
+    7: Physics(7, terrain=True, lidar_calibrated=True, camera_isp=True, jpeg_quality=80, clutter=True,
+               roll_scale=0.6, grade_scale=0.35, verge_blur_m=1.0, ground_graze_width=0.3, ground_graze_centre=2.4,
+               vehicle_lights=True, haze_scale=0.2, extra_traffic_per_100m=1.5,
+               isp_sharpen=1.0, isp_sharpen_sigma=1.5, isp_noise_scale=0.5, isp_saturation=0.42,
+               lidar_intensity_gain=1.2, curb_albedo_scale=0.7, lidar_calib_scale=0.2),
 }
 PHYSICS_VERSIONS = tuple(sorted(PHYSICS_MODELS))
 #: the default for new datasets

@@ -56,16 +56,18 @@ def random_rotation(rng: np.random.Generator, max_deg: float) -> np.ndarray:
     return np.eye(3) + np.sin(ang) * K + (1 - np.cos(ang)) * K @ K
 
 
-def perturb(T: np.ndarray, rng: np.random.Generator, max_deg: float, max_m: float) -> np.ndarray:
+def perturb(T: np.ndarray, rng: np.random.Generator, max_deg: float, max_m: float,
+            scale: float = 1.0) -> np.ndarray:
     """``T`` (sensor -> ego) with a rotation error of 0.5-1 x ``max_deg`` degrees about a
     random axis (applied in the sensor frame) and a translation error of 0.5-1 x ``max_m``
-    metres in a random direction."""
+    metres in a random direction, both times ``scale`` (the same random draws whatever the
+    scale, so that the sensors perturbed after this one get the same errors)."""
     out = T.copy()
     if max_deg > 0:
-        out[:3, :3] = T[:3, :3] @ random_rotation(rng, max_deg)
+        out[:3, :3] = T[:3, :3] @ random_rotation(rng, max_deg * scale)
     if max_m > 0:
         d = rng.normal(size=3)
-        out[:3, 3] = T[:3, 3] + d / np.linalg.norm(d) * max_m * rng.uniform(0.5, 1.0)
+        out[:3, 3] = T[:3, 3] + d / np.linalg.norm(d) * max_m * rng.uniform(0.5, 1.0) * scale
     return out
 
 

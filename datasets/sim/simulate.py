@@ -216,7 +216,9 @@ def _render_scene(job: _SceneJob, bar=None) -> dict:
     for ch in channels:
         true_rig[ch] = rig.camera_to_ego(ch)
     calib_rng = np.random.default_rng(job.seed + 2)
-    written = {ch: rig.perturb(T, calib_rng, job.calib_error_deg, job.calib_error_m) for ch, T in true_rig.items()}
+    written = {ch: rig.perturb(T, calib_rng, job.calib_error_deg, job.calib_error_m,
+                               phys.lidar_calib_scale if ch == "LIDAR_TOP" else 1.0)
+               for ch, T in true_rig.items()}
     sx, sy = image_size[0] / rig.IMAGE_SIZE[0], image_size[1] / rig.IMAGE_SIZE[1]
     Ks = {}
     for ch in channels:
