@@ -101,6 +101,8 @@ def test_points_and_images(sim):
 
 
 def test_calibration_error_is_applied_within_bounds(sim):
+    from superfusion.datasets.sim.physics import PHYSICS_MODELS
+
     _, _, _, truth = sim
     for sc in truth["scenes"].values():
         for ch in sc["true_sensor_to_ego"]:
@@ -109,8 +111,10 @@ def test_calibration_error_is_applied_within_bounds(sim):
             R = T[:3, :3].T @ C[:3, :3]
             ang = np.rad2deg(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
             dt = np.linalg.norm(T[:3, 3] - C[:3, 3])
-            assert 0.2 <= ang <= 0.5 + 1e-6, (ch, ang)
-            assert 0.02 <= dt <= 0.05 + 1e-9, (ch, dt)
+            # physics 7 writes the LiDAR's extrinsic with a fifth of the cameras' error
+            k = PHYSICS_MODELS[truth["physics"]].lidar_calib_scale if ch == "LIDAR_TOP" else 1.0
+            assert 0.25 * k - 1e-6 <= ang <= 0.5 * k + 1e-6, (ch, ang)
+            assert 0.025 * k - 1e-9 <= dt <= 0.05 * k + 1e-9, (ch, dt)
 
 
 def test_written_calibration_matches_tables(sim):
