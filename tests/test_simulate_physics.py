@@ -374,31 +374,25 @@ def _rotation_error_deg(T: np.ndarray, T_true: np.ndarray) -> float:
 
 def test_physics_7_calibrates_the_lidar_better_than_the_cameras(tmp_path):
     """Physics 7 writes the LiDAR's extrinsic with 0.2 x the cameras' calibration error (the
-    same random draws, so every camera's written calibration is physics 6's), detects fewer
-    ground returns at the shallowest grazing angles, and leaves everything else as physics 6."""
-    from superfusion.datasets.nuscenes import NuScenesReader
-
+    same random draws, so every camera's written calibration is physics 6's); besides that it
+    changes only the ground's grazing-angle sigmoid (the next test)."""
     kw = dict(n_scenes=2, n_samples=1, seed=5, sweeps_per_sample=1, progress=False, image_size=(320, 180),
               true_depth=False)
-    simulate(tmp_path / "p6", physics=6, **kw)
-    simulate(tmp_path / "p7", physics=7, **kw)
-    cs6 = json.loads((tmp_path / "p6" / "v1.0-mini" / "calibrated_sensor.json").read_text())
-    cs7 = json.loads((tmp_path / "p7" / "v1.0-mini" / "calibrated_sensor.json").read_text())
-    sensors = {s["token"]: s["channel"] for s in json.loads((tmp_path / "p7" / "v1.0-mini" / "sensor.json").read_text())}
-    lidar7 = [c for c in cs7 if sensors[c["sensor_token"]] == "LIDAR_TOP"]
-    assert len(lidar7) == 2
-    cams6 = [c for c in cs6 if sensors[c["sensor_token"]] != "LIDAR_TOP"]
-    cams7 = [c for c in cs7 if sensors[c["sensor_token"]] != "LIDAR_TOP"]
-    assert len(cams7) == 2 and cams6 == cams7  # the cameras' errors are physics 6's
-    r6, r7 = NuScenesReader(tmp_path / "p6", "v1.0-mini"), NuScenesReader(tmp_path / "p7", "v1.0-mini")
-    truth = rig.lidar_to_ego()
-    for tok6, tok7 in zip(r6.sample_tokens(), r7.sample_tokens()):
-        T6 = r6.sensor_to_ego(r6.key_sample_data(tok6, "LIDAR_TOP"))
-        T7 = r7.sensor_to_ego(r7.key_sample_data(tok7, "LIDAR_TOP"))
-        e6, e7 = _rotation_error_deg(T6, truth), _rotation_error_deg(T7, truth)
+    truth = {}
+    for p in (6, 7):
+        simulate(tmp_path / f"p{p}", physics=p, **kw)
+        truth[p] = json.loads((tmp_path / f"p{p}" / "sim" / "v1.0-mini" / "truth.json").read_text())["scenes"]
+    assert truth[6].keys() == truth[7].keys() and len(truth[7]) == 2
+    for name, sc7 in truth[7].items():
+        w6, w7 = truth[6][name]["written_sensor_to_ego"], sc7["written_sensor_to_ego"]
+        assert w6.keys() == w7.keys() == {"LIDAR_TOP", "CAM_FRONT"}
+        assert w6["CAM_FRONT"] == w7["CAM_FRONT"]  # the cameras' errors are physics 6's
+        T_true = np.array(sc7["true_sensor_to_ego"]["LIDAR_TOP"])
+        T6, T7 = np.array(w6["LIDAR_TOP"]), np.array(w7["LIDAR_TOP"])
+        e6, e7 = _rotation_error_deg(T6, T_true), _rotation_error_deg(T7, T_true)
         assert 0.25 - 1e-6 <= e6 <= 0.5 + 1e-6 and 0.05 - 1e-6 <= e7 <= 0.1 + 1e-6
         assert abs(e7 - 0.2 * e6) < 1e-6  # the same draw, scaled
-        assert 0.005 - 1e-9 <= np.linalg.norm(T7[:3, 3] - truth[:3, 3]) <= 0.01 + 1e-9
+        assert 0.005 - 1e-9 <= np.linalg.norm(T7[:3, 3] - T_true[:3, 3]) <= 0.01 + 1e-9
     changed = [f for f in vars(P6) if getattr(P6, f) != getattr(P7, f)]
     assert sorted(changed) == ["ground_graze_width", "lidar_calib_scale", "version"]
 
@@ -406,7 +400,7 @@ def test_physics_7_calibrates_the_lidar_better_than_the_cameras(tmp_path):
 def test_physics_7_keeps_fewer_ground_returns_at_grazing_angles():
     """On flat ground each ring meets the road at one range: the ring 1.33 degrees below the
     horizon at 79 m loses most of its returns, the one at 2.67 degrees (39 m) keeps about as
-    many, the steeper rings all of theirs."""
+    many, the steeper rings nearly all of theirs."""
     w = generate_world(7, 120.0)
     ground = GroundMap(w)
     (p6, st6), _ = _sweep(w, ground, physics=P6)
