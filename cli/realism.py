@@ -52,6 +52,12 @@ def run(args) -> int:
         f"{n}: {st['frames']} frames of {x}" for n, st, x in zip(names, stats, sims))
         + (f" (only its {', '.join(args.sim_weather)} scenes)" if args.sim_weather else "") + "\n")
     print(table)
+    for n, st in zip(names, stats):
+        rs, ss = real.get("scene_seconds", float("nan")), st.get("scene_seconds", float("nan"))
+        if rs == rs and ss == ss and not 0.5 <= ss / max(rs, 1e-9) <= 2.0:
+            print(f"\nnote: {n}'s scenes span {ss:.1f} s of the compared frames, the real ones {rs:.1f} s: "
+                  "the within-scene spreads compare like with like only for scenes of about the real length "
+                  f"(simulate about {int(round(rs * 2)) + 1} key frames a scene)")
     for n, rows in tables:
         fails = [r["label"] for r in rows if r["verdict"] == "FAIL"]
         print(f"\n{n}: {len(rows) - len(fails)} of {len(rows)} rows within their bands"

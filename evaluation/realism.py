@@ -2,7 +2,10 @@
 statistics of two nuScenes-format dataroots side by side (``superfusion realism``).
 
 Every statistic is computed per key frame (LIDAR_TOP key sweep, CAM_FRONT image) and
-summarised by its median over the frames (spreads: p90 - p10 over the frames). Frames:
+summarised by its median over the frames (spreads: p90 - p10 over the frames; the
+within-scene spreads take p90 - p10 over each scene's frames, then the median over the
+scenes, so that a one-scene real extract is compared with scenes, not with the differences
+between scenes). Frames:
 LiDAR counts use the raw file (sensor frame) for what is stored and the ego frame for
 where points land; "ground" is |z| < 0.25 m in the ego frame (origin on the ground).
 Each row of the table gets the ratio sim / real and a verdict: within 0.67-1.5 (0.5-2
@@ -22,6 +25,7 @@ from superfusion.runtime.geometry import transform_points
 
 BANDS_M = ((10.0, 30.0), (30.0, 60.0), (60.0, 90.0))
 RANGE_BINS_M = tuple(range(0, 110, 10))
+SCENE_MIN_FRAMES = 5  # a scene's within-scene spread needs this many of the compared frames
 
 # IJG's quality-50 luminance quantisation table (ITU-T T.81 Annex K), natural order
 _STD_LUMA = np.array([
@@ -51,6 +55,8 @@ ROWS = (
     Row("ground_50_90", "ground points (|z| < 0.25 m) at x 50-90 m", "sparse"),
     Row("pitch_spread_deg", "spread (p90-p10) of the near-ground pitch across frames (deg)"),
     Row("roll_spread_deg", "spread (p90-p10) of the near-ground roll across frames (deg)"),
+    Row("pitch_scene_spread_deg", "within-scene pitch spread (median over scenes of p90-p10, deg)"),
+    Row("roll_scene_spread_deg", "within-scene roll spread (median over scenes of p90-p10, deg)"),
     Row("intensity_p50", "intensity median"),
     Row("intensity_p99", "intensity p99"),
     Row("intensity_max", "intensity max"),
@@ -225,7 +231,9 @@ def dataset_stats(dataroot, version: str = "v1.0-mini", max_frames: int = 40, pr
     tokens = tokens[::step][:max_frames]
     frames = [frame_stats(reader, t) for t in tqdm(tokens, desc=f"realism {Path(dataroot).name}",
                                                       disable=not progress)]
-    summary: dict = {"frames": len(frames), "dataroot": str(dataroot)}
+    scene_of = [reader.scene_of(t)["token"] for t in tokens]
+    stamps = [reader.get("sample", t)["timestamp"] for t in tokens]
+    summary: dict = {"frames": len(frames), "dataroot": str(dataroot), "scenes": len(set(scene_of))}
     if weather:
         summary["weather"] = sorted(words)
     scalar = [k for k, val in frames[0].items() if not isinstance(val, list)] if frames else []
@@ -237,9 +245,33 @@ def dataset_stats(dataroot, version: str = "v1.0-mini", max_frames: int = 40, pr
         vals = vals[np.isfinite(vals)]
         summary[k.replace("_deg", "_spread_deg")] = (float(np.percentile(vals, 90) - np.percentile(vals, 10))
                                                      if len(vals) > 2 else float("nan"))
+    per_scene = scene_spreads(scene_of, stamps, frames)
+    summary["scene_seconds"] = float(np.median([d for d, _, _ in per_scene])) if per_scene else float("nan")
+    for i, k in ((1, "pitch_scene_spread_deg"), (2, "roll_scene_spread_deg")):
+        vals = np.array([x[i] for x in per_scene], np.float64)
+        vals = vals[np.isfinite(vals)]
+        summary[k] = float(np.median(vals)) if len(vals) else float("nan")
     for k in ("range_hist", "ring_counts", "intensity_hist"):
         summary[k] = np.median(np.array([f[k] for f in frames], np.float64), axis=0).tolist() if frames else []
     return summary
+
+
+def scene_spreads(scene_of: list[str], stamps: list[int], frames: list[dict],
+                  min_frames: int = SCENE_MIN_FRAMES) -> list[tuple[float, float, float]]:
+    """(seconds spanned, pitch spread, roll spread) of each scene with at least
+    ``min_frames`` of the frames (spreads p90 - p10 in degrees; NaN with fewer finite values)."""
+    out = []
+    for sc in dict.fromkeys(scene_of):
+        idx = [i for i, s in enumerate(scene_of) if s == sc]
+        if len(idx) < min_frames:
+            continue
+        row = [(max(stamps[i] for i in idx) - min(stamps[i] for i in idx)) / 1e6]
+        for k in ("pitch_deg", "roll_deg"):
+            v = np.array([frames[i][k] for i in idx], np.float64)
+            v = v[np.isfinite(v)]
+            row.append(float(np.percentile(v, 90) - np.percentile(v, 10)) if len(v) >= min_frames else float("nan"))
+        out.append((row[0], row[1], row[2]))
+    return out
 
 
 def verdict(row: Row, real, sim) -> tuple[float, str]:

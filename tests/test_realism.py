@@ -7,7 +7,17 @@ import numpy as np
 import pytest
 
 from superfusion.cli.main import main
-from superfusion.evaluation.realism import ROWS, Row, compare, ground_plane, jpeg_quality, noise_sigma, verdict
+from superfusion.evaluation.realism import (
+    ROWS,
+    SCENE_MIN_FRAMES,
+    Row,
+    compare,
+    ground_plane,
+    jpeg_quality,
+    noise_sigma,
+    scene_spreads,
+    verdict,
+)
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "real-nuscenes"
 
@@ -44,6 +54,23 @@ def test_noise_and_ground_plane_estimates():
     assert refit[0] == pytest.approx(0.3, abs=0.03) and refit[1] == pytest.approx(-0.5, abs=0.03)
 
 
+def test_within_scene_spreads_leave_out_the_differences_between_scenes():
+    """Two scenes tilted 1 degree apart, each varying +-0.2 degrees: the spread over all the
+    frames is the tilt between the scenes, the within-scene spread is each scene's own; scenes
+    with fewer than SCENE_MIN_FRAMES frames do not count."""
+    scene_of, stamps, frames = [], [], []
+    for k, (name, offset, n) in enumerate((("a", 0.0, 10), ("b", 1.0, 10), ("c", 5.0, SCENE_MIN_FRAMES - 1))):
+        for i, wobble in enumerate(np.linspace(-0.2, 0.2, n)):
+            scene_of.append(name)
+            stamps.append(k * 10**8 + i * 500_000)
+            frames.append({"pitch_deg": offset + wobble, "roll_deg": -offset})
+    per = scene_spreads(scene_of, stamps, frames)
+    assert len(per) == 2 and [round(p[0], 1) for p in per] == [4.5, 4.5]
+    assert all(p[1] == pytest.approx(0.32) and p[2] == 0.0 for p in per)  # p90 - p10 of the +-0.2 ramp
+    frames[0]["roll_deg"] = float("nan")  # one frame without a ground fit still leaves 9 of 10
+    assert scene_spreads(scene_of, stamps, frames)[0][2] == 0.0
+
+
 def test_verdicts_follow_the_bands():
     assert verdict(Row("a", "a"), 100, 140)[1] == "ok" and verdict(Row("a", "a"), 100, 160)[1] == "FAIL"
     assert verdict(Row("a", "a", "sparse"), 10, 19)[1] == "ok" and verdict(Row("a", "a", "sparse"), 10, 21)[1] == "FAIL"
@@ -62,6 +89,7 @@ def test_report_runs_on_two_dataroots_and_writes_table_and_pictures(sim_small, t
     res = json.loads((tmp_path / "realism.json").read_text())
     assert res["real"]["frames"] == 3 and len(res["rows"]) == len(ROWS)
     assert len(res["sim"]["ring_counts"]) == 32 and len(res["sim"]["range_hist"]) == 10
+    assert res["sim"]["scenes"] == 1 and res["sim"]["roll_scene_spread_deg"] is None  # 3 frames < 5: no data
     for name in ("realism.md", "realism_bev.png", "realism_camera.jpg"):
         assert (tmp_path / name).stat().st_size > 1000
 
