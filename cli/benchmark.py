@@ -150,7 +150,7 @@ SCORE_BACKEND = "ort"
 
 
 def score(d: dict, root: str | Path, runs: str | Path, variant: str, seed: int, threads: int = 1,
-          log=print, world: str | None = None) -> Path:
+          log=print, world: str | None = None, progress: bool = True) -> Path:
     """Score one finished run on the TEST world, or on ``world`` (see the module docstring);
     returns the results.json path. A run scored after its last checkpoint was written is
     not redone."""
@@ -189,7 +189,8 @@ def score(d: dict, root: str | Path, runs: str | Path, variant: str, seed: int, 
     # onnxruntime fp32, as the modality check: the scores must not depend on which backend
     # `auto` finds on the scoring machine (OpenVINO bf16 where AMX is, another elsewhere)
     predict_dataset(test, model, out / "pred", threads=threads, progress=False, log=log, backend=SCORE_BACKEND)
-    evaluate_predictions(out / "pred" / "predictions.json", test, out=out / "eval", model=model, threads=threads, log=log)
+    evaluate_predictions(out / "pred" / "predictions.json", test, out=out / "eval", model=model, threads=threads, log=log,
+                         progress=progress)
     return results
 
 
@@ -315,7 +316,7 @@ def run(args) -> int:
         todo = ([(args.variant, args.seed if args.seed is not None else 0)] if args.variant
                 else [(v, s) for _, v, s in arms(d) if finished(d, args.runs, v, s) and (wanted is None or v in wanted)])
         for variant, seed in todo:
-            score(d, args.root, args.runs, variant, seed, args.threads, world=args.world)
+            score(d, args.root, args.runs, variant, seed, args.threads, world=args.world, progress=not args.no_progress)
         if not todo:
             print("score: no finished run yet")
         return 0

@@ -36,7 +36,7 @@ def run(args) -> int:
 def evaluate_predictions(pred: str | Path, dataroot: str | Path, version: str = "v1.0-mini",
                          out: str | Path | None = None, resolution: float = 0.15, planning: bool = True,
                          goals: int = 5, seed: int = 0, limit: int | None = None, model: str | Path | None = None,
-                         threads: int = 1, log=print) -> dict:
+                         threads: int = 1, log=print, progress: bool = True) -> dict:
     """Score a predictions.json (submission layout) against a dataset's map: IoU, AP (three
     protocols), planning, and with ``model`` the modality check; writes results.json,
     report.md and iou_vs_distance.png to ``out`` (default: <pred folder>/eval) and returns
@@ -58,7 +58,7 @@ def evaluate_predictions(pred: str | Path, dataroot: str | Path, version: str = 
         preds = preds[:limit]
     reader = NuScenesReader(dataroot, version)
     results = evaluate_split(preds, reader.map_elements, BEVGrid(resolution), planning=planning, n_goals=goals,
-                             seed=seed)
+                             seed=seed, progress=progress)
     results.update(pred=str(pred_path), dataroot=str(dataroot), version=version)
     meta = submission.get("meta", {})
     if meta.get("ablate"):
@@ -69,7 +69,7 @@ def evaluate_predictions(pred: str | Path, dataroot: str | Path, version: str = 
         from superfusion.runtime.engine import Engine
 
         engine = Engine(model, threads=threads)
-        res = modality.modality_check(engine, reader, [p.token for p in preds], progress=True)
+        res = modality.modality_check(engine, reader, [p.token for p in preds], progress=progress)
         res["verdict"] = modality.verdict(res, engine.config.use_camera, engine.config.use_lidar)
         results["modality"] = res
     out_dir = Path(out) if out else pred_path.parent / "eval"

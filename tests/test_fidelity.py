@@ -122,7 +122,7 @@ def test_paper_numbers_are_the_published_ones():
     assert PAPER["table6"] == {"hdmapnet_fusion": 45.0, "bevfusion": 49.0, "superfusion": 72.0}
 
 
-def test_score_and_report_end_to_end(tmp_path, sim_small):
+def test_score_and_report_end_to_end(tmp_path, sim_small, capfd):
     """A finished (tiny) run is exported, maps the test world and is evaluated; the report
     rewrites only the part of results.md between its markers."""
     import shutil
@@ -148,7 +148,10 @@ def test_score_and_report_end_to_end(tmp_path, sim_small):
     torch.save({"config": cfg.to_json(), "model": build_model(cfg).state_dict()}, run / "checkpoint.pt")
     (run / "val_epoch_1.json").write_text("{}")
     logs: list[str] = []
-    res = score(d, root, runs, "superfusion", 0, log=logs.append)
+    capfd.readouterr()
+    res = score(d, root, runs, "superfusion", 0, log=logs.append, progress=False)
+    err = capfd.readouterr().err
+    assert "evaluate:" not in err and "modality check:" not in err  # benchmark score --no-progress
     # scored on onnxruntime whatever `auto` would find on this machine
     assert [m for m in logs if m.startswith("predict: inference on")] == ["predict: inference on ort"]
     r = json.loads(res.read_text())
