@@ -258,12 +258,12 @@ def dataset_stats(dataroot, version: str = "v1.0-mini", max_frames: int = 40, pr
 
 def scene_spreads(scene_of: list[str], stamps: list[int], frames: list[dict],
                   min_frames: int = SCENE_MIN_FRAMES) -> list[tuple[float, float, float]]:
-    """(seconds spanned, pitch spread, roll spread) of each scene with at least
-    ``min_frames`` of the frames (spreads p90 - p10 in degrees; NaN with fewer finite values)."""
+    """(seconds spanned, pitch spread, roll spread) of each scene with two or more of the
+    frames (spreads p90 - p10 in degrees; NaN with fewer than ``min_frames`` finite values)."""
     out = []
     for sc in dict.fromkeys(scene_of):
         idx = [i for i, s in enumerate(scene_of) if s == sc]
-        if len(idx) < min_frames:
+        if len(idx) < 2:
             continue
         row = [(max(stamps[i] for i in idx) - min(stamps[i] for i in idx)) / 1e6]
         for k in ("pitch_deg", "roll_deg"):

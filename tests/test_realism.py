@@ -57,7 +57,7 @@ def test_noise_and_ground_plane_estimates():
 def test_within_scene_spreads_leave_out_the_differences_between_scenes():
     """Two scenes tilted 1 degree apart, each varying +-0.2 degrees: the spread over all the
     frames is the tilt between the scenes, the within-scene spread is each scene's own; scenes
-    with fewer than SCENE_MIN_FRAMES frames do not count."""
+    with fewer than SCENE_MIN_FRAMES frames have no spread (NaN) but their span."""
     scene_of, stamps, frames = [], [], []
     for k, (name, offset, n) in enumerate((("a", 0.0, 10), ("b", 1.0, 10), ("c", 5.0, SCENE_MIN_FRAMES - 1))):
         for i, wobble in enumerate(np.linspace(-0.2, 0.2, n)):
@@ -65,8 +65,9 @@ def test_within_scene_spreads_leave_out_the_differences_between_scenes():
             stamps.append(k * 10**8 + i * 500_000)
             frames.append({"pitch_deg": offset + wobble, "roll_deg": -offset})
     per = scene_spreads(scene_of, stamps, frames)
-    assert len(per) == 2 and [round(p[0], 1) for p in per] == [4.5, 4.5]
-    assert all(p[1] == pytest.approx(0.32) and p[2] == 0.0 for p in per)  # p90 - p10 of the +-0.2 ramp
+    assert len(per) == 3 and [round(p[0], 1) for p in per] == [4.5, 4.5, 1.5]
+    assert all(p[1] == pytest.approx(0.32) and p[2] == 0.0 for p in per[:2])  # p90 - p10 of the +-0.2 ramp
+    assert np.isnan(per[2][1]) and np.isnan(per[2][2])
     frames[0]["roll_deg"] = float("nan")  # one frame without a ground fit still leaves 9 of 10
     assert scene_spreads(scene_of, stamps, frames)[0][2] == 0.0
 
@@ -90,6 +91,7 @@ def test_report_runs_on_two_dataroots_and_writes_table_and_pictures(sim_small, t
     assert res["real"]["frames"] == 3 and len(res["rows"]) == len(ROWS)
     assert len(res["sim"]["ring_counts"]) == 32 and len(res["sim"]["range_hist"]) == 10
     assert res["sim"]["scenes"] == 1 and res["sim"]["roll_scene_spread_deg"] is None  # 3 frames < 5: no data
+    assert res["real"]["scenes"] == 1 and res["real"]["scene_seconds"] > 0
     for name in ("realism.md", "realism_bev.png", "realism_camera.jpg"):
         assert (tmp_path / name).stat().st_size > 1000
 
