@@ -92,6 +92,8 @@ def test_report_runs_on_two_dataroots_and_writes_table_and_pictures(sim_small, t
     assert len(res["sim"]["ring_counts"]) == 32 and len(res["sim"]["range_hist"]) == 10
     assert res["sim"]["scenes"] == 1 and res["sim"]["roll_scene_spread_deg"] is None  # 3 frames < 5: no data
     assert res["real"]["scenes"] == 1 and res["real"]["scene_seconds"] > 0
+    if real == REAL:  # 3 frames over the real 20 s scene, 3 over the simulated 3 s one
+        assert "note: simulated's scenes span" in text and "key frames a scene" in text
     for name in ("realism.md", "realism_bev.png", "realism_camera.jpg"):
         assert (tmp_path / name).stat().st_size > 1000
 
