@@ -241,10 +241,7 @@ def dataset_stats(dataroot, version: str = "v1.0-mini", max_frames: int = 40, pr
         vals = np.array([f[k] for f in frames], dtype=np.float64)
         summary[k] = bool(vals.all()) if isinstance(frames[0][k], bool) else float(np.nanmedian(vals))
     for k in ("pitch_deg", "roll_deg"):
-        vals = np.array([f[k] for f in frames], np.float64)
-        vals = vals[np.isfinite(vals)]
-        summary[k.replace("_deg", "_spread_deg")] = (float(np.percentile(vals, 90) - np.percentile(vals, 10))
-                                                     if len(vals) > 2 else float("nan"))
+        summary[k.replace("_deg", "_spread_deg")] = _spread([f[k] for f in frames], 3)
     per_scene = scene_spreads(scene_of, stamps, frames)
     summary["scene_seconds"] = float(np.median([d for d, _, _ in per_scene])) if per_scene else float("nan")
     for i, k in ((1, "pitch_scene_spread_deg"), (2, "roll_scene_spread_deg")):
@@ -256,6 +253,13 @@ def dataset_stats(dataroot, version: str = "v1.0-mini", max_frames: int = 40, pr
     return summary
 
 
+def _spread(values, min_n: int) -> float:
+    """p90 - p10 of the finite values; NaN with fewer than ``min_n`` of them."""
+    v = np.asarray(values, np.float64)
+    v = v[np.isfinite(v)]
+    return float(np.percentile(v, 90) - np.percentile(v, 10)) if len(v) >= min_n else float("nan")
+
+
 def scene_spreads(scene_of: list[str], stamps: list[int], frames: list[dict],
                   min_frames: int = SCENE_MIN_FRAMES) -> list[tuple[float, float, float]]:
     """(seconds spanned, pitch spread, roll spread) of each scene with two or more of the
@@ -265,12 +269,9 @@ def scene_spreads(scene_of: list[str], stamps: list[int], frames: list[dict],
         idx = [i for i, s in enumerate(scene_of) if s == sc]
         if len(idx) < 2:
             continue
-        row = [(max(stamps[i] for i in idx) - min(stamps[i] for i in idx)) / 1e6]
-        for k in ("pitch_deg", "roll_deg"):
-            v = np.array([frames[i][k] for i in idx], np.float64)
-            v = v[np.isfinite(v)]
-            row.append(float(np.percentile(v, 90) - np.percentile(v, 10)) if len(v) >= min_frames else float("nan"))
-        out.append((row[0], row[1], row[2]))
+        span = (max(stamps[i] for i in idx) - min(stamps[i] for i in idx)) / 1e6
+        out.append((span, _spread([frames[i]["pitch_deg"] for i in idx], min_frames),
+                    _spread([frames[i]["roll_deg"] for i in idx], min_frames)))
     return out
 
 
