@@ -4,7 +4,12 @@
     superfusion realism --real ../shared/real-nuscenes --sim data/old data/new --names physics-1 physics-2
 
 With several --sim dataroots the table gets a column (ratio, verdict) per dataroot and the
-pictures show the last one.
+pictures show the last one. ``--per-scene`` adds a second table: for each judged row, the
+real value placed among the simulated scenes' own values (every --sim dataroot's scenes
+pooled; min / median / max, the share of scenes below the real value), written as
+``realism_scenes.md`` and ``realism_scenes.png``. One real scene against a handful of
+simulated ones: a row can miss its band because the scenes differ, and this says whether
+the real scene looks like one of them.
 
 Computes the LiDAR, camera and terrain statistics of ``superfusion.evaluation.realism``
 on both dataroots, prints the table (with sim / real and a verdict per row) and writes
@@ -25,6 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sim-weather", nargs="+", default=None, metavar="WEATHER",
                    help="compare only the simulated scenes of these weathers (clear, overcast, dusk, ...; the "
                         "real scene's conditions), as the simulator names them in scene.json")
+    p.add_argument("--per-scene", action="store_true",
+                   help="also place the real value of each row among the simulated scenes' own values (the "
+                        "scenes of every --sim dataroot pooled; raise --frames to use all of their key frames)")
 
 
 def run(args) -> int:
@@ -41,8 +49,9 @@ def run(args) -> int:
     if len(names) != len(sims):
         raise InputError("--names", f"{len(sims)} names, one per --sim dataroot", " ".join(names))
     real = realism.dataset_stats(args.real, args.version, args.frames, progress=True)
-    stats = [realism.dataset_stats(x, args.version, args.frames, progress=True, weather=args.sim_weather)
-             for x in sims]
+    stats = [realism.dataset_stats(x, args.version, args.frames, progress=True, weather=args.sim_weather,
+                                   per_scene=args.per_scene) for x in sims]
+    scenes = [sc for st in stats for sc in st.pop("scene_summaries", [])]
     tables = [(n, realism.compare(real, st)) for n, st in zip(names, stats)]
     if len(sims) == 1:
         table = realism.markdown(tables[0][1])
@@ -62,6 +71,14 @@ def run(args) -> int:
         fails = [r["label"] for r in rows if r["verdict"] == "FAIL"]
         print(f"\n{n}: {len(rows) - len(fails)} of {len(rows)} rows within their bands"
               + (f"; off: {fails}" if fails else ""))
+    scene_rows = realism.scene_table(real, scenes) if args.per_scene else None
+    if scene_rows is not None:
+        scene_md = realism.scene_markdown(scene_rows, len(scenes))
+        print(f"\nthe real scene among the {len(scenes)} simulated scenes, each on its own:\n\n{scene_md}")
+        short = [f"{sc['scene']} ({sc['frames']})" for sc in scenes if sc["frames"] < realism.SCENE_MIN_FRAMES]
+        if short:
+            print(f"\nnote: {len(short)} scenes have fewer than {realism.SCENE_MIN_FRAMES} of the compared key "
+                  f"frames, so no spreads of their own: {', '.join(short[:5])}{' ...' if len(short) > 5 else ''}")
     if args.out:
         out = Path(args.out)
         write_atomic(out / "realism.md", table + "\n", fsync=False)
@@ -69,7 +86,15 @@ def run(args) -> int:
         if len(sims) > 1:
             doc["sims"] = [{"name": n, "dataroot": str(x), "stats": st, "rows": rows}
                            for (n, rows), st, x in zip(tables, stats, sims)]
+        if scene_rows is not None:
+            doc["scene_table"] = {"scenes": scenes, "rows": scene_rows}
+            write_atomic(out / "realism_scenes.md", scene_md + "\n", fsync=False)
         write_atomic(out / "realism.json", json.dumps(jsonable(doc), indent=1), fsync=False)
         pics = realism.pictures(args.real, sims[-1], out, args.version)
+        if scene_rows is not None:
+            import cv2
+
+            ok, buf = cv2.imencode(".png", realism.scene_picture(scene_rows, scenes))
+            pics["scenes"] = write_atomic(out / "realism_scenes.png", buf.tobytes(), fsync=False)
         print(f"wrote {out / 'realism.md'}, {out / 'realism.json'}, " + ", ".join(str(p) for p in pics.values()))
     return 0

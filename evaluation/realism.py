@@ -204,11 +204,13 @@ def frame_stats(reader, token: str) -> dict:
 
 
 def dataset_stats(dataroot, version: str = "v1.0-mini", max_frames: int = 40, progress: bool = False,
-                  weather: list[str] | None = None) -> dict:
+                  weather: list[str] | None = None, per_scene: bool = False) -> dict:
     """Per-frame statistics of up to ``max_frames`` key frames spread over the dataroot,
     and their summary: medians, pitch / roll spreads, mean histograms. ``weather``: only
     the scenes whose description names one of these words (the simulator writes
-    "simulated, <weather>, seed N"), to compare like with like against a real scene."""
+    "simulated, <weather>, seed N"), to compare like with like against a real scene.
+    ``per_scene``: also the summary of each scene's frames on its own (without the
+    histograms), as ``scene_summaries`` [{"scene": name, ...}] for ``scene_table``."""
     from tqdm import tqdm
 
     from superfusion.datasets.nuscenes import NuScenesReader
@@ -231,11 +233,29 @@ def dataset_stats(dataroot, version: str = "v1.0-mini", max_frames: int = 40, pr
     tokens = tokens[::step][:max_frames]
     frames = [frame_stats(reader, t) for t in tqdm(tokens, desc=f"realism {Path(dataroot).name}",
                                                       disable=not progress)]
-    scene_of = [reader.scene_of(t)["token"] for t in tokens]
+    scenes = [reader.scene_of(t) for t in tokens]
+    scene_of = [sc["token"] for sc in scenes]
     stamps = [reader.get("sample", t)["timestamp"] for t in tokens]
     summary: dict = {"frames": len(frames), "dataroot": str(dataroot), "scenes": len(set(scene_of))}
     if weather:
         summary["weather"] = sorted(words)
+    summary.update(summarize(frames, scene_of, stamps))
+    if per_scene:
+        name = {sc["token"]: str(sc.get("name", sc["token"])) for sc in scenes}
+        summary["scene_summaries"] = []
+        for tok in dict.fromkeys(scene_of):
+            idx = [i for i, s in enumerate(scene_of) if s == tok]
+            one = summarize([frames[i] for i in idx], [tok] * len(idx), [stamps[i] for i in idx], histograms=False)
+            summary["scene_summaries"].append({"scene": name[tok], "dataroot": str(dataroot), "frames": len(idx), **one})
+    return summary
+
+
+def summarize(frames: list[dict], scene_of: list[str], stamps: list[int], histograms: bool = True) -> dict:
+    """The summary of per-frame statistics (``frame_stats``) with their scene tokens and
+    timestamps (us): the median of each scalar (flags: all true), the pitch / roll spreads
+    over all frames and within the scenes, the seconds a scene spans, and (``histograms``)
+    the median range / ring / intensity histograms."""
+    summary: dict = {}
     scalar = [k for k, val in frames[0].items() if not isinstance(val, list)] if frames else []
     for k in scalar:
         vals = np.array([f[k] for f in frames], dtype=np.float64)
@@ -248,8 +268,9 @@ def dataset_stats(dataroot, version: str = "v1.0-mini", max_frames: int = 40, pr
         vals = np.array([x[i] for x in per_scene], np.float64)
         vals = vals[np.isfinite(vals)]
         summary[k] = float(np.median(vals)) if len(vals) else float("nan")
-    for k in ("range_hist", "ring_counts", "intensity_hist"):
-        summary[k] = np.median(np.array([f[k] for f in frames], np.float64), axis=0).tolist() if frames else []
+    if histograms:
+        for k in ("range_hist", "ring_counts", "intensity_hist"):
+            summary[k] = np.median(np.array([f[k] for f in frames], np.float64), axis=0).tolist() if frames else []
     return summary
 
 
@@ -302,6 +323,84 @@ def compare(real: dict, sim: dict) -> list[dict]:
         ratio, v = verdict(row, r, s)
         out.append({"key": row.key, "label": row.label, "real": r, "sim": s, "ratio": ratio, "verdict": v})
     return out
+
+
+def scene_table(real: dict, scenes: list[dict]) -> list[dict]:
+    """Where the real value of each judged row (ratio and sparse kinds) falls among the
+    simulated scenes' own values (``dataset_stats(per_scene=True)["scene_summaries"]``, any
+    number of dataroots pooled): {key, label, kind, real, n, min, median, max, rank, place}.
+    ``rank`` is the share of the scenes below the real value (ties count half); ``place`` is
+    "inside" when min <= real <= max, else "below" (under every scene) or "above"; "n/a"
+    without a finite real value or scene values. Scenes whose value is not finite (a spread
+    from too few frames) are left out of that row."""
+    out = []
+    for row in ROWS:
+        if row.kind not in ("ratio", "sparse"):
+            continue
+        vals = np.array([float(sc.get(row.key, float("nan"))) for sc in scenes], np.float64)
+        vals = vals[np.isfinite(vals)]
+        r = float(real.get(row.key, float("nan")))
+        entry = {"key": row.key, "label": row.label, "kind": row.kind, "real": r, "n": int(len(vals)),
+                 "min": float("nan"), "median": float("nan"), "max": float("nan"), "rank": float("nan"), "place": "n/a"}
+        if len(vals) and math.isfinite(r):
+            entry.update(min=float(vals.min()), median=float(np.median(vals)), max=float(vals.max()),
+                         rank=float(((vals < r).sum() + 0.5 * (vals == r).sum()) / len(vals)),
+                         place="inside" if vals.min() <= r <= vals.max() else "below" if r < vals.min() else "above")
+        out.append(entry)
+    return out
+
+
+def scene_markdown(rows: list[dict], n_scenes: int) -> str:
+    """The ``scene_table`` rows as Markdown, with a closing count of the rows inside."""
+    fmt = _fmt
+    lines = ["| statistic | real | scenes | min | median | max | scenes below real | real is |",
+             "|---|---:|---:|---:|---:|---:|---:|---|"]
+    for r in rows:
+        rank = f"{100 * r['rank']:.0f} %" if math.isfinite(r["rank"]) else "n/a"
+        lines.append(f"| {r['label']} | {fmt(r['real'])} | {r['n']} | {fmt(r['min'])} | {fmt(r['median'])} | "
+                     f"{fmt(r['max'])} | {rank} | {r['place']} |")
+    judged = [r for r in rows if r["place"] != "n/a"]
+    lines.append(f"| real inside the {n_scenes} simulated scenes' range | | | | | | | "
+                 f"{sum(r['place'] == 'inside' for r in judged)} of {len(judged)} |")
+    return "\n".join(lines)
+
+
+def scene_picture(rows: list[dict], scenes: list[dict], width: int = 1100) -> np.ndarray:
+    """BGR strip plot: per row, each simulated scene's value over the real one on a log
+    axis (1/4 to 4), the row's band shaded, the real value as the line at 1."""
+    row_h, left, right, top = 26, 470, 30, 40
+    H = top + row_h * len(rows) + 40
+    img = np.full((H, width, 3), 255, np.uint8)
+    x0, x1 = left, width - right
+    lo_l, hi_l = math.log(0.25), math.log(4.0)
+
+    def px(ratio: float) -> int:
+        return int(round(x0 + (min(max(math.log(ratio), lo_l), hi_l) - lo_l) / (hi_l - lo_l) * (x1 - x0)))
+
+    black = (30, 30, 30)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    for i, r in enumerate(rows):
+        y = top + row_h * i + row_h // 2
+        band = (0.5, 2.0) if r["kind"] == "sparse" else (0.67, 1.5)
+        cv2.rectangle(img, (px(band[0]), y - row_h // 2 + 3), (px(band[1]), y + row_h // 2 - 3), (225, 245, 225), -1)
+        label = r["label"] if len(r["label"]) <= 62 else r["label"][:60] + ".."
+        cv2.putText(img, label, (8, y + 5), font, 0.42, black, 1, cv2.LINE_AA)
+        real = r["real"]
+        if not (math.isfinite(real) and real):
+            continue
+        for sc in scenes:
+            v = float(sc.get(r["key"], float("nan")))
+            if math.isfinite(v) and v > 0:
+                cv2.circle(img, (px(v / real), y), 4, (200, 110, 30), -1, cv2.LINE_AA)
+            elif math.isfinite(v):  # zero: drawn at the axis' left end
+                cv2.circle(img, (x0, y), 4, (40, 40, 220), 1, cv2.LINE_AA)
+    cv2.line(img, (px(1.0), top - 6), (px(1.0), top + row_h * len(rows)), black, 1, cv2.LINE_AA)
+    for t in (0.25, 0.5, 0.67, 1.0, 1.5, 2.0, 4.0):
+        cv2.line(img, (px(t), top + row_h * len(rows)), (px(t), top + row_h * len(rows) + 5), black, 1)
+        cv2.putText(img, f"{t:g}", (px(t) - 10, H - 16), font, 0.42, black, 1, cv2.LINE_AA)
+    cv2.putText(img, f"each simulated scene's value / the real scene's ({len(scenes)} scenes; green: the row's band)",
+                (x0 - 120, 22), font, 0.45, black, 1, cv2.LINE_AA)
+    return img
 
 
 def _fmt(v) -> str:

@@ -15,7 +15,10 @@ from superfusion.evaluation.realism import (
     ground_plane,
     jpeg_quality,
     noise_sigma,
+    scene_markdown,
+    scene_picture,
     scene_spreads,
+    scene_table,
     verdict,
 )
 
@@ -72,6 +75,26 @@ def test_within_scene_spreads_leave_out_the_differences_between_scenes():
     assert scene_spreads(scene_of, stamps, frames)[0][2] == 0.0
 
 
+def test_the_real_value_is_placed_among_the_simulated_scenes():
+    """scene_table: per judged row the scenes' min / median / max, the share of scenes below
+    the real value (ties half) and whether it lies inside their range; scenes without a
+    value (NaN) are left out of that row; info, flag and JPEG rows are not placed."""
+    scenes = [{"lidar_valid": v, "pitch_scene_spread_deg": p} for v, p in
+              ((10.0, 0.2), (20.0, float("nan")), (30.0, 0.4), (40.0, 0.6))]
+    real = {"lidar_valid": 30.0, "pitch_scene_spread_deg": 0.9}
+    rows = {r["key"]: r for r in scene_table(real, scenes)}
+    assert set(rows) == {r.key for r in ROWS if r.kind in ("ratio", "sparse")}
+    v = rows["lidar_valid"]
+    assert (v["n"], v["min"], v["median"], v["max"], v["rank"], v["place"]) == (4, 10.0, 25.0, 40.0, 0.625, "inside")
+    p = rows["pitch_scene_spread_deg"]
+    assert (p["n"], p["rank"], p["place"]) == (3, 1.0, "above")
+    assert rows["saturation"]["place"] == "n/a" and rows["saturation"]["n"] == 0  # no scene has it
+    md = scene_markdown(list(rows.values()), 4)
+    assert "| 62 % | inside |" in md and md.rstrip().endswith("| 1 of 2 |")
+    img = scene_picture(list(rows.values()), scenes)
+    assert img.ndim == 3 and img.shape[0] > 26 * len(rows) and (img < 128).any()
+
+
 def test_verdicts_follow_the_bands():
     assert verdict(Row("a", "a"), 100, 140)[1] == "ok" and verdict(Row("a", "a"), 100, 160)[1] == "FAIL"
     assert verdict(Row("a", "a", "sparse"), 10, 19)[1] == "ok" and verdict(Row("a", "a", "sparse"), 10, 21)[1] == "FAIL"
@@ -96,6 +119,26 @@ def test_report_runs_on_two_dataroots_and_writes_table_and_pictures(sim_small, t
         assert "note: simulated's scenes span" in text and "key frames a scene" in text
     for name in ("realism.md", "realism_bev.png", "realism_camera.jpg"):
         assert (tmp_path / name).stat().st_size > 1000
+    assert not (tmp_path / "realism_scenes.md").exists() and "scene_table" not in res  # only with --per-scene
+
+
+def test_per_scene_report_pools_the_scenes_of_every_dataroot(sim_small, tmp_path, capsys):
+    """--per-scene: the scenes of both --sim dataroots pooled (the same world twice: two
+    scenes with equal values, so the real value equal to them sits inside at rank 50 %)
+    and written as a table and a picture; scenes too short for spreads are named."""
+    assert main(["realism", "--real", str(sim_small), "--sim", str(sim_small), str(sim_small), "--names", "a", "b",
+                 "--frames", "4", "--per-scene", "--out", str(tmp_path)]) == 0
+    text = capsys.readouterr().out
+    assert "the real scene among the 2 simulated scenes" in text and "fewer than 5 of the compared key frames" in text
+    res = json.loads((tmp_path / "realism.json").read_text())
+    st = res["scene_table"]
+    assert [sc["frames"] for sc in st["scenes"]] == [4, 4] and "scene_summaries" not in res["sim"]
+    lidar = next(r for r in st["rows"] if r["key"] == "lidar_valid")
+    assert lidar["n"] == 2 and lidar["place"] == "inside" and lidar["rank"] == 0.5
+    spread = next(r for r in st["rows"] if r["key"] == "pitch_scene_spread_deg")
+    assert spread["n"] == 0 and spread["place"] == "n/a"  # 4 frames a scene: no within-scene spread
+    assert "real inside the 2 simulated scenes' range" in (tmp_path / "realism_scenes.md").read_text()
+    assert cv2.imread(str(tmp_path / "realism_scenes.png")) is not None
 
 
 def test_report_compares_several_simulators_in_one_table(sim_small, tmp_path, capsys):
