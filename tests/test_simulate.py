@@ -140,7 +140,8 @@ def _pose(rec):
 
 def test_lidar_ground_projects_onto_the_road_in_the_camera(sim):
     """Frames right: LiDAR ground points through the TRUE rig land in the lower half of the
-    image, and bright (painted) ground returns land on brighter pixels than asphalt ones."""
+    image, and bright (painted) ground returns land on brighter pixels than asphalt ones and
+    than the pixels 0.5 m beside them."""
     root, _, t, truth = sim
     ep = _index(t["ego_pose"])
     scenes = {s["token"]: s["name"] for s in t["scene"]}
@@ -149,7 +150,7 @@ def test_lidar_ground_projects_onto_the_road_in_the_camera(sim):
     for r in t["sample_data"]:
         if r["is_key_frame"]:
             by_sample.setdefault(r["sample_token"], {})[r["fileformat"]] = r
-    bright, dark = [], []
+    bright, beside, dark = [], [], []
     for s_tok, d in by_sample.items():
         sc = truth["scenes"][scenes[samples[s_tok]["scene_token"]]]
         L = np.array(sc["true_sensor_to_ego"]["LIDAR_TOP"])
@@ -174,9 +175,17 @@ def test_lidar_ground_projects_onto_the_road_in_the_camera(sim):
         b, d_ = img[v[paint], u[paint]], img[v[inten < 10], u[inten < 10]]
         if len(b) >= 5:  # paint is brighter than asphalt in both sensors, relative to each frame's light
             bright += list(b / np.median(d_))
+            # control: the same paint returns 0.5 m to the side, off the lines (thin, 0.1-0.2 m)
+            side = transform_points(T_cam, transform_points(_pose(ep[d["pcd"]["ego_pose_token"]]),
+                                                            ego[g][inside][paint] + [0.0, 0.5, 0.0])) @ K.T
+            su, sv = np.clip(side[:, :2] / side[:, 2:3], 0, [1599, 899]).astype(int).T
+            beside += list(img[sv, su] / np.median(d_))
         dark += list(d_)
     # over the drive (worn paint and sidewalk returns blur single frames under physics 2)
-    assert len(bright) > 20 and len(dark) > 200 and np.median(bright) > 1.1
+    # (physics 8: 1.08 on the lines, 0.97 beside them; 8 % brighter than the asphalt median is
+    # worn paint under a blurring lens, so the control beside the lines is what tells frames right)
+    assert len(bright) > 20 and len(dark) > 200 and np.median(bright) > 1.05
+    assert np.median(bright) > np.median(beside) + 0.05
 
 
 def test_map_expansion_is_complete_and_consistent(sim):

@@ -46,7 +46,7 @@ def hilly():
 def test_new_datasets_use_the_newest_physics_and_benchmarks_pin_theirs():
     from superfusion.cli.demo import BUNDLED_PHYSICS
 
-    assert PHYSICS == max(PHYSICS_MODELS) == 7
+    assert PHYSICS == max(PHYSICS_MODELS) == 8
     # the demo drive is made with the physics the bundled model was trained on
     model_card = (Path(__file__).resolve().parents[1] / "models" / "README.md").read_text()
     assert BUNDLED_PHYSICS == 2 and "sim-v2" in model_card
@@ -417,3 +417,49 @@ def test_physics_7_keeps_fewer_ground_returns_at_grazing_angles():
     assert far6 > 20 and far7 < 0.6 * far6
     assert 0.8 * mid6 <= mid7 <= 1.3 * mid6
     assert near7 == pytest.approx(near6, rel=0.02)
+
+
+def test_physics_8_pitches_the_car_more_and_leaves_the_rest_alone():
+    """Physics 8 scales the car's pitch sway (3 x the amplitude at 2 x the frequencies) with
+    the same random draws: the terrain and the roll are physics 7's, the pitch changes more
+    from one key frame to the next (real: a median 0.27 degrees; physics 7: 0.08-0.16)."""
+    P8 = PHYSICS_MODELS[8]
+    changed = [f for f in vars(P7) if getattr(P7, f) != getattr(P8, f)]
+    assert sorted(changed) == ["ground_graze_centre", "ground_graze_width", "pitch_sway_freq_scale",
+                               "pitch_sway_scale", "version"]
+    w = generate_world(7, 120.0)
+    kw = dict(roll_scale=P7.roll_scale, grade_scale=P7.grade_scale, verge_blur_m=P7.verge_blur_m)
+    t7 = Terrain(w, np.random.default_rng(11), **kw)
+    t8 = Terrain(w, np.random.default_rng(11), **kw, pitch_sway_scale=P8.pitch_sway_scale,
+                 pitch_sway_freq_scale=P8.pitch_sway_freq_scale)
+    assert np.array_equal(t7.z, t8.z) and t7.cross_fall == t8.cross_fall
+    assert t8._sway[2:] == t7._sway[2:]  # roll
+    for (a7, f7, p7), (a8, f8, p8) in zip(t7._sway[:2], t8._sway[:2]):
+        assert a8 == pytest.approx(3 * a7) and f8 == pytest.approx(2 * f7) and p8 == p7
+        assert 0.09 - 1e-9 <= a8 <= 0.3 + 1e-9 and 0.3 - 1e-9 <= f8 <= 1.2 + 1e-9
+    s7, s8 = _attitude_steps(w, t7), _attitude_steps(w, t8)
+    assert np.allclose(s7[:, 1], s8[:, 1], atol=1e-9)  # the roll steps
+    assert np.median(s8[:, 0]) > 1.5 * np.median(s7[:, 0]) and s8[:, 0].max() < 1.0
+
+
+def test_physics_8_detects_the_ground_ring_at_40_m_less_often():
+    """Physics 8's grazing-angle sigmoid (half at 3.1 degrees, width 0.55): on flat ground the
+    ring 2.67 degrees below the horizon (39 m) keeps under half of physics 7's returns (the
+    real sweeps' ground at 30-50 m is about half of physics 7's), the ring at 79 m about as
+    many, the steep rings within 25 m nearly all."""
+    w = generate_world(7, 120.0)
+    ground = GroundMap(w)
+    (p7, st7), _ = _sweep(w, ground, physics=P7)
+    (p8, st8), _ = _sweep(w, ground, physics=PHYSICS_MODELS[8])
+
+    def ground_in(p, st, lo, hi):
+        e = transform_points(rig.lidar_to_ego(), p[:, :3].astype(np.float64))
+        r = np.hypot(e[:, 0], e[:, 1])
+        return int((st["ground"] & (r >= lo) & (r < hi)).sum())
+
+    mid7, mid8 = ground_in(p7, st7, 30, 50), ground_in(p8, st8, 30, 50)
+    far7, far8 = ground_in(p7, st7, 60, 100), ground_in(p8, st8, 60, 100)
+    near7, near8 = ground_in(p7, st7, 2, 25), ground_in(p8, st8, 2, 25)
+    assert mid7 > 100 and 0.25 * mid7 <= mid8 <= 0.6 * mid7
+    assert 0.5 * far7 <= far8 <= 1.5 * far7
+    assert near8 == pytest.approx(near7, rel=0.03)

@@ -34,6 +34,14 @@ shallowest grazing angles (the sigmoid's width 0.3 instead of 0.5 deg). The LiDA
 deg error of physics 2-6 tilted the whole sweep: at 80 m it moved the ground by 0.35-0.7 m,
 out of the real sensor's far-ground band in most frames, and it added its own pitch and roll to
 the terrain's.
+Version 8 keeps version 7 with a car that pitches more on its suspension: the pitch sway's
+amplitudes 3 x (0.09-0.3 deg per term) at twice the frequencies (0.3-1.2 Hz, the body's
+pitch modes; same random draws), and ground returns that thin out from a steeper grazing
+angle (half detected at 3.1 instead of 2.4 deg, the sigmoid's width 0.55). In the real scene
+the near ground's pitch changes by a median 0.27 deg from one key frame to the next, in
+physics 7's 20-second scenes by 0.08-0.16; and where the real sweep's ground ring at 30-50 m
+lies 0.2-0.5 m off the ego frame's ground in about half the frames (the car's pitch), the
+physics-7 ring stayed on it and was detected more often: twice the real ground returns there.
 """
 from __future__ import annotations
 
@@ -68,6 +76,8 @@ class Physics:
     lidar_intensity_gain: float = 1.0  # scales the calibrated LiDAR's diffuse intensities (not the retro-reflectors')
     lidar_calib_scale: float = 1.0  # scales the LiDAR's written calibration error (the cameras' is unchanged)
     curb_albedo_scale: float = 1.0  # scales the kerbs' albedo in the camera (weathered concrete; the LiDAR's unchanged)
+    pitch_sway_scale: float = 1.0  # scales the amplitude of the car's pitch sway (its suspension; terrain)
+    pitch_sway_freq_scale: float = 1.0  # scales the frequencies of the car's pitch sway
 
 
 PHYSICS_MODELS = {
@@ -94,6 +104,12 @@ PHYSICS_MODELS = {
                vehicle_lights=True, haze_scale=0.2, extra_traffic_per_100m=1.5,
                isp_sharpen=1.0, isp_sharpen_sigma=1.5, isp_noise_scale=0.5, isp_saturation=0.42,
                lidar_intensity_gain=1.2, curb_albedo_scale=0.7, lidar_calib_scale=0.2),
+    8: Physics(8, terrain=True, lidar_calibrated=True, camera_isp=True, jpeg_quality=80, clutter=True,
+               roll_scale=0.6, grade_scale=0.35, verge_blur_m=1.0, ground_graze_width=0.55, ground_graze_centre=3.1,
+               vehicle_lights=True, haze_scale=0.2, extra_traffic_per_100m=1.5,
+               isp_sharpen=1.0, isp_sharpen_sigma=1.5, isp_noise_scale=0.5, isp_saturation=0.42,
+               lidar_intensity_gain=1.2, curb_albedo_scale=0.7, lidar_calib_scale=0.2,
+               pitch_sway_scale=3.0, pitch_sway_freq_scale=2.0),
 }
 PHYSICS_VERSIONS = tuple(sorted(PHYSICS_MODELS))
 #: the default for new datasets

@@ -38,7 +38,8 @@ class Terrain:
     raised sidewalks are added by the ray casters)."""
 
     def __init__(self, world: World, rng: np.random.Generator, res: float = 0.5, margin: float = 140.0,
-                 roll_scale: float = 1.0, grade_scale: float = 1.0, verge_blur_m: float = 4.0):
+                 roll_scale: float = 1.0, grade_scale: float = 1.0, verge_blur_m: float = 4.0,
+                 pitch_sway_scale: float = 1.0, pitch_sway_freq_scale: float = 1.0):
         x0, y0, x1, y1 = world.bounds
         self.res = res
         self.x0, self.y0 = x0 - margin, y0 - margin
@@ -80,9 +81,11 @@ class Terrain:
         gy, gx = np.gradient(self.z.astype(np.float64), res)
         self.max_slope = float(np.hypot(gx, gy).max()) * 1.05 + 1e-3
         # the car's suspension sway (pitch, roll in degrees) as slow sums of sines in time
-        self._sway = [(float(rng.uniform(a0, a1)) * k, float(rng.uniform(0.15, 0.6)), float(rng.uniform(0, 6.3)))
-                      for (a0, a1), k in zip(((0.03, 0.1), (0.03, 0.1), (0.1, 0.3), (0.1, 0.3)),
-                                             (1.0, 1.0, roll_scale, roll_scale))]
+        # (the pitch terms' amplitudes and frequencies scaled after the draws, which stay the same)
+        self._sway = [(float(rng.uniform(a0, a1)) * k, float(rng.uniform(0.15, 0.6)) * fk, float(rng.uniform(0, 6.3)))
+                      for (a0, a1), k, fk in zip(((0.03, 0.1), (0.03, 0.1), (0.1, 0.3), (0.1, 0.3)),
+                                                 (pitch_sway_scale, pitch_sway_scale, roll_scale, roll_scale),
+                                                 (pitch_sway_freq_scale, pitch_sway_freq_scale, 1.0, 1.0))]
 
     # --- look-ups -------------------------------------------------------------------
     def height(self, x, y) -> np.ndarray:
