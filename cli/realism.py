@@ -72,8 +72,8 @@ def run(args) -> int:
         print(f"\n{n}: {len(rows) - len(fails)} of {len(rows)} rows within their bands"
               + (f"; off: {fails}" if fails else ""))
     scene_rows = realism.scene_table(real, scenes) if args.per_scene else None
+    scene_md = realism.scene_markdown(scene_rows, len(scenes)) if scene_rows is not None else ""
     if scene_rows is not None:
-        scene_md = realism.scene_markdown(scene_rows, len(scenes))
         print(f"\nthe real scene among the {len(scenes)} simulated scenes, each on its own:\n\n{scene_md}")
         short = [f"{sc['scene']} ({sc['frames']})" for sc in scenes if sc["frames"] < realism.SCENE_MIN_FRAMES]
         if short:
