@@ -397,26 +397,25 @@ def test_physics_7_calibrates_the_lidar_better_than_the_cameras(tmp_path):
     assert sorted(changed) == ["ground_graze_width", "lidar_calib_scale", "version"]
 
 
+def _flat_ground_counts(physics) -> dict[str, int]:
+    """Ground returns of one sweep over the flat world of seed 7 by horizontal range:
+    near (2-25 m), mid (30-50 m, the ring 2.67 degrees down) and far (60-100 m)."""
+    w = generate_world(7, 120.0)
+    (p, st), _ = _sweep(w, GroundMap(w), physics=physics)
+    e = transform_points(rig.lidar_to_ego(), p[:, :3].astype(np.float64))
+    r = np.hypot(e[:, 0], e[:, 1])
+    return {k: int((st["ground"] & (r >= lo) & (r < hi)).sum())
+            for k, (lo, hi) in {"near": (2, 25), "mid": (30, 50), "far": (60, 100)}.items()}
+
+
 def test_physics_7_keeps_fewer_ground_returns_at_grazing_angles():
     """On flat ground each ring meets the road at one range: the ring 1.33 degrees below the
     horizon at 79 m loses most of its returns, the one at 2.67 degrees (39 m) keeps about as
     many, the steeper rings nearly all of theirs."""
-    w = generate_world(7, 120.0)
-    ground = GroundMap(w)
-    (p6, st6), _ = _sweep(w, ground, physics=P6)
-    (p7, st7), _ = _sweep(w, ground, physics=P7)
-
-    def ground_in(p, st, lo, hi):
-        e = transform_points(rig.lidar_to_ego(), p[:, :3].astype(np.float64))
-        r = np.hypot(e[:, 0], e[:, 1])
-        return int((st["ground"] & (r >= lo) & (r < hi)).sum())
-
-    far6, far7 = ground_in(p6, st6, 60, 100), ground_in(p7, st7, 60, 100)
-    mid6, mid7 = ground_in(p6, st6, 30, 50), ground_in(p7, st7, 30, 50)
-    near6, near7 = ground_in(p6, st6, 2, 25), ground_in(p7, st7, 2, 25)
-    assert far6 > 20 and far7 < 0.6 * far6
-    assert 0.8 * mid6 <= mid7 <= 1.3 * mid6
-    assert near7 == pytest.approx(near6, rel=0.02)
+    c6, c7 = _flat_ground_counts(P6), _flat_ground_counts(P7)
+    assert c6["far"] > 20 and c7["far"] < 0.6 * c6["far"]
+    assert 0.8 * c6["mid"] <= c7["mid"] <= 1.3 * c6["mid"]
+    assert c7["near"] == pytest.approx(c6["near"], rel=0.02)
 
 
 def test_physics_8_pitches_the_car_more_and_leaves_the_rest_alone():
@@ -447,19 +446,7 @@ def test_physics_8_detects_the_ground_ring_at_40_m_less_often():
     ring 2.67 degrees below the horizon (39 m) keeps under half of physics 7's returns (the
     real sweeps' ground at 30-50 m is about half of physics 7's), the ring at 79 m about as
     many, the steep rings within 25 m nearly all."""
-    w = generate_world(7, 120.0)
-    ground = GroundMap(w)
-    (p7, st7), _ = _sweep(w, ground, physics=P7)
-    (p8, st8), _ = _sweep(w, ground, physics=PHYSICS_MODELS[8])
-
-    def ground_in(p, st, lo, hi):
-        e = transform_points(rig.lidar_to_ego(), p[:, :3].astype(np.float64))
-        r = np.hypot(e[:, 0], e[:, 1])
-        return int((st["ground"] & (r >= lo) & (r < hi)).sum())
-
-    mid7, mid8 = ground_in(p7, st7, 30, 50), ground_in(p8, st8, 30, 50)
-    far7, far8 = ground_in(p7, st7, 60, 100), ground_in(p8, st8, 60, 100)
-    near7, near8 = ground_in(p7, st7, 2, 25), ground_in(p8, st8, 2, 25)
-    assert mid7 > 100 and 0.25 * mid7 <= mid8 <= 0.6 * mid7
-    assert 0.5 * far7 <= far8 <= 1.5 * far7
-    assert near8 == pytest.approx(near7, rel=0.03)
+    c7, c8 = _flat_ground_counts(P7), _flat_ground_counts(PHYSICS_MODELS[8])
+    assert c7["mid"] > 100 and 0.25 * c7["mid"] <= c8["mid"] <= 0.6 * c7["mid"]
+    assert 0.5 * c7["far"] <= c8["far"] <= 1.5 * c7["far"]
+    assert c8["near"] == pytest.approx(c7["near"], rel=0.03)
