@@ -243,8 +243,7 @@ def dataset_stats(dataroot, version: str = "v1.0-mini", max_frames: int = 40, pr
     if per_scene:
         name = {sc["token"]: str(sc.get("name", sc["token"])) for sc in scenes}
         summary["scene_summaries"] = []
-        for tok in dict.fromkeys(scene_of):
-            idx = [i for i, s in enumerate(scene_of) if s == tok]
+        for tok, idx in _scene_indices(scene_of).items():
             one = summarize([frames[i] for i in idx], [tok] * len(idx), [stamps[i] for i in idx], histograms=False)
             summary["scene_summaries"].append({"scene": name[tok], "dataroot": str(dataroot), "frames": len(idx), **one})
     return summary
@@ -281,13 +280,20 @@ def _spread(values, min_n: int) -> float:
     return float(np.percentile(v, 90) - np.percentile(v, 10)) if len(v) >= min_n else float("nan")
 
 
+def _scene_indices(scene_of: list[str]) -> dict[str, list[int]]:
+    """The frame indices of each scene, scenes in order of first appearance."""
+    out: dict[str, list[int]] = {}
+    for i, sc in enumerate(scene_of):
+        out.setdefault(sc, []).append(i)
+    return out
+
+
 def scene_spreads(scene_of: list[str], stamps: list[int], frames: list[dict],
                   min_frames: int = SCENE_MIN_FRAMES) -> list[tuple[float, float, float]]:
     """(seconds spanned, pitch spread, roll spread) of each scene with two or more of the
     frames (spreads p90 - p10 in degrees; NaN with fewer than ``min_frames`` finite values)."""
     out = []
-    for sc in dict.fromkeys(scene_of):
-        idx = [i for i, s in enumerate(scene_of) if s == sc]
+    for idx in _scene_indices(scene_of).values():
         if len(idx) < 2:
             continue
         span = (max(stamps[i] for i in idx) - min(stamps[i] for i in idx)) / 1e6

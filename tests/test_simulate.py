@@ -160,7 +160,8 @@ def test_lidar_ground_projects_onto_the_road_in_the_camera(sim):
         ego = transform_points(L, pts[:, :3])
         g = (np.abs(ego[:, 2]) < 0.4) & (ego[:, 0] > 9) & (ego[:, 0] < 40) & (np.abs(ego[:, 1]) < 4)  # terrain: not a plane
         assert g.sum() > 500
-        glob = transform_points(_pose(ep[d["pcd"]["ego_pose_token"]]), ego[g])
+        T_lidar_pose = _pose(ep[d["pcd"]["ego_pose_token"]])
+        glob = transform_points(T_lidar_pose, ego[g])
         T_cam = invert_transform(_pose(ep[d["jpg"]["ego_pose_token"]]) @ C)
         pc = transform_points(T_cam, glob)
         uv = pc @ K.T
@@ -176,8 +177,7 @@ def test_lidar_ground_projects_onto_the_road_in_the_camera(sim):
         if len(b) >= 5:  # paint is brighter than asphalt in both sensors, relative to each frame's light
             bright += list(b / np.median(d_))
             # control: the same paint returns 0.5 m to the side, off the lines (thin, 0.1-0.2 m)
-            side = transform_points(T_cam, transform_points(_pose(ep[d["pcd"]["ego_pose_token"]]),
-                                                            ego[g][inside][paint] + [0.0, 0.5, 0.0])) @ K.T
+            side = transform_points(T_cam, transform_points(T_lidar_pose, ego[g][inside][paint] + [0.0, 0.5, 0.0])) @ K.T
             su, sv = np.clip(side[:, :2] / side[:, 2:3], 0, [1599, 899]).astype(int).T
             beside += list(img[sv, su] / np.median(d_))
         dark += list(d_)
