@@ -46,7 +46,7 @@ def hilly():
 def test_new_datasets_use_the_newest_physics_and_benchmarks_pin_theirs():
     from superfusion.cli.demo import BUNDLED_PHYSICS
 
-    assert PHYSICS == max(PHYSICS_MODELS) == 8
+    assert PHYSICS == max(PHYSICS_MODELS) == 9
     # the demo drive is made with the physics the bundled model was trained on
     model_card = (Path(__file__).resolve().parents[1] / "models" / "README.md").read_text()
     assert BUNDLED_PHYSICS == 2 and "sim-v2" in model_card
@@ -450,3 +450,40 @@ def test_physics_8_detects_the_ground_ring_at_40_m_less_often():
     assert c7["mid"] > 100 and 0.25 * c7["mid"] <= c8["mid"] <= 0.6 * c7["mid"]
     assert 0.5 * c7["far"] <= c8["far"] <= 1.5 * c7["far"]
     assert c8["near"] == pytest.approx(c7["near"], rel=0.03)
+
+
+def _roll_spread(w: object, P: object) -> float:
+    """p90 - p10 of the car's roll (deg) over a 20 s drive on the terrain of physics ``P``."""
+    w.terrain = Terrain(w, np.random.default_rng(11), roll_scale=P.roll_scale, grade_scale=P.grade_scale,  # type: ignore[attr-defined]
+                        verge_blur_m=P.verge_blur_m, pitch_sway_scale=P.pitch_sway_scale,
+                        pitch_sway_freq_scale=P.pitch_sway_freq_scale, cross_fall_scale=P.cross_fall_scale,
+                        roll_sway_scale=P.roll_sway_scale)
+    roll = [np.degrees(np.arctan2(T[2, 1], T[2, 2])) for T in (_ego_matrix(w, float(t)) for t in np.arange(0.0, 20.0, 0.5))]
+    return float(np.percentile(roll, 90) - np.percentile(roll, 10))
+
+
+def test_physics_9_narrows_the_roll_spread_between_scenes():
+    """Physics 9 keeps physics 8 but for the roll: the verges' roughness reaches 0.8 m onto
+    the road instead of 1.0, the cross-fall is 0.7 x and the roll sway 2 x, with the same
+    random draws. In physics 8 a scene's roll spread depended on how close its drive ran to
+    the rough verge (0.40-1.70 degrees over these eight drives); physics 9's spreads lie
+    closer together, in a range half as wide in ratio."""
+    P8, P9 = PHYSICS_MODELS[8], PHYSICS_MODELS[9]
+    changed = [f for f in vars(P8) if getattr(P8, f) != getattr(P9, f)]
+    assert sorted(changed) == ["cross_fall_scale", "roll_sway_scale", "verge_blur_m", "version"]
+    w = generate_world(3, 150.0)
+    kw = dict(roll_scale=P8.roll_scale, grade_scale=P8.grade_scale, pitch_sway_scale=P8.pitch_sway_scale,
+              pitch_sway_freq_scale=P8.pitch_sway_freq_scale)
+    t8 = Terrain(w, np.random.default_rng(11), verge_blur_m=P8.verge_blur_m, **kw)
+    t9 = Terrain(w, np.random.default_rng(11), verge_blur_m=P9.verge_blur_m, cross_fall_scale=P9.cross_fall_scale,
+                 roll_sway_scale=P9.roll_sway_scale, **kw)
+    assert t9.cross_fall == pytest.approx(0.7 * t8.cross_fall) and t9._sway[:2] == t8._sway[:2]
+    for (a8, f8, p8), (a9, f9, p9) in zip(t8._sway[2:], t9._sway[2:]):
+        assert a9 == pytest.approx(2 * a8) and (f9, p9) == (f8, p8)
+    s8, s9 = [], []
+    for seed in range(8):
+        w = generate_world(seed, 150.0)
+        s8.append(_roll_spread(w, P8))
+        s9.append(_roll_spread(w, P9))
+    assert max(s8) / min(s8) > 3.5 and max(s9) / min(s9) < 0.6 * max(s8) / min(s8)
+    assert 0.5 < min(s9) and max(s9) < 1.5

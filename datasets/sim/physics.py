@@ -42,6 +42,13 @@ the near ground's pitch changes by a median 0.27 deg from one key frame to the n
 physics 7's 20-second scenes by 0.08-0.16; and where the real sweep's ground ring at 30-50 m
 lies 0.2-0.5 m off the ego frame's ground in about half the frames (the car's pitch), the
 physics-7 ring stayed on it and was detected more often: twice the real ground returns there.
+Version 9 keeps version 8 with a car that rolls less with the road's edge and more on its
+suspension: the verges' roughness reaches 0.8 instead of 1.0 m onto the road (Gaussian
+sigma), the cross-fall is 0.7 x physics 8's and the roll sway's amplitudes 2 x (same random
+draws). In physics 8 the car's roll came mostly from the rough verge under its kerb-side
+wheels, so a scene's roll spread depended on how close its drive ran to the road's edge:
+0.46-1.86 deg between scenes, and a world of three scenes fell out of the real band
+(1.10 deg) on one side or the other.
 """
 from __future__ import annotations
 
@@ -78,6 +85,8 @@ class Physics:
     curb_albedo_scale: float = 1.0  # scales the kerbs' albedo in the camera (weathered concrete; the LiDAR's unchanged)
     pitch_sway_scale: float = 1.0  # scales the amplitude of the car's pitch sway (its suspension; terrain)
     pitch_sway_freq_scale: float = 1.0  # scales the frequencies of the car's pitch sway
+    cross_fall_scale: float = 1.0  # scales the cross-fall again (on top of roll_scale)
+    roll_sway_scale: float = 1.0  # scales the car's roll sway again (on top of roll_scale)
 
 
 PHYSICS_MODELS = {
@@ -110,6 +119,12 @@ PHYSICS_MODELS = {
                isp_sharpen=1.0, isp_sharpen_sigma=1.5, isp_noise_scale=0.5, isp_saturation=0.42,
                lidar_intensity_gain=1.2, curb_albedo_scale=0.7, lidar_calib_scale=0.2,
                pitch_sway_scale=3.0, pitch_sway_freq_scale=2.0),
+    9: Physics(9, terrain=True, lidar_calibrated=True, camera_isp=True, jpeg_quality=80, clutter=True,
+               roll_scale=0.6, grade_scale=0.35, verge_blur_m=0.8, ground_graze_width=0.55, ground_graze_centre=3.1,
+               vehicle_lights=True, haze_scale=0.2, extra_traffic_per_100m=1.5,
+               isp_sharpen=1.0, isp_sharpen_sigma=1.5, isp_noise_scale=0.5, isp_saturation=0.42,
+               lidar_intensity_gain=1.2, curb_albedo_scale=0.7, lidar_calib_scale=0.2,
+               pitch_sway_scale=3.0, pitch_sway_freq_scale=2.0, cross_fall_scale=0.7, roll_sway_scale=2.0),
 }
 PHYSICS_VERSIONS = tuple(sorted(PHYSICS_MODELS))
 #: the default for new datasets

@@ -196,7 +196,8 @@ def _render_scene(job: _SceneJob, bar=None) -> dict:
         world.terrain = Terrain(world, np.random.default_rng(np.random.SeedSequence([job.seed, 7])),
                                 roll_scale=phys.roll_scale, grade_scale=phys.grade_scale,
                                 verge_blur_m=phys.verge_blur_m, pitch_sway_scale=phys.pitch_sway_scale,
-                                pitch_sway_freq_scale=phys.pitch_sway_freq_scale)
+                                pitch_sway_freq_scale=phys.pitch_sway_freq_scale,
+                                cross_fall_scale=phys.cross_fall_scale, roll_sway_scale=phys.roll_sway_scale)
     if phys.clutter:
         world.hedges = clutter_hedges(world, np.random.default_rng(np.random.SeedSequence([job.seed, 8])))
     if phys.extra_traffic_per_100m > 0:

@@ -39,7 +39,8 @@ class Terrain:
 
     def __init__(self, world: World, rng: np.random.Generator, res: float = 0.5, margin: float = 140.0,
                  roll_scale: float = 1.0, grade_scale: float = 1.0, verge_blur_m: float = 4.0,
-                 pitch_sway_scale: float = 1.0, pitch_sway_freq_scale: float = 1.0):
+                 pitch_sway_scale: float = 1.0, pitch_sway_freq_scale: float = 1.0,
+                 cross_fall_scale: float = 1.0, roll_sway_scale: float = 1.0):
         x0, y0, x1, y1 = world.bounds
         self.res = res
         self.x0, self.y0 = x0 - margin, y0 - margin
@@ -75,16 +76,17 @@ class Terrain:
             for d in lines:
                 cv2.polylines(crown, [_px(A, r.offset_line(d))], False, 0, 1, cv2.LINE_8, 3)
         dist = cv2.distanceTransform(crown, cv2.DIST_L2, 5) * res
-        self.cross_fall = float(rng.uniform(0.015, 0.028)) * roll_scale
+        self.cross_fall = float(rng.uniform(0.015, 0.028)) * roll_scale * cross_fall_scale
         z -= cv2.GaussianBlur((self.cross_fall * np.minimum(dist, 9.0)).astype(np.float32), (0, 0), 1.0 / res)
         self.z = z.astype(np.float32)
         gy, gx = np.gradient(self.z.astype(np.float64), res)
         self.max_slope = float(np.hypot(gx, gy).max()) * 1.05 + 1e-3
         # the car's suspension sway (pitch, roll in degrees) as slow sums of sines in time
-        # (the pitch terms' amplitudes and frequencies scaled after the draws, which stay the same)
+        # (the amplitudes and the pitch terms' frequencies scaled after the draws, which stay the same)
         self._sway = [(float(rng.uniform(a0, a1)) * k, float(rng.uniform(0.15, 0.6)) * fk, float(rng.uniform(0, 6.3)))
                       for (a0, a1), k, fk in zip(((0.03, 0.1), (0.03, 0.1), (0.1, 0.3), (0.1, 0.3)),
-                                                 (pitch_sway_scale, pitch_sway_scale, roll_scale, roll_scale),
+                                                 (pitch_sway_scale, pitch_sway_scale, roll_scale * roll_sway_scale,
+                                                  roll_scale * roll_sway_scale),
                                                  (pitch_sway_freq_scale, pitch_sway_freq_scale, 1.0, 1.0))]
 
     # --- look-ups -------------------------------------------------------------------
