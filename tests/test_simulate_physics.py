@@ -20,7 +20,7 @@ from superfusion.datasets.sim.camera import TextureMap, make_look, render_camera
 from superfusion.datasets.sim.depth import depth_intrinsics, depth_size, render_depth
 from superfusion.datasets.sim.ground import GroundMap
 from superfusion.datasets.sim.lidar import MOUNT_BLOCKED, N_AZIMUTH, N_BEAMS, cast_sweep
-from superfusion.datasets.sim.physics import PHYSICS, PHYSICS_MODELS
+from superfusion.datasets.sim.physics import PHYSICS, PHYSICS_MODELS, Physics
 from superfusion.datasets.sim.simulate import _ego_matrix, simulate
 from superfusion.datasets.sim.terrain import Terrain
 from superfusion.datasets.sim.world import clutter_hedges, extra_traffic, generate_world
@@ -109,14 +109,19 @@ def _sweep(w, ground, t=1.0, physics=P2):
     return cast_sweep(w, ground, T, t, np.random.default_rng(3), physics=physics), T
 
 
-def _attitude_steps(w: object, terrain: Terrain) -> np.ndarray:
-    """|change| of the car's pitch and roll (deg) from one key frame (0.5 s) to the next."""
+def _attitudes(w: object, terrain: Terrain, seconds: float) -> np.ndarray:
+    """(pitch, roll) of the car (deg) at each key frame (every 0.5 s) of ``seconds`` of its drive."""
     w.terrain = terrain  # type: ignore[attr-defined]
     att = []
-    for t in np.arange(0.0, 12.0, 0.5):
+    for t in np.arange(0.0, seconds, 0.5):
         T = _ego_matrix(w, float(t))
         att.append((np.degrees(np.arcsin(-T[2, 0])), np.degrees(np.arctan2(T[2, 1], T[2, 2]))))
-    return np.abs(np.diff(np.array(att), axis=0))
+    return np.array(att)
+
+
+def _attitude_steps(w: object, terrain: Terrain) -> np.ndarray:
+    """|change| of the car's pitch and roll (deg) from one key frame (0.5 s) to the next."""
+    return np.abs(np.diff(_attitudes(w, terrain, 12.0), axis=0))
 
 
 def test_physics_3_keeps_the_car_steady_on_a_smooth_carriageway():
@@ -452,13 +457,9 @@ def test_physics_8_detects_the_ground_ring_at_40_m_less_often():
     assert c8["near"] == pytest.approx(c7["near"], rel=0.03)
 
 
-def _roll_spread(w: object, P: object) -> float:
+def _roll_spread(w: object, P: Physics) -> float:
     """p90 - p10 of the car's roll (deg) over a 20 s drive on the terrain of physics ``P``."""
-    w.terrain = Terrain(w, np.random.default_rng(11), roll_scale=P.roll_scale, grade_scale=P.grade_scale,  # type: ignore[attr-defined]
-                        verge_blur_m=P.verge_blur_m, pitch_sway_scale=P.pitch_sway_scale,
-                        pitch_sway_freq_scale=P.pitch_sway_freq_scale, cross_fall_scale=P.cross_fall_scale,
-                        roll_sway_scale=P.roll_sway_scale)
-    roll = [np.degrees(np.arctan2(T[2, 1], T[2, 2])) for T in (_ego_matrix(w, float(t)) for t in np.arange(0.0, 20.0, 0.5))]
+    roll = _attitudes(w, Terrain.for_physics(w, np.random.default_rng(11), P), 20.0)[:, 1]
     return float(np.percentile(roll, 90) - np.percentile(roll, 10))
 
 
@@ -472,11 +473,8 @@ def test_physics_9_narrows_the_roll_spread_between_scenes():
     changed = [f for f in vars(P8) if getattr(P8, f) != getattr(P9, f)]
     assert sorted(changed) == ["cross_fall_scale", "roll_sway_scale", "verge_blur_m", "version"]
     w = generate_world(3, 150.0)
-    kw = dict(roll_scale=P8.roll_scale, grade_scale=P8.grade_scale, pitch_sway_scale=P8.pitch_sway_scale,
-              pitch_sway_freq_scale=P8.pitch_sway_freq_scale)
-    t8 = Terrain(w, np.random.default_rng(11), verge_blur_m=P8.verge_blur_m, **kw)
-    t9 = Terrain(w, np.random.default_rng(11), verge_blur_m=P9.verge_blur_m, cross_fall_scale=P9.cross_fall_scale,
-                 roll_sway_scale=P9.roll_sway_scale, **kw)
+    t8 = Terrain.for_physics(w, np.random.default_rng(11), P8)
+    t9 = Terrain.for_physics(w, np.random.default_rng(11), P9)
     assert t9.cross_fall == pytest.approx(0.7 * t8.cross_fall) and t9._sway[:2] == t8._sway[:2]
     for (a8, f8, p8), (a9, f9, p9) in zip(t8._sway[2:], t9._sway[2:]):
         assert a9 == pytest.approx(2 * a8) and (f9, p9) == (f8, p8)

@@ -193,11 +193,7 @@ def _render_scene(job: _SceneJob, bar=None) -> dict:
     world.origin = np.asarray(job.origin, dtype=np.float64)
     phys = PHYSICS_MODELS[job.physics]
     if phys.terrain:  # own streams: the terrain and the clutter leave the rest of the world as it was
-        world.terrain = Terrain(world, np.random.default_rng(np.random.SeedSequence([job.seed, 7])),
-                                roll_scale=phys.roll_scale, grade_scale=phys.grade_scale,
-                                verge_blur_m=phys.verge_blur_m, pitch_sway_scale=phys.pitch_sway_scale,
-                                pitch_sway_freq_scale=phys.pitch_sway_freq_scale,
-                                cross_fall_scale=phys.cross_fall_scale, roll_sway_scale=phys.roll_sway_scale)
+        world.terrain = Terrain.for_physics(world, np.random.default_rng(np.random.SeedSequence([job.seed, 7])), phys)
     if phys.clutter:
         world.hedges = clutter_hedges(world, np.random.default_rng(np.random.SeedSequence([job.seed, 8])))
     if phys.extra_traffic_per_100m > 0:

@@ -14,6 +14,8 @@ the terrain under its wheels plus a slow suspension sway.
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import cv2
 import numpy as np
 
@@ -21,6 +23,9 @@ from superfusion.runtime.geometry import euler_to_rot, make_transform
 
 from .ground import _px, _rings
 from .world import World, as_polygons
+
+if TYPE_CHECKING:
+    from .physics import Physics
 
 WHEELBASE_M = 2.8
 TRACK_M = 1.6
@@ -88,6 +93,14 @@ class Terrain:
                                                  (pitch_sway_scale, pitch_sway_scale, roll_scale * roll_sway_scale,
                                                   roll_scale * roll_sway_scale),
                                                  (pitch_sway_freq_scale, pitch_sway_freq_scale, 1.0, 1.0))]
+
+    @classmethod
+    def for_physics(cls, world: World, rng: np.random.Generator, phys: Physics) -> Terrain:
+        """The terrain and the car's sway of one simulator physics version."""
+        return cls(world, rng, roll_scale=phys.roll_scale, grade_scale=phys.grade_scale,
+                   verge_blur_m=phys.verge_blur_m, pitch_sway_scale=phys.pitch_sway_scale,
+                   pitch_sway_freq_scale=phys.pitch_sway_freq_scale,
+                   cross_fall_scale=phys.cross_fall_scale, roll_sway_scale=phys.roll_sway_scale)
 
     # --- look-ups -------------------------------------------------------------------
     def height(self, x, y) -> np.ndarray:
