@@ -11,6 +11,10 @@ pooled; min / median / max, the share of scenes below the real value), written a
 simulated ones: a row can miss its band because the scenes differ, and this says whether
 the real scene looks like one of them.
 
+The real column comes with its 90 % interval (a block bootstrap over the real key frames:
+how far one real scene pins each statistic); a row out of its band whose simulated value
+lies within the band around that interval reads "FAIL (within the real noise)".
+
 Computes the LiDAR, camera and terrain statistics of ``superfusion.evaluation.realism``
 on both dataroots, prints the table (with sim / real and a verdict per row) and writes
 ``realism.md``, ``realism.json``, ``realism_bev.png`` and ``realism_camera.jpg`` to --out.
@@ -48,7 +52,7 @@ def run(args) -> int:
     names = args.names or (["simulated"] if len(sims) == 1 else [Path(x).name for x in sims])
     if len(names) != len(sims):
         raise InputError("--names", f"{len(sims)} names, one per --sim dataroot", " ".join(names))
-    real = realism.dataset_stats(args.real, args.version, args.frames, progress=True)
+    real = realism.dataset_stats(args.real, args.version, args.frames, progress=True, intervals=True)
     stats = [realism.dataset_stats(x, args.version, args.frames, progress=True, weather=args.sim_weather,
                                    per_scene=args.per_scene) for x in sims]
     scenes = [sc for st in stats for sc in st.pop("scene_summaries", [])]
@@ -69,8 +73,11 @@ def run(args) -> int:
                   f"(simulate about {int(round(rs * 2)) + 1} key frames a scene)")
     for n, rows in tables:
         fails = [r["label"] for r in rows if r["verdict"] == "FAIL"]
+        noise = [r["label"] for r in rows if r.get("noise")]
         print(f"\n{n}: {len(rows) - len(fails)} of {len(rows)} rows within their bands"
-              + (f"; off: {fails}" if fails else ""))
+              + (f"; off: {fails}" if fails else "")
+              + (f"; of these within the band around the real value's 90 % interval (one real scene's noise): {noise}"
+                 if noise else ""))
     scene_rows = realism.scene_table(real, scenes) if args.per_scene else None
     scene_md = realism.scene_markdown(scene_rows, len(scenes)) if scene_rows is not None else ""
     if scene_rows is not None:

@@ -11,6 +11,12 @@ where points land; "ground" is |z| < 0.25 m in the ego frame (origin on the grou
 Each row of the table gets the ratio sim / real and a verdict: within 0.67-1.5 (0.5-2
 for the sparse far-range counts), JPEG quality within 6, intensities integers. Works on
 partial tables (no sweeps, no map) such as a one-scene extract.
+
+One real scene pins each statistic only so far: ``bootstrap_intervals`` gives the real
+value's 90 % interval by resampling its key frames in blocks of consecutive frames (a
+moving-block bootstrap within each scene, since neighbouring frames are alike), and a row
+out of its band is marked "within the real noise" when the simulated value lies inside
+the band around that interval (band low x interval low .. band high x interval high).
 """
 from __future__ import annotations
 
@@ -26,6 +32,9 @@ from superfusion.runtime.geometry import transform_points
 BANDS_M = ((10.0, 30.0), (30.0, 60.0), (60.0, 90.0))
 RANGE_BINS_M = tuple(range(0, 110, 10))
 SCENE_MIN_FRAMES = 5  # a scene's within-scene spread needs this many of the compared frames
+BOOT_REPS = 1000  # bootstrap resamples of the real frames
+BOOT_BLOCK = 5  # key frames a bootstrap block (2.5 s at 2 Hz)
+BOOT_LEVEL = 0.9  # the real value's interval: p5 - p95 of the resampled statistics
 
 # IJG's quality-50 luminance quantisation table (ITU-T T.81 Annex K), natural order
 _STD_LUMA = np.array([
@@ -204,13 +213,15 @@ def frame_stats(reader, token: str) -> dict:
 
 
 def dataset_stats(dataroot, version: str = "v1.0-mini", max_frames: int = 40, progress: bool = False,
-                  weather: list[str] | None = None, per_scene: bool = False) -> dict:
+                  weather: list[str] | None = None, per_scene: bool = False, intervals: bool = False) -> dict:
     """Per-frame statistics of up to ``max_frames`` key frames spread over the dataroot,
     and their summary: medians, pitch / roll spreads, mean histograms. ``weather``: only
     the scenes whose description names one of these words (the simulator writes
     "simulated, <weather>, seed N"), to compare like with like against a real scene.
     ``per_scene``: also the summary of each scene's frames on its own (without the
-    histograms), as ``scene_summaries`` [{"scene": name, ...}] for ``scene_table``."""
+    histograms), as ``scene_summaries`` [{"scene": name, ...}] for ``scene_table``.
+    ``intervals``: also each scalar's bootstrap interval (``bootstrap_intervals``) as
+    ``intervals`` {key: [low, high]}, for the real side of a comparison."""
     from tqdm import tqdm
 
     from superfusion.datasets.nuscenes import NuScenesReader
@@ -240,6 +251,8 @@ def dataset_stats(dataroot, version: str = "v1.0-mini", max_frames: int = 40, pr
     if weather:
         summary["weather"] = sorted(words)
     summary.update(summarize(frames, scene_of, stamps))
+    if intervals:
+        summary["intervals"] = bootstrap_intervals(frames, scene_of, stamps)
     if per_scene:
         name = {sc["token"]: str(sc.get("name", sc["token"])) for sc in scenes}
         summary["scene_summaries"] = []
@@ -271,6 +284,39 @@ def summarize(frames: list[dict], scene_of: list[str], stamps: list[int], histog
         for k in ("range_hist", "ring_counts", "intensity_hist"):
             summary[k] = np.median(np.array([f[k] for f in frames], np.float64), axis=0).tolist() if frames else []
     return summary
+
+
+def bootstrap_intervals(frames: list[dict], scene_of: list[str], stamps: list[int], reps: int = BOOT_REPS,
+                        block: int = BOOT_BLOCK, level: float = BOOT_LEVEL, seed: int = 0) -> dict[str, list[float]]:
+    """The ``level`` interval [low, high] of each scalar of ``summarize`` (flags left out)
+    over ``reps`` moving-block bootstrap resamples of the frames: each scene's frames, in
+    time order, are redrawn as runs of ``block`` consecutive frames (fewer when the scene
+    has fewer) until the scene has as many frames as before, so a resample keeps the
+    scenes and the frames' correlation in time. Same inputs and seed, same intervals."""
+    if not frames:
+        return {}
+    rng = np.random.default_rng(seed)
+    scenes = [sorted(idx, key=lambda i: stamps[i]) for idx in _scene_indices(scene_of).values()]
+    keys = [k for k, v in frames[0].items() if not isinstance(v, (list, bool))]
+    keys += ["pitch_spread_deg", "roll_spread_deg", "pitch_scene_spread_deg", "roll_scene_spread_deg"]
+    draws: dict[str, list[float]] = {k: [] for k in keys}
+    for _ in range(reps):
+        pick: list[int] = []
+        for idx in scenes:
+            b = min(block, len(idx))
+            starts = rng.integers(0, len(idx) - b + 1, int(np.ceil(len(idx) / b)))
+            pick += [idx[j] for st in starts for j in range(st, st + b)][:len(idx)]
+        summ = summarize([frames[i] for i in pick], [scene_of[i] for i in pick], [stamps[i] for i in pick],
+                         histograms=False)
+        for k in keys:
+            draws[k].append(float(summ.get(k, float("nan"))))
+    tail = 100.0 * (1.0 - level) / 2.0
+    out = {}
+    for k, vals in draws.items():
+        v = np.asarray(vals, np.float64)
+        v = v[np.isfinite(v)]
+        out[k] = [float(np.percentile(v, tail)), float(np.percentile(v, 100.0 - tail))] if len(v) else [float("nan")] * 2
+    return out
 
 
 def _spread(values, min_n: int) -> float:
@@ -317,17 +363,44 @@ def verdict(row: Row, real, sim) -> tuple[float, str]:
         return ratio, "-"
     if row.kind == "jpeg":
         return ratio, "ok" if abs(sim_f - real_f) <= 6 else "FAIL"
-    lo, hi = (0.5, 2.0) if row.kind == "sparse" else (0.67, 1.5)
+    lo, hi = _band(row)
     return ratio, "ok" if lo <= ratio <= hi else "FAIL"
 
 
+def _band(row: Row) -> tuple[float, float]:
+    return (0.5, 2.0) if row.kind == "sparse" else (0.67, 1.5)
+
+
+def within_noise(row: Row, interval, sim) -> bool:
+    """Whether ``sim`` lies inside the row's band around the real value's interval [low,
+    high]: band low x low .. band high x high (ratio and sparse rows only)."""
+    if row.kind not in ("ratio", "sparse") or interval is None:
+        return False
+    lo, hi = (float(x) for x in interval)
+    try:
+        s = float(sim)
+    except (TypeError, ValueError):
+        return False
+    if not all(math.isfinite(x) for x in (lo, hi, s)):
+        return False
+    b_lo, b_hi = _band(row)
+    return b_lo * lo <= s <= b_hi * hi
+
+
 def compare(real: dict, sim: dict) -> list[dict]:
-    """The table rows: {key, label, real, sim, ratio, verdict}."""
+    """The table rows: {key, label, real, sim, ratio, verdict}; with the real value's
+    bootstrap interval (``real["intervals"]``) also {real_interval: [low, high], noise}
+    where ``noise`` says a FAIL lies within the band around that interval."""
     out = []
+    intervals = real.get("intervals") or {}
     for row in ROWS:
         r, s = real.get(row.key), sim.get(row.key)
         ratio, v = verdict(row, r, s)
-        out.append({"key": row.key, "label": row.label, "real": r, "sim": s, "ratio": ratio, "verdict": v})
+        entry = {"key": row.key, "label": row.label, "real": r, "sim": s, "ratio": ratio, "verdict": v}
+        if row.kind in ("ratio", "sparse") and row.key in intervals:
+            entry["real_interval"] = list(intervals[row.key])
+            entry["noise"] = v == "FAIL" and within_noise(row, intervals[row.key], s)
+        out.append(entry)
     return out
 
 
@@ -387,7 +460,7 @@ def scene_picture(rows: list[dict], scenes: list[dict], width: int = 1100) -> np
     font = cv2.FONT_HERSHEY_SIMPLEX
     for i, r in enumerate(rows):
         y = top + row_h * i + row_h // 2
-        band = (0.5, 2.0) if r["kind"] == "sparse" else (0.67, 1.5)
+        band = _band(Row(r["key"], r["label"], r["kind"]))
         cv2.rectangle(img, (px(band[0]), y - row_h // 2 + 3), (px(band[1]), y + row_h // 2 - 3), (225, 245, 225), -1)
         label = r["label"] if len(r["label"]) <= 62 else r["label"][:60] + ".."
         cv2.putText(img, label, (8, y + 5), font, 0.42, black, 1, cv2.LINE_AA)
@@ -417,11 +490,24 @@ def _fmt(v) -> str:
     return f"{v:.3g}" if abs(v) < 100 else f"{v:.0f}"
 
 
+def _verdict_cell(r: dict) -> str:
+    return "FAIL (within the real noise)" if r.get("noise") else r["verdict"]
+
+
+def _interval_cell(r: dict) -> str:
+    iv = r.get("real_interval")
+    return f"{_fmt(iv[0])}-{_fmt(iv[1])}" if iv else ""
+
+
 def markdown(rows: list[dict], real_name: str = "real", sim_name: str = "simulated") -> str:
+    """One simulated dataset's table; with the real bootstrap intervals, a column of them."""
     fmt = _fmt
-    lines = [f"| statistic | {real_name} | {sim_name} | sim/real | verdict |", "|---|---:|---:|---:|---|"]
+    ivs = any("real_interval" in r for r in rows)
+    iv_head, iv_rule = (" real 90 % interval |", "---:|") if ivs else ("", "")
+    lines = [f"| statistic | {real_name} |{iv_head} {sim_name} | sim/real | verdict |", f"|---|---:|{iv_rule}---:|---:|---|"]
     for r in rows:
-        lines.append(f"| {r['label']} | {fmt(r['real'])} | {fmt(r['sim'])} | {fmt(r['ratio'])} | {r['verdict']} |")
+        iv = f" {_interval_cell(r)} |" if ivs else ""
+        lines.append(f"| {r['label']} | {fmt(r['real'])} |{iv} {fmt(r['sim'])} | {fmt(r['ratio'])} | {_verdict_cell(r)} |")
     return "\n".join(lines)
 
 
@@ -430,13 +516,19 @@ def markdown_multi(tables: list[tuple[str, list[dict]]], real_name: str = "real"
     [(name, ``compare`` rows)] with the same real data."""
     fmt = _fmt
 
-    head = f"| statistic | {real_name} | " + " | ".join(f"{n} | {n}/real | verdict" for n, _ in tables) + " |"
-    lines = [head, "|---|---:|" + "---:|---:|---|" * len(tables)]
+    ivs = any("real_interval" in r for r in tables[0][1])
+    iv_head, iv_rule, iv_pad = (" real 90 % interval |", "---:|", " |") if ivs else ("", "", "")
+    head = f"| statistic | {real_name} |{iv_head} " + " | ".join(f"{n} | {n}/real | verdict" for n, _ in tables) + " |"
+    lines = [head, f"|---|---:|{iv_rule}" + "---:|---:|---|" * len(tables)]
     for i, r in enumerate(tables[0][1]):
-        cells = [fmt(t[i]["sim"]) + " | " + fmt(t[i]["ratio"]) + " | " + t[i]["verdict"] for _, t in tables]
-        lines.append(f"| {r['label']} | {fmt(r['real'])} | " + " | ".join(cells) + " |")
-    lines.append("| rows within their bands | | " + " | ".join(
+        cells = [fmt(t[i]["sim"]) + " | " + fmt(t[i]["ratio"]) + " | " + _verdict_cell(t[i]) for _, t in tables]
+        iv = f" {_interval_cell(r)} |" if ivs else ""
+        lines.append(f"| {r['label']} | {fmt(r['real'])} |{iv} " + " | ".join(cells) + " |")
+    lines.append(f"| rows within their bands | |{iv_pad} " + " | ".join(
         f"{sum(x['verdict'] != 'FAIL' for x in t)} of {len(t)} | |" for _, t in tables) + " |")
+    if ivs:
+        lines.append(f"| the same, or within the real noise | |{iv_pad} " + " | ".join(
+            f"{sum(x['verdict'] != 'FAIL' or bool(x.get('noise')) for x in t)} of {len(t)} | |" for _, t in tables) + " |")
     return "\n".join(lines)
 
 

@@ -11,6 +11,7 @@ from superfusion.evaluation.realism import (
     ROWS,
     SCENE_MIN_FRAMES,
     Row,
+    bootstrap_intervals,
     compare,
     ground_plane,
     jpeg_quality,
@@ -20,7 +21,10 @@ from superfusion.evaluation.realism import (
     scene_spreads,
     scene_table,
     verdict,
+    within_noise,
 )
+from superfusion.evaluation.realism import markdown as realism_markdown
+from superfusion.evaluation.realism import markdown_multi as realism_markdown_multi
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "real-nuscenes"
 
@@ -104,6 +108,50 @@ def test_verdicts_follow_the_bands():
     assert len(rows) == len(ROWS) and all(r["verdict"] in ("ok", "-") for r in rows)
 
 
+def test_bootstrap_intervals_resample_each_scene_in_blocks():
+    """The real value's interval: it holds the point value, it is narrower than the data's
+    range, it is the same for the same seed, a constant gives a point; and resamples keep
+    every scene's frame count (two scenes of constant roll 0 and 1, as many frames each:
+    the all-frames roll spread is 1 in every resample, where resampling frames across
+    scenes would move it)."""
+    n = 40
+    scene_of = ["a"] * n + ["b"] * n
+    stamps = [i * 500_000 for i in range(n)] + [10**9 + i * 500_000 for i in range(n)]
+    rng = np.random.default_rng(3)
+    frames = [{"lidar_valid": float(i % n), "saturation": 7.0, "pitch_deg": float(rng.normal(0, 0.3)),
+               "roll_deg": float(i >= n), "intensity_integer": True} for i in range(2 * n)]
+    iv = bootstrap_intervals(frames, scene_of, stamps, reps=300, seed=1)
+    lo, hi = iv["lidar_valid"]
+    assert lo < 19.5 < hi and hi - lo < 39 / 2
+    assert iv["saturation"] == [7.0, 7.0] and "intensity_integer" not in iv
+    assert iv["roll_spread_deg"] == [1.0, 1.0]
+    assert iv["roll_scene_spread_deg"] == [0.0, 0.0] and iv["pitch_scene_spread_deg"][0] > 0
+    assert bootstrap_intervals(frames, scene_of, stamps, reps=300, seed=1) == iv
+    assert bootstrap_intervals([], [], []) == {}
+
+
+def test_a_miss_within_the_real_noise_is_told_apart():
+    """A row out of its band is marked "within the real noise" when the simulated value lies
+    inside the band around the real interval, and not when it lies beyond that too; the
+    tables show the interval and count both."""
+    row = Row("lidar_valid", "valid points")
+    assert within_noise(row, [0.8, 1.4], 2.05) and not within_noise(row, [0.8, 1.4], 2.2)
+    assert within_noise(Row("x", "x", "sparse"), [0.0, 2.0], 0.0) and not within_noise(Row("j", "j", "jpeg"), [1, 1], 1)
+    real = {r.key: 1.0 for r in ROWS}
+    real["intervals"] = {"lidar_valid": [0.8, 1.4], "saturation": [0.9, 1.1]}
+    near = {**{r.key: 1.0 for r in ROWS}, "lidar_valid": 1.8, "saturation": 2.0}
+    rows = {r["key"]: r for r in compare(real, near)}
+    assert rows["lidar_valid"]["verdict"] == "FAIL" and rows["lidar_valid"]["noise"] is True
+    assert rows["saturation"]["verdict"] == "FAIL" and rows["saturation"]["noise"] is False
+    assert rows["noise_sigma"].get("real_interval") is None  # no interval given: no column value
+    md = realism_markdown(list(rows.values()))
+    assert "real 90 % interval" in md and "| 0.8-1.4 | 1.8 | 1.8 | FAIL (within the real noise) |" in md
+    multi = realism_markdown_multi([("a", list(rows.values())), ("b", compare(real, {r.key: 1.0 for r in ROWS}))])
+    n = len(ROWS)
+    assert f"| rows within their bands | | | {n - 2} of {n} | | | {n} of {n} |" in multi
+    assert f"| the same, or within the real noise | | | {n - 1} of {n} | | | {n} of {n} |" in multi
+
+
 def test_report_runs_on_two_dataroots_and_writes_table_and_pictures(sim_small, tmp_path, capsys):
     real = REAL if (REAL / "v1.0-mini" / "sample.json").is_file() else sim_small
     assert main(["realism", "--real", str(real), "--sim", str(sim_small), "--frames", "3",
@@ -112,6 +160,8 @@ def test_report_runs_on_two_dataroots_and_writes_table_and_pictures(sim_small, t
     assert "| statistic |" in text and "rows within their bands" in text
     res = json.loads((tmp_path / "realism.json").read_text())
     assert res["real"]["frames"] == 3 and len(res["rows"]) == len(ROWS)
+    valid = next(r for r in res["rows"] if r["key"] == "lidar_valid")  # the real value's bootstrap interval
+    assert valid["real_interval"][0] <= valid["real"] <= valid["real_interval"][1] and "real 90 % interval" in text
     assert len(res["sim"]["ring_counts"]) == 32 and len(res["sim"]["range_hist"]) == 10
     assert res["sim"]["scenes"] == 1 and res["sim"]["roll_scene_spread_deg"] is None  # 3 frames < 5: no data
     assert res["real"]["scenes"] == 1 and res["real"]["scene_seconds"] > 0
