@@ -553,6 +553,32 @@ def bev_picture(reader, token: str, size_px: int = 500, extent_m: float = 100.0)
     return img
 
 
+_BAND_COLOURS = ((80, 220, 80), (230, 160, 40), (60, 60, 235))  # BGR: 10-30, 30-60, 60-90 m
+
+
+def _draw_road_bands(bgr: np.ndarray, calib) -> np.ndarray:
+    """A copy of a camera image with the outlines of the road bands whose marking contrast
+    the table measures (10-30 m green, 30-60 m blue, 60-90 m red) and each band's contrast
+    in this frame written top left in its colour."""
+    out = bgr.copy()
+    grey = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+    scale = bgr.shape[1] / 480.0
+    x = int(8 * scale)
+    for (lo, hi), col in zip(BANDS_M, _BAND_COLOURS):
+        m = road_rows(calib.intrinsics, calib.cam_to_ego, (bgr.shape[1], bgr.shape[0]), lo, hi)
+        if m is None:
+            continue
+        cnt, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        cv2.drawContours(out, cnt, -1, col, max(1, int(round(1.5 * scale))), cv2.LINE_AA)
+        text = f"{lo:g}-{hi:g} m: {np.percentile(grey[m], 98) - np.percentile(grey[m], 50):.0f}"
+        cv2.putText(out, text, (x, int(22 * scale)), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale, (0, 0, 0),
+                    max(2, int(3 * scale)), cv2.LINE_AA)
+        cv2.putText(out, text, (x, int(22 * scale)), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale, col,
+                    max(1, int(1.2 * scale)), cv2.LINE_AA)
+        x += int(150 * scale)
+    return out
+
+
 def pictures(real_root, sim_root, out_dir: Path, version: str = "v1.0-mini") -> dict[str, Path]:
     """Side-by-side pictures: BEV of a real and a simulated sweep, camera strips."""
     from superfusion.datasets.nuscenes import NuScenesReader
@@ -573,7 +599,7 @@ def pictures(real_root, sim_root, out_dir: Path, version: str = "v1.0-mini") -> 
         for t in tt[:: max(1, len(tt) // 3)][:3]:
             im = cv2.imread(str(r.path(r.key_sample_data(t, "CAM_FRONT"))))
             if im is not None:
-                row.append(cv2.resize(im, (480, 270), interpolation=cv2.INTER_AREA))
+                row.append(cv2.resize(_draw_road_bands(im, r.calibration(t)), (480, 270), interpolation=cv2.INTER_AREA))
         while len(row) < 3:
             row.append(np.zeros((270, 480, 3), np.uint8))
         strips.append(np.hstack(row))

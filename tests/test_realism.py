@@ -203,6 +203,22 @@ def test_report_compares_several_simulators_in_one_table(sim_small, tmp_path, ca
     assert md.count("\n| ") >= len(ROWS) + 1 and "rows within their bands" in md
 
 
+def test_camera_strips_outline_the_measured_road_bands(sim_small):
+    """The camera picture outlines the three road bands whose marking contrast the table
+    measures, in their colours, and leaves the image it was given unchanged."""
+    from superfusion.datasets.nuscenes import NuScenesReader
+    from superfusion.evaluation.realism import _BAND_COLOURS, _draw_road_bands
+
+    r = NuScenesReader(sim_small, "v1.0-mini")
+    t = r.sample_tokens()[0]
+    im = cv2.imread(str(r.path(r.key_sample_data(t, "CAM_FRONT"))))
+    before = im.copy()
+    out = _draw_road_bands(im, r.calibration(t))
+    assert np.array_equal(im, before) and out.shape == im.shape
+    for col in _BAND_COLOURS:
+        assert (np.abs(out.astype(int) - np.array(col)).max(axis=2) < 40).sum() > 50
+
+
 def test_report_names_must_match_the_dataroots(sim_small, capsys):
     assert main(["realism", "--real", str(sim_small), "--sim", str(sim_small), "--names", "a", "b",
                  "--frames", "1"]) != 0
