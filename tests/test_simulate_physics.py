@@ -46,7 +46,7 @@ def hilly():
 def test_new_datasets_use_the_newest_physics_and_benchmarks_pin_theirs():
     from superfusion.cli.demo import BUNDLED_PHYSICS
 
-    assert PHYSICS == max(PHYSICS_MODELS) == 9
+    assert PHYSICS == max(PHYSICS_MODELS) == 10
     # the demo drive is made with the physics the bundled model was trained on
     model_card = (Path(__file__).resolve().parents[1] / "models" / "README.md").read_text()
     assert BUNDLED_PHYSICS == 2 and "sim-v2" in model_card
@@ -485,3 +485,40 @@ def test_physics_9_narrows_the_roll_spread_between_scenes():
         s9.append(_roll_spread(w, P9))
     assert max(s8) / min(s8) > 3.5 and max(s9) / min(s9) < 0.6 * max(s8) / min(s8)
     assert 0.5 < min(s9) and max(s9) < 1.5
+
+
+def test_physics_10_divided_carriageways_fall_to_their_outer_edges():
+    """Physics 10 keeps physics 9 but for the cross-fall of a divided road: each carriageway
+    falls from the median to its outer edge, where physics 9 crowned it in its middle. The
+    cross-fall's own profile (the surface less the same terrain without cross-fall: the
+    grades, undulation and verges are the same draws) across the forward carriageway falls
+    steadily outwards with physics 10 and rises to a crown first with physics 9. A world
+    without a divided road has the same surface with either."""
+    from dataclasses import replace
+
+    P9, P10 = PHYSICS_MODELS[9], PHYSICS_MODELS[10]
+    changed = [f for f in vars(P9) if getattr(P9, f) != getattr(P10, f)]
+    assert sorted(changed) == ["outward_fall", "version"]
+    worlds = [generate_world(seed, 150.0) for seed in range(12)]
+    w = next(x for x in worlds if x.roads[0].divider == "median" and x.roads[0].n_fwd >= 2)
+    r = w.roads[0]
+
+    def terrain(P):
+        return Terrain.for_physics(w, np.random.default_rng(11), P)
+
+    t0, t9, t10 = terrain(replace(P9, cross_fall_scale=0.0)), terrain(P9), terrain(P10)
+    assert t10.cross_fall == t9.cross_fall > 0 and t0.cross_fall == 0
+    s_mid = float(r.s[len(r.s) // 2])
+    ds = np.linspace(-r.half_median - 0.2, r.right_edge + 0.2, 15)  # median edge -> outer kerb
+    xy = np.array([r.pose_at(s_mid, float(d))[:2] for d in ds])
+    base = t0.height(xy[:, 0], xy[:, 1])
+    c9, c10 = t9.height(xy[:, 0], xy[:, 1]) - base, t10.height(xy[:, 0], xy[:, 1]) - base
+    cf, width = t9.cross_fall, -r.half_median - r.right_edge
+    assert np.all(np.diff(c10) <= 1e-3)  # physics 10: one fall across the carriageway
+    assert c10[0] - c10[-1] > 0.6 * cf * min(width, 9.0)
+    k = int(np.argmin(np.abs(ds - (r.right_edge - r.half_median) / 2)))  # physics 9's crown line
+    assert c9[k] - c9[0] > 0.6 * cf * width / 2 and c9[k] - c9[-1] > 0.6 * cf * width / 2
+    plain = next(x for x in worlds if all(rr.divider != "median" for rr in x.roads))
+    a = Terrain.for_physics(plain, np.random.default_rng(11), P9).z
+    b = Terrain.for_physics(plain, np.random.default_rng(11), P10).z
+    assert np.array_equal(a, b)

@@ -49,6 +49,13 @@ draws). In physics 8 the car's roll came mostly from the rough verge under its k
 wheels, so a scene's roll spread depended on how close its drive ran to the road's edge:
 0.46-1.86 deg between scenes, and a world of three scenes fell out of the real band
 (1.10 deg) on one side or the other.
+Version 10 keeps version 9 with divided roads whose carriageways each fall from the median
+to their outer edge (one cross-fall across the carriageway, the usual design of a divided
+road) instead of being crowned in their middle. With the crown in the middle, a car in the
+inner lane had it on its right and one in the outer lane on its left, so the ground plane
+ahead rolled one way or the other by lane, and worlds of ten scenes spread their roll over
+all frames to 1.5-1.6 x the real scene's on three of six fresh worlds; the within-scene
+roll is unchanged.
 """
 from __future__ import annotations
 
@@ -87,6 +94,7 @@ class Physics:
     pitch_sway_freq_scale: float = 1.0  # scales the frequencies of the car's pitch sway
     cross_fall_scale: float = 1.0  # scales the cross-fall again (on top of roll_scale)
     roll_sway_scale: float = 1.0  # scales the car's roll sway again (on top of roll_scale)
+    outward_fall: bool = False  # a divided road's carriageways fall to their outer edges (else: crowned mid-carriageway)
 
 
 PHYSICS_MODELS = {
@@ -125,6 +133,13 @@ PHYSICS_MODELS = {
                isp_sharpen=1.0, isp_sharpen_sigma=1.5, isp_noise_scale=0.5, isp_saturation=0.42,
                lidar_intensity_gain=1.2, curb_albedo_scale=0.7, lidar_calib_scale=0.2,
                pitch_sway_scale=3.0, pitch_sway_freq_scale=2.0, cross_fall_scale=0.7, roll_sway_scale=2.0),
+    10: Physics(10, terrain=True, lidar_calibrated=True, camera_isp=True, jpeg_quality=80, clutter=True,
+                roll_scale=0.6, grade_scale=0.35, verge_blur_m=0.8, ground_graze_width=0.55, ground_graze_centre=3.1,
+                vehicle_lights=True, haze_scale=0.2, extra_traffic_per_100m=1.5,
+                isp_sharpen=1.0, isp_sharpen_sigma=1.5, isp_noise_scale=0.5, isp_saturation=0.42,
+                lidar_intensity_gain=1.2, curb_albedo_scale=0.7, lidar_calib_scale=0.2,
+                pitch_sway_scale=3.0, pitch_sway_freq_scale=2.0, cross_fall_scale=0.7, roll_sway_scale=2.0,
+                outward_fall=True),
 }
 PHYSICS_VERSIONS = tuple(sorted(PHYSICS_MODELS))
 #: the default for new datasets

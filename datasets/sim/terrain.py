@@ -45,7 +45,7 @@ class Terrain:
     def __init__(self, world: World, rng: np.random.Generator, res: float = 0.5, margin: float = 140.0,
                  roll_scale: float = 1.0, grade_scale: float = 1.0, verge_blur_m: float = 4.0,
                  pitch_sway_scale: float = 1.0, pitch_sway_freq_scale: float = 1.0,
-                 cross_fall_scale: float = 1.0, roll_sway_scale: float = 1.0):
+                 cross_fall_scale: float = 1.0, roll_sway_scale: float = 1.0, outward_fall: bool = False):
         x0, y0, x1, y1 = world.bounds
         self.res = res
         self.x0, self.y0 = x0 - margin, y0 - margin
@@ -73,11 +73,16 @@ class Terrain:
         off = cv2.GaussianBlur(1.0 - road.astype(np.float32), (0, 0), verge_blur_m / res)
         rough = float(rng.uniform(0.06, 0.18)) * _smooth_noise(rng, (H, W), 3.0 / res)
         z += off * rough
-        # road crown: the surface falls off from each carriageway's crown line (cross-fall)
+        # road crown: the surface falls off from each carriageway's crown line (cross-fall); with
+        # ``outward_fall`` a divided road's carriageways fall from the median to their outer edges
         crown = np.full((H, W), 255, np.uint8)
         for r in world.roads:
-            lines = ([(r.right_edge - r.half_median) / 2, (r.left_edge + r.half_median) / 2]
-                     if r.divider == "median" else [(r.left_edge + r.right_edge) / 2])
+            if r.divider != "median":
+                lines = [(r.left_edge + r.right_edge) / 2]
+            elif outward_fall:
+                lines = [-r.half_median, r.half_median]
+            else:
+                lines = [(r.right_edge - r.half_median) / 2, (r.left_edge + r.half_median) / 2]
             for d in lines:
                 cv2.polylines(crown, [_px(A, r.offset_line(d))], False, 0, 1, cv2.LINE_8, 3)
         dist = cv2.distanceTransform(crown, cv2.DIST_L2, 5) * res
@@ -100,7 +105,8 @@ class Terrain:
         return cls(world, rng, roll_scale=phys.roll_scale, grade_scale=phys.grade_scale,
                    verge_blur_m=phys.verge_blur_m, pitch_sway_scale=phys.pitch_sway_scale,
                    pitch_sway_freq_scale=phys.pitch_sway_freq_scale,
-                   cross_fall_scale=phys.cross_fall_scale, roll_sway_scale=phys.roll_sway_scale)
+                   cross_fall_scale=phys.cross_fall_scale, roll_sway_scale=phys.roll_sway_scale,
+                   outward_fall=phys.outward_fall)
 
     # --- look-ups -------------------------------------------------------------------
     def height(self, x, y) -> np.ndarray:
