@@ -436,7 +436,7 @@ def scene_markdown(rows: list[dict], n_scenes: int) -> str:
              "|---|---:|---:|---:|---:|---:|---:|---|"]
     for r in rows:
         rank = f"{100 * r['rank']:.0f} %" if math.isfinite(r["rank"]) else "n/a"
-        lines.append(f"| {r['label']} | {fmt(r['real'])} | {r['n']} | {fmt(r['min'])} | {fmt(r['median'])} | "
+        lines.append(f"| {_md(r['label'])} | {fmt(r['real'])} | {r['n']} | {fmt(r['min'])} | {fmt(r['median'])} | "
                      f"{fmt(r['max'])} | {rank} | {r['place']} |")
     judged = [r for r in rows if r["place"] != "n/a"]
     lines.append(f"| real inside the {n_scenes} simulated scenes' range | | | | | | | "
@@ -482,6 +482,11 @@ def scene_picture(rows: list[dict], scenes: list[dict], width: int = 1100) -> np
     return img
 
 
+def _md(text: str) -> str:
+    """Text for a Markdown table cell: its pipes escaped (labels such as "|y| < 15 m")."""
+    return str(text).replace("|", "\\|")
+
+
 def _fmt(v) -> str:
     if isinstance(v, bool):
         return "yes" if v else "no"
@@ -507,7 +512,7 @@ def markdown(rows: list[dict], real_name: str = "real", sim_name: str = "simulat
     lines = [f"| statistic | {real_name} |{iv_head} {sim_name} | sim/real | verdict |", f"|---|---:|{iv_rule}---:|---:|---|"]
     for r in rows:
         iv = f" {_interval_cell(r)} |" if ivs else ""
-        lines.append(f"| {r['label']} | {fmt(r['real'])} |{iv} {fmt(r['sim'])} | {fmt(r['ratio'])} | {_verdict_cell(r)} |")
+        lines.append(f"| {_md(r['label'])} | {fmt(r['real'])} |{iv} {fmt(r['sim'])} | {fmt(r['ratio'])} | {_verdict_cell(r)} |")
     return "\n".join(lines)
 
 
@@ -523,7 +528,7 @@ def markdown_multi(tables: list[tuple[str, list[dict]]], real_name: str = "real"
     for i, r in enumerate(tables[0][1]):
         cells = [fmt(t[i]["sim"]) + " | " + fmt(t[i]["ratio"]) + " | " + _verdict_cell(t[i]) for _, t in tables]
         iv = f" {_interval_cell(r)} |" if ivs else ""
-        lines.append(f"| {r['label']} | {fmt(r['real'])} |{iv} " + " | ".join(cells) + " |")
+        lines.append(f"| {_md(r['label'])} | {fmt(r['real'])} |{iv} " + " | ".join(cells) + " |")
     lines.append(f"| rows within their bands | |{iv_pad} " + " | ".join(
         f"{sum(x['verdict'] != 'FAIL' for x in t)} of {len(t)} | |" for _, t in tables) + " |")
     if ivs:

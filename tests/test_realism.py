@@ -146,6 +146,9 @@ def test_a_miss_within_the_real_noise_is_told_apart():
     assert rows["noise_sigma"].get("real_interval") is None  # no interval given: no column value
     md = realism_markdown(list(rows.values()))
     assert "real 90 % interval" in md and "| 0.8-1.4 | 1.8 | 1.8 | FAIL (within the real noise) |" in md
+    far = "| points at x 60-90 m, \\|y\\| < 15 m, any height |"  # a label's pipes escaped: one cell
+    assert far in md and all(line.count(" | ") == md.splitlines()[0].count(" | ") for line in md.splitlines()
+                             if line.startswith("| points at x 60-90 m"))
     multi = realism_markdown_multi([("a", list(rows.values())), ("b", compare(real, {r.key: 1.0 for r in ROWS}))])
     n = len(ROWS)
     assert f"| rows within their bands | | | {n - 2} of {n} | | | {n} of {n} |" in multi
