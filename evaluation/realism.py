@@ -156,6 +156,11 @@ def road_rows(K: np.ndarray, cam_to_ego: np.ndarray, size: tuple[int, int], lo: 
     return mask.astype(bool) if mask.any() else None
 
 
+def marking_contrast(grey: np.ndarray, mask: np.ndarray) -> float:
+    """p98 - p50 of the luminance inside a road band's mask (grey levels)."""
+    return float(np.percentile(grey[mask], 98) - np.percentile(grey[mask], 50))
+
+
 def frame_stats(reader, token: str) -> dict:
     """Every per-frame statistic of one sample (see the module docstring)."""
     from superfusion.datasets.nuscenes import load_pcd_bin
@@ -207,8 +212,7 @@ def frame_stats(reader, token: str) -> dict:
     size = (bgr.shape[1], bgr.shape[0])
     for lo, hi in BANDS_M:
         m = road_rows(calib.intrinsics, calib.cam_to_ego, size, lo, hi)
-        key = f"marking_contrast_{lo:g}_{hi:g}"
-        out[key] = float(np.percentile(grey[m], 98) - np.percentile(grey[m], 50)) if m is not None else float("nan")
+        out[f"marking_contrast_{lo:g}_{hi:g}"] = marking_contrast(grey, m) if m is not None else float("nan")
     return out
 
 
@@ -297,8 +301,9 @@ def bootstrap_intervals(frames: list[dict], scene_of: list[str], stamps: list[in
         return {}
     rng = np.random.default_rng(seed)
     scenes = [sorted(idx, key=lambda i: stamps[i]) for idx in _scene_indices(scene_of).values()]
-    keys = [k for k, v in frames[0].items() if not isinstance(v, (list, bool))]
-    keys += ["pitch_spread_deg", "roll_spread_deg", "pitch_scene_spread_deg", "roll_scene_spread_deg"]
+    full = summarize(frames, scene_of, stamps, histograms=False)
+    # the summary's statistics: its floats (flags are bools) but the scenes' length, which is no statistic
+    keys = [k for k, v in full.items() if isinstance(v, float) and k != "scene_seconds"]
     draws: dict[str, list[float]] = {k: [] for k in keys}
     for _ in range(reps):
         pick: list[int] = []
@@ -363,12 +368,13 @@ def verdict(row: Row, real, sim) -> tuple[float, str]:
         return ratio, "-"
     if row.kind == "jpeg":
         return ratio, "ok" if abs(sim_f - real_f) <= 6 else "FAIL"
-    lo, hi = _band(row)
+    lo, hi = _band(row.kind)
     return ratio, "ok" if lo <= ratio <= hi else "FAIL"
 
 
-def _band(row: Row) -> tuple[float, float]:
-    return (0.5, 2.0) if row.kind == "sparse" else (0.67, 1.5)
+def _band(kind: str) -> tuple[float, float]:
+    """The (low, high) band of sim / real for a ratio or sparse row."""
+    return (0.5, 2.0) if kind == "sparse" else (0.67, 1.5)
 
 
 def within_noise(row: Row, interval, sim) -> bool:
@@ -383,7 +389,7 @@ def within_noise(row: Row, interval, sim) -> bool:
         return False
     if not all(math.isfinite(x) for x in (lo, hi, s)):
         return False
-    b_lo, b_hi = _band(row)
+    b_lo, b_hi = _band(row.kind)
     return b_lo * lo <= s <= b_hi * hi
 
 
@@ -460,7 +466,7 @@ def scene_picture(rows: list[dict], scenes: list[dict], width: int = 1100) -> np
     font = cv2.FONT_HERSHEY_SIMPLEX
     for i, r in enumerate(rows):
         y = top + row_h * i + row_h // 2
-        band = _band(Row(r["key"], r["label"], r["kind"]))
+        band = _band(r["kind"])
         cv2.rectangle(img, (px(band[0]), y - row_h // 2 + 3), (px(band[1]), y + row_h // 2 - 3), (225, 245, 225), -1)
         label = r["label"] if len(r["label"]) <= 62 else r["label"][:60] + ".."
         cv2.putText(img, label, (8, y + 5), font, 0.42, black, 1, cv2.LINE_AA)
@@ -575,7 +581,7 @@ def _draw_road_bands(bgr: np.ndarray, calib) -> np.ndarray:
             continue
         cnt, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         cv2.drawContours(out, cnt, -1, col, max(1, int(round(1.5 * scale))), cv2.LINE_AA)
-        text = f"{lo:g}-{hi:g} m: {np.percentile(grey[m], 98) - np.percentile(grey[m], 50):.0f}"
+        text = f"{lo:g}-{hi:g} m: {marking_contrast(grey, m):.0f}"
         cv2.putText(out, text, (x, int(22 * scale)), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale, (0, 0, 0),
                     max(2, int(3 * scale)), cv2.LINE_AA)
         cv2.putText(out, text, (x, int(22 * scale)), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale, col,

@@ -109,6 +109,11 @@ def _sweep(w, ground, t=1.0, physics=P2):
     return cast_sweep(w, ground, T, t, np.random.default_rng(3), physics=physics), T
 
 
+def _changed_fields(a: Physics, b: Physics) -> list[str]:
+    """The fields (sorted) in which two physics versions differ."""
+    return sorted(f for f in vars(a) if getattr(a, f) != getattr(b, f))
+
+
 def _attitudes(w: object, terrain: Terrain, seconds: float) -> np.ndarray:
     """(pitch, roll) of the car (deg) at each key frame (every 0.5 s) of ``seconds`` of its drive."""
     w.terrain = terrain  # type: ignore[attr-defined]
@@ -398,8 +403,7 @@ def test_physics_7_calibrates_the_lidar_better_than_the_cameras(tmp_path):
         assert 0.25 - 1e-6 <= e6 <= 0.5 + 1e-6 and 0.05 - 1e-6 <= e7 <= 0.1 + 1e-6
         assert abs(e7 - 0.2 * e6) < 1e-6  # the same draw, scaled
         assert 0.005 - 1e-9 <= np.linalg.norm(T7[:3, 3] - T_true[:3, 3]) <= 0.01 + 1e-9
-    changed = [f for f in vars(P6) if getattr(P6, f) != getattr(P7, f)]
-    assert sorted(changed) == ["ground_graze_width", "lidar_calib_scale", "version"]
+    assert _changed_fields(P6, P7) == ["ground_graze_width", "lidar_calib_scale", "version"]
 
 
 def _flat_ground_counts(physics) -> dict[str, int]:
@@ -428,9 +432,8 @@ def test_physics_8_pitches_the_car_more_and_leaves_the_rest_alone():
     the same random draws: the terrain and the roll are physics 7's, the pitch changes more
     from one key frame to the next (real: a median 0.27 degrees; physics 7: 0.08-0.16)."""
     P8 = PHYSICS_MODELS[8]
-    changed = [f for f in vars(P7) if getattr(P7, f) != getattr(P8, f)]
-    assert sorted(changed) == ["ground_graze_centre", "ground_graze_width", "pitch_sway_freq_scale",
-                               "pitch_sway_scale", "version"]
+    assert _changed_fields(P7, P8) == ["ground_graze_centre", "ground_graze_width", "pitch_sway_freq_scale",
+                                       "pitch_sway_scale", "version"]
     w = generate_world(7, 120.0)
     kw = dict(roll_scale=P7.roll_scale, grade_scale=P7.grade_scale, verge_blur_m=P7.verge_blur_m)
     t7 = Terrain(w, np.random.default_rng(11), **kw)
@@ -470,8 +473,7 @@ def test_physics_9_narrows_the_roll_spread_between_scenes():
     the rough verge (0.40-1.70 degrees over these eight drives); physics 9's spreads lie
     closer together, in a range half as wide in ratio."""
     P8, P9 = PHYSICS_MODELS[8], PHYSICS_MODELS[9]
-    changed = [f for f in vars(P8) if getattr(P8, f) != getattr(P9, f)]
-    assert sorted(changed) == ["cross_fall_scale", "roll_sway_scale", "verge_blur_m", "version"]
+    assert _changed_fields(P8, P9) == ["cross_fall_scale", "roll_sway_scale", "verge_blur_m", "version"]
     w = generate_world(3, 150.0)
     t8 = Terrain.for_physics(w, np.random.default_rng(11), P8)
     t9 = Terrain.for_physics(w, np.random.default_rng(11), P9)
@@ -497,8 +499,7 @@ def test_physics_10_divided_carriageways_fall_to_their_outer_edges():
     from dataclasses import replace
 
     P9, P10 = PHYSICS_MODELS[9], PHYSICS_MODELS[10]
-    changed = [f for f in vars(P9) if getattr(P9, f) != getattr(P10, f)]
-    assert sorted(changed) == ["outward_fall", "version"]
+    assert _changed_fields(P9, P10) == ["outward_fall", "version"]
     worlds = [generate_world(seed, 150.0) for seed in range(12)]
     w = next(x for x in worlds if x.roads[0].divider == "median" and x.roads[0].n_fwd >= 2)
     r = w.roads[0]
