@@ -59,7 +59,7 @@ roll is unchanged.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 
 @dataclass(frozen=True)
@@ -97,50 +97,24 @@ class Physics:
     outward_fall: bool = False  # a divided road's carriageways fall to their outer edges (else: crowned mid-carriageway)
 
 
-PHYSICS_MODELS = {
-    1: Physics(1, terrain=False, lidar_calibrated=False, camera_isp=False, jpeg_quality=90, clutter=False),
-    2: Physics(2, terrain=True, lidar_calibrated=True, camera_isp=True, jpeg_quality=80, clutter=True),
-    3: Physics(3, terrain=True, lidar_calibrated=True, camera_isp=True, jpeg_quality=80, clutter=True,
-               roll_scale=0.6, grade_scale=0.35, verge_blur_m=1.0, ground_graze_width=0.5, ground_graze_centre=2.4,
-               vehicle_lights=True, haze_scale=0.5),
-    4: Physics(4, terrain=True, lidar_calibrated=True, camera_isp=True, jpeg_quality=80, clutter=True,
-               roll_scale=0.6, grade_scale=0.35, verge_blur_m=1.0, ground_graze_width=0.5, ground_graze_centre=2.4,
-               vehicle_lights=True, haze_scale=0.5, extra_traffic_per_100m=1.5),
-    5: Physics(5, terrain=True, lidar_calibrated=True, camera_isp=True, jpeg_quality=80, clutter=True,
-               roll_scale=0.6, grade_scale=0.35, verge_blur_m=1.0, ground_graze_width=0.5, ground_graze_centre=2.4,
-               vehicle_lights=True, haze_scale=0.2, extra_traffic_per_100m=1.5,
-               isp_sharpen=1.0, isp_sharpen_sigma=1.5, isp_noise_scale=0.5, isp_saturation=0.42,
-               lidar_intensity_gain=1.2),
-    6: Physics(6, terrain=True, lidar_calibrated=True, camera_isp=True, jpeg_quality=80, clutter=True,
-               roll_scale=0.6, grade_scale=0.35, verge_blur_m=1.0, ground_graze_width=0.5, ground_graze_centre=2.4,
-               vehicle_lights=True, haze_scale=0.2, extra_traffic_per_100m=1.5,
-               isp_sharpen=1.0, isp_sharpen_sigma=1.5, isp_noise_scale=0.5, isp_saturation=0.42,
-               lidar_intensity_gain=1.2, curb_albedo_scale=0.7),
-    7: Physics(7, terrain=True, lidar_calibrated=True, camera_isp=True, jpeg_quality=80, clutter=True,
-               roll_scale=0.6, grade_scale=0.35, verge_blur_m=1.0, ground_graze_width=0.3, ground_graze_centre=2.4,
-               vehicle_lights=True, haze_scale=0.2, extra_traffic_per_100m=1.5,
-               isp_sharpen=1.0, isp_sharpen_sigma=1.5, isp_noise_scale=0.5, isp_saturation=0.42,
-               lidar_intensity_gain=1.2, curb_albedo_scale=0.7, lidar_calib_scale=0.2),
-    8: Physics(8, terrain=True, lidar_calibrated=True, camera_isp=True, jpeg_quality=80, clutter=True,
-               roll_scale=0.6, grade_scale=0.35, verge_blur_m=1.0, ground_graze_width=0.55, ground_graze_centre=3.1,
-               vehicle_lights=True, haze_scale=0.2, extra_traffic_per_100m=1.5,
-               isp_sharpen=1.0, isp_sharpen_sigma=1.5, isp_noise_scale=0.5, isp_saturation=0.42,
-               lidar_intensity_gain=1.2, curb_albedo_scale=0.7, lidar_calib_scale=0.2,
-               pitch_sway_scale=3.0, pitch_sway_freq_scale=2.0),
-    9: Physics(9, terrain=True, lidar_calibrated=True, camera_isp=True, jpeg_quality=80, clutter=True,
-               roll_scale=0.6, grade_scale=0.35, verge_blur_m=0.8, ground_graze_width=0.55, ground_graze_centre=3.1,
-               vehicle_lights=True, haze_scale=0.2, extra_traffic_per_100m=1.5,
-               isp_sharpen=1.0, isp_sharpen_sigma=1.5, isp_noise_scale=0.5, isp_saturation=0.42,
-               lidar_intensity_gain=1.2, curb_albedo_scale=0.7, lidar_calib_scale=0.2,
-               pitch_sway_scale=3.0, pitch_sway_freq_scale=2.0, cross_fall_scale=0.7, roll_sway_scale=2.0),
-    10: Physics(10, terrain=True, lidar_calibrated=True, camera_isp=True, jpeg_quality=80, clutter=True,
-                roll_scale=0.6, grade_scale=0.35, verge_blur_m=0.8, ground_graze_width=0.55, ground_graze_centre=3.1,
-                vehicle_lights=True, haze_scale=0.2, extra_traffic_per_100m=1.5,
-                isp_sharpen=1.0, isp_sharpen_sigma=1.5, isp_noise_scale=0.5, isp_saturation=0.42,
-                lidar_intensity_gain=1.2, curb_albedo_scale=0.7, lidar_calib_scale=0.2,
-                pitch_sway_scale=3.0, pitch_sway_freq_scale=2.0, cross_fall_scale=0.7, roll_sway_scale=2.0,
-                outward_fall=True),
-}
+def _next(prev: Physics, **changes) -> Physics:
+    """The next version: ``prev`` with these fields changed (and its version number + 1)."""
+    return replace(prev, version=prev.version + 1, **changes)
+
+
+_P1 = Physics(1, terrain=False, lidar_calibrated=False, camera_isp=False, jpeg_quality=90, clutter=False)
+_P2 = Physics(2, terrain=True, lidar_calibrated=True, camera_isp=True, jpeg_quality=80, clutter=True)
+_P3 = _next(_P2, roll_scale=0.6, grade_scale=0.35, verge_blur_m=1.0, ground_graze_width=0.5, ground_graze_centre=2.4,
+            vehicle_lights=True, haze_scale=0.5)
+_P4 = _next(_P3, extra_traffic_per_100m=1.5)
+_P5 = _next(_P4, haze_scale=0.2, isp_sharpen=1.0, isp_sharpen_sigma=1.5, isp_noise_scale=0.5, isp_saturation=0.42,
+            lidar_intensity_gain=1.2)
+_P6 = _next(_P5, curb_albedo_scale=0.7)
+_P7 = _next(_P6, ground_graze_width=0.3, lidar_calib_scale=0.2)
+_P8 = _next(_P7, ground_graze_width=0.55, ground_graze_centre=3.1, pitch_sway_scale=3.0, pitch_sway_freq_scale=2.0)
+_P9 = _next(_P8, verge_blur_m=0.8, cross_fall_scale=0.7, roll_sway_scale=2.0)
+_P10 = _next(_P9, outward_fall=True)
+PHYSICS_MODELS = {p.version: p for p in (_P1, _P2, _P3, _P4, _P5, _P6, _P7, _P8, _P9, _P10)}
 PHYSICS_VERSIONS = tuple(sorted(PHYSICS_MODELS))
 #: the default for new datasets
 PHYSICS = max(PHYSICS_VERSIONS)
