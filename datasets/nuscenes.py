@@ -31,7 +31,7 @@ from superfusion.runtime.images import image_header
 from superfusion.runtime.types import Calibration, Frame, MapElement
 
 from .map_expansion import DEFAULT_PATCH, MapExpansion, map_path
-from .splits import load_split_file, split_scenes
+from .splits import load_split_file, official_scene_name, split_scenes
 
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor",
           "ego_pose", "log", "scene", "sample", "sample_data", "sample_annotation", "map")
@@ -191,9 +191,31 @@ class NuScenesReader:
     def _scene_by_name(self) -> dict[str, dict]:
         return {s["name"]: s for s in self.table("scene")}
 
+    @cached_property
+    def _scenes_by_official_name(self) -> dict[str, list[str]]:
+        out: dict[str, list[str]] = {}
+        for n in self.scenes():
+            out.setdefault(official_scene_name(n), []).append(n)
+        return out
+
+    def resolve_scene(self, name: str) -> str | None:
+        """The name of the dataset's scene ``name``, or None when there is none. A simulated
+        scene (``scene-0061-s5``: the official name it carries, then its world's seed) also
+        answers to its official name ``scene-0061`` when it is the only one that carries it,
+        so lists of official names (benchmark definitions, split files) select it;
+        DatasetError when several scenes carry it."""
+        if name in self._scene_by_name:
+            return name
+        carrying = self._scenes_by_official_name.get(name, [])
+        if len(carrying) > 1:
+            raise DatasetError(f"scene '{name}' is ambiguous in {self.table_dir}: {', '.join(carrying)} carry it "
+                               "(name one of them)")
+        return carrying[0] if carrying else None
+
     def scene_samples(self, scene: str) -> list[str]:
         """Sample tokens of a scene, in time order (following ``first_sample_token``/``next``)."""
-        rec = self._scene_by_name.get(scene)
+        resolved = self.resolve_scene(scene)
+        rec = self._scene_by_name.get(resolved) if resolved is not None else None
         if rec is None:
             raise DatasetError(f"unknown scene '{scene}' in {self.table_dir} (scenes: {', '.join(self.scenes()[:10])}...)")
         out, tok = [], rec["first_sample_token"]
@@ -221,7 +243,7 @@ class NuScenesReader:
         elif split is not None:
             wanted = (load_split_file(split) if Path(split).suffix in (".txt", ".lst")
                       else split_scenes(split, self.scenes()))
-            names = [n for n in wanted if n in self._scene_by_name]
+            names = [n for n in wanted if self.resolve_scene(n) is not None]
             if not names:
                 raise DatasetError(f"split '{split}': none of its {len(wanted)} scenes is in {self.table_dir}")
         else:

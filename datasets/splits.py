@@ -9,6 +9,7 @@ one scene name per line (``load_split_file``).
 """
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 from superfusion.runtime.errors import DatasetError
@@ -66,6 +67,35 @@ EXTRA_VAL = ( '0003', '0012', '0013', '0014', '0015', '0016', '0017', '0018', '0
 
 
 
+#: a simulated scene's name: the official scene name it takes its split from, then ``-s``
+#: and the seed of its world, so that two simulated worlds share no scene name
+SIM_SCENE_NAME = re.compile(r"(scene-\d{4})-s(\d+)")
+
+
+def sim_scene_name(official: str, seed: int) -> str:
+    """The name of a simulated scene: ``scene-0061`` of the world with seed 5 is ``scene-0061-s5``."""
+    return f"{official}-s{int(seed)}"
+
+
+def official_scene_name(name: str) -> str:
+    """The official nuScenes scene name a (simulated) scene name carries: ``scene-0061-s5`` ->
+    ``scene-0061``; any other name is its own."""
+    m = SIM_SCENE_NAME.fullmatch(name)
+    return m.group(1) if m else name
+
+
+def _on_dataset(official: list[str] | tuple[str, ...], available: list[str] | None) -> list[str]:
+    """A split's official scene names as the dataset calls them: each one replaced by the
+    ``available`` scenes that carry it (a simulated world's ``scene-0061-s5``, in dataset
+    order), kept as it is when none does."""
+    if available is None:
+        return list(official)
+    carrying: dict[str, list[str]] = {}
+    for n in available:
+        carrying.setdefault(official_scene_name(n), []).append(n)
+    return [n for o in official for n in carrying.get(o, [o])]
+
+
 def known_scene_splits() -> dict[str, set[str]]:
     """The official train / val membership of the scene names this project knows without
     the devkit: the mini scenes and the names the simulator gives its scenes."""
@@ -82,9 +112,11 @@ def split_scenes(split: str, available: list[str] | None = None) -> list[str]:
 
     The full-size splits come from the nuScenes devkit when it is installed. Without it,
     ``train`` / ``val`` still work when every scene in ``available`` (the dataset's scene
-    names) is a name whose split is known here (mini scenes, simulated datasets)."""
+    names) is a name whose split is known here (mini scenes, simulated datasets). A
+    simulated scene (``scene-0061-s5``) belongs to the splits of the official name it
+    carries, and is returned under its own name."""
     if split in MINI_SPLITS:
-        return list(MINI_SPLITS[split])
+        return _on_dataset(MINI_SPLITS[split], available)
     if split in DEVKIT_SPLITS:
         try:
             from nuscenes.utils.splits import create_splits_scenes  # pyright: ignore[reportMissingImports] - optional devkit
@@ -92,13 +124,13 @@ def split_scenes(split: str, available: list[str] | None = None) -> list[str]:
             known = known_scene_splits()
             if split in ("train", "val") and available is not None:
                 everything = known["train"] | known["val"]
-                if all(n in everything for n in available):
-                    return [n for n in available if n in known[split]]
+                if all(official_scene_name(n) in everything for n in available):
+                    return [n for n in available if official_scene_name(n) in known[split]]
             raise DatasetError(
                 f"split '{split}': the full nuScenes splits need the nuscenes-devkit "
                 "(pip install nuscenes-devkit); or pass scenes=[...] / a split file"
             ) from None
-        return list(create_splits_scenes(verbose=False)[split])
+        return _on_dataset(create_splits_scenes(verbose=False)[split], available)
     raise DatasetError(
         f"split '{split}': expected one of {sorted(MINI_SPLITS) + list(DEVKIT_SPLITS)}, "
         "or use a custom list of scene names"

@@ -166,3 +166,15 @@ def test_train_val_splits_of_known_scene_names_work_without_the_devkit(data, mon
     # the fixture's scenes are mini scenes: scene-0061 is in train, scene-0103 in val
     assert r.sample_tokens(split="train") == r.sample_tokens(scene="scene-0061")
     assert r.sample_tokens(split="val") == r.sample_tokens(scene="scene-0103")
+
+
+def test_two_worlds_scenes_merged_are_told_apart_by_their_seed(tmp_path):
+    """Two simulated worlds' scene-0061 in one dataset: each full name selects its own, the
+    official name alone is ambiguous, the mini split takes both."""
+    write_dataset(tmp_path, scenes=("scene-0061-s3", "scene-0061-s4"), samples_per_scene=2, sweeps_between=1)
+    r = NuScenesReader(tmp_path, "v1.0-mini")
+    a, b = r.sample_tokens(scene="scene-0061-s3"), r.sample_tokens(scene="scene-0061-s4")
+    assert len(a) == len(b) == 2 and not set(a) & set(b)
+    assert r.sample_tokens(split="mini_train") == a + b
+    with pytest.raises(DatasetError, match="ambiguous.*scene-0061-s3, scene-0061-s4"):
+        r.sample_tokens(scenes=["scene-0061"])

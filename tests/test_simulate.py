@@ -272,6 +272,58 @@ def test_deterministic_for_a_seed(tmp_path):
     a = next((tmp_path / "a" / "samples" / "LIDAR_TOP").iterdir()).read_bytes()
     c = next((tmp_path / "c" / "samples" / "LIDAR_TOP").iterdir()).read_bytes()
     assert a != c
+    # two seeds' worlds can be merged: no scene name, token, timestamp or sensor file name in common
+    ta, tc = _world_ids(tmp_path / "a"), _world_ids(tmp_path / "c")
+    assert ta["scene names"] == {"scene-0061-s11"} and tc["scene names"] == {"scene-0061-s12"}
+    for kind in ta:
+        assert ta[kind] and not ta[kind] & tc[kind], kind
+    assert _world_ids(tmp_path / "b") == ta  # and the same seed gives the same ones
+
+
+#: tables whose records are the same in every nuScenes release (categories, sensors, ...)
+_SHARED_TABLES = ("category", "attribute", "visibility", "sensor", "map")
+
+
+def _world_ids(root: Path) -> dict[str, set]:
+    """Scene names, tokens, timestamps and sensor file names of a simulated world's tables."""
+    tables = {t: json.loads((root / VERSION / f"{t}.json").read_text()) for t in TABLES}
+    return {
+        "scene names": {r["name"] for r in tables["scene"]},
+        "tokens": {r["token"] for t in TABLES if t not in _SHARED_TABLES for r in tables[t]},
+        "timestamps": {r["timestamp"] for t in ("sample", "sample_data", "ego_pose") for r in tables[t]},
+        "files": {r["filename"] for r in tables["sample_data"]},
+        "logfiles": {r["logfile"] for r in tables["log"]},
+    }
+
+
+def test_scene_names_carry_the_seed_and_the_official_split():
+    """A simulated scene is named after an official scene plus its world's seed; the
+    official splits and lists of official names (benchmark definitions) still find it."""
+    from superfusion.datasets.sim.scenes import scene_plan
+    from superfusion.datasets.splits import official_scene_name, split_scenes
+
+    plan = scene_plan(12, seed=2024)
+    assert [n for n, _, _ in plan][:3] == ["scene-0061-s2024", "scene-0103-s2024", "scene-0553-s2024"]
+    assert [(official_scene_name(n), loc, sp) for n, loc, sp in plan] == scene_plan(12)
+    names = [n for n, _, _ in plan]
+    assert split_scenes("mini_val", names) == ["scene-0103-s2024", "scene-0916-s2024"]
+    assert split_scenes("val", names) == [n for n, _, sp in plan if sp == "val"]
+    assert set(split_scenes("train", names)) | set(split_scenes("val", names)) == set(names)
+    assert official_scene_name("scene-0061") == "scene-0061" and official_scene_name("my-scene") == "my-scene"
+
+
+def test_official_names_select_a_simulated_scene_unless_two_carry_it(sim):
+    from superfusion.datasets.nuscenes import NuScenesReader
+    from superfusion.runtime.errors import DatasetError
+
+    root = sim[0]
+    r = NuScenesReader(root, VERSION)
+    assert r.scenes() == ["scene-0061-s3", "scene-0103-s3"]
+    assert r.sample_tokens(scenes=["scene-0103"]) == r.sample_tokens(scene="scene-0103-s3")
+    assert r.sample_tokens(split="mini_val") == r.sample_tokens(scene="scene-0103-s3")
+    assert r.resolve_scene("scene-0916") is None
+    with pytest.raises(DatasetError, match="unknown scene 'scene-0916'"):
+        r.sample_tokens(scenes=["scene-0916"])
 
 
 def test_parallel_workers_write_the_same_dataset(tmp_path):

@@ -108,7 +108,7 @@ def test_view_app_lists_frames_and_serves_camera_bev_and_stitched_maps(predicted
         listing = c.get("/api/batch").json()
         assert listing["dataset"] is True
         (scene,) = listing["scenes"]
-        assert scene["name"] == "scene-0061" and scene["stitched"]
+        assert scene["name"] == "scene-0061-s5" and scene["stitched"]  # the world of seed 5
         assert scene["frames"] == reader.sample_tokens()  # in driving order
         tok = scene["frames"][2]
         f = c.get(f"/api/batch/frame/{tok}").json()

@@ -3,17 +3,21 @@
 The devkit's splits are hard-coded lists of scene names, so a simulated scene takes a
 real nuScenes scene name (the tables live in ``datasets.splits``, which the reader
 owns): the ten mini scenes first (train and val interleaved so that a small dataset has
-both splits), then further names of the official train and val lists.
+both splits), then further names of the official train and val lists. The name carries
+its world's seed (``scene-0061-s5``, ``datasets.splits.sim_scene_name``), so that two
+simulated worlds share no scene name; the splits and the reader still place it by the
+official name it carries.
 """
 from __future__ import annotations
 
-from superfusion.datasets.splits import EXTRA_TRAIN, EXTRA_VAL, LOCATIONS, MINI
+from superfusion.datasets.splits import EXTRA_TRAIN, EXTRA_VAL, LOCATIONS, MINI, sim_scene_name
 
 __all__ = ["LOCATIONS", "MINI", "scene_plan"]
 
-def scene_plan(n_scenes: int) -> list[tuple[str, str, str]]:
+def scene_plan(n_scenes: int, seed: int | None = None) -> list[tuple[str, str, str]]:
     """(name, location, split) of the first ``n_scenes`` simulated scenes: the mini scenes,
-    then 4 train names per val name from the official lists."""
+    then 4 train names per val name from the official lists; with ``seed``, each name as
+    the world of that seed calls it (``scene-0061-s5``)."""
     from superfusion.runtime.errors import InputError
 
     extra = []
@@ -31,7 +35,10 @@ def scene_plan(n_scenes: int) -> list[tuple[str, str, str]]:
         else:
             raise InputError("n_scenes", f"at most {len(MINI) + len(EXTRA_TRAIN) + len(EXTRA_VAL)}", str(n_scenes))
         extra.append((f"scene-{name}", LOCATIONS[len(extra) % len(LOCATIONS)], split))
-    return list(MINI[:n_scenes]) + extra
+    plan = list(MINI[:n_scenes]) + extra
+    if seed is None:
+        return plan
+    return [(sim_scene_name(name, seed), location, split) for name, location, split in plan]
 
 #: public names of the extra official scene lists (number parts)
 EXTRA_TRAIN = EXTRA_TRAIN

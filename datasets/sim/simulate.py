@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass, replace
+from datetime import datetime, timedelta, timezone
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +39,18 @@ SAMPLE_DT = 0.5  # s between key frames (2 Hz)
 WEATHERS = ("clear", "overcast", "dusk")
 WEATHER_P = (0.5, 0.3, 0.2)  # how often "random" picks each (mostly daylight, as nuScenes)
 CAMERA_LAG_S = 0.008  # camera key frame fires this long after the LiDAR key frame
-_T0_US = 1532402927647951  # first timestamp (microseconds)
+_T0_US = 1532402927647951  # earliest first timestamp (microseconds; 2018-07-24 03:28:47 UTC)
+_T0_SPAN_US = 365 * 86_400_000_000  # a world's first timestamp lies within a year after it
+SCENE_SPACING_US = 3_600_000_000  # scene i of a world starts i hours after its first
+LOG_TZ = timezone(timedelta(hours=8))  # logfile names in local time, as nuScenes (+0800)
+
+
+def world_t0_us(seed: int) -> int:
+    """The first timestamp (microseconds) of the world with ``seed``: ``_T0_US`` plus a
+    seeded offset within a year, so that two seeds' timestamps (and the sensor file names
+    built from them) do not coincide."""
+    state = np.random.SeedSequence([int(seed), 0x7153]).generate_state(2, np.uint64)
+    return _T0_US + int(state[0]) % _T0_SPAN_US
 
 
 def _scene_seed(seed: int, i: int) -> int:
@@ -65,6 +77,7 @@ class _SceneJob:
     image_size: tuple
     true_depth: bool = True
     physics: int = PHYSICS
+    t0_us: int = _T0_US  # the world's first timestamp (world_t0_us)
 
 
 def _drive_length(n_samples: int, sweeps_per_sample: int) -> float:
@@ -104,7 +117,8 @@ def simulate(dataroot: str | Path, version: str = "v1.0-mini", n_scenes: int = 1
     dataroot = Path(dataroot)
     channels = list(rig.CAMERAS) if all_cameras else ["CAM_FRONT"]
     t_start = time.perf_counter()
-    plan = scene_plan(n_scenes)
+    plan = scene_plan(n_scenes, seed)  # scene names, and so every token, carry the seed
+    t0_us = world_t0_us(seed)
 
     # worlds and maps first (cheap, sequential: a scene's place in its map depends on the others)
     maps: dict[str, MapBuilder] = {}
@@ -123,7 +137,7 @@ def simulate(dataroot: str | Path, version: str = "v1.0-mini", n_scenes: int = 1
         mb.canvas = [cursors[location], max(mb.canvas[1], world.origin[1] + y1 + 150.0)]
         jobs.append(_SceneJob(si, name, location, s_seed, world.origin, dataroot, version, n_samples,
                               sweeps_per_sample, calib_error_deg, calib_error_m, channels, weather,
-                              tuple(image_size), bool(true_depth), int(physics)))
+                              tuple(image_size), bool(true_depth), int(physics), t0_us))
     t_maps = time.perf_counter() - t0
 
     bar = None
@@ -228,12 +242,13 @@ def _render_scene(job: _SceneJob, bar=None) -> dict:
 
     si, location = job.index, job.location
     vehicle = "n008" if location.startswith("boston") else "n015"
-    date = f"2018-{7 + si % 3:02d}-{1 + si % 27:02d}"
-    logfile = f"{vehicle}-{date}-{10 + si % 8:02d}-{si % 60:02d}-{(7 * si) % 60:02d}+0800"
+    base_us = job.t0_us + si * SCENE_SPACING_US
+    start = datetime.fromtimestamp(base_us / 1e6, LOG_TZ)
+    date = start.strftime("%Y-%m-%d")
+    logfile = f"{vehicle}-{start.strftime('%Y-%m-%d-%H-%M-%S')}+0800"
     log_tok = make_token("log", version, name)
     tables.log(log_tok, logfile, vehicle, date, location)
     scene_tok = make_token("scene", version, name)
-    base_us = _T0_US + si * 3_600_000_000
 
     n_points, far_share = [], []
     samples, lidar_sd, cam_sd = [], [], {ch: [] for ch in channels}
