@@ -262,9 +262,10 @@ def check_engine(engine: str, address: str | None) -> None:
     if engine == "ray":
         try:
             import ray.data  # noqa: F401
-        except ImportError as e:
-            raise InputError("--engine", "'local', or 'ray' with Ray Data installed (pip install 'superfusion[ray]')",
-                             f"'ray', which cannot be imported here ({e})") from None
+        except ImportError:
+            from superfusion.runtime.errors import MissingExtraError
+
+            raise MissingExtraError("ray", "ray", "--engine ray") from None
 
 
 @contextlib.contextmanager

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import sys
 
 COMMANDS = {
@@ -13,13 +14,57 @@ COMMANDS = {
     "export": "export a checkpoint to ONNX and check parity (needs the train extra)",
     "predict": "batch offline map generation over a nuScenes-format dataset",
     "evaluate": "score predictions: IoU / AP per distance interval, planning success",
-    "serve": "run the REST service (with the map viewer at /viewer/)",
-    "view": "the map viewer in the browser over a predict output folder",
+    "serve": "run the REST service (with the map viewer at /viewer/; needs the serve extra)",
+    "view": "the map viewer in the browser over a predict output folder (needs the serve extra)",
     "demo": "simulate a short drive, map it with the bundled model, score it",
     "benchmark": "the fixed simulated benchmark: build its worlds, train its arms",
     "realism": "compare a simulated dataset's LiDAR and camera statistics with real data",
     "bench": "time the pipeline per stage and the inference backends side by side on a dataset's frames",
 }
+
+#: optional dependency (top-level module) -> the extra of pyproject.toml that installs it.
+#: A command that needs one of these and cannot import it says so in one line and exits 2:
+#: serve / view -> serve; train / export / benchmark train -> train; predict --engine ray ->
+#: ray; --backend openvino* -> openvino; the compiled kernels -> fast.
+MODULE_EXTRAS = {
+    "torch": "train", "onnx": "train", "onnxscript": "train",
+    "uvicorn": "serve", "fastapi": "serve", "starlette": "serve", "multipart": "serve", "python_multipart": "serve",
+    "pydantic": "serve", "prometheus_client": "serve", "httptools": "serve", "uvloop": "serve",
+    "ray": "ray", "openvino": "openvino", "numba": "fast",
+}
+#: exit status of a command whose optional dependency is missing
+EXIT_MISSING_EXTRA = 2
+#: the optional modules a command cannot start without, checked (not imported) before it
+#: runs, so that e.g. ``serve`` says what is missing before it looks at its model file
+COMMAND_NEEDS = {
+    "serve": ("fastapi", "uvicorn"),
+    "view": ("fastapi", "uvicorn"),
+    "train": ("torch",),
+    "export": ("torch", "onnx"),
+}
+
+
+def needed_modules(args: argparse.Namespace) -> tuple[str, ...]:
+    """The optional modules the parsed command needs before it starts."""
+    if args.command == "benchmark" and getattr(args, "action", None) == "train":
+        return COMMAND_NEEDS["train"]
+    return COMMAND_NEEDS.get(args.command, ())
+
+
+def _importable(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):  # ValueError: a module set to None in sys.modules
+        return False
+
+
+def missing_extra(e: ModuleNotFoundError):
+    """The ``MissingExtraError`` for an import that failed on an optional dependency, else None."""
+    from superfusion.runtime.errors import MissingExtraError
+
+    module = (e.name or "").split(".")[0]
+    extra = MODULE_EXTRAS.get(module)
+    return MissingExtraError(module, extra) if extra else None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -44,10 +89,22 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
-    from superfusion.runtime.errors import SuperfusionError
+    from superfusion.runtime.errors import MissingExtraError, SuperfusionError
 
     try:
+        for module in needed_modules(args):
+            if not _importable(module):
+                raise MissingExtraError(module, MODULE_EXTRAS[module])
         return int(args._module.run(args) or 0)
+    except MissingExtraError as e:
+        print(f"superfusion {args.command}: {e}", file=sys.stderr)
+        return EXIT_MISSING_EXTRA
+    except ModuleNotFoundError as e:
+        missing = missing_extra(e)
+        if missing is None:
+            raise
+        print(f"superfusion {args.command}: {missing}", file=sys.stderr)
+        return EXIT_MISSING_EXTRA
     except SuperfusionError as e:
         print(f"superfusion {args.command}: error: {e}", file=sys.stderr)
         return 1

@@ -41,3 +41,22 @@ class ModelError(SuperfusionError):
 
 class ConfigError(SuperfusionError, ValueError):
     """A configuration value is unknown or inconsistent."""
+
+
+class MissingExtraError(InputError):
+    """An optional dependency is not installed: ``module`` cannot be imported and the
+    ``extra`` of the distribution (``pip install 'superfusion[extra]'``) brings it.
+    ``field`` names the option that asked for it (e.g. ``--engine``), when one did."""
+
+    def __init__(self, module: str, extra: str, field: str | None = None):
+        self.module = module
+        self.extra = extra
+        self.install = f"pip install 'superfusion[{extra}]'"
+        what = f"{field} needs" if field else "needs"
+        self.line = f"{what} the '{extra}' extra (missing module '{module}'): {self.install}"
+        super().__init__(field or "extra", f"the '{extra}' extra installed ({self.install})",
+                         f"missing module '{module}'")
+        self.args = (self.line,)
+
+    def __str__(self) -> str:
+        return self.line

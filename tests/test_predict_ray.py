@@ -223,7 +223,7 @@ def test_missing_ray_and_misplaced_address_are_clear_errors(sim_small, tmp_path,
     assert "--address" in err and "--engine ray" in err
     monkeypatch.setitem(sys.modules, "ray", None)  # as if the ray extra were not installed
     monkeypatch.setitem(sys.modules, "ray.data", None)
-    assert main(_args(sim_small, out, "--engine", "ray")) == 1
+    assert main(_args(sim_small, out, "--engine", "ray")) == 2  # a missing extra
     err = capsys.readouterr().err
     assert "--engine" in err and "pip install 'superfusion[ray]'" in err
     assert not out.exists()  # refused before anything was written
