@@ -21,6 +21,8 @@ LINE_CLASSES = tuple(range(1, len(CLASSES)))
 CLASS_LABELS = {1: "Divider", 2: "Ped crossing", 3: "Boundary"}
 #: one palette for every picture (RGB; ``class_colour_bgr`` for OpenCV drawing)
 CLASS_COLOURS = {1: (255, 190, 40), 2: (60, 170, 255), 3: (255, 70, 70)}
+#: the ego car and its path in the same pictures (RGB): green, far from every class colour
+EGO_COLOUR = (90, 220, 90)
 NUM_DIRECTIONS = 36
 EMBEDDING_DIM = 16
 

@@ -7,10 +7,11 @@ import numpy as np
 from superfusion.runtime.grid import BEVGrid
 from superfusion.runtime.polyline import densify
 from superfusion.runtime.preprocess import points_in_ego, project_to_image
-from superfusion.runtime.types import LINE_CLASSES, Frame, MapElement, class_colour_bgr
+from superfusion.runtime.types import EGO_COLOUR, LINE_CLASSES, Frame, MapElement, class_colour_bgr
 
 #: BGR colours per class (divider, ped_crossing, boundary).
 COLORS_BGR = {c: class_colour_bgr(c) for c in LINE_CLASSES}
+EGO_BGR = EGO_COLOUR[::-1]
 
 
 def render_bev(elements: list[MapElement], grid: BEVGrid, scale: int = 4, frame: Frame | None = None,
@@ -95,11 +96,11 @@ def render_stitched(stitched, gt: list[MapElement] | None = None, max_side: int 
             cv2.polylines(img, [to_px(e.points)], False, class_colour_bgr(e.cls), 2, cv2.LINE_AA, 4)
     for T in stitched.poses:
         u, v = (to_px(np.asarray(T, float)[None, :2, 3])[0] // 16).tolist()
-        cv2.circle(img, (u, v), 2, (90, 220, 90), -1, cv2.LINE_AA)
+        cv2.circle(img, (u, v), 2, EGO_BGR, -1, cv2.LINE_AA)
     y = 16
     for text, colour in [(title, (220, 220, 220)), ("divider", COLORS_BGR[1]), ("ped crossing", COLORS_BGR[2]),
                          ("boundary", COLORS_BGR[3]), ("GT" if gt else "", (235, 235, 235)),
-                         ("ego", (90, 220, 90))]:
+                         ("ego", EGO_BGR)]:
         if text:
             cv2.putText(img, text, (6, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
             y += 16

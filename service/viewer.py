@@ -29,11 +29,14 @@ from superfusion.runtime.files import safe_name
 from superfusion.runtime.geo import from_wgs84
 from superfusion.runtime.grid import BEVGrid
 from superfusion.runtime.preprocess import points_in_ego
-from superfusion.runtime.types import CLASS_COLOURS, CLASS_LABELS, CLASSES, LINE_CLASSES, Frame, MapElement
+from superfusion.runtime.types import CLASS_COLOURS, CLASS_LABELS, CLASSES, EGO_COLOUR, LINE_CLASSES, Frame, MapElement
 
 STATIC = Path(__file__).resolve().parent / "static" / "viewer"
 #: most LiDAR points a frame view carries to the browser (a random subset beyond that)
 MAX_VIEW_POINTS = 20_000
+#: how far around a stitched map's box the page draws the GT map (context; the scores count
+#: only the GT lines in the area the frames saw)
+SCENE_GT_MARGIN_M = 20.0
 
 
 def element_dicts(elements: list[MapElement], with_confidence: bool = True) -> list[dict]:
@@ -90,15 +93,17 @@ def _static_files():
 def mount_viewer(app, mode: str, extra: dict | None = None) -> None:
     """Serve the page at ``/viewer/`` (``/viewer`` redirects there) and its settings at
     ``GET /api/viewer``: {"mode": "service" | "batch", "classes": {id: {name, label,
-    colour}} (the palette of every picture), ...``extra``}."""
+    colour}} (the palette of every picture), "ego": {label, colour} (the ego car, path and
+    poses: a colour of its own), ...``extra``}."""
     from fastapi.responses import RedirectResponse
 
     classes = {str(c): {"name": CLASSES[c], "label": CLASS_LABELS[c], "colour": list(CLASS_COLOURS[c])}
                for c in LINE_CLASSES}
+    ego = {"label": "Ego car and path", "colour": list(EGO_COLOUR)}
 
     @app.get("/api/viewer", include_in_schema=False)
     async def viewer_config():
-        return {"mode": mode, "classes": classes, **(extra or {})}
+        return {"mode": mode, "classes": classes, "ego": ego, **(extra or {})}
 
     @app.get("/viewer", include_in_schema=False)
     async def viewer_root():
@@ -254,8 +259,8 @@ def create_view_app(out: str | Path, source: FrameSource | None = None,
         m = batch.stitched(scene)
         if m is None:
             raise HTTPException(404, f"no stitched map of {scene!r} (run predict with --stitch)")
+        m["gt_margin_m"] = pad = SCENE_GT_MARGIN_M
         if source is not None and m["location"]:
-            pad = 20.0
             b = m["box"]
             gt = await run_in_threadpool(source.gt_global, m["location"], (b[0] - pad, b[1] + pad, b[2] - pad, b[3] + pad))
             m["gt"] = None if gt is None else element_dicts(gt, with_confidence=False)

@@ -1,6 +1,7 @@
 """The map viewer: its routes (in-process) and the page in a real headless Chromium
 against real `superfusion serve` / `superfusion view` processes on 127.0.0.1."""
 import json
+import re
 import shutil
 import socket
 import subprocess
@@ -15,6 +16,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from superfusion.runtime.engine import Engine, file_sha256
+from superfusion.runtime.types import CLASS_COLOURS, EGO_COLOUR
 from superfusion.service.app import create_app
 from superfusion.service.main import wait_until_ready
 from superfusion.service.pipeline import MapPipeline
@@ -97,6 +99,28 @@ def test_service_serves_the_viewer_without_a_token_but_maps_only_with_it(bundled
         # without ?view the answer stays as it was
         plain = c.post("/v1/map/json", json=example["request"], headers={"Authorization": "Bearer s3cret"}).json()
         assert plain.get("view") is None and len(plain["elements"]) == len(body["elements"])
+
+
+def _colour_gap(a, b) -> float:
+    """The distance of two RGB colours (0-255 channels)."""
+    return float(np.linalg.norm(np.subtract(a, b, dtype=float)))
+
+
+def test_viewer_palette_gives_the_ego_path_a_colour_of_its_own():
+    from fastapi import FastAPI
+
+    from superfusion.service.viewer import mount_viewer
+
+    app = FastAPI()
+    mount_viewer(app, "batch")
+    with TestClient(app) as c:
+        cfg = c.get("/api/viewer").json()
+    ego = cfg["ego"]
+    assert ego["label"] and tuple(ego["colour"]) == EGO_COLOUR
+    # far from every class colour, from the GT's white and the LiDAR's grey, and from the page's background
+    for other in [*(c["colour"] for c in cfg["classes"].values()), *CLASS_COLOURS.values(),
+                  (255, 255, 255), (150, 150, 150), (24, 24, 24)]:
+        assert _colour_gap(ego["colour"], other) >= 100, (ego["colour"], other)
 
 
 def test_view_app_lists_frames_and_serves_camera_bev_and_stitched_maps(predicted, sim_small):
@@ -195,6 +219,65 @@ def _drawn_pixels(page, canvas_id: str) -> int:
         return n; }""", canvas_id)
 
 
+def _colour_pixels(page, canvas_id: str, rgb, tol: int = 40) -> int:
+    """How many pixels of a canvas lie within ``tol`` (per channel) of an RGB colour."""
+    return page.evaluate("""([id, c, tol]) => {
+        const c0 = document.getElementById(id), t = document.createElement('canvas');
+        t.width = c0.width; t.height = c0.height;
+        const g = t.getContext('2d', {willReadFrequently: true});
+        g.drawImage(c0, 0, 0);
+        const d = g.getImageData(0, 0, t.width, t.height).data;
+        let n = 0;
+        for (let i = 0; i < d.length; i += 4)
+          if (Math.abs(d[i] - c[0]) <= tol && Math.abs(d[i+1] - c[1]) <= tol && Math.abs(d[i+2] - c[2]) <= tol) n++;
+        return n; }""", [canvas_id, list(rgb), tol])
+
+
+def _rgb(css: str) -> tuple[int, ...]:
+    return tuple(int(v) for v in re.findall(r"\d+", css)[:3])
+
+
+def _check_legend(pg) -> None:
+    """The legend lists the ego path with its own colour, apart from every class's."""
+    assert pg.is_visible("#lg-ego") and "Ego" in pg.inner_text("#lg-ego")
+    ego = _rgb(pg.evaluate("getComputedStyle(document.getElementById('sw-ego')).backgroundColor"))
+    assert ego == EGO_COLOUR
+    classes = [_rgb(c) for c in pg.eval_on_selector_all(
+        "#tg-classes .swatch", "els => els.map((e) => getComputedStyle(e).backgroundColor)")]
+    assert len(classes) == 3
+    assert all(_colour_gap(ego, c) >= 100 for c in classes), (ego, classes)
+
+
+def _check_frame_counts(pg) -> None:
+    """The frame header's counts are the "lines per class" table's totals, whole numbers."""
+    head = pg.inner_text("#frame-title")
+    m = re.search(r"· (\d+) predicted(?: · GT (\d+))? lines$", head)
+    assert m, head
+    cells = pg.eval_on_selector_all("#counts-table tbody td:nth-child(n+3)", "els => els.map((e) => e.textContent)")
+    assert cells and all(re.fullmatch(r"\d+|-", c) for c in cells), cells
+    total = pg.eval_on_selector_all("#counts-table tr.total td", "els => els.map((e) => e.textContent)")
+    assert total[2] == m.group(1) == str(pg.locator("#elements-table tbody tr").count())
+    assert total[3] == (m.group(2) or "-")
+
+
+def _check_scene_counts(pg) -> None:
+    """The scene header's line counts are the scores table's "all classes" row: the sums of
+    its class rows, printed as whole numbers."""
+    title = pg.inner_text("#scene-title")
+    head = re.search(r"scored lines: (\d+) predicted · GT (\d+)$", title)
+    assert head, title
+
+    def col(k: str) -> list[str]:
+        return pg.eval_on_selector_all(f"#scores-table tbody td[data-col='{k}']", "els => els.map((e) => e.textContent)")
+
+    for k, n in (("pred_lines", head.group(1)), ("gt_lines", head.group(2))):
+        v = col(k)
+        assert len(v) == 4 and all(re.fullmatch(r"\d+", x) for x in v), (k, v)  # three classes + all
+        assert v[-1] == n and sum(int(x) for x in v[:-1]) == int(n) > 0, (k, v, title)
+    for k in ("gt_samples", "pred_samples"):
+        assert all(re.fullmatch(r"\d+", x) for x in col(k)), (k, col(k))
+
+
 def _not_blank(png: Path) -> None:
     img = cv2.imread(str(png))
     assert img is not None and img.shape[0] > 300 and img.shape[1] > 600
@@ -229,6 +312,9 @@ def test_viewer_in_headless_chromium(predicted, tmp_path):
             # names and messages from the server reach the page escaped
             assert pg.evaluate("esc('<img src=x onerror=alert(1)>')") == "&lt;img src=x onerror=alert(1)&gt;"
             assert pg.locator("#elements-table tbody tr").count() >= 3
+            _check_legend(pg)
+            _check_frame_counts(pg)
+            assert "GT" in pg.inner_text("#frame-title")  # the example carries its GT map
             assert _drawn_pixels(pg, "camera-canvas") > 50_000 and _drawn_pixels(pg, "bev-canvas") > 1_000
             lidar_on = _drawn_pixels(pg, "bev-canvas")
             pg.click("#tg-lidar")  # toggles redraw: fewer pixels without the LiDAR points
@@ -273,6 +359,13 @@ def test_viewer_in_headless_chromium(predicted, tmp_path):
             assert pg.is_visible("#scene-view") and pg.locator("#scene-list .frames a").count() == 6
             assert _drawn_pixels(pg, "scene-canvas") > 2_000
             assert pg.locator("#scores-table tbody tr").count() >= 3
+            _check_legend(pg)
+            _check_scene_counts(pg)
+            # the ego path and poses are drawn in the ego colour, and only they
+            assert _colour_pixels(pg, "scene-canvas", EGO_COLOUR) > 30
+            pg.click("#tg-ego")
+            assert _colour_pixels(pg, "scene-canvas", EGO_COLOUR) == 0
+            pg.click("#tg-ego")
             before = _drawn_pixels(pg, "scene-canvas")
             pg.mouse.move(700, 450)
             pg.mouse.wheel(0, -600)  # zoom in: the lines get longer on screen
@@ -285,6 +378,9 @@ def test_viewer_in_headless_chromium(predicted, tmp_path):
                                  "document.getElementById('status').textContent.includes('elements')", timeout=60_000)
             pg.wait_for_timeout(300)  # the camera image decodes
             assert _drawn_pixels(pg, "camera-canvas") > 50_000 and _drawn_pixels(pg, "bev-canvas") > 1_000
+            _check_frame_counts(pg)
+            assert "GT" in pg.inner_text("#frame-title")
+            assert _colour_pixels(pg, "bev-canvas", EGO_COLOUR, tol=10) > 5  # the ego car
             gt_on = _drawn_pixels(pg, "bev-canvas")
             pg.click("#tg-gt")
             assert _drawn_pixels(pg, "bev-canvas") < gt_on

@@ -9,8 +9,8 @@ const $ = (id) => document.getElementById(id);
 // text from the server or a file (scene names, tokens, warnings) goes into HTML escaped
 const esc = (x) => String(x).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c]));
 const state = {
-  mode: null, classes: {}, frame: null, image: null, scene: null,
-  show: { gt: true, lidar: true, cls: {} }, highlight: -1,
+  mode: null, classes: {}, ego: { label: "Ego car and path", colour: [90, 220, 90] }, frame: null, image: null, scene: null,
+  show: { gt: true, lidar: true, ego: true, cls: {} }, highlight: -1,
   view: { cx: 0, cy: 0, zoom: 1 },
 };
 
@@ -23,6 +23,22 @@ function setStatus(text, error) {
 function colour(cls, alpha) {
   const c = (state.classes[cls] || { colour: [200, 200, 200] }).colour;
   return `rgba(${c[0]},${c[1]},${c[2]},${alpha === undefined ? 1 : alpha})`;
+}
+
+// the ego car, its path and poses: a colour of its own (the server's palette), no class's
+function egoColour(alpha) {
+  const c = state.ego.colour;
+  return `rgba(${c[0]},${c[1]},${c[2]},${alpha === undefined ? 1 : alpha})`;
+}
+
+// whole numbers (line / sample counts) print as integers, never "2.00"
+function fmtCount(x) { return String(Math.round(Number(x))); }
+
+// {cls: how many elements}
+function countByClass(elements) {
+  const n = {};
+  for (const e of elements || []) n[e.cls] = (n[e.cls] || 0) + 1;
+  return n;
 }
 
 async function getJSON(url, options) {
@@ -50,6 +66,8 @@ function classToggles() {
     });
     box.appendChild(label);
   }
+  $("sw-ego").style.background = egoColour();
+  $("lb-ego").textContent = state.ego.label;
 }
 
 // ---- geometry ---------------------------------------------------------------------------
@@ -169,19 +187,51 @@ function drawBEV() {
   if (state.show.gt && f.gt) for (const e of f.gt) if (visible(e)) line(e.pts, "rgba(255,255,255,0.85)", 1, [3, 3]);
   f.elements.forEach((e, i) => { if (visible(e)) line(e.pts, colour(e.cls), i === state.highlight ? 4 : 2); });
   // the ego car at the bottom edge
-  g.fillStyle = "#4fc3f7";
-  const [u0, v0] = px([Math.max(xmin, 0), 0]);
-  g.beginPath(); g.moveTo(u0, v0 - 8); g.lineTo(u0 - 4, v0); g.lineTo(u0 + 4, v0); g.fill();
+  if (state.show.ego) {
+    g.fillStyle = egoColour();
+    const [u0, v0] = px([Math.max(xmin, 0), 0]);
+    g.beginPath(); g.moveTo(u0, v0 - 8); g.lineTo(u0 - 4, v0); g.lineTo(u0 + 4, v0); g.fill();
+  }
+}
+
+// the class ids to list: the palette's, then any other id the elements carry, in id order
+function classIds(...lists) {
+  const ids = new Set(Object.keys(state.classes));
+  for (const l of lists) for (const e of l || []) ids.add(String(e.cls));
+  return [...ids].sort((a, b) => Number(a) - Number(b));
+}
+
+function classCell(cls, fallback) {
+  const label = (state.classes[cls] || { label: fallback || `class ${cls}` }).label;
+  return `<span class="swatch" style="background:${colour(cls)}"></span>${esc(label)}`;
+}
+
+// lines per class, predicted and GT, with their totals: the numbers of the frame's header
+function fillCounts() {
+  const f = state.frame, body = $("counts-table").querySelector("tbody");
+  const pred = countByClass(f.elements), gt = f.gt ? countByClass(f.gt) : null;
+  const names = {};
+  for (const e of [...f.elements, ...(f.gt || [])]) names[e.cls] = e.type;
+  body.innerHTML = "";
+  let np = 0, ng = 0;
+  for (const id of classIds(f.elements, f.gt)) {
+    np += pred[id] || 0;
+    ng += gt ? gt[id] || 0 : 0;
+    body.insertAdjacentHTML("beforeend", `<tr data-cls="${esc(id)}"><td></td><td>${classCell(id, names[id])}</td>` +
+      `<td>${fmtCount(pred[id] || 0)}</td><td>${gt ? fmtCount(gt[id] || 0) : "-"}</td></tr>`);
+  }
+  body.insertAdjacentHTML("beforeend", `<tr class="total"><td></td><td>total</td><td>${fmtCount(np)}</td>` +
+    `<td>${gt ? fmtCount(ng) : "-"}</td></tr>`);
 }
 
 function fillTables() {
+  fillCounts();
   const f = state.frame, body = $("elements-table").querySelector("tbody");
   body.innerHTML = "";
   f.elements.forEach((e, i) => {
     const tr = document.createElement("tr");
     const xs = e.pts.map((p) => p[0]);
-    const label = (state.classes[e.cls] || { label: e.type }).label;
-    tr.innerHTML = `<td>${i + 1}</td><td><span class="swatch" style="background:${colour(e.cls)}"></span>${esc(label)}</td>` +
+    tr.innerHTML = `<td>${i + 1}</td><td>${classCell(e.cls, e.type)}</td>` +
       `<td>${e.confidence_level === null || e.confidence_level === undefined ? "-" : e.confidence_level.toFixed(2)}</td>` +
       `<td>${e.pts.length}</td><td>${lengthOf(e.pts).toFixed(1)}</td>` +
       `<td>${Math.min(...xs).toFixed(0)}–${Math.max(...xs).toFixed(0)}</td>`;
@@ -212,9 +262,9 @@ function showFrame(frame, imageUrl) {
   $("empty").hidden = true;
   $("scene-view").hidden = true;
   $("frame-view").hidden = false;
-  const n = frame.elements.length;
-  $("frame-title").textContent = `${frame.scene ? frame.scene + " · " : ""}${frame.token || "frame"} · ${n} element${n === 1 ? "" : "s"}` +
-    (frame.gt ? ` · GT ${frame.gt.length}` : "");
+  // the same counts as the "lines per class" table's total row
+  $("frame-title").textContent = `${frame.scene ? frame.scene + " · " : ""}${frame.token || "frame"} · ` +
+    `${frame.elements.length} predicted` + (frame.gt ? ` · GT ${frame.gt.length}` : "") + " lines";
   fillTables();
   document.querySelectorAll("#scene-list .frames a").forEach((a) => a.classList.toggle("current", a.dataset.token === frame.token));
   return new Promise((resolve) => {
@@ -248,12 +298,15 @@ function drawScene() {
   };
   if (state.show.gt && m.gt) for (const e of m.gt) if (visible(e)) line(e.pts, "rgba(255,255,255,0.7)", 1, [4, 3]);
   for (const e of m.elements) if (visible(e)) line(e.pts, colour(e.cls), 2);
-  if (m.ego_path.length) line(m.ego_path, "#4fc3f7", 1.5);
-  g.fillStyle = "#4fc3f7";
-  for (const p of m.poses) { const [a, b] = px(p.xy); g.beginPath(); g.arc(a, b, 3, 0, 2 * Math.PI); g.fill(); }
+  if (state.show.ego) {
+    if (m.ego_path.length) line(m.ego_path, egoColour(), 2);
+    g.fillStyle = egoColour();
+    for (const p of m.poses) { const [a, b] = px(p.xy); g.beginPath(); g.arc(a, b, 3.5, 0, 2 * Math.PI); g.fill(); }
+  }
   g.fillStyle = "#aaa";
   g.font = "11px sans-serif";
-  g.fillText(`${step} m grid · north up · ${m.elements.length} polylines`, 8, H - 8);
+  g.fillText(`${step} m grid · north up · ${m.elements.length} predicted polylines` +
+    (m.gt ? ` · ${m.gt.length} GT polylines drawn` : ""), 8, H - 8);
 }
 
 function fitScene() {
@@ -263,23 +316,61 @@ function fitScene() {
   state.view.zoom = 0.9 * Math.min(cv.width / Math.max(1, b[1] - b[0]), cv.height / Math.max(1, b[3] - b[2]));
 }
 
+// the stitched-map scores (evaluation.stitched.map_agreement): per class, then "all classes"
+const SCORE_COLUMNS = [
+  ["precision", "precision", "rate"], ["recall", "recall", "rate"], ["f1", "F1", "rate"],
+  ["mean_error_m", "mean error m", "metres"],
+  ["pred_lines", "pred lines", "count"], ["gt_lines", "GT lines", "count"],
+  ["pred_samples", "pred samples", "count"], ["gt_samples", "GT samples", "count"],
+];
+
+function scoreRows(scores) {
+  // the class rows: every entry but "mean", in class id order (unknown names last)
+  const order = {};
+  for (const [id, c] of Object.entries(state.classes)) order[c.name] = Number(id);
+  return Object.entries(scores).filter(([k, v]) => k !== "mean" && v && typeof v === "object")
+    .sort(([a], [b]) => (order[a] ?? 1e9) - (order[b] ?? 1e9) || a.localeCompare(b));
+}
+
+// the count columns summed over the classes (what the scene header says)
+function scoreTotals(scores) {
+  const t = {};
+  for (const [, v] of scoreRows(scores)) for (const [k, , kind] of SCORE_COLUMNS) if (kind === "count") t[k] = (t[k] || 0) + (v[k] || 0);
+  return t;
+}
+
 function fillScores(scores) {
   const t = $("scores-table");
   t.querySelector("thead").innerHTML = "";
   const body = t.querySelector("tbody");
   body.innerHTML = "";
+  t.querySelector("tfoot")?.remove();
   if (!scores) { body.innerHTML = "<tr><td>no scores (no GT map for this scene)</td></tr>"; return; }
-  const rows = Object.entries(scores).filter(([, v]) => v && typeof v === "object");
-  const cols = [...new Set(rows.flatMap(([, v]) => Object.keys(v).filter((k) => typeof v[k] === "number" || v[k] === null)))];
-  t.querySelector("thead").innerHTML = `<tr><th></th><th>class</th>${cols.map((c) => `<th>${esc(c)}</th>`).join("")}</tr>`;
+  const rows = scoreRows(scores);
+  const known = new Set(SCORE_COLUMNS.map(([k]) => k));
+  const extra = [...new Set(rows.flatMap(([, v]) => Object.keys(v).filter((k) => !known.has(k) && typeof v[k] === "number")))]
+    .map((k) => [k, k, rows.every(([, v]) => v[k] === undefined || v[k] === null || Number.isInteger(v[k])) ? "count" : "number"]);
+  const cols = [...SCORE_COLUMNS.filter(([k]) => rows.some(([, v]) => k in v)), ...extra];
+  const fmt = (x, kind) => {
+    if (x === null || x === undefined) return "-";
+    if (kind === "rate") return (100 * x).toFixed(1) + " %";
+    if (kind === "count") return fmtCount(x);
+    return Number(x).toFixed(2);
+  };
+  t.querySelector("thead").innerHTML = `<tr><th></th><th>class</th>${cols.map(([, label]) => `<th>${esc(label)}</th>`).join("")}</tr>`;
+  const byName = {};
+  for (const [id, c] of Object.entries(state.classes)) byName[c.name] = id;
   for (const [name, v] of rows) {
-    const cells = cols.map((c) => {
-      const x = v[c];
-      if (x === null || x === undefined) return "<td>-</td>";
-      return `<td>${c.match(/f1|precision|recall/) ? (100 * x).toFixed(1) + " %" : Number(x).toFixed(2)}</td>`;
-    });
-    body.insertAdjacentHTML("beforeend", `<tr><td></td><td>${esc(name)}</td>${cells.join("")}</tr>`);
+    const label = name in byName ? classCell(byName[name]) : esc(name);
+    body.insertAdjacentHTML("beforeend", `<tr data-class="${esc(name)}"><td></td><td>${label}</td>` +
+      cols.map(([k, , kind]) => `<td data-col="${esc(k)}">${fmt(v[k], kind)}</td>`).join("") + "</tr>");
   }
+  const total = scoreTotals(scores), mean = scores.mean || {};
+  body.insertAdjacentHTML("beforeend", `<tr class="total" data-class="all"><td></td><td>all classes</td>` +
+    cols.map(([k, , kind]) => `<td data-col="${esc(k)}">${fmt(kind === "count" ? total[k] : kind === "rate" ? mean[k] : null, kind)}</td>`).join("") + "</tr>");
+  t.insertAdjacentHTML("beforeend", `<tfoot><tr><td colspan="${cols.length + 2}" class="note">` +
+    "Lines and samples: those in the area the frames saw, summed over the classes in \"all classes\". " +
+    "Precision, recall, F1 of \"all classes\": the mean over the classes with GT there.</td></tr></tfoot>");
 }
 
 async function showScene(name) {
@@ -289,7 +380,13 @@ async function showScene(name) {
   $("empty").hidden = true;
   $("frame-view").hidden = true;
   $("scene-view").hidden = false;
-  $("scene-title").textContent = `${name} · stitched map · ${m.poses.length} frames` + (m.gt ? ` · GT ${m.gt.length}` : "");
+  // the line counts of the scores table's "all classes" row (the GT drawn reaches further)
+  const tot = m.scores ? scoreTotals(m.scores) : null;
+  $("scene-title").textContent = `${name} · stitched map · ${m.poses.length} frames` +
+    (tot ? ` · scored lines: ${fmtCount(tot.pred_lines || 0)} predicted · GT ${fmtCount(tot.gt_lines || 0)}`
+      : m.gt ? ` · GT ${m.gt.length} lines drawn` : "");
+  $("scene-gt-note").textContent = m.gt ? `GT (white dashes) drawn up to ${m.gt_margin_m} m around the frames: ` +
+    `${m.gt.length} lines; the table counts those in the area the frames saw` : "";
   fitScene();
   drawScene();
   fillScores(m.scores);
@@ -462,12 +559,14 @@ function redraw() {
 async function main() {
   $("tg-gt").addEventListener("change", (ev) => { state.show.gt = ev.target.checked; redraw(); });
   $("tg-lidar").addEventListener("change", (ev) => { state.show.lidar = ev.target.checked; redraw(); });
+  $("tg-ego").addEventListener("change", (ev) => { state.show.ego = ev.target.checked; redraw(); });
   sceneInteraction();
   const params = new URLSearchParams(location.search);
   let cfg = { mode: "static", classes: {} };
   try { cfg = await getJSON("/api/viewer"); } catch (e) { /* a plain file server: the demo only */ }
   state.mode = cfg.mode;
   state.classes = cfg.classes || {};
+  if (cfg.ego) state.ego = cfg.ego;
   classToggles();
   document.body.dataset.mode = state.mode;
   if (state.mode === "service") {
