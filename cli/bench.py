@@ -40,6 +40,7 @@ assumption, stated in the output.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import platform
@@ -54,9 +55,16 @@ DEFAULT_BACKENDS = "ort,openvino-fp32,openvino-bf16"
 STAGES = ("decode", "preprocess", "inference", "vectorize", "serialize")
 HEADS = ("semantic", "embedding", "direction")
 MAC_OPS = ("Conv", "ConvTranspose", "MatMul", "Gemm")
+#: integer MAC ops and the input positions of their data and weight operands
+INT8_MAC_OPS = {"QLinearConv": (0, 3), "ConvInteger": (0, 1), "QLinearMatMul": (0, 3), "MatMulInteger": (0, 1)}
 #: metadata key of an export's pooling (``export.onnx_export.POOLING_KEY``; absent: the default)
 POOLING_KEY = "superfusion.pooling"
 DEFAULT_POOLING = "segment-sum"
+#: metadata key an int8 export carries (``export.quantize.QUANT_KEY``)
+QUANT_KEY = "superfusion.quantization"
+#: the optional backends: (the package each needs, the extra that installs it)
+BACKEND_EXTRAS = {"openvino-fp32": ("openvino", "openvino"), "openvino-bf16": ("openvino", "openvino"),
+                  "openvino-int8": ("openvino", "openvino"), "torch-eager": ("torch", "train")}
 
 
 #: with more than one thread, the pause before each backend's timed run: onnxruntime's
@@ -109,6 +117,22 @@ def parse_backends(spec: str, int8_model: str | None) -> list[str]:
         raise InputError("--int8-model", "an int8 .onnx path for the backends "
                          + ", ".join(n for n in names if n.endswith("-int8")), "none")
     return ["ort"] + [n for n in dict.fromkeys(names) if n != "ort"]
+
+
+def missing_extra(backend: str) -> str | None:
+    """Why ``backend`` cannot run on this install (the package of its extra is absent), or
+    None when it can (or needs no extra)."""
+    need = BACKEND_EXTRAS.get(backend)
+    if need is None:
+        return None
+    module, extra = need
+    try:
+        found = importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):  # in sys.modules without a spec: loaded, so present
+        found = sys.modules.get(module) is not None
+    if found:
+        return None
+    return f"the {extra} extra is not installed (no {module} package; pip install 'superfusion[{extra}]')"
 
 
 def _engine(name: str, model: str, int8_model: str | None, threads: int, path: str | None = None):
@@ -167,6 +191,12 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
     if not isinstance(warmup, int) or warmup < 0:
         raise InputError("--warmup", "an integer >= 0", repr(warmup))
     names = parse_backends(backends, int8_model)
+    # a backend whose extra is not installed is skipped with a note (a plain install has no openvino)
+    skipped = {n: why for n in names if (why := missing_extra(n))}
+    if torch_checkpoint is not None and (why := missing_extra("torch-eager")):
+        skipped["torch-eager"] = why
+        torch_checkpoint = None
+    names = [n for n in names if n not in skipped]
     compare_models = [str(c) for c in compare_models or []]
     for flag, path in (("--model", model), ("--int8-model", int8_model), *(("--compare-model", c)
                                                                            for c in compare_models)):
@@ -188,6 +218,10 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
         except ModelError as e:
             raise ModelError(f"--backends {n}: {e}") from None
     ref = engines["ort"]
+    ref_quantized = QUANT_KEY in ref.metadata
+    # the fp32 onnxruntime row the speed-ups are taken against: --model when it is fp32, else
+    # the first --compare-model that is an fp32 export of the same network
+    fp32_row = None if ref_quantized else "ort"
     for n, e in engines.items():
         if e.config != ref.config:
             raise InputError("--int8-model", "the int8 model of the same network as --model (same config)", n)
@@ -200,6 +234,8 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
             if e.config != ref.config:
                 raise InputError("--compare-model", "an export of the same network as --model (same config)", c)
         labels = _compare_labels(compare_models, [pooling_of(e.metadata) for e in firsts], pooling_of(ref.metadata))
+        if fp32_row is None:
+            fp32_row = next((f"ort[{label}]" for label, e in zip(labels, firsts) if QUANT_KEY not in e.metadata), None)
         for c, label, first in zip(compare_models, labels, firsts):
             for n in [n for n in names if not n.endswith("-int8")]:
                 try:
@@ -225,7 +261,8 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
     agree: dict[str, list[float]] = {n: [] for n in names}
     points: list[int] = []
     int8_agree: list[float] = []
-    flops = None
+    flops_of: dict[str, dict | None] = {}  # effective FLOPs of each model file timed
+    flops_file = {n: str(model) if n == "torch-eager" else row_model[n] for n in names}
 
     def settle():  # at 2+ threads: the previous run's pool threads stop spinning (SETTLE_S)
         if threads > 1:
@@ -244,7 +281,8 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
         stage_cpu["preprocess"].append((c2 - c1) * 1e3)
         points.append(int(len(feed["point_features"])))
         if i == 0:
-            flops = graph_flops(model, feed)
+            for path in dict.fromkeys([str(model), *flops_file.values()]):
+                flops_of[path] = graph_flops(path, feed)
             for _ in range(warmup):
                 for e in engines.values():
                     e.run(feed)
@@ -275,27 +313,40 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
         stage_ms["vectorize"].append((t4 - t3) * 1e3)
         stage_ms["serialize"].append((t5 - t4) * 1e3)
     cpu = cpu_peak()
+    flops = flops_of.get(str(model))
     ref_ms = float(np.median(run_ms["ort"]))
+    fp32_ms = float(np.median(run_ms[fp32_row])) if fp32_row else None
     per_backend = {}
     for n in names:
         e = engines[n]
         s = _stats(run_ms[n])
-        quantized = "superfusion.quantization" in e.metadata or getattr(e._impl, "quantized", False)
+        quantized = QUANT_KEY in e.metadata or getattr(e._impl, "quantized", False)
         precision = "int8" if quantized or n.endswith("-int8") else e.precision
-        peak = cpu["peak_gflops_per_core"][precision] * threads
+        in_effect = getattr(e._impl, "precision_in_effect", precision)
+        fl = flops_of.get(flops_file[n])
+        # the quantised nodes run at the int8 peak; the rest (all of an fp32 run) at the float one
+        by_precision = ({"int8": fl["by_precision"]["int8"] if quantized else 0,
+                         "float": fl["by_precision"]["float"] + (0 if quantized else fl["by_precision"]["int8"])}
+                        if fl else None)
+        float_precision = "bf16" if in_effect == "bf16" else "fp32"
+        peak = (peak_fraction(by_precision, s["median_ms"] * 1e-3, cpu["peak_gflops_per_core"], threads,
+                              float_precision, cpu["cores"]) if by_precision else
+                {"peak_gflops": None, "effective_gflops": None, "fraction_of_peak": None,
+                 "fraction_of_peak_raw": None, "peak_exceeded": False})
         per_backend[n] = {
             **s, "median_cpu_ms": float(np.median(run_cpu[n])), "max_abs_err_vs_ort_fp32": err[n],
             "argmax_agreement": float(np.mean(agree[n])),
-            "argmax_agreement_min": float(np.min(agree[n])), "speedup_vs_ort_fp32": ref_ms / s["median_ms"],
+            "argmax_agreement_min": float(np.min(agree[n])),
+            "speedup_vs_ort_fp32": fp32_ms / s["median_ms"] if fp32_ms else None,
+            "speedup_vs_reference": ref_ms / s["median_ms"],
             "model": row_model[n], "pooling": pooling_of(e.metadata), "precision": precision,
-            "precision_in_effect": getattr(e._impl, "precision_in_effect", precision),
-            "peak_gflops": peak,
-            "fraction_of_peak": (flops["flops"] / (s["median_ms"] * 1e-3) / (peak * 1e9)) if flops else None}
+            "precision_in_effect": in_effect, "flops_by_precision": by_precision,
+            "peak_precisions": {"int8": "int8", "float": float_precision}, **peak}
     # what --backend auto (the CLI default) takes, by its rule, on these frames
     fp_pool = [n for n in ("openvino-bf16", "openvino-fp32") if n in per_backend
                and per_backend[n]["argmax_agreement"] >= AUTO_MIN_AGREEMENT]
     auto = min(fp_pool, key=AUTO_PREFERENCE.index) if fp_pool else "ort"
-    if "superfusion.quantization" in ref.metadata:  # --model is itself int8: OpenVINO's int8 kernels on it
+    if ref_quantized:  # --model is itself int8: OpenVINO's int8 kernels on it
         auto = ("openvino-fp32" if "openvino-fp32" in per_backend
                 and per_backend["openvino-fp32"]["argmax_agreement"] >= AUTO_MIN_AGREEMENT_INT8 else "ort")
     auto_int8 = None
@@ -304,6 +355,13 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
                      else "ort-int8")
     default = auto_int8 or auto
     per_backend[default]["default"] = True
+    if fp32_row == "ort":
+        fp32_note = "onnxruntime on --model (fp32)"
+    elif fp32_row:
+        fp32_note = f"onnxruntime on the fp32 export {row_model[fp32_row]} (--compare-model), not on the int8 --model"
+    else:
+        fp32_note = ("not computed: --model is an int8 export and no --compare-model is an fp32 export of the same "
+                     "network (superfusion export --checkpoint CKPT --out FP32.onnx writes one)")
     try:
         import openvino
 
@@ -326,15 +384,19 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
             "wall": float(np.median(stage_ms["preprocess"])) / per_backend[default]["median_ms"],
             "cpu": float(np.median(stage_cpu["preprocess"])) / per_backend[default]["median_cpu_ms"]},
         "backends": per_backend,
-        "speedup_default_vs_ort_fp32": ref_ms / per_backend[default]["median_ms"],
-        "auto_choice": auto, "speedup_auto_vs_ort_fp32": ref_ms / per_backend[auto]["median_ms"],
+        "skipped_backends": skipped,
+        "speedup_default_vs_ort_fp32": per_backend[default]["speedup_vs_ort_fp32"],
+        "ort_fp32_baseline": {"row": fp32_row, "model": row_model[fp32_row]} if fp32_row else None,
+        "ort_fp32_baseline_note": fp32_note,
+        "speedup_default_vs_reference": per_backend[default]["speedup_vs_reference"],
+        "auto_choice": auto, "speedup_auto_vs_ort_fp32": per_backend[auto]["speedup_vs_ort_fp32"],
         "auto_choice_int8": auto_int8, "auto_min_agreement": AUTO_MIN_AGREEMENT,
         "auto_min_agreement_int8": AUTO_MIN_AGREEMENT_INT8,
         "speedup_default_vs_torch_eager": (per_backend["torch-eager"]["median_ms"] / per_backend[default]["median_ms"]
                                            if "torch-eager" in per_backend else None),
         "reference": "onnxruntime on --model (for an int8 --model that is onnxruntime's int8 execution)",
-        "reference_quantized": "superfusion.quantization" in ref.metadata,
-        "flops_per_frame": flops, "cpu": cpu,
+        "reference_quantized": ref_quantized,
+        "flops_per_frame": flops, "flops_per_frame_by_model": flops_of, "cpu": cpu,
         "timed": "interleaved frame by frame, the backend order rotating; inference = the network call on "
                  "prepared inputs; the stages' inference is onnxruntime's on --model"
                  + (f"; a {SETTLE_S * 1e3:.0f} ms pause (untimed) before each backend's run, so that the "
@@ -370,8 +432,15 @@ class _TorchEager:
 
 
 def graph_flops(model: str | Path, feed: dict) -> dict | None:
-    """2 x MACs of the MAC_OPS nodes of the ONNX graph, shapes by ONNX shape inference with
-    the graph inputs fixed to ``feed``'s shapes; None without the ``onnx`` package."""
+    """Effective FLOPs of one frame: 2 x MACs of the MAC_OPS / INT8_MAC_OPS nodes of the ONNX
+    graph counted as the direct algorithm does them, shapes by ONNX shape inference with the
+    graph inputs fixed to ``feed``'s shapes; None without the ``onnx`` package.
+
+    ``by_precision`` splits them: "int8" the quantised nodes (a QDQ node whose data and weight
+    inputs both come from DequantizeLinear, or an integer op), "float" the rest (what runs at
+    the backend's fp32 / bf16 precision). ``winograd_eligible``: the part in 3x3 stride-1
+    convolutions, which a Winograd kernel computes with up to ~4x fewer multiplies than counted
+    (the count stays the direct one: an "effective" FLOP rate)."""
     try:
         import onnx
         from onnx import shape_inference
@@ -391,34 +460,81 @@ def graph_flops(model: str | Path, feed: dict) -> dict | None:
         tt = vi.type.tensor_type
         if tt.HasField("shape") and all(d.HasField("dim_value") for d in tt.shape.dim):
             shapes[vi.name] = [d.dim_value for d in tt.shape.dim]
+    producer = {o: n.op_type for n in m.graph.node for o in n.output}
     by_op: dict[str, int] = {}
+    by_precision = {"int8": 0, "float": 0}
+    winograd = 0
     unknown = 0
     for n in m.graph.node:
-        if n.op_type not in MAC_OPS:
+        if n.op_type not in MAC_OPS and n.op_type not in INT8_MAC_OPS:
             continue
+        data, weight = INT8_MAC_OPS.get(n.op_type, (0, 1))
         try:
-            out, a, w = shapes[n.output[0]], shapes[n.input[0]], shapes[n.input[1]]
-        except KeyError:
+            out, a, w = shapes[n.output[0]], shapes[n.input[data]], shapes[n.input[weight]]
+        except (KeyError, IndexError):
             unknown += 1
             continue
-        if n.op_type == "Conv":  # w (Cout, Cin/g, kh, kw)
+        attrs = {x.name: onnx.helper.get_attribute_value(x) for x in n.attribute}
+        op = {"QLinearConv": "Conv", "ConvInteger": "Conv", "QLinearMatMul": "MatMul",
+              "MatMulInteger": "MatMul"}.get(n.op_type, n.op_type)
+        if op == "Conv":  # w (Cout, Cin/g, kh, kw)
             macs = int(np.prod(out)) * int(np.prod(w[1:]))
-        elif n.op_type == "ConvTranspose":  # w (Cin, Cout/g, kh, kw)
+        elif op == "ConvTranspose":  # w (Cin, Cout/g, kh, kw)
             macs = int(np.prod(a)) * int(np.prod(w[1:]))
-        elif n.op_type == "MatMul":
+        elif op == "MatMul":
             macs = int(np.prod(out)) * int(a[-1])
         else:  # Gemm
-            trans_a = any(x.name == "transA" and x.i for x in n.attribute)
-            macs = int(np.prod(out)) * int(a[0] if trans_a else a[-1])
-        by_op[n.op_type] = by_op.get(n.op_type, 0) + 2 * macs
-    return {"flops": int(sum(by_op.values())), "by_op": by_op, "nodes_without_shapes": unknown,
-            "how": "2 x MACs of Conv/ConvTranspose/MatMul/Gemm in --model's ONNX graph, shapes from ONNX shape "
-                   "inference on the first frame's inputs"}
+            macs = int(np.prod(out)) * int(a[0] if attrs.get("transA", 0) else a[-1])
+        by_op[op] = by_op.get(op, 0) + 2 * macs
+        int8 = n.op_type in INT8_MAC_OPS or all(producer.get(n.input[i]) == "DequantizeLinear" for i in (0, 1))
+        by_precision["int8" if int8 else "float"] += 2 * macs
+        if (op == "Conv" and list(w[2:]) == [3, 3] and all(v == 1 for v in attrs.get("strides", [1]))
+                and all(v == 1 for v in attrs.get("dilations", [1])) and attrs.get("group", 1) == 1):
+            winograd += 2 * macs
+    return {"flops": int(sum(by_op.values())), "by_op": by_op, "by_precision": by_precision,
+            "winograd_eligible": winograd, "nodes_without_shapes": unknown,
+            "how": "effective FLOPs: 2 x MACs of Conv/ConvTranspose/MatMul/Gemm (and their integer forms) in the "
+                   "ONNX graph as a direct convolution / product does them (a Winograd kernel does fewer "
+                   "multiplies), shapes from ONNX shape inference on the first frame's inputs"}
+
+
+def peak_model(flags: set[str], ghz: float) -> dict:
+    """FLOPs per cycle and core for fp32, bf16 and int8 work on a CPU with these lscpu flags,
+    each with how it was derived: the widest unit the flags name with every port busy on its
+    widest multiply-add (int8: 2 ops per 8-bit MAC), an upper bound for that unit."""
+    if "avx512f" in flags:
+        fp32 = (64, "AVX-512: 2 FMA units x 16 fp32 lanes x 2")
+    elif "avx2" in flags and "fma" in flags:
+        fp32 = (32, "AVX2: 2 FMA units x 8 fp32 lanes x 2")
+    elif "avx" in flags:
+        fp32 = (16, "AVX without FMA: 8-lane multiply + 8-lane add")
+    else:
+        fp32 = (8, "SSE: 4-lane multiply + 4-lane add")
+    if "amx_bf16" in flags:
+        bf16 = (1024, "AMX-BF16: 1024 bf16 FLOPs/cycle")
+    elif "avx512_bf16" in flags:
+        bf16 = (128, "AVX512-BF16: 2 units x 32 bf16 pairs x 2")
+    else:
+        bf16 = (fp32[0], "no bf16 unit: runs at the fp32 peak")
+    if "amx_int8" in flags:
+        int8 = (2048, "AMX-INT8: 2048 int8 ops/cycle")
+    elif "avx512_vnni" in flags or "avx512bw" in flags:
+        int8 = (256, "AVX-512 " + ("VNNI vpdpbusd" if "avx512_vnni" in flags else "BW vpmaddubsw")
+                + ": 2 units x 64 int8 MACs x 2")
+    elif "avx2" in flags:
+        int8 = (128, ("AVX-VNNI vpdpbusd" if "avx_vnni" in flags else "AVX2 vpmaddubsw")
+                + ": 2 units x 32 int8 MACs x 2 = 4 x fp32")
+    else:
+        int8 = (4 * fp32[0], "SSSE3 pmaddubsw: assumed 4 x fp32")
+    units = {"fp32": fp32, "bf16": bf16, "int8": int8}
+    return {"flops_per_cycle_per_core": {k: v[0] for k, v in units.items()},
+            "units": {k: v[1] for k, v in units.items()},
+            "peak_gflops_per_core": {k: v[0] * ghz for k, v in units.items()}}
 
 
 def cpu_peak() -> dict:
-    """Estimated peak GFLOP/s per core for fp32, bf16 and int8 work: clock x FLOPs per cycle
-    of the widest unit in lscpu's flags (numbers: Intel's per-core figures)."""
+    """Estimated peak GFLOP/s per core for fp32, bf16 and int8 work (``peak_model``): the clock
+    (lscpu's max MHz, else /proc/cpuinfo) x FLOPs per cycle of the widest unit in lscpu's flags."""
     try:
         text = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
     except (OSError, subprocess.SubprocessError):
@@ -433,34 +549,40 @@ def cpu_peak() -> dict:
         except OSError:
             m = None
         ghz, clock = (float(m.group(1)) / 1e3, "/proc/cpuinfo 'cpu MHz'") if m else (2.0, "assumed 2.0 GHz")
-    if "avx512f" in flags:
-        fp32 = (64, "AVX-512: 2 FMA units x 16 fp32 lanes x 2")
-    elif "avx2" in flags and "fma" in flags:
-        fp32 = (32, "AVX2: 2 FMA units x 8 fp32 lanes x 2")
-    else:
-        fp32 = (8, "SSE (assumed 8)")
-    if "amx_bf16" in flags:
-        bf16 = (1024, "AMX-BF16: 1024 bf16 FLOPs/cycle")
-    elif "avx512_bf16" in flags:
-        bf16 = (128, "AVX512-BF16: 2 units x 32 bf16 pairs x 2")
-    else:
-        bf16 = (fp32[0], "no bf16 unit: the fp32 peak")
-    if "amx_int8" in flags:
-        int8 = (2048, "AMX-INT8: 2048 int8 ops/cycle")
-    elif "avx512_vnni" in flags:
-        int8 = (256, "AVX512-VNNI: 2 units x 64 int8 MACs x 2")
-    else:
-        int8 = (fp32[0], "no int8 dot-product unit: the fp32 peak")
-    units = {"fp32": fp32, "bf16": bf16, "int8": int8}
+    units = peak_model(flags, ghz)
     model = re.search(r"Model name:\s*(.*)", text)
     return {"cpu": model.group(1).strip() if model else platform.processor(), "cores": os.cpu_count(),
-            "ghz": ghz, "flops_per_cycle_per_core": {k: v[0] for k, v in units.items()},
-            "units": {k: v[1] for k, v in units.items()},
-            "peak_gflops_per_core": {k: v[0] * ghz for k, v in units.items()},
-            "assumption": f"peak = threads x {ghz:.2f} GHz ({clock}) x FLOPs/cycle/core of the widest unit in "
-                          "lscpu's flags for the backend's precision: "
-                          + "; ".join(f"{k} {v[0]} ({v[1]})" for k, v in units.items())
-                          + "; int8 backends are scored against the int8 peak with the same FLOP count"}
+            "ghz": ghz, **units,
+            "assumption": f"peak = min(threads, cores) x {ghz:.2f} GHz ({clock}) x FLOPs/cycle/core of the widest "
+                          "unit in lscpu's flags, per precision: "
+                          + "; ".join(f"{k} {units['flops_per_cycle_per_core'][k]} ({units['units'][k]})"
+                                      for k in ("fp32", "bf16", "int8"))
+                          + "; a backend's quantised nodes count at the int8 peak, the rest at its fp32 / bf16 "
+                            "one; effective FLOPs (direct-convolution count); the fraction is capped at 1"}
+
+
+def peak_fraction(flops_by_precision: dict[str, float], seconds: float, peak_gflops_per_core: dict[str, float],
+                  threads: int, float_precision: str = "fp32", cores: int | None = None) -> dict:
+    """How close ``seconds`` per frame comes to the modelled peak: the fastest the frame's
+    FLOPs could run, each part at its own unit's peak (``by_precision``: "int8" at the int8
+    peak, "float" at ``float_precision``'s), over the measured time.
+
+    ``fraction_of_peak`` is capped at 1 by construction; ``fraction_of_peak_raw`` is the
+    uncapped ratio and ``peak_exceeded`` says when the cap was hit (the model is then wrong
+    for this CPU or kernel: a Winograd convolution does fewer multiplies than the direct
+    count, or the core runs above the clock read). ``peak_gflops`` is the blended peak of
+    this mix of precisions; ``effective_gflops`` the measured effective rate."""
+    n = max(1, min(int(threads), int(cores or threads)))
+    parts = {"int8": float(flops_by_precision.get("int8", 0)), "float": float(flops_by_precision.get("float", 0))}
+    total = sum(parts.values())
+    best_s = (parts["int8"] / (peak_gflops_per_core["int8"] * 1e9 * n)
+              + parts["float"] / (peak_gflops_per_core[float_precision] * 1e9 * n))
+    if total <= 0 or seconds <= 0 or best_s <= 0:
+        return {"peak_gflops": None, "effective_gflops": None, "fraction_of_peak": None,
+                "fraction_of_peak_raw": None, "peak_exceeded": False}
+    raw = best_s / seconds
+    return {"peak_gflops": total / best_s / 1e9, "effective_gflops": total / seconds / 1e9,
+            "fraction_of_peak": min(1.0, raw), "fraction_of_peak_raw": raw, "peak_exceeded": raw > 1.0}
 
 
 def _kernels_name() -> str:
@@ -474,6 +596,14 @@ def _kernels_name() -> str:
     return f"numba {version('numba')}"
 
 
+def skipped_lines(skipped: dict[str, str]) -> list[str]:
+    """One line per reason: the backends skipped for it (a missing extra)."""
+    by_reason: dict[str, list[str]] = {}
+    for n, why in skipped.items():
+        by_reason.setdefault(why, []).append(n)
+    return [f"skipped {', '.join(ns)}: {why}" for why, ns in by_reason.items()]
+
+
 def table(r: dict) -> str:
     """The readable summary printed by ``superfusion bench``."""
     fl = r["flops_per_frame"]
@@ -481,6 +611,7 @@ def table(r: dict) -> str:
              f"median {r['points_per_frame_median']:.0f} points in the network's view)",
              f"CPU: {r['cpu']['cpu']}, {r['cpu']['cores']} cores; load average {r['load_avg_before'][0]:.1f} -> "
              f"{r['load_avg_after'][0]:.1f}; preprocessing kernels: {r.get('preprocess_kernels', '?')}",
+             *skipped_lines(r.get("skipped_backends", {})),
              "", "| stage | median ms | p95 ms | CPU ms |", "|---|---:|---:|---:|"]
     cpu_ms = r.get("stages_cpu_ms", {})
     for s, v in r["stages_ms"].items():
@@ -490,18 +621,31 @@ def table(r: dict) -> str:
               "| % of peak | pooling |", "|---|---:|---:|---:|---:|---:|---:|---:|---|"]
     for n, b in r["backends"].items():
         frac = f"{100 * b['fraction_of_peak']:.1f} % of {b['peak_gflops']:.0f}" if b["fraction_of_peak"] else "-"
+        if b.get("peak_exceeded"):
+            frac += f" (capped; {100 * b['fraction_of_peak_raw']:.0f} % uncapped)"
         lines.append(f"| {n} | {b['median_ms']:.1f} | {b['p95_ms']:.1f} | {b['median_cpu_ms']:.1f} | "
-                     f"x{b['speedup_vs_ort_fp32']:.2f} | "
+                     f"x{b['speedup_vs_reference']:.2f} | "
                      f"{b['max_abs_err_vs_ort_fp32']:.2g} | {100 * b['argmax_agreement']:.2f} % | {frac} | "
                      f"{b['pooling']} |")
     lines.append("")
     if fl:
-        lines.append(f"FLOPs per frame: {fl['flops'] / 1e9:.2f} G ({fl['how']})")
+        lines.append(f"FLOPs per frame: {fl['flops'] / 1e9:.2f} G, of which {fl['by_precision']['int8'] / 1e9:.2f} G "
+                     f"in int8 nodes and {fl['winograd_eligible'] / 1e9:.2f} G in 3x3 stride-1 convolutions "
+                     f"({fl['how']})")
     lines.append(f"peak: {r['cpu']['assumption']}")
+    capped = [n for n, b in r["backends"].items() if b.get("peak_exceeded")]
+    if capped:
+        lines.append(f"% of peak capped at 100 % for {', '.join(capped)}: measured faster than the peak model allows "
+                     "(a Winograd convolution does fewer multiplies than the direct count, or the core runs above "
+                     "the clock read)")
     extra = (f", x{r['speedup_default_vs_torch_eager']:.2f} vs torch eager"
              if r.get("speedup_default_vs_torch_eager") else "")
-    lines.append(f"default backend ({r['default_rule']}): {r['default_backend']}, "
-                 f"x{r['speedup_default_vs_ort_fp32']:.2f} vs ort fp32{extra}")
+    if r.get("speedup_default_vs_ort_fp32") is not None:
+        vs = f"x{r['speedup_default_vs_ort_fp32']:.2f} vs ort fp32 ({r['ort_fp32_baseline_note']})"
+    else:
+        vs = (f"speedup vs ort fp32 {r['ort_fp32_baseline_note']}; x{r['speedup_default_vs_reference']:.2f} vs ort "
+              "on the int8 --model")
+    lines.append(f"default backend ({r['default_rule']}): {r['default_backend']}, {vs}{extra}")
     share = r["preprocess_share_of_default_inference"]
     lines.append(f"preprocess / default inference: {100 * share['wall']:.0f} % of the wall time, "
                  f"{100 * share['cpu']:.0f} % of the CPU time")
