@@ -54,12 +54,12 @@ def _dumps(obj) -> str:
 AUTO_TRIAL_FRAMES = 3  # (broken ones among them are left out)
 
 
-def _init(dataroot, version, model, threads, render, out, ablate=None, backend="auto", trial_tokens=()):
-    from superfusion.datasets.nuscenes import NuScenesReader
+def _engine(reader, model, threads, backend="auto", trial_tokens=(), backend_cache=None):
+    """The run's engine: ``backend`` as the command line names it; ``auto``'s trial runs on
+    the samples ``trial_tokens`` (read only when the trial runs: not when its choice comes
+    from ``backend_cache``, a folder or None for no cache)."""
     from superfusion.runtime.engine import Engine, split_backend
-    from superfusion.service.pipeline import MapPipeline
 
-    reader = NuScenesReader(dataroot, version)
     backend, precision = split_backend(backend)
 
     def trial_frames(config):
@@ -74,10 +74,33 @@ def _init(dataroot, version, model, threads, render, out, ablate=None, backend="
                 pass
         return frames or None
 
-    engine = Engine(model, threads=threads, backend=backend, precision=precision,
-                    auto_frames=trial_frames if backend == "auto" else None)
+    return Engine(model, threads=threads, backend=backend, precision=precision,
+                  auto_frames=trial_frames if backend == "auto" else None,
+                  auto_cache=backend_cache if backend == "auto" else None)
+
+
+def _init(dataroot, version, model, threads, render, out, ablate=None, backend="auto", trial_tokens=(),
+          backend_cache=None):
+    from superfusion.datasets.nuscenes import NuScenesReader
+    from superfusion.service.pipeline import MapPipeline
+
+    reader = NuScenesReader(dataroot, version)
+    engine = _engine(reader, model, threads, backend, trial_tokens, backend_cache)
     _STATE.update(reader=reader, pipeline=MapPipeline(engine), engine=engine,
                   render=render, out=Path(out), ablate=ablate)
+
+
+#: the command line's name of each backend ``auto`` may choose (what the workers are given)
+_BACKEND_SPEC = {"ort": "ort", "openvino-fp32": "openvino", "openvino-int8": "openvino",
+                 "openvino-bf16": "openvino-bf16"}
+
+
+def _backend_line(engine) -> str:
+    """predict's line saying which backend runs, and for ``auto`` what it chose and why."""
+    from superfusion.runtime.engine import describe_auto
+
+    trial = engine.auto_trial
+    return f"predict: inference on {engine.backend}" + (f"; {describe_auto(trial)}" if trial else "")
 
 
 def _work(token: str, read=None) -> tuple[str, dict | None, list[str], str | None]:
@@ -169,7 +192,8 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
                     render: bool = False, limit: int | None = None, stitch: bool = False,
                     stitch_resolution: float | None = None, stitch_min_share: float = 0.3,
                     ablate: str | None = None, crs: str = "wgs84", progress: bool = True, log=print,
-                    engine: str = "local", address: str | None = None, backend: str = "auto") -> dict:
+                    engine: str = "local", address: str | None = None, backend: str = "auto",
+                    backend_cache: str | Path | None = None) -> dict:
     """Map every sample of a nuScenes-format dataset (or a split / scenes of it) with an
     ONNX model and write the outputs of the module docstring under ``out``. Resumable:
     samples already written are skipped, and a rerun after a crash leaves the same files
@@ -177,7 +201,10 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
     map location is known) or map metres (``crs="local"``). ``engine`` "local" runs the frames in this
     process or ``workers`` processes, "ray" on ``workers`` Ray actors (one model each, ``threads``
     onnxruntime threads each) of a Ray started here and stopped afterwards, or of the running
-    cluster at ``address`` (the module docstring says what its nodes must share). Returns
+    cluster at ``address`` (the module docstring says what its nodes must share). ``backend``
+    "auto" keeps its choice in ``backend_cache`` (``runtime.engine.backend_cache_dir``: a
+    folder, "off", or None for the user's cache folder); with several workers or Ray it is
+    made once, here, and every worker runs the backend chosen (one backend per run). Returns
     {"samples", "done_before", "frames_per_s", "median_ms" (per stage), "scenes", "stitch_scores"
     (with ``stitch``)}."""
     from tqdm import tqdm
@@ -209,9 +236,19 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
     if ablate:
         log(f"predict: --ablate {ablate}: every frame without its {ablate} "
             f"({'an all-black image' if ablate == 'camera' else 'no LiDAR points'})")
+    from superfusion.runtime.engine import backend_cache_dir
+
+    cache = backend_cache_dir(backend_cache)
+    trial_tokens = tuple(tokens[:AUTO_TRIAL_FRAMES])
+    if todo and backend == "auto" and (engine == "ray" or workers > 1):
+        # the workers must not each choose (by their own timings, against each other)
+        chooser = _engine(reader, os.path.abspath(model), threads, backend, trial_tokens, cache)
+        log(_backend_line(chooser))
+        backend = _BACKEND_SPEC[chooser.backend]
+        del chooser
     # absolute paths: a Ray worker does not run in this process's working directory
     init = (os.path.abspath(dataroot), version, os.path.abspath(model), threads, render, os.path.abspath(out),
-            ablate, backend, tuple(tokens[:AUTO_TRIAL_FRAMES]))
+            ablate, backend, trial_tokens, None if cache is None else str(cache))
     timings: list[dict] = []
     warned: dict[str, int] = {}
     failed: dict[str, str] = {}
@@ -282,12 +319,7 @@ def _results(engine: str, todo: list[str], init: tuple, workers: int, address: s
                 rows.close()
     elif workers <= 1:
         _init(*init)
-        e = _STATE["engine"]
-        trial = e.auto_trial
-        log(f"predict: inference on {e.backend}" + (f" (auto: argmax agreement with onnxruntime "
-                                                   f"{100 * trial['candidates'][e.backend]['argmax_agreement']:.1f} %"
-                                                   f" on {trial.get('frames', 0)} frames)"
-                                                   if trial and e.backend in trial.get("candidates", {}) else ""))
+        log(_backend_line(_STATE["engine"]))
         rows = _work_prefetched(todo)
         try:
             yield rows

@@ -21,8 +21,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=1, help="onnxruntime threads per worker")
     p.add_argument("--backend", choices=("ort", "openvino", "openvino-bf16", "auto"), default="auto",
                    help="inference backend (openvino*: pip install 'superfusion[openvino]'); auto (default): "
-                        "OpenVINO where it is installed and agrees with onnxruntime on the dataset's first "
-                        "frames (int8 >= 98 %% of the cells, float >= 99 %%), else onnxruntime")
+                        "the fastest of onnxruntime and OpenVINO's (where it is installed) whose argmax agrees "
+                        "with onnxruntime's on the dataset's first frames (int8 >= 98 %% of the cells, float "
+                        ">= 99 %%), timed on this CPU; the choice is cached (--backend-cache)")
+    p.add_argument("--backend-cache", default=None, metavar="DIR|off",
+                   help="folder where --backend auto keeps its choice and timings per model file, CPU, runtime "
+                        "versions and thread count, so that the next run skips the trial; off: measure every "
+                        "time (default: $SUPERFUSION_CACHE_DIR, else $XDG_CACHE_HOME/superfusion, else "
+                        "~/.cache/superfusion)")
     p.add_argument("--engine", choices=("local", "ray"), default="local",
                    help="where the frames run: this machine's processes (local, default) or a Ray Data actor pool "
                         "(ray; pip install 'superfusion[ray]'). The Ray actors write the sample files themselves: "
@@ -54,5 +60,5 @@ def run(args) -> int:
                     scenes=args.scenes, workers=args.workers, threads=args.threads, render=args.render,
                     limit=args.limit, stitch=args.stitch, stitch_resolution=args.stitch_resolution,
                     stitch_min_share=args.stitch_min_share, ablate=args.ablate, crs=args.crs, engine=args.engine,
-                    address=args.address, backend=args.backend)
+                    address=args.address, backend=args.backend, backend_cache=args.backend_cache)
     return 0

@@ -12,8 +12,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=1, help="worker processes (each loads the model)")
     p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads per inference")
     p.add_argument("--backend", choices=("auto", "ort", "openvino", "openvino-bf16"), default="auto",
-                   help="inference backend; auto (default): OpenVINO where it is installed and agrees with "
-                        "onnxruntime on the bundled example frame, else onnxruntime")
+                   help="inference backend; auto (default): the fastest of onnxruntime and OpenVINO's (where "
+                        "it is installed) whose argmax agrees with onnxruntime's on the bundled example frame, "
+                        "timed on this CPU; the choice is cached (--backend-cache), GET /v1/model says it")
+    p.add_argument("--backend-cache", default=None, metavar="DIR|off",
+                   help="folder where --backend auto keeps its choice and timings per model file, CPU, runtime "
+                        "versions and thread count, so that the next start skips the trial; off: measure at "
+                        "every start (default: $SUPERFUSION_CACHE_DIR, else $XDG_CACHE_HOME/superfusion, else "
+                        "~/.cache/superfusion)")
     p.add_argument("--max-concurrency", type=int, default=2, help="inferences at once per worker")
     p.add_argument("--log-level", default="info")
     p.add_argument("--allow-no-auth", action="store_true",
@@ -49,6 +55,8 @@ def run(args) -> int:
     os.environ["SUPERFUSION_MODEL"] = os.path.abspath(args.model)
     os.environ["SUPERFUSION_THREADS"] = str(args.threads)
     os.environ["SUPERFUSION_BACKEND"] = args.backend
+    if args.backend_cache is not None:
+        os.environ["SUPERFUSION_CACHE_DIR"] = args.backend_cache  # (read by runtime.engine.backend_cache_dir)
     os.environ["SUPERFUSION_MAX_CONCURRENCY"] = str(args.max_concurrency)
     uvicorn.run("superfusion.service.main:app_from_env", factory=True, host=args.host, port=args.port,
                 workers=args.workers, log_level=args.log_level)

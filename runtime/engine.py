@@ -5,20 +5,33 @@ The model's whole configuration comes from the file's metadata (key
 exported preset or variant runs without code changes. Preprocessing is the training code path (``runtime.inputs``);
 per-calibration pooling indices are cached (``runtime.frustum.FrustumCache``). The network
 runs on one of the backends of ``runtime.backends`` (onnxruntime by default, OpenVINO).
+
+``backend="auto"`` (``Engine._auto``) takes the fastest backend whose semantic argmax agrees
+with onnxruntime's on the trial frames, and keeps that choice with its timings in a small
+JSON file per model and machine (``auto_cache``: a folder, ``backend_cache_dir`` names the
+user's), so that a second load skips the trial: the file's name hashes the model file's
+sha256, the CPU's model name, the onnxruntime and openvino versions, the thread count and
+the rule (``auto_cache_key``); it is written atomically, and one that cannot be read or
+does not match is ignored (one log line) and measured again.
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import json
+import logging
 import os
+import platform
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 
 from .backends import BACKENDS, PRECISIONS, OpenVinoBackend, OrtBackend, read_openvino_model
 from .config import METADATA_KEY, ModelConfig
 from .errors import ModelError
+from .files import write_atomic
 from .frustum import FrustumCache
 from .inputs import network_inputs
 from .preprocess import network_image, one_thread_numpy_blas, points_in_ego
@@ -41,11 +54,15 @@ AUTO_MIN_AGREEMENT = 0.99
 #: the fp32 network on 98.6 %, and the held-out vector IoU of the two differs by 0.02
 #: points (docs in bench/README.md), so the bar is the fp32-vs-int8 agreement, not 0.99
 AUTO_MIN_AGREEMENT_INT8 = 0.98
-#: the order ``auto`` prefers among the candidates that are exact enough: OpenVINO ran
-#: 1.5-3.4x faster than onnxruntime on the same file in every measurement here; the
-#: choice is by this rule, not by the trial's timings, so that it does not change from run
-#: to run (a batch run resumed after a crash must write the same files)
+#: the order in which ``auto`` breaks a tie between candidates with the same median time
+#: (it takes the fastest candidate that agrees: ``choose_auto``)
 AUTO_PREFERENCE = ("openvino-int8", "openvino-bf16", "openvino-fp32", "ort")
+#: the environment variable naming the folder where ``auto`` keeps its choices ("off": none)
+CACHE_ENV = "SUPERFUSION_CACHE_DIR"
+#: changes when what a cached choice holds, or how it is made, changes (part of the key)
+AUTO_CACHE_FORMAT = 1
+
+log = logging.getLogger(__name__)
 
 
 class Engine:
@@ -54,12 +71,16 @@ class Engine:
     backend: "ort" (onnxruntime, the default and the reference), "openvino" (the optional
     extra ``superfusion[openvino]``, ``runtime.backends``) or "auto": a short trial at load
     (``auto_trial_rounds`` interleaved passes over ``auto_frames`` - frames, or a function of
-    the ModelConfig returning them - by default three seeded synthetic frames, the first
-    pass a warm-up) that takes, in the order
-    ``AUTO_PREFERENCE``, the first of OpenVINO bf16, OpenVINO fp32 and onnxruntime whose
-    semantic argmax agrees with onnxruntime's on >= ``AUTO_MIN_AGREEMENT`` of the cells
-    (an int8 model: OpenVINO's int8 kernels, >= ``AUTO_MIN_AGREEMENT_INT8``); onnxruntime
-    when openvino is not installed. ``auto_trial`` records what it measured.
+    the ModelConfig returning them - by default three seeded synthetic frames; the first pass
+    warms up and measures the agreement) that takes the FASTEST (lowest median time per
+    frame; ties by ``AUTO_PREFERENCE``) of onnxruntime, OpenVINO fp32 and OpenVINO bf16
+    whose semantic argmax agrees with onnxruntime's on >= ``AUTO_MIN_AGREEMENT`` of the
+    cells (an int8 model: OpenVINO's int8 kernels, >= ``AUTO_MIN_AGREEMENT_INT8``);
+    onnxruntime when openvino is not installed. Only the candidates that agree are timed.
+    ``auto_trial`` records what it measured and chose, ``from_cache`` whether it was read
+    from ``auto_cache`` (a folder; None: no cache), where a choice is kept per model file,
+    CPU, runtime versions and thread count (module docstring) and read back on the next
+    load instead of running the trial again.
     precision: None / "fp32", or "bf16" (OpenVINO only).
     threads: intra-op threads (onnxruntime's results are identical for any count: the graph
     has no racy scatter). optimized_cache (onnxruntime): a path where it saves the
@@ -69,7 +90,7 @@ class Engine:
                  optimized_cache: str | Path | None = None, providers: list[str] | None = None,
                  backend: str = "ort", precision: str | None = None,
                  auto_frames: "list[Frame] | Callable[[ModelConfig], list[Frame] | None] | None" = None,
-                 auto_trial_rounds: int = 3):
+                 auto_trial_rounds: int = 3, auto_cache: str | Path | None = None):
         path = Path(path)
         if backend not in BACKENDS:
             raise ModelError(f"backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
@@ -85,11 +106,40 @@ class Engine:
         self.sha256 = file_sha256(path)
         self.threads = int(threads)
         one_thread_numpy_blas()
-        impl: OrtBackend | OpenVinoBackend
-        if backend == "openvino":
-            impl = OpenVinoBackend(path, threads, precision or "fp32")
-        else:
-            impl = OrtBackend(path, threads, graph_optimization, optimized_cache, providers)
+        self.auto_trial: dict | None = None
+        cache_file = key = None
+        if backend == "auto" and auto_cache is not None:
+            key = auto_cache_key(self.sha256, self.threads, graph_optimization, providers)
+            cache_file = Path(auto_cache) / auto_cache_name(key)
+        # one process measures, the others (serve / predict workers starting together) wait
+        # for its choice instead of timing the backends against each other on the same cores
+        with _locked(cache_file):
+            cached = read_auto_cache(cache_file, key) if cache_file is not None and key is not None else None
+            impl = self._cached_backend(cached["chosen"], graph_optimization, optimized_cache,
+                                        providers) if cached else None
+            if impl is None:
+                cached = None
+                if backend == "openvino":
+                    impl = OpenVinoBackend(path, threads, precision or "fp32")
+                else:
+                    impl = OrtBackend(path, threads, graph_optimization, optimized_cache, providers)
+            self._use(impl)
+            if backend == "auto":
+                if cached is not None:
+                    self.auto_trial = {**cached, "from_cache": True, "cache_file": str(cache_file)}
+                else:
+                    trial = self._auto(auto_frames, auto_trial_rounds)
+                    # (nothing to keep where there was nothing to measure: openvino missing)
+                    written = (cache_file is not None and key is not None and bool(trial["candidates"])
+                               and write_auto_cache(cache_file, key, trial))
+                    self.auto_trial = {**trial, "from_cache": False,
+                                       "cache_file": str(cache_file) if written else None}
+        if self.auto_trial is not None:
+            log.info(describe_auto(self.auto_trial))
+
+    def _use(self, impl: "OrtBackend | OpenVinoBackend") -> None:
+        """Run the model on ``impl``: its configuration from the file's metadata, checked."""
+        path = self.path
         self.metadata: dict[str, str] = dict(impl.metadata)
         if METADATA_KEY not in self.metadata:
             raise ModelError(f"model {str(path)!r}: no '{METADATA_KEY}' metadata; export it with `superfusion export`")
@@ -99,9 +149,23 @@ class Engine:
             raise ModelError(f"model {str(path)!r}: outputs {impl.output_names} lack {missing}")
         self.frustums = FrustumCache(self.config)
         self._impl = impl
-        self.auto_trial: dict | None = None
-        if backend == "auto":
-            self.auto_trial = self._auto(auto_frames, auto_trial_rounds)
+
+    def _cached_backend(self, name: str, graph_optimization: str, optimized_cache, providers
+                        ) -> "OrtBackend | OpenVinoBackend | None":
+        """The backend a cached ``auto`` choice names, or None (logged) where it cannot be
+        built as it was measured (then the trial runs again)."""
+        try:
+            if name == "ort":
+                return OrtBackend(self.path, self.threads, graph_optimization, optimized_cache, providers)
+            b = OpenVinoBackend(self.path, self.threads, "bf16" if name == "openvino-bf16" else "fp32")
+        except ModelError as e:
+            log.warning("backend auto: the cached choice %s cannot be loaded (%s); measuring again", name, e)
+            return None
+        if b.name != name or b.precision_in_effect != b.precision:
+            log.warning("backend auto: the cached choice %s loads as %s (%s); measuring again", name, b.name,
+                        b.precision_in_effect)
+            return None
+        return b
 
     @property
     def backend(self) -> str:
@@ -153,27 +217,28 @@ class Engine:
         if synthetic:
             self.frustums = FrustumCache(self.config)  # drop the synthetic rigs
         backends = [ref, *candidates]
-        ms: dict[str, list[float]] = {b.name: [] for b in backends}
+        trial.update(frames=len(feeds), synthetic_frames=synthetic, cpu=cpu_model(),
+                     measured_at=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
         agree: dict[str, list[float]] = {b.name: [] for b in candidates}
-        for r in range(max(2, int(rounds))):
-            for feed in feeds:  # interleaved: every backend on the frame, then the next frame
-                outs = {}
-                for b in backends:
-                    t0 = time.perf_counter()
-                    outs[b.name] = b.run(feed)
-                    if r > 0:  # the first pass warms up
-                        ms[b.name].append((time.perf_counter() - t0) * 1e3)
-                if r == 0:
-                    a = outs[ref.name]["semantic"].argmax(1)
-                    for b in candidates:
-                        agree[b.name].append(float((outs[b.name]["semantic"].argmax(1) == a).mean()))
+        for feed in feeds:  # warm-up pass, which also gives the agreement
+            a = _timed_run(ref, feed)[0]["semantic"].argmax(1)
+            for b in candidates:
+                agree[b.name].append(float((_timed_run(b, feed)[0]["semantic"].argmax(1) == a).mean()))
+        agreement = {ref.name: 1.0, **{n: float(np.mean(v)) for n, v in agree.items()}}
+        timed = [b for b in backends if agreement[b.name] >= bar]
+        ms: dict[str, list[float]] = {b.name: [] for b in timed}
+        if len(timed) > 1:  # (one that agrees: nothing to choose between)
+            step = 0
+            for _ in range(max(2, int(rounds)) - 1):
+                for feed in feeds:  # interleaved, each frame on every candidate, in turns
+                    for b in (timed if step % 2 == 0 else timed[::-1]):
+                        ms[b.name].append(_timed_run(b, feed)[1])
+                    step += 1
         for b in backends:
-            trial["candidates"][b.name] = {"median_ms": float(np.median(ms[b.name])),
-                                           "argmax_agreement": float(np.mean(agree[b.name])) if b is not ref else 1.0}
-        ok = [b for b in backends if trial["candidates"][b.name]["argmax_agreement"] >= bar]
-        chosen = min(ok, key=lambda b: AUTO_PREFERENCE.index(b.name))
-        trial.update(chosen=chosen.name, frames=len(feeds), synthetic_frames=synthetic)
-        self._impl = chosen
+            trial["candidates"][b.name] = {"median_ms": float(np.median(ms[b.name])) if ms.get(b.name) else None,
+                                           "argmax_agreement": agreement[b.name]}
+        trial["chosen"] = choose_auto(trial["candidates"], bar)
+        self._impl = next(b for b in backends if b.name == trial["chosen"])
         return trial
 
     @property
@@ -249,6 +314,164 @@ def synthetic_frames(config: ModelConfig, n: int = 3, seed: int = 0) -> list[Fra
         image = np.clip(image + rng.normal(0, 12, image.shape), 0, 255).astype(np.uint8)
         out.append(_synthetic_frame(w, h, image, rng, points=int(rng.integers(2000, 6000))))
     return out
+
+
+def _timed_run(backend, feed: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], float]:
+    """One run of ``backend`` on ``feed``: (outputs, milliseconds) - the auto trial's clock."""
+    t0 = time.perf_counter()
+    out = backend.run(feed)
+    return out, (time.perf_counter() - t0) * 1e3
+
+
+def choose_auto(candidates: dict[str, dict], min_agreement: float) -> str:
+    """The ``auto`` rule: of the candidates ({name: {"median_ms", "argmax_agreement"}}) whose
+    argmax agreement with onnxruntime is >= ``min_agreement``, the one with the lowest
+    median time (a tie: the first in ``AUTO_PREFERENCE``); "ort" when none has a time."""
+    ok = [n for n, c in candidates.items() if c["argmax_agreement"] >= min_agreement and c["median_ms"] is not None]
+    if not ok:
+        return "ort"
+    return min(ok, key=lambda n: (candidates[n]["median_ms"], AUTO_PREFERENCE.index(n)))
+
+
+def describe_auto(trial: dict) -> str:
+    """One line saying what ``auto`` chose and why: e.g. "backend auto: openvino-int8
+    (median 412 ms) over ort (610 ms); measured on <cpu>; cached in <file>"."""
+    cands = trial.get("candidates", {})
+    chosen = trial.get("chosen", "ort")
+
+    def ms(n):
+        m = cands.get(n, {}).get("median_ms")
+        return "" if m is None else f"median {m:.0f} ms" if n == chosen else f"{m:.0f} ms"
+
+    bar = trial.get("min_agreement", AUTO_MIN_AGREEMENT)
+    others = []
+    for n, c in cands.items():
+        if n == chosen:
+            continue
+        if c["argmax_agreement"] < bar:
+            others.append(f"{n} (argmax agreement {100 * c['argmax_agreement']:.1f} % < {100 * bar:.0f} %)")
+        else:
+            others.append(f"{n} ({ms(n)})" if ms(n) else n)
+    others += [f"{n} ({why})" for n, why in trial.get("skipped", {}).items()]
+    line = f"backend auto: {chosen}" + (f" ({ms(chosen)})" if ms(chosen) else "")
+    if others:
+        line += " over " + ", ".join(others)
+    if cands:
+        line += f"; measured on {trial.get('cpu') or cpu_model()} ({trial.get('frames', 0)} frames"
+        line += ", synthetic)" if trial.get("synthetic_frames") else ")"
+    if trial.get("from_cache"):
+        line += f"; from the cache {trial.get('cache_file')} (measured {trial.get('measured_at', '?')})"
+    elif trial.get("cache_file"):
+        line += f"; cached in {trial['cache_file']}"
+    else:
+        line += "; not cached"
+    return line
+
+
+def backend_cache_dir(spec: str | Path | None = None) -> Path | None:
+    """Where ``auto`` keeps its choices, as ``--backend-cache`` names it: a folder, "off"
+    (None: no cache), or None / "" for the default: $SUPERFUSION_CACHE_DIR (which may say
+    "off"), else $XDG_CACHE_HOME/superfusion, else ~/.cache/superfusion."""
+    if spec is None or str(spec) == "":
+        spec = os.environ.get(CACHE_ENV) or None
+        if spec is None:
+            xdg = os.environ.get("XDG_CACHE_HOME")
+            return (Path(xdg) if xdg else Path.home() / ".cache") / "superfusion"
+    if str(spec) == "off":
+        return None
+    return Path(spec).expanduser()
+
+
+def cpu_model() -> str:
+    """The CPU's model name (/proc/cpuinfo "model name"; elsewhere platform.processor())."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.partition(":")[2].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def _package_version(name: str) -> str | None:
+    from importlib import metadata
+
+    for dist in (name, f"{name}-gpu"):
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            continue
+    return None
+
+
+def auto_cache_key(sha256: str, threads: int, graph_optimization: str = "all",
+                   providers: list[str] | None = None) -> dict:
+    """What an ``auto`` choice depends on: the model file, the CPU, the runtimes' versions,
+    the thread count, onnxruntime's settings and the rule (thresholds, cache format)."""
+    return {"format": AUTO_CACHE_FORMAT, "model_sha256": sha256, "cpu": cpu_model(),
+            "onnxruntime": _package_version("onnxruntime"), "openvino": _package_version("openvino"),
+            "threads": int(threads), "graph_optimization": graph_optimization,
+            "providers": list(providers or ["CPUExecutionProvider"]),
+            "min_agreement": [AUTO_MIN_AGREEMENT, AUTO_MIN_AGREEMENT_INT8]}
+
+
+def auto_cache_name(key: dict) -> str:
+    """The cache file's name for ``key``: backend-auto-<hash of the key>.json."""
+    return f"backend-auto-{hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:24]}.json"
+
+
+def read_auto_cache(path: Path, key: dict) -> dict | None:
+    """The trial kept in ``path`` for ``key``, or None: no file (silently), or one that
+    cannot be read, is not a choice, or was made for another key (one warning line)."""
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        if not isinstance(data, dict) or data.get("key") != key:
+            raise ValueError("it was written for another model, CPU or runtime")
+        trial = data["trial"]
+        if (not isinstance(trial, dict) or trial.get("chosen") not in AUTO_PREFERENCE
+                or not isinstance(trial.get("candidates"), dict) or trial["chosen"] not in trial["candidates"]):
+            raise ValueError("it holds no backend choice")
+        return trial
+    except (OSError, ValueError, KeyError, TypeError) as e:  # (json errors are ValueErrors)
+        log.warning("backend auto: ignoring the cache file %s (%s: %s); measuring again", path, type(e).__name__, e)
+        return None
+
+
+def write_auto_cache(path: Path, key: dict, trial: dict) -> bool:
+    """Keep ``trial`` for ``key`` in ``path`` (atomically); False (one warning line) where
+    it cannot be written."""
+    try:
+        write_atomic(path, json.dumps({"key": key, "trial": trial}, indent=1, sort_keys=True) + "\n", fsync=False)
+    except OSError as e:
+        log.warning("backend auto: cannot write the cache file %s (%s); the choice is not kept", path, e)
+        return False
+    return True
+
+
+@contextlib.contextmanager
+def _locked(path: Path | None) -> Iterator[None]:
+    """An exclusive lock on ``path``'s lock file (``<path>.lock``) while the block runs;
+    nothing where there is no path, no fcntl or no writable folder."""
+    if path is None:
+        yield
+        return
+    try:
+        import fcntl
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        f = open(path.with_name(path.name + ".lock"), "a")
+    except (ImportError, OSError):
+        yield
+        return
+    with f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX)
+        except OSError:
+            pass
+        yield  # (closing the file releases the lock)
 
 
 def split_backend(spec: str) -> tuple[str, str | None]:

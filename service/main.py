@@ -2,6 +2,7 @@
 which ``superfusion serve`` sets from its flags)."""
 from __future__ import annotations
 
+import logging
 import os
 import time
 import urllib.error
@@ -12,16 +13,37 @@ from .pipeline import MapPipeline
 from .settings import Settings
 
 
-def service_engine(path: str, threads: int, backend: str):
+def service_engine(path: str, threads: int, backend: str, backend_cache: str | None = None):
     """The service's engine: ``backend`` as the command line names it; ``auto``'s trial runs
-    on the viewer's bundled example frame (a real frame, not noise)."""
-    from superfusion.runtime.engine import Engine, split_backend
+    on the viewer's bundled example frame (a real frame, not noise), and its choice is kept
+    in ``backend_cache`` (``runtime.engine.backend_cache_dir``: a folder, "off", or None for
+    the default)."""
+    from superfusion.runtime.engine import Engine, backend_cache_dir, split_backend
 
     from .viewer import example_frame
 
     name, precision = split_backend(backend)
+    auto = name == "auto"
     return Engine(path, threads=threads, backend=name, precision=precision,
-                  auto_frames=(lambda config: [example_frame()]) if name == "auto" else None)
+                  auto_frames=(lambda config: [example_frame()]) if auto else None,
+                  auto_cache=backend_cache_dir(backend_cache) if auto else None)
+
+
+#: what ``GET /v1/model`` says of ``auto``'s choice (not the cache file's path on the server)
+CHOICE_KEYS = ("chosen", "from_cache", "candidates", "skipped", "min_agreement", "frames", "synthetic_frames",
+               "cpu", "measured_at")
+
+
+def model_info(engine, model_path: str) -> dict:
+    """``GET /v1/model``'s body: the file's name (not its absolute path on the server), its
+    sha256, the backend running it and its ONNX metadata; ``backend_choice``: with
+    ``--backend auto``, what was chosen and why (the median ms and argmax agreement of each
+    candidate), whether from the cache and whether it is cached; else null."""
+    trial = engine.auto_trial
+    choice = None if trial is None else {**{k: trial[k] for k in CHOICE_KEYS if k in trial},
+                                         "cached": bool(trial.get("cache_file"))}
+    return {"model": os.path.basename(model_path), "sha256": engine.sha256, "backend": engine.backend,
+            "backend_choice": choice, "metadata": engine.metadata}
 
 
 def app_from_env():
@@ -33,16 +55,18 @@ def app_from_env():
     holder = {}
 
     def load() -> MapPipeline:
-        engine = service_engine(settings.model_path, settings.threads, settings.backend)
+        engine = service_engine(settings.model_path, settings.threads, settings.backend, settings.backend_cache)
+        if engine.auto_trial is not None:  # (uvicorn's logger: shown at its --log-level)
+            from superfusion.runtime.engine import describe_auto
+
+            logging.getLogger("uvicorn.error").info(describe_auto(engine.auto_trial))
         engine.warmup()
         holder["engine"] = engine
         return MapPipeline(engine)
 
     def info() -> dict:
         e = holder.get("engine")
-        # the file's name, not its absolute path on the server
-        return {} if e is None else {"model": os.path.basename(settings.model_path), "sha256": e.sha256,
-                                     "backend": e.backend, "metadata": e.metadata}
+        return {} if e is None else model_info(e, settings.model_path)
 
     return create_app(load, settings, model_info=info)
 

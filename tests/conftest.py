@@ -2,6 +2,18 @@
 import pytest
 
 
+@pytest.fixture(scope="session", autouse=True)
+def backend_cache(tmp_path_factory):
+    """``--backend auto`` keeps its choices in a folder of this test session
+    (SUPERFUSION_CACHE_DIR, which subprocesses inherit), not in the user's cache, so that no
+    test reads a choice that an earlier session or the user's own runs measured."""
+    folder = tmp_path_factory.mktemp("backend_cache")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("SUPERFUSION_CACHE_DIR", str(folder))
+    yield folder
+    mp.undo()
+
+
 @pytest.fixture(scope="session")
 def sim_small(tmp_path_factory):
     """1 scene x 6 key frames at 480x270, 2 sweeps per key frame (nuScenes format)."""

@@ -1,13 +1,15 @@
 """The engine's backends on the exported tiny model: OpenVINO reads the same .onnx and
 gives onnxruntime's outputs (fp32 to 1e-4, bf16 by semantic argmax), every backend is
-bit-identical at 1 and 2 threads, ``auto`` picks only an agreeing backend and never
-OpenVINO for an int8 model, and a missing openvino says how to install it.
+bit-identical at 1 and 2 threads, ``auto`` picks the fastest backend that agrees (fake
+timings inject the order) and keeps that choice per model and CPU in a cache that a
+second load reads instead of measuring, and a missing openvino says how to install it.
 
 Measured here (tiny, seeded random weights, 4 frames incl. one without points): OpenVINO
 fp32 within 2e-8 of onnxruntime, bf16 within 1e-3 with 100 % argmax agreement; both
 bit-identical at 1 and 2 threads (the pooling segment sums are one sequential sum per
 segment, runtime/backends.py), so the thread test asserts equality for all three."""
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -15,8 +17,20 @@ import pytest
 from test_engine import _frame
 
 from superfusion.postprocess.formats import to_submission
+from superfusion.runtime import engine as engine_mod
 from superfusion.runtime.backends import INSTALL_HINT
-from superfusion.runtime.engine import AUTO_MIN_AGREEMENT, AUTO_MIN_AGREEMENT_INT8, AUTO_PREFERENCE, Engine
+from superfusion.runtime.engine import (
+    AUTO_MIN_AGREEMENT,
+    AUTO_MIN_AGREEMENT_INT8,
+    CACHE_ENV,
+    Engine,
+    auto_cache_key,
+    auto_cache_name,
+    backend_cache_dir,
+    choose_auto,
+    cpu_model,
+    describe_auto,
+)
 from superfusion.runtime.errors import ModelError
 from superfusion.runtime.types import Frame
 from superfusion.service.pipeline import MapPipeline
@@ -85,7 +99,7 @@ def test_each_backend_is_identical_at_1_and_2_threads(name, frames, engines):
         assert all(np.array_equal(b[k], again[k]) for k in b)
 
 
-def test_auto_takes_the_preferred_backend_that_agrees_and_always_the_same(tiny_onnx, frames):
+def test_auto_takes_the_fastest_backend_that_agrees(tiny_onnx, frames):
     _, path = tiny_onnx
     eng = Engine(path, backend="auto", auto_frames=frames[:2], auto_trial_rounds=2)
     trial = eng.auto_trial
@@ -98,10 +112,12 @@ def test_auto_takes_the_preferred_backend_that_agrees_and_always_the_same(tiny_o
     else:
         assert set(trial["candidates"]) == {"ort", "openvino-fp32", "openvino-bf16"}
     assert trial["chosen"] == eng.backend and trial["frames"] == 2 and not trial["synthetic_frames"]
-    ok = [n for n, c in trial["candidates"].items() if c["argmax_agreement"] >= AUTO_MIN_AGREEMENT]
-    assert eng.backend == min(ok, key=AUTO_PREFERENCE.index)  # by the rule, not by the timings
-    again = Engine(path, backend="auto", auto_frames=frames[:2], auto_trial_rounds=2)
-    assert again.backend == eng.backend  # the same choice on every load (resumed batch runs)
+    assert not trial["from_cache"] and trial["cache_file"] is None  # (no auto_cache: nothing kept)
+    ok = {n: c["median_ms"] for n, c in trial["candidates"].items() if c["argmax_agreement"] >= AUTO_MIN_AGREEMENT}
+    assert "ort" in ok and eng.backend in ok
+    if len(ok) > 1:  # the fastest of those that agree, by their measured medians
+        assert all(m is not None and m > 0 for m in ok.values())
+        assert ok[eng.backend] == min(ok.values())
     out, _ = eng.infer(frames[0])
     assert out["semantic"].shape[0] == 4
     synthetic = Engine(path, backend="auto", auto_trial_rounds=2)  # no frames given: seeded synthetic ones
@@ -109,7 +125,181 @@ def test_auto_takes_the_preferred_backend_that_agrees_and_always_the_same(tiny_o
     assert not synthetic.frustums._store  # the synthetic rigs are not kept in the cache
 
 
-def test_auto_runs_an_int8_model_on_openvino_int8_when_it_agrees(sim_small):
+def _fake_clock(monkeypatch, ms: dict, disagree=()):
+    """The auto trial's clock says ``ms[backend]`` for every run, and the backends in
+    ``disagree`` answer with another class in every cell; returns the list of the backends
+    run, one name per run."""
+    real = engine_mod._timed_run
+    runs: list[str] = []
+
+    def fake(backend, feed):
+        out, _ = real(backend, feed)
+        runs.append(backend.name)
+        if backend.name in disagree:
+            out = {**out, "semantic": np.roll(out["semantic"], 1, axis=1)}
+        return out, ms[backend.name]
+
+    monkeypatch.setattr(engine_mod, "_timed_run", fake)
+    return runs
+
+
+@pytest.mark.parametrize("ms, disagree, chosen", [
+    # the fastest that agrees wins, though OpenVINO comes first in AUTO_PREFERENCE
+    ({"ort": 10.0, "openvino-fp32": 20.0, "openvino-bf16": 15.0}, (), "ort"),
+    ({"ort": 30.0, "openvino-fp32": 20.0, "openvino-bf16": 25.0}, (), "openvino-fp32"),
+    # a faster candidate that disagrees loses (and is not timed)
+    ({"ort": 30.0, "openvino-fp32": 5.0, "openvino-bf16": 40.0}, ("openvino-fp32",), "ort"),
+    ({"ort": 30.0, "openvino-fp32": 20.0, "openvino-bf16": 1.0}, ("openvino-bf16",), "openvino-fp32"),
+])
+def test_auto_chooses_by_the_measured_medians_among_those_that_agree(tiny_onnx, frames, monkeypatch, ms, disagree,
+                                                                     chosen):
+    _, path = tiny_onnx
+    runs = _fake_clock(monkeypatch, ms, disagree)
+    eng = Engine(path, backend="auto", auto_frames=frames[:2], auto_trial_rounds=3)
+    trial = eng.auto_trial
+    assert trial is not None and eng.backend == trial["chosen"] == chosen
+    agreeing = [n for n in trial["candidates"] if n not in disagree]
+    for name, c in trial["candidates"].items():
+        if name in disagree or len(agreeing) == 1:  # (one that agrees: nothing to time)
+            assert c["argmax_agreement"] == (0.0 if name in disagree else 1.0) and c["median_ms"] is None
+            assert runs.count(name) == 2  # the warm-up pass only (it gives the agreement)
+        else:
+            assert c["median_ms"] == ms[name] and runs.count(name) == 2 + 2 * 2  # warm-up + 2 timed passes
+    line = describe_auto(trial)
+    assert line.startswith(f"backend auto: {chosen} (median {ms[chosen]:.0f} ms) over " if len(agreeing) > 1
+                           else f"backend auto: {chosen} over ")
+    assert "not cached" in line and cpu_model() in line
+    for name in set(disagree) & set(trial["candidates"]):
+        assert f"{name} (argmax agreement 0.0 % < 99 %)" in line
+
+
+def test_choose_auto_rule():
+    c = {"ort": {"median_ms": 20.0, "argmax_agreement": 1.0},
+         "openvino-fp32": {"median_ms": 20.0, "argmax_agreement": 0.995},
+         "openvino-bf16": {"median_ms": 9.0, "argmax_agreement": 0.9}}
+    assert choose_auto(c, 0.99) == "openvino-fp32"  # a tie: AUTO_PREFERENCE
+    assert choose_auto(c, 0.85) == "openvino-bf16"
+    assert choose_auto({**c, "ort": {"median_ms": 19.9, "argmax_agreement": 1.0}}, 0.99) == "ort"
+    assert choose_auto({"ort": {"median_ms": None, "argmax_agreement": 1.0}}, 0.99) == "ort"
+
+
+def test_auto_choice_is_cached_per_model_and_read_back(tiny_onnx, frames, monkeypatch, tmp_path):
+    import onnx
+
+    _, path = tiny_onnx
+    cache = tmp_path / "cache"
+    runs = _fake_clock(monkeypatch, {"ort": 30.0, "openvino-fp32": 20.0, "openvino-bf16": 25.0})
+    first = Engine(path, backend="auto", auto_frames=frames[:2], auto_trial_rounds=2, auto_cache=cache)
+    assert first.backend == "openvino-fp32" and first.auto_trial is not None and not first.auto_trial["from_cache"]
+    files = sorted(cache.glob("backend-auto-*.json"))
+    assert [str(f) for f in files] == [first.auto_trial["cache_file"]]
+    assert not list(cache.glob(".*.tmp"))  # written atomically: no temporary left
+    n = len(runs)
+    t0 = time.perf_counter()
+    second = Engine(path, backend="auto", auto_frames=lambda config: pytest.fail("the trial ran again"),
+                    auto_cache=cache)
+    load_s = time.perf_counter() - t0
+    assert len(runs) == n  # not one trial run
+    assert load_s < 5, f"a load with the cached choice took {load_s:.1f} s"
+    trial = second.auto_trial
+    assert trial is not None and trial["from_cache"] and second.backend == "openvino-fp32"
+    assert trial["candidates"] == first.auto_trial["candidates"] and trial["cpu"] == cpu_model()
+    assert "from the cache " + str(files[0]) in describe_auto(trial)
+    feed = first.prepare(frames[0])
+    assert all(np.array_equal(a, b) for a, b in zip(first.run(feed).values(), second.run(feed).values()))
+    # another model's bytes (one more metadata entry): another key, another file, a new trial
+    m = onnx.load(str(path))
+    onnx.helper.set_model_props(m, {**{p.key: p.value for p in m.metadata_props}, "superfusion.note": "copy"})
+    other = tmp_path / "other.onnx"
+    onnx.save(m, str(other))
+    third = Engine(other, backend="auto", auto_frames=frames[:2], auto_trial_rounds=2, auto_cache=cache)
+    assert len(runs) > n and third.auto_trial is not None and not third.auto_trial["from_cache"]
+    assert len(list(cache.glob("backend-auto-*.json"))) == 2
+    key = auto_cache_key(first.sha256, 1)
+    assert key["model_sha256"] == first.sha256 != third.sha256 and key["cpu"] == cpu_model()
+    assert key["onnxruntime"] and key["openvino"]
+    names = {auto_cache_name(k) for k in (key, auto_cache_key(third.sha256, 1), auto_cache_key(first.sha256, 2),
+                                          {**key, "cpu": "another CPU"}, {**key, "openvino": "0.0"})}
+    assert len(names) == 5  # the model's bytes, threads, CPU and runtime versions each change the key
+    # no cache (--backend-cache off): the trial runs at every load and nothing is written
+    for _ in range(2):
+        n = len(runs)
+        off = Engine(path, backend="auto", auto_frames=frames[:2], auto_trial_rounds=2, auto_cache=None)
+        assert off.auto_trial is not None and not off.auto_trial["from_cache"] and off.auto_trial["cache_file"] is None
+        assert len(runs) - n == (2 + 2) * len(off.auto_trial["candidates"])  # 2 frames: warm-up, 1 timed pass
+    assert len(list(cache.glob("backend-auto-*.json"))) == 2
+
+
+def test_a_broken_or_foreign_cache_file_is_ignored_and_measured_again(tiny_onnx, frames, monkeypatch, tmp_path,
+                                                                      caplog):
+    import json
+    import logging
+
+    _, path = tiny_onnx
+    runs = _fake_clock(monkeypatch, {"ort": 30.0, "openvino-fp32": 20.0, "openvino-bf16": 25.0})
+    first = Engine(path, backend="auto", auto_frames=frames[:2], auto_trial_rounds=2, auto_cache=tmp_path)
+    assert first.auto_trial is not None
+    file = Path(first.auto_trial["cache_file"])
+    good = file.read_text()
+    foreign = json.loads(good)
+    foreign["key"]["cpu"] = "another CPU"  # (a file copied from another machine under this name)
+    unknown = json.loads(good)
+    unknown["trial"]["chosen"] = "tensorrt"
+    for bad in ("{not json", json.dumps(foreign), json.dumps(unknown)):
+        file.write_text(bad)
+        n = len(runs)
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="superfusion.runtime.engine"):
+            eng = Engine(path, backend="auto", auto_frames=frames[:2], auto_trial_rounds=2, auto_cache=tmp_path)
+        assert len(runs) > n and eng.auto_trial is not None and not eng.auto_trial["from_cache"], bad
+        warnings = [r for r in caplog.records if r.levelno >= logging.WARNING]
+        assert len(warnings) == 1 and str(file) in warnings[0].getMessage() and "measuring again" in \
+            warnings[0].getMessage(), bad
+        assert json.loads(file.read_text())["trial"]["chosen"] == "openvino-fp32"  # written again, whole
+    # a cached choice that cannot be loaded now (openvino gone): one line, measured again
+    monkeypatch.setitem(sys.modules, "openvino", None)
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="superfusion.runtime.engine"):
+        eng = Engine(path, backend="auto", auto_frames=frames[:2], auto_trial_rounds=2, auto_cache=tmp_path)
+    assert eng.backend == "ort" and eng.auto_trial is not None and not eng.auto_trial["from_cache"]
+    assert len([r for r in caplog.records if r.levelno >= logging.WARNING]) == 1
+    # an unwritable cache folder: the choice is made, not kept, and said so
+    monkeypatch.delitem(sys.modules, "openvino")
+    blocked = tmp_path / "file-not-folder"
+    blocked.write_text("")
+    eng = Engine(path, backend="auto", auto_frames=frames[:2], auto_trial_rounds=2, auto_cache=blocked)
+    assert eng.backend == "openvino-fp32" and eng.auto_trial is not None and eng.auto_trial["cache_file"] is None
+    assert describe_auto(eng.auto_trial).endswith("not cached")
+
+
+def test_backend_cache_dir_follows_the_flag_the_variable_and_xdg(monkeypatch, tmp_path):
+    monkeypatch.delenv(CACHE_ENV, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert backend_cache_dir() == tmp_path / "xdg" / "superfusion"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    assert backend_cache_dir(None) == Path.home() / ".cache" / "superfusion"
+    monkeypatch.setenv(CACHE_ENV, str(tmp_path / "env"))
+    assert backend_cache_dir(None) == tmp_path / "env"
+    assert backend_cache_dir(str(tmp_path / "flag")) == tmp_path / "flag"  # the flag before the variable
+    assert backend_cache_dir("off") is None
+    monkeypatch.setenv(CACHE_ENV, "off")
+    assert backend_cache_dir(None) is None
+
+
+def test_two_loads_at_once_measure_once(tiny_onnx, frames, monkeypatch, tmp_path):
+    """serve / predict workers starting together: one measures, the other reads its choice."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    _, path = tiny_onnx
+    _fake_clock(monkeypatch, {"ort": 30.0, "openvino-fp32": 20.0, "openvino-bf16": 25.0})
+    with ThreadPoolExecutor(2) as ex:
+        engs = list(ex.map(lambda _: Engine(path, backend="auto", auto_frames=frames[:2], auto_trial_rounds=2,
+                                            auto_cache=tmp_path), range(2)))
+    assert sorted(bool((e.auto_trial or {})["from_cache"]) for e in engs) == [False, True]
+    assert {e.backend for e in engs} == {"openvino-fp32"}
+
+
+def test_auto_runs_an_int8_model_on_the_fastest_agreeing_backend(sim_small):
     from superfusion.datasets.nuscenes import NuScenesReader
 
     reader = NuScenesReader(sim_small, "v1.0-mini")
@@ -120,7 +310,9 @@ def test_auto_runs_an_int8_model_on_openvino_int8_when_it_agrees(sim_small):
     assert set(trial["candidates"]) == {"ort", "openvino-int8"}  # the QDQ nodes run as OpenVINO int8
     agree = trial["candidates"]["openvino-int8"]["argmax_agreement"]
     assert agree > 0.97
-    assert eng.backend == ("openvino-int8" if agree >= AUTO_MIN_AGREEMENT_INT8 else "ort")
+    assert eng.backend == choose_auto(trial["candidates"], AUTO_MIN_AGREEMENT_INT8)
+    if agree < AUTO_MIN_AGREEMENT_INT8:
+        assert eng.backend == "ort"
 
 
 def test_missing_openvino_names_the_backend_and_the_extra(tiny_onnx, monkeypatch):
@@ -166,3 +358,23 @@ def test_predict_runs_on_the_backend_asked_for(tiny_onnx, sim_small, tmp_path):
         assert [(e["type"], e["pts"]) for e in a["results"]] == [(e["type"], e["pts"]) for e in b["results"]]
         assert np.allclose([e["confidence_level"] for e in a["results"]],
                            [e["confidence_level"] for e in b["results"]], atol=1e-6)
+
+
+def test_predict_backend_cache_flag(tiny_onnx, sim_small, tmp_path, capsys):
+    """``superfusion predict --backend auto --backend-cache DIR``: the first run measures and
+    keeps the choice, the second reads it (and says so), ``off`` measures and keeps nothing."""
+    from superfusion.cli.main import main
+
+    _, path = tiny_onnx
+    cache = tmp_path / "cache"
+    lines = []
+    for i, flag in enumerate([str(cache), str(cache), "off"]):
+        assert main(["predict", "--dataroot", str(sim_small), "--model", str(path), "--out", str(tmp_path / f"o{i}"),
+                     "--limit", "1", "--backend", "auto", "--backend-cache", flag]) == 0
+        lines.append([m for m in capsys.readouterr().out.splitlines() if m.startswith("predict: inference on")])
+    assert [len(x) for x in lines] == [1, 1, 1]
+    first, second, off = (x[0] for x in lines)
+    file = next(cache.glob("backend-auto-*.json"))
+    assert "; backend auto: " in first and f"cached in {file}" in first and "measured on" in first
+    assert f"from the cache {file}" in second and second.split(";")[0] == first.split(";")[0]
+    assert off.endswith("not cached") and len(list(cache.glob("backend-auto-*.json"))) == 1

@@ -109,3 +109,49 @@ def test_uvicorn_process_under_concurrent_clients(tiny_onnx, request_parts):
     finally:
         proc.terminate()
         proc.wait(timeout=30)
+
+
+def _model_body(client) -> dict:
+    for _ in range(1200):
+        r = client.get("/readyz")
+        if r.status_code == 200:
+            break
+        assert r.json()["status"] == "loading", r.text
+        time.sleep(0.05)
+    r = client.get("/v1/model")
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def test_v1_model_says_what_auto_chose_and_why(tiny_onnx, tmp_path, monkeypatch):
+    """``GET /v1/model`` with ``--backend auto``: the backend chosen, each candidate's median
+    and argmax agreement, whether it came from the cache (the second start) - and no path
+    of the server's."""
+    from superfusion.runtime.engine import AUTO_MIN_AGREEMENT, choose_auto
+    from superfusion.service.main import app_from_env
+
+    _, path = tiny_onnx
+    monkeypatch.setenv("SUPERFUSION_MODEL", str(path))
+    monkeypatch.setenv("SUPERFUSION_BACKEND", "auto")
+    monkeypatch.setenv("SUPERFUSION_CACHE_DIR", str(tmp_path / "cache"))
+    bodies = []
+    for _ in range(2):
+        with TestClient(app_from_env()) as c:
+            bodies.append(_model_body(c))
+    first, second = bodies
+    choice = first["backend_choice"]
+    assert choice["chosen"] == first["backend"] and choice["from_cache"] is False and choice["cached"] is True
+    assert {"ort", "openvino-fp32"} <= set(choice["candidates"]) and choice["frames"] == 1
+    assert choice["min_agreement"] == AUTO_MIN_AGREEMENT and choice["cpu"]
+    assert all(set(c) == {"median_ms", "argmax_agreement"} for c in choice["candidates"].values())
+    assert choice["chosen"] == choose_auto(choice["candidates"], AUTO_MIN_AGREEMENT)
+    assert second["backend_choice"] == {**choice, "from_cache": True} and second["backend"] == first["backend"]
+    assert str(tmp_path) not in json.dumps(first) + json.dumps(second)
+    monkeypatch.setenv("SUPERFUSION_CACHE_DIR", "off")  # (what `serve --backend-cache off` sets)
+    with TestClient(app_from_env()) as c:
+        off = _model_body(c)["backend_choice"]
+    assert off["from_cache"] is False and off["cached"] is False
+    monkeypatch.setenv("SUPERFUSION_BACKEND", "ort")
+    with TestClient(app_from_env()) as c:
+        forced = _model_body(c)
+    assert forced["backend"] == "ort" and forced["backend_choice"] is None
