@@ -11,7 +11,10 @@ semantic / embedding / direction heads and its semantic argmax agreement with it
 
 Backends: ort, openvino-fp32, openvino-bf16 (``--model`` on that backend), ort-int8,
 openvino-int8 (``--int8-model`` on onnxruntime / on OpenVINO, whose fp32 hint runs the
-quantised convolutions in int8 and the rest in fp32).
+quantised convolutions in int8 and the rest in fp32). A backend whose extra is not installed
+(OpenVINO: the openvino extra; torch eager: the train extra) is skipped: one line per missing
+extra in the output, ``skipped_backends`` (name -> reason) in the JSON; so the defaults run on
+a plain install (onnxruntime only).
 
 ``--torch-checkpoint C`` adds "torch-eager": the training checkpoint of the same network
 run by torch in eager mode (fp32, no autograd, ``torch.set_num_threads(threads)``) on the
@@ -23,19 +26,28 @@ these frames): for ``--int8-model`` (what ships) OpenVINO int8 when it agrees wi
 onnxruntime int8 on >= ``AUTO_MIN_AGREEMENT_INT8`` of the cells, else onnxruntime int8; for
 ``--model`` alone the first of OpenVINO bf16 / fp32 agreeing on >= ``AUTO_MIN_AGREEMENT``.
 
-``--compare-model`` (repeatable): other exports of the same network, e.g. ``superfusion
-export --pooling scatter-add``; every fp32 / bf16 backend also runs each of them in the
-same interleaved loop, so the two poolings are timed side by side on each backend. Their
-rows are named ``backend[label]``, the label being the file's pooling (metadata
-``superfusion.pooling``, "segment-sum" when absent) or, when that is not unique, its
-file name; every row records its model and pooling.
+Speed-ups: ``speedup_*_vs_ort_fp32`` are against onnxruntime on an fp32 export of the
+network: ``--model`` when it is fp32, else the first ``--compare-model`` that is fp32 (an
+int8 ``--model`` with none: null, ``ort_fp32_baseline_note`` says why);
+``speedup_*_vs_reference`` are against onnxruntime on ``--model`` whatever it is.
 
-FLOPs per frame: 2 x the multiply-accumulates of every Conv / ConvTranspose / MatMul / Gemm
-of ``--model``'s ONNX graph, with shapes from ONNX shape inference on the first frame's
-input shapes (elementwise ops, pooling, resizing and the segment sums are not counted;
-needs the ``onnx`` package, else not reported). Peak: threads x clock x FLOPs per cycle and
-core for the widest unit lscpu lists for the backend's precision (``cpu_peak``); an
-assumption, stated in the output.
+``--compare-model`` (repeatable): other exports of the same network, e.g. ``superfusion
+export --pooling scatter-add``, or the fp32 export of an int8 ``--model``; every fp32 / bf16
+backend also runs each of them in the same interleaved loop, so the two poolings are timed
+side by side on each backend. Their rows are named ``backend[label]``, the label being the
+file's pooling (metadata ``superfusion.pooling``, "segment-sum" when absent) or, when that
+is not unique, its file name; every row records its model and pooling.
+
+FLOPs per frame (``graph_flops``, of each model file timed): effective FLOPs, 2 x the
+multiply-accumulates of every Conv / ConvTranspose / MatMul / Gemm (and integer forms) as the
+direct algorithm does them, with shapes from ONNX shape inference on the first frame's input
+shapes (elementwise ops, pooling, resizing and the segment sums are not counted; needs the
+``onnx`` package, else not reported), split into int8 (quantised) nodes and the rest. Peak
+(``cpu_peak``, ``peak_model``): min(threads, cores) x clock x FLOPs per cycle and core of the
+widest unit lscpu lists, per precision; a row's fraction (``peak_fraction``) is the fastest
+its FLOPs could run (int8 nodes at the int8 peak, the rest at the backend's fp32 / bf16 one)
+over its median time, capped at 1 (``fraction_of_peak_raw`` and ``peak_exceeded`` keep the
+uncapped ratio). An assumption, stated in the output; bench/README.md.
 """
 from __future__ import annotations
 
@@ -82,11 +94,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=int, default=20, help="frames to time (the first N sample tokens)")
     p.add_argument("--threads", type=int, default=1, help="intra-op threads of every backend")
     p.add_argument("--backends", default=DEFAULT_BACKENDS,
-                   help=f"comma-separated, from {', '.join(BACKEND_CHOICES)} (ort is always run: the reference)")
+                   help=f"comma-separated, from {', '.join(BACKEND_CHOICES)} (ort is always run: the reference; "
+                        "one whose extra is not installed is skipped with a note)")
     p.add_argument("--int8-model", default=None, help="the int8 .onnx of the same network, for ort-int8 / openvino-int8")
     p.add_argument("--compare-model", action="append", default=None, metavar="ONNX",
-                   help="another export of the same network (e.g. --pooling scatter-add), run on every "
-                        "fp32 / bf16 backend beside --model; repeatable")
+                   help="another export of the same network (e.g. --pooling scatter-add; for an int8 --model "
+                        "its fp32 export, the baseline of the fp32 speed-ups), run on every fp32 / bf16 backend "
+                        "beside --model; repeatable")
     p.add_argument("--torch-checkpoint", default=None,
                    help="the training checkpoint of --model's network: adds torch eager (needs the train extra)")
     p.add_argument("--warmup", type=int, default=2, help="untimed runs of every backend on the first frame")
@@ -439,7 +453,7 @@ def graph_flops(model: str | Path, feed: dict) -> dict | None:
     ``by_precision`` splits them: "int8" the quantised nodes (a QDQ node whose data and weight
     inputs both come from DequantizeLinear, or an integer op), "float" the rest (what runs at
     the backend's fp32 / bf16 precision). ``winograd_eligible``: the part in 3x3 stride-1
-    convolutions, which a Winograd kernel computes with up to ~4x fewer multiplies than counted
+    convolutions, which a Winograd kernel computes with 2.25-5x fewer multiplies than counted
     (the count stays the direct one: an "effective" FLOP rate)."""
     try:
         import onnx
