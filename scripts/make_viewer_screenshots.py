@@ -49,6 +49,8 @@ def _save_jpeg(png: bytes, path: Path, width: int, quality: int) -> None:
     import numpy as np
 
     img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise SystemExit(f"{path.name}: the browser's screenshot is not a decodable PNG")
     h = round(img.shape[0] * width / img.shape[1])
     img = cv2.resize(img, (width, h), interpolation=cv2.INTER_AREA)
     ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
