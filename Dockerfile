@@ -8,7 +8,7 @@ FROM python:3.11-slim
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1
 
 WORKDIR /app
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md constraints.txt ./
 COPY runtime runtime
 COPY postprocess postprocess
 COPY datasets datasets
@@ -19,7 +19,8 @@ COPY cli cli
 # `fast`: the compiled preprocessing kernels, compiled here once into a cache folder that the
 # server's user owns (below), so that its processes only load them
 ENV NUMBA_CACHE_DIR=/app/.numba-cache
-RUN pip install ".[serve,openvino,fast]" && pip check && python -c "import sys, superfusion.service.main; assert 'torch' not in sys.modules" \
+# exact versions from the lock file (constraints.txt), the build backend included
+RUN pip install -c constraints.txt pip && pip install -c constraints.txt --build-constraint constraints.txt ".[serve,openvino,fast]" && pip check && python -c "import sys, superfusion.service.main; assert 'torch' not in sys.modules" \
  && python -c "from superfusion.runtime import kernels; assert kernels.available(); kernels.warm()"
 
 COPY models models

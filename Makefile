@@ -3,22 +3,32 @@ PYTHON ?= python3
 TEST_VENV := .venv
 DEMO_VENV := .venv-demo
 DEMO_OUT ?= demo_out
+# extra pytest arguments, e.g. make test PYTEST_ARGS="-k service -x"
+PYTEST_ARGS ?=
+# every install takes its exact versions from the lock file (`make lock` refreshes it);
+# --build-constraint holds the build backend (setuptools) to it too
+LOCK := constraints.txt
+PIP_LOCKED = pip install -q -c $(LOCK) --build-constraint $(LOCK)
 
-.PHONY: test lint demo clean browser
+.PHONY: test lint demo clean browser lock
 
 # the test path pins the CPU build of torch (a range would pull a multi-GB CUDA build)
-$(TEST_VENV)/.stamp: pyproject.toml
+$(TEST_VENV)/.stamp: pyproject.toml $(LOCK)
 	test -x $(TEST_VENV)/bin/python || $(PYTHON) -m venv $(TEST_VENV)
-	$(TEST_VENV)/bin/pip install -q --upgrade pip
-	$(TEST_VENV)/bin/pip install -q "torch==2.13.0" -e ".[train,serve,dev,ray,openvino,fast]"
+	$(TEST_VENV)/bin/pip install -q -c $(LOCK) pip
+	$(TEST_VENV)/bin/$(PIP_LOCKED) "torch==2.13.0" -e ".[train,serve,dev,ray,openvino,fast]"
 	touch $@
 
-# the demo path installs the runtime dependencies only: no torch
-$(DEMO_VENV)/.stamp: pyproject.toml
+# the demo path: the runtime and the service (serve, view), no torch
+$(DEMO_VENV)/.stamp: pyproject.toml $(LOCK)
 	test -x $(DEMO_VENV)/bin/python || $(PYTHON) -m venv $(DEMO_VENV)
-	$(DEMO_VENV)/bin/pip install -q --upgrade pip
-	$(DEMO_VENV)/bin/pip install -q -e .
+	$(DEMO_VENV)/bin/pip install -q -c $(LOCK) pip
+	$(DEMO_VENV)/bin/$(PIP_LOCKED) -e ".[serve]"
 	touch $@
+
+# re-resolve every dependency afresh and rewrite the lock file (then: make clean test)
+lock:
+	scripts/lock.sh $(PYTHON)
 
 # static checks first: ruff (style, imports, unused names) and pyright (types; the
 # package resolves through tools/static, see pyproject.toml); both must be clean
@@ -34,7 +44,7 @@ browser:
 	  (echo "make test: the viewer test needs Chromium: apt-get install chromium" >&2; false)
 
 test: lint browser
-	$(TEST_VENV)/bin/python -m pytest -q
+	$(TEST_VENV)/bin/python -m pytest -q $(PYTEST_ARGS)
 
 demo: $(DEMO_VENV)/.stamp
 	$(DEMO_VENV)/bin/superfusion demo --out $(DEMO_OUT)

@@ -10,8 +10,9 @@ DATA=${2:-}
 VENV=$(mktemp -d /tmp/sf-serve-venv.XXXX)
 PORT=${PORT:-8765}
 python3 -m venv "$VENV"
-"$VENV/bin/pip" install -q --upgrade pip
-"$VENV/bin/pip" install -q ".[serve,openvino,fast]"
+# the Dockerfile's install: exact versions from the lock file
+"$VENV/bin/pip" install -q -c constraints.txt pip
+"$VENV/bin/pip" install -q -c constraints.txt --build-constraint constraints.txt ".[serve,openvino,fast]"
 "$VENV/bin/python" -c "from superfusion.runtime import kernels; assert kernels.available(); kernels.warm()"
 "$VENV/bin/pip" check
 if "$VENV/bin/python" -c "import torch" 2>/dev/null; then echo "FAIL: torch is installed"; exit 1; fi

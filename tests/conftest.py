@@ -41,6 +41,43 @@ def tiny_onnx(tmp_path_factory):
     return model, path
 
 
+@pytest.fixture(scope="session")
+def onnx_model():
+    """Makes a hand-built test graph into a model that names its opset (the exporter's) and the
+    lowest IR version for it: onnx's own defaults follow the newest onnx release (onnx 1.24:
+    opset 29), which an onnxruntime of the same day may not load yet."""
+    from onnx import helper
+
+    from superfusion.export.onnx_export import OPSET
+
+    opsets = [helper.make_opsetid("", OPSET)]
+    return lambda graph: helper.make_model(graph, opset_imports=opsets,
+                                           ir_version=helper.find_min_ir_version_for(opsets))
+
+
+@pytest.fixture(scope="session")
+def ort_max_opset():
+    """The newest default-domain opset the installed onnxruntime loads, found by loading a
+    one-node model at each opset in turn (onnxruntime has no API that says it)."""
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
+
+    g = helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "probe",
+                          [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])],
+                          [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])])
+    best = None
+    for opset in range(7, 64):
+        ids = [helper.make_opsetid("", opset)]
+        m = helper.make_model(g, opset_imports=ids, ir_version=helper.find_min_ir_version_for(ids, True))
+        try:
+            ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"])
+        except Exception:  # noqa: BLE001 - the first opset it refuses ends the search
+            break
+        best = opset
+    assert best is not None, "onnxruntime loads no opset at all"
+    return best
+
+
 @pytest.fixture(params=["compiled", "numpy"])
 def index_path(request, monkeypatch):
     """Run a test on both paths of the per-frame index work (runtime.kernels): the compiled

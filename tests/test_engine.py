@@ -64,7 +64,7 @@ def test_lidar_frame_points_are_moved_to_ego(tiny_onnx):
     assert np.allclose(a["point_features"], b["point_features"], atol=1e-4)
 
 
-def test_engine_errors_name_the_problem(tmp_path):
+def test_engine_errors_name_the_problem(tmp_path, onnx_model):
     with pytest.raises(ModelError, match="no such file"):
         Engine(tmp_path / "missing.onnx")
     import onnx
@@ -73,7 +73,7 @@ def test_engine_errors_name_the_problem(tmp_path):
     g = helper.make_graph([helper.make_node("Identity", ["x"], ["semantic"])], "g",
                           [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])],
                           [helper.make_tensor_value_info("semantic", TensorProto.FLOAT, [1])])
-    onnx.save(helper.make_model(g), tmp_path / "plain.onnx")
+    onnx.save(onnx_model(g), tmp_path / "plain.onnx")
     with pytest.raises(ModelError, match="superfusion.config"):
         Engine(tmp_path / "plain.onnx")
     (tmp_path / "junk.onnx").write_bytes(b"not a model")

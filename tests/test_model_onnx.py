@@ -1,6 +1,8 @@
 """The whole `tiny` network exports to ONE ONNX graph (pooling, pillar mean and the
 grid_sample warp included) that onnxruntime runs exactly and deterministically with 1
 and 2 intra-op threads, for several rigs and point counts (0 included)."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -48,6 +50,26 @@ def test_graph_has_no_reducing_scatter_and_keeps_pooling_and_warp(tiny_onnx):
     assert {"CumSum", "Gather", "GridSample"} <= ops
     assert proto.opset_import[0].version >= 18
     assert [i.name for i in proto.graph.input] == list(SuperFusion.INPUTS)
+
+
+def test_every_onnx_file_names_an_opset_the_installed_onnxruntime_loads(tiny_onnx, onnx_model, ort_max_opset):
+    """The exporter, the test graphs and the bundled model name their opset (the exporter's
+    OPSET), and it is one this onnxruntime loads: onnx's default follows the newest onnx release
+    (onnx 1.24: opset 29, which onnxruntime 1.32 refuses), so nothing may rely on it."""
+    from onnx import TensorProto, helper
+
+    from superfusion.export.onnx_export import OPSET
+
+    def default_opsets(m):
+        return [o.version for o in m.opset_import if o.domain in ("", "ai.onnx")]
+
+    g = helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "g",
+                          [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])],
+                          [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])])
+    assert OPSET <= ort_max_opset
+    assert default_opsets(tiny_onnx[2]) == default_opsets(onnx_model(g)) == [OPSET]
+    for bundled in sorted(Path(__file__).parents[1].joinpath("models").glob("*.onnx")):
+        assert default_opsets(onnx.load(str(bundled), load_external_data=False))[0] <= ort_max_opset, bundled
 
 
 @pytest.mark.parametrize("threads", [1, 2])

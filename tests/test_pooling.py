@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from superfusion.export.onnx_export import OPSET
 from superfusion.export.pooling import LiftSplat, PillarMean, lift_splat, pillar_mean
 from superfusion.export.toy import toy_camera
 from superfusion.runtime.config import POINT_FEATURES, preset
@@ -149,7 +150,7 @@ def test_pillar_mean_equals_naive_mean_per_cell():
 
 
 def _export(module, args, names, dynamic, path):
-    torch.onnx.export(module, args, str(path), input_names=names, opset_version=18,
+    torch.onnx.export(module, args, str(path), input_names=names, opset_version=OPSET,
                       dynamic_shapes=dynamic, dynamo=True, verbose=False)
     model = onnx.load(str(path))
     onnx.checker.check_model(model)

@@ -11,7 +11,7 @@ import torch
 
 from superfusion.export import pooling
 from superfusion.export.model import build_model
-from superfusion.export.onnx_export import POOLING_KEY, export_onnx, parity, reducing_scatters
+from superfusion.export.onnx_export import OPSET, POOLING_KEY, export_onnx, parity, reducing_scatters
 from superfusion.export.pooling import LiftSplat, PillarMean, lift_splat, pillar_mean, pooling_mode, segment_ids, segment_sum
 from superfusion.export.toy import toy_camera
 from superfusion.runtime.config import preset
@@ -162,7 +162,7 @@ def _session(path, threads):
 
 def _export(module, args, names, dynamic, path):
     with pooling_mode("scatter-add"):
-        torch.onnx.export(module.eval(), args, str(path), input_names=names, opset_version=18,
+        torch.onnx.export(module.eval(), args, str(path), input_names=names, opset_version=OPSET,
                           dynamic_shapes=dynamic, dynamo=True, verbose=False)
     proto = onnx.load(str(path))
     onnx.checker.check_model(proto)
@@ -214,7 +214,7 @@ def test_lift_splat_and_pillar_mean_scatter_graphs_with_empty_inputs(tmp_path):
             assert np.all(runs[0] == 0)
 
 
-def test_reducing_scatter_guard_refuses_scatternd_under_either_pooling():
+def test_reducing_scatter_guard_refuses_scatternd_under_either_pooling(onnx_model):
     from onnx import TensorProto, helper
 
     from superfusion.export.onnx_export import racy_scatters
@@ -224,7 +224,7 @@ def test_reducing_scatter_guard_refuses_scatternd_under_either_pooling():
         g = helper.make_graph([node], "g", [helper.make_tensor_value_info(n, TensorProto.FLOAT, None)
                                             for n in ("x", "i", "u")],
                               [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)])
-        return helper.make_model(g)
+        return onnx_model(g)
 
     nd, el = graph("ScatterND", reduction="add"), graph("ScatterElements", reduction="add", axis=0)
     plain = graph("ScatterElements", axis=0)

@@ -50,6 +50,14 @@ def test_int8_loads_in_the_engine_with_the_fp32_metadata(int8_model, tiny_onnx):
     assert int8_model["summary"]["int8_bytes"] < 0.5 * int8_model["summary"]["fp32_bytes"]
 
 
+def test_int8_file_names_an_opset_the_installed_onnxruntime_loads(int8_model, ort_max_opset):
+    from superfusion.export.onnx_export import OPSET
+
+    q = onnx.load(str(int8_model["path"]))
+    default = [o.version for o in q.opset_import if o.domain in ("", "ai.onnx")]
+    assert default == [OPSET] and OPSET <= ort_max_opset
+
+
 def test_pooling_warp_and_geometry_stay_fp32(int8_model, tiny_onnx):
     src = onnx.load(str(tiny_onnx[1]))
     q = onnx.load(str(int8_model["path"]))

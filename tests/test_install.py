@@ -1,0 +1,52 @@
+"""The lock file holds: every install path takes its exact versions from constraints.txt, and
+the lock satisfies the ranges pyproject.toml gives users who install into their own
+environment (a fresh `make test` once broke on an unpinned onnx release)."""
+import re
+from pathlib import Path
+
+import pytest
+from packaging.requirements import Requirement
+from packaging.version import Version
+
+tomllib = pytest.importorskip("tomllib", reason="tomllib is in the standard library from Python 3.11")
+
+ROOT = Path(__file__).parents[1]
+
+
+def _lock() -> dict[str, Version]:
+    pins = {}
+    for line in (ROOT / "constraints.txt").read_text().splitlines():
+        line = line.split("#")[0].strip()
+        if not line:
+            continue
+        name, eq, version = line.partition("==")
+        assert eq and version, f"constraints.txt: {line!r} is not an exact pin (name==version)"
+        pins[re.sub(r"[-_.]+", "-", name).lower()] = Version(version)
+    return pins
+
+
+def test_lock_pins_every_dependency_within_its_range():
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    reqs = [Requirement(r) for r in project["dependencies"]]
+    reqs += [Requirement(r) for extra in project["optional-dependencies"].values() for r in extra]
+    pins = _lock()
+    for r in reqs:
+        if r.marker is not None and not r.marker.evaluate({"extra": ""}):
+            continue
+        name = re.sub(r"[-_.]+", "-", r.name).lower()
+        assert name in pins, f"constraints.txt does not pin {r.name} (pyproject.toml: {r})"
+        assert r.specifier.contains(pins[name], prereleases=True), f"constraints.txt {name}=={pins[name]} is outside {r}"
+    # the test path's CPU build of torch, and pip and the build backend themselves
+    assert pins["torch"] == Version("2.13.0") and "pip" in pins and "setuptools" in pins
+
+
+def test_every_install_path_uses_the_lock():
+    make = (ROOT / "Makefile").read_text()
+    assert "LOCK := constraints.txt" in make and make.count("$(PIP_LOCKED)") >= 2
+    assert "-c $(LOCK) --build-constraint $(LOCK)" in make
+    for script in ("Dockerfile", "scripts/check_serving_install.sh"):
+        text = (ROOT / script).read_text()
+        installs = [ln for ln in text.splitlines() if re.search(r"pip\"? install", ln) and not ln.lstrip().startswith("#")]
+        assert installs, script
+        for ln in installs:
+            assert "-c constraints.txt" in ln, f"{script}: an install without the lock: {ln.strip()}"
