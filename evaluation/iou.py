@@ -15,7 +15,14 @@ from superfusion.runtime.errors import InputError
 from superfusion.runtime.grid import INTERVALS_M, BEVGrid
 from superfusion.runtime.types import CLASSES, LINE_CLASSES
 
-__all__ = ["IoUAccumulator", "LINE_CLASSES", "gt_semantic", "interval_names"]
+__all__ = ["ALL_NOTE", "IoUAccumulator", "LINE_CLASSES", "gt_semantic", "interval_names"]
+
+#: what an IoU table's "all" is (``IoUAccumulator.result``), printed under the tables: not
+#: the mean of the three ranges, and it can lie below two of them
+ALL_NOTE = ("'all' (0-90 m) pools the ranges: per class, intersections and unions are summed over all cells of "
+            "0-90 m before dividing (the mean then averages the classes), not averaged over the three ranges, so a "
+            "range counts by its union (cells predicted or labelled as the class there) and a class absent from a "
+            "range (n/a) still counts: 'all' can lie below two of the three ranges.")
 
 
 def gt_semantic(reader, token: str, grid: BEVGrid, line_width_m: float | None = None) -> np.ndarray:
@@ -60,6 +67,20 @@ class IoUAccumulator:
             self.inter[:, j] += tp
             self.union[:, j] += conf.sum(0) + conf.sum(1) - tp
         self.frames += 1
+
+    def merge(self, other: "IoUAccumulator") -> "IoUAccumulator":
+        """Add the counts of ``other`` (frames accumulated elsewhere, e.g. by another
+        data-parallel rank): the result is that of one accumulator that saw both sets of
+        frames. Returns self."""
+        if not isinstance(other, IoUAccumulator):
+            raise InputError("other", "an IoUAccumulator", type(other).__name__)
+        if other.grid.shape != self.grid.shape or other.names != self.names:
+            raise InputError("other", f"an accumulator on a {self.grid.shape} grid with the intervals {self.names}",
+                             f"{other.grid.shape} with {other.names}")
+        self.inter += other.inter
+        self.union += other.union
+        self.frames += other.frames
+        return self
 
     def result(self) -> dict:
         """{class name: {interval name: IoU}} for the line classes, plus "mean" (mean

@@ -4,7 +4,9 @@ The same frames go through the model three times - with both sensors, with an al
 camera image, without LiDAR points (``runtime.preprocess.ablate``) - and the network's
 raster IoU (argmax on its own grid, against the GT map rasterised there, ``iou``) is
 accumulated per interval for each. A fusion model that loses (almost) nothing without
-its camera is not using it, whatever its architecture says; ``verdict`` says so.
+its camera is not using it, whatever its architecture says; ``verdict`` says so (only when
+removing the sensor changes the mean IoU by under ``UNUSED_SHARE`` in every range: a
+sensor that matters at 60-90 m alone is used, however little the pooled 0-90 m number moves).
 """
 from __future__ import annotations
 
@@ -12,10 +14,13 @@ import math
 
 from superfusion.runtime.preprocess import ablate
 
-from .iou import IoUAccumulator, gt_semantic
+from .iou import ALL_NOTE, IoUAccumulator, gt_semantic
+
+__all__ = ["ALL_NOTE", "MODES", "UNUSED_SHARE", "markdown", "modality_check", "verdict"]
 
 MODES = {"both": None, "no_camera": "camera", "no_lidar": "lidar"}
-#: a sensor whose removal costs less than this share of the mean IoU counts as unused
+#: a sensor whose removal changes the mean IoU by less than this share in every distance
+#: range counts as unused
 UNUSED_SHARE = 0.05
 
 
@@ -45,24 +50,34 @@ def modality_check(engine, reader, tokens: list[str], progress: bool = False) ->
 
 
 def verdict(res: dict, uses_camera: bool = True, uses_lidar: bool = True) -> list[str]:
-    """One line per sensor the model is built to use: what removing it costs, and a
-    warning where it costs under ``UNUSED_SHARE`` of the mean IoU."""
+    """One line per sensor the model is built to use: what removing it does to the mean IoU
+    over 0-90 m and in each range, and a warning where it changes it by under
+    ``UNUSED_SHARE`` in every range that has data."""
     lines = []
     for sensor, used in (("camera", uses_camera), ("lidar", uses_lidar)):
         if not used:
             continue
         d = res["drop"][sensor]
-        far, total = d.get("60-90", float("nan")), d.get("all", float("nan"))
-        line = f"without {sensor}: mean IoU {-100 * total:+.0f} % overall, {-100 * far:+.0f} % at 60-90 m"
-        if math.isfinite(total) and total < UNUSED_SHARE:
-            line += f"  WARNING: this model does not use its {sensor} (removing it costs under " \
-                    f"{100 * UNUSED_SHARE:.0f} % of its mean IoU)"
+        ranges = [k for k in d if k != "all"]
+        parts = [f"{_change(d.get('all', float('nan')))} over 0-90 m (pooled)"]
+        parts += [f"{_change(d[k])} at {k} m" for k in ranges]
+        line = f"without {sensor}: mean IoU " + ", ".join(parts)
+        finite = [abs(d[k]) for k in ranges if math.isfinite(d[k])]
+        if finite and max(finite) < UNUSED_SHARE:
+            line += (f"  WARNING: this model does not use its {sensor}: removing it changes the mean IoU by at most "
+                     f"{100 * max(finite):.1f} % in any range (under {100 * UNUSED_SHARE:.0f} % in every range)")
         lines.append(line)
     return lines
 
 
+def _change(drop: float) -> str:
+    """A relative drop as the change it is: 0.6 -> '-60 %'."""
+    return "n/a" if not math.isfinite(drop) else f"{-100 * drop:+.0f} %"
+
+
 def markdown(res: dict) -> str:
-    """The mean IoU per interval with both sensors, without camera, without LiDAR (%)."""
+    """The mean IoU per interval with both sensors, without camera, without LiDAR (%), and
+    the note on what its "all" column is."""
     names = list(res["both"]["mean"].keys())
     head = "| mean IoU | " + " | ".join(f"{n} m" if n != "all" else "all" for n in names) + " |"
     lines = [head, "|---|" + "---:|" * len(names)]
@@ -73,6 +88,7 @@ def markdown(res: dict) -> str:
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     for sensor in ("camera", "lidar"):
         d = res["drop"][sensor]
-        cells = ["n/a" if not math.isfinite(d[n]) else f"{-100 * d[n]:+.0f} %" for n in names]
-        lines.append(f"| change without {sensor} | " + " | ".join(cells) + " |")
+        lines.append(f"| change without {sensor} | " + " | ".join(_change(d[n]) for n in names) + " |")
+    if "all" in names:
+        lines += ["", ALL_NOTE]
     return "\n".join(lines)

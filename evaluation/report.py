@@ -23,7 +23,7 @@ from superfusion.runtime.jsonable import jsonable
 from superfusion.runtime.types import CLASS_LABELS, CLASSES, LINE_CLASSES, MapElement, MapPrediction, class_colour_bgr
 
 from .ap import APAccumulator
-from .iou import IoUAccumulator
+from .iou import ALL_NOTE, IoUAccumulator
 from .planning import combine, planning_success
 
 NAMES = {CLASSES[c]: CLASS_LABELS[c] for c in LINE_CLASSES}
@@ -86,6 +86,8 @@ def markdown_tables(results: dict) -> str:
     if results.get("ablate"):
         parts += [f"Predictions made WITHOUT the {results['ablate']} (`predict --ablate {results['ablate']}`).", ""]
     parts += _class_table("IoU (rasterised vectors)", results["iou"], iv)
+    if "all" in iv:
+        parts[-1:] = [ALL_NOTE, ""]  # under the table: what its 0-90 m (all) row is
     for p, label in _PROTOCOL_LABELS.items():
         if p not in results["ap"]:
             continue

@@ -4,6 +4,7 @@ import json
 import cv2
 import pytest
 
+from superfusion.evaluation.iou import ALL_NOTE
 from superfusion.evaluation.report import evaluate_split, markdown_tables, write_report
 from superfusion.evaluation.synthetic import LAYOUTS, perfect_outputs
 from superfusion.postprocess.formats import to_submission, write_json
@@ -32,6 +33,9 @@ def test_evaluate_split_and_report_files(split, tmp_path):
     assert res["planning"]["n_goals"] == 9
     md = markdown_tables(res)
     assert "| Range | Divider | Ped crossing | Boundary | Mean |" in md and "MapTR protocol" in md
+    # the IoU table's 0-90 m row is pooled, and the line under the table says so
+    iou_table = md.split("### IoU (rasterised vectors)")[1].split("###")[0].strip().splitlines()
+    assert iou_table[-2].startswith("| 0-90 m (all) |") and iou_table[-1] == ALL_NOTE
     assert "Planning success" in md
     paths = write_report(res, tmp_path / "eval")
     back = json.loads(paths["json"].read_text())  # strict JSON: NaN written as null

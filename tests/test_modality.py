@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 
 from superfusion.cli.main import main
-from superfusion.evaluation.modality import markdown, modality_check, verdict
+from superfusion.evaluation.iou import IoUAccumulator
+from superfusion.evaluation.modality import ALL_NOTE, UNUSED_SHARE, markdown, modality_check, verdict
 from superfusion.runtime.errors import InputError
+from superfusion.runtime.grid import BEVGrid
 from superfusion.runtime.preprocess import ablate
 from superfusion.runtime.types import Calibration, Frame
 
@@ -50,6 +52,48 @@ def test_verdict_flags_a_fusion_model_that_ignores_its_camera():
     assert "| change without camera | -10 % | -33 % | -50 % | -24 % |" in table
 
 
+def test_no_warning_where_the_camera_matters_in_one_range():
+    """The report's case: the pooled 0-90 m mean barely moves without the camera, the
+    60-90 m range loses 57 %: the camera is used, and the line says where."""
+    far = _res((0.45, 0.33, 0.28, 0.38), (0.46, 0.32, 0.12, 0.365), (0.05, 0.02, 0.01, 0.03))
+    assert 0 < far["drop"]["camera"]["all"] < UNUSED_SHARE  # the old rule's "does not use its camera"
+    line = verdict(far)[0]
+    assert "WARNING" not in line
+    assert line == "without camera: mean IoU -4 % over 0-90 m (pooled), +2 % at 0-30 m, -3 % at 30-60 m, " \
+                   "-57 % at 60-90 m"
+    # a camera whose removal improves one range by 20 % is used too (badly)
+    better = _res((0.45, 0.33, 0.2, 0.38), (0.45, 0.33, 0.24, 0.38), (0.05, 0.02, 0.01, 0.03))
+    assert "WARNING" not in verdict(better)[0] and "+20 % at 60-90 m" in verdict(better)[0]
+    # under 5 % in every range: the warning, with its figure; a range without data is not judged
+    lazy = _res((0.5, 0.3, float("nan"), 0.4), (0.49, 0.291, float("nan"), 0.39), (0.05, 0.02, 0.01, 0.03))
+    line = verdict(lazy)[0]
+    assert "n/a at 60-90 m" in line
+    assert line.endswith("WARNING: this model does not use its camera: removing it changes the mean IoU by at most "
+                         "3.0 % in any range (under 5 % in every range)")
+
+
+def test_all_is_pooled_and_the_table_says_so():
+    """'all' sums intersections and unions over 0-90 m before dividing: a range with a large
+    union weighs most, so 'all' can lie below two of the three ranges, as the note says."""
+    grid = BEVGrid(0.5)
+    H, W = grid.shape
+    third = W // 3
+    gt = np.zeros((H, W), np.int64)
+    pred = np.zeros((H, W), np.int64)
+    gt[0, :10] = gt[0, third:third + 10] = 1  # 0-30, 30-60 m: 10 divider cells each, found exactly
+    pred[0, :10] = pred[0, third:third + 10] = 1
+    gt[0, 2 * third:2 * third + 10] = 1  # 60-90 m: 10 cells found among 100 predicted
+    pred[:10, 2 * third:2 * third + 10] = 1
+    acc = IoUAccumulator(grid)
+    acc.add(pred, gt)
+    div = acc.result()["divider"]
+    assert div["0-30"] == div["30-60"] == 1.0 and div["60-90"] == pytest.approx(0.1)
+    assert div["all"] == pytest.approx(30 / 120)  # pooled, not (1 + 1 + 0.1) / 3
+    table = markdown(_res((0.5, 0.3, 0.2, 0.33), (0.45, 0.2, 0.1, 0.25), (0.05, 0.02, 0.01, 0.03)))
+    assert table.splitlines()[-1] == ALL_NOTE
+    assert "summed over all cells of 0-90 m before dividing" in ALL_NOTE and "below two of the three ranges" in ALL_NOTE
+
+
 def test_predict_ablate_and_evaluate_modality_table(sim_small, tiny_onnx, tmp_path, capsys):
     _, model = tiny_onnx
     out = tmp_path / "nocam"
@@ -67,6 +111,7 @@ def test_predict_ablate_and_evaluate_modality_table(sim_small, tiny_onnx, tmp_pa
     text = capsys.readouterr().out
     assert "WITHOUT the camera" in text and "### Modality check" in text
     assert "| without LiDAR (no points) |" in text and "without camera: mean IoU" in text
+    assert ALL_NOTE in text  # under the table, in the printed report
     res = json.loads((out / "eval" / "results.json").read_text())
     assert set(res["modality"]) >= {"both", "no_camera", "no_lidar", "drop", "verdict"}
     assert res["modality"]["frames"] == 2
