@@ -232,8 +232,10 @@ def test_missing_ray_and_misplaced_address_are_clear_errors(sim_small, tmp_path,
 def test_no_ray_process_remains_after_a_failed_worker_or_ctrl_c(sim_small, tmp_path):
     bad = tmp_path / "bad.onnx"
     bad.write_bytes(b"not an onnx model")  # passes the driver's file check, fails in each actor
+    # (a named backend: with --backend auto the driver itself loads the model to choose one)
     r = _isolated(tmp_path, "_job_predict", watch="_raise_worker_error",
-                  argv=_args(sim_small, tmp_path / "a", "--engine", "ray", "--workers", "2", model=bad))
+                  argv=_args(sim_small, tmp_path / "a", "--engine", "ray", "--workers", "2", "--backend", "ort",
+                             model=bad))
     assert r["rc"] == 1
     assert "onnxruntime cannot load it" in r["err"]  # the worker's ModelError, as itself
     assert r["left"] == ""
