@@ -14,16 +14,27 @@ batch (torch's SyncBatchNorm on GPUs; on CPU, where torch's needs a GPU, ``SyncB
 all-reduces the same sums); the loss terms normalised by data-dependent counts take their
 denominators over all ranks (``losses.set_denominator_reducer``). The result equals one
 process on the same global batch up to float summation order. Backends: NCCL on GPUs,
-gloo on CPU. Rank 0 alone validates, logs and writes checkpoints (atomically); a rank that
-fails or gets SIGTERM takes the others down (torchrun's elastic agent, and the collective
-timeout below).
+gloo on CPU.
+
+Every collective is entered by every rank, or by none. Validation runs on every rank, each
+on its run of whole batches of the one-process order (``train.validate``), with no
+collective inside (the loss terms take their denominators in the batch there,
+``local_losses``); the per-batch loss terms and the metric accumulators are then exchanged
+in one ``together`` call, so the figures are one process's. Rank 0 alone logs and writes
+checkpoints (atomically), inside ``together`` as well. ``together`` is also how a failure
+travels: a rank whose part raises says so in the exchange, and every other rank raises
+``RankFailed`` at once instead of waiting in a collective for the timeout below. A rank
+that fails inside a training step (where DDP and the synchronised BatchNorm hold
+collectives) or gets SIGTERM is taken down by torchrun's elastic agent (SIGTERM, then
+SIGKILL 30 s later for a rank stuck in a collective), or at last by the collective timeout.
 """
 from __future__ import annotations
 
 import datetime
 import os
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import torch
@@ -64,6 +75,7 @@ def setup(info: DistInfo, device: torch.device) -> str | None:
         return None
     from .losses import set_denominator_reducer
 
+    global _REDUCER
     backend = "nccl" if device.type == "cuda" else "gloo"
     if not dist.is_initialized():
         dist.init_process_group(backend, timeout=COLLECTIVE_TIMEOUT)
@@ -74,13 +86,20 @@ def setup(info: DistInfo, device: torch.device) -> str | None:
         dist.all_reduce(y)
         return (y / world).to(x.dtype)
 
+    _REDUCER = mean_over_ranks
     set_denominator_reducer(mean_over_ranks)
     return backend
 
 
+#: the denominator reducer ``setup`` installed (None: one process)
+_REDUCER: Callable | None = None
+
+
 def teardown(info: DistInfo) -> None:
+    global _REDUCER
     from .losses import set_denominator_reducer
 
+    _REDUCER = None
     set_denominator_reducer(None)
     if info.enabled and dist.is_initialized():
         dist.destroy_process_group()
@@ -194,3 +213,52 @@ def any_rank(flag: bool, info: DistInfo) -> bool:
 def barrier(info: DistInfo) -> None:
     if info.enabled:
         dist.barrier()
+
+
+class RankFailed(RuntimeError):
+    """Another rank failed in a part of the run that every rank enters (``together``)."""
+
+
+@contextmanager
+def local_losses() -> Iterator[None]:
+    """The loss terms take their count denominators on this rank alone inside this block
+    (no collective in the criterion: for validation, where ranks run different numbers of
+    batches)."""
+    from .losses import set_denominator_reducer
+
+    set_denominator_reducer(None)
+    try:
+        yield
+    finally:
+        set_denominator_reducer(_REDUCER)
+
+
+def together(fn: Callable[[], Any], info: DistInfo, what: str) -> list:
+    """Run ``fn()`` on this rank, then exchange the results: every rank gets the list of all
+    ranks' results in rank order (one process: ``[fn()]``). ``fn`` must enter no collective
+    and return something picklable. Where ``fn`` raised on some rank, that rank raises its
+    own exception after the exchange and every other rank ``RankFailed`` naming it and its
+    error, so that no rank is left waiting in a collective that the failed one never enters."""
+    if not info.enabled:
+        return [fn()]
+    err: Exception | None = None
+    try:
+        mine: tuple = ("ok", fn())
+    except Exception as e:  # noqa: BLE001 - passed on to the other ranks, then raised again
+        err = e
+        mine = ("error", f"{type(e).__name__}: {e}")
+    got: list = [None] * info.world
+    try:
+        dist.all_gather_object(got, mine)
+    except Exception:
+        if err is not None:
+            raise err from None
+        raise
+    if err is not None:
+        raise err
+    failed = [f"rank {r}: {g[1]}" for r, g in enumerate(got) if g[0] == "error"]
+    if failed:
+        raise RankFailed(f"{what} failed on " + "; ".join(failed) + f" (rank {info.rank} stops too; "
+                         "the traceback is in the failed rank's log)")
+    return [g[1] for g in got]
+

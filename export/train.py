@@ -22,10 +22,19 @@ torch RNG, and the RNG states are checkpointed; so ``resume=True`` after an
 interruption continues to the same weights as an uninterrupted run on CPU.
 
 ``export`` may not import ``evaluation``, so validation metrics come from a factory
-(``make_metrics() -> object with add(pred (H, W), gt (H, W)) and result() -> dict``).
+(``make_metrics() -> object with add(pred (H, W), gt (H, W)) and result() -> dict``; under
+data-parallel training also ``merge(other)``, which adds another rank's accumulator).
+
+Data-parallel (``torchrun``, see ``export.distributed``): every rank validates its part of
+the validation set and the sums are combined (``validate``), so the IoU equals that of one
+process on the same weights; rank 0 writes. Every point where the ranks wait for each other
+outside a training step is a ``distributed.together`` exchange, so a rank that raises
+there (in validation, in writing a checkpoint, in building the cache) stops the others at
+once with ``RankFailed``.
 """
 from __future__ import annotations
 
+import copy
 import json
 import math
 import random
@@ -301,16 +310,13 @@ def recalibrate_bn(model, loader, batches: int, device, precision: "Precision | 
     return n
 
 
-def evaluate(model, loader, criterion, device, make_metrics: Callable | None, progress: bool = False,
-             precision: "Precision | None" = None) -> dict:
-    """Validation pass: mean loss terms and (with ``make_metrics``) the IoU result."""
+def _val_batches(model, loader, criterion, device, metrics, progress: bool, prec: "Precision") -> list:
+    """The validation pass over ``loader``: per batch (loss terms, samples); predictions go
+    into ``metrics`` (if not None)."""
     from tqdm import tqdm
 
-    prec = precision or Precision("fp32", torch.device(device))
     model.eval()
-    metrics = make_metrics() if make_metrics is not None else None
-    sums: dict[str, float] = {}
-    n = 0
+    batches = []
     with torch.no_grad():
         for inputs, targets, meta in tqdm(loader, desc="val", leave=False, disable=not progress):
             with prec:
@@ -318,18 +324,90 @@ def evaluate(model, loader, criterion, device, make_metrics: Callable | None, pr
             out = prec.outputs(out)
             total, terms = criterion(out, _to(targets, device))
             terms["total"] = float(total)
-            k = len(meta["tokens"])
-            for name, v in terms.items():
-                sums[name] = sums.get(name, 0.0) + v * k
-            n += k
+            batches.append((terms, len(meta["tokens"])))
             if metrics is not None:
                 pred = out["semantic"].argmax(1).cpu().numpy()
                 for p, g in zip(pred, meta["gt_semantic"]):
                     metrics.add(p, g)
+    return batches
+
+
+def _val_result(batches: list, metrics) -> dict:
+    """Mean loss terms (each batch weighted by its samples, summed in batch order), samples,
+    and the metrics' result."""
+    sums: dict[str, float] = {}
+    n = 0
+    for terms, k in batches:
+        for name, v in terms.items():
+            sums[name] = sums.get(name, 0.0) + v * k
+        n += k
     res = {"loss": {k: v / max(n, 1) for k, v in sums.items()}, "samples": n}
     if metrics is not None:
         res["iou"] = metrics.result()
     return res
+
+
+def evaluate(model, loader, criterion, device, make_metrics: Callable | None, progress: bool = False,
+             precision: "Precision | None" = None) -> dict:
+    """Validation pass: mean loss terms and (with ``make_metrics``) the IoU result."""
+    prec = precision or Precision("fp32", torch.device(device))
+    metrics = make_metrics() if make_metrics is not None else None
+    return _val_result(_val_batches(model, loader, criterion, device, metrics, progress, prec), metrics)
+
+
+def val_part(n: int, batch: int, info: "ddp.DistInfo") -> range:
+    """The validation samples of this rank: a contiguous run of WHOLE batches of the
+    one-process order (``batch`` samples each, the last one possibly fewer), the batches
+    shared out as evenly as possible (empty on the last ranks when there are fewer batches
+    than ranks)."""
+    mine = np.array_split(np.arange(-(-n // batch)), info.world)[info.rank]
+    if not len(mine):
+        return range(0)
+    return range(int(mine[0]) * batch, min((int(mine[-1]) + 1) * batch, n))
+
+
+def validate(model, val_set: MapDataset, criterion, device, make_metrics: Callable | None, cfg: TrainConfig,
+             precision: "Precision", info: "ddp.DistInfo") -> dict:
+    """``evaluate`` on ``val_set`` in batches of ``cfg.batch_size``. Data-parallel, every
+    rank evaluates its run of whole batches (``val_part``) with no collective inside (the
+    count-normalised loss terms take their denominators in the batch, as in one process),
+    then the per-batch loss terms and the metric accumulators of all ranks are combined
+    (``metrics.merge``) in one exchange that every rank enters (also one without a batch,
+    and one whose part raised: the others then raise ``distributed.RankFailed``). The batches
+    are those of one process, so the result is one process's on the same weights: the IoU
+    counts exactly, the loss terms too (summed in the same batch order)."""
+    if not info.enabled:
+        vl = make_loader(val_set, cfg.batch_size, 0, False, cfg.workers, cfg.seed)
+        return evaluate(model, vl, criterion, device, make_metrics, cfg.progress, precision)
+    mine = val_part(len(val_set), cfg.batch_size, info)
+
+    def run() -> tuple[list, object]:
+        metrics = make_metrics() if make_metrics is not None else None
+        if not mine:
+            return [], metrics
+        sub = copy.copy(val_set)  # the same cache, this rank's samples
+        sub.tokens = [val_set.tokens[i] for i in mine]
+        vl = make_loader(sub, cfg.batch_size, 0, False, cfg.workers, cfg.seed)
+        with ddp.local_losses():
+            return _val_batches(model, vl, criterion, device, metrics, cfg.progress and info.main, precision), metrics
+
+    batches: list = []
+    metrics = make_metrics() if make_metrics is not None else None
+    for part_batches, part_metrics in ddp.together(run, info, "validation"):  # in rank = batch order
+        batches += part_batches
+        if metrics is not None:
+            metrics.merge(part_metrics)
+    return _val_result(batches, metrics)
+
+
+def _write_epoch(out: Path, record: dict, state: dict, is_best: bool) -> None:
+    """metrics.jsonl, val_epoch_N.json, checkpoint.pt (and best.pt) at the end of an epoch."""
+    with open(out / "metrics.jsonl", "a") as f:
+        f.write(json.dumps(jsonable(record)) + "\n")
+    (out / f"val_epoch_{record['epoch']}.json").write_text(json.dumps(jsonable(record), indent=2))
+    save_atomic(state, out / "checkpoint.pt")
+    if is_best:
+        save_atomic(state, out / "best.pt")
 
 
 def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | None, out: str | Path,
@@ -338,7 +416,7 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
     """Train (or resume) and return a summary: epochs, steps, last and best validation,
     wall time. See the module docstring for the files written to ``out``. Launched by
     ``torchrun`` (WORLD_SIZE > 1) it trains data-parallel (``export.distributed``): the
-    batch is the global one, rank 0 validates and writes."""
+    batch is the global one, every rank validates its part of ``val_set``, rank 0 writes."""
     cfg = (cfg or TrainConfig()).validate()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -352,6 +430,10 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
     if info.enabled and cfg.batch_size < info.world:
         raise ConfigError(f"--batch-size {cfg.batch_size} is the global batch: it must be at least the "
                           f"{info.world} processes")
+    if info.enabled and val_set is not None and make_metrics is not None \
+            and not callable(getattr(make_metrics(), "merge", None)):
+        raise ConfigError("make_metrics: data-parallel validation combines the ranks' metrics; expected an "
+                          "object with a merge(other) method (as evaluation.iou.IoUAccumulator)")
     backend = ddp.setup(info, device)
     try:
         return _fit(model_cfg, train_set, val_set, out, cfg, make_metrics, resume, log, device, info, backend)
@@ -411,13 +493,15 @@ def _fit(model_cfg, train_set, val_set, out: Path, cfg: TrainConfig, make_metric
 
     # the cache first (all workers busy with it, one progress bar), then the epochs
     t0 = time.time()
-    if main:
+
+    def fill_cache() -> None:
         for ds in (train_set, val_set):
-            if ds is not None and cfg.prebuild_cache:
+            if main and ds is not None and cfg.prebuild_cache:
                 built = build_cache(ds, cfg.workers, cfg.progress)
                 if built:
                     log(f"cached {built} samples in {ds.folder} ({time.time() - t0:.0f} s)")
-    ddp.barrier(info)
+
+    ddp.together(fill_cache, info, "building the sample cache")  # the others wait for rank 0 here
 
     steps_per_epoch = -(-len(train_set) // cfg.batch_size)
     summary = {"out": str(out), "epochs": cfg.epochs, "steps_per_epoch": steps_per_epoch, "device": str(device),
@@ -434,6 +518,10 @@ def _fit(model_cfg, train_set, val_set, out: Path, cfg: TrainConfig, make_metric
         return {"model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch, "step": step,
                 "step_in_epoch": step_in_epoch, "rng": rng_state(), "config": model_cfg.to_json(),
                 "train_config": jsonable(cfg.to_dict()), "best": best, "precision": prec.name}
+
+    def on_main(fn, *args) -> Callable[[], None]:
+        """``fn(*args)`` on rank 0, nothing elsewhere (for ``distributed.together``)."""
+        return lambda: fn(*args) if main else None
 
     stopped = timed_out = False
     for epoch in range(start_epoch, cfg.epochs):
@@ -475,16 +563,16 @@ def _fit(model_cfg, train_set, val_set, out: Path, cfg: TrainConfig, make_metric
                 log(f"time limit of {cfg.time_limit_s:.0f} s reached at step {step}")
                 stopped = timed_out = True
                 break
-            if cfg.checkpoint_every and step % cfg.checkpoint_every == 0 and k_in_epoch < steps_per_epoch and main:
-                save_atomic(checkpoint(epoch, k_in_epoch), ck_path)
+            if cfg.checkpoint_every and step % cfg.checkpoint_every == 0 and k_in_epoch < steps_per_epoch:
+                state = checkpoint(epoch, k_in_epoch)
+                ddp.together(on_main(save_atomic, state, ck_path), info, f"checkpoint at step {step}")
         bar.close()
         train_terms = {k: v / max(n, 1) for k, v in sums.items()}
         skip = 0
         partial = stopped and k_in_epoch < steps_per_epoch
         if partial and not timed_out:  # --max-steps: checkpoint only (a time limit validates too)
-            if main:
-                save_atomic(checkpoint(epoch, k_in_epoch), ck_path)
-            ddp.barrier(info)
+            state = checkpoint(epoch, k_in_epoch)
+            ddp.together(on_main(save_atomic, state, ck_path), info, f"checkpoint at step {step}")
             log(f"stopped at step {step}; resumable checkpoint {ck_path}")
             summary.update(stopped_at_step=step, train=train_terms)
             break
@@ -496,9 +584,8 @@ def _fit(model_cfg, train_set, val_set, out: Path, cfg: TrainConfig, make_metric
             used = recalibrate_bn(model, rl, cfg.bn_recalibrate, device, prec)
             record["bn_recalibrated_batches"] = used
             log(f"BatchNorm statistics re-estimated over {used} train batches ({time.time() - t_bn:.0f} s)")
-        if val_set is not None and main:
-            vl = make_loader(val_set, cfg.batch_size, 0, False, cfg.workers, cfg.seed)
-            last_val = evaluate(model, vl, criterion, device, make_metrics, cfg.progress, prec)
+        if val_set is not None:  # every rank, on its part (no rank waits alone in a collective)
+            last_val = validate(model, val_set, criterion, device, make_metrics, cfg, prec, info)
             record["val"] = last_val
             if "iou" in last_val:
                 log(f"epoch {epoch + 1} validation IoU (%), {last_val['samples']} samples:\n"
@@ -514,15 +601,8 @@ def _fit(model_cfg, train_set, val_set, out: Path, cfg: TrainConfig, make_metric
         is_best = math.isfinite(miou) and miou > best
         if is_best:
             best = float(miou)
-        if main:
-            with open(out / "metrics.jsonl", "a") as f:
-                f.write(json.dumps(jsonable(record)) + "\n")
-            (out / f"val_epoch_{epoch + 1}.json").write_text(json.dumps(jsonable(record), indent=2))
-            state = checkpoint(epoch, k_in_epoch) if partial else checkpoint(epoch + 1, 0)
-            save_atomic(state, ck_path)
-            if is_best:
-                save_atomic(state, out / "best.pt")
-        ddp.barrier(info)
+        state = checkpoint(epoch, k_in_epoch) if partial else checkpoint(epoch + 1, 0)
+        ddp.together(on_main(_write_epoch, out, record, state, is_best), info, f"writing epoch {epoch + 1}")
         if stopped:
             summary.update(stopped_at_step=step)
             break

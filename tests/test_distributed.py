@@ -150,3 +150,207 @@ def test_one_rank_dying_takes_the_others_down_and_leaves_a_good_checkpoint(sim_s
             proc.kill()
     ck = torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=False)  # written atomically: whole
     assert ck["step"] >= 2
+
+
+# --- validation, time limit, resume and failures under data-parallel training (issue 30) ---------
+
+
+def test_validation_parts_are_whole_batches_of_the_one_process_order():
+    from superfusion.export.train import val_part
+
+    assert [val_part(11, 4, DistInfo(r, 2, 0)) for r in (0, 1)] == [range(0, 8), range(8, 11)]
+    assert [val_part(6, 4, DistInfo(r, 2, 0)) for r in (0, 1)] == [range(0, 4), range(4, 6)]
+    # fewer batches than ranks: the last rank has none (it still enters the exchange)
+    assert [val_part(3, 4, DistInfo(r, 2, 0)) for r in (0, 1)] == [range(0, 3), range(0)]
+    assert [list(val_part(7, 2, DistInfo(r, 3, 0))) for r in range(3)] == [[0, 1, 2, 3], [4, 5], [6]]
+
+
+def test_iou_accumulators_merge_to_the_accumulator_of_all_frames():
+    import numpy as np
+
+    from superfusion.evaluation.iou import IoUAccumulator
+    from superfusion.runtime.config import preset
+    from superfusion.runtime.errors import InputError
+
+    grid = preset("tiny").grid
+    rng = np.random.default_rng(0)
+    frames = [(rng.integers(0, 4, grid.shape), rng.integers(0, 4, grid.shape)) for _ in range(5)]
+    whole, a, b = IoUAccumulator(grid), IoUAccumulator(grid), IoUAccumulator(grid)
+    for k, (p, g) in enumerate(frames):
+        whole.add(p, g)
+        (a if k < 2 else b).add(p, g)
+    assert a.merge(b) is a and a.result() == whole.result() and a.frames == 5
+    with pytest.raises(InputError, match="other"):
+        a.merge(object())  # type: ignore[arg-type]
+
+
+def test_together_in_one_process_runs_the_part_and_raises_its_error():
+    from superfusion.export.distributed import together
+
+    assert together(lambda: 7, DistInfo(), "x") == [7]
+
+    def boom():
+        raise ValueError("bad part")
+
+    with pytest.raises(ValueError, match="bad part"):
+        together(boom, DistInfo(), "x")
+
+
+def test_data_parallel_metrics_must_merge(sim_small, tmp_path, monkeypatch):
+    from superfusion.export.data import MapDataset
+    from superfusion.export.train import TrainConfig, fit
+    from superfusion.runtime.config import preset
+    from superfusion.runtime.errors import ConfigError
+
+    class NoMerge:
+        def add(self, p, g):
+            pass
+
+        def result(self):
+            return {}
+
+    cfg = preset("tiny")
+    ds = MapDataset(sim_small, "v1.0-mini", _tokens(sim_small), cfg, tmp_path / "cache")
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setenv("RANK", "0")
+    with pytest.raises(ConfigError, match=r"make_metrics: .*merge\(other\)"):
+        fit(cfg, ds, ds, tmp_path / "o", TrainConfig(epochs=1, batch_size=2, progress=False), make_metrics=NoMerge,
+            log=lambda s: None)
+
+
+def _tokens(root):
+    from superfusion.datasets.nuscenes import NuScenesReader
+
+    r = NuScenesReader(root)
+    return r.sample_tokens(scenes=r.scenes())
+
+
+def _val_argv(data, out, extra=()):
+    """The issue's command: the default recipe (Adam, cosine, BatchNorm re-estimated before
+    each validation), every scene in both the train and the val set (6 samples: 2 steps of 4
+    per epoch; validation batches [0:4] on rank 0 and [4:6] on rank 1)."""
+    from superfusion.datasets.nuscenes import NuScenesReader
+
+    scenes = NuScenesReader(data).scenes()
+    return ["train", "--preset", "tiny", "--dataroot", str(data), "--out", str(out), "--train-scenes", *scenes,
+            "--val-scenes", *scenes, "--epochs", "2", "--batch-size", "4", "--workers", "0", "--threads", "1",
+            "--no-progress", "--precision", "fp32", "--seed", "3", *extra]
+
+
+def _records(out):
+    import json
+
+    return [json.loads(s) for s in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_two_ranks_validate_as_one_process_stop_on_time_together_and_resume_bit_exact(sim_small, tmp_path):
+    import json
+
+    from superfusion.evaluation.iou import IoUAccumulator
+    from superfusion.export.data import MapDataset, make_loader
+    from superfusion.export.losses import SuperFusionLoss
+    from superfusion.export.train import evaluate, model_from_checkpoint, recipe
+    from superfusion.runtime.jsonable import jsonable
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    _two(_val_argv(sim_small, a), tmp_path)  # used to hang both ranks for the gloo timeout
+    ra = _records(a)
+    assert [r["epoch"] for r in ra] == [1, 2] and all(r["val"]["samples"] == 6 for r in ra)
+    # the same validation in one process, on the weights that validated (saved after it)
+    model, cfg = model_from_checkpoint(a / "checkpoint.pt")
+    ds = MapDataset(sim_small, "v1.0-mini", _tokens(sim_small), cfg, a / "cache")
+    criterion = SuperFusionLoss(recipe("default").loss, depth_supervision=cfg.depth_supervision)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the ranks (--threads 1)
+    try:
+        one = evaluate(model, make_loader(ds, 4, 0, False, 0), criterion, "cpu", lambda: IoUAccumulator(cfg.grid))
+    finally:
+        torch.set_num_threads(threads)
+    one = json.loads(json.dumps(jsonable(one)))
+    assert one["iou"] == ra[-1]["val"]["iou"]  # every class, every interval, exactly
+    assert one["iou"]["mean"]["all"] > 0  # (not a trivial all-background match)
+    assert one["loss"] == pytest.approx(ra[-1]["val"]["loss"], rel=1e-12)
+
+    # a time limit reached at once: both ranks stop after step 1, validate, write a checkpoint
+    log = _two(_val_argv(sim_small, b, ["--time-limit-min", "1e-7"]), tmp_path)
+    assert "time limit of 0 s reached at step 1" in log
+    ck = torch.load(b / "checkpoint.pt", map_location="cpu", weights_only=False)
+    assert (ck["epoch"], ck["step"], ck["step_in_epoch"]) == (0, 1, 1)
+    rb = _records(b)
+    assert len(rb) == 1 and rb[0]["partial"] and rb[0]["val"]["samples"] == 6
+    # resumed by two ranks: the uninterrupted run's weights, bit for bit, and its last validation
+    log = _two(_val_argv(sim_small, b, ["--resume"]), tmp_path)
+    assert "resumed from" in log
+    wa = torch.load(a / "checkpoint.pt", map_location="cpu", weights_only=False)
+    wb = torch.load(b / "checkpoint.pt", map_location="cpu", weights_only=False)
+    assert wa["step"] == wb["step"] == 4
+    for k, v in wa["model"].items():
+        assert torch.equal(v, wb["model"][k]), k
+    rb = _records(b)
+    assert [r["epoch"] for r in rb] == [1, 1, 2]
+    assert rb[-1]["val"]["loss"] == ra[-1]["val"]["loss"] and rb[-1]["val"]["iou"] == ra[-1]["val"]["iou"]
+
+
+_FAILING_RANK = '''
+import json, os, sys, time
+from pathlib import Path
+
+from superfusion.datasets.nuscenes import NuScenesReader
+from superfusion.evaluation.iou import IoUAccumulator
+from superfusion.export.data import MapDataset
+from superfusion.export.train import TrainConfig, fit
+from superfusion.runtime.config import preset
+
+data, out = sys.argv[1], Path(sys.argv[2])
+rank = int(os.environ["RANK"])
+cfg = preset("tiny")
+r = NuScenesReader(data)
+ds = MapDataset(data, "v1.0-mini", r.sample_tokens(scenes=r.scenes()), cfg, out / "cache")
+
+
+class FailsOnRank1(IoUAccumulator):
+    def add(self, p, g):
+        if rank == 1:
+            (out / "raised").write_text(str(time.time()))
+            raise ValueError("injected failure in validation")
+        super().add(p, g)
+
+
+try:
+    fit(cfg, ds, ds, out, TrainConfig(epochs=1, batch_size=4, workers=0, threads=1, precision="fp32",
+                                      bn_recalibrate=0, progress=False),
+        make_metrics=lambda: FailsOnRank1(cfg.grid), log=lambda s: None)
+except Exception as e:
+    (out / f"ended_{rank}.json").write_text(json.dumps({"t": time.time(), "error": f"{type(e).__name__}: {e}"}))
+    raise
+'''
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(400)
+def test_a_rank_raising_in_validation_stops_the_others_within_seconds(sim_small, tmp_path):
+    import json
+    import time
+
+    script = tmp_path / "failing_rank.py"
+    script.write_text(_FAILING_RANK)
+    out = tmp_path / "run"
+    out.mkdir()
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script),
+           str(sim_small), str(out)]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)
+    t_end = time.time()
+    assert p.returncode != 0
+    raised = float((out / "raised").read_text())
+    e0 = json.loads((out / "ended_0.json").read_text())  # rank 0 ended by itself, not killed by torchrun
+    e1 = json.loads((out / "ended_1.json").read_text())
+    assert e1["error"] == "ValueError: injected failure in validation"
+    assert e0["error"].startswith("RankFailed: validation failed on rank 1: ValueError: injected failure"), e0
+    # rank 0 stopped as soon as it had finished its own part (a batch), not at the gloo timeout
+    # (10 min) nor at torchrun's SIGKILL of a rank stuck in a collective (30 s after SIGTERM)
+    assert e0["t"] - raised < 20, e0["t"] - raised
+    assert t_end - raised < 60, t_end - raised
+    assert "Unable to shutdown process" not in p.stderr
