@@ -1,8 +1,9 @@
 """``superfusion demo``: simulate a short drive, map it with the bundled model, score it.
 
 Everything lands under ``--out``: data/ (the drive, nuScenes format), preview/ (what the
-sensors and the ground truth look like), maps/ (vector maps, GeoJSON, pictures) and
-eval/ (score tables and the IoU-against-distance plot).
+sensors and the ground truth look like), request/ (one frame as a ready ``POST /v1/map``
+request: its files and curl.sh, ``superfusion request``), maps/ (vector maps, GeoJSON,
+pictures) and eval/ (score tables and the IoU-against-distance plot).
 """
 from __future__ import annotations
 
@@ -47,9 +48,14 @@ def run(args) -> int:
         print(f"demo: reusing the simulated drive in {data}")
     previews = write_previews(data, version, out / "preview", max_samples=3)
     model = Path(args.model) if args.model else bundled_model()
+    from .request import DEFAULT_SWEEPS, curl_line, model_sweeps, write_request
+
+    sweeps = model_sweeps(model) if model is not None and model.is_file() else DEFAULT_SWEEPS
+    req = write_request(data, out / "request", version=version, sweeps=sweeps)
     if model is None or not model.is_file():
         print(f"demo: no model yet ({args.model or BUNDLED} not found); the drive and its previews are in "
-              f"{data} and {out / 'preview'} (e.g. {previews[0] if previews else '-'})")
+              f"{data} and {out / 'preview'} (e.g. {previews[0] if previews else '-'}), a REST request of one "
+              f"frame in {out / 'request'}")
         return 0
     from .batch import predict_dataset
     from .evaluate import evaluate_predictions
@@ -63,4 +69,6 @@ def run(args) -> int:
     print(f"  {maps / 'predictions.json'}  vector maps (submission layout); GeoJSON in {maps / 'geojson'}/")
     print(f"  {maps / 'stitched'}/ the drive merged into one global map (GeoJSON + picture, scores vs GT)")
     print(f"  {out / 'eval' / 'report.md'}      score tables; plot: {out / 'eval' / 'iou_vs_distance.png'}")
+    print(f"  {out / 'request'}/      one frame as a REST request; with `superfusion serve --model {model}` running,\n"
+          f"      send it from that folder with: {curl_line(req['parts'])}")
     return 0

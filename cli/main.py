@@ -16,6 +16,7 @@ COMMANDS = {
     "evaluate": "score predictions: IoU / AP per distance interval, planning success",
     "serve": "run the REST service (with the map viewer at /viewer/; needs the serve extra)",
     "view": "the map viewer in the browser over a predict output folder (needs the serve extra)",
+    "request": "write one dataset frame as a ready POST /v1/map request: its files and the curl command",
     "demo": "simulate a short drive, map it with the bundled model, score it",
     "benchmark": "the fixed simulated benchmark: build its worlds, train its arms",
     "realism": "compare a simulated dataset's LiDAR and camera statistics with real data",

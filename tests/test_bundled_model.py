@@ -52,3 +52,9 @@ def test_demo_maps_a_short_drive_with_the_bundled_model(tmp_path):
     assert len(list((maps / "render").glob("*.png"))) == 3
     assert len(list((maps / "stitched").glob("*.geojson"))) == 1 and (maps / "stitched" / "scores.json").is_file()
     assert (out / "eval" / "report.md").read_text().count("|") > 20
+    # one frame as a ready REST request (superfusion request), and the curl line that sends it
+    req = out / "request"
+    assert {p.name for p in req.iterdir()} == {"cam.jpg", "lidar.pcd.bin", "sweep-1.pcd.bin", "sweep-2.pcd.bin",
+                                              "calib.json", "curl.sh"}
+    assert ("curl -s -F image=@cam.jpg -F points=@lidar.pcd.bin -F calibration=@calib.json "
+            "-F sweeps=@sweep-1.pcd.bin -F sweeps=@sweep-2.pcd.bin http://127.0.0.1:8000/v1/map") in r.stdout
