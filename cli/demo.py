@@ -64,11 +64,12 @@ def run(args) -> int:
     predict_dataset(data, model, maps, version=version, threads=args.threads, render=True, stitch=True)
     evaluate_predictions(maps / "predictions.json", data, version=version, out=out / "eval")
     print("\ndemo: done. Look at:")
-    print(f"  {out / 'preview'}/        sensors and ground truth, one picture per frame")
+    print(f"  {out / 'preview'}/        sensors and ground truth of the first {len(previews)} frames, a picture each")
     print(f"  {maps / 'render'}/   camera view + BEV of each predicted vector map")
     print(f"  {maps / 'predictions.json'}  vector maps (submission layout); GeoJSON in {maps / 'geojson'}/")
     print(f"  {maps / 'stitched'}/ the drive merged into one global map (GeoJSON + picture, scores vs GT)")
     print(f"  {out / 'eval' / 'report.md'}      score tables; plot: {out / 'eval' / 'iou_vs_distance.png'}")
     print(f"  {out / 'request'}/      one frame as a REST request; with `superfusion serve --model {model}` running,\n"
           f"      send it from that folder with: {curl_line(req['parts'])}")
+    print(f"  the map viewer over these maps: superfusion view {maps} --dataroot {data}")
     return 0

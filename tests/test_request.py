@@ -50,7 +50,9 @@ def test_command_writes_the_files_and_prints_the_curl_line(sim_small, tmp_path, 
     printed = capsys.readouterr().out
     expected = ("curl -s -F image=@cam.jpg -F points=@lidar.pcd.bin -F calibration=@calib.json "
                 "-F sweeps=@sweep-1.pcd.bin -F sweeps=@sweep-2.pcd.bin http://127.0.0.1:8000/v1/map")
-    assert expected in printed.splitlines()  # the README's line, word for word
+    assert expected in printed.splitlines()
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text().splitlines()
+    assert expected in readme, "the README's curl line is not the one `superfusion request` prints"
     assert sorted(p.name for p in out.iterdir()) == ["calib.json", "cam.jpg", "curl.sh", "lidar.pcd.bin",
                                                      "sweep-1.pcd.bin", "sweep-2.pcd.bin"]
     assert os.access(out / "curl.sh", os.X_OK)
