@@ -57,6 +57,9 @@ AUTO_MIN_AGREEMENT_INT8 = 0.98
 #: the order in which ``auto`` breaks a tie between candidates with the same median time
 #: (it takes the fastest candidate that agrees: ``choose_auto``)
 AUTO_PREFERENCE = ("openvino-int8", "openvino-bf16", "openvino-fp32", "ort")
+#: ``auto`` times each candidate that agrees on at least this many runs (more passes over
+#: the trial frames when there are few of them: the service's trial has one frame)
+AUTO_MIN_TIMED_RUNS = 5
 #: the environment variable naming the folder where ``auto`` keeps its choices ("off": none)
 CACHE_ENV = "SUPERFUSION_CACHE_DIR"
 #: changes when what a cached choice holds, or how it is made, changes (part of the key)
@@ -72,7 +75,8 @@ class Engine:
     extra ``superfusion[openvino]``, ``runtime.backends``) or "auto": a short trial at load
     (``auto_trial_rounds`` interleaved passes over ``auto_frames`` - frames, or a function of
     the ModelConfig returning them - by default three seeded synthetic frames; the first pass
-    warms up and measures the agreement) that takes the FASTEST (lowest median time per
+    warms up and measures the agreement; at least ``AUTO_MIN_TIMED_RUNS`` timed runs per
+    candidate, ``auto_timed_passes``) that takes the FASTEST (lowest median time per
     frame; ties by ``AUTO_PREFERENCE``) of onnxruntime, OpenVINO fp32 and OpenVINO bf16
     whose semantic argmax agrees with onnxruntime's on >= ``AUTO_MIN_AGREEMENT`` of the
     cells (an int8 model: OpenVINO's int8 kernels, >= ``AUTO_MIN_AGREEMENT_INT8``);
@@ -229,7 +233,7 @@ class Engine:
         ms: dict[str, list[float]] = {b.name: [] for b in timed}
         if len(timed) > 1:  # (one that agrees: nothing to choose between)
             step = 0
-            for _ in range(max(2, int(rounds)) - 1):
+            for _ in range(auto_timed_passes(rounds, len(feeds))):
                 for feed in feeds:  # interleaved, each frame on every candidate, in turns
                     for b in (timed if step % 2 == 0 else timed[::-1]):
                         ms[b.name].append(_timed_run(b, feed)[1])
@@ -316,6 +320,13 @@ def synthetic_frames(config: ModelConfig, n: int = 3, seed: int = 0) -> list[Fra
     return out
 
 
+def auto_timed_passes(rounds: int, frames: int) -> int:
+    """How many timed passes over ``frames`` trial frames ``auto`` makes after its warm-up
+    pass: ``rounds`` - 1 (at least 1), more where that gives fewer than
+    ``AUTO_MIN_TIMED_RUNS`` runs per candidate."""
+    return max(1, int(rounds) - 1, -(-AUTO_MIN_TIMED_RUNS // max(1, frames)))
+
+
 def _timed_run(backend, feed: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], float]:
     """One run of ``backend`` on ``feed``: (outputs, milliseconds) - the auto trial's clock."""
     t0 = time.perf_counter()
@@ -357,7 +368,8 @@ def describe_auto(trial: dict) -> str:
     if others:
         line += " over " + ", ".join(others)
     if cands:
-        line += f"; measured on {trial.get('cpu') or cpu_model()} ({trial.get('frames', 0)} frames"
+        n = trial.get("frames", 0)
+        line += f"; measured on {trial.get('cpu') or cpu_model()} ({n} frame{'' if n == 1 else 's'}"
         line += ", synthetic)" if trial.get("synthetic_frames") else ")"
     if trial.get("from_cache"):
         line += f"; from the cache {trial.get('cache_file')} (measured {trial.get('measured_at', '?')})"

@@ -22,10 +22,12 @@ from superfusion.runtime.backends import INSTALL_HINT
 from superfusion.runtime.engine import (
     AUTO_MIN_AGREEMENT,
     AUTO_MIN_AGREEMENT_INT8,
+    AUTO_MIN_TIMED_RUNS,
     CACHE_ENV,
     Engine,
     auto_cache_key,
     auto_cache_name,
+    auto_timed_passes,
     backend_cache_dir,
     choose_auto,
     cpu_model,
@@ -164,13 +166,19 @@ def test_auto_chooses_by_the_measured_medians_among_those_that_agree(tiny_onnx, 
             assert c["argmax_agreement"] == (0.0 if name in disagree else 1.0) and c["median_ms"] is None
             assert runs.count(name) == 2  # the warm-up pass only (it gives the agreement)
         else:
-            assert c["median_ms"] == ms[name] and runs.count(name) == 2 + 2 * 2  # warm-up + 2 timed passes
+            # the warm-up pass, then 3 timed passes over the 2 frames (at least AUTO_MIN_TIMED_RUNS runs)
+            assert c["median_ms"] == ms[name] and runs.count(name) == 2 + 2 * auto_timed_passes(3, 2) == 2 + 6
     line = describe_auto(trial)
     assert line.startswith(f"backend auto: {chosen} (median {ms[chosen]:.0f} ms) over " if len(agreeing) > 1
                            else f"backend auto: {chosen} over ")
     assert "not cached" in line and cpu_model() in line
     for name in set(disagree) & set(trial["candidates"]):
         assert f"{name} (argmax agreement 0.0 % < 99 %)" in line
+
+
+def test_auto_times_at_least_a_few_runs_per_candidate():
+    assert auto_timed_passes(3, 3) == 2 and auto_timed_passes(3, 1) == AUTO_MIN_TIMED_RUNS == 5
+    assert auto_timed_passes(2, 2) == 3 and auto_timed_passes(8, 3) == 7 and auto_timed_passes(1, 10) == 1
 
 
 def test_choose_auto_rule():
@@ -226,7 +234,7 @@ def test_auto_choice_is_cached_per_model_and_read_back(tiny_onnx, frames, monkey
         n = len(runs)
         off = Engine(path, backend="auto", auto_frames=frames[:2], auto_trial_rounds=2, auto_cache=None)
         assert off.auto_trial is not None and not off.auto_trial["from_cache"] and off.auto_trial["cache_file"] is None
-        assert len(runs) - n == (2 + 2) * len(off.auto_trial["candidates"])  # 2 frames: warm-up, 1 timed pass
+        assert len(runs) - n == 2 * (1 + auto_timed_passes(2, 2)) * len(off.auto_trial["candidates"])
     assert len(list(cache.glob("backend-auto-*.json"))) == 2
 
 
