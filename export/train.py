@@ -430,6 +430,12 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
     if info.enabled and cfg.batch_size < info.world:
         raise ConfigError(f"--batch-size {cfg.batch_size} is the global batch: it must be at least the "
                           f"{info.world} processes")
+    tail = len(train_set) % cfg.batch_size
+    if info.enabled and 0 < tail < info.world:
+        raise ConfigError(f"--batch-size {cfg.batch_size}: the last global batch of the {len(train_set)} training "
+                          f"samples would have {tail}, fewer than the {info.world} processes (a process without a "
+                          f"sample cannot take the step with the others); expected a batch size that divides "
+                          f"{len(train_set)} or leaves at least {info.world} samples over")
     if info.enabled and val_set is not None and make_metrics is not None \
             and not callable(getattr(make_metrics(), "merge", None)):
         raise ConfigError("make_metrics: data-parallel validation combines the ranks' metrics; expected an "

@@ -196,7 +196,7 @@ def test_together_in_one_process_runs_the_part_and_raises_its_error():
         together(boom, DistInfo(), "x")
 
 
-def test_data_parallel_metrics_must_merge(sim_small, tmp_path, monkeypatch):
+def test_data_parallel_settings_that_would_leave_a_rank_waiting_are_refused(sim_small, tmp_path, monkeypatch):
     from superfusion.export.data import MapDataset
     from superfusion.export.train import TrainConfig, fit
     from superfusion.runtime.config import preset
@@ -216,6 +216,10 @@ def test_data_parallel_metrics_must_merge(sim_small, tmp_path, monkeypatch):
     with pytest.raises(ConfigError, match=r"make_metrics: .*merge\(other\)"):
         fit(cfg, ds, ds, tmp_path / "o", TrainConfig(epochs=1, batch_size=2, progress=False), make_metrics=NoMerge,
             log=lambda s: None)
+    # 6 samples in global batches of 5: the last one (1 sample) cannot be shared by 2 processes
+    with pytest.raises(ConfigError, match="--batch-size 5: the last global batch of the 6 training samples would "
+                                          "have 1, fewer than the 2 processes"):
+        fit(cfg, ds, None, tmp_path / "o", TrainConfig(epochs=1, batch_size=5, progress=False), log=lambda s: None)
 
 
 def _tokens(root):
@@ -244,7 +248,7 @@ def _records(out):
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(900)
+@pytest.mark.timeout(600)
 def test_two_ranks_validate_as_one_process_stop_on_time_together_and_resume_bit_exact(sim_small, tmp_path):
     import json
 
@@ -329,7 +333,7 @@ except Exception as e:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(400)
+@pytest.mark.timeout(300)
 def test_a_rank_raising_in_validation_stops_the_others_within_seconds(sim_small, tmp_path):
     import json
     import time
