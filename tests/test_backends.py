@@ -386,3 +386,22 @@ def test_predict_backend_cache_flag(tiny_onnx, sim_small, tmp_path, capsys):
     assert "; backend auto: " in first and f"cached in {file}" in first and "measured on" in first
     assert f"from the cache {file}" in second and second.split(";")[0] == first.split(";")[0]
     assert off.endswith("not cached") and len(list(cache.glob("backend-auto-*.json"))) == 1
+
+
+def test_predict_with_workers_chooses_once_for_all_of_them(tiny_onnx, sim_small, tmp_path, capsys):
+    """``--workers 2 --backend auto``: the choice is made once, in the driver, and every worker
+    runs it, so the files are those of a one-process run on the chosen backend."""
+    from superfusion.cli.batch import _BACKEND_SPEC
+    from superfusion.cli.main import main
+
+    _, path = tiny_onnx
+    args = ["predict", "--dataroot", str(sim_small), "--model", str(path), "--limit", "3"]
+    assert main([*args, "--out", str(tmp_path / "w2"), "--workers", "2", "--backend", "auto",
+                 "--backend-cache", "off"]) == 0
+    said = [m for m in capsys.readouterr().out.splitlines() if m.startswith("predict: inference on")]
+    assert len(said) == 1 and "; backend auto: " in said[0]
+    chosen = said[0].split(";")[0].removeprefix("predict: inference on ")
+    assert main([*args, "--out", str(tmp_path / "w1"), "--backend", _BACKEND_SPEC[chosen]]) == 0
+    assert capsys.readouterr().out.count(f"predict: inference on {chosen}") == 1
+    files = [{p.name: p.read_bytes() for p in sorted((tmp_path / w / "samples").glob("*.json"))} for w in ("w2", "w1")]
+    assert len(files[0]) == 3 and files[0] == files[1]
