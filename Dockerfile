@@ -24,8 +24,10 @@ RUN pip install -c constraints.txt pip && pip install -c constraints.txt --build
  && python -c "from superfusion.runtime import kernels; assert kernels.available(); kernels.warm()"
 
 COPY models models
-RUN useradd --create-home --uid 10001 superfusion && chown -R superfusion /app
+RUN useradd --create-home --uid 10001 superfusion && mkdir -p /app/.backend-cache && chown -R superfusion /app
 USER superfusion
+# `--backend auto` keeps its choice here; mount a volume on it to keep it across containers
+ENV SUPERFUSION_CACHE_DIR=/app/.backend-cache
 
 ENV SUPERFUSION_MODEL=/app/models/superfusion-long.onnx
 EXPOSE 8000

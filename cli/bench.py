@@ -21,10 +21,12 @@ run by torch in eager mode (fp32, no autograd, ``torch.set_num_threads(threads)`
 same inputs (needs the train extra).
 
 The default backend is what ``--backend auto`` (the CLI default) takes, by its rule
-(``runtime.engine.AUTO_PREFERENCE`` among the candidates that agree with onnxruntime on
-these frames): for ``--int8-model`` (what ships) OpenVINO int8 when it agrees with
-onnxruntime int8 on >= ``AUTO_MIN_AGREEMENT_INT8`` of the cells, else onnxruntime int8; for
-``--model`` alone the first of OpenVINO bf16 / fp32 agreeing on >= ``AUTO_MIN_AGREEMENT``.
+(``runtime.engine.choose_auto``: of the candidates that agree with onnxruntime on these
+frames, the one with the lowest median here): for ``--int8-model`` (what ships) OpenVINO
+int8 or onnxruntime int8, OpenVINO counting only when it agrees with onnxruntime int8 on
+>= ``AUTO_MIN_AGREEMENT_INT8`` of the cells; for ``--model`` alone onnxruntime, OpenVINO fp32
+or bf16 (a hint the CPU runs at another precision is left out, as auto leaves it out), those
+agreeing on >= ``AUTO_MIN_AGREEMENT`` (an int8 ``--model``: ``AUTO_MIN_AGREEMENT_INT8``).
 
 Speed-ups: ``speedup_*_vs_ort_fp32`` are against onnxruntime on an fp32 export of the
 network: ``--model`` when it is fp32, else the first ``--compare-model`` that is fp32 (an
@@ -194,7 +196,7 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
     from superfusion.datasets.nuscenes import NuScenesReader
     from superfusion.postprocess.formats import to_rest
     from superfusion.postprocess.vectorize import vectorize
-    from superfusion.runtime.engine import AUTO_MIN_AGREEMENT, AUTO_MIN_AGREEMENT_INT8, AUTO_PREFERENCE
+    from superfusion.runtime.engine import AUTO_MIN_AGREEMENT, AUTO_MIN_AGREEMENT_INT8, choose_auto
     from superfusion.runtime.errors import DatasetError, InputError, ModelError
     from superfusion.service.pipeline import MapPipeline
 
@@ -356,17 +358,29 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
             "model": row_model[n], "pooling": pooling_of(e.metadata), "precision": precision,
             "precision_in_effect": in_effect, "flops_by_precision": by_precision,
             "peak_precisions": {"int8": "int8", "float": float_precision}, **peak}
-    # what --backend auto (the CLI default) takes, by its rule, on these frames
-    fp_pool = [n for n in ("openvino-bf16", "openvino-fp32") if n in per_backend
-               and per_backend[n]["argmax_agreement"] >= AUTO_MIN_AGREEMENT]
-    auto = min(fp_pool, key=AUTO_PREFERENCE.index) if fp_pool else "ort"
-    if ref_quantized:  # --model is itself int8: OpenVINO's int8 kernels on it
-        auto = ("openvino-fp32" if "openvino-fp32" in per_backend
-                and per_backend["openvino-fp32"]["argmax_agreement"] >= AUTO_MIN_AGREEMENT_INT8 else "ort")
+    # what --backend auto (the CLI default) takes, by its rule (runtime.engine.choose_auto: the
+    # fastest candidate that agrees with onnxruntime), on these frames' medians
+    def auto_of(rows: dict[str, str], bar: float, agreement=None) -> str:
+        """``rows``: auto's candidate name -> this table's row; returns the chosen row."""
+        table = {}
+        for cand, row in rows.items():
+            r = per_backend.get(row)
+            if r is None or (row.startswith("openvino") and r["precision"] != "int8"
+                             and r["precision_in_effect"] != r["precision"]):
+                continue  # not run, or a hint this CPU does not honour (auto skips it too)
+            table[cand] = {"median_ms": r["median_ms"],
+                           "argmax_agreement": (agreement or {}).get(row, r["argmax_agreement"])}
+        return rows[choose_auto(table, bar)]
+
+    if ref_quantized:  # --model is itself int8: OpenVINO's int8 kernels on it (its "openvino-fp32" row)
+        auto = auto_of({"ort": "ort", "openvino-int8": "openvino-fp32"}, AUTO_MIN_AGREEMENT_INT8)
+    else:
+        auto = auto_of({"ort": "ort", "openvino-fp32": "openvino-fp32", "openvino-bf16": "openvino-bf16"},
+                       AUTO_MIN_AGREEMENT)
     auto_int8 = None
-    if "ort-int8" in per_backend:
-        auto_int8 = ("openvino-int8" if int8_agree and float(np.mean(int8_agree)) >= AUTO_MIN_AGREEMENT_INT8
-                     else "ort-int8")
+    if "ort-int8" in per_backend:  # the int8 file's rows agree with onnxruntime's int8 run, not with --model
+        auto_int8 = auto_of({"ort": "ort-int8", "openvino-int8": "openvino-int8"}, AUTO_MIN_AGREEMENT_INT8,
+                            {"ort-int8": 1.0, "openvino-int8": float(np.mean(int8_agree)) if int8_agree else 0.0})
     default = auto_int8 or auto
     per_backend[default]["default"] = True
     if fp32_row == "ort":

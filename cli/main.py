@@ -49,7 +49,10 @@ def needed_modules(args: argparse.Namespace) -> tuple[str, ...]:
     """The optional modules the parsed command needs before it starts."""
     if args.command == "benchmark" and getattr(args, "action", None) == "train":
         return COMMAND_NEEDS["train"]
-    return COMMAND_NEEDS.get(args.command, ())
+    needs = COMMAND_NEEDS.get(args.command, ())
+    if str(getattr(args, "backend", "") or "").startswith("openvino"):  # predict / serve --backend openvino*
+        needs = (*needs, "openvino")
+    return needs
 
 
 def _importable(module: str) -> bool:

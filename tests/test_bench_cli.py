@@ -31,7 +31,12 @@ def test_bench_writes_stage_and_backend_timings(tiny_onnx, sim_small, tmp_path, 
     assert r["backends"]["ort-int8"]["max_abs_err_vs_ort_fp32"] == 0  # (the same file here: plumbing only)
     assert r["backends"]["openvino-fp32"]["max_abs_err_vs_ort_fp32"] <= 1e-4
     assert r["speedup_default_vs_ort_fp32"] > 0 and r["auto_choice_int8"] == "ort-int8"
-    assert r["auto_choice"] in ("ort", "openvino-fp32", "openvino-bf16")
+    # auto's rule: the fastest row that agrees with onnxruntime (a bf16 hint this CPU runs as fp32 is out)
+    b = r["backends"]
+    agreeing = [n for n in ("ort", "openvino-fp32", "openvino-bf16")
+                if b[n]["argmax_agreement"] >= r["auto_min_agreement"]
+                and (n == "ort" or b[n]["precision_in_effect"] == b[n]["precision"])]
+    assert r["auto_choice"] == min(agreeing, key=lambda n: b[n]["median_ms"])
     assert r["flops_per_frame"]["flops"] > 0 and r["flops_per_frame"]["nodes_without_shapes"] == 0
     assert 0 < r["backends"]["ort"]["fraction_of_peak"] < 1
     assert "GHz" in r["cpu"]["assumption"]

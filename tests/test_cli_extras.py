@@ -44,6 +44,9 @@ CASES = [
     (["torch"], ["benchmark", "train"], "benchmark", "torch", "train"),
     (["ray", "ray.data"], ["predict", "--dataroot", "D", "--model", str(BUNDLED), "--out", "O", "--engine", "ray"],
      "predict", "ray", "ray"),
+    (["openvino"], ["predict", "--dataroot", "D", "--model", str(BUNDLED), "--out", "O", "--backend", "openvino"],
+     "predict", "openvino", "openvino"),
+    (["openvino"], ["serve", "--model", str(BUNDLED), "--backend", "openvino-bf16"], "serve", "openvino", "openvino"),
 ]
 
 
