@@ -112,7 +112,7 @@ class Engine:
         one_thread_numpy_blas()
         self.auto_trial: dict | None = None
         cache_file = key = None
-        if backend == "auto" and auto_cache is not None:
+        if backend == "auto" and auto_cache is not None and str(auto_cache) != "off":  # "off": as --backend-cache
             key = auto_cache_key(self.sha256, self.threads, graph_optimization, providers)
             cache_file = Path(auto_cache) / auto_cache_name(key)
         # one process measures, the others (serve / predict workers starting together) wait
