@@ -50,3 +50,19 @@ def test_every_install_path_uses_the_lock():
         assert installs, script
         for ln in installs:
             assert "-c constraints.txt" in ln, f"{script}: an install without the lock: {ln.strip()}"
+
+
+def test_make_passes_pytest_arguments_and_the_demo_venv_has_the_service():
+    import shutil
+    import subprocess
+
+    if shutil.which("make") is None:
+        pytest.skip("needs make")
+    # -n: print the commands without running them (nothing is installed or tested here)
+    dry = subprocess.run(["make", "-n", "-C", str(ROOT), "test", "PYTEST_ARGS=-x -k some_test"],
+                         capture_output=True, text=True, timeout=60)
+    assert dry.returncode == 0, dry.stderr
+    assert "-m pytest -q -x -k some_test" in dry.stdout
+    make = (ROOT / "Makefile").read_text()
+    demo_install = [ln for ln in make.splitlines() if "$(DEMO_VENV)/bin/$(PIP_LOCKED)" in ln]
+    assert len(demo_install) == 1 and '-e ".[serve]"' in demo_install[0]  # serve and view run in the demo venv
