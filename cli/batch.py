@@ -265,7 +265,7 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
     for tok, err in failed.items():
         log(f"predict: skipped sample {tok}: {err}")
     done = [t for t in tokens if t not in failed]
-    by_scene = write_outputs(out, done, str(dataroot), version, str(model), ablate, crs)
+    by_scene = write_outputs(out, done, str(dataroot), version, str(model), ablate, crs, failed)
     summary: dict = {"samples": len(tokens), "done_before": len(tokens) - len(todo), "scenes": sorted(by_scene),
                      "warnings": warned, "failed": failed}
     if stitch:
@@ -516,9 +516,11 @@ def check_ablation(out: Path, ablate: str | None) -> None:
 
 
 def write_outputs(out: Path, tokens: list[str], dataroot: str, version: str, model: str,
-                  ablated: str | None = None, crs: str = "wgs84") -> dict[str, list]:
+                  ablated: str | None = None, crs: str = "wgs84", failed: dict[str, str] | None = None
+                  ) -> dict[str, list]:
     """The aggregate files, rebuilt from the per-sample files (so a resumed run equals
-    an uninterrupted one). Returns {scene: [(record, prediction with its ego pose)]}."""
+    an uninterrupted one). ``failed``: {token: why} of the samples that could not be
+    mapped (summary.json lists them). Returns {scene: [(record, prediction with its ego pose)]}."""
     import numpy as np
 
     from superfusion.postprocess.formats import from_submission, submission_meta, to_geojson
@@ -543,7 +545,7 @@ def write_outputs(out: Path, tokens: list[str], dataroot: str, version: str, mod
                      _dumps({"type": "FeatureCollection", "features": features}))
     write_atomic(out / "summary.json", _dumps({"samples": len(tokens), "scenes": sorted(by_scene),
                                               "dataroot": os.path.abspath(dataroot), "version": version,
-                                              "ablate": ablated}))
+                                              "ablate": ablated, "failed": dict(sorted((failed or {}).items()))}))
     return by_scene
 
 

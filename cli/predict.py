@@ -48,17 +48,38 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--crs", choices=("wgs84", "local"), default="wgs84",
                    help="GeoJSON coordinates: WGS84 longitude/latitude (default; GIS tools place them) or "
                         "nuScenes map metres (local)")
+    p.add_argument("--allow-failures", type=int, default=0, metavar="N",
+                   help="exit 0 although up to N samples failed (skipped: unreadable files, broken tables); "
+                        "default 0: any failed sample makes the exit status 1")
     p.add_argument("--ablate", choices=("camera", "lidar"), default=None,
                    help="test-time modality check: predict with an all-black camera image or without LiDAR "
                         "points (use a fresh --out)")
 
 
 def run(args) -> int:
+    from superfusion.runtime.errors import InputError
+
     from .batch import predict_dataset
 
-    predict_dataset(args.dataroot, args.model, args.out, version=args.version, split=args.split,
+    if args.allow_failures < 0:
+        raise InputError("--allow-failures", "a count of samples, 0 or more", str(args.allow_failures))
+    summary = predict_dataset(args.dataroot, args.model, args.out, version=args.version, split=args.split,
                     scenes=args.scenes, workers=args.workers, threads=args.threads, render=args.render,
                     limit=args.limit, stitch=args.stitch, stitch_resolution=args.stitch_resolution,
                     stitch_min_share=args.stitch_min_share, ablate=args.ablate, crs=args.crs, engine=args.engine,
                     address=args.address, backend=args.backend, backend_cache=args.backend_cache)
-    return 0
+    return exit_status(summary, args.allow_failures)
+
+
+def exit_status(summary: dict, allow_failures: int = 0, log=print) -> int:
+    """Say in one (last) line how many samples failed and return the exit status: 1 when
+    more than ``allow_failures`` did (``summary`` is ``predict_dataset``'s), else 0."""
+    failed, total = len(summary.get("failed") or {}), summary.get("samples", 0)
+    if not failed:
+        log(f"predict: all {total} samples mapped")
+        return 0
+    allowed = failed <= allow_failures
+    log(f"predict: {failed} of {total} samples FAILED (see the 'skipped sample' lines and summary.json); "
+        + (f"exit 0: --allow-failures {allow_failures}" if allowed else
+           f"exit 1{f' (--allow-failures {allow_failures})' if allow_failures else ''}"))
+    return 0 if allowed else 1

@@ -22,6 +22,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "~/.cache/superfusion)")
     p.add_argument("--max-concurrency", type=int, default=2, help="inferences at once per worker")
     p.add_argument("--log-level", default="info")
+    p.add_argument("--max-header-bytes", type=int, default=None,
+                   help="request line + headers of at most this many bytes, else 431 (default 65536)")
+    p.add_argument("--header-timeout", type=float, default=None, metavar="S",
+                   help="a request's headers must arrive within S seconds, else 408 and the connection closes "
+                        "(default 10)")
+    p.add_argument("--body-min-rate", type=float, default=None, metavar="BYTES_PER_S",
+                   help="after a 10 s grace, an upload must arrive at this average rate, else 408 (default 16384)")
+    p.add_argument("--max-connections", type=int, default=None,
+                   help="open connections per worker; more get 503 at once (default 256)")
     p.add_argument("--allow-no-auth", action="store_true",
                    help="serve on a non-loopback address WITHOUT a bearer token (SUPERFUSION_API_TOKEN unset); "
                         "refused otherwise")
@@ -58,6 +67,18 @@ def run(args) -> int:
     if args.backend_cache is not None:
         os.environ["SUPERFUSION_CACHE_DIR"] = args.backend_cache  # (read by runtime.engine.backend_cache_dir)
     os.environ["SUPERFUSION_MAX_CONCURRENCY"] = str(args.max_concurrency)
+    limits = {"--max-header-bytes": ("SUPERFUSION_MAX_HEADER_BYTES", args.max_header_bytes),
+              "--header-timeout": ("SUPERFUSION_HEADER_TIMEOUT_S", args.header_timeout),
+              "--body-min-rate": ("SUPERFUSION_BODY_MIN_BYTES_PER_S", args.body_min_rate),
+              "--max-connections": ("SUPERFUSION_MAX_CONNECTIONS", args.max_connections)}
+    for flag, (name, value) in limits.items():
+        if value is not None:
+            if value <= 0:
+                raise InputError(flag, "a positive number", str(value))
+            os.environ[name] = str(value)  # (read by service.settings.TransportLimits.from_env in each worker)
+    # the h11 protocol with header size / time, body rate and connection limits (service.transport),
+    # not httptools, which bounds no header
     uvicorn.run("superfusion.service.main:app_from_env", factory=True, host=args.host, port=args.port,
-                workers=args.workers, log_level=args.log_level)
+                workers=args.workers, log_level=args.log_level, http="superfusion.service.transport:LimitedH11Protocol",
+                timeout_keep_alive=5)
     return 0

@@ -27,7 +27,7 @@ import numpy as np
 
 from superfusion.runtime.errors import DatasetError, InputError
 from superfusion.runtime.geometry import invert_transform, make_transform, transform_points
-from superfusion.runtime.images import image_header
+from superfusion.runtime.images import check_image_data, image_header
 from superfusion.runtime.types import Calibration, Frame, MapElement
 
 from .map_expansion import DEFAULT_PATCH, MapExpansion, map_path
@@ -100,6 +100,7 @@ def load_image(path: str | Path) -> np.ndarray:
     data = p.read_bytes()
     try:
         image_header(data, str(p))
+        check_image_data(data, str(p))  # too many scans, or too little data for the frame
     except InputError as e:
         raise DatasetError(f"camera image {p}: {e.got}") from None
     bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)

@@ -42,3 +42,71 @@ def image_header(data: bytes, field: str = "image") -> tuple[str, int, int]:
             i += 2 + seg
         raise InputError(field, "a JPEG image", "a JPEG without a frame header")
     raise InputError(field, "a JPEG or PNG image (by its magic bytes)", "another format" if data else "an empty body")
+
+
+#: JPEGs with more scans (start-of-scan markers) than this are refused before decoding: a
+#: progressive file can repeat a tiny scan thousands of times and each one costs the
+#: decoder a pass over the whole frame (a 2400 x 2400 frame: about 9 ms a scan on a 2-core
+#: AMD EPYC, so 1,000 repeats of a 15-byte scan, 52 KB, decode for 8.8 s). Encoders write
+#: 1 (baseline) to about 10-20 (progressive; libjpeg's default script: 10 in colour, 6 in grey).
+MAX_JPEG_SCANS = 32
+
+_HUFFMAN_FRAMES = (0xC0, 0xC1, 0xC2)  # baseline, extended and progressive Huffman-coded JPEG
+
+
+def _jpeg_frame(data: bytes) -> tuple[int, int, int, list[tuple[int, int]], int, int] | None:
+    """(SOF marker, width, height, [(h, v) sampling per component], offset of the frame
+    header, offset of the first start-of-scan) of a JPEG, or None where the markers do not
+    lead to both (``image_header`` says why such a file is refused)."""
+    i, n = 2, len(data)
+    sof = None
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            i += 2
+            continue
+        seg = int.from_bytes(data[i + 2:i + 4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC) and sof is None:
+            if i + 10 > n:
+                return None
+            h, w, nc = (int.from_bytes(data[i + 5:i + 7], "big"), int.from_bytes(data[i + 7:i + 9], "big"),
+                        data[i + 9])
+            comps = [(data[j + 1] >> 4, data[j + 1] & 15) for j in range(i + 10, min(i + 10 + 3 * nc, n - 2), 3)]
+            sof = (marker, w, h, comps, i)
+        if marker == 0xDA:
+            return None if sof is None else (*sof, i)
+        i += 2 + seg
+    return None
+
+
+def check_image_data(data: bytes, field: str = "image", max_scans: int = MAX_JPEG_SCANS) -> None:
+    """What ``image_header`` does not look at, still without decoding: a JPEG's scan count
+    (more than ``max_scans``: ``TooLargeError``, the decode would be a CPU bomb) and whether
+    its compressed data can cover its frame at all (a Huffman-coded JPEG spends at least one
+    bit on every 8x8 block; a file with less, e.g. 16 x 16 of data under a header that
+    claims 2400 x 2400, would decode to a mostly grey picture without an error:
+    ``InputError``). PNGs pass (zlib is bounded by the pixel count)."""
+    from .errors import TooLargeError
+
+    if data[:3] != b"\xff\xd8\xff":
+        return
+    frame = _jpeg_frame(data)
+    if frame is None:
+        return
+    marker, w, h, comps, sof_at, sos_at = frame
+    scans = data.count(b"\xff\xda", sof_at)  # (entropy-coded data stuffs every 0xFF, so these are markers)
+    if scans > max_scans:
+        raise TooLargeError(field, f"a JPEG of at most {max_scans} scans", f"{scans} scans")
+    if marker in _HUFFMAN_FRAMES and comps and w and h:
+        hmax, vmax = max(c[0] for c in comps) or 1, max(c[1] for c in comps) or 1
+        blocks = sum(-(-(-(-w * hs // hmax)) // 8) * -(-(-(-h * vs // vmax)) // 8) for hs, vs in comps)
+        need = blocks // 8
+        have = len(data) - sos_at
+        if have < need:
+            raise InputError(field, "a whole JPEG image (compressed data for every 8x8 block of its frame)",
+                             f"{have} bytes of scan data for a {w}x{h} frame, which needs at least {need}")

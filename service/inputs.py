@@ -14,7 +14,7 @@ import numpy as np
 
 from superfusion.runtime.errors import CalibrationError, InputError, TooLargeError
 from superfusion.runtime.geometry import invert_transform, make_transform, transform_points
-from superfusion.runtime.images import image_header
+from superfusion.runtime.images import MAX_JPEG_SCANS, check_image_data, image_header
 from superfusion.runtime.types import Calibration, Frame
 
 #: Default cap on the points of one request (key frame + sweeps).
@@ -26,10 +26,14 @@ _PCD_RECORD = 5 * 4  # nuScenes .pcd.bin: float32 x, y, z, intensity, ring
 MAX_IMAGE_PIXELS = 4 * 1600 * 900
 
 
-def decode_image(data: bytes, field: str = "image", max_pixels: int = MAX_IMAGE_PIXELS) -> np.ndarray:
+def decode_image(data: bytes, field: str = "image", max_pixels: int = MAX_IMAGE_PIXELS,
+                 max_scans: int = MAX_JPEG_SCANS) -> np.ndarray:
     """JPEG/PNG bytes -> (H, W, 3) uint8 RGB. The size is checked from the header BEFORE
-    decoding (an image bomb of a few hundred bytes can claim 16000^2 pixels), other
-    formats are refused, and grey / grey + alpha images become RGB like colour ones."""
+    decoding (an image bomb of a few hundred bytes can claim 16000^2 pixels), so are a
+    JPEG's scan count (at most ``max_scans``: a progressive file repeating one scan
+    thousands of times is a CPU bomb) and whether its data can cover its frame at all
+    (``runtime.images.check_image_data``); other formats are refused, and grey / grey +
+    alpha images become RGB like colour ones."""
     if not data:
         raise InputError(field, "a JPEG or PNG image", "an empty body")
     _fmt, w, h = image_header(data, field)
@@ -38,6 +42,7 @@ def decode_image(data: bytes, field: str = "image", max_pixels: int = MAX_IMAGE_
     if w * h > max_pixels:
         raise TooLargeError(field, f"at most {max_pixels} pixels (e.g. {int((max_pixels * 16 / 9) ** 0.5)}x"
                                    f"{int((max_pixels * 9 / 16) ** 0.5)})", f"{w}x{h}")
+    check_image_data(data, field, max_scans)
     buf = np.frombuffer(data, dtype=np.uint8)
     img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
     if img is None:

@@ -43,7 +43,42 @@ def model_info(engine, model_path: str) -> dict:
     choice = None if trial is None else {**{k: trial[k] for k in CHOICE_KEYS if k in trial},
                                          "cached": bool(trial.get("cache_file"))}
     return {"model": os.path.basename(model_path), "sha256": engine.sha256, "backend": engine.backend,
-            "backend_choice": choice, "metadata": engine.metadata}
+            "backend_choice": choice, "metadata": public_metadata(engine.metadata)}
+
+
+def _is_absolute_path(s: str) -> bool:
+    return s.startswith(("/", "~", "\\\\")) or (len(s) > 2 and s[0].isalpha() and s[1] == ":" and s[2] in "\\/")
+
+
+def _relative(value):
+    """``value`` with every absolute path in it (a string, also inside lists and dicts)
+    replaced by its last component."""
+    if isinstance(value, str) and _is_absolute_path(value):
+        return value.replace("\\", "/").rstrip("/").rsplit("/", 1)[-1]
+    if isinstance(value, dict):
+        return {k: _relative(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_relative(v) for v in value]
+    return value
+
+
+def public_metadata(metadata: dict[str, str]) -> dict[str, str]:
+    """The model's ONNX metadata as ``GET /v1/model`` shows it: absolute paths of the
+    machine that trained or exported it (its dataroot, ...) keep only their last
+    component (``/data/nuscenes/trainval`` -> ``trainval``); relative ones (``runs/...``)
+    stay. Values that are JSON are rewritten only where a path changed."""
+    import json
+
+    out = {}
+    for key, text in metadata.items():
+        try:
+            value = json.loads(text)
+        except (TypeError, ValueError):
+            out[key] = _relative(text)
+            continue
+        cleaned = _relative(value)
+        out[key] = text if cleaned == value else json.dumps(cleaned, sort_keys=True)
+    return out
 
 
 def app_from_env():

@@ -70,26 +70,49 @@ async def _too_large(send, limit):
     await send({"type": "http.response.body", "body": body})
 
 
-#: paths that stay open when bearer-token auth is on (liveness and readiness probes)
-OPEN_PATHS = ("/healthz", "/readyz", "/viewer", "/api/viewer")
-#: the viewer's static files (no data in them; the page sends the token with its requests)
-OPEN_PREFIXES = ("/docs", "/openapi.json", "/viewer/")
+#: what stays open when bearer-token auth is on (SUPERFUSION_API_TOKEN set), all of it
+#: without data: the liveness and readiness probes; the API's documentation (the OpenAPI
+#: document and the two pages that draw it: it says what the routes take, as the README
+#: does); the map viewer's page, its script and style, and its palette (/api/viewer). The
+#: page sends the token it is given with its requests. Everything else needs the token:
+#: the map routes, /v1/model, /metrics, and the viewer's example.json (it names the
+#: bundled model's file and sha256, which only /v1/model tells).
+OPEN_PATHS = frozenset({"/healthz", "/readyz", "/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc",
+                        "/viewer", "/viewer/", "/viewer/index.html", "/viewer/viewer.js", "/viewer/viewer.css",
+                        "/api/viewer"})
 UNMATCHED = "unmatched"
 
 
 def route_label(request: Request) -> str:
     """The route TEMPLATE a request matched (e.g. "/v1/map"), or "unmatched": metrics are
-    labelled by it, so that arbitrary client paths cannot grow the label set."""
+    labelled by it, so that arbitrary client paths cannot grow the label set. Before the
+    app has routed the request (a 401 from the auth check) the template is looked up, also
+    inside included routers (FastAPI keeps those in a route without ``.path``)."""
     route = request.scope.get("route")
     if route is not None and getattr(route, "path", None):
         return route.path
+    return _template(request.app.router.routes, request.scope) or UNMATCHED
+
+
+def _template(routes, scope) -> str | None:
     from starlette.routing import Match
 
-    for r in request.app.router.routes:
-        match, _ = r.matches(request.scope)
-        if match == Match.FULL and getattr(r, "path", None):
+    for r in routes:
+        inner = getattr(r, "original_router", None)  # fastapi's _IncludedRouter
+        if inner is not None:
+            if r.matches(scope)[0] == Match.NONE:
+                continue
+            prefix = getattr(getattr(r, "include_context", None), "prefix", "") or ""
+            path = scope["path"]
+            sub = {**scope, "path": path[len(prefix):] if prefix and path.startswith(prefix) else path}
+            found = _template(inner.routes, sub)
+            if found:
+                return prefix + found if prefix and not found.startswith(prefix) else found
+            continue
+        match, _ = r.matches(scope)
+        if match != Match.NONE and getattr(r, "path", None):  # PARTIAL: the route, another method
             return r.path
-    return UNMATCHED
+    return None
 
 
 def bearer_ok(header: str, token: str) -> bool:
@@ -100,8 +123,9 @@ def bearer_ok(header: str, token: str) -> bool:
 
 
 class AuthAndMetrics:
-    """ASGI middleware: bearer-token auth on everything but the probes (when a token is
-    set; /metrics too) and per-request counters labelled by route template.
+    """ASGI middleware: 431 for more than ``Settings.max_headers`` header fields, bearer-token
+    auth on everything but ``OPEN_PATHS`` (when a token is set; /metrics too) and
+    per-request counters labelled by route template.
 
     A plain ASGI class rather than ``@app.middleware("http")`` (Starlette's
     BaseHTTPMiddleware), which runs every request through an extra task and memory
@@ -125,7 +149,12 @@ class AuthAndMetrics:
 
         metrics.in_flight.inc()
         try:
-            if token and path not in OPEN_PATHS and not path.startswith(OPEN_PREFIXES):
+            if len(scope.get("headers") or ()) > self.settings.max_headers:
+                response = JSONResponse(status_code=431, content=error_body(
+                    "headers", f"at most {self.settings.max_headers} header fields", "too many request headers"))
+                metrics.requests.labels(UNMATCHED, "431").inc()
+                return await response(scope, receive, send)
+            if token and path not in OPEN_PATHS:
                 request = Request(scope)
                 if not bearer_ok(request.headers.get("authorization", ""), token):
                     response = JSONResponse(status_code=401, headers={"WWW-Authenticate": "Bearer"},

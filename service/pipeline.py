@@ -25,9 +25,17 @@ class EngineLike(Protocol):
 
 
 def frame_warnings(frame: Frame, expected_sweeps: int | None) -> list[str]:
-    """What makes this frame's prediction worse than the model can do: fewer earlier
-    LiDAR sweeps than it was trained with (a sparser point cloud, a sparser depth prior)."""
+    """What makes this frame's prediction worse than the model can do: no LiDAR points at
+    all, or none in the key frame (time lag dt 0, the fifth column); fewer earlier LiDAR
+    sweeps than it was trained with (a sparser point cloud, a sparser depth prior)."""
     out = []
+    pts = frame.points
+    if len(pts) == 0:
+        out.append("lidar_points: the frame has no LiDAR points; the map comes from the camera alone, "
+                   "expect lower accuracy (an empty or unreadable point cloud upstream?)")
+    elif pts.ndim == 2 and pts.shape[1] >= 5 and not np.any(pts[:, 4] == 0):
+        out.append(f"lidar_points: the key frame has no LiDAR points, only {len(pts)} of earlier sweeps; "
+                   "expect a sparser, older LiDAR input and lower accuracy")
     if expected_sweeps is not None and frame.sweeps is not None and frame.sweeps < expected_sweeps:
         out.append(f"lidar_sweeps: the model was trained with {expected_sweeps} earlier sweep(s) per key frame, "
                    f"this frame has {frame.sweeps}; expect a sparser LiDAR input and lower accuracy")

@@ -58,17 +58,18 @@ async def prom(state: ServiceState = Depends(get_state)):
 
 async def run_frame(state: ServiceState, pipeline: MapPipeline, decode, fmt: str, render: bool,
                     location: str | None = None, crs: str = "wgs84", view: bool = False):
-    """One request: admitted (or 503) BEFORE any heavy work, then the decoding (``decode()``
-    -> Frame) and the inference run in worker threads, never on the event loop, so /healthz
-    answers whatever the requests carry; the response is shaped last."""
+    """One request: admitted (or 503) BEFORE any heavy work, then, holding one of the
+    ``max_concurrency`` slots, the decoding (``decode()`` -> Frame) and the inference run in
+    worker threads, never on the event loop, so /healthz answers whatever the requests
+    carry; the response is shaped last."""
     state.admit()
     state.waiting += 1
     try:
-        t0 = time.perf_counter()
-        frame = await run_in_threadpool(decode)
-        state.metrics.latency.labels("decode").observe(time.perf_counter() - t0)
         assert state.slots is not None
-        async with state.slots:
+        async with state.slots:  # the decode too: a costly image counts against the concurrency limit
+            t0 = time.perf_counter()
+            frame = await run_in_threadpool(decode)
+            state.metrics.latency.labels("decode").observe(time.perf_counter() - t0)
             state.metrics.points.observe(len(frame.points))
             pred = await run_in_threadpool(pipeline.predict, frame)
     finally:

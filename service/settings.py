@@ -25,6 +25,8 @@ class Settings:
     max_points: int = field(default_factory=lambda: _env_int("SUPERFUSION_MAX_POINTS", 1_000_000))
     #: images over this many pixels are refused (413) from their header, before decoding
     max_image_pixels: int = field(default_factory=lambda: _env_int("SUPERFUSION_MAX_IMAGE_PIXELS", 4 * 1600 * 900))
+    #: header fields per request; more: 431 (middleware.AuthAndMetrics, before auth)
+    max_headers: int = field(default_factory=lambda: _env_int("SUPERFUSION_MAX_HEADERS", 100))
     #: bearer token; auth is off unless SUPERFUSION_API_TOKEN is set
     api_token: str | None = field(default_factory=lambda: os.environ.get("SUPERFUSION_API_TOKEN") or None)
 
@@ -32,10 +34,43 @@ class Settings:
     def from_env(cls) -> "Settings":
         """Every setting from the environment: SUPERFUSION_MODEL, _THREADS, _BACKEND,
         _CACHE_DIR, _MAX_CONCURRENCY, _MAX_QUEUE, _MAX_BODY_BYTES, _MAX_POINTS,
-        _MAX_IMAGE_PIXELS, _API_TOKEN."""
+        _MAX_IMAGE_PIXELS, _MAX_HEADERS, _API_TOKEN (the HTTP layer's limits: ``TransportLimits``)."""
         return cls(model_path=os.environ.get("SUPERFUSION_MODEL", ""),
                    threads=_env_int("SUPERFUSION_THREADS", 1),
                    backend=os.environ.get("SUPERFUSION_BACKEND") or "auto",
                    backend_cache=os.environ.get("SUPERFUSION_CACHE_DIR") or None,
                    max_concurrency=_env_int("SUPERFUSION_MAX_CONCURRENCY", 2),
                    max_queue=_env_int("SUPERFUSION_MAX_QUEUE", 32))
+
+
+def _env_float(name: str, default: float) -> float:
+    v = os.environ.get(name)
+    return float(v) if v not in (None, "") else default
+
+
+@dataclass
+class TransportLimits:
+    """What the HTTP layer (``service.transport``, the protocol ``superfusion serve`` runs
+    uvicorn with) allows a connection, before any request reaches the app. From the
+    environment (``from_env``): SUPERFUSION_MAX_HEADER_BYTES,
+    _HEADER_TIMEOUT_S, _BODY_MIN_BYTES_PER_S, _BODY_GRACE_S, _MAX_CONNECTIONS."""
+
+    #: the request line and headers together; more: 431, connection closed
+    max_header_bytes: int = 64 * 2**10
+    #: a request's line and headers must arrive within this time of the connection (or of
+    #: the previous response); else 408 and the connection is closed
+    header_timeout_s: float = 10.0
+    #: after ``body_grace_s``, a body must have arrived at this average rate; else 408, closed
+    body_min_bytes_per_s: float = 16 * 2**10
+    body_grace_s: float = 10.0
+    #: open connections per worker process; more are answered 503 and closed at once
+    max_connections: int = 256
+
+    @classmethod
+    def from_env(cls) -> "TransportLimits":
+        d = cls()
+        return cls(max_header_bytes=_env_int("SUPERFUSION_MAX_HEADER_BYTES", d.max_header_bytes),
+                   header_timeout_s=_env_float("SUPERFUSION_HEADER_TIMEOUT_S", d.header_timeout_s),
+                   body_min_bytes_per_s=_env_float("SUPERFUSION_BODY_MIN_BYTES_PER_S", d.body_min_bytes_per_s),
+                   body_grace_s=_env_float("SUPERFUSION_BODY_GRACE_S", d.body_grace_s),
+                   max_connections=_env_int("SUPERFUSION_MAX_CONNECTIONS", d.max_connections))

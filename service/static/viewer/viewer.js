@@ -487,10 +487,14 @@ function fileB64(file) {
   });
 }
 
-async function mapRequest(body) {
-  const headers = { "Content-Type": "application/json" };
+function authHeaders(headers) {
   const token = $("in-token").value.trim();
   if (token) headers.Authorization = `Bearer ${token}`;
+  return headers;
+}
+
+async function mapRequest(body) {
+  const headers = authHeaders({ "Content-Type": "application/json" });
   return getJSON("/v1/map/json?view=true", { method: "POST", headers, body: JSON.stringify(body) });
 }
 
@@ -525,7 +529,8 @@ async function submitUpload(ev) {
 }
 
 async function loadExample() {
-  return getJSON("example.json");
+  // behind the token where the server has one (it names the bundled model's file and sha256)
+  return getJSON("example.json", { headers: authHeaders({}) });
 }
 
 async function sendExample() {
