@@ -58,7 +58,8 @@ def evaluate_predictions(pred: str | Path, dataroot: str | Path, version: str = 
         preds = preds[:limit]
     reader = NuScenesReader(dataroot, version)
     results = evaluate_split(preds, reader.map_elements, BEVGrid(resolution), planning=planning, n_goals=goals,
-                             seed=seed, progress=progress)
+                             seed=seed, progress=progress,
+                             public_gt_of=getattr(reader, "map_elements_public", None))
     results.update(pred=str(pred_path), dataroot=str(dataroot), version=version)
     meta = submission.get("meta", {})
     if meta.get("ablate"):

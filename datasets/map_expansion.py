@@ -15,6 +15,10 @@ into ``MapElement``s in EGO metres (x forward, y left), following HDMapNet's gro
 
 Every piece a clip leaves is its own element; lines are resampled every 1 m (end point
 kept) and ordered along the map line.
+
+``MapExpansion.elements_public`` builds instead the ground truth of the authors' released
+evaluation (180 m patch centred on the ego, their sampling and order), which the
+``superfusion-public`` AP protocol scores against (docs/metrics.md).
 """
 from __future__ import annotations
 
@@ -24,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import shapely
 import shapely.affinity
-from shapely.geometry import LinearRing, LineString, MultiLineString, Polygon, box
+from shapely.geometry import LinearRing, LineString, MultiLineString, MultiPolygon, Polygon, box
 from shapely.ops import linemerge, unary_union
 
 from superfusion.runtime.errors import DatasetError
@@ -37,6 +41,8 @@ DEFAULT_PATCH = (0.0, 90.0, -15.0, 15.0)
 BOUNDARY_MARGIN_M = 0.2
 #: Resampling step along every element (metres).
 SAMPLE_STEP_M = 1.0
+#: The authors' released evaluation: patch length (x) and width (y), centred on the ego (metres).
+PUBLIC_PATCH_M = (180.0, 30.0)
 
 _REQUIRED_KEYS = ("node", "line", "polygon")
 _DIVIDER_LAYERS = ("road_divider", "lane_divider")
@@ -231,10 +237,145 @@ class MapExpansion:
                     add(CLASS_IDS["boundary"], clip_ring(ring, shrunk))
         return out
 
+    # -- the authors' released ground truth ---------------------------------------------
+    def _raw_layer(self, name: str) -> tuple[list, shapely.STRtree | None]:
+        """(record-ordered global geometries, None where the record has none, STRtree over
+        the others) of a layer as the devkit builds them: a polygon from its exterior and
+        holes as written (no repair; an invalid area polygon is None, as the devkit skips
+        it; a crossing's edges are taken from it as it is)."""
+        key = "raw:" + name
+        if key not in self._layers:
+            geoms: list = []
+            for r in self.data.get(name, []):
+                g = None
+                if "line_token" in r:
+                    xy = self._xy(self.lines[r["line_token"]]["node_tokens"], f"line {r['line_token']}") \
+                        if r["line_token"] in self.lines else []
+                    g = LineString(xy) if len(xy) >= 2 else None
+                elif r.get("polygon_token") in self.polygons:
+                    rec = self.polygons[r["polygon_token"]]
+                    ext = self._xy(rec["exterior_node_tokens"], f"polygon {r['polygon_token']}")
+                    holes = [self._xy(h["node_tokens"], f"polygon {r['polygon_token']} hole") for h in rec.get("holes", [])]
+                    if len(ext) >= 3 and all(len(h) >= 3 for h in holes):
+                        g = Polygon(ext, holes)
+                        g = g if g.is_valid or name == "ped_crossing" else None
+                geoms.append(g)
+            valid = [g for g in geoms if g is not None]
+            self._layers[key] = (geoms, shapely.STRtree(valid) if valid else None)
+        return self._layers[key]
+
+    def _raw_query(self, name: str, area: Polygon) -> list:
+        geoms, tree = self._raw_layer(name)
+        if tree is None:
+            return []
+        hit = set(tree.query(area, predicate="intersects").tolist())
+        valid = [g for g in geoms if g is not None]
+        return [valid[i] for i in sorted(hit)]
+
+    def elements_public(self, translation, rotation) -> list[MapElement]:
+        """Ground truth as the authors' released evaluation builds it (haomo-ai/SuperFusion,
+        HDMapNet's ``VectorizedLocalMap`` with the devkit's patch queries), in EGO metres.
+
+        ``translation``: the ego pose's (x, y[, z]); ``rotation``: its quaternion
+        [w, x, y, z]. The patch is 180 x 30 m CENTRED on the ego (x in [-90, 90]), rotated
+        by the quaternion's yaw; every element comes whole from that patch, so a boundary
+        ring that closes behind the car is one element. Per record, in the map's record
+        order: road_divider then lane_divider lines; per ped_crossing polygon its second-
+        longest then longest edge (squared lengths ranked by ``np.argsort``); boundaries:
+        the union of the road_segment and lane polygons (invalid polygons skipped), all
+        exteriors (clockwise) then all interiors (counter-clockwise), each clipped to the
+        patch shrunk by 0.2 m, pieces merged by an undirected ``linemerge``. Every line is
+        sampled at ``np.arange(0, length, 1)`` m (its end point dropped); elements of under
+        2 points are left out. ``docs/metrics.md`` (public protocol) says which of these
+        rules are defects."""
+        px, py = float(translation[0]), float(translation[1])
+        angle = quaternion_yaw_deg(rotation)
+        half_w, half_h = PUBLIC_PATCH_M[0] / 2.0, PUBLIC_PATCH_M[1] / 2.0
+        patch = shapely.affinity.rotate(box(px - half_w, py - half_h, px + half_w, py + half_h), angle,
+                                        origin=(px, py), use_radians=False)
+
+        def local(g):
+            g = shapely.affinity.rotate(g, -angle, origin=(px, py), use_radians=False)
+            return shapely.affinity.affine_transform(g, [1.0, 0.0, 0.0, 1.0, -px, -py])
+
+        out: list[MapElement] = []
+
+        def add(cls: int, geom) -> None:
+            if geom is None or geom.is_empty:
+                return
+            for line in (list(shapely.get_parts(geom)) if geom.geom_type == "MultiLineString" else [geom]):
+                if line.geom_type != "LineString":
+                    continue  # a point where a line touches the patch (their code stops there)
+                d = np.arange(0, line.length, 1.0)
+                pts = shapely.get_coordinates(shapely.line_interpolate_point(line, d))[:, :2] if len(d) else np.zeros((0, 2))
+                if len(pts) >= 2:
+                    out.append(MapElement(cls, pts, 1.0, len(out) + 1))
+
+        for name in _DIVIDER_LAYERS:
+            for g in self._raw_query(name, patch):
+                new = g.intersection(patch)
+                if not new.is_empty:
+                    add(CLASS_IDS["divider"], local(new))
+        for poly in self._raw_query("ped_crossing", patch):
+            xy = np.array(poly.exterior.xy)
+            dist = np.square(xy[:, 1:] - xy[:, :-1]).sum(0)
+            for k in np.argsort(dist)[-2:]:
+                edge = LineString(list(zip(xy[0, k:k + 2], xy[1, k:k + 2]))).intersection(patch)
+                if not edge.is_empty:
+                    add(CLASS_IDS["ped_crossing"], local(edge))
+        parts = []
+        for name in _AREA_LAYERS:
+            polys = []
+            for g in self._raw_query(name, patch):
+                new = g.intersection(patch)
+                if not new.is_empty:
+                    new = local(new)
+                    polys.append(MultiPolygon([new]) if new.geom_type == "Polygon" else new)
+            parts.append(unary_union(polys))
+        union = unary_union(parts)
+        if union.is_empty:
+            return out
+        polys = list(shapely.get_parts(union)) if union.geom_type == "MultiPolygon" else _polygons_of(union)
+        m = BOUNDARY_MARGIN_M
+        shrunk = box(-half_w + m, -half_h + m, half_w - m, half_h - m)
+        rings = []
+        for poly in polys:
+            ext = LinearRing(poly.exterior.coords)
+            rings.append(LinearRing(list(ext.coords)[::-1]) if ext.is_ccw else ext)
+        for poly in polys:
+            for hole in poly.interiors:
+                ring = LinearRing(hole.coords)
+                rings.append(ring if ring.is_ccw else LinearRing(list(ring.coords)[::-1]))
+        for ring in rings:
+            lines = ring.intersection(shrunk)
+            if isinstance(lines, MultiLineString):
+                lines = linemerge(lines)
+            add(CLASS_IDS["boundary"], lines)
+        return out
+
+
+def quaternion_yaw_deg(q) -> float:
+    """Yaw in degrees of a quaternion [w, x, y, z], computed as the nuScenes devkit does
+    (the rotation matrix as a product of the quaternion's two 4 x 4 matrices, normalised
+    first unless already unit within 1e-14, applied to the x axis), so that the authors'
+    patch is rotated by the same float angle."""
+    q = np.asarray(q, dtype=float).reshape(4)
+    if abs(1.0 - float(np.dot(q, q))) >= 1e-14:
+        n = float(np.sqrt(np.dot(q, q)))
+        if n > 0:
+            q = q / n
+    w, x, y, z = q
+    left = np.array([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]])
+    right = np.array([[w, -x, -y, -z], [x, w, z, -y], [y, -z, w, x], [z, y, -x, w]])
+    rot = np.dot(left, right.conj().transpose())[1:][:, 1:]
+    v = np.dot(rot, np.array([1, 0, 0]))
+    return float(np.arctan2(v[1], v[0]) / np.pi * 180)
+
 
 def map_path(dataroot: str | Path, location: str) -> Path:
     """Where the devkit keeps a location's map expansion."""
     return Path(dataroot) / "maps" / "expansion" / f"{location}.json"
 
 
-__all__ = ["MapExpansion", "DEFAULT_PATCH", "map_path", "pose_2d", "resample_line", "clip_ring"]
+__all__ = ["MapExpansion", "DEFAULT_PATCH", "PUBLIC_PATCH_M", "map_path", "pose_2d", "quaternion_yaw_deg",
+           "resample_line", "clip_ring"]

@@ -354,6 +354,14 @@ class NuScenesReader:
         lidar = self.key_sample_data(sample_token, LIDAR)
         return self.map_expansion(self.location(sample_token)).elements_in_patch(self.ego_pose(lidar), patch)
 
+    def map_elements_public(self, sample_token: str) -> list[MapElement]:
+        """Ground truth as the authors' released evaluation builds it around the sample's
+        LIDAR_TOP ego pose (``MapExpansion.elements_public``: 180 m patch centred on the
+        ego, ego metres); the ``superfusion-public`` AP protocol scores against it."""
+        lidar = self.key_sample_data(sample_token, LIDAR)
+        pose = self.get("ego_pose", lidar["ego_pose_token"])
+        return self.map_expansion(self.location(sample_token)).elements_public(pose["translation"], pose["rotation"])
+
     # -- checks ---------------------------------------------------------------------------
     def check_integrity(self, files: bool = True) -> list[str]:
         """Problems found (empty list = consistent): missing tables, dangling tokens, logs

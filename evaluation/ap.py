@@ -27,14 +27,16 @@ MapTR protocol (``protocol="maptr"``, thresholds 0.5 / 1.0 / 1.5 m):
   matched yet (VOC style), else a false positive. AP = area under the precision-recall
   curve with the precision envelope (VOC "area" mode).
 SuperFusion public-code protocol (``protocol="superfusion-public"``, thresholds 0.2 / 0.5 /
-1.0 m): the instances, rasters, Chamfer distance and IoU gate of the SuperFusion
-protocol, aggregated as the authors' released evaluation code does, so that numbers can
-stand beside the paper's: AP is computed PER FRAME and averaged over the frames that
-have GT of the class in the interval; within a frame, the pairs that pass the IoU gate
-and the threshold are matched greedily by the globally smallest Chamfer distance (not in
-confidence order), and the frame's predictions are ranked by confidence ASCENDING, as
-that code sorts them (``ascending=False`` ranks descending instead). On the same
-predictions it reads up to 2x higher than the split-wide protocols.
+1.0 m): exactly what the authors' released evaluation code computes, rule for rule
+(``evaluation.public_ap``, where every rule is listed): their canvas (the 180 m patch
+centred on the ego, cut to its front half after drawing, truncated coordinates,
+``thickness=5`` = 7 px, a later instance overwriting an earlier one), AP PER FRAME over
+the frames with a prediction OR a GT instance of the class in the interval, greedy
+smallest-Chamfer matching in which a failed IoU gate still consumes both, predictions
+ranked by confidence ASCENDING (``ascending=False`` ranks descending instead), float32
+recall levels, and as "all" the count-weighted mean of the three intervals. Its GT
+elements must come from their patch (``NuScenesReader.map_elements_public``). On the
+same predictions it reads up to 2x higher than the split-wide protocols.
 The mean AP of an interval is the mean over classes and thresholds.
 """
 from __future__ import annotations
@@ -50,6 +52,7 @@ from superfusion.runtime.grid import INTERVALS_M, BEVGrid
 from superfusion.runtime.types import CLASSES, MapElement
 
 from .iou import LINE_CLASSES, interval_names
+from .public_ap import PublicAP
 
 THRESHOLDS = {"superfusion": (0.2, 0.5, 1.0), "superfusion-public": (0.2, 0.5, 1.0), "maptr": (0.5, 1.0, 1.5)}
 #: protocols on the per-instance rasters (the others sample points along the polylines)
@@ -149,6 +152,12 @@ class APAccumulator:
         # per (class, interval): lists of (frame, confidences (P,), CD (P, G), IoU (P, G) or None, G)
         self.records: dict[tuple[int, str], list] = {(c, n): [] for c in LINE_CLASSES for n in self.names}
         self.frames = 0
+        self.public: PublicAP | None = None
+        if protocol == "superfusion-public":
+            if self.edges != tuple(INTERVALS_M):
+                raise ConfigError(f"AP protocol superfusion-public: its intervals are fixed at {INTERVALS_M} m, "
+                                  f"got edges {self.edges}")
+            self.public = PublicAP(self.thresholds, self.grid.resolution, bidirectional, iou_gate, ascending)
 
     # -- per-frame geometry ------------------------------------------------------------
     def _interval_boxes(self):
@@ -209,9 +218,13 @@ class APAccumulator:
         return np.array([[chamfer(a, b, True) for b in G] for a in P]).reshape(len(P), len(G)), None
 
     def add(self, pred_elements: list[MapElement], gt_elements: list[MapElement]) -> None:
-        """Add one frame's predicted and GT elements (ego metres)."""
+        """Add one frame's predicted and GT elements (ego metres; for superfusion-public
+        the GT of the authors' centred patch, ``NuScenesReader.map_elements_public``)."""
         frame = self.frames
         self.frames += 1
+        if self.public is not None:
+            self.public.add(pred_elements, gt_elements)
+            return
         for c in LINE_CLASSES:
             preds = [e for e in pred_elements if e.cls == c]
             gts = [e for e in gt_elements if e.cls == c]
@@ -304,32 +317,33 @@ class APAccumulator:
                     used[k] = True
         return tp
 
-    def _per_frame_ap(self, recs, thr: float) -> float:
-        """The public code's aggregation (see the module docstring): the mean over frames
-        with GT of each frame's own AP."""
-        aps = []
-        for _, conf, cd, iou, G in recs:
-            if G == 0:
-                continue
-            P = len(conf)
-            tp = np.zeros(P)
-            if P:
-                ok = (iou >= self.iou_gate) & (cd < thr)
-                pi, gi = np.nonzero(ok)
-                used_p, used_g = np.zeros(P, bool), np.zeros(G, bool)
-                for n in np.argsort(cd[pi, gi], kind="stable"):  # globally smallest CD first
-                    i, k = pi[n], gi[n]
-                    if not used_p[i] and not used_g[k]:
-                        used_p[i] = used_g[k] = True
-                        tp[i] = 1
-                rank = np.argsort(conf if self.ascending else -conf, kind="stable")
-                tp = tp[rank]
-            aps.append(ap_interpolated(tp, G))
-        return float(np.mean(aps)) if aps else float("nan")
+    def _public_result(self) -> dict:
+        assert self.public is not None
+        cells = self.public.cells()
+        out: dict = {}
+        n_gt: dict = {}
+        for ci, c in enumerate(LINE_CLASSES):
+            cname = CLASSES[c]
+            out[cname], n_gt[cname] = {}, {}
+            for k, name in enumerate(self.names):
+                aps = {f"{thr:g}": float(cells[name][ci, t]) for t, thr in enumerate(self.thresholds)}
+                vals = np.array(list(aps.values()))
+                aps["mean"] = float(vals.mean()) if np.all(np.isfinite(vals)) else float("nan")
+                out[cname][name] = aps
+                n_gt[cname][name] = int(self.public.n_gt[k, ci])  # row 3 ("all"): instances in 0-90 m
+        out["mean"] = {}
+        for name in self.names:
+            vals = [out[CLASSES[c]][name]["mean"] for c in LINE_CLASSES]
+            vals = [v for v in vals if np.isfinite(v)]
+            out["mean"][name] = float(np.mean(vals)) if vals else float("nan")
+        out["n_gt"] = n_gt
+        return out
 
     def result(self) -> dict:
         """{class name: {interval: {"<thr>": AP, ..., "mean": mean over thresholds}},
         "mean": {interval: mean over classes and thresholds}, "n_gt": {class: {interval: n}}}."""
+        if self.public is not None:
+            return self._public_result()
         out: dict = {}
         n_gt: dict = {}
         for c in LINE_CLASSES:
@@ -341,9 +355,6 @@ class APAccumulator:
                 n_gt[cname][name] = G
                 aps = {}
                 for thr in self.thresholds:
-                    if self.protocol == "superfusion-public":
-                        aps[f"{thr:g}"] = self._per_frame_ap(recs, thr)
-                        continue
                     tp = self._tp_sequence(recs, thr)
                     aps[f"{thr:g}"] = ap_interpolated(tp, G) if self.protocol == "superfusion" else ap_area(tp, G)
                 vals = np.array(list(aps.values()))

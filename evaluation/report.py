@@ -30,15 +30,20 @@ NAMES = {CLASSES[c]: CLASS_LABELS[c] for c in LINE_CLASSES}
 #: AP protocols reported (evaluation.ap); the split-wide "superfusion" one is the project's headline
 PROTOCOLS = ("superfusion", "superfusion-public", "maptr")
 _PROTOCOL_LABELS = {"superfusion": "SuperFusion protocol", "maptr": "MapTR protocol",
-                    "superfusion-public": "SuperFusion public-code protocol (per-frame, as the paper's numbers)"}
+                    "superfusion-public": "SuperFusion public-code protocol (the authors' evaluation code, "
+                                          "as the paper's numbers)"}
 
 
 def evaluate_split(preds: list[MapPrediction], gt_of: Callable[[str], list[MapElement]],
                    grid: BEVGrid | None = None, planning: bool = True, n_goals: int = 5, seed: int = 0,
-                   progress: bool = True) -> dict:
+                   progress: bool = True,
+                   public_gt_of: Callable[[str], list[MapElement]] | None = None) -> dict:
     """All metrics over a split. ``gt_of(token)`` returns the GT elements (ego metres)
-    of a sample. Returns {"frames", "grid", "iou", "ap": {protocol: ...} for ``PROTOCOLS``,
-    "planning" (when asked)}."""
+    of a sample; ``public_gt_of(token)`` the GT of the authors' centred patch that the
+    superfusion-public protocol scores against (``NuScenesReader.map_elements_public``;
+    without it that protocol gets ``gt_of``'s elements, and its numbers are then not the
+    authors' code's). Returns {"frames", "grid", "iou", "ap": {protocol: ...} for
+    ``PROTOCOLS``, "planning" (when asked)}."""
     from tqdm import tqdm
 
     grid = grid or BEVGrid(0.15)
@@ -48,8 +53,8 @@ def evaluate_split(preds: list[MapPrediction], gt_of: Callable[[str], list[MapEl
     for k, pred in enumerate(tqdm(preds, desc="evaluate", unit="frame", disable=not progress)):
         gt = gt_of(pred.token)
         iou.add(rasterize(pred.elements, grid).semantic, rasterize(gt, grid).semantic)
-        for acc in aps.values():
-            acc.add(pred.elements, gt)
+        for name, acc in aps.items():
+            acc.add(pred.elements, public_gt_of(pred.token) if name == "superfusion-public" and public_gt_of else gt)
         if planning:
             plans.append(planning_success(pred.elements, gt, n_goals=n_goals, seed=seed + k))
     out = {"frames": len(preds), "grid": {"resolution": grid.resolution, "shape": list(grid.shape)},

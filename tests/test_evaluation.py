@@ -148,11 +148,12 @@ def test_public_code_protocol_averages_per_frame_ap_and_ranks_ascending():
         acc.add([line(1, 0.0, conf=0.9), line(1, 10.0, conf=0.8)], gt)
     assert asc.result()["divider"]["all"]["mean"] == pytest.approx(0.5)
     assert desc.result()["divider"]["all"]["mean"] == pytest.approx(1.0)
-    # frames without GT of a class do not count (the public code averages over frames with GT)
+    # a frame with predictions and no GT of a class counts with AP 0 (the public code averages
+    # over frames with a prediction OR a GT instance); tests/test_public_ap.py has the rest
     nogt = APAccumulator("superfusion-public", G15)
     nogt.add([line(1, 0.0, conf=0.5)], gt)
     nogt.add([line(1, 0.0, conf=0.9)], [])
-    assert nogt.result()["divider"]["all"]["mean"] == pytest.approx(1.0)
+    assert nogt.result()["divider"]["all"]["mean"] == pytest.approx(0.5)
     # matching by the smallest Chamfer distance, not by confidence: the nearer, less confident
     # prediction takes the GT
     greedy = APAccumulator("superfusion-public", G15, ascending=False)
