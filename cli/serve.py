@@ -30,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--body-min-rate", type=float, default=None, metavar="BYTES_PER_S",
                    help="after a 10 s grace, an upload must arrive at this average rate, else 408 (default 16384)")
     p.add_argument("--max-connections", type=int, default=None,
-                   help="open connections per worker; more get 503 at once (default 256)")
+                   help="open connections per worker; more get 503 at once (default 512)")
     p.add_argument("--allow-no-auth", action="store_true",
                    help="serve on a non-loopback address WITHOUT a bearer token (SUPERFUSION_API_TOKEN unset); "
                         "refused otherwise")

@@ -64,7 +64,7 @@ class TransportLimits:
     body_min_bytes_per_s: float = 16 * 2**10
     body_grace_s: float = 10.0
     #: open connections per worker process; more are answered 503 and closed at once
-    max_connections: int = 256
+    max_connections: int = 512
 
     @classmethod
     def from_env(cls) -> "TransportLimits":
