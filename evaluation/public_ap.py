@@ -35,8 +35,8 @@ tests/test_public_ap.py):
 
 Their ground truth (``datasets.map_expansion.MapExpansion.elements_public``) comes from
 the same centred patch; pass it as the GT elements. Differences from their run: their
-Chamfer distances are float32 ``torch.cdist`` by matrix products (about 1e-3 m of noise
-around 0); here distances are exact (an exact tie is broken by the first pair).
+Chamfer distances are float32 ``torch.cdist`` by matrix products (a distance of 0 reads
+up to 0.016 m, measured on CPU); here distances are exact (an exact tie goes to the first pair in row-major order).
 """
 from __future__ import annotations
 
