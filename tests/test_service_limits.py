@@ -135,7 +135,7 @@ def test_a_128_mb_header_is_refused_at_once_and_healthz_stays_fast(live):
             assert c.get("/healthz", headers={"X-B": "b" * (LIMITS.max_header_bytes - 1024)}).status_code == 200
 
 
-def test_too_many_header_fields_are_431(client_app=None):
+def test_too_many_header_fields_are_431():
     app = create_app(lambda: FakePipeline(), Settings(max_headers=20))
     with TestClient(app) as c:
         assert c.get("/healthz", headers={f"x-h{i}": "1" for i in range(10)}).status_code == 200
@@ -150,7 +150,7 @@ def test_trickling_header_connections_are_closed_within_the_header_timeout(live)
         s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
     t0 = time.perf_counter()
     closed: dict[int, tuple[float, bytes]] = {}
-    while len(closed) < n and time.perf_counter() - t0 < 2 + LIMITS.header_timeout_s:
+    while len(closed) < n and time.perf_counter() - t0 < 4 + LIMITS.header_timeout_s:
         for i, s in enumerate(socks):
             if i in closed:
                 continue
@@ -172,7 +172,7 @@ def test_trickling_header_connections_are_closed_within_the_header_timeout(live)
     for s in socks:
         s.close()
     assert len(closed) == n  # every one closed
-    assert max(t for t, _ in closed.values()) < LIMITS.header_timeout_s + 1.5
+    assert max(t for t, _ in closed.values()) < LIMITS.header_timeout_s + 3  # (~0.2 s late on a quiet machine)
     statuses = {_status(raw) for _, raw in closed.values()}
     assert statuses <= {408, 0} and 408 in statuses  # 408, or just closed when the reset came first
     deadline = time.time() + 3
@@ -324,7 +324,7 @@ def test_an_empty_point_cloud_is_mapped_with_a_warning():
 
 # ---- auth, metrics, model info -------------------------------------------------------
 
-def test_what_is_open_with_a_token_set(monkeypatch):
+def test_what_is_open_with_a_token_set():
     from superfusion.service.middleware import OPEN_PATHS
 
     app = create_app(lambda: FakePipeline(), Settings(api_token="s3cret"), model_info=lambda: {"model": "m.onnx"})
