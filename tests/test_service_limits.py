@@ -272,6 +272,35 @@ def test_a_scan_bomb_jpeg_is_refused_before_decoding():
     assert took < 1.0
 
 
+def test_decoding_takes_a_concurrency_slot(monkeypatch):
+    """At most ``max_concurrency`` decodes run at once: a costly image waits for a slot."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from superfusion.service import routes
+
+    running, peak, lock = [0], [0], threading.Lock()
+    real = routes.decode_image
+
+    def slow_decode(*args, **kwargs):
+        with lock:
+            running[0] += 1
+            peak[0] = max(peak[0], running[0])
+        time.sleep(0.15)
+        with lock:
+            running[0] -= 1
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(routes, "decode_image", slow_decode)
+    app = create_app(lambda: FakePipeline(), Settings(max_concurrency=1, max_queue=8))
+    with LiveServer(app) as live:
+        files = {"image": ("cam.jpg", _jpeg(), "image/jpeg"), "points": ("l.pcd.bin", _pcd(), "x")}
+        data = {"calibration": json.dumps(EXAMPLE_CALIBRATION)}
+        with ThreadPoolExecutor(4) as ex:
+            codes = list(ex.map(lambda _: httpx.post(live.url + "/v1/map", files=files, data=data,
+                                                      timeout=20).status_code, range(4)))
+    assert codes == [200] * 4 and peak[0] == 1
+
+
 def _claims(w: int, h: int, data_w=16, data_h=16) -> bytes:
     """A complete JPEG of ``data_w x data_h`` pixels whose frame header claims ``w x h``."""
     small = cv2.imencode(".jpg", np.full((data_h, data_w, 3), 99, np.uint8))[1].tobytes()
