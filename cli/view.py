@@ -78,5 +78,7 @@ def run(args) -> int:
 
     app = view_app(args.out, args.dataroot, args.version)
     print(f"superfusion view: http://{args.host}:{args.port}/viewer/  (Ctrl-C to stop)", flush=True)
-    uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
+    # the same HTTP layer as `superfusion serve`: h11 with header size / time and body-rate limits
+    uvicorn.run(app, host=args.host, port=args.port, log_level="warning",
+                http="superfusion.service.transport:LimitedH11Protocol")
     return 0

@@ -396,7 +396,7 @@ def test_every_4xx_has_the_documented_body_chunked_over_limit_is_413():
         assert err["field"] == field and err["expected"] and err["message"], (name, err)
 
 
-def test_errors_inside_the_app_are_counted_and_the_server_uses_the_c_parser(monkeypatch):
+def test_errors_inside_the_app_are_counted_and_the_server_uses_the_limited_h11_parser(monkeypatch):
     """The metrics middleware counts a request whose handler raised (500) and its status
     codes as sent; uvicorn picks the serve extra's C HTTP parser and event loop."""
     import uvicorn
@@ -419,7 +419,8 @@ def test_errors_inside_the_app_are_counted_and_the_server_uses_the_c_parser(monk
     assert 'endpoint="/v1/map",status="500"' in text and 'endpoint="unmatched",status="404"' in text
     assert "superfusion_in_flight 1.0" in text  # the /metrics request itself: the 500 left none behind
 
-    config = uvicorn.Config(app)
+    # what `superfusion serve` runs: uvicorn's h11 parser with limits (httptools bounds no header), on uvloop
+    config = uvicorn.Config(app, http="superfusion.service.transport:LimitedH11Protocol")
     config.load()
-    assert config.http_protocol_class.__name__ == "HttpToolsProtocol"
+    assert config.http_protocol_class.__name__ == "LimitedH11Protocol"
     assert config.loop == "auto" and __import__("importlib").util.find_spec("uvloop") is not None
