@@ -331,6 +331,10 @@ class APAccumulator:
                 aps["mean"] = float(vals.mean()) if np.all(np.isfinite(vals)) else float("nan")
                 out[cname][name] = aps
                 n_gt[cname][name] = int(self.public.n_gt[k, ci])  # row 3 ("all"): instances in 0-90 m
+        return self._with_class_means(out, n_gt)
+
+    def _with_class_means(self, out: dict, n_gt: dict) -> dict:
+        """``out`` with "mean" (per interval, over the classes that have a finite AP) and "n_gt"."""
         out["mean"] = {}
         for name in self.names:
             vals = [out[CLASSES[c]][name]["mean"] for c in LINE_CLASSES]
@@ -360,10 +364,4 @@ class APAccumulator:
                 vals = np.array(list(aps.values()))
                 aps["mean"] = float(vals.mean()) if np.all(np.isfinite(vals)) else float("nan")
                 out[cname][name] = aps
-        out["mean"] = {}
-        for name in self.names:
-            vals = [out[CLASSES[c]][name]["mean"] for c in LINE_CLASSES]
-            vals = [v for v in vals if np.isfinite(v)]
-            out["mean"][name] = float(np.mean(vals)) if vals else float("nan")
-        out["n_gt"] = n_gt
-        return out
+        return self._with_class_means(out, n_gt)

@@ -9,6 +9,31 @@ from __future__ import annotations
 from .errors import InputError
 
 
+def _jpeg_markers(data: bytes):
+    """(offset, marker) of each marker segment of a JPEG after its start-of-image, in file
+    order (fill bytes, restart and stand-alone markers skipped); (offset, None) and the end
+    where the bytes at a segment's end are not a marker."""
+    i, n = 2, len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            yield i, None
+            return
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            i += 2
+            continue
+        yield i, marker
+        i += 2 + int.from_bytes(data[i + 2:i + 4], "big")
+
+
+def _is_frame_header(marker: int) -> bool:
+    """A start-of-frame marker (SOF0-SOF15 but DHT, JPG and DAC)."""
+    return 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC)
+
+
 def image_header(data: bytes, field: str = "image") -> tuple[str, int, int]:
     """(format "jpeg" | "png", width, height) read from the file's header, without
     decoding it; anything that is not a whole JPEG or PNG is an ``InputError``."""
@@ -20,26 +45,16 @@ def image_header(data: bytes, field: str = "image") -> tuple[str, int, int]:
             raise InputError(field, "a whole PNG image", "a truncated PNG (no IEND chunk at the end)")
         return "png", w, h
     if data[:3] == b"\xff\xd8\xff":
-        i, n = 2, len(data)
-        while i + 4 <= n:
-            if data[i] != 0xFF:
+        for i, marker in _jpeg_markers(data):
+            if marker is None:
                 raise InputError(field, "a JPEG image", f"a corrupt JPEG (no marker at byte {i})")
-            marker = data[i + 1]
-            if marker == 0xFF:  # fill byte
-                i += 1
-                continue
-            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-                i += 2
-                continue
-            seg = int.from_bytes(data[i + 2:i + 4], "big")
-            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # a start-of-frame
-                if i + 9 > n:
+            if _is_frame_header(marker):
+                if i + 9 > len(data):
                     break
                 h, w = int.from_bytes(data[i + 5:i + 7], "big"), int.from_bytes(data[i + 7:i + 9], "big")
                 if b"\xff\xd9" not in data[-16:]:
                     raise InputError(field, "a whole JPEG image", "a truncated JPEG (no end-of-image marker)")
                 return "jpeg", w, h
-            i += 2 + seg
         raise InputError(field, "a JPEG image", "a JPEG without a frame header")
     raise InputError(field, "a JPEG or PNG image (by its magic bytes)", "another format" if data else "an empty body")
 
@@ -58,20 +73,12 @@ def _jpeg_frame(data: bytes) -> tuple[int, int, int, list[tuple[int, int]], int,
     """(SOF marker, width, height, [(h, v) sampling per component], offset of the frame
     header, offset of the first start-of-scan) of a JPEG, or None where the markers do not
     lead to both (``image_header`` says why such a file is refused)."""
-    i, n = 2, len(data)
+    n = len(data)
     sof = None
-    while i + 4 <= n:
-        if data[i] != 0xFF:
+    for i, marker in _jpeg_markers(data):
+        if marker is None:
             return None
-        marker = data[i + 1]
-        if marker == 0xFF:
-            i += 1
-            continue
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-            i += 2
-            continue
-        seg = int.from_bytes(data[i + 2:i + 4], "big")
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC) and sof is None:
+        if _is_frame_header(marker) and sof is None:
             if i + 10 > n:
                 return None
             h, w, nc = (int.from_bytes(data[i + 5:i + 7], "big"), int.from_bytes(data[i + 7:i + 9], "big"),
@@ -80,7 +87,6 @@ def _jpeg_frame(data: bytes) -> tuple[int, int, int, list[tuple[int, int]], int,
             sof = (marker, w, h, comps, i)
         if marker == 0xDA:
             return None if sof is None else (*sof, i)
-        i += 2 + seg
     return None
 
 

@@ -36,15 +36,16 @@ def _app():
 
 
 class LiveServer:
-    """A real uvicorn serving ``app`` on 127.0.0.1 (a free port) in a thread."""
+    """A real uvicorn serving ``app`` on 127.0.0.1 (a free port) in a thread; ``config``:
+    more ``uvicorn.Config`` arguments (e.g. ``http=``, the protocol class)."""
 
-    def __init__(self, app):
+    def __init__(self, app, **config):
         import uvicorn
 
         self.sock = socket.socket()
         self.sock.bind(("127.0.0.1", 0))
         self.port = self.sock.getsockname()[1]
-        self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))
+        self.server = uvicorn.Server(uvicorn.Config(app, **{"log_level": "warning", "lifespan": "on", **config}))
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
 
     @property

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from test_service import FakePipeline, _jpeg, _pcd, _post
+from test_service_fuzz import LiveServer as _LiveServer
 
 from superfusion.runtime.errors import InputError, TooLargeError
 from superfusion.runtime.grid import BEVGrid
@@ -34,36 +35,11 @@ class _Protocol(LimitedH11Protocol):
         super().__init__(*args, limits=LIMITS, **kwargs)
 
 
-class LiveServer:
-    """uvicorn with the limited h11 protocol on 127.0.0.1 (a free port), in a thread."""
+class LiveServer(_LiveServer):
+    """uvicorn with the limited h11 protocol (``LIMITS``) on 127.0.0.1 (a free port), in a thread."""
 
     def __init__(self, app):
-        import uvicorn
-
-        self.sock = socket.socket()
-        self.sock.bind(("127.0.0.1", 0))
-        self.port = self.sock.getsockname()[1]
-        self.server = uvicorn.Server(uvicorn.Config(app, log_level="critical", lifespan="on", http=_Protocol,
-                                                    timeout_keep_alive=5))
-        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
-        self.url = f"http://127.0.0.1:{self.port}"
-
-    def __enter__(self):
-        self.thread.start()
-        deadline = time.time() + 20
-        while time.time() < deadline:
-            try:
-                if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:
-                    return self
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.05)
-        raise RuntimeError("uvicorn did not become ready")
-
-    def __exit__(self, *exc):
-        self.server.should_exit = True
-        self.thread.join(10)
-        self.sock.close()
+        super().__init__(app, log_level="critical", http=_Protocol, timeout_keep_alive=5)
 
     def connections(self) -> int:
         return len(self.server.server_state.connections)
