@@ -27,7 +27,7 @@ import numpy as np
 
 from superfusion.runtime.errors import DatasetError, InputError
 from superfusion.runtime.geometry import invert_transform, make_transform, transform_points
-from superfusion.runtime.images import check_image_data, image_header
+from superfusion.runtime.images import check_image_data, image_header, image_warnings
 from superfusion.runtime.types import Calibration, Frame, MapElement
 
 from .map_expansion import DEFAULT_PATCH, MapExpansion, map_path
@@ -91,9 +91,11 @@ def sweeps_in(points: np.ndarray) -> int:
     return max(0, int(len(np.unique(np.asarray(points)[:, 4]))) - 1)
 
 
-def load_image(path: str | Path) -> np.ndarray:
+def load_image(path: str | Path, warnings: list[str] | None = None) -> np.ndarray:
     """An image file as RGB uint8 (H, W, 3); a truncated or non-JPEG/PNG file is a
-    ``DatasetError`` naming it (OpenCV would decode half a JPEG silently)."""
+    ``DatasetError`` naming it (OpenCV would decode half a JPEG silently). Damage that
+    still decodes (corrupt JPEG data, ``runtime.images.image_warnings``) is appended to
+    ``warnings`` when a list is given; the pixels are OpenCV's either way."""
     p = Path(path)
     if not p.is_file():
         raise DatasetError(f"camera image not found: {p}")
@@ -106,6 +108,8 @@ def load_image(path: str | Path) -> np.ndarray:
     bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if bgr is None:
         raise DatasetError(f"camera image {p} could not be decoded")
+    if warnings is not None:
+        warnings.extend(image_warnings(data, "image"))
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
@@ -322,10 +326,12 @@ class NuScenesReader:
         """One sample as a ``Frame`` (see the module docstring for frames and units);
         ``sweeps`` earlier LiDAR sweeps are added, ``min_distance`` and
         ``skip_missing_sweeps``: see ``points``. The frame's ``sweeps`` holds how many
-        earlier sweeps its points really contain."""
+        earlier sweeps its points really contain, its ``warnings`` what reading the files
+        noticed (corrupt JPEG data: ``load_image``)."""
         sample = self.get("sample", sample_token)
         cam = self.key_sample_data(sample_token, CAMERA)
-        image = load_image(self.path(cam))
+        warnings: list[str] = []
+        image = load_image(self.path(cam), warnings)
         calib = self.calibration(sample_token)
         calib.image_size = (image.shape[1], image.shape[0])
         lidar = self.key_sample_data(sample_token, LIDAR)
@@ -340,6 +346,7 @@ class NuScenesReader:
             token=sample_token,
             timestamp=int(sample["timestamp"]),
             scene=self.scene_of(sample_token)["name"],
+            warnings=warnings,
         )
 
     # -- map ----------------------------------------------------------------------------

@@ -2,7 +2,8 @@
 
 The service checks an upload's size before decoding it (an image bomb of a few hundred
 bytes can claim 16000^2 pixels) and the dataset reader refuses truncated files with the
-same function.
+same function. ``jpeg_integrity`` is the one exception to "without decoding": it
+entropy-decodes a JPEG (through simplejpeg, at 1/8 scale) to hear libjpeg's warnings.
 """
 from __future__ import annotations
 
@@ -116,3 +117,47 @@ def check_image_data(data: bytes, field: str = "image", max_scans: int = MAX_JPE
         if have < need:
             raise InputError(field, "a whole JPEG image (compressed data for every 8x8 block of its frame)",
                              f"{have} bytes of scan data for a {w}x{h} frame, which needs at least {need}")
+
+
+def jpeg_integrity(data: bytes) -> str | None:
+    """libjpeg's one-line complaint about a JPEG whose data is damaged but still decodes
+    (e.g. "Corrupt JPEG data: premature end of data segment", "... 22 extraneous bytes
+    before marker 0xd9"), or None: a clean JPEG, a PNG, or a file this check cannot judge.
+
+    OpenCV's ``imdecode`` decodes such a file without saying so (part of the picture grey
+    or shifted). Here libjpeg-turbo (simplejpeg) decodes the whole entropy-coded data with
+    warnings as errors at its smallest scale (1/8: DC-only IDCT, grey), so the check costs
+    the Huffman decoding alone: 1.9 ms for an 88 KB 1600x900 frame of the simulator,
+    6.6 ms for a 433 KB noisy one, against 16 and 13 ms for ``cv2.imdecode`` (2-core AMD
+    EPYC). libjpeg sees damage only where the bit stream loses its step (a marker inside
+    the data, a scan that ends early or leaves bytes over): about 1 in 6 random single-bit
+    flips; the others change a few blocks and pass unseen."""
+    if data[:3] != b"\xff\xd8\xff":
+        return None
+    import simplejpeg
+
+    colorspace = "GRAY"
+    try:
+        if simplejpeg.decode_jpeg_header(data)[2] in ("CMYK", "YCCK"):
+            colorspace = "CMYK"  # (libjpeg converts these to nothing else)
+        simplejpeg.decode_jpeg(data, colorspace=colorspace, min_height=1, min_width=1, strict=True)
+        return None
+    except ValueError as e:
+        complaint = " ".join(str(e).split())[:200]
+    try:  # a warning (the data is damaged) or an error (libjpeg-turbo cannot judge this file)?
+        simplejpeg.decode_jpeg(data, colorspace=colorspace, min_height=1, min_width=1, strict=False)
+    except ValueError:
+        return None
+    return complaint or "libjpeg reported a recoverable error"
+
+
+def image_warnings(data: bytes, field: str = "image") -> list[str]:
+    """The ``warnings`` entries a prediction from this image file carries: corrupt JPEG data
+    (``jpeg_integrity``), or none."""
+    complaint = jpeg_integrity(data)
+    if complaint is None:
+        return []
+    prefix = "Corrupt JPEG data: "
+    complaint = complaint[len(prefix):] if complaint.startswith(prefix) else complaint
+    return [f"{field}: corrupt JPEG data (libjpeg: {complaint}); the frame was mapped from what decoded, "
+            "expect a damaged camera input and lower accuracy"]

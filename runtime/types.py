@@ -134,6 +134,8 @@ class Frame:
     timestamp: int | None = None
     scene: str | None = None
     sweeps: int | None = None  # earlier LiDAR sweeps in ``points`` (None: not known)
+    # what reading the inputs noticed (e.g. corrupt JPEG data); the prediction's warnings repeat them
+    warnings: list[str] = field(default_factory=list)
 
     def validate(self) -> "Frame":
         img = self.image

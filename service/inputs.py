@@ -14,7 +14,7 @@ import numpy as np
 
 from superfusion.runtime.errors import CalibrationError, InputError, TooLargeError
 from superfusion.runtime.geometry import invert_transform, make_transform, transform_points
-from superfusion.runtime.images import MAX_JPEG_SCANS, check_image_data, image_header
+from superfusion.runtime.images import MAX_JPEG_SCANS, check_image_data, image_header, image_warnings
 from superfusion.runtime.types import Calibration, Frame
 
 #: Default cap on the points of one request (key frame + sweeps).
@@ -27,13 +27,15 @@ MAX_IMAGE_PIXELS = 4 * 1600 * 900
 
 
 def decode_image(data: bytes, field: str = "image", max_pixels: int = MAX_IMAGE_PIXELS,
-                 max_scans: int = MAX_JPEG_SCANS) -> np.ndarray:
+                 max_scans: int = MAX_JPEG_SCANS, warnings: list[str] | None = None) -> np.ndarray:
     """JPEG/PNG bytes -> (H, W, 3) uint8 RGB. The size is checked from the header BEFORE
     decoding (an image bomb of a few hundred bytes can claim 16000^2 pixels), so are a
     JPEG's scan count (at most ``max_scans``: a progressive file repeating one scan
     thousands of times is a CPU bomb) and whether its data can cover its frame at all
     (``runtime.images.check_image_data``); other formats are refused, and grey / grey +
-    alpha images become RGB like colour ones."""
+    alpha images become RGB like colour ones. Damage that still decodes (corrupt JPEG data,
+    ``runtime.images.image_warnings``) is appended to ``warnings`` when a list is given; the
+    pixels are OpenCV's either way."""
     if not data:
         raise InputError(field, "a JPEG or PNG image", "an empty body")
     _fmt, w, h = image_header(data, field)
@@ -47,6 +49,8 @@ def decode_image(data: bytes, field: str = "image", max_pixels: int = MAX_IMAGE_
     img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError(field, "a JPEG or PNG image", "bytes that do not decode as one")
+    if warnings is not None:
+        warnings.extend(image_warnings(data, field))
     if img.dtype != np.uint8:
         raise InputError(field, "an 8-bit image", f"{img.dtype} pixels")
     ch = 1 if img.ndim == 2 else img.shape[2]
@@ -224,8 +228,9 @@ def parse_calibration(text: str | bytes | dict, image_size: tuple[int, int]) -> 
 
 
 def build_frame(image: np.ndarray, points: np.ndarray, meta: dict, sweep_points: Sequence[np.ndarray] = (),
-                max_points: int = MAX_POINTS) -> Frame:
-    """A ``Frame`` from decoded parts; sweeps are moved into the key frame's ego frame."""
+                max_points: int = MAX_POINTS, warnings: Sequence[str] = ()) -> Frame:
+    """A ``Frame`` from decoded parts; sweeps are moved into the key frame's ego frame.
+    ``warnings``: what decoding the parts noticed (``decode_image``'s), kept in the frame."""
     calib: Calibration = meta["calibration"]
     if len(sweep_points) != len(meta["sweeps"]):
         raise InputError("sweeps", f"{len(meta['sweeps'])} sweep file(s) as listed in calibration.sweeps",
@@ -243,4 +248,4 @@ def build_frame(image: np.ndarray, points: np.ndarray, meta: dict, sweep_points:
             raise InputError("points", f"at most {max_points} points with sweeps", f"{len(points)}")
     return Frame(image=image, points=np.ascontiguousarray(points, dtype=np.float32), calibration=calib,
                  points_frame=frame_name, ego_pose=meta["ego_pose"], token=meta["token"],
-                 sweeps=len(meta["sweeps"])).validate()
+                 sweeps=len(meta["sweeps"]), warnings=list(warnings)).validate()

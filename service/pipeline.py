@@ -27,8 +27,9 @@ class EngineLike(Protocol):
 def frame_warnings(frame: Frame, expected_sweeps: int | None) -> list[str]:
     """What makes this frame's prediction worse than the model can do: no LiDAR points at
     all, or none in the key frame (time lag dt 0, the fifth column); fewer earlier LiDAR
-    sweeps than it was trained with (a sparser point cloud, a sparser depth prior)."""
-    out = []
+    sweeps than it was trained with (a sparser point cloud, a sparser depth prior); and
+    first what reading the inputs noticed (``frame.warnings``, e.g. corrupt JPEG data)."""
+    out = list(frame.warnings)
     pts = frame.points
     if len(pts) == 0:
         out.append("lidar_points: the frame has no LiDAR points; the map comes from the camera alone, "

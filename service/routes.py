@@ -112,12 +112,13 @@ async def map_multipart(
     sweep_parts = [(await s.read(), s.filename) for s in sweeps]
 
     def decode():
-        img = decode_image(image_bytes, max_pixels=settings.max_image_pixels)
+        warns: list[str] = []
+        img = decode_image(image_bytes, max_pixels=settings.max_image_pixels, warnings=warns)
         pts = decode_points(points_bytes, points.filename, max_points=settings.max_points)
         meta = parse_calibration(calib_text, (img.shape[1], img.shape[0]))
         sw = [decode_points(data, name, field=f"sweeps[{i}]", max_points=settings.max_points)
               for i, (data, name) in enumerate(sweep_parts)]
-        return build_frame(img, pts, meta, sw, max_points=settings.max_points)
+        return build_frame(img, pts, meta, sw, max_points=settings.max_points, warnings=warns)
 
     return await run_frame(state, pipeline, decode, format, render, location, crs, view)
 
@@ -130,13 +131,14 @@ async def map_json(req: MapJSONRequest, format: str = FORMAT_Q, render: bool = R
     settings = state.settings
 
     def decode():
-        img = decode_image(_b64(req.image_b64, "image_b64"), "image_b64", settings.max_image_pixels)
+        warns: list[str] = []
+        img = decode_image(_b64(req.image_b64, "image_b64"), "image_b64", settings.max_image_pixels, warnings=warns)
         name = "points.npy" if req.points_format == "npy" else "points.pcd.bin"
         pts = decode_points(_b64(req.points_b64, "points_b64"), name, "points_b64", settings.max_points)
         meta = parse_calibration(req.calibration, (img.shape[1], img.shape[0]))
         sw = [decode_points(_b64(s, f"sweeps_b64[{i}]"), name, f"sweeps_b64[{i}]", settings.max_points)
               for i, s in enumerate(req.sweeps_b64)]
-        return build_frame(img, pts, meta, sw, max_points=settings.max_points)
+        return build_frame(img, pts, meta, sw, max_points=settings.max_points, warnings=warns)
 
     return await run_frame(state, pipeline, decode, format, render, location, crs, view)
 
