@@ -127,11 +127,12 @@ def jpeg_integrity(data: bytes) -> str | None:
     OpenCV's ``imdecode`` decodes such a file without saying so (part of the picture grey
     or shifted). Here libjpeg-turbo (simplejpeg) decodes the whole entropy-coded data with
     warnings as errors at its smallest scale (1/8: DC-only IDCT, grey), so the check costs
-    the Huffman decoding alone: 1.9 ms for an 88 KB 1600x900 frame of the simulator,
-    6.6 ms for a 433 KB noisy one, against 16 and 13 ms for ``cv2.imdecode`` (2-core AMD
-    EPYC). libjpeg sees damage only where the bit stream loses its step (a marker inside
-    the data, a scan that ends early or leaves bytes over): about 1 in 6 random single-bit
-    flips; the others change a few blocks and pass unseen."""
+    the Huffman decoding alone: 1.9-3.0 ms for an 88 KB 1600x900 frame of the simulator
+    (``cv2.imdecode``: 13.5-16 ms), 6.6 ms for a 433 KB noisy one (13-27 ms), medians of 20
+    on a shared 2-core AMD EPYC. libjpeg sees damage only where the bit stream loses its
+    step (a marker inside the data, a scan that ends early or leaves bytes over): 15-35 %
+    of random single-bit flips in the scan (200 each on three test JPEGs); the others
+    change a few blocks and pass unseen."""
     if data[:3] != b"\xff\xd8\xff":
         return None
     import simplejpeg
