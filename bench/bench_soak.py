@@ -9,7 +9,7 @@ concurrency in turn, for --minutes: that many client threads, each sending multi
 POST /v1/map of the same few simulated frames (1 scene x 8 key frames simulated into a temp dir
 unless --dataroot) back to back, recording every request's latency and status (or exception).
 Every 30 s (and at each phase's start and end) the server's RSS (VmRSS of the serve process
-plus its children) and open file descriptors are sampled. Writes bench/results/soak.json (per
+plus its children) and open file descriptors are sampled. Writes bench/results/soak_load.json (per
 concurrency: requests, errors by status / exception, p50/p95/p99 ms of the 200s, throughput,
 RSS start/end/max MiB, fds start/end) and prints a table. Measures only; asserts nothing.
 """
@@ -140,7 +140,7 @@ def main() -> int:
     ap.add_argument("--minutes", type=float, default=10.0, help="per concurrency")
     ap.add_argument("--concurrency", default="4,16", help="comma-separated client counts, run in turn")
     ap.add_argument("--max-concurrency", type=int, default=2, help="serve's --max-concurrency (its default)")
-    ap.add_argument("--out", default="bench/results/soak.json")
+    ap.add_argument("--out", default="bench/results/soak_load.json")
     args = ap.parse_args()
     try:
         concs = [int(c) for c in args.concurrency.split(",")]
