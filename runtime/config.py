@@ -56,12 +56,16 @@ POINT_FEATURES = (
 VARIANTS = (
     "superfusion", "camera_only", "lidar_only", "concat", "hdmapnet_fusion", "bevfusion", "no_depth_supervision",
     "no_depth_prior", "no_lidar_prediction", "no_cross_attention", "no_bev_alignment",
-    "align_conv", "align_dynamic", "depth_channel_bin", "depth_encoder", "depth_encoder_bin",
+    "align_conv", "align_dynamic", "depth_channel_bin", "depth_encoder", "depth_encoder_bin", "public",
 )
 CAMERA_VIEWS = ("lss", "mlp")
 FUSERS = ("concat", "conv", "dynamic")
 DEPTH_PRIOR_VALUES = ("raw", "bin")
 DEPTH_PRIOR_INPUTS = ("channel", "encoder")
+#: ``architecture``: this project's modules, or the authors' released network (export/public.py)
+ARCHITECTURES = ("project", "public")
+#: ``preprocessing``: this project's input conventions, or the authors' (docs/public-model.md)
+PREPROCESSINGS = ("project", "public")
 
 _BACKBONES = {"resnet18", "resnet34", "resnet50", "resnet101"}
 
@@ -134,6 +138,12 @@ class ModelConfig:
     lidar_prediction: bool = True
     cross_attention: bool = True
     bev_alignment: bool = True
+    # the authors' released network and their input conventions (variant "public"):
+    # architecture "public" builds export/public.py's modules; preprocessing "public" makes
+    # the runtime resize, project, lift and pillarise as their code does (runtime.public)
+    architecture: str = "project"
+    preprocessing: str = "project"
+    max_points: int = 0  # LiDAR points kept, in arrival order (0 = all; the authors: 81,920)
     config_version: int = CONFIG_VERSION
     extra: dict = field(default_factory=dict)  # free-form provenance (training data, commit, ...)
 
@@ -177,7 +187,15 @@ class ModelConfig:
 
     @property
     def point_features(self) -> int:
+        """Feature columns the network's point encoder reads (15)."""
         return len(POINT_FEATURES)
+
+    @property
+    def point_columns(self) -> int:
+        """Columns of the ``point_features`` input: the 15 features, plus with the public
+        preprocessing a 16th, the point's mask (0 = a padded or out-of-grid point that the
+        authors' code keeps in pillar (0, 0), where it counts in the mean but adds zero)."""
+        return len(POINT_FEATURES) + (self.preprocessing == "public")
 
     # ---- checks and (de)serialisation -----------------------------------------------
     def validate(self) -> "ModelConfig":
@@ -185,9 +203,27 @@ class ModelConfig:
         if self.variant not in VARIANTS:
             raise ConfigError(f"variant: expected one of {VARIANTS}, got {self.variant!r}")
         for name, choices in (("camera_view", CAMERA_VIEWS), ("fuser", FUSERS),
-                              ("depth_prior_values", DEPTH_PRIOR_VALUES), ("depth_prior_input", DEPTH_PRIOR_INPUTS)):
+                              ("depth_prior_values", DEPTH_PRIOR_VALUES), ("depth_prior_input", DEPTH_PRIOR_INPUTS),
+                              ("architecture", ARCHITECTURES), ("preprocessing", PREPROCESSINGS)):
             if getattr(self, name) not in choices:
                 raise ConfigError(f"{name}: expected one of {choices}, got {getattr(self, name)!r}")
+        if self.max_points < 0:
+            raise ConfigError(f"max_points: expected >= 0 (0 = no cap), got {self.max_points}")
+        if self.architecture == "public":
+            need = dict(use_camera=True, use_lidar=True, depth_prior=True, lidar_prediction=True,
+                        cross_attention=True, bev_alignment=True, camera_view="lss", fuser="concat",
+                        depth_prior_values="raw", depth_prior_input="channel", camera_dilated=True,
+                        feature_stride=4, depth_head="aspp")
+            for name, want in need.items():
+                if getattr(self, name) != want:
+                    raise ConfigError(f"{name}: the public architecture (the authors' network) needs {want!r}, "
+                                      f"got {getattr(self, name)!r}")
+            if self.camera_backbone not in ("resnet50", "resnet101"):
+                raise ConfigError(f"camera_backbone: the public architecture needs a bottleneck ResNet "
+                                  f"(resnet50 / resnet101), got {self.camera_backbone!r}")
+        if self.preprocessing == "public" and tuple(self.image_crop) != (0.0, 1.0):
+            raise ConfigError(f"image_crop: the public preprocessing resizes the whole image, expected (0, 1), "
+                              f"got {self.image_crop}")
         if self.depth_encoder_channels < 1:
             raise ConfigError(f"depth_encoder_channels: expected >= 1, got {self.depth_encoder_channels}")
         if self.camera_view == "mlp" and (self.depth_supervision or self.depth_prior or self.bev_alignment
@@ -238,7 +274,10 @@ class ModelConfig:
             raise ConfigError(f"variant: expected one of {VARIANTS}, got {variant!r}")
         on = dict(use_camera=True, use_lidar=True, depth_prior=True, depth_supervision=True,
                   lidar_prediction=True, cross_attention=True, bev_alignment=True, camera_view="lss", fuser="concat",
-                  depth_prior_values="raw", depth_prior_input="channel")
+                  depth_prior_values="raw", depth_prior_input="channel", architecture="project",
+                  preprocessing="project", max_points=0)
+        if variant == "public" and self.camera_backbone not in ("resnet50", "resnet101"):
+            on.update(camera_backbone="resnet101")  # their trunk is a bottleneck ResNet (tiny: at tiny width)
         off = {
             "superfusion": {},
             "camera_only": dict(use_lidar=False, depth_prior=False, depth_supervision=False,
@@ -261,6 +300,8 @@ class ModelConfig:
             "depth_channel_bin": dict(depth_prior_values="bin"),
             "depth_encoder": dict(depth_prior_input="encoder"),
             "depth_encoder_bin": dict(depth_prior_input="encoder", depth_prior_values="bin"),
+            "public": dict(architecture="public", preprocessing="public", max_points=81920,
+                           camera_dilated=True, feature_stride=4, depth_head="aspp"),
         }[variant]
         on.update(off)
         return dataclasses.replace(self, variant=variant, **on).validate()
@@ -305,7 +346,7 @@ class ModelConfig:
         return cls.from_dict(d)
 
 
-PRESETS = ("paper", "small", "long", "tiny")
+PRESETS = ("paper", "small", "long", "tiny", "public")
 
 
 def preset(name: str, variant: str = "superfusion", **overrides) -> ModelConfig:
@@ -322,6 +363,11 @@ def preset(name: str, variant: str = "superfusion", **overrides) -> ModelConfig:
         cfg = ModelConfig(preset="small")
     elif name == "long":
         cfg = ModelConfig(preset="long", image_size=(352, 224), image_crop=(0.445, 0.875), token_stride=16)
+    elif name == "public":  # the authors' released network: the paper's sizes, their modules
+        if variant not in ("superfusion", "public"):
+            raise ConfigError(f"variant: the public preset is the authors' network (variant 'public'), got {variant!r}")
+        variant = "public"
+        cfg = dataclasses.replace(preset("paper"), preset="public")
     elif name == "tiny":
         cfg = ModelConfig(
             preset="tiny", resolution=1.0, image_size=(128, 64), feature_stride=8,
