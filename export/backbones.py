@@ -56,8 +56,11 @@ RESNETS = {
 }
 
 
-def make_stage(block, cin: int, width: int, blocks: int, stride: int, dilation: int = 1) -> tuple[nn.Sequential, int]:
-    layers = [block(cin, width, stride, dilation)]
+def make_stage(block, cin: int, width: int, blocks: int, stride: int, dilation: int = 1,
+               first_dilation: int | None = None) -> tuple[nn.Sequential, int]:
+    """``blocks`` blocks; the first (stride, ``first_dilation``, default ``dilation``) changes
+    the width, the others keep it at ``dilation``."""
+    layers = [block(cin, width, stride, dilation if first_dilation is None else first_dilation)]
     cout = width * block.expansion
     layers += [block(cout, width, 1, dilation) for _ in range(blocks - 1)]
     return nn.Sequential(*layers), cout
@@ -65,9 +68,13 @@ def make_stage(block, cin: int, width: int, blocks: int, stride: int, dilation: 
 
 class ResNet(nn.Module):
     """ResNet trunk returning the four stage outputs (strides 4, 8, 16, 32; with
-    ``dilated`` the last two keep stride 8 and dilate by 2 and 4, as DeepLabV3)."""
+    ``dilated`` the last two keep stride 8 and dilate by 2 and 4, as DeepLabV3). With
+    ``torchvision_dilation`` the first block of each dilated stage keeps the previous
+    stage's dilation (1 in the third stage, 2 in the fourth), as torchvision's
+    ``replace_stride_with_dilation`` builds it (the authors' trunk)."""
 
-    def __init__(self, name: str = "resnet18", in_channels: int = 3, width: int = 64, dilated: bool = False):
+    def __init__(self, name: str = "resnet18", in_channels: int = 3, width: int = 64, dilated: bool = False,
+                 torchvision_dilation: bool = False):
         super().__init__()
         block, counts = RESNETS[name]
         self.stem = nn.Sequential(conv_bn_relu(in_channels, width, 7, 2), nn.MaxPool2d(3, 2, 1))
@@ -76,7 +83,8 @@ class ResNet(nn.Module):
         stages, cin, self.channels, self.strides = [], width, [], []
         total = 4
         for i, (n, s, d) in enumerate(zip(counts, strides, dilations)):
-            stage, cin = make_stage(block, cin, width * 2 ** i, n, s, d)
+            first = dilations[i - 1] if torchvision_dilation and i > 0 else d
+            stage, cin = make_stage(block, cin, width * 2 ** i, n, s, d, first)
             stages.append(stage)
             total *= s
             self.channels.append(cin)
@@ -93,13 +101,21 @@ class ResNet(nn.Module):
 
 
 class ASPP(nn.Module):
-    """DeepLabV3 atrous spatial pyramid pooling (1x1, three 3x3 atrous, image pooling)."""
+    """DeepLabV3 atrous spatial pyramid pooling (1x1, three 3x3 atrous, image pooling).
+    ``pool_bn``: a BatchNorm after the pooling branch's conv, and ``dropout`` after the
+    projection while training, as torchvision's DeepLabV3 (the authors' depth head)."""
 
-    def __init__(self, cin: int, cout: int = 256, rates: tuple[int, ...] = (12, 24, 36)):
+    def __init__(self, cin: int, cout: int = 256, rates: tuple[int, ...] = (12, 24, 36), pool_bn: bool = False,
+                 dropout: float = 0.0):
         super().__init__()
         self.branches = nn.ModuleList([conv_bn_relu(cin, cout, 1)] + [conv_bn_relu(cin, cout, 3, 1, r) for r in rates])
-        self.pool = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Conv2d(cin, cout, 1, bias=False), nn.ReLU(inplace=True))
+        pool: list[nn.Module] = [nn.AdaptiveAvgPool2d(1), nn.Conv2d(cin, cout, 1, bias=False)]
+        if pool_bn:
+            pool.append(nn.BatchNorm2d(cout))
+        self.pool = nn.Sequential(*pool, nn.ReLU(inplace=True))
         self.project = conv_bn_relu(cout * (len(rates) + 2), cout, 1)
+        if dropout:
+            self.project.append(nn.Dropout(dropout))
 
     def forward(self, x: Tensor) -> Tensor:
         outs = [b(x) for b in self.branches]

@@ -25,6 +25,7 @@ from .backbones import conv_bn_relu
 from .camera import CameraBranch
 from .decoder import BEVDecoder
 from .lidar import BEVPrediction, PointPillars
+from .public import PublicAlign, PublicCamera, PublicPillars, PublicPrediction
 
 OUTPUTS = ("semantic", "embedding", "direction", "depth")
 
@@ -51,15 +52,18 @@ class SuperFusion(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg.validate()
+        public = cfg.architecture == "public"  # the authors' network (export/public.py)
         c_bev = 0
-        self.camera = CameraBranch(cfg) if cfg.use_camera else None
+        self.camera: nn.Module | None = (PublicCamera(cfg) if public else CameraBranch(cfg)) if cfg.use_camera else None
         c_bev += cfg.context_channels if cfg.use_camera else 0
-        self.lidar = PointPillars(cfg) if cfg.use_lidar else None
+        self.lidar: nn.Module | None = (PublicPillars(cfg) if public else PointPillars(cfg)) if cfg.use_lidar else None
         c_bev += cfg.lidar_out_channels if cfg.use_lidar else 0
-        self.prediction = BEVPrediction(cfg) if cfg.lidar_prediction else None
+        self.prediction: nn.Module | None = ((PublicPrediction(cfg) if public else BEVPrediction(cfg))
+                                             if cfg.lidar_prediction else None)
         H, W = cfg.bev_shape
-        self.align = (BEVAlign(cfg.context_channels, cfg.lidar_out_channels, H, W,
-                               hidden=cfg.lidar_out_channels) if cfg.bev_alignment else None)
+        align = PublicAlign if public else BEVAlign
+        self.align = (align(cfg.context_channels, cfg.lidar_out_channels, H, W,
+                            hidden=cfg.lidar_out_channels) if cfg.bev_alignment else None)
         # BEVFusion's ConvFuser: a 3x3 conv + BN + ReLU over the concatenated BEVs
         # (or BEVFusion-PKU's dynamic fuser, the paper's DynamicAlign)
         self.fuser = (conv_bn_relu(c_bev, c_bev, 3) if cfg.fuser == "conv"
