@@ -12,6 +12,7 @@ COMMANDS = {
     "simulate": "write a synthetic driving world in nuScenes format",
     "train": "train the SuperFusion network (needs the train extra)",
     "export": "export a checkpoint to ONNX and check parity (needs the train extra)",
+    "import-checkpoint": "import the authors' released SuperFusion weights as a project checkpoint (needs the train extra)",
     "predict": "batch offline map generation over a nuScenes-format dataset",
     "evaluate": "score predictions: IoU / AP per distance interval, planning success",
     "serve": "run the REST service (with the map viewer at /viewer/; needs the serve extra)",
@@ -42,6 +43,7 @@ COMMAND_NEEDS = {
     "view": ("fastapi", "uvicorn"),
     "train": ("torch",),
     "export": ("torch", "onnx"),
+    "import-checkpoint": ("torch",),
 }
 
 
@@ -76,9 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, help_text in COMMANDS.items():
         try:
-            mod = importlib.import_module(f"superfusion.cli.{name}")
+            mod = importlib.import_module(f"superfusion.cli.{name.replace('-', '_')}")
         except ModuleNotFoundError as e:
-            if e.name != f"superfusion.cli.{name}":
+            if e.name != f"superfusion.cli.{name.replace('-', '_')}":
                 raise
             continue  # command not built yet
         p = sub.add_parser(name, help=help_text, description=help_text)

@@ -100,6 +100,17 @@ class ResNet(nn.Module):
         return outs
 
 
+class PooledBatchNorm(nn.BatchNorm2d):
+    """BatchNorm over a (B, C, 1, 1) pooled map: with one sample a batch has one value per
+    channel and no statistics, so a training step of batch 1 normalises with the running
+    statistics (and leaves them as they are); larger batches train as plain BatchNorm."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        if self.training and x.shape[0] * x.shape[2] * x.shape[3] == 1:
+            return F.batch_norm(x, self.running_mean, self.running_var, self.weight, self.bias, False, 0.0, self.eps)
+        return super().forward(x)
+
+
 class ASPP(nn.Module):
     """DeepLabV3 atrous spatial pyramid pooling (1x1, three 3x3 atrous, image pooling).
     ``pool_bn``: a BatchNorm after the pooling branch's conv, and ``dropout`` after the
@@ -111,7 +122,7 @@ class ASPP(nn.Module):
         self.branches = nn.ModuleList([conv_bn_relu(cin, cout, 1)] + [conv_bn_relu(cin, cout, 3, 1, r) for r in rates])
         pool: list[nn.Module] = [nn.AdaptiveAvgPool2d(1), nn.Conv2d(cin, cout, 1, bias=False)]
         if pool_bn:
-            pool.append(nn.BatchNorm2d(cout))
+            pool.append(PooledBatchNorm(cout))
         self.pool = nn.Sequential(*pool, nn.ReLU(inplace=True))
         self.project = conv_bn_relu(cout * (len(rates) + 2), cout, 1)
         if dropout:

@@ -135,7 +135,7 @@ class PublicPillars(nn.Module):
     def forward(self, point_features: Tensor, bounds: Tensor, cell_map: Tensor, batch: int) -> Tensor:
         feats, mask = point_features[:, : self.n_features], point_features[:, self.n_features:]
         lin, bn, act = self.pointnet
-        if self.training and feats.shape[0] == 1:  # no batch statistics of one point: the running ones
+        if self.training and feats.shape[0] == 1 and isinstance(bn, nn.BatchNorm1d):  # one point: running stats
             p = act(F.batch_norm(lin(feats), bn.running_mean, bn.running_var, bn.weight, bn.bias, False, 0.0, bn.eps))
         else:
             p = self.pointnet(feats)
@@ -199,6 +199,9 @@ class PackedAttention(nn.Module):
 class PublicPrediction(nn.Module):
     """The authors' image-guided LiDAR BEV prediction (see the module docstring)."""
 
+    pos_bev: Tensor
+    pos_img: Tensor
+
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         cin, P = cfg.lidar_out_channels, cfg.pred_channels
@@ -235,6 +238,9 @@ class PublicPrediction(nn.Module):
 class PublicAlign(nn.Module):
     """The authors' BEV alignment: flow from [camera, LiDAR] in BEV pixels (channel 0 along
     W / x, channel 1 along H / y), the camera BEV resampled with align_corners=True."""
+
+    grid: Tensor
+    to_norm: Tensor
 
     def __init__(self, c_camera: int, c_lidar: int, H: int, W: int, hidden: int = 128):
         super().__init__()

@@ -235,3 +235,61 @@ def load_their_checkpoint(path: str | Path) -> dict[str, Tensor]:
     if not isinstance(obj, dict):
         raise ConfigError(f"checkpoint: expected a dict with a 'state_dict' entry in {p}, got {type(obj).__name__}")
     return obj
+
+
+def import_checkpoint(src: str | Path, out: str | Path, cfg: ModelConfig | None = None) -> dict:
+    """Convert their ``model.pt`` at ``src`` into a project checkpoint at ``out`` (written
+    atomically); returns a summary (tensors imported, dropped, parameters, epoch)."""
+    from .metadata import package_version
+    from .model import build_model, count_parameters
+    from .train import save_atomic
+
+    cfg = cfg or preset("public")
+    raw = load_their_checkpoint(src)
+    state = convert_state_dict(raw, cfg)
+    model = build_model(cfg)
+    model.load_state_dict(state, strict=True)
+    epoch = None
+    try:
+        full = torch.load(Path(src), map_location="cpu", weights_only=True)
+        epoch = full.get("epoch") if isinstance(full, dict) else None
+    except Exception:  # noqa: BLE001 - the epoch is provenance only
+        pass
+    dropped = sorted(k for k in raw if our_name(k) is None)
+    provenance = {"imported_from": "superfusion-public", "source_file": str(Path(src).resolve()),
+                  "source_epoch": epoch if isinstance(epoch, (int, float)) else None,
+                  "note": "the authors' released SuperFusion checkpoint (github haomo-ai/SuperFusion), "
+                          "trained on nuScenes by them; imported by superfusion " + package_version()}
+    cfg = ModelConfig.from_dict({**cfg.to_dict(), "extra": {**cfg.extra, **provenance}})
+    ck = {"model": model.state_dict(), "config": cfg.to_json(), "epoch": 0, "step": 0,
+          "training_data": provenance}
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_atomic(ck, out)
+    return {"imported": len(state), "dropped": dropped, "parameters": count_parameters(model),
+            "source_entries": len(raw), "epoch": provenance["source_epoch"], "out": str(out)}
+
+
+def their_random_state_dict(cfg: ModelConfig | None = None, seed: int = 0) -> dict[str, Tensor]:
+    """A state dict in the authors' layout (their 978 names) with seeded random weights
+    (``export.public_weights``), shaped for ``cfg`` (default the full-size ``public`` preset;
+    a smaller public config gives the same names at its own widths): what their training
+    script would write for such a network, for tests and the parity scripts."""
+    from .model import build_model
+    from .public_weights import seeded_tensor
+
+    cfg = cfg or preset("public")
+    target = build_model(cfg).state_dict()
+    derived = _derived_expected(cfg)
+    out: dict[str, Tensor] = {}
+    for key, _, dtype in their_layout():
+        if key in derived:
+            out[key] = derived[key].clone()
+            continue
+        name = our_name(key) or our_name(key.replace("up1_direction", "up1_embedded"))
+        assert name is not None, key
+        shape = tuple(target[name].shape)
+        if key == "pp.pn.pointnet.0.weight":
+            shape = (*shape, 1)
+        out[key] = torch.from_numpy(seeded_tensor(key, shape, seed, dtype))
+    return out
