@@ -15,16 +15,24 @@ Frames returned by ``NuScenesReader.frame``:
 - ego_pose: 4x4 ego -> global of the LIDAR_TOP key frame; timestamp: the sample's (us).
 Returns from the car itself (within 1 m of the LiDAR in x and y) are dropped, as the
 devkit does; ``min_distance=0`` keeps every point.
+
+``preprocessing="public"`` reads a frame as the authors' loader does (``frame_options``
+gives a model's reader arguments): the close-point box is 2.2 m (``lidar_min_distance``)
+in each sweep's own sensor frame, a sweep's dt is 1e-6 t_key - 1e-6 t_sweep (their
+float64 steps), and ``cam_to_ego`` is the camera's calibrated_sensor alone, used as
+camera -> LiDAR ego with no ego motion between the two timestamps.
 """
 from __future__ import annotations
 
 import json
-from functools import cached_property
+import math
+from functools import cached_property, reduce
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from superfusion.runtime.config import PREPROCESSINGS, ModelConfig
 from superfusion.runtime.errors import DatasetError, InputError
 from superfusion.runtime.geometry import invert_transform, make_transform, transform_points
 from superfusion.runtime.images import check_image_data, image_header, image_warnings
@@ -64,6 +72,58 @@ REFERENCES = {
 
 CAMERA = "CAM_FRONT"
 LIDAR = "LIDAR_TOP"
+#: the close-point box (metres, |x| and |y| in the sensor frame) of the project's frames
+DEFAULT_MIN_DISTANCE = 1.0
+
+
+def frame_options(config: ModelConfig) -> dict:
+    """The reader arguments (``NuScenesReader.frame`` / ``points`` / ``calibration``) that
+    give a model's frames: nothing for the project's preprocessing; for the authors'
+    (``preprocessing == "public"``) their loader's conventions, with the close-point box
+    of ``config.lidar_min_distance`` (2.2 m) in each sweep's sensor frame."""
+    if config.preprocessing != "public":
+        return {}
+    return {"preprocessing": "public", "min_distance": float(config.lidar_min_distance)}
+
+
+def devkit_rotation(q) -> np.ndarray:
+    """The rotation matrix (3, 3) of a quaternion [w, x, y, z] in the float64 steps of the
+    devkit's quaternion class (pyquaternion): normalised only when its squared norm is 1e-14
+    or more off 1, then the lower-right block of the product of its left and right
+    multiplication matrices (one 4 x 4 ``np.dot``). The authors' loader builds every
+    transform this way; ``geometry.quat_to_rot`` differs from it in the last bits, which
+    moves about one point in 10^5 by one float32 step."""
+    q = np.array([float(e) for e in q])
+    squared = np.dot(q, q)
+    if not abs(1.0 - squared) < 1e-14:
+        norm = math.sqrt(squared)
+        if norm > 0:
+            q = q / norm
+    w, x, y, z = q
+    left = np.array([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]])
+    right = np.array([[w, -x, -y, -z], [x, w, z, -y], [y, -z, w, x], [z, y, -x, w]])
+    return np.dot(left, right.conj().transpose())[1:][:, 1:]
+
+
+def devkit_transform(record: dict, inverse: bool = False) -> np.ndarray:
+    """4x4 transform of a calibrated_sensor / ego_pose record (or its inverse) in the
+    devkit's float64 steps (``devkit_rotation``; the inverse's translation as R^T (-t))."""
+    R = devkit_rotation(record["rotation"])
+    T = np.eye(4)
+    if inverse:
+        R_inv = R.T
+        T[:3, :3] = R_inv
+        T[:3, 3] = R_inv.dot(np.transpose(-np.array(record["translation"])))
+    else:
+        T[:3, :3] = R
+        T[:3, 3] = np.transpose(np.array(record["translation"]))
+    return T
+
+
+def _checked_preprocessing(preprocessing: str) -> bool:
+    if preprocessing not in PREPROCESSINGS:
+        raise DatasetError(f"preprocessing: expected one of {PREPROCESSINGS}, got {preprocessing!r}")
+    return preprocessing == "public"
 
 
 def pose_matrix(record: dict) -> np.ndarray:
@@ -281,15 +341,19 @@ class NuScenesReader:
             out.append(self.get("sample_data", out[-1]["prev"]))
         return out
 
-    def points(self, sample_token: str, sweeps: int = 0, min_distance: float = 1.0,
-               skip_missing: bool = False) -> np.ndarray:
+    def points(self, sample_token: str, sweeps: int = 0, min_distance: float = DEFAULT_MIN_DISTANCE,
+               skip_missing: bool = False, preprocessing: str = "project") -> np.ndarray:
         """LiDAR points (N, 5) float32 [x, y, z, intensity, dt] in the KEY frame's ego frame.
 
         Points with |x| and |y| both under ``min_distance`` metres in their own sensor frame
         (returns from the car itself, and the no-return firings real files store at the
         origin) are dropped, as the devkit does (its default 1 m). With ``skip_missing``
         an earlier sweep whose file is absent is left out (the key frame's never is);
-        ``sweeps_found`` says how many were used."""
+        ``sweeps_found`` says how many were used. ``preprocessing="public"``: dt as the
+        authors compute it, 1e-6 t_key - 1e-6 t_sweep in float64, and the transforms in the
+        devkit's float64 steps (``devkit_transform``, one homogeneous 4 x N product), so
+        the float32 points are theirs bit for bit (module docstring)."""
+        public = _checked_preprocessing(preprocessing)
         records = self.lidar_sweeps(sample_token, sweeps)
         key = records[0]
         global_to_key = invert_transform(self.ego_pose(key))
@@ -301,41 +365,58 @@ class NuScenesReader:
             raw = load_pcd_bin(path)
             if min_distance > 0:
                 raw = raw[~((np.abs(raw[:, 0]) < min_distance) & (np.abs(raw[:, 1]) < min_distance))]
-            T = global_to_key @ self.ego_pose(sd) @ self.sensor_to_ego(sd)
             pts = np.empty((len(raw), 5), np.float32)
-            pts[:, :3] = transform_points(T, raw[:, :3].astype(np.float64))
+            if public:
+                T = reduce(np.dot, [devkit_transform(self.get("ego_pose", key["ego_pose_token"]), inverse=True),
+                                    devkit_transform(self.get("ego_pose", sd["ego_pose_token"])),
+                                    devkit_transform(self.get("calibrated_sensor", sd["calibrated_sensor_token"]))])
+                pts[:, :3] = T.dot(np.vstack((raw[:, :3].T, np.ones(len(raw)))))[:3, :].T
+                pts[:, 4] = 1e-6 * key["timestamp"] - 1e-6 * sd["timestamp"]
+            else:
+                T = global_to_key @ self.ego_pose(sd) @ self.sensor_to_ego(sd)
+                pts[:, :3] = transform_points(T, raw[:, :3].astype(np.float64))
+                pts[:, 4] = (key["timestamp"] - sd["timestamp"]) * 1e-6
             pts[:, 3] = raw[:, 3]
-            pts[:, 4] = (key["timestamp"] - sd["timestamp"]) * 1e-6
             chunks.append(pts)
         return np.concatenate(chunks, axis=0)
 
-    def calibration(self, sample_token: str) -> Calibration:
-        """CAM_FRONT intrinsics and camera/LiDAR -> key-LiDAR-ego transforms of a sample."""
+    def calibration(self, sample_token: str, preprocessing: str = "project") -> Calibration:
+        """CAM_FRONT intrinsics and camera/LiDAR -> key-LiDAR-ego transforms of a sample.
+        ``preprocessing="public"``: ``cam_to_ego`` is the camera's calibrated_sensor alone
+        (camera -> ego at the camera's timestamp, taken as the LiDAR's ego), as the
+        authors' loader uses it."""
+        public = _checked_preprocessing(preprocessing)
         cam = self.key_sample_data(sample_token, CAMERA)
         lidar = self.key_sample_data(sample_token, LIDAR)
         calib = self.get("calibrated_sensor", cam["calibrated_sensor_token"])
         K = np.asarray(calib.get("camera_intrinsic") or [], dtype=np.float64)
         if K.shape != (3, 3):
             raise DatasetError(f"calibrated_sensor '{calib['token']}' ({CAMERA}) has no 3x3 camera_intrinsic")
-        cam_to_ego = invert_transform(self.ego_pose(lidar)) @ self.ego_pose(cam) @ pose_matrix(calib)
+        if public:
+            cam_to_ego = devkit_transform(calib)
+        else:
+            cam_to_ego = invert_transform(self.ego_pose(lidar)) @ self.ego_pose(cam) @ pose_matrix(calib)
         size = (int(cam.get("width") or 0), int(cam.get("height") or 0))
         return Calibration(K, cam_to_ego, self.sensor_to_ego(lidar), size)
 
-    def frame(self, sample_token: str, sweeps: int = 0, min_distance: float = 1.0,
-              skip_missing_sweeps: bool = False) -> Frame:
+    def frame(self, sample_token: str, sweeps: int = 0, min_distance: float = DEFAULT_MIN_DISTANCE,
+              skip_missing_sweeps: bool = False, preprocessing: str = "project") -> Frame:
         """One sample as a ``Frame`` (see the module docstring for frames and units);
         ``sweeps`` earlier LiDAR sweeps are added, ``min_distance`` and
         ``skip_missing_sweeps``: see ``points``. The frame's ``sweeps`` holds how many
         earlier sweeps its points really contain, its ``warnings`` what reading the files
-        noticed (corrupt JPEG data: ``load_image``)."""
+        noticed (corrupt JPEG data: ``load_image``). ``preprocessing="public"``: the
+        authors' conventions (module docstring; ``frame_options`` gives a model's)."""
+        _checked_preprocessing(preprocessing)
         sample = self.get("sample", sample_token)
         cam = self.key_sample_data(sample_token, CAMERA)
         warnings: list[str] = []
         image = load_image(self.path(cam), warnings)
-        calib = self.calibration(sample_token)
+        calib = self.calibration(sample_token, preprocessing)
         calib.image_size = (image.shape[1], image.shape[0])
         lidar = self.key_sample_data(sample_token, LIDAR)
-        points = self.points(sample_token, sweeps, min_distance, skip_missing=skip_missing_sweeps)
+        points = self.points(sample_token, sweeps, min_distance, skip_missing=skip_missing_sweeps,
+                             preprocessing=preprocessing)
         return Frame(
             image=image,
             points=points,

@@ -15,6 +15,10 @@ into which cell depends only on the calibration, so it is computed here once per
 The network then needs only gathers, a float64 cumulative sum and differences (see
 ``export/pooling.py``): no scatter, so onnxruntime is exact and deterministic on any
 number of threads. Frames: ego x forward, y left, z up; camera OpenCV axes.
+
+With ``config.preprocessing == "public"`` the frustum points and their cells are the
+authors' (``runtime.public.frustum_cells``: pixels on a linspace over the image, each
+depth bin's start, float32, truncation to cells), in the same contract and sort.
 """
 from __future__ import annotations
 
@@ -22,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import kernels
+from . import kernels, public
 from .config import ModelConfig
 from .errors import CalibrationError
 
@@ -99,7 +103,8 @@ def frustum_points_ego(K: np.ndarray, cam_to_ego: np.ndarray, config: ModelConfi
 _NEAR = 1e-7
 
 
-def frustum_index(K: np.ndarray, cam_to_ego: np.ndarray, config: ModelConfig) -> FrustumIndex:
+def frustum_index(K: np.ndarray, cam_to_ego: np.ndarray, config: ModelConfig,
+                  source_size: tuple[int, int] | None = None) -> FrustumIndex:
     """Pooling indices (see module docstring) for one camera calibration; deterministic.
 
     The cells are those of ``frustum_points_ego``'s points bit for bit, without computing
@@ -108,8 +113,14 @@ def frustum_index(K: np.ndarray, cam_to_ego: np.ndarray, config: ModelConfig) ->
     lands within ``_NEAR`` of a cell border or a z limit -- where the difference could
     matter -- are the points of its image row computed exactly as ``frustum_points_ego``
     does (the same per-row matrix products). With numba (the ``fast`` extra) the placement
-    and the sort are compiled loops (``runtime.kernels``), the same arrays."""
+    and the sort are compiled loops (``runtime.kernels``), the same arrays. The public
+    preprocessing takes ``_frustum_index_public`` (numpy, never the compiled kernels);
+    ``source_size`` (W0, H0), the camera image's size before the resize, makes it the
+    authors' arithmetic bit for bit (``runtime.public.frustum_points``); the project's
+    preprocessing ignores it."""
     K, T = _checked(K, cam_to_ego)
+    if config.preprocessing == "public":
+        return _frustum_index_public(K, T, config, source_size)
     grid = config.grid
     H, W = grid.shape
     res = grid.resolution
@@ -180,6 +191,17 @@ def _frustum_index_compiled(config: ModelConfig, rays: np.ndarray, depths: np.nd
     return FrustumIndex(order, order % hw, bounds, cell_map)
 
 
+def _frustum_index_public(K: np.ndarray, cam_to_ego: np.ndarray, config: ModelConfig,
+                          source_size: tuple[int, int] | None) -> FrustumIndex:
+    """``frustum_index`` of the authors' frustum (``runtime.public.frustum_cells``): the
+    kept points sorted by cell (stable), in the same contract."""
+    H, W = config.grid.shape
+    cells = public.frustum_cells(K, cam_to_ego, config, source_size)
+    order, bounds, cell_map = public.sorted_segments(cells, H * W)
+    hw = config.feature_size[0] * config.feature_size[1]
+    return FrustumIndex(order, order % hw, bounds, cell_map)
+
+
 def batch_frustum(items: list[FrustumIndex], config: ModelConfig) -> FrustumIndex:
     """Concatenate per-sample indices into one batch (sample b's indices offset into the
     flattened (B, ...) tensors); empty cells of every sample point at the one shared
@@ -204,18 +226,24 @@ def batch_frustum(items: list[FrustumIndex], config: ModelConfig) -> FrustumInde
 
 
 class FrustumCache:
-    """A small per-calibration cache of ``frustum_index`` (keyed by the matrices' bytes)."""
+    """A small per-calibration cache of ``frustum_index`` (keyed by the matrices' bytes and
+    the source image size, which only the public preprocessing uses)."""
 
     def __init__(self, config: ModelConfig, maxsize: int = 16):
         self.config = config
         self.maxsize = maxsize
         self._store: dict[bytes, FrustumIndex] = {}
 
-    def __call__(self, K: np.ndarray, cam_to_ego: np.ndarray) -> FrustumIndex:
+    def __call__(self, K: np.ndarray, cam_to_ego: np.ndarray,
+                 source_size: tuple[int, int] | None = None) -> FrustumIndex:
+        if self.config.preprocessing != "public":
+            source_size = None
         key = np.asarray(K, np.float64).tobytes() + np.asarray(cam_to_ego, np.float64).tobytes()
+        if source_size is not None:
+            key += np.asarray(source_size, np.int64).tobytes()
         hit = self._store.pop(key, None)
         if hit is None:
-            hit = frustum_index(K, cam_to_ego, self.config)
+            hit = frustum_index(K, cam_to_ego, self.config, source_size)
         self._store[key] = hit  # most recent last
         while len(self._store) > self.maxsize:
             self._store.pop(next(iter(self._store)))

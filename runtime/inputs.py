@@ -3,12 +3,16 @@
 The one preprocessing path shared by training (``export.data``), the ONNX export's
 parity checks and the ONNX engine (``runtime.engine``). A sample is (image uint8
 (h, w, 3) at ``config.image_size``, the intrinsics K (3, 3) for that size, cam_to_ego
-(4, 4), points (N, 5) [x, y, z, intensity, dt] in the ego frame).
+(4, 4), points (N, 5) [x, y, z, intensity, dt] in the ego frame). With
+``config.preprocessing == "public"`` the depth channel, the frustum and the pillars follow
+the authors' conventions (``runtime.public``); the image and K must then come from
+``network_image(..., preprocessing="public")``.
 """
 from __future__ import annotations
 
 import numpy as np
 
+from . import public
 from .config import ModelConfig
 from .errors import InputError
 from .frustum import FrustumCache, batch_frustum, frustum_index
@@ -18,16 +22,21 @@ from .preprocess import normalize_image, sparse_depth_image
 
 def network_inputs(samples, config: ModelConfig, cache: FrustumCache | None = None) -> dict[str, np.ndarray]:
     """Batch of samples [(image, K, cam_to_ego, points_ego), ...] -> dict of arrays named
-    as ``SuperFusion.INPUTS`` (float32 / int64)."""
+    as ``SuperFusion.INPUTS`` (float32 / int64). A sample may carry a fifth item, the
+    camera image's size (W0, H0) before the resize: the public preprocessing's frustum is
+    then the authors' arithmetic bit for bit (``runtime.frustum.frustum_index``)."""
     w, h = config.image_size
+    depth_image = public.depth_image if config.preprocessing == "public" else sparse_depth_image
     images, depths, fr, pi = [], [], [], []
-    for image, K, cam_to_ego, points in samples:
+    for image, K, cam_to_ego, points, *rest in samples:
+        source_size = tuple(rest[0]) if rest else None
         if image.shape[:2] != (h, w):
             raise InputError("image", f"(h, w) = {(h, w)} (resize with runtime.preprocess.camera_inputs)",
                              str(image.shape[:2]))
         images.append(normalize_image(image))
-        depths.append(sparse_depth_image(points, K, cam_to_ego, (w, h))[None])
-        fr.append(cache(K, cam_to_ego) if cache is not None else frustum_index(K, cam_to_ego, config))
+        depths.append(depth_image(points, K, cam_to_ego, (w, h))[None])
+        fr.append(cache(K, cam_to_ego, source_size) if cache is not None
+                  else frustum_index(K, cam_to_ego, config, source_size))
         pi.append(pillarize(points, config))
     out = {"image": np.stack(images), "sparse_depth": np.stack(depths)}
     out.update(batch_pillars(pi).arrays())

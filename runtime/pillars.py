@@ -13,6 +13,13 @@ pillar is a segment reduction (``export/pooling.py``) with no scatter:
 - ``cell_map`` (B * H * W,): each BEV cell's pillar, or P where the cell is empty.
 
 N = 0 is fine: zero rows, ``bounds == [0]``, every cell maps to the zero row.
+``config.max_points`` > 0 keeps only the first that many points (arrival order).
+
+With ``config.preprocessing == "public"`` the rows are the authors' (``runtime.public``):
+the first ``max_points`` points and zero padding rows up to that count, cells by
+truncation, and ``features`` has a 16th column, the mask: padding rows and points outside
+the grid are all kept, in the pillar of cell (0, 0) (row 0, col 0) with mask 0, where the
+network's mean over the pillar's rows counts them, as the authors' scatter mean does.
 """
 from __future__ import annotations
 
@@ -20,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import kernels
+from . import kernels, public
 from .config import POINT_FEATURES, ModelConfig
 from .errors import InputError
 
@@ -54,13 +61,27 @@ def pillarize(points_ego: np.ndarray, config: ModelConfig) -> PillarIndex:
     compiled loops and a counting sort (``runtime.kernels``), ~4x faster, the same arrays;
     the numpy path gets its speed from a cheap first cut of the points far outside the
     grid, testing only the columns that decide, sorting 16-bit cell ids (numpy's radix
-    sort) and writing the features column by column."""
+    sort) and writing the features column by column. The public preprocessing takes
+    ``_pillarize_public`` (numpy, never the compiled kernels)."""
     pts = np.asarray(points_ego)
     if pts.ndim != 2 or pts.shape[1] != 5:
         raise InputError("points", "an (N, 5) array [x, y, z, intensity, dt] in the ego frame", f"shape {pts.shape}")
+    if config.preprocessing == "public":
+        return _pillarize_public(pts, config)
+    if config.max_points:
+        pts = pts[:config.max_points]
     if kernels.available() and pts.dtype in (np.float32, np.float64):
         return _pillarize_compiled(np.ascontiguousarray(pts), config)
     return _pillarize_numpy(pts, config)
+
+
+def _pillarize_public(pts: np.ndarray, config: ModelConfig) -> PillarIndex:
+    """``pillarize`` of the authors' pillar input (``runtime.public.voxel_features``): every
+    capped and padding row, sorted by cell (stable), 16 columns."""
+    H, W = config.grid.shape
+    feats, cell = public.voxel_features(pts, config)
+    order, bounds, cell_map = public.sorted_segments(cell, H * W)
+    return PillarIndex(np.ascontiguousarray(feats[order]), bounds, cell_map)
 
 
 def _pillarize_compiled(pts: np.ndarray, config: ModelConfig) -> PillarIndex:

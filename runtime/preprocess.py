@@ -1,14 +1,17 @@
 """Preprocessing shared by training and inference (one code path: parity by construction).
 
 Everything here is numpy/opencv; the network (export/) and the ONNX engine (runtime/)
-both call these functions on a ``Frame``.
+both call these functions on a ``Frame``. ``preprocessing="public"`` (a model's
+``ModelConfig.preprocessing``) gives the authors' conventions instead (``runtime.public``:
+Pillow's bicubic resize of the whole image, their intrinsics scaling and depth channel).
 """
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-from . import kernels
+from . import kernels, public
+from .config import PREPROCESSINGS
 from .errors import InputError
 from .geometry import invert_transform, transform_points
 from .types import Calibration, Frame
@@ -55,11 +58,25 @@ def crop_rows(size: tuple[int, int], crop: tuple[float, float]) -> tuple[int, in
     return r0, min(r1, H)
 
 
+def _preprocessing(preprocessing: str, crop: tuple[float, float]) -> bool:
+    """True for the authors' conventions; the value and the crop checked."""
+    if preprocessing not in PREPROCESSINGS:
+        raise InputError("preprocessing", f"one of {PREPROCESSINGS}", repr(preprocessing))
+    if preprocessing == "public" and tuple(crop) != (0.0, 1.0):
+        raise InputError("image_crop", "(0, 1) with the public preprocessing (it resizes the whole image)",
+                         str(tuple(crop)))
+    return preprocessing == "public"
+
+
 def network_image(image: np.ndarray, K: np.ndarray, size: tuple[int, int],
-                  crop: tuple[float, float] = (0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
+                  crop: tuple[float, float] = (0.0, 1.0), preprocessing: str = "project"
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """The network's view of a camera image: rows ``crop`` (fractions of the height, top and
     bottom) kept, then resized (no further crop) to ``size`` = (w, h). Returns the image
-    (h, w, 3) uint8 and its intrinsics (3, 3)."""
+    (h, w, 3) uint8 and its intrinsics (3, 3). ``preprocessing="public"``: the authors'
+    resize of the whole image (``runtime.public.network_image``)."""
+    if _preprocessing(preprocessing, crop):
+        return public.network_image(image, K, size)
     src = (image.shape[1], image.shape[0])
     K = np.asarray(K, dtype=np.float64)
     if tuple(crop) != (0.0, 1.0):
@@ -163,13 +180,17 @@ def sparse_depth_image(
     return out
 
 
-def camera_inputs(frame: Frame, size: tuple[int, int], crop: tuple[float, float] = (0.0, 1.0)):
+def camera_inputs(frame: Frame, size: tuple[int, int], crop: tuple[float, float] = (0.0, 1.0),
+                  preprocessing: str = "project"):
     """Cropped and resized image (``network_image``), its intrinsics and the sparse depth of
-    a frame at ``size`` = (w, h).
+    a frame at ``size`` = (w, h); ``preprocessing="public"``: the authors' image and depth
+    channel (``runtime.public``).
 
     Returns (image uint8 (h, w, 3), K (3, 3), sparse depth (h, w) metres)."""
     calib: Calibration = frame.calibration
-    img, K = network_image(frame.image, calib.intrinsics, size, crop)
+    img, K = network_image(frame.image, calib.intrinsics, size, crop, preprocessing)
+    if preprocessing == "public":
+        return img, K, public.depth_image(points_in_ego(frame), K, calib.cam_to_ego, size)
     depth = sparse_depth_image(points_in_ego(frame), K, calib.cam_to_ego, size)
     return img, K, depth
 
