@@ -50,7 +50,7 @@ array it made, and small inputs outright. For each output it stores the shape, t
 mean and mean of |x| over the whole tensor, and the values (float32) at the flat indices
 ``np.sort(np.random.default_rng(7).choice(size, min(size, 16384), replace=False))``.
 Keys: ``meta`` and ``layout`` (JSON strings), ``<case>/<input>`` (stored inputs),
-``<case>/<input>/seed`` and ``/sum`` (generated inputs), ``<case>/<output>/shape``,
+``<case>/<input>/seed``, ``/shape`` and ``/sum`` (generated inputs), ``<case>/<output>/shape``,
 ``/mean``, ``/absmean``, ``/idx``, ``/values``.
 
 Their camera pooling sums the frustum features of a cell by a float32 cumulative sum over
@@ -411,13 +411,12 @@ def run_modules(args: argparse.Namespace) -> int:
         car_trans, ypr = _ego_pose(Tables(args.dataroot), frame["rec"])
 
         store: dict[str, Any] = {}
-        gen: dict[str, np.ndarray] = {}
 
         def make(name: str, shape: tuple[int, ...]) -> Any:
             a = generated(name, shape)
-            gen[name] = a
             store[f"{name}/seed"] = np.int64(SEEDS[name])
             store[f"{name}/sum"] = np.float64(a.astype(np.float64).sum())
+            store[f"{name}/shape"] = np.asarray(shape, dtype=np.int64)
             return torch.from_numpy(a)
 
         b = lambda t: t.reshape(1, 1, *t.shape)  # noqa: E731 - batch 1, camera 1
