@@ -60,8 +60,8 @@ order-free float64 sum of the same features over the same cells: the ``camera`` 
 ``topdown`` is within 4.5e-4 absolute (mean 7.2e-8; 31,379 frustum points pooled, largest
 cell 5.4e2); at full size (frame 0 of the ``full`` mode: 506,787 points, largest cell
 4.6e2) within 3.4e-3 (mean 3.4e-7). ``meta["pool_drift"]`` holds the numbers of the run
-that wrote the file. The ``modules`` run took 20-37 s (11-17 s of it building the model
-and drawing its weights), wrote 1.28 MB, and four runs wrote bit-identical arrays.
+that wrote the file. The ``modules`` run took 16-37 s (10-17 s of it building the model
+and drawing its weights), wrote 1.28 MB, and five runs wrote bit-identical arrays.
 
 Their depth image, as measured on these frames (their ``project_depths``): points behind
 the camera are not removed (of the 5,725 key-sweep points of frame 0 whose rounded pixel
