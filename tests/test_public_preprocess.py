@@ -47,7 +47,7 @@ def their_depth(points_ego, K_src, src_size, size, rot, trans, max_depth=100.0):
     cam = torch.Tensor(rot).permute(1, 0).matmul(pts - torch.Tensor(trans).unsqueeze(1))
     img = cam_p.matmul(cam)
     img[:2] /= img[2:3]
-    pix = np.int32(np.round(img[:2].numpy()))
+    pix = np.round(img[:2].numpy()).astype(np.int32)  # their np.int32(np.round(...))
     inside = (pix[0] >= 0) & (pix[0] < w) & (pix[1] >= 0) & (pix[1] < h)
     kept = cam.T[torch.from_numpy(inside)].clone()
     pix = pix[:, inside]
@@ -75,6 +75,7 @@ def their_frustum_cells(K_net, rot, trans, config, K_src=None, src_size=None):
     if K_src is None:
         intrins = torch.Tensor(K_net)
     else:
+        assert src_size is not None
         post[:2, :2] = torch.Tensor([[w / src_size[0], 0], [0, h / src_size[1]]])
         intrins = torch.Tensor(K_src)
     pts = torch.inverse(post).view(1, 1, 1, 3, 3).matmul(frustum.unsqueeze(-1))
@@ -326,7 +327,7 @@ def test_public_reader_mode_on_simulated_sweeps(sim_small):
     theirs = reader.frame(tok, sweeps=2, **frame_options(cfg))
     recs = reader.lidar_sweeps(tok, 2)
     dts = sorted({1e-6 * recs[0]["timestamp"] - 1e-6 * r["timestamp"] for r in recs})
-    assert np.array_equal(np.unique(theirs.points[:, 4]), np.float32(dts))  # their float64 steps
+    assert np.array_equal(np.unique(theirs.points[:, 4]), np.array(dts, np.float32))  # their float64 steps
     for rec in recs:  # the 2.2 m box in each sweep's own sensor frame
         raw = np.fromfile(reader.path(rec), np.float32).reshape(-1, 5)
         keep = ~((np.abs(raw[:, 0]) < 2.2) & (np.abs(raw[:, 1]) < 2.2))
