@@ -217,8 +217,9 @@ def frustum_points(K: np.ndarray, cam_to_ego: np.ndarray, config: ModelConfig,
     image's, this is their pipeline bit for bit: K^-1 of the SOURCE intrinsics and the
     inverse of their resize diag(w / W0, h / H0, 1) (``K`` must then be
     ``scaled_intrinsics``' output). Without it, the scaled ``K`` and no image transform:
-    mathematically the same points, ~1e-7 relative apart in float32, which moves about 3
-    of the ~500,000 kept points of a nuScenes frame into a neighbouring cell."""
+    mathematically the same points, ~1e-7 relative apart in float32, which moved 3 of the
+    ~507,000 kept points of a real nuScenes frame (5 of a simulated one) into a
+    neighbouring cell."""
     u, v, d = frustum_grid(config)
     R, t = _rigid32(cam_to_ego)
     post = np.eye(3, dtype=_F32)
