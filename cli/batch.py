@@ -64,12 +64,14 @@ def _engine(reader, model, threads, backend="auto", trial_tokens=(), backend_cac
 
     def trial_frames(config):
         from superfusion.runtime.errors import DatasetError
+        from superfusion.runtime.public import reader_options
 
         sweeps = max(0, int(config.lidar_sweeps) - 1)
+        options = reader_options(config)
         frames = []
         for t in trial_tokens:
             try:
-                frames.append(reader.frame(t, sweeps=sweeps, skip_missing_sweeps=True))
+                frames.append(reader.frame(t, sweeps=sweeps, skip_missing_sweeps=True, **options))
             except DatasetError:  # a broken sample: the batch reports it; the trial does without it
                 pass
         return frames or None
@@ -123,7 +125,8 @@ def _read(token: str):
 
     engine = _STATE["engine"]
     t0 = time.perf_counter()
-    frame = ablate(_STATE["reader"].frame(token, sweeps=engine.sweeps, skip_missing_sweeps=True), _STATE.get("ablate"))
+    frame = ablate(_STATE["reader"].frame(token, sweeps=engine.sweeps, skip_missing_sweeps=True,
+                                          **engine.frame_options), _STATE.get("ablate"))
     t1 = time.perf_counter()
     inputs = engine.prepare(frame)
     return frame, (inputs, {"decode": (t1 - t0) * 1e3, "preprocess": (time.perf_counter() - t1) * 1e3})

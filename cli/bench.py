@@ -287,7 +287,7 @@ def bench(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini", f
     for i, tok in enumerate(tqdm(tokens, unit="frame", file=sys.stderr, disable=not progress, desc="bench")):
         settle()  # before the stages timed here too
         t0, c0 = time.perf_counter(), time.process_time()
-        frame = reader.frame(tok, sweeps=ref.sweeps, skip_missing_sweeps=True)
+        frame = reader.frame(tok, sweeps=ref.sweeps, skip_missing_sweeps=True, **ref.frame_options)
         t1, c1 = time.perf_counter(), time.process_time()
         feed = ref.prepare(frame)
         t2, c2 = time.perf_counter(), time.process_time()

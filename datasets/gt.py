@@ -23,12 +23,15 @@ def sample_targets(reader, sample_token: str, grid: BEVGrid = BEVGrid(0.15),
                    sweeps: int = 2, depth_sweeps: int = 9, complete: bool = True,
                    dmin: float = 2.0, dmax: float = 90.0, step: float = 1.0,
                    line_width_m: float = DEFAULT_LINE_WIDTH_M, depth_method: str = "lidar",
-                   image_crop: tuple[float, float] = (0.0, 1.0)) -> dict:
+                   image_crop: tuple[float, float] = (0.0, 1.0), preprocessing: str = "project",
+                   reader_options: dict | None = None) -> dict:
     """Inputs and targets of one sample.
 
     ``reader``: a ``NuScenesReader``; ``image_size`` = (w, h) network input pixels of the
     source rows ``image_crop`` (``runtime.preprocess.network_image``);
-    ``sweeps`` / ``depth_sweeps``: earlier LiDAR sweeps added for the input / the depth target.
+    ``sweeps`` / ``depth_sweeps``: earlier LiDAR sweeps added for the input / the depth target;
+    ``preprocessing`` / ``reader_options``: a model's conventions (``runtime.public``: the
+    authors' image resize, depth channel and reader; the depth TARGET stays this project's).
     Returns a dict:
       frame         runtime.types.Frame (points in the key ego frame, ``sweeps`` sweeps)
       elements      list[MapElement] in ego metres inside the grid
@@ -42,7 +45,7 @@ def sample_targets(reader, sample_token: str, grid: BEVGrid = BEVGrid(0.15),
     """
     if depth_method not in DEPTH_METHODS:
         raise InputError("depth_method", f"one of {DEPTH_METHODS}", repr(depth_method))
-    frame = reader.frame(sample_token, sweeps=max(sweeps, depth_sweeps))
+    frame = reader.frame(sample_token, sweeps=max(sweeps, depth_sweeps), **(reader_options or {}))
     all_points = frame.points
     if depth_sweeps > sweeps:  # read once; the input keeps the newest ``sweeps`` sweeps
         recs = reader.lidar_sweeps(sample_token, sweeps)
@@ -50,17 +53,17 @@ def sample_targets(reader, sample_token: str, grid: BEVGrid = BEVGrid(0.15),
         frame.points = all_points[all_points[:, 4] <= oldest + 1e-6]
     elements = reader.map_elements(sample_token, patch=(grid.xmin, grid.xmax, grid.ymin, grid.ymax))
     gt = rasterize(elements, grid, line_width_m)
-    image, K, sparse = camera_inputs(frame, image_size, image_crop)
-    if depth_sweeps == sweeps:
+    image, K, sparse = camera_inputs(frame, image_size, image_crop, preprocessing)
+    if depth_sweeps == sweeps and preprocessing == "project":
         target_sparse = sparse
     else:
-        pts = all_points if depth_sweeps > sweeps else reader.points(sample_token, depth_sweeps)
+        pts = all_points if depth_sweeps > sweeps else reader.points(sample_token, depth_sweeps, **(reader_options or {}))
         target_sparse = sparse_depth_image(pts, K, frame.calibration.cam_to_ego, image_size)
     dense = complete_depth(target_sparse) if complete else target_sparse
     w, h = image_size
     out_size = (w // feature_stride, h // feature_stride)
     if depth_method == "lidar":
-        pts = all_points if depth_sweeps > sweeps else reader.points(sample_token, depth_sweeps)
+        pts = all_points if depth_sweeps > sweeps else reader.points(sample_token, depth_sweeps, **(reader_options or {}))
         target = lidar_depth_target(pts, K, frame.calibration.cam_to_ego, image_size, feature_stride, dmin, dmax, step)
     else:
         target = depth_bin_target(dense, out_size, dmin, dmax, step)

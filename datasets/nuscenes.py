@@ -36,6 +36,7 @@ from superfusion.runtime.config import PREPROCESSINGS, ModelConfig
 from superfusion.runtime.errors import DatasetError, InputError
 from superfusion.runtime.geometry import invert_transform, make_transform, transform_points
 from superfusion.runtime.images import check_image_data, image_header, image_warnings
+from superfusion.runtime.public import reader_options
 from superfusion.runtime.types import Calibration, Frame, MapElement
 
 from .map_expansion import DEFAULT_PATCH, MapExpansion, map_path
@@ -81,9 +82,7 @@ def frame_options(config: ModelConfig) -> dict:
     give a model's frames: nothing for the project's preprocessing; for the authors'
     (``preprocessing == "public"``) their loader's conventions, with the close-point box
     of ``config.lidar_min_distance`` (2.2 m) in each sweep's sensor frame."""
-    if config.preprocessing != "public":
-        return {}
-    return {"preprocessing": "public", "min_distance": float(config.lidar_min_distance)}
+    return reader_options(config)
 
 
 def devkit_rotation(q) -> np.ndarray:

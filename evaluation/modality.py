@@ -33,7 +33,7 @@ def modality_check(engine, reader, tokens: list[str], progress: bool = False) ->
     width = getattr(getattr(engine, "config", None), "line_width_m", None)
     acc = {m: IoUAccumulator(grid) for m in MODES}
     for tok in tqdm(tokens, desc="modality check", unit="frame", disable=not progress):
-        frame = reader.frame(tok, sweeps=engine.sweeps)
+        frame = reader.frame(tok, sweeps=engine.sweeps, **engine.frame_options)
         gt = gt_semantic(reader, tok, grid, width)
         for mode, sensor in MODES.items():
             out, _ = engine.infer(ablate(frame, sensor))

@@ -18,7 +18,7 @@ def split_tokens(tokens: list[str], calib: int, held_out: int) -> tuple[list[str
 
 
 def sim_feeds(engine, reader, tokens) -> list[dict]:
-    return [engine.prepare(reader.frame(t, sweeps=engine.sweeps)) for t in tokens]
+    return [engine.prepare(reader.frame(t, sweeps=engine.sweeps, **engine.frame_options)) for t in tokens]
 
 
 def compare_int8(fp32_path, int8_path, reader, tokens: list[str], threads: int = 2, repeats: int = 3) -> dict:

@@ -84,6 +84,7 @@ def mirror(sample: dict) -> dict:
     out = _copy(sample)
     out["image"] = np.ascontiguousarray(sample["image"][:, ::-1])
     out["K"] = mirror_intrinsics(sample["K"], w)
+    out["source_size"] = None  # no longer a plain resize of the source image (runtime.public)
     out["cam_to_ego"] = mirror_cam_to_ego(sample["cam_to_ego"])
     pts = np.array(sample["points"], dtype=np.float32, copy=True)
     pts[:, 1] = -pts[:, 1]

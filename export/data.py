@@ -61,6 +61,8 @@ class CacheSpec:
     depth_method: str = "lidar"  # datasets.depth.DEPTH_METHODS
     image_crop: tuple[float, float] = (0.0, 1.0)
     format: int = CACHE_FORMAT
+    preprocessing: str = "project"  # runtime.config.PREPROCESSINGS (public: the authors' reader and resize)
+    min_distance: float = 0.0  # the public reader's close-point box (m); 0 with the project's
 
     @classmethod
     def from_config(cls, cfg: ModelConfig, depth_sweeps: int = 9, margin_m: float = 0.0) -> "CacheSpec":
@@ -69,10 +71,15 @@ class CacheSpec:
                    depth_sweeps,
                    cfg.depth_min, cfg.depth_max, cfg.depth_step,
                    (cfg.x_range[0] - m, cfg.x_range[1] + m, cfg.y_range[0] - m, cfg.y_range[1] + m),
-                   image_crop=(float(cfg.image_crop[0]), float(cfg.image_crop[1])))
+                   image_crop=(float(cfg.image_crop[0]), float(cfg.image_crop[1])),
+                   preprocessing=cfg.preprocessing,
+                   min_distance=float(cfg.lidar_min_distance) if cfg.preprocessing == "public" else 0.0)
 
     def key(self) -> str:
-        text = json.dumps(asdict(self), sort_keys=True)
+        d = asdict(self)
+        if d["preprocessing"] == "project":  # the keys of caches written before the field existed
+            del d["preprocessing"], d["min_distance"]
+        text = json.dumps(d, sort_keys=True)
         return hashlib.sha1(text.encode()).hexdigest()[:12]
 
 
@@ -87,7 +94,10 @@ def build_sample(reader, token: str, spec: CacheSpec, grid) -> dict:
     t = sample_targets(reader, token, grid=grid, image_size=spec.image_size, feature_stride=spec.feature_stride,
                        sweeps=spec.sweeps, depth_sweeps=spec.depth_sweeps, dmin=spec.depth_min,
                        dmax=spec.depth_max, step=spec.depth_step, depth_method=spec.depth_method,
-                       image_crop=spec.image_crop, complete=spec.depth_method == "ipbasic")
+                       image_crop=spec.image_crop, complete=spec.depth_method == "ipbasic",
+                       preprocessing=spec.preprocessing,
+                       reader_options=({"preprocessing": "public", "min_distance": spec.min_distance}
+                                       if spec.preprocessing == "public" else None))
     if spec.patch != (grid.xmin, grid.xmax, grid.ymin, grid.ymax):
         elements = reader.map_elements(token, patch=spec.patch)
     else:
@@ -101,6 +111,7 @@ def build_sample(reader, token: str, spec: CacheSpec, grid) -> dict:
         "points": np.asarray(frame.points, dtype=np.float32),
         "depth_target": t["depth_target"],
         "elements": elements,
+        "source_size": np.array(frame.image.shape[1::-1], np.int64),  # (W0, H0): the public frustum's
     }
 
 
@@ -112,7 +123,8 @@ def save_sample(path: Path, s: dict) -> None:
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         np.savez(f, image=s["image"], K=s["K"], cam_to_ego=s["cam_to_ego"], points=s["points"],
                  depth_target=s["depth_target"].astype(np.int16), elem_cls=np.array([e.cls for e in els], np.int64),
-                 elem_len=lens, elem_pts=pts.astype(np.float64), token=np.array(s["token"]))
+                 elem_len=lens, elem_pts=pts.astype(np.float64), token=np.array(s["token"]),
+                 **({"source_size": s["source_size"]} if s.get("source_size") is not None else {}))
 
 
 def load_sample(path: Path) -> dict:
@@ -121,7 +133,8 @@ def load_sample(path: Path) -> dict:
         starts = np.r_[0, np.cumsum(lens)]
         els = [MapElement(int(c), pts[a:b], 1.0, i + 1) for i, (c, a, b) in enumerate(zip(cls, starts[:-1], starts[1:]))]
         return {"token": str(z["token"]), "image": z["image"], "K": z["K"], "cam_to_ego": z["cam_to_ego"],
-                "points": z["points"], "depth_target": z["depth_target"].astype(np.int64), "elements": els}
+                "points": z["points"], "depth_target": z["depth_target"].astype(np.int64), "elements": els,
+                "source_size": tuple(int(v) for v in z["source_size"]) if "source_size" in z.files else None}
 
 
 class MapDataset(Dataset):
@@ -199,8 +212,11 @@ class Collate:
     def __call__(self, samples: list[dict]):
         if self._cache is None:
             self._cache = FrustumCache(self.config, maxsize=64)
-        arrays = network_inputs([(s["image"], s["K"], s["cam_to_ego"], s["points"]) for s in samples],
-                                self.config, self._cache)
+        # the source image size makes the public frustum the authors' arithmetic exactly; a
+        # mirrored sample's intrinsics are no longer a plain scaling of it (then left out)
+        arrays = network_inputs([(s["image"], s["K"], s["cam_to_ego"], s["points"],
+                                  *([s["source_size"]] if s.get("source_size") is not None else []))
+                                 for s in samples], self.config, self._cache)
         gts: list[GTRasters] = [rasterize(s["elements"], self.config.grid, self.line_width_m) for s in samples]
         targets = network_targets(gts, [s["depth_target"] for s in samples])
         meta = {"tokens": [s["token"] for s in samples], "index": [s["index"] for s in samples],

@@ -28,6 +28,7 @@ from typing import Callable, Iterator
 
 import numpy as np
 
+from . import public
 from .backends import BACKENDS, PRECISIONS, OpenVinoBackend, OrtBackend, read_openvino_model
 from .config import METADATA_KEY, ModelConfig
 from .errors import ModelError
@@ -250,6 +251,12 @@ class Engine:
         return self.config.grid
 
     @property
+    def frame_options(self) -> dict:
+        """What a reader's ``frame`` call needs for this model's frames (the public
+        preprocessing reads the LiDAR and the calibration as the authors' loader does)."""
+        return public.reader_options(self.config)
+
+    @property
     def sweeps(self) -> int:
         """Previous LiDAR sweeps the model expects besides the key frame."""
         return max(0, int(self.config.lidar_sweeps) - 1)
@@ -258,8 +265,9 @@ class Engine:
         """The ONNX inputs of a frame (resize, intrinsics, sparse depth, pillars, frustum)."""
         frame.validate()
         image, K = network_image(frame.image, frame.calibration.intrinsics, self.config.image_size,
-                                 self.config.image_crop)
-        arrays = network_inputs([(image, K, frame.calibration.cam_to_ego, points_in_ego(frame))],
+                                 self.config.image_crop, self.config.preprocessing)
+        source_size = (frame.image.shape[1], frame.image.shape[0])  # the public frustum: their arithmetic exactly
+        arrays = network_inputs([(image, K, frame.calibration.cam_to_ego, points_in_ego(frame), source_size)],
                                 self.config, self.frustums)
         return {k: v for k, v in arrays.items() if k in self.input_names}
 

@@ -45,6 +45,16 @@ MAX_DEPTH = 100.0
 POINT_COLUMNS = 16
 
 
+def reader_options(config: ModelConfig) -> dict:
+    """The reader arguments (``datasets.nuscenes.NuScenesReader.frame`` / ``points`` /
+    ``calibration``) that give a model's frames: nothing for the project's preprocessing;
+    for the authors' their loader's conventions, with the close-point box of
+    ``config.lidar_min_distance`` (2.2 m) in each sweep's sensor frame."""
+    if config.preprocessing != "public":
+        return {}
+    return {"preprocessing": "public", "min_distance": float(config.lidar_min_distance)}
+
+
 # ---- float32 arithmetic as their torch calls compute it ----------------------------------
 def _matvec(A: np.ndarray, x: np.ndarray) -> np.ndarray:
     """A (3, 3) float32 times x (3, ...) float32, each output a sequential float32 sum

@@ -53,7 +53,7 @@ def main(argv=None) -> int:
         simulate(tmp, "v1.0-mini", n_scenes=1, n_samples=args.sample + 2, seed=args.seed, physics=2)
         reader = NuScenesReader(tmp, "v1.0-mini")
         token = reader.sample_tokens()[args.sample]
-        frame = reader.frame(token, sweeps=engine.sweeps)
+        frame = reader.frame(token, sweeps=engine.sweeps, **engine.frame_options)
         gt = reader.map_elements(token)
         cam_file = reader.path(reader.key_sample_data(token, "CAM_FRONT"))
         jpeg = cam_file.read_bytes()

@@ -48,7 +48,8 @@ Random inputs are ``np.random.default_rng(seed).standard_normal(shape, dtype=np.
 one seed per input (``SEEDS``); the fixture stores each seed and the float64 sum of the
 array it made, and small inputs outright. For each output it stores the shape, the float64
 mean and mean of |x| over the whole tensor, and the values (float32) at the flat indices
-``np.sort(np.random.default_rng(7).choice(size, min(size, 16384), replace=False))``.
+``np.sort(np.random.default_rng(7).choice(size, 16384, replace=False))``; outputs of at most
+32,768 elements (the semantic heads) are stored whole, so a test can compare their argmax.
 Keys: ``meta`` and ``layout`` (JSON strings), ``<case>/<input>`` (stored inputs),
 ``<case>/<input>/seed``, ``/shape`` and ``/sum`` (generated inputs), ``<case>/<output>/shape``,
 ``/mean``, ``/absmean``, ``/idx``, ``/values``.
@@ -143,6 +144,8 @@ SEEDS = {"camera/img": 101, "lidar_pred/x": 301, "lidar_pred/img": 302, "align/c
          "align/lidar": 402, "decoder/x": 501}
 SAMPLE_SEED = 7
 SAMPLE_COUNT = 16384
+#: outputs up to this many elements are stored whole (the semantic heads: their argmax map)
+WHOLE_UP_TO = 32768
 PILLAR_POINTS = 12000
 PILLAR_CAP = 16384
 CAMERA = "CAM_FRONT"
@@ -337,7 +340,10 @@ def sample_output(t: Any) -> dict[str, Any]:
     """Shape, float64 mean and mean |x|, and the values at the sampled flat indices."""
     a = t.detach().cpu().numpy().astype(np.float32)
     flat = a.reshape(-1)
-    idx = np.sort(np.random.default_rng(SAMPLE_SEED).choice(flat.size, min(flat.size, SAMPLE_COUNT), replace=False))
+    if flat.size <= WHOLE_UP_TO:
+        idx = np.arange(flat.size)
+    else:
+        idx = np.sort(np.random.default_rng(SAMPLE_SEED).choice(flat.size, SAMPLE_COUNT, replace=False))
     a64 = a.astype(np.float64)
     return {"shape": np.asarray(a.shape, dtype=np.int64), "mean": np.float64(a64.mean()),
             "absmean": np.float64(np.abs(a64).mean()), "idx": idx.astype(np.int32), "values": flat[idx]}
