@@ -152,9 +152,19 @@ def lift_splat(depth: Tensor, context: Tensor, depth_index: Tensor, feature_inde
     return segments_to_grid(seg, cell_map, B, H, W)
 
 
-def pillar_mean(point_features: Tensor, bounds: Tensor, cell_map: Tensor, batch: int, H: int, W: int) -> Tensor:
+def pillar_mean(point_features: Tensor, bounds: Tensor, cell_map: Tensor, batch: int, H: int, W: int,
+                float32_in_order: bool = False) -> Tensor:
     """Mean of the (sorted) per-point features (N, C) per pillar, placed on the (B, C, H, W)
-    grid (zeros in empty cells). ``bounds`` / ``cell_map`` from ``runtime.pillars``."""
+    grid (zeros in empty cells). ``bounds`` / ``cell_map`` from ``runtime.pillars``.
+
+    ``float32_in_order``: each sum a float32 one in row order and the count in float32, in
+    every mode (a scatter-add, as ``POOLING = "scatter-add"`` exports it; an index_add under
+    autograd): the authors' ``scatter_mean`` bit for bit, for the public architecture."""
+    if float32_in_order:
+        seg = (segment_sum(point_features, bounds) if point_features.requires_grad and torch.is_grad_enabled()
+               else scatter_segment_sum(point_features, bounds))
+        counts = (bounds[1:] - bounds[:-1]).clamp(min=1).to(torch.float32)
+        return segments_to_grid((seg / counts.unsqueeze(1)).to(point_features.dtype), cell_map, batch, H, W)
     seg = segment_sum(point_features, bounds)
     # float64 counts, except for float32 scatter-add sums (a graph without float64)
     counts = (bounds[1:] - bounds[:-1]).clamp(min=1).to(

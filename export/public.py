@@ -18,7 +18,10 @@ their state dict onto it (``export.public_import``). What each module does diffe
   the mean per pillar; HDMapNet's pillar backbone (three conv blocks of 2 / 3 / 3 convs at
   strides 1 / 2 / 2, each upsampled to full size with align_corners=True and convolved,
   concatenated, two 3x3 convs and a biased 1x1). Their grid is the transpose of ours
-  (x rows, y columns): the importer transposes those 3x3 kernels, which gives the same sums;
+  (x rows, y columns): the backbone runs on the transposed grid with their kernels as they
+  are, and the pillar means are float32 sums in point order, so that this part gives their
+  numbers bit for bit (any other order of the sums moves values by ~1e-5, and the
+  prediction block's max-unpooling turns such moves at near-tied windows into jumps);
 - LiDAR prediction: six biased convs (BN + ReLU but the last), 2x2 max-pooling whose argmax
   positions the decoder's max-unpooling reuses, no residual; at the 1/4 bottleneck a 2D
   sine/cosine positional encoding is added to the BEV features (queries AND the features
@@ -139,17 +142,25 @@ class PublicPillars(nn.Module):
             p = act(F.batch_norm(lin(feats), bn.running_mean, bn.running_var, bn.weight, bn.bias, False, 0.0, bn.eps))
         else:
             p = self.pointnet(feats)
-        x1 = self.block1(pillar_mean(p * mask, bounds, cell_map, batch, self.H, self.W))
+        # their grid is the transpose of ours (x rows, y columns): the backbone runs there, on
+        # their kernels as they are, which gives their convolutions' float32 sums exactly
+        grid = pillar_mean(p * mask, bounds, cell_map, batch, self.H, self.W, float32_in_order=True)
+        x1 = self.block1(grid.transpose(-1, -2))
         x2 = self.block2(x1)
         x3 = self.block3(x2)
-        size = (self.H, self.W)
+        size = (self.W, self.H)
         y = torch.cat([self.up1(x1), self.up2(up_to(x2, size)), self.up3(up_to(x3, size))], dim=1)
-        return self.out(y)
+        return self.out(y).transpose(-1, -2)
 
 
 def pool_with_argmax(x: Tensor) -> tuple[Tensor, Tensor]:
     """2x2 max-pooling (stride 2, floor) and a mask of each window's first maximum, in the
-    window's row-major order (where torch's max_pool2d puts its index), for ``unpool``."""
+    window's row-major order (where torch's max_pool2d puts its index), for ``unpool``.
+
+    Max-unpooling is discontinuous: where a window's two largest entries are nearly tied, a
+    rounding difference upstream moves the unpooled value by a pixel. So the inputs of this
+    block are made their float32 numbers bit for bit (``PublicPillars``), and the argmax is
+    exact, as theirs."""
     B, C, H, W = x.shape
     h, w = H // 2, W // 2
     y = F.max_pool2d(x, 2, 2)

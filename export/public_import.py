@@ -4,12 +4,11 @@ Their file (``runs/model.pt`` of github haomo-ai/SuperFusion) is a dict ``{'epoc
 'state_dict', 'optimizer'}`` saved from CUDA; its state dict holds 978 entries in their
 module layout. ``convert_state_dict`` checks that layout strictly (every expected key, no
 other key, every shape; one error lists every problem), renames each tensor to this
-project's module names, transposes the 3x3 kernels of the pillar backbone (their BEV grid is
-the transpose of ours: x rows, y columns), squeezes the PointNet's Conv1d kernel into a
-Linear one, checks their derived buffers (grid step / origin / size, the frustum) against the
-config, and drops what their forward never uses (``bevencode.up1_direction``). The result
-loads strictly into ``build_model(preset("public"))``; ``import_checkpoint`` writes it as an
-ordinary project checkpoint (``export.train.save_checkpoint`` format), so ``export``,
+project's module names, squeezes the PointNet's Conv1d kernel into a Linear one, checks
+their derived buffers (grid step / origin / size, the frustum) against the config, and drops
+what their forward never uses (``bevencode.up1_direction``). The result loads strictly into
+``build_model(preset("public"))``; ``import_checkpoint`` writes it as an ordinary project
+checkpoint (the ``{"model", "config", ...}`` dict ``superfusion train`` writes), so ``export``,
 ``predict``, ``serve``, ``bench`` and the viewer take it unchanged.
 """
 from __future__ import annotations
@@ -126,8 +125,6 @@ def our_name(key: str) -> str | None:
 
 
 def _transform(key: str, t: Tensor) -> Tensor:
-    if key.startswith("pp.") and t.dim() == 4 and t.shape[-1] == t.shape[-2] and t.shape[-1] > 1:
-        return t.transpose(-1, -2).contiguous()  # their grid is (x, y): the transposed kernel on ours
     if key == "pp.pn.pointnet.0.weight":
         return t.squeeze(-1)  # Conv1d (64, 15, 1) -> Linear (64, 15)
     return t
@@ -201,8 +198,6 @@ def convert_state_dict(theirs: dict[str, Tensor], cfg: ModelConfig | None = None
             want = tuple(target[name].shape)
             if key == "pp.pn.pointnet.0.weight":
                 want = (*want, 1)
-            elif key.startswith("pp.") and len(want) == 4:
-                want = (*want[:2], want[3], want[2])
             shapes.append(f"{key}: expected {want}, got {tuple(t.shape)}")
             continue
         out[name] = v.to(target[name].dtype)

@@ -140,7 +140,7 @@ XBOUND_NOTE = "their model uses xbound [0, xbound[1], xbound[2]]: LiftSplatShoot
 #: train.py's SGD settings (its defaults): lr, momentum, dampening, weight_decay
 SGD = (0.1, 0.9, 0.9, 1e-7)
 #: one seed per generated input
-SEEDS = {"camera/img": 101, "lidar_pred/x": 301, "lidar_pred/img": 302, "align/cam": 401,
+SEEDS = {"calib/img": 102, "camera/img": 101, "lidar_pred/x": 301, "lidar_pred/img": 302, "align/cam": 401,
          "align/lidar": 402, "decoder/x": 501}
 SAMPLE_SEED = 7
 SAMPLE_COUNT = 16384
@@ -281,6 +281,42 @@ def _weights_module() -> Any:
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def calibrate_norms(model: Any, forward: Any) -> dict[str, np.ndarray]:
+    """Give every normalisation layer running statistics that match its activations, as a
+    trained network's have: one training-mode pass ``forward()`` (dropout off, momentum 1:
+    the statistics become that batch's) under no_grad, then eval mode. Returns the new
+    running means / variances by state-dict name (the fixture stores them: with the seeded
+    weights' arbitrary statistics the trunk's activations grow to ~100 in layer3, which
+    saturates the attention and makes both implementations chaotic).
+
+    Seeded weights alone are not a trained network: BatchNorm running statistics drawn at
+    random do not normalise, so every residual block multiplies its input's scale."""
+    import torch
+
+    norms = [m for m in model.modules() if hasattr(m, "running_var") and hasattr(m, "momentum")]
+    drops = [m for m in model.modules() if isinstance(m, torch.nn.Dropout)]
+    attns = [m for m in model.modules() if isinstance(m, torch.nn.MultiheadAttention)]
+    saved = ([m.momentum for m in norms], [m.p for m in drops], [m.dropout for m in attns])
+    for m in norms:
+        m.momentum = 1.0
+    for m in drops:
+        m.p = 0.0
+    for m in attns:
+        m.dropout = 0.0
+    model.train()
+    with torch.no_grad():
+        forward()
+    model.eval()
+    for m, v in zip(norms, saved[0]):
+        m.momentum = v
+    for m, v in zip(drops, saved[1]):
+        m.p = v
+    for m, v in zip(attns, saved[2]):
+        m.dropout = v
+    return {n: t.detach().cpu().numpy().astype(np.float32) for n, t in model.state_dict().items()
+            if n.endswith(("running_mean", "running_var"))}
 
 
 def load_seeded(model: Any, seed: int = 0) -> list[tuple[str, tuple[int, ...], str]]:
@@ -438,6 +474,17 @@ def run_modules(args: argparse.Namespace) -> int:
         store["e2e/yaw_pitch_roll"] = ypr.numpy()
         points_t, mask_t = torch.from_numpy(pts)[None], torch.from_numpy(mask)[None]
 
+        # running statistics from one training-mode pass over a batch of two e2e frames (the
+        # frame's inputs, the second with another random image); stored in the fixture
+        c2 = {k: torch.cat([v, v]) for k, v in cam_in.items()}
+        c2["img"] = torch.cat([cam_in["img"], torch.from_numpy(generated("calib/img", (1, 1, 3, fh, fw)))])
+        stats = calibrate_norms(model, lambda: model(
+            c2["img"], c2["trans"], c2["rots"], c2["intrins"], c2["post_trans"], c2["post_rots"],
+            torch.cat([points_t, points_t]), torch.cat([mask_t, mask_t]), torch.cat([car_trans[None]] * 2),
+            torch.cat([ypr[None]] * 2), None, c2["projected_depth"]))
+        for name, v in stats.items():
+            store[f"stats/{name}"] = v
+
         cases: dict[str, tuple[Any, tuple[str, ...]]] = {}
         times: dict[str, float] = {}
         with torch.no_grad():
@@ -544,6 +591,32 @@ def run_full(args: argparse.Namespace) -> int:
         model = build_model(theirs, conf)
         load_seeded(model, seed=args.seed)
         model.eval()
+        tables = Tables(args.dataroot)
+        ds_mod = theirs.dataset
+        # their get_lidar reads 3 sweeps; only the key sweep's file exists here
+        one_sweep = theirs.lidar.get_lidar_data
+        ds_mod.get_lidar_data = lambda nusc, rec, nsweeps, min_distance: one_sweep(nusc, rec, 1, min_distance)
+        ds = object.__new__(ds_mod.HDMapNetSemanticDataset)
+        ds.nusc, ds.data_conf = tables, conf
+        fh, fw = conf["depth_image_size"]
+        samples = tables.samples()
+        if not 1 <= args.frames <= len(samples):
+            raise SystemExit(f"--frames: 1 to {len(samples)} key frames in {args.dataroot}, got {args.frames}")
+
+        def batch_of(rec: dict) -> tuple:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                imgs, trans, rots, intrins, post_trans, post_rots = ds.get_imgs(rec, False, False)
+                lidar_data, lidar_mask, lidar_original = ds.get_lidar(rec, False, False)
+            car_trans, ypr = ds.get_ego_pose(rec)
+            depth = depth_image(theirs, lidar_original.numpy(), rots[0], trans[0], intrins[0], (fh, fw))
+            return (imgs, trans, rots, intrins, post_trans, post_rots, lidar_data, lidar_mask, car_trans, ypr, 0,
+                    depth), int(lidar_original.shape[1])
+
+        # running statistics that match the activations (see calibrate_norms): one training-mode
+        # pass over the first two key frames, before the file is written
+        calib = default_collate([batch_of(rec)[0] for rec in samples[:2]])
+        calibrate_norms(model, lambda: model(*calib))
         tap = PoolTap(model.lss)
         opt = torch.optim.SGD(model.parameters(), lr=SGD[0], momentum=SGD[1], dampening=SGD[2], weight_decay=SGD[3])
         if args.momentum_buffers:
@@ -564,27 +637,10 @@ def run_full(args: argparse.Namespace) -> int:
         print(f"wrote {args.out / 'model.pt'} ({(args.out / 'model.pt').stat().st_size / 1e6:.1f} MB, "
               f"{len(got)} keys = {args.keys.name}) in {t_save:.1f} s")
 
-        tables = Tables(args.dataroot)
-        ds_mod = theirs.dataset
-        # their get_lidar reads 3 sweeps; only the key sweep's file exists here
-        one_sweep = theirs.lidar.get_lidar_data
-        ds_mod.get_lidar_data = lambda nusc, rec, nsweeps, min_distance: one_sweep(nusc, rec, 1, min_distance)
-        ds = object.__new__(ds_mod.HDMapNetSemanticDataset)
-        ds.nusc, ds.data_conf = tables, conf
-        fh, fw = conf["depth_image_size"]
-        samples = tables.samples()
-        if not 1 <= args.frames <= len(samples):
-            raise SystemExit(f"--frames: 1 to {len(samples)} key frames in {args.dataroot}, got {args.frames}")
         for k, rec in enumerate(samples[:args.frames]):
             t = time.perf_counter()
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                imgs, trans, rots, intrins, post_trans, post_rots = ds.get_imgs(rec, False, False)
-                lidar_data, lidar_mask, lidar_original = ds.get_lidar(rec, False, False)
-            car_trans, ypr = ds.get_ego_pose(rec)
-            depth = depth_image(theirs, lidar_original.numpy(), rots[0], trans[0], intrins[0], (fh, fw))
-            batch = default_collate([(imgs, trans, rots, intrins, post_trans, post_rots, lidar_data, lidar_mask,
-                                      car_trans, ypr, 0, depth)])
+            one, n_points = batch_of(rec)
+            batch = default_collate([one])
             t_pre = time.perf_counter() - t
             with torch.no_grad():
                 semantic, embedding, direction, depth_logits = model(*batch)
@@ -596,7 +652,8 @@ def run_full(args: argparse.Namespace) -> int:
                        zip(("semantic", "embedding", "direction", "depth"), (semantic, embedding, direction, depth_logits))}
             meta = {"sample_token": rec["token"], "frame": k, "commit": commit, "sweeps": 1, "pool_drift": tap.drift(),
                     "xbound_used": XBOUND_NOTE,
-                    "points": int(lidar_original.shape[1]), "preprocess_s": t_pre, "forward_s": t_fwd,
+                    "points": n_points, "norm_calibration": "one training-mode pass over key frames 0-1",
+                    "preprocess_s": t_pre, "forward_s": t_fwd,
                     "threads": args.threads, "torch": torch.__version__, "data_conf": FULL_CONF, "weight_seed": args.seed}
             path = args.out / f"frame_{k}.npz"
             np.savez(path, meta=np.asarray(json.dumps(meta, sort_keys=True)), **inputs, **outputs)

@@ -52,12 +52,11 @@ def test_full_size_import_is_strict_and_exact(full_state):
     model = build_model(preset("public"))
     model.load_state_dict(ours, strict=True)
     sd = model.state_dict()
-    # a plain rename keeps the tensor; the pillar backbone's 3x3 kernels are transposed; the
-    # PointNet's Conv1d kernel is squeezed
+    # a plain rename keeps the tensor; the PointNet's Conv1d kernel is squeezed
     assert torch.equal(sd["decoder.stem.0.weight"], full_state["bevencode.conv1.weight"])
     assert torch.equal(sd["camera.trunk.stages.2.22.body.2.1.running_var"],
                        full_state["lss.camencode.ddn.model.backbone.layer3.22.bn3.running_var"])
-    assert torch.equal(sd["lidar.block2.1.0.weight"], full_state["pp.block2.layers.3.weight"].transpose(-1, -2))
+    assert torch.equal(sd["lidar.block2.1.0.weight"], full_state["pp.block2.layers.3.weight"])
     assert torch.equal(sd["lidar.pointnet.0.weight"], full_state["pp.pn.pointnet.0.weight"][..., 0])
     assert torch.equal(sd["prediction.attention.in_proj_weight"], full_state["lidar_pred.multihead_attn.in_proj_weight"])
     assert torch.equal(sd["decoder.direction.up2.1.bias"], full_state["bevencode.up2_direction.4.bias"])

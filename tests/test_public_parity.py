@@ -13,7 +13,11 @@ Tolerances (``TOL``): 1e-4 absolute where the operations are the same (the float
 accumulation order of convolutions differs between the two builds; the trunk's layer4, of
 values up to ~1,200 with these weights, 1e-3); the camera BEV 1e-3, because their
 cumulative-sum pooling sums in float32 (measured drift from a float64 sum: 4.5e-4 here) and
-this project in float64; the end-to-end BEV heads: see ``test_end_to_end``.
+this project in float64 (with the fixture's calibrated statistics the drift is 3e-5).
+
+The seeded weights come with BatchNorm running statistics from one training-mode pass of
+their model (``calibrate_norms`` in the script, stored in the fixture): with statistics
+drawn at random the trunk's activations grow to ~100 and every comparison turns chaotic.
 
 Opt-in full-size tier (``pytest -m public``): see ``test_full_size_against_their_code``.
 """
@@ -40,7 +44,8 @@ ROOT = Path(__file__).resolve().parents[1]
 #: the fixture's configuration (scripts/public_reference.py SMALL)
 SMALL = dict(resolution=0.625, image_size=(176, 64), max_points=16384)
 #: absolute tolerance per case (see the module docstring)
-TOL = {"camera": 1e-4, "camera_bev": 1e-3, "pillars": 1e-4, "lidar_pred": 1e-4, "align": 1e-4, "decoder": 1e-4}
+TOL = {"camera": 1e-4, "camera_bev": 1e-3, "pillars": 1e-4, "lidar_pred": 1e-4, "align": 1e-4, "decoder": 1e-4,
+       "e2e": 1e-4}
 
 
 @pytest.fixture(scope="module")
@@ -59,6 +64,9 @@ def model(ref, small_cfg):
     layout = [(n, tuple(s), "int64" if "int64" in t else "float32") for n, s, t in json.loads(str(ref["layout"]))]
     theirs = {k: torch.from_numpy(v) for k, v in
               seeded_state_dict(layout, seed=0, skip=("lss.dx", "lss.bx", "lss.nx", "lss.frustum")).items()}
+    # the running statistics their model took in one training-mode pass (calibrate_norms in
+    # the script): seeded weights with them behave like a trained network's scales
+    theirs.update({k[len("stats/"):]: torch.from_numpy(v) for k, v in ref.items() if k.startswith("stats/")})
     theirs.update(_derived_expected(small_cfg))
     m = build_model(small_cfg)
     m.load_state_dict(convert_state_dict(theirs, small_cfg), strict=True)
@@ -158,26 +166,110 @@ def test_decoder(ref, model):
 
 @torch.no_grad()
 def test_end_to_end(ref, model, small_cfg):
-    """The whole network on the real frame's inputs through this project's runtime.
-
-    The depth head matches like the modules. The BEV heads match closely but not within
-    the modules' 1e-4: the LiDAR prediction's max-unpooling puts each value at its 2x2
-    window's argmax, and where two entries of a window are within ~1e-5 of each other (638
-    of 442,368 windows here, with random weights) the float32 rounding of this build's
-    pillar backbone (6e-6 from theirs: another convolution order) picks the other entry --
-    72 of the 6,912 bottleneck-decoded pixels here; given THEIR pillar BEV, the block is
-    exact (measured: 0.0). The decoder spreads those moves, so the BEV heads are held to
-    their error distribution (measured: median 1.3e-3, 99th percentile 0.021, max 0.056 on
-    logits of mean |x| 1.5-2.2) and to the semantic argmax (measured 99.88 % agreement)."""
+    """The whole network on the real frame's inputs through this project's runtime: every
+    head within the modules' tolerance (the camera BEV's float64 sums, 3e-5 from their
+    float32 ones here, are the only difference that reaches the heads: the LiDAR branch is
+    their float32 arithmetic bit for bit, see ``PublicPillars``), the semantic argmax equal."""
     img = _input(ref, "camera", "img")[:, 0]
     depth = _input(ref, "camera", "projected_depth")
     out = model(img, depth, *_lidar_inputs(ref, small_cfg), *_camera_inputs(ref, small_cfg))
-    _check(ref, "e2e", "depth", out["depth"], TOL["camera"])
-    for name in ("semantic", "embedding", "direction"):
-        got = out[name].numpy().reshape(-1)[ref[f"e2e/{name}/idx"]]
-        err = np.abs(got - ref[f"e2e/{name}/values"])
-        assert np.median(err) <= 5e-3 and np.percentile(err, 99) <= 0.05 and err.max() <= 0.2, \
-            (name, float(np.median(err)), float(np.percentile(err, 99)), float(err.max()))
+    for name in ("semantic", "embedding", "direction", "depth"):
+        _check(ref, "e2e", name, out[name], TOL["e2e"])
     theirs = ref["e2e/semantic/values"].reshape(tuple(int(d) for d in ref["e2e/semantic/shape"]))
-    agree = float((out["semantic"].numpy().argmax(1) == theirs.argmax(1)).mean())
-    assert agree >= 0.995, f"semantic argmax agreement {agree:.4%}"
+    assert (out["semantic"].numpy().argmax(1) == theirs.argmax(1)).all()
+
+
+@torch.no_grad()
+def test_lidar_branch_is_their_arithmetic_bit_for_bit(ref, model, small_cfg):
+    """The pillar BEV of the real points equals theirs exactly (float32 sums in point order,
+    the backbone on their transposed grid): what keeps the max-unpooling of the prediction
+    block on their choices (module docstring of export/public.py)."""
+    feats, bounds, cell_map = _lidar_inputs(ref, small_cfg)
+    got = model.lidar(feats, bounds, cell_map, 1).numpy().reshape(-1)[ref["pillars/bev/idx"]]
+    assert np.array_equal(got, ref["pillars/bev/values"])
+
+
+# ---- opt-in: the full-size network against their code on real frames ----------------------
+REAL = ROOT.parent / "shared" / "real-nuscenes"
+
+
+def _their_full_reference(tmp_path: Path) -> Path:
+    """A folder written by ``scripts/public_reference.py full``: SUPERFUSION_PUBLIC_REFERENCE
+    (one made earlier), else made now with SUPERFUSION_PUBLIC_PYTHON (a Python that has their
+    dependencies: torch with torchvision, kornia, pyquaternion, nuscenes-devkit) on the
+    checkout SUPERFUSION_PUBLIC_CODE."""
+    made = os.environ.get("SUPERFUSION_PUBLIC_REFERENCE")
+    if made:
+        return Path(made)
+    code = os.environ.get("SUPERFUSION_PUBLIC_CODE")
+    if not code:
+        pytest.fail("the public tier needs SUPERFUSION_PUBLIC_CODE=<checkout of haomo-ai/SuperFusion> "
+                    "(and SUPERFUSION_PUBLIC_PYTHON=<a Python with their dependencies>), or "
+                    "SUPERFUSION_PUBLIC_REFERENCE=<a folder written by scripts/public_reference.py full>")
+    out = tmp_path / "theirs"
+    python = os.environ.get("SUPERFUSION_PUBLIC_PYTHON", sys.executable)
+    subprocess.run([python, str(ROOT / "scripts" / "public_reference.py"), "full", "--code", code, "--frames", "2",
+                    "--out", str(out)], check=True)
+    return out
+
+
+def _head_report(ours: np.ndarray, theirs: np.ndarray) -> dict:
+    err = np.abs(ours - theirs)
+    return {"max": float(err.max()), "p99": float(np.percentile(err, 99)), "median": float(np.median(err)),
+            "argmax": float((ours.argmax(1) == theirs.argmax(1)).mean()), "absmean": float(np.abs(theirs).mean())}
+
+
+@pytest.mark.public
+def test_full_size_against_their_code(tmp_path):
+    """Their full-size model with seeded random weights, saved as their train.py saves it,
+    imported with ``superfusion import-checkpoint``; both forwards on the first real frames
+    of shared/real-nuscenes, each through its own side's preprocessing (theirs: their
+    dataset code; ours: the reader and the runtime in public mode). The inputs must be the
+    same arrays, every head within the stated tolerance, the argmax agreement >= 99.9 %;
+    then the exported ONNX within the export tolerances at 1 and 2 threads."""
+    from superfusion.cli.main import main
+    from superfusion.datasets.nuscenes import NuScenesReader, frame_options
+    from superfusion.export.onnx_export import export_onnx, parity
+    from superfusion.export.parity import PARITY_AGREEMENT
+    from superfusion.export.train import model_from_checkpoint
+    from superfusion.runtime.inputs import network_inputs
+    from superfusion.runtime.preprocess import network_image, points_in_ego
+
+    ref_dir = _their_full_reference(tmp_path)
+    ck = tmp_path / "public.pt"
+    assert main(["import-checkpoint", str(ref_dir / "model.pt"), "--from", "superfusion-public", "--out", str(ck)]) == 0
+    model, cfg = model_from_checkpoint(ck)
+    torch.set_num_threads(2)
+    reader = NuScenesReader(REAL, "v1.0-mini")
+    feeds, report = [], {}
+    for path in sorted(ref_dir.glob("frame_*.npz")):
+        with np.load(path) as z:
+            theirs = {k: z[k] for k in z.files}
+        token = json.loads(str(theirs["meta"]))["sample_token"]
+        frame = reader.frame(token, sweeps=cfg.lidar_sweeps - 1, skip_missing_sweeps=True, **frame_options(cfg))
+        image, K = network_image(frame.image, frame.calibration.intrinsics, cfg.image_size, cfg.image_crop,
+                                 cfg.preprocessing)
+        arrays = network_inputs([(image, K, frame.calibration.cam_to_ego, points_in_ego(frame),
+                                  (frame.image.shape[1], frame.image.shape[0]))], cfg)
+        # the same inputs: the normalised image, the depth channel, the points (their padded rows)
+        assert np.array_equal(arrays["image"], theirs["input/imgs"][:, 0]), path.name
+        assert np.array_equal(arrays["sparse_depth"], theirs["input/projected_depth"]), path.name
+        n = int(theirs["input/lidar_mask"].sum())
+        assert np.array_equal(points_in_ego(frame)[:n].astype(np.float32), theirs["input/lidar_data"][0, :n]), path.name
+        with torch.no_grad():
+            out = model(*[torch.from_numpy(np.ascontiguousarray(arrays[k])) for k in model.INPUTS])
+        rep = {h: _head_report(out[h].numpy(), theirs[f"output/{h}"]) for h in ("semantic", "embedding", "direction",
+                                                                                "depth")}
+        report[path.name] = rep
+        print(path.name, json.dumps(rep))
+        assert rep["depth"]["max"] <= 1e-3 and rep["depth"]["argmax"] >= PARITY_AGREEMENT, rep["depth"]
+        for h in ("semantic", "embedding", "direction"):  # see test_end_to_end for the max-unpooling's moves
+            assert rep[h]["median"] <= 5e-3 and rep[h]["p99"] <= 0.05, (h, rep[h])
+        assert rep["semantic"]["argmax"] >= PARITY_AGREEMENT and rep["direction"]["argmax"] >= 0.995, rep
+        feeds.append(arrays)
+    assert feeds, f"no frame_*.npz in {ref_dir}"
+    onnx_path = tmp_path / "public.onnx"
+    export_onnx(model, onnx_path, example=feeds[0])
+    rep = parity(model, onnx_path, feeds, threads=(1, 2), repeats=2)
+    print("onnx", json.dumps(rep))
+    assert rep["bit_identical"] and rep["argmax_agreement"] >= PARITY_AGREEMENT, rep
