@@ -275,10 +275,12 @@ def test_full_size_against_their_code(tmp_path):
                                                                                 "depth")}
         report[path.name] = rep
         print(path.name, json.dumps(rep))
-        assert rep["depth"]["max"] <= 1e-3 and rep["depth"]["argmax"] >= PARITY_AGREEMENT, rep["depth"]
-        for h in ("semantic", "embedding", "direction"):  # see test_end_to_end for the max-unpooling's moves
-            assert rep[h]["median"] <= 5e-3 and rep[h]["p99"] <= 0.05, (h, rep[h])
-        assert rep["semantic"]["argmax"] >= PARITY_AGREEMENT and rep["direction"]["argmax"] >= 0.995, rep
+        # measured (2-core AMD EPYC, frames 0 and 1): depth 8e-7; the BEV heads 5.4e-4 at most,
+        # 99th percentile 2.1e-4 (their float32 cumulative-sum pooling drifts 2.4e-4 from the
+        # float64 sums here), argmax agreement 99.98-99.99 %
+        assert rep["depth"]["max"] <= 1e-4 and rep["depth"]["argmax"] >= PARITY_AGREEMENT, rep["depth"]
+        for h in ("semantic", "embedding", "direction"):
+            assert rep[h]["max"] <= 5e-3 and rep[h]["p99"] <= 1e-3 and rep[h]["argmax"] >= PARITY_AGREEMENT, (h, rep[h])
         feeds.append(arrays)
     assert feeds, f"no frame_*.npz in {ref_dir}"
     onnx_path = tmp_path / "public.onnx"
