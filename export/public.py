@@ -103,6 +103,8 @@ class PublicCamera(nn.Module):
         self.depth_deep = ASPP(c_deep, a, pool_bn=True, dropout=0.5)
         self.depth_out = nn.Sequential(conv_bn_relu(a, a, 3), nn.Conv2d(a, cfg.depth_classes, 1))
         self.tokens = nn.Conv2d(c_deep, cfg.pred_channels, 1)
+        # the CameraBranch attributes the project's variants have and this one does not
+        self.view = self.rgb_encoder = self.depth_encoder = None
         self.H, self.W = cfg.bev_shape
         self.D = cfg.n_depth_bins
 
@@ -223,6 +225,7 @@ class PublicPrediction(nn.Module):
         ht, wt = cfg.token_size
         self.register_buffer("pos_bev", positional_encoding(P, hb, wb)[None], persistent=False)
         self.register_buffer("pos_img", positional_encoding(P, ht, wt)[None], persistent=False)
+        self.use_attention = True  # always (BEVPrediction's switch)
         self.attention = PackedAttention(P, cfg.attention_heads)
         self.post = conv_bias_bn_relu(P, P, 1)
         self.fuse = conv_bias_bn_relu(2 * P, P, 3)

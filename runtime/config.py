@@ -301,7 +301,7 @@ class ModelConfig:
             "depth_encoder": dict(depth_prior_input="encoder"),
             "depth_encoder_bin": dict(depth_prior_input="encoder", depth_prior_values="bin"),
             "public": dict(architecture="public", preprocessing="public", max_points=81920,
-                           camera_dilated=True, feature_stride=4, depth_head="aspp"),
+                           camera_dilated=True, feature_stride=4, depth_head="aspp", image_crop=(0.0, 1.0)),
         }[variant]
         on.update(off)
         return dataclasses.replace(self, variant=variant, **on).validate()
