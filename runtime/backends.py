@@ -26,6 +26,7 @@ without that chain compiles as it is.
 from __future__ import annotations
 
 import queue
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -150,11 +151,31 @@ def rewrite_segment_sums(model) -> int:
     return done
 
 
+_CORE = None
+_CORE_LOCK = threading.Lock()
+
+
+def _shared_core(ov):
+    """The process's one ``openvino.Core``, made on first use and kept until exit.
+
+    Each Core loads its own CPU plugin, and the plugin installs an alternate signal stack
+    on the calling thread when it starts and, when it is destroyed, puts back the one it
+    found. Cores that end out of order (A, B made; A, then B gone) leave the thread on a
+    freed stack, and the next Python signal handler run there (a DataLoader worker's
+    SIGCHLD) kills the process with SIGSEGV. One Core for the whole process never ends
+    before exit."""
+    global _CORE
+    with _CORE_LOCK:
+        if _CORE is None:
+            _CORE = ov.Core()
+        return _CORE
+
+
 def read_openvino_model(path: Path, backend: str = "openvino"):
     """(core, model, facts) of a SuperFusion ``.onnx`` read by OpenVINO, its segment sums
     rewritten; facts: metadata, quantized (int8 QDQ nodes), rewrites."""
     ov = import_openvino(backend)
-    core = ov.Core()
+    core = _shared_core(ov)
     try:
         model = core.read_model(str(path))
     except Exception as e:

@@ -405,3 +405,51 @@ def test_predict_with_workers_chooses_once_for_all_of_them(tiny_onnx, sim_small,
     assert capsys.readouterr().out.count(f"predict: inference on {chosen}") == 1
     files = [{p.name: p.read_bytes() for p in sorted((tmp_path / w / "samples").glob("*.json"))} for w in ("w2", "w1")]
     assert len(files[0]) == 3 and files[0] == files[1]
+
+
+def _signal_stack_is_mapped() -> bool:
+    """Whether this thread's alternate signal stack (if it has one) lies in mapped memory."""
+    import ctypes
+
+    class StackT(ctypes.Structure):
+        _fields_ = [("ss_sp", ctypes.c_void_p), ("ss_flags", ctypes.c_int), ("ss_size", ctypes.c_size_t)]
+
+    old = StackT()
+    libc = ctypes.CDLL(None, use_errno=True)
+    assert libc.sigaltstack(None, ctypes.byref(old)) == 0
+    if old.ss_flags & 2 or not old.ss_sp:  # SS_DISABLE: none installed
+        return True
+    lo, hi = old.ss_sp, old.ss_sp + old.ss_size
+    for line in Path("/proc/self/maps").read_text().splitlines():
+        a, b = (int(x, 16) for x in line.split()[0].split("-"))
+        if a <= lo and hi <= b:
+            return True
+    return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/maps")
+def test_openvino_models_ended_out_of_order_leave_a_live_signal_stack(tiny_onnx):
+    """OpenVINO's CPU plugin swaps the thread's alternate signal stack per Core; cores ended
+    out of order once left it on freed memory, and the next DataLoader worker's SIGCHLD
+    killed the process (SIGSEGV in a later training test)."""
+    import gc
+    import signal
+
+    from superfusion.runtime.backends import OpenVinoBackend
+
+    _, path = tiny_onnx
+    a = OpenVinoBackend(path)
+    b = OpenVinoBackend(path)
+    del a
+    gc.collect()
+    del b
+    gc.collect()
+    assert _signal_stack_is_mapped()
+    # a Python handler runs on that stack: it must survive a signal
+    got = []
+    previous = signal.signal(signal.SIGUSR1, lambda *_: got.append(1))
+    try:
+        signal.raise_signal(signal.SIGUSR1)
+    finally:
+        signal.signal(signal.SIGUSR1, previous)
+    assert got == [1]
