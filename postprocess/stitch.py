@@ -16,7 +16,10 @@ other:
    over the divider and ends on the boundary;
 4. each class's raster goes through the frame vectoriser (``vectorize``: closing,
    thinning, tracing, gap linking, smoothing) as one instance, so pieces of a line seen
-   by different frames come out as one polyline.
+   by different frames come out as one polyline. The raster is kept as tiles of a fixed
+   global lattice and traced tile by tile on windows that overlap their neighbours, the
+   pieces joined across the seams (``drive_map.DriveMap``, which the online drive API
+   uses too: the same frames give the same map, frame by frame or all at once).
 
 Elements come back in global metres with ``confidence`` = the mean vote share along
 the line. Deterministic: no random state; votes are sums, so the frames' order does not
@@ -26,23 +29,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 
 from superfusion.runtime.errors import InputError
-from superfusion.runtime.geometry import ego_xy_to_global
 from superfusion.runtime.grid import BEVGrid
-from superfusion.runtime.types import CLASSES, LINE_CLASSES, MapElement, MapPrediction
+from superfusion.runtime.types import MapElement, MapPrediction
 
+# (footprint and DEFAULT_RESOLUTION_M are re-exported: this module has always had them)
+from .drive_map import DEFAULT_RESOLUTION_M, DriveMap, check_pose, footprint  # noqa: F401
 from .formats import coordinate_writer
-from .vectorize import DEFAULTS as VECTORIZE_DEFAULTS
-from .vectorize import vectorize
 
-_SHIFT = 4  # cv2 fixed-point bits (sub-pixel polylines)
-#: Default cell size of the merged raster when the model's grid is coarser: at 0.5 m a
-#: 0.75 m line is 2 cells wide and thinning breaks diagonal lines into hooked pieces (on
-#: the noisy-drive test, ped crossings F1 90 % at 0.5 m, 99-100 % at 0.3-0.15 m).
-DEFAULT_RESOLUTION_M = 0.25
+#: (on the noisy-drive test, ped crossings F1 90 % at 0.5 m, 99-100 % at 0.3-0.15 m:
+#: why the merged raster defaults to DEFAULT_RESOLUTION_M when the model's grid is coarser)
 
 
 @dataclass
@@ -85,85 +83,40 @@ class StitchedMap:
         return {"type": "FeatureCollection", "features": feats}
 
 
-def footprint(ego_pose, grid: BEVGrid) -> np.ndarray:
-    """The frame's BEV patch as a (4, 2) polygon in global metres."""
-    corners = np.array([[grid.xmin, grid.ymin], [grid.xmax, grid.ymin], [grid.xmax, grid.ymax], [grid.xmin, grid.ymax]])
-    return ego_xy_to_global(ego_pose, corners)
-
-
-def _fixed(g: BEVGrid, xy: np.ndarray) -> np.ndarray:
-    return np.round(g.ego_to_pixel(xy) * (1 << _SHIFT)).astype(np.int32)
-
-
 def stitch(preds: list[MapPrediction], grid: BEVGrid, resolution: float | None = None, width_m: float = 0.75,
            min_share: float = 0.3, min_votes: int = 2, max_cells: int = 30_000_000,
            **vectorize_params) -> StitchedMap:
     """Merge the frames ``preds`` (ego-frame elements, each with its ``ego_pose``) seen on
     ``grid`` into one map in global metres. ``vectorize_params`` override the frame
-    vectoriser's defaults for the merged raster."""
+    vectoriser's defaults for the merged raster.
+
+    The work is ``drive_map.DriveMap``'s, the same code the online drive API adds its
+    frames with: the votes on a tiled raster, each tile traced on its window and the
+    pieces joined across the seams; here every frame is added first and each tile traced
+    once."""
     if not preds:
         raise InputError("preds", "at least one frame", "none")
     for p in preds:
-        T = None if p.ego_pose is None else np.asarray(p.ego_pose, float)
-        if T is None or T.shape != (4, 4) or not np.isfinite(T).all():
-            raise InputError("ego_pose", f"a finite 4x4 ego -> global pose for every frame (frame {p.token!r})",
-                             "None" if T is None else f"shape {T.shape}")
+        check_pose(p)
     res = float(resolution if resolution is not None else min(grid.resolution, DEFAULT_RESOLUTION_M))
     if not res > 0:
         raise InputError("resolution", "a cell size > 0 m", str(resolution))
-    if not 0 < min_share <= 1:
-        raise InputError("min_share", "a share in (0, 1]", str(min_share))
-    if min_votes < 1:
-        raise InputError("min_votes", "an integer >= 1", str(min_votes))
-    unknown = set(vectorize_params) - set(VECTORIZE_DEFAULTS)
-    if unknown:
-        raise InputError("vectorize params", f"names among {sorted(VECTORIZE_DEFAULTS)}", ", ".join(sorted(unknown)))
-    polys = [footprint(p.ego_pose, grid) for p in preds]
-    allxy = np.concatenate(polys)
-    origin = np.floor(allxy.min(axis=0) / res) * res - 2 * res
-    top = np.ceil(allxy.max(axis=0) / res) * res + 2 * res
-    g = BEVGrid(resolution=res, xmin=0.0, xmax=float(top[0] - origin[0]), ymin=0.0, ymax=float(top[1] - origin[1]))
-    H, W = g.shape
+    allxy = np.concatenate([footprint(p.ego_pose, grid) for p in preds])
+    H, W = (np.ceil(allxy.max(axis=0) / res) - np.floor(allxy.min(axis=0) / res) + 4).astype(np.int64)[::-1]
     if H * W > max_cells:
         raise InputError("resolution", f"a cell size giving at most {max_cells} cells for this scene",
-                         f"{res} m -> {H} x {W} cells over {g.xmax:.0f} x {g.ymax:.0f} m")
-    observed = np.zeros((H, W), np.uint16)
-    votes = np.zeros((3, H, W), np.uint16)
-    thick = max(1, int(round(width_m / res)))
-    for p, poly in zip(preds, polys):
-        uv = g.ego_to_pixel(poly - origin)
-        c0, r0 = np.maximum(np.floor(uv.min(axis=0)).astype(int) - thick - 1, 0)
-        c1, r1 = np.minimum(np.ceil(uv.max(axis=0)).astype(int) + thick + 2, [W, H])
-        sub = BEVGrid(res, xmin=c0 * res, xmax=c1 * res, ymin=r0 * res, ymax=r1 * res)
-        tmp = np.zeros((r1 - r0, c1 - c0), np.uint8)
-        cv2.fillConvexPoly(tmp, _fixed(sub, poly - origin), 1, cv2.LINE_8, _SHIFT)
-        observed[r0:r1, c0:c1] += tmp
-        T = np.asarray(p.ego_pose, float)
-        for c in LINE_CLASSES:
-            lines = [_fixed(sub, ego_xy_to_global(T, e.points) - origin) for e in p.elements
-                     if e.cls == c and len(e.points) >= 2]
-            if not lines:
-                continue
-            tmp[:] = 0
-            cv2.polylines(tmp, lines, False, 1, thick, cv2.LINE_8, _SHIFT)
-            votes[c - 1, r0:r1, c0:c1] += tmp
-    share = votes / np.maximum(observed, 1)[None].astype(np.float32)
-    share[votes < min_votes] = 0.0
-    # one class at a time: a cell may hold two classes (a ped crossing's edge runs over
-    # the divider and ends on the boundaries), which one argmax over classes would cut
-    logits = np.zeros((len(CLASSES), H, W), np.float32)
-    logits[0] = min_share - 1e-6  # background unless the class reaches min_share
-    embedding = np.zeros((1, H, W), np.float32)  # one instance per class: linking decides
-    found: list[MapElement] = []
-    for c in LINE_CLASSES:
-        logits[c] = share[c - 1]
-        found += vectorize(logits, embedding, None, g, **vectorize_params).elements
-        logits[c] = 0.0
-    elements = []
-    for e in found:
-        row, col = g.cell_index(e.points)
-        ok = row >= 0
-        conf = float(share[e.cls - 1, row[ok], col[ok]].mean()) if ok.any() else 0.0
-        elements.append(MapElement(e.cls, e.points + origin, conf, len(elements) + 1))
-    return StitchedMap(elements, origin, g, observed, votes, [p.token for p in preds],
-                       [np.asarray(p.ego_pose, float) for p in preds])
+                         f"{res} m -> {H} x {W} cells over {W * res:.0f} x {H * res:.0f} m")
+    m = DriveMap(grid, resolution=res, width_m=width_m, min_share=min_share, min_votes=min_votes,
+                 **vectorize_params)
+    for p in preds:
+        m.add(p)
+    m.refresh()
+    return stitched_map(m)
+
+
+def stitched_map(m: DriveMap) -> StitchedMap:
+    """A drive map as a ``StitchedMap``: its elements, and its rasters over the box of the
+    frames' footprints plus 2 cells (frames in the order they were added)."""
+    origin, g, observed, votes = m.raster(margin_cells=2)
+    return StitchedMap(m.elements(), origin, g, observed, votes, [f.token for f in m.frames],
+                       [f.pose for f in m.frames])
