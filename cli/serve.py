@@ -31,6 +31,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="after a 10 s grace, an upload must arrive at this average rate, else 408 (default 16384)")
     p.add_argument("--max-connections", type=int, default=None,
                    help="open connections per worker; more get 503 at once (default 512)")
+    p.add_argument("--drives-dir", default=None, metavar="DIR",
+                   help="turn on the drive routes (/v1/drives: one global map per drive, growing frame by frame); "
+                        "each drive's map is kept under DIR, shared by the workers, and resumed after a restart")
+    p.add_argument("--drive-max-open", type=int, default=None, help="open drives at once, more get 429 (default 64)")
+    p.add_argument("--drive-max-frames", type=int, default=None, help="frames per drive, more get 413 (default 20000)")
+    p.add_argument("--drive-max-tiles", type=int, default=None,
+                   help="64 m map tiles per drive, more get 413 (default 4096)")
+    p.add_argument("--drive-idle", type=float, default=None, metavar="S",
+                   help="delete a drive that has had no frame for S seconds (default 3600)")
+    p.add_argument("--drive-reorder-window", type=float, default=None, metavar="S",
+                   help="accept frames up to S seconds older than a drive's newest (by their timestamp); "
+                        "older ones get 409 (default 30)")
     p.add_argument("--allow-no-auth", action="store_true",
                    help="serve on a non-loopback address WITHOUT a bearer token (SUPERFUSION_API_TOKEN unset); "
                         "refused otherwise")
@@ -67,10 +79,18 @@ def run(args) -> int:
     if args.backend_cache is not None:
         os.environ["SUPERFUSION_CACHE_DIR"] = args.backend_cache  # (read by runtime.engine.backend_cache_dir)
     os.environ["SUPERFUSION_MAX_CONCURRENCY"] = str(args.max_concurrency)
+    if getattr(args, "drives_dir", None):
+        os.makedirs(args.drives_dir, exist_ok=True)
+        os.environ["SUPERFUSION_DRIVES_DIR"] = os.path.abspath(args.drives_dir)
     limits = {"--max-header-bytes": ("SUPERFUSION_MAX_HEADER_BYTES", args.max_header_bytes),
               "--header-timeout": ("SUPERFUSION_HEADER_TIMEOUT_S", args.header_timeout),
               "--body-min-rate": ("SUPERFUSION_BODY_MIN_BYTES_PER_S", args.body_min_rate),
-              "--max-connections": ("SUPERFUSION_MAX_CONNECTIONS", args.max_connections)}
+              "--max-connections": ("SUPERFUSION_MAX_CONNECTIONS", args.max_connections),
+              "--drive-max-open": ("SUPERFUSION_DRIVE_MAX_OPEN", getattr(args, "drive_max_open", None)),
+              "--drive-max-frames": ("SUPERFUSION_DRIVE_MAX_FRAMES", getattr(args, "drive_max_frames", None)),
+              "--drive-max-tiles": ("SUPERFUSION_DRIVE_MAX_TILES", getattr(args, "drive_max_tiles", None)),
+              "--drive-idle": ("SUPERFUSION_DRIVE_IDLE_S", getattr(args, "drive_idle", None)),
+              "--drive-reorder-window": ("SUPERFUSION_DRIVE_REORDER_WINDOW_S", getattr(args, "drive_reorder_window", None))}
     for flag, (name, value) in limits.items():
         if value is not None:
             if value <= 0:

@@ -211,12 +211,11 @@ class DriveMap:
         if arrays is not None:
             self.tiles[key] = arrays
             self.known.add(key)
-            self._evict()
         return arrays
 
     def _evict(self) -> None:
         """Drop the least recently used tiles from memory beyond ``max_resident_tiles``
-        (only those the store holds as they are: not changed since ``take_changes``)."""
+        (not those changed since the last ``take_changes``: the store does not hold them yet)."""
         if self.store is None or self.max_resident is None:
             return
         for key in list(self.tiles):
@@ -370,11 +369,14 @@ class DriveMap:
 
     def take_changes(self) -> tuple[set[Key], set[Key]]:
         """(tiles whose rasters changed, tiles whose pieces changed) since the last call;
-        the store writes those, after which the rasters may leave memory."""
+        the store writes those, then calls ``evict`` (before: they stay in memory)."""
         out = (self.changed_tiles, self.changed_pieces)
         self.changed_tiles, self.changed_pieces = set(), set()
-        self._evict()
         return out
+
+    def evict(self) -> None:
+        """Hand the least recently used tiles back to the store (``max_resident_tiles``)."""
+        self._evict()
 
     def raster(self, margin_cells: int = 2) -> tuple[np.ndarray, BEVGrid, np.ndarray, np.ndarray]:
         """(origin (2,), grid, observed, votes): the whole map's rasters over the box of the

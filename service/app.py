@@ -5,7 +5,8 @@ Layout (FastAPI's "bigger applications"): ``schemas`` (request / response models
 ``middleware`` (body limit, auth, metrics, error handlers), ``state`` (what an instance
 holds, and the ``Depends`` that hand it to the routes), ``routes`` (an ``APIRouter``),
 and ``create_app`` here, which wires them together. The map viewer's page is served at
-``/viewer/`` (``viewer``).
+``/viewer/`` (``viewer``). The drive routes (``/v1/drives``: one global map that grows
+frame by frame, durable under ``Settings.drives_dir``) are ``drive_routes``.
 
 Inference runs in a thread pool, at most ``Settings.max_concurrency`` at once, with at
 most ``max_queue`` requests waiting (then 503). Every malformed input is a 4xx with a JSON
@@ -18,6 +19,8 @@ from typing import Callable
 
 from fastapi import FastAPI
 
+from .drive_routes import add_drive_error_handler
+from .drive_routes import router as drive_router
 from .metrics import Metrics
 from .middleware import AuthAndMetrics, BodyLimit, add_error_handlers
 from .pipeline import MapPipeline
@@ -69,7 +72,9 @@ def create_app(pipeline_factory: Callable[[], MapPipeline], settings: Settings |
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     app.add_middleware(AuthAndMetrics, settings=settings, metrics=state.metrics)  # outside BodyLimit
     add_error_handlers(app)
+    add_drive_error_handler(app)
     app.include_router(router)
+    app.include_router(drive_router)  # /v1/drives (service.drive_routes; on with Settings.drives_dir)
     mount_viewer(app, "service")
     _declare_bearer_auth(app)
     app.state.service = state

@@ -29,12 +29,23 @@ class Settings:
     max_headers: int = field(default_factory=lambda: _env_int("SUPERFUSION_MAX_HEADERS", 100))
     #: bearer token; auth is off unless SUPERFUSION_API_TOKEN is set
     api_token: str | None = field(default_factory=lambda: os.environ.get("SUPERFUSION_API_TOKEN") or None)
+    #: where the drives' maps live (``/v1/drives``); None: the drive routes are off (404)
+    drives_dir: str | None = field(default_factory=lambda: os.environ.get("SUPERFUSION_DRIVES_DIR") or None)
+    #: open drives at once (more: 429), frames and 64 m tiles per drive (more: 413)
+    drive_max_open: int = field(default_factory=lambda: _env_int("SUPERFUSION_DRIVE_MAX_OPEN", 64))
+    drive_max_frames: int = field(default_factory=lambda: _env_int("SUPERFUSION_DRIVE_MAX_FRAMES", 20_000))
+    drive_max_tiles: int = field(default_factory=lambda: _env_int("SUPERFUSION_DRIVE_MAX_TILES", 4096))
+    #: a drive with no frame for this long is deleted
+    drive_idle_s: float = field(default_factory=lambda: _env_float("SUPERFUSION_DRIVE_IDLE_S", 3600.0))
+    #: frames this much older than a drive's newest timestamp are refused (409)
+    drive_reorder_window_s: float = field(default_factory=lambda: _env_float("SUPERFUSION_DRIVE_REORDER_WINDOW_S", 30.0))
 
     @classmethod
     def from_env(cls) -> "Settings":
         """Every setting from the environment: SUPERFUSION_MODEL, _THREADS, _BACKEND,
         _CACHE_DIR, _MAX_CONCURRENCY, _MAX_QUEUE, _MAX_BODY_BYTES, _MAX_POINTS,
-        _MAX_IMAGE_PIXELS, _MAX_HEADERS, _API_TOKEN (the HTTP layer's limits: ``TransportLimits``)."""
+        _MAX_IMAGE_PIXELS, _MAX_HEADERS, _API_TOKEN, _DRIVES_DIR, _DRIVE_MAX_OPEN, _DRIVE_MAX_FRAMES,
+        _DRIVE_MAX_TILES, _DRIVE_IDLE_S, _DRIVE_REORDER_WINDOW_S (the HTTP layer's limits: ``TransportLimits``)."""
         return cls(model_path=os.environ.get("SUPERFUSION_MODEL", ""),
                    threads=_env_int("SUPERFUSION_THREADS", 1),
                    backend=os.environ.get("SUPERFUSION_BACKEND") or "auto",

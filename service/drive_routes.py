@@ -1,0 +1,227 @@
+"""The drive routes: one global map that grows frame by frame (``service.drives``).
+
+- ``POST /v1/drives`` (optional ``location``) -> {"drive_id"}
+- ``POST /v1/drives/{drive_id}/frames``: the parts of ``POST /v1/map`` (``calibration`` with
+  ``ego_pose`` and a ``token``), optional ``timestamp`` (microseconds) -> the frame's
+  elements (as ``/v1/map``) and ``drive``: {applied, version, frames, extent}. A token sent
+  again is applied once ("applied": false); frames may arrive out of order, up to the
+  reorder window behind the newest timestamp (older: 409).
+- ``GET /v1/drives/{drive_id}/map?format=json|geojson|png&bbox=xmin,ymin,xmax,ymax``: the
+  map so far in global metres (GeoJSON: WGS84 with the drive's location, as
+  ``predict --stitch`` writes it), the ego path; ``bbox`` (global metres) keeps the
+  elements that reach into it and frames the picture.
+- ``DELETE /v1/drives/{drive_id}``.
+
+The drives live under ``Settings.drives_dir`` (``serve --drives-dir``); without it these
+routes answer 404 saying so.
+"""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+from fastapi import APIRouter, Body, Depends, File, Form, Query, Request, UploadFile
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse, Response
+
+from superfusion.postprocess.formats import to_rest
+from superfusion.runtime.errors import InputError, TooLargeError
+from superfusion.runtime.geo import MAP_ORIGINS
+from superfusion.runtime.types import CLASSES
+
+from .drives import DriveError, DriveLimits, DriveStore, owner_of
+from .inputs import build_frame, decode_image, decode_points, parse_calibration
+from .pipeline import MapPipeline
+from .schemas import ERROR_RESPONSES, EXAMPLE_CALIBRATION, error_body
+from .state import ServiceState, get_pipeline, get_state
+
+router = APIRouter()
+
+DRIVE_ERRORS = {**ERROR_RESPONSES, **{code: ERROR_RESPONSES[400] for code in (404, 409, 429)}}
+LOCATIONS = "^(" + "|".join(sorted(MAP_ORIGINS)) + ")$"
+#: the most cells a PNG of a drive map covers (else 413: ask for a bbox)
+MAX_PNG_CELLS = 16_000_000
+
+
+def get_drives(request: Request, state: ServiceState = Depends(get_state),
+               pipeline: MapPipeline = Depends(get_pipeline)) -> DriveStore:
+    """The instance's drive store (made at the first drive request, once the model has
+    given its grid); 404 when the server has no drives directory."""
+    store = getattr(request.app.state, "drives", None)
+    if store is None:
+        s = state.settings
+        if not s.drives_dir:
+            raise DriveError(404, "drives_dir", "a server started with --drives-dir (SUPERFUSION_DRIVES_DIR)",
+                             "drives are off on this server")
+        store = DriveStore(s.drives_dir, pipeline.grid, DriveLimits(
+            max_open=s.drive_max_open, max_frames=s.drive_max_frames, max_tiles=s.drive_max_tiles,
+            idle_s=s.drive_idle_s, reorder_window_s=s.drive_reorder_window_s))
+        request.app.state.drives = store
+    store.sweep()
+    return store
+
+
+def _owner(request: Request, state: ServiceState) -> str | None:
+    """The drive owner of this request: the sha256 of its bearer token when auth is on."""
+    if not state.settings.api_token:
+        return None
+    _, _, given = request.headers.get("authorization", "").strip().partition(" ")
+    return owner_of(given.strip())
+
+
+@router.post("/v1/drives", responses=DRIVE_ERRORS, summary="open a drive: a global map that grows frame by frame")
+async def create_drive(request: Request,
+                       location: str | None = Query(None, pattern=LOCATIONS, description="the nuScenes map location "
+                                                    "of the frames' global frame (GeoJSON in WGS84 with it)"),
+                       body: dict | None = Body(None, examples=[{"location": "boston-seaport"}]),
+                       state: ServiceState = Depends(get_state), store: DriveStore = Depends(get_drives)):
+    if body is not None and location is None:
+        loc = body.get("location") if isinstance(body, dict) else None
+        if loc is not None and (not isinstance(loc, str) or loc not in MAP_ORIGINS):
+            raise InputError("location", f"one of {sorted(MAP_ORIGINS)}", repr(loc)[:80])
+        location = loc
+    drive_id = await run_in_threadpool(store.create, location, _owner(request, state))
+    return {"drive_id": drive_id, "location": location}
+
+
+@router.post("/v1/drives/{drive_id}/frames", responses=DRIVE_ERRORS, summary="add one frame to a drive (multipart)")
+async def drive_frame(
+    drive_id: str, request: Request,
+    image: UploadFile = File(..., description="CAM_FRONT image, JPEG or PNG"),
+    points: UploadFile = File(..., description="LiDAR key frame: nuScenes .pcd.bin (float32 x5) or .npy (N, 4|5)"),
+    calibration: UploadFile | str = Form(..., description="calibration JSON as for /v1/map; ego_pose and token required",
+                                         examples=[json.dumps(EXAMPLE_CALIBRATION)]),
+    sweeps: list[UploadFile] = File(default=[], description="previous sweeps, one per calibration.sweeps entry"),
+    timestamp: int | None = Form(None, ge=0, le=2**62, description="the frame's time in microseconds (orders the "
+                                 "ego path; frames older than the reorder window behind the newest are refused)"),
+    state: ServiceState = Depends(get_state), pipeline: MapPipeline = Depends(get_pipeline),
+    store: DriveStore = Depends(get_drives),
+):
+    state.admit()
+    settings = state.settings
+    owner = _owner(request, state)
+    await run_in_threadpool(store.check, drive_id, owner)  # 404 before any decoding for an unknown drive
+    image_bytes, points_bytes = await image.read(), await points.read()
+    calib_text: str | bytes = calibration if isinstance(calibration, str) else await calibration.read()
+    sweep_parts = [(await s.read(), s.filename) for s in sweeps]
+
+    def decode():
+        warns: list[str] = []
+        img = decode_image(image_bytes, max_pixels=settings.max_image_pixels, warnings=warns)
+        pts = decode_points(points_bytes, points.filename, max_points=settings.max_points)
+        meta = parse_calibration(calib_text, (img.shape[1], img.shape[0]))
+        if meta["ego_pose"] is None:
+            raise InputError("calibration.ego_pose", "the frame's ego -> global pose (a drive places frames by it)")
+        if not meta["token"]:
+            raise InputError("calibration.token", "a non-empty frame token (a drive applies each token once)", "''")
+        sw = [decode_points(data, name, field=f"sweeps[{i}]", max_points=settings.max_points)
+              for i, (data, name) in enumerate(sweep_parts)]
+        return build_frame(img, pts, meta, sw, max_points=settings.max_points, warnings=warns)
+
+    state.waiting += 1
+    try:
+        assert state.slots is not None
+        async with state.slots:
+            frame = await run_in_threadpool(decode)
+            pred = await run_in_threadpool(pipeline.predict, frame)
+    finally:
+        state.waiting -= 1
+    state.metrics.observe_stages(pred.timings_ms)
+    summary = await run_in_threadpool(store.add_frame, drive_id, pred,
+                                      None if timestamp is None else float(timestamp), owner)
+    body = to_rest(pred, getattr(pipeline.engine, "sha256", ""))
+    body["drive"] = summary
+    return body
+
+
+def _bbox(text: str | None) -> tuple[float, float, float, float] | None:
+    if text is None:
+        return None
+    try:
+        v = [float(x) for x in text.split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 4 or not all(math.isfinite(x) and abs(x) < 1e8 for x in v) or not (v[0] < v[2] and v[1] < v[3]):
+        raise InputError("bbox", "xmin,ymin,xmax,ymax in global metres with xmin < xmax and ymin < ymax", text[:80])
+    return v[0], v[1], v[2], v[3]
+
+
+@router.get("/v1/drives/{drive_id}/map", responses=DRIVE_ERRORS, summary="a drive's map so far")
+async def drive_map(drive_id: str, request: Request,
+                    format: str = Query("json", pattern="^(json|geojson|png)$"),
+                    bbox: str | None = Query(None, description="xmin,ymin,xmax,ymax in global metres"),
+                    crs: str = Query("wgs84", pattern="^(wgs84|local)$"),
+                    state: ServiceState = Depends(get_state), store: DriveStore = Depends(get_drives)):
+    box = _bbox(bbox)
+    owner = _owner(request, state)
+    return await run_in_threadpool(_read_map, store, drive_id, owner, format, box, crs)
+
+
+def _read_map(store: DriveStore, drive_id: str, owner: str | None, fmt: str, box, crs: str):
+    from superfusion.postprocess.stitch import StitchedMap
+    from superfusion.runtime.grid import BEVGrid
+
+    with store.reading(drive_id, owner) as (m, index):
+        elements = m.elements()
+        if box is not None:
+            elements = [e for e in elements if ((e.points[:, 0] >= box[0]) & (e.points[:, 0] <= box[2])
+                                                & (e.points[:, 1] >= box[1]) & (e.points[:, 1] <= box[3])).any()]
+        order = sorted(range(len(m.frames)), key=lambda i: (m.frames[i].timestamp is None,
+                                                           m.frames[i].timestamp or 0.0, i))
+        frames = [m.frames[i] for i in order]
+        location = index.get("location")
+        if fmt == "png":
+            if not frames:
+                raise DriveError(404, "frames", "a drive with at least one frame", "none yet")
+            ext = box if box is not None else tuple(index["extent"])
+            res = m.res
+            r0, c0 = int(np.floor(ext[1] / res)) - 2, int(np.floor(ext[0] / res)) - 2
+            r1, c1 = int(np.ceil(ext[3] / res)) + 2, int(np.ceil(ext[2] / res)) + 2
+            if (r1 - r0) * (c1 - c0) > MAX_PNG_CELLS:
+                raise TooLargeError("bbox", f"a box of at most {MAX_PNG_CELLS} cells of {res:g} m for a picture",
+                                    f"{(r1 - r0) * (c1 - c0)} cells")
+            obs, votes = m.box(r0, c0, r1, c1)
+            g = BEVGrid(res, xmin=0.0, xmax=(c1 - c0) * res, ymin=0.0, ymax=(r1 - r0) * res)
+            sm = StitchedMap(elements, np.array([c0 * res, r0 * res]), g, obs, votes,
+                             [f.token for f in frames], [f.pose for f in frames])
+        else:
+            g = BEVGrid(m.res, xmin=0.0, xmax=m.res, ymin=0.0, ymax=m.res)
+            sm = StitchedMap(elements, np.zeros(2), g, np.zeros((1, 1), np.uint16), np.zeros((3, 1, 1), np.uint16),
+                             [f.token for f in frames], [f.pose for f in frames])
+        version, n = index["version"], index["frames"]
+        ext = index.get("extent")
+    if fmt == "png":
+        from .render import encode_png, render_stitched
+
+        return Response(encode_png(render_stitched(sm, title=f"drive {drive_id}: {n} frames, version {version}")),
+                        media_type="image/png", headers={"X-Drive-Version": str(version)})
+    if fmt == "geojson":
+        doc = sm.to_geojson(name=drive_id, location=location, crs=crs)
+        doc["properties"] = {"drive_id": drive_id, "version": version, "frames": n}
+        return JSONResponse(doc)
+    return {"drive_id": drive_id, "version": version, "frames": n, "location": location,
+            "extent": None if ext is None else [round(float(x), 3) for x in ext],
+            "elements": [{"type": CLASSES[e.cls], "cls": int(e.cls), "pts": np.round(e.points, 3).tolist(),
+                          "confidence_level": round(float(e.confidence), 4)} for e in elements],
+            "ego_path": [{"token": f.token, "timestamp": f.timestamp, "x": round(float(f.pose[0, 3]), 3),
+                          "y": round(float(f.pose[1, 3]), 3),
+                          "yaw_deg": round(float(np.degrees(np.arctan2(f.pose[1, 0], f.pose[0, 0]))), 3)}
+                         for f in frames]}
+
+
+@router.delete("/v1/drives/{drive_id}", responses=DRIVE_ERRORS, summary="close a drive and delete its map")
+async def delete_drive(drive_id: str, request: Request, state: ServiceState = Depends(get_state),
+                       store: DriveStore = Depends(get_drives)):
+    await run_in_threadpool(store.delete, drive_id, _owner(request, state))
+    return {"deleted": drive_id}
+
+
+def add_drive_error_handler(app) -> None:
+    """``DriveError`` -> its status (404, 409, 429) with the documented error body."""
+
+    @app.exception_handler(DriveError)
+    async def drive_error(request, exc: DriveError):
+        headers = {"Retry-After": "60"} if exc.status == 429 else None
+        return JSONResponse(status_code=exc.status, headers=headers,
+                            content=error_body(exc.field, exc.expected, str(exc)))

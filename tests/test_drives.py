@@ -1,0 +1,306 @@
+"""The drive API (service.drives, service.drive_routes): a drive replayed through the API
+gives the offline stitcher's map; it survives a restart and a kill -9; two worker
+processes posting at once keep it consistent; limits, expiry and per-token isolation.
+A stand-in pipeline returns the test road of test_stitch as seen from each frame's pose."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+from fastapi.testclient import TestClient
+from test_stitch import GRID, START, U, _global_map
+
+from superfusion.postprocess.stitch import stitch
+from superfusion.runtime.types import MapElement, MapPrediction
+from superfusion.service.app import EXAMPLE_CALIBRATION, create_app
+from superfusion.service.drives import DriveLimits, DriveStore
+from superfusion.service.inputs import parse_pose
+from superfusion.service.pipeline import MapPipeline
+from superfusion.service.settings import Settings
+
+ROAD = _global_map()
+YAW = np.radians(30.0)
+
+
+def pose_json(s: float) -> dict:
+    xy = START + s * U
+    return {"rotation": [float(np.cos(YAW / 2)), 0.0, 0.0, float(np.sin(YAW / 2))],
+            "translation": [float(xy[0]), float(xy[1]), 0.0]}
+
+
+def frame_elements(token: str, T: np.ndarray) -> list[MapElement]:
+    """The road inside the frame's patch, moved sideways by a little noise drawn from the
+    token (the same for the API and the offline reference), plus one false divider piece."""
+    rng = np.random.default_rng(sum(token.encode()) * 7919 + len(token))
+    els = []
+    for e in ROAD:
+        xy = (e.points - T[:2, 3]) @ T[:2, :2]
+        xy = xy[(xy[:, 0] >= 0) & (xy[:, 0] < 90) & (xy[:, 1] >= -15) & (xy[:, 1] < 15)]
+        if len(xy) >= 4:
+            els.append(MapElement(e.cls, xy[1:-1] + np.array([0.0, rng.normal(0, 0.15)]), 0.9))
+    x0, y0 = rng.uniform(10, 80), rng.uniform(-12, 12)
+    els.append(MapElement(1, np.array([[x0, y0], [x0 + 4, y0 + 0.5]]), 0.5))
+    return els
+
+
+class FakeEngine:
+    sha256 = "0" * 64
+
+
+class RoadPipeline(MapPipeline):
+    """Stands in for the network: the road as seen from the frame's pose."""
+
+    grid = GRID  # type: ignore[assignment]
+    engine = FakeEngine()  # type: ignore[assignment]
+
+    def __init__(self):
+        pass
+
+    def predict(self, frame, prepared=None):
+        T = np.asarray(frame.ego_pose, float)
+        return MapPrediction(frame.token, frame_elements(frame.token, T), T, {"inference": 1.0})
+
+
+def app_factory():
+    """For the subprocess servers (uvicorn --factory test_drives:app_factory): settings
+    from the environment (SUPERFUSION_DRIVES_DIR ...)."""
+    return create_app(lambda: RoadPipeline(), Settings(max_body_bytes=4 * 2**20))
+
+
+def reference(tokens_s: list[tuple[str, float]]):
+    preds = [MapPrediction(t, frame_elements(t, parse_pose(pose_json(s), "p")), parse_pose(pose_json(s), "p"))
+             for t, s in tokens_s]
+    return stitch(preds, GRID)
+
+
+def _parts(token: str, s: float, timestamp: int | None = None):
+    jpg = cv2.imencode(".jpg", np.full((90, 160, 3), 128, np.uint8))[1].tobytes()
+    calib = {**EXAMPLE_CALIBRATION, "ego_pose": pose_json(s), "token": token}
+    files = {"image": ("cam.jpg", jpg, "image/jpeg"),
+             "points": ("lidar.pcd.bin", np.zeros((10, 5), np.float32).tobytes(), "application/octet-stream")}
+    data = {"calibration": json.dumps(calib)}
+    if timestamp is not None:
+        data["timestamp"] = str(timestamp)
+    return files, data
+
+
+def _same_map(body: dict, ref) -> None:
+    got = [(e["cls"], np.array(e["pts"])) for e in body["elements"]]
+    want = [(e.cls, np.round(e.points, 3)) for e in ref.elements]
+    assert len(got) == len(want)
+    for (c1, p1), (c2, p2) in zip(got, want):
+        assert c1 == c2 and np.array_equal(p1, p2)
+
+
+def _client(tmp_path, **settings):
+    app = create_app(lambda: RoadPipeline(), Settings(max_body_bytes=4 * 2**20, drives_dir=str(tmp_path), **settings))
+    c = TestClient(app)
+    c.__enter__()
+    for _ in range(200):
+        if c.get("/readyz").status_code == 200:
+            break
+        time.sleep(0.02)
+    return c
+
+
+FRAMES = [(f"tok{i:02d}", i * 8.0) for i in range(10)]
+
+
+def test_replay_through_the_api_is_the_offline_stitch_and_survives_a_restart(tmp_path):
+    c = _client(tmp_path)
+    r = c.post("/v1/drives", json={"location": "boston-seaport"})
+    assert r.status_code == 200, r.text
+    drive = r.json()["drive_id"]
+    order = [3, 0, 1, 2, 5, 4, 6, 7]  # out of order, within the window
+    for i in order:
+        tok, s = FRAMES[i]
+        files, data = _parts(tok, s, timestamp=1_000_000 * i)
+        r = c.post(f"/v1/drives/{drive}/frames", files=files, data=data)
+        assert r.status_code == 200, r.text
+        assert r.json()["drive"]["applied"] and r.json()["elements"]
+    files, data = _parts(*FRAMES[2], timestamp=2_000_000)
+    r = c.post(f"/v1/drives/{drive}/frames", files=files, data=data)  # the same token again: applied once
+    assert r.status_code == 200 and not r.json()["drive"]["applied"] and r.json()["drive"]["frames"] == 8
+    body = c.get(f"/v1/drives/{drive}/map").json()
+    assert body["version"] == 8 and body["frames"] == 8
+    _same_map(body, reference([FRAMES[i] for i in order]))
+    assert [p["token"] for p in body["ego_path"]] == [FRAMES[i][0] for i in range(8)]  # by timestamp
+    gj = c.get(f"/v1/drives/{drive}/map", params={"format": "geojson"}).json()
+    assert gj["features"][0]["properties"]["crs"] == "EPSG:4326" and gj["properties"]["version"] == 8
+    png = c.get(f"/v1/drives/{drive}/map", params={"format": "png"})
+    assert png.status_code == 200 and png.content[:4] == b"\x89PNG"
+    ext = body["extent"]
+    half = f"{ext[0]},{ext[1]},{(ext[0] + ext[2]) / 2},{ext[3]}"
+    part = c.get(f"/v1/drives/{drive}/map", params={"bbox": half}).json()
+    assert 0 < len(part["elements"]) <= len(body["elements"])
+    c.__exit__(None, None, None)
+
+    # a new server on the same directory resumes the drive, and goes on with it
+    c = _client(tmp_path)
+    again = c.get(f"/v1/drives/{drive}/map").json()
+    assert again["elements"] == body["elements"] and again["version"] == 8
+    for tok, s in FRAMES[8:]:
+        files, data = _parts(tok, s, timestamp=1_000_000 * int(tok[3:]))
+        assert c.post(f"/v1/drives/{drive}/frames", files=files, data=data).status_code == 200
+    _same_map(c.get(f"/v1/drives/{drive}/map").json(), reference(FRAMES))
+    assert c.delete(f"/v1/drives/{drive}").status_code == 200
+    r = c.get(f"/v1/drives/{drive}/map")
+    assert r.status_code == 404 and r.json()["error"]["field"] == "drive_id"
+    c.__exit__(None, None, None)
+
+
+def test_limits_window_expiry_and_tokens(tmp_path, monkeypatch):
+    c = _client(tmp_path, drive_max_open=1, drive_max_frames=2, drive_reorder_window_s=5.0)
+    drive = c.post("/v1/drives").json()["drive_id"]
+    r = c.post("/v1/drives")
+    assert r.status_code == 429 and r.json()["error"]["field"] == "drives"
+    for i, ts in ((0, 10_000_000), (1, 20_000_000)):
+        files, data = _parts(*FRAMES[i], timestamp=ts)
+        assert c.post(f"/v1/drives/{drive}/frames", files=files, data=data).status_code == 200
+    files, data = _parts(*FRAMES[2], timestamp=21_000_000)
+    r = c.post(f"/v1/drives/{drive}/frames", files=files, data=data)
+    assert r.status_code == 413 and r.json()["error"]["field"] == "frames"
+    c.__exit__(None, None, None)
+    c = _client(tmp_path, drive_reorder_window_s=5.0)
+    files, data = _parts(*FRAMES[3], timestamp=14_000_000)  # 6 s before the newest
+    r = c.post(f"/v1/drives/{drive}/frames", files=files, data=data)
+    assert r.status_code == 409 and r.json()["error"]["field"] == "timestamp"
+    calib = {**EXAMPLE_CALIBRATION, "token": "x"}
+    calib.pop("ego_pose")
+    r = c.post(f"/v1/drives/{drive}/frames", files=_parts("x", 0.0)[0], data={"calibration": json.dumps(calib)})
+    assert r.status_code == 400 and r.json()["error"]["field"] == "calibration.ego_pose"
+    c.__exit__(None, None, None)
+
+    # a drive belongs to the token that opened it: another token does not see it
+    monkeypatch.setenv("SUPERFUSION_API_TOKEN", "token-a")
+    a = _client(tmp_path / "auth")
+    h = {"Authorization": "Bearer token-a"}
+    mine = a.post("/v1/drives", headers=h).json()["drive_id"]
+    assert a.get(f"/v1/drives/{mine}/map", headers=h).status_code == 200
+    assert a.get(f"/v1/drives/{mine}/map").status_code == 401
+    a.__exit__(None, None, None)
+    monkeypatch.setenv("SUPERFUSION_API_TOKEN", "token-b")
+    b = _client(tmp_path / "auth")
+    r = b.get(f"/v1/drives/{mine}/map", headers={"Authorization": "Bearer token-b"})
+    assert r.status_code == 404
+    assert b.delete(f"/v1/drives/{mine}", headers={"Authorization": "Bearer token-b"}).status_code == 404
+    b.__exit__(None, None, None)
+    monkeypatch.delenv("SUPERFUSION_API_TOKEN")
+
+    # idle drives expire
+    store = DriveStore(tmp_path / "idle", GRID, DriveLimits(idle_s=0.0))
+    old = store.create()
+    time.sleep(0.05)
+    assert store.sweep(every_s=0.0) == [old]
+    # without a drives directory the routes say so
+    app = create_app(lambda: RoadPipeline(), Settings(drives_dir=None))
+    with TestClient(app) as off:
+        for _ in range(200):
+            if off.get("/readyz").status_code == 200:
+                break
+            time.sleep(0.02)
+        r = off.post("/v1/drives")
+        assert r.status_code == 404 and r.json()["error"]["field"] == "drives_dir"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Server:
+    """``uvicorn --factory test_drives:app_factory`` in a subprocess on a free port."""
+
+    def __init__(self, drives: Path, workers: int = 1):
+        self.port = _free_port()
+        env = {**os.environ, "SUPERFUSION_DRIVES_DIR": str(drives), "OMP_NUM_THREADS": "1"}
+        env.pop("SUPERFUSION_API_TOKEN", None)
+        self.p = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory", "test_drives:app_factory",
+                                   "--app-dir", str(Path(__file__).parent), "--port", str(self.port),
+                                   "--workers", str(workers), "--log-level", "warning"], env=env,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        self.url = f"http://127.0.0.1:{self.port}"
+        deadline = time.time() + 40
+        while time.time() < deadline:
+            try:
+                if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.1)
+        self.kill()
+        raise RuntimeError("the server did not start")
+
+    def kill(self) -> None:
+        os.killpg(self.p.pid, signal.SIGKILL)  # the server and its workers, at once
+        self.p.wait(10)
+
+
+def _post(url: str, drive: str, tok: str, s: float, timeout: float = 30):
+    files, data = _parts(tok, s)
+    return httpx.post(f"{url}/v1/drives/{drive}/frames", files=files, data=data, timeout=timeout)
+
+
+def test_kill_9_between_frames_loses_nothing_acknowledged(tmp_path):
+    srv = Server(tmp_path)
+    try:
+        drive = httpx.post(srv.url + "/v1/drives").json()["drive_id"]
+        for tok, s in FRAMES[:4]:
+            assert _post(srv.url, drive, tok, s).status_code == 200
+        # one more in flight when the server dies: it counts only if it was acknowledged
+        def in_flight():
+            try:
+                _post(srv.url, drive, *FRAMES[4])
+            except httpx.HTTPError:
+                pass  # the server died under it: never acknowledged
+
+        th = threading.Thread(target=in_flight, daemon=True)
+        th.start()
+        time.sleep(0.02)
+    finally:
+        srv.kill()
+    srv = Server(tmp_path)
+    try:
+        body = httpx.get(f"{srv.url}/v1/drives/{drive}/map").json()
+        assert body["frames"] in (4, 5)
+        _same_map(body, reference(FRAMES[:body["frames"]]))
+        for tok, s in FRAMES[body["frames"]:7]:
+            assert _post(srv.url, drive, tok, s).status_code == 200
+        _same_map(httpx.get(f"{srv.url}/v1/drives/{drive}/map").json(), reference(FRAMES[:7]))
+    finally:
+        srv.kill()
+
+
+def test_two_workers_posting_at_once_keep_one_consistent_map(tmp_path):
+    srv = Server(tmp_path, workers=2)
+    try:
+        drive = httpx.post(srv.url + "/v1/drives").json()["drive_id"]
+        results: list[int] = []
+
+        def send(chunk):
+            for tok, s in chunk:
+                results.append(_post(srv.url, drive, tok, s, timeout=60).status_code)
+
+        chunks = [FRAMES[i::3] for i in range(3)] + [FRAMES[:2]]  # the last repeats two tokens
+        ths = [threading.Thread(target=send, args=(ch,)) for ch in chunks]
+        for t in ths:
+            t.start()
+        for t in ths:
+            t.join(120)
+        assert results == [200] * 12, results
+        body = httpx.get(f"{srv.url}/v1/drives/{drive}/map").json()
+        assert body["frames"] == 10 and body["version"] == 10
+        _same_map(body, reference(FRAMES))
+    finally:
+        srv.kill()
