@@ -320,3 +320,89 @@ def test_healthz_stays_fast_during_an_image_bomb(live):
             assert r.status_code == 413 and r.json()["error"]["field"] == "image"
         th.join()
     assert max(worst) < 0.5, max(worst)
+
+
+# --- the drive routes (service.drive_routes) ------------------------------------------
+N_DRIVE_CASES = 80
+
+
+def _drive_case(rng: random.Random, drive: str, jpg: bytes, pts: bytes):
+    """(kind, request kwargs) of one hostile request on the drive routes."""
+    calib = json.loads(json.dumps(EXAMPLE_CALIBRATION))
+    calib["token"] = f"t{rng.randrange(10**6)}"
+    ids = [drive, "../" * 5 + "etc", "x" * 5000, "%00", "A" * 8, "drive\u00e9\u4e2d", ".new-x", "lock", "-" * 10]
+    kind = rng.choice(["bad_id", "bad_id", "bbox", "format", "timestamp", "pose", "token", "create_body",
+                       "create_location", "delete_other", "frame_parts"])
+    files = {"image": ("cam.jpg", jpg, "image/jpeg"), "points": ("lidar.pcd.bin", pts, "application/octet-stream")}
+    if kind == "bad_id":
+        path = rng.choice(["/v1/drives/{}/map", "/v1/drives/{}/frames", "/v1/drives/{}"])
+        method = {"map": "GET", "frames": "POST"}.get(path.rsplit("/", 1)[-1], "DELETE")
+        kw: dict = dict(method=method, url=path.format(rng.choice(ids[1:])))
+        if method == "POST":
+            kw.update(files=files, data={"calibration": json.dumps(calib)})
+        return kind, kw
+    if kind == "bbox":
+        box = rng.choice(["", "1,2,3", "nan,0,1,1", "1,1,0,0", "1e309,0,1,1", "a,b,c,d", "0,0,1e9,1e9",
+                          ",".join(["1"] * 400), "-1e7,-1e7,1e7,1e7"])
+        return kind, dict(method="GET", url=f"/v1/drives/{drive}/map",
+                          params={"bbox": box, "format": rng.choice(["json", "png", "geojson"])})
+    if kind == "format":
+        return kind, dict(method="GET", url=f"/v1/drives/{drive}/map",
+                          params={"format": rng.choice(["svg", "", "PNG", "json;x"]), "crs": rng.choice(["x", "wgs84"])})
+    data = {"calibration": json.dumps(calib)}
+    if kind == "timestamp":
+        data["timestamp"] = str(rng.choice([-1, 2**70, "1.5", "nan", "", "9" * 400]))
+    elif kind == "pose":
+        calib["ego_pose"] = rng.choice([None, {"rotation": [0, 0, 0, 0], "translation": [0, 0, 0]},
+                                        {"rotation": [1, 0, 0, 0], "translation": [1e300, 0, 0]},
+                                        {"rotation": [1, 0, 0, 0], "translation": [1e12, -1e12, 0]},
+                                        [[1, 0, 0, 0]] * 4, "x"])
+        data["calibration"] = _json_dumps(calib)
+    elif kind == "token":
+        calib["token"] = rng.choice(["", None, 5, ["a"], "x" * 100000])
+        data["calibration"] = _json_dumps(calib)
+    elif kind == "create_body":
+        return kind, dict(method="POST", url="/v1/drives", content=rng.choice([b"{", b"[]", b"null", b'{"location": 5}',
+                                                                              b'{"location": "mars"}', b"\xff" * 10]),
+                          headers={"content-type": "application/json"})
+    elif kind == "create_location":
+        return kind, dict(method="POST", url="/v1/drives", params={"location": rng.choice(["", "mars", "x" * 300])})
+    elif kind == "delete_other":
+        return kind, dict(method="DELETE", url=f"/v1/drives/{rng.choice(ids[1:])}")
+    elif kind == "frame_parts":
+        files = {"image": ("cam.jpg", jpg[: rng.randrange(len(jpg))], "image/jpeg")}
+    return kind, dict(method="POST", url=f"/v1/drives/{drive}/frames", files=files, data=data)
+
+
+def test_hostile_requests_on_the_drive_routes_get_4xx(tmp_path):
+    """Bad drive ids (path tricks, unicode, huge), bounding boxes, formats, timestamps,
+    poses far out or singular, tokens, bodies: each a 4xx with the error body (or 200 where
+    the request is valid after all); the drive stays readable and whole."""
+    from fastapi.testclient import TestClient
+
+    settings = Settings(max_body_bytes=4 * 2**20, max_points=200_000, drives_dir=str(tmp_path / "drives"))
+    app = create_app(lambda: FakePipeline(), settings)  # type: ignore[arg-type]
+    rng = random.Random(36)
+    jpg, pts = _valid_parts()
+    statuses: collections.Counter = collections.Counter()
+    with TestClient(app) as c:
+        for _ in range(100):
+            if c.get("/readyz").status_code == 200:
+                break
+            time.sleep(0.02)
+        drive = c.post("/v1/drives").json()["drive_id"]
+        t_end = time.time() + TIME_LIMIT_S
+        n = 0
+        while n < N_DRIVE_CASES and time.time() < t_end:
+            kind, kw = _drive_case(rng, drive, jpg, pts)
+            r = c.request(**kw)
+            _check(r.status_code, r.content, ("drives", kind))
+            if kind == "delete_other":
+                assert r.status_code == 404, r.text
+            statuses[r.status_code] += 1
+            n += 1
+        body = c.get(f"/v1/drives/{drive}/map").json()
+        assert body["frames"] == body["version"]
+        assert sorted(p.name for p in (tmp_path / "drives").iterdir()) == [drive]  # nothing written elsewhere
+    print(json.dumps({"drives": n, "statuses": dict(sorted(statuses.items()))}))
+    assert n >= 30 and set(statuses) - {200}
