@@ -22,6 +22,7 @@ COMMANDS = {
     "benchmark": "the fixed simulated benchmark: build its worlds, train its arms",
     "realism": "compare a simulated dataset's LiDAR and camera statistics with real data",
     "bench": "time the pipeline per stage and the inference backends side by side on a dataset's frames",
+    "drive": "replay a scene through the drive API (/v1/drives) of a running superfusion serve --drives-dir",
 }
 
 #: optional dependency (top-level module) -> the extra of pyproject.toml that installs it.

@@ -304,3 +304,26 @@ def test_two_workers_posting_at_once_keep_one_consistent_map(tmp_path):
         _same_map(body, reference(FRAMES))
     finally:
         srv.kill()
+
+
+def test_superfusion_drive_replays_a_scene_through_the_api(sim_small, tmp_path, capsys):
+    import argparse
+
+    from superfusion.cli import drive as drive_cli
+    from superfusion.datasets.nuscenes import NuScenesReader
+
+    scene = NuScenesReader(sim_small).scenes()[0]
+    srv = Server(tmp_path / "drives")
+    try:
+        p = argparse.ArgumentParser()
+        drive_cli.add_arguments(p)
+        out = tmp_path / "map.geojson"
+        args = p.parse_args(["--dataroot", str(sim_small), "--scene", scene, "--url", srv.url, "--out", str(out)])
+        assert drive_cli.run(args) == 0
+    finally:
+        srv.kill()
+    text = capsys.readouterr().out
+    assert "6/6" in text and "from 6 frames (version 6)" in text and "deleted drive" in text
+    gj = json.loads(out.read_text())
+    assert gj["properties"]["frames"] == 6 and gj["features"][0]["properties"]["crs"] == "EPSG:4326"
+    assert not [p for p in (tmp_path / "drives").iterdir() if not p.name.startswith(".")]  # deleted
