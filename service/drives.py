@@ -40,6 +40,7 @@ import secrets
 import shutil
 import threading
 import time
+from collections import OrderedDict
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -77,8 +78,10 @@ class DriveLimits:
     idle_s: float = 3600.0
     #: frames whose timestamp is more than this before the drive's newest are refused (409)
     reorder_window_s: float = 30.0
-    #: tiles each process keeps in memory per drive (the rest are read from disk when needed)
-    resident_tiles: int = 64
+    #: tiles each process keeps in memory per drive (0.5 MB each; the rest are read from disk when needed)
+    resident_tiles: int = 24
+    #: drives each process keeps in memory (the least recently used others are read again when asked for)
+    resident_drives: int = 16
 
 
 def _key_name(key: Key) -> str:
@@ -128,7 +131,7 @@ class DriveStore:
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
         self.grid, self.limits, self.map_params = grid, limits or DriveLimits(), map_params
-        self._cache: dict[str, _Cached] = {}
+        self._cache: OrderedDict[str, _Cached] = OrderedDict()
         self._locks: dict[str, threading.Lock] = {}
         self._guard = threading.Lock()
         self._last_sweep = 0.0
@@ -201,6 +204,12 @@ class DriveStore:
     def _sync(self, drive_id: str, d: Path, index: dict) -> _Cached:
         """This process's copy of the drive brought to ``index``'s version (the lock held)."""
         c = self._cache.get(drive_id)
+        if c is not None:
+            self._cache.move_to_end(drive_id)
+        else:
+            with self._guard:
+                while len(self._cache) >= self.limits.resident_drives:
+                    self._cache.popitem(last=False)  # (a request holding it keeps its own reference)
         if c is None or c.index.get("created") != index.get("created"):
             files = _Files(d)
             m = DriveMap(self.grid, max_tiles=self.limits.max_tiles, store=files,
