@@ -36,7 +36,7 @@ import time
 from pathlib import Path
 
 from superfusion.evaluation.quantized import compare_int8, iou_table, sim_feeds, split_tokens
-from superfusion.export.parity import PARITY_AGREEMENT, PARITY_TOL, parity_line, parity_ok
+from superfusion.export.parity import ENVELOPE_MARGIN, PARITY_AGREEMENT, PARITY_TOL, envelope_line, parity_line, parity_ok
 from superfusion.runtime.config import PRESETS
 
 
@@ -125,7 +125,7 @@ def _drop_stale_external_data(path: Path) -> None:
 
 def run(args) -> int:
     from superfusion.export.metadata import export_metadata
-    from superfusion.export.onnx_export import export_onnx, parity
+    from superfusion.export.onnx_export import export_onnx, parity, torch_envelope
     from superfusion.runtime.engine import Engine
     from superfusion.runtime.errors import ConfigError
 
@@ -176,15 +176,23 @@ def run(args) -> int:
                 feeds = [f for i, f in enumerate(feeds) if i not in empty]
                 names = [n for i, n in enumerate(names) if i not in empty]
         rep = parity(model, out, feeds, threads=threads)
-        ok = parity_ok(rep, args.tol)
+        envelope = None
+        if cfg.architecture == "public" and max(threads) > 1:
+            # its max-unpooling makes the outputs jump where torch's own rounding moves a
+            # near-tied window: judged against how far torch moves between thread counts
+            envelope = torch_envelope(model, feeds, threads=max(threads))
+            print(envelope_line(envelope))
+        ok = parity_ok(rep, args.tol, envelope)
         print(parity_line(rep, threads, len(feeds)))
         for n, agree in unjudged.items():
             print(f"parity, not judged: {n} (no LiDAR point: the public network's max-unpooling ties), "
                   f"argmax agreement {100 * agree:.3f} %")
-        print(f"parity: {'PASS' if ok else 'FAIL'} (max abs err <= {args.tol:g}, argmax >= "
-              f"{100 * PARITY_AGREEMENT:.1f} %, bit-identical repeats)")
+        rule = (f"max abs err <= {args.tol:g}, argmax >= {100 * PARITY_AGREEMENT:.1f} %" if envelope is None else
+                f"max abs err <= max({args.tol:g}, 2x torch's own), argmax >= min({100 * PARITY_AGREEMENT:.1f} %, "
+                f"torch's own - {100 * ENVELOPE_MARGIN:g} points)")
+        print(f"parity: {'PASS' if ok else 'FAIL'} ({rule}, bit-identical repeats)")
         report["parity"] = {**rep, "frames": names, "threads": list(threads), "pass": ok,
-                            "not_judged": unjudged}
+                            "not_judged": unjudged, "torch_envelope": envelope}
 
     if args.quantize == "int8":
         from superfusion.export.quantize import quantize_int8

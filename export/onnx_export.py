@@ -125,3 +125,30 @@ def parity(model: SuperFusion, path: str | Path, feeds: list[dict[str, np.ndarra
             agree = float((runs[0][0].argmax(1) == ref["semantic"].numpy().argmax(1)).mean())
             report["argmax_agreement"] = min(report["argmax_agreement"], agree)
     return report
+
+
+def torch_envelope(model: SuperFusion, feeds: list[dict[str, np.ndarray]], threads: int = 2) -> dict:
+    """How far torch's own outputs move between 1 and ``threads`` intra-op threads on
+    ``feeds`` (the same report keys as ``parity``): the floating-point noise of the network
+    itself. For a network whose outputs are discontinuous in its inputs (the public
+    architecture's max-unpooling: a window's near-tied maximum jumps a pixel on an ulp),
+    an exported graph cannot agree with torch better than torch agrees with itself."""
+    model = model.eval()
+    before = torch.get_num_threads()
+    report = {"max_abs_err": {}, "argmax_agreement": 1.0, "threads": [1, threads]}
+    try:
+        for feed in feeds:
+            outs = []
+            for t in (1, threads):
+                torch.set_num_threads(t)
+                with torch.no_grad():
+                    outs.append({k: v.numpy() for k, v in model(**{k: torch.from_numpy(v) for k, v in feed.items()}).items()})
+            a, b = outs
+            for name in a:
+                err = float(np.abs(a[name] - b[name]).max())
+                report["max_abs_err"][name] = max(err, report["max_abs_err"].get(name, 0.0))
+            agree = float((a["semantic"].argmax(1) == b["semantic"].argmax(1)).mean())
+            report["argmax_agreement"] = min(report["argmax_agreement"], agree)
+    finally:
+        torch.set_num_threads(before)
+    return report

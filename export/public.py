@@ -44,7 +44,7 @@ from torch import Tensor, nn
 from superfusion.runtime.config import ModelConfig
 
 from .backbones import ASPP, ResNet, conv_bn_relu
-from .pooling import lift_splat, pillar_mean
+from .pooling import _exporting, lift_splat, pillar_mean
 
 
 def conv_bias_bn_relu(cin: int, cout: int, k: int = 3) -> nn.Sequential:
@@ -52,10 +52,36 @@ def conv_bias_bn_relu(cin: int, cout: int, k: int = 3) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(cin, cout, k, padding=k // 2), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
 
 
+def _linear_taps(n_in: int, n_out: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Per output index of an align_corners=True linear resize n_in -> n_out: the two input
+    indices and the weight of the second, at torch's float32 sampling positions."""
+    scale = torch.tensor((n_in - 1) / (n_out - 1) if n_out > 1 else 0.0, dtype=torch.float32)
+    src = scale * torch.arange(n_out, dtype=torch.float32)
+    i0 = src.floor().to(torch.int64).clamp(max=n_in - 1)
+    return i0, (i0 + 1).clamp(max=n_in - 1), (src - i0.to(torch.float32)).clamp(0.0, 1.0)
+
+
 def up_to(x: Tensor, size: tuple[int, int]) -> Tensor:
     """Bilinear upsampling with align_corners=True (theirs: nn.Upsample(scale_factor); the
-    same sampling positions whenever the size is an exact multiple)."""
-    return F.interpolate(x, size=size, mode="bilinear", align_corners=True)
+    same sampling positions whenever the size is an exact multiple).
+
+    Exported, it is two separable steps a + w (b - a) (gathers and elementwise ops) instead
+    of an ONNX Resize: the same values to a few float32 ulps, but a constant region stays
+    exactly constant on every backend (as it mostly is in torch's kernel). That matters: the
+    prediction block's max-unpooling follows: in the empty part of the LiDAR BEV most 2x2
+    windows are exact ties, which torch breaks to the window's first entry; onnxruntime's
+    Resize moved such constants by 1-2 ulps, so its ties fell elsewhere, and the exported
+    full-size model agreed with torch on 61 % of the semantic argmax (98 % this way, as
+    close as torch itself at 1 against 2 threads; docs/public-model.md)."""
+    if not _exporting():
+        return F.interpolate(x, size=size, mode="bilinear", align_corners=True)
+    for axis, n_out in ((2, size[0]), (3, size[1])):
+        i0, i1, w = _linear_taps(x.shape[axis], n_out)
+        a, b = x.index_select(axis, i0), x.index_select(axis, i1)
+        shape = [1, 1, 1, 1]
+        shape[axis] = n_out
+        x = a + (b - a) * w.view(shape)
+    return x
 
 
 def positional_encoding(channels: int, h: int, w: int) -> Tensor:

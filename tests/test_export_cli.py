@@ -10,7 +10,7 @@ from superfusion.cli.main import main
 from superfusion.evaluation.quantized import split_tokens
 from superfusion.export.metadata import KEYS, export_metadata, git_commit, read_metadata, training_data
 from superfusion.export.model import build_model
-from superfusion.export.parity import parity_line, parity_ok
+from superfusion.export.parity import envelope_line, parity_line, parity_ok
 from superfusion.export.train import save_atomic
 from superfusion.runtime.config import ModelConfig, preset
 from superfusion.runtime.engine import Engine
@@ -100,6 +100,15 @@ def test_parity_verdict_and_line():
     assert not parity_ok({**good, "max_abs_err": {"semantic": 2e-4}}, 1e-4)
     line = parity_line(good, (1, 2), 5)
     assert "semantic 3.00e-07" in line and "100.000 %" in line and "threads 1,2" in line
+    # against torch's own noise (1 vs 2 threads): the bounds widen to it, never tighten
+    env = {"max_abs_err": {"semantic": 0.3, "embedding": 0.2}, "argmax_agreement": 0.984, "threads": [1, 2]}
+    assert parity_ok(good, 1e-4, env)
+    moved = {**good, "max_abs_err": {"semantic": 0.45, "embedding": 0.1}, "argmax_agreement": 0.978}
+    assert parity_ok(moved, 1e-4, env) and not parity_ok(moved, 1e-4)
+    assert not parity_ok({**moved, "argmax_agreement": 0.97}, 1e-4, env)  # more than 1 point below torch's own
+    assert not parity_ok({**moved, "max_abs_err": {"semantic": 0.61}}, 1e-4, env)  # beyond twice torch's own
+    assert not parity_ok({**moved, "bit_identical": False}, 1e-4, env)
+    assert "threads 1 vs 2" in envelope_line(env) and "98.400 %" in envelope_line(env)
 
 
 def test_metadata_helpers_without_checkpoint():

@@ -17,7 +17,8 @@ from torch import nn
 from superfusion.cli.main import main
 from superfusion.export.backbones import ResNet
 from superfusion.export.model import build_model, count_parameters
-from superfusion.export.public import AbsWeightBatchNorm, PackedAttention, pool_with_argmax, positional_encoding, unpool
+from superfusion.export.public import (AbsWeightBatchNorm, PackedAttention, pool_with_argmax, positional_encoding, unpool,
+                                      up_to)
 from superfusion.export.public_import import (
     DEAD_PREFIXES,
     convert_state_dict,
@@ -189,3 +190,31 @@ def test_public_variant_trains_at_batch_one():
     out = model(*[torch.from_numpy(np.ascontiguousarray(feeds[k])) for k in model.INPUTS])
     sum(v.float().square().mean() for v in out.values()).backward()
     assert model.camera.trunk.stem[0][0].weight.grad is not None
+
+
+def test_exported_upsampling_keeps_constants_exact_on_onnxruntime(tmp_path):
+    """The pillar backbone's upsampling exported as a + w (b - a): torch's values within a
+    few ulps, and a constant region exactly constant in onnxruntime (its Resize moved
+    constants by ulps, which broke the max-unpooling's exact ties elsewhere than torch)."""
+    import numpy as np
+    import onnxruntime as ort
+
+    class Up(nn.Module):
+        def forward(self, x):
+            return up_to(x, (37, 150))
+
+    x = torch.randn(1, 8, 10, 38)
+    x[:, :, 2:8, 5:30] = 0.3712345  # a constant block, as the empty part of the BEV
+    path = tmp_path / "up.onnx"
+    torch.onnx.export(Up().eval(), (x,), str(path), input_names=["x"], dynamo=True, verbose=False)
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 2
+    (got,) = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"]).run(None, {"x": x.numpy()})
+    ref = F.interpolate(x, size=(37, 150), mode="bilinear", align_corners=True).numpy()
+    assert np.abs(got - ref).max() <= 4 * np.finfo(np.float32).eps * np.abs(ref).max()
+    # output rows / columns whose both taps lie inside the constant block
+    rows = [i for i in range(37) if 2 <= int(i * 9 / 36) and int(i * 9 / 36) + 1 < 8]
+    cols = [j for j in range(150) if 5 <= int(j * 37 / 149) and int(j * 37 / 149) + 1 < 30]
+    inner = got[:, :, rows][:, :, :, cols]
+    assert inner.size > 1000 and np.all(inner == np.float32(0.3712345))
+    assert torch.equal(up_to(x, (37, 150)), F.interpolate(x, size=(37, 150), mode="bilinear", align_corners=True))
