@@ -32,6 +32,7 @@ from superfusion.runtime.types import CLASSES
 
 from .drives import DriveError, DriveLimits, DriveStore, owner_of
 from .inputs import build_frame, decode_image, decode_points, parse_calibration
+from .middleware import bearer_token
 from .pipeline import MapPipeline
 from .schemas import ERROR_RESPONSES, EXAMPLE_CALIBRATION, error_body
 from .state import ServiceState, get_pipeline, get_state
@@ -63,11 +64,11 @@ def get_drives(request: Request, state: ServiceState = Depends(get_state),
 
 
 def _owner(request: Request, state: ServiceState) -> str | None:
-    """The drive owner of this request: the sha256 of its bearer token when auth is on."""
-    if not state.settings.api_token:
+    """The drive owner of this request: the sha256 of its bearer token when auth is on
+    (the middleware has checked it is one of ``Settings.tokens()``: each client its own)."""
+    if not state.settings.tokens():
         return None
-    _, _, given = request.headers.get("authorization", "").strip().partition(" ")
-    return owner_of(given.strip())
+    return owner_of(bearer_token(request.headers.get("authorization", "")))
 
 
 @router.post("/v1/drives", responses=DRIVE_ERRORS, summary="open a drive: a global map that grows frame by frame")

@@ -70,7 +70,7 @@ async def _too_large(send, limit):
     await send({"type": "http.response.body", "body": body})
 
 
-#: what stays open when bearer-token auth is on (SUPERFUSION_API_TOKEN set), all of it
+#: what stays open when bearer-token auth is on (SUPERFUSION_API_TOKEN or _API_TOKENS set), all of it
 #: without data: the liveness and readiness probes; the API's documentation (the OpenAPI
 #: document and the two pages that draw it: it says what the routes take, as the README
 #: does); the map viewer's page, its script and style, and its palette (/api/viewer). The
@@ -115,16 +115,29 @@ def _template(routes, scope) -> str | None:
     return None
 
 
-def bearer_ok(header: str, token: str) -> bool:
-    """Whether an Authorization header carries ``token`` in the Bearer scheme (the scheme
-    name is case-insensitive, RFC 7235)."""
+def bearer_ok(header: str, token: str | tuple[str, ...] | list[str]) -> bool:
+    """Whether an Authorization header carries ``token`` (or one of several tokens) in the
+    Bearer scheme (the scheme name is case-insensitive, RFC 7235). Every token is compared,
+    each in constant time, so the time taken does not tell which one nearly matched."""
     scheme, _, given = header.strip().partition(" ")
-    return scheme.lower() == "bearer" and hmac.compare_digest(given.strip().encode(), token.encode())
+    tokens = (token,) if isinstance(token, str) else tuple(token)
+    g = given.strip().encode()
+    found = False
+    for t in tokens:
+        found = hmac.compare_digest(g, t.encode()) | found
+    return scheme.lower() == "bearer" and found
+
+
+def bearer_token(header: str) -> str:
+    """The token an Authorization header carries (after "Bearer "), stripped; "" without one."""
+    _, _, given = header.strip().partition(" ")
+    return given.strip()
 
 
 class AuthAndMetrics:
     """ASGI middleware: 431 for more than ``Settings.max_headers`` header fields, bearer-token
-    auth on everything but ``OPEN_PATHS`` (when a token is set; /metrics too) and
+    auth on everything but ``OPEN_PATHS`` (when a token is set; /metrics too; any of the
+    configured tokens opens it, and the drive routes keep each token's drives apart) and
     per-request counters labelled by route template.
 
     A plain ASGI class rather than ``@app.middleware("http")`` (Starlette's
@@ -133,11 +146,13 @@ class AuthAndMetrics:
 
     def __init__(self, app, settings: Settings, metrics: Metrics):
         self.app, self.settings, self.metrics = app, settings, metrics
+        #: the accepted tokens (``Settings.tokens``: SUPERFUSION_API_TOKEN, _API_TOKENS, _API_TOKENS_FILE)
+        self.tokens = settings.tokens()
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
-        metrics, token = self.metrics, self.settings.api_token
+        metrics, token = self.metrics, self.tokens
         path = scope["path"]
         status = "500"  # what the counter says when the app raises before answering
 

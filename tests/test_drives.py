@@ -327,3 +327,53 @@ def test_superfusion_drive_replays_a_scene_through_the_api(sim_small, tmp_path, 
     gj = json.loads(out.read_text())
     assert gj["properties"]["frames"] == 6 and gj["features"][0]["properties"]["crs"] == "EPSG:4326"
     assert not [p for p in (tmp_path / "drives").iterdir() if not p.name.startswith(".")]  # deleted
+
+
+def test_several_tokens_each_keep_their_own_drives(tmp_path, monkeypatch):
+    """SUPERFUSION_API_TOKENS (comma-separated) and a tokens file, with the old single
+    SUPERFUSION_API_TOKEN beside them: any of them opens the service, and one token cannot
+    read, extend or delete another's drive (404, as for no drive at all)."""
+    import pytest
+
+    (tmp_path / "tokens.txt").write_text("# one client a line\ntoken-c\n\n  token-d  \n")
+    monkeypatch.setenv("SUPERFUSION_API_TOKEN", "token-a")
+    monkeypatch.setenv("SUPERFUSION_API_TOKENS", "token-a, token-b,")
+    monkeypatch.setenv("SUPERFUSION_API_TOKENS_FILE", str(tmp_path / "tokens.txt"))
+    assert Settings().tokens() == ("token-a", "token-b", "token-c", "token-d")
+    c = _client(tmp_path / "drives")
+    H = {k: {"Authorization": f"Bearer token-{k}"} for k in "abcd"}
+    drive = c.post("/v1/drives", headers=H["a"]).json()["drive_id"]
+    files, data = _parts(*FRAMES[0])
+    assert c.post(f"/v1/drives/{drive}/frames", files=files, data=data, headers=H["a"]).status_code == 200
+    for k in "bcd":
+        for r in (c.get(f"/v1/drives/{drive}/map", headers=H[k]),
+                  c.post(f"/v1/drives/{drive}/frames", files=files, data=_parts(*FRAMES[1])[1], headers=H[k]),
+                  c.delete(f"/v1/drives/{drive}", headers=H[k])):
+            assert r.status_code == 404 and r.json()["error"]["field"] == "drive_id", (k, r.text)
+        # the rest of the service answers every token
+        assert c.get("/metrics", headers=H[k]).status_code == 200
+        assert c.get("/v1/model", headers=H[k]).status_code == 200
+        assert c.post("/v1/map", files=files, data=data, headers=H[k]).status_code == 200
+    for bad in ({}, {"Authorization": "Bearer token-e"}, {"Authorization": "Bearer token-a,token-b"},
+                {"Authorization": "Basic token-a"}):
+        assert c.get(f"/v1/drives/{drive}/map", headers=bad).status_code == 401
+    body = c.get(f"/v1/drives/{drive}/map", headers=H["a"]).json()
+    assert body["version"] == 1 and body["frames"] == 1  # untouched by the others
+    other = c.post("/v1/drives", headers=H["c"]).json()["drive_id"]
+    assert c.get(f"/v1/drives/{other}/map", headers=H["a"]).status_code == 404
+    assert c.get(f"/v1/drives/{other}/map", headers=H["c"]).status_code == 200
+    assert c.delete(f"/v1/drives/{drive}", headers=H["a"]).status_code == 200
+    c.__exit__(None, None, None)
+
+    # a tokens file that is named but missing or empty is an error, never "auth off"
+    monkeypatch.setenv("SUPERFUSION_API_TOKENS_FILE", str(tmp_path / "missing.txt"))
+    with pytest.raises(ValueError, match="SUPERFUSION_API_TOKENS_FILE"):
+        Settings()
+    (tmp_path / "empty.txt").write_text("# nobody\n")
+    monkeypatch.setenv("SUPERFUSION_API_TOKENS_FILE", str(tmp_path / "empty.txt"))
+    with pytest.raises(ValueError, match="holds no token"):
+        Settings()
+    monkeypatch.setenv("SUPERFUSION_API_TOKENS", "ok,has space")
+    monkeypatch.delenv("SUPERFUSION_API_TOKENS_FILE")
+    with pytest.raises(ValueError, match="SUPERFUSION_API_TOKENS: token 2"):
+        Settings()
