@@ -8,8 +8,13 @@
   reorder window behind the newest timestamp (older: 409).
 - ``GET /v1/drives/{drive_id}/map?format=json|geojson|png&bbox=xmin,ymin,xmax,ymax``: the
   map so far in global metres (GeoJSON: WGS84 with the drive's location, as
-  ``predict --stitch`` writes it), the ego path; ``bbox`` (global metres) keeps the
-  elements that reach into it and frames the picture.
+  ``predict --stitch`` writes it), the ego path; ``bbox`` CLIPS the elements to the box
+  (a line crossing its edge is cut there, one leaving and coming back gives two parts) and
+  frames the picture. The box is in the coordinates of the answer: longitude, latitude
+  (west, south, east, north, degrees) for GeoJSON in WGS84 (``format=geojson``, ``crs=wgs84``
+  and a drive with a location), else global metres (json, png, ``crs=local``, no
+  location). Clipped rather than filtered: a map client asking for one tile gets what lies
+  in it, not every long boundary that touches it whole. The ego path stays whole.
 - ``DELETE /v1/drives/{drive_id}``.
 
 The drives live under ``Settings.drives_dir`` (``serve --drives-dir``); without it these
@@ -25,10 +30,11 @@ from fastapi import APIRouter, Body, Depends, File, Form, Query, Request, Upload
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, Response
 
+from superfusion.postprocess.drive_map import clip_polyline
 from superfusion.postprocess.formats import to_rest
 from superfusion.runtime.errors import InputError, TooLargeError
-from superfusion.runtime.geo import MAP_ORIGINS
-from superfusion.runtime.types import CLASSES
+from superfusion.runtime.geo import MAP_ORIGINS, from_wgs84, to_wgs84
+from superfusion.runtime.types import CLASSES, MapElement
 
 from .drives import DriveError, DriveLimits, DriveStore, owner_of
 from .inputs import build_frame, decode_image, decode_points, parse_calibration
@@ -136,6 +142,11 @@ async def drive_frame(
     return body
 
 
+BBOX_HELP = ("xmin,ymin,xmax,ymax, in the answer's coordinates: lon,lat degrees (west,south,east,north) for "
+             "format=geojson with crs=wgs84 on a drive with a location, else global metres; the elements are "
+             "clipped to it")
+
+
 def _bbox(text: str | None) -> tuple[float, float, float, float] | None:
     if text is None:
         return None
@@ -144,14 +155,42 @@ def _bbox(text: str | None) -> tuple[float, float, float, float] | None:
     except ValueError:
         v = []
     if len(v) != 4 or not all(math.isfinite(x) and abs(x) < 1e8 for x in v) or not (v[0] < v[2] and v[1] < v[3]):
-        raise InputError("bbox", "xmin,ymin,xmax,ymax in global metres with xmin < xmax and ymin < ymax", text[:80])
+        raise InputError("bbox", "xmin,ymin,xmax,ymax with xmin < xmax and ymin < ymax (global metres, or lon,lat "
+                                 "degrees for GeoJSON in WGS84)", text[:80])
     return v[0], v[1], v[2], v[3]
+
+
+def _check_lonlat(box: tuple[float, float, float, float]) -> None:
+    if not (-180 <= box[0] and box[2] <= 180 and -90 <= box[1] and box[3] <= 90):
+        raise InputError("bbox", "west,south,east,north in degrees (longitude within +-180, latitude within +-90): "
+                                 "the GeoJSON of a drive with a location is in WGS84 (crs=local for metres)",
+                         ",".join(f"{x:g}" for x in box))
+
+
+def clip_elements(elements: list[MapElement], box: tuple[float, float, float, float],
+                  location: str | None = None) -> list[MapElement]:
+    """``elements`` (global metres) clipped to ``box`` (xmin, ymin, xmax, ymax): in global
+    metres, or with ``location`` in longitude / latitude degrees (the points are converted,
+    clipped there, and the cut points converted back, so that the parts lie in the box as a
+    GIS client draws it: its edges are meridians and parallels, not the map's grid lines).
+    Each part keeps its element's class and confidence; parts of zero length are dropped."""
+    if not elements:
+        return []
+    xy = np.concatenate([e.points for e in elements])
+    if location is not None:
+        xy = to_wgs84(location, xy)
+    ends = np.cumsum([len(e.points) for e in elements])[:-1]
+    out = []
+    for e, pts in zip(elements, np.split(xy, ends)):
+        for part, _ in clip_polyline(pts, (box[0], box[2], box[1], box[3]), ("west", "east", "south", "north")):
+            out.append(MapElement(e.cls, part if location is None else from_wgs84(location, part), e.confidence))
+    return out
 
 
 @router.get("/v1/drives/{drive_id}/map", responses=DRIVE_ERRORS, summary="a drive's map so far")
 async def drive_map(drive_id: str, request: Request,
                     format: str = Query("json", pattern="^(json|geojson|png)$"),
-                    bbox: str | None = Query(None, description="xmin,ymin,xmax,ymax in global metres"),
+                    bbox: str | None = Query(None, description=BBOX_HELP),
                     crs: str = Query("wgs84", pattern="^(wgs84|local)$"),
                     state: ServiceState = Depends(get_state), store: DriveStore = Depends(get_drives)):
     box = _bbox(bbox)
@@ -164,14 +203,16 @@ def _read_map(store: DriveStore, drive_id: str, owner: str | None, fmt: str, box
     from superfusion.runtime.grid import BEVGrid
 
     with store.reading(drive_id, owner) as (m, index):
+        location = index.get("location")
+        lonlat = fmt == "geojson" and crs == "wgs84" and location is not None  # the answer's coordinates
         elements = m.elements()
         if box is not None:
-            elements = [e for e in elements if ((e.points[:, 0] >= box[0]) & (e.points[:, 0] <= box[2])
-                                                & (e.points[:, 1] >= box[1]) & (e.points[:, 1] <= box[3])).any()]
+            if lonlat:
+                _check_lonlat(box)
+            elements = clip_elements(elements, box, location if lonlat else None)
         order = sorted(range(len(m.frames)), key=lambda i: (m.frames[i].timestamp is None,
                                                            m.frames[i].timestamp or 0.0, i))
         frames = [m.frames[i] for i in order]
-        location = index.get("location")
         if fmt == "png":
             if not frames:
                 raise DriveError(404, "frames", "a drive with at least one frame", "none yet")
@@ -200,9 +241,13 @@ def _read_map(store: DriveStore, drive_id: str, owner: str | None, fmt: str, box
     if fmt == "geojson":
         doc = sm.to_geojson(name=drive_id, location=location, crs=crs)
         doc["properties"] = {"drive_id": drive_id, "version": version, "frames": n}
+        if box is not None:
+            doc["properties"]["bbox"] = list(box)
+            doc["properties"]["bbox_crs"] = "EPSG:4326" if crs == "wgs84" and location else "global metres"
         return JSONResponse(doc)
     return {"drive_id": drive_id, "version": version, "frames": n, "location": location,
             "extent": None if ext is None else [round(float(x), 3) for x in ext],
+            **({} if box is None else {"bbox": list(box), "bbox_crs": "global metres"}),
             "elements": [{"type": CLASSES[e.cls], "cls": int(e.cls), "pts": np.round(e.points, 3).tolist(),
                           "confidence_level": round(float(e.confidence), 4)} for e in elements],
             "ego_path": [{"token": f.token, "timestamp": f.timestamp, "x": round(float(f.pose[0, 3]), 3),

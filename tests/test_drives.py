@@ -142,7 +142,8 @@ def test_replay_through_the_api_is_the_offline_stitch_and_survives_a_restart(tmp
     ext = body["extent"]
     half = f"{ext[0]},{ext[1]},{(ext[0] + ext[2]) / 2},{ext[3]}"
     part = c.get(f"/v1/drives/{drive}/map", params={"bbox": half}).json()
-    assert 0 < len(part["elements"]) <= len(body["elements"])
+    assert part["elements"] and part["bbox"] == [float(x) for x in half.split(",")]
+    assert max(max(p[0] for p in e["pts"]) for e in part["elements"]) <= (ext[0] + ext[2]) / 2 + 1e-3  # clipped
     c.__exit__(None, None, None)
 
     # a new server on the same directory resumes the drive, and goes on with it
@@ -377,3 +378,83 @@ def test_several_tokens_each_keep_their_own_drives(tmp_path, monkeypatch):
     monkeypatch.delenv("SUPERFUSION_API_TOKENS_FILE")
     with pytest.raises(ValueError, match="SUPERFUSION_API_TOKENS: token 2"):
         Settings()
+
+
+def _inside_length(elements: list, box, to=None) -> float:
+    """The length (metres) of the elements' lines inside ``box`` (xmin, ymin, xmax, ymax),
+    counted on 2 cm samples, each sample tested in ``to``'s coordinates (e.g. lon / lat)."""
+    total = 0.0
+    for pts in elements:
+        pts = np.asarray(pts, float)
+        for a, b in zip(pts[:-1], pts[1:]):
+            n = max(1, int(np.ceil(np.hypot(*(b - a)) / 0.02)))
+            mid = a + (b - a) * ((np.arange(n) + 0.5) / n)[:, None]
+            q = mid if to is None else to(mid)
+            inside = (q[:, 0] >= box[0]) & (q[:, 0] <= box[2]) & (q[:, 1] >= box[1]) & (q[:, 1] <= box[3])
+            total += np.hypot(*(b - a)) * inside.mean()
+    return total
+
+
+def _length(elements: list) -> float:
+    return sum(float(np.hypot(*np.diff(np.asarray(p, float), axis=0).T).sum()) for p in elements)
+
+
+def test_bbox_clips_the_map_in_the_coordinates_of_the_answer(tmp_path):
+    """``bbox`` cuts the lines at the box's edges (nothing outside it, every metre inside
+    it kept); in global metres for json, png and crs=local, in longitude / latitude for
+    GeoJSON in WGS84, where metres are refused (they are no degrees)."""
+    from superfusion.runtime.geo import from_wgs84, to_wgs84
+
+    c = _client(tmp_path)
+    drive = c.post("/v1/drives", json={"location": "boston-seaport"}).json()["drive_id"]
+    for i, (tok, s) in enumerate(FRAMES[:6]):
+        files, data = _parts(tok, s, timestamp=1_000_000 * i)
+        assert c.post(f"/v1/drives/{drive}/frames", files=files, data=data).status_code == 200
+    full = c.get(f"/v1/drives/{drive}/map").json()
+    whole = [e["pts"] for e in full["elements"]]
+    ext = full["extent"]
+    # the middle of the map, a box that cuts the road's lines
+    box = (ext[0] + 0.35 * (ext[2] - ext[0]), ext[1] + 0.3 * (ext[3] - ext[1]),
+           ext[0] + 0.65 * (ext[2] - ext[0]), ext[1] + 0.7 * (ext[3] - ext[1]))
+    q = ",".join(f"{x:.3f}" for x in box)
+    box = tuple(float(x) for x in q.split(","))
+
+    part = c.get(f"/v1/drives/{drive}/map", params={"bbox": q}).json()
+    got = [e["pts"] for e in part["elements"]]
+    xy = np.concatenate([np.asarray(p) for p in got])
+    assert (xy[:, 0] >= box[0] - 1e-3).all() and (xy[:, 0] <= box[2] + 1e-3).all()
+    assert (xy[:, 1] >= box[1] - 1e-3).all() and (xy[:, 1] <= box[3] + 1e-3).all()
+    want = _inside_length(whole, box)
+    assert want > 50 and abs(_length(got) - want) < 0.01 * want, (_length(got), want)
+    on_edge = np.isclose(xy[:, 0], box[0], atol=2e-3) | np.isclose(xy[:, 0], box[2], atol=2e-3) \
+        | np.isclose(xy[:, 1], box[1], atol=2e-3) | np.isclose(xy[:, 1], box[3], atol=2e-3)
+    assert on_edge.sum() >= 4  # cut at the edges, not whole lines dropped or kept
+    assert {e["confidence_level"] for e in part["elements"]} <= {e["confidence_level"] for e in full["elements"]}
+
+    # GeoJSON in WGS84: the box in degrees (its edges meridians and parallels)
+    ll = to_wgs84("boston-seaport", np.array([[box[0], box[1]], [box[2], box[3]]]))
+    deg = (ll[0, 0], ll[0, 1], ll[1, 0], ll[1, 1])
+    gj = c.get(f"/v1/drives/{drive}/map", params={"format": "geojson", "bbox": ",".join(f"{x:.9f}" for x in deg)})
+    assert gj.status_code == 200, gj.text
+    doc = gj.json()
+    assert doc["properties"]["bbox_crs"] == "EPSG:4326"
+    lines = [f["geometry"]["coordinates"] for f in doc["features"]
+             if f["geometry"]["type"] == "LineString" and "class" in f["properties"]]
+    lonlat = np.concatenate([np.asarray(p) for p in lines])
+    assert (lonlat[:, 0] >= deg[0] - 1e-8).all() and (lonlat[:, 0] <= deg[2] + 1e-8).all()
+    assert (lonlat[:, 1] >= deg[1] - 1e-8).all() and (lonlat[:, 1] <= deg[3] + 1e-8).all()
+    metres = [from_wgs84("boston-seaport", p) for p in lines]
+    want = _inside_length(whole, deg, to=lambda p: to_wgs84("boston-seaport", p))
+    assert abs(_length(metres) - want) < 0.01 * want, (_length(metres), want)
+    ego = [f for f in doc["features"] if f["properties"].get("kind") == "ego_path"]
+    assert len(ego[0]["geometry"]["coordinates"]) == 6  # the ego path stays whole
+    # metres where degrees are expected: refused, naming the field
+    r = c.get(f"/v1/drives/{drive}/map", params={"format": "geojson", "bbox": q})
+    assert r.status_code == 400 and r.json()["error"]["field"] == "bbox" and "crs=local" in r.json()["error"]["expected"]
+    # crs=local: metres again, the same lines as the json answer
+    loc = c.get(f"/v1/drives/{drive}/map", params={"format": "geojson", "crs": "local", "bbox": q}).json()
+    assert loc["properties"]["bbox_crs"] == "global metres"
+    assert len([f for f in loc["features"] if "class" in f["properties"]]) == len(got)
+    png = c.get(f"/v1/drives/{drive}/map", params={"format": "png", "bbox": q})
+    assert png.status_code == 200 and png.content[:4] == b"\x89PNG"
+    c.__exit__(None, None, None)
