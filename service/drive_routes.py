@@ -16,6 +16,13 @@
   location). Clipped rather than filtered: a map client asking for one tile gets what lies
   in it, not every long boundary that touches it whole. The ego path stays whole.
 - ``DELETE /v1/drives/{drive_id}``.
+- ``GET /v1/drives``: the open drives this token may see (a viewer's drive picker).
+
+Polling a live drive (the map viewer's drive view, ``/viewer/?drive=ID``): every answer of
+``/map`` carries ``ETag: W/"drive-<version>"`` and ``X-Drive-Version``; a request with that
+tag in ``If-None-Match`` gets 304 and no body until a frame changes the map. The json
+answer has ``latest``: the frame applied last, with its BEV patch (``footprint``) and its
+own elements in global metres (null before the first frame).
 
 The drives live under ``Settings.drives_dir`` (``serve --drives-dir``); without it these
 routes answer 404 saying so.
@@ -90,6 +97,14 @@ async def create_drive(request: Request,
         location = loc
     drive_id = await run_in_threadpool(store.create, location, _owner(request, state))
     return {"drive_id": drive_id, "location": location}
+
+
+@router.get("/v1/drives", responses=DRIVE_ERRORS, summary="the open drives of this token")
+async def list_drives(request: Request, state: ServiceState = Depends(get_state),
+                      store: DriveStore = Depends(get_drives)):
+    drives = await run_in_threadpool(store.open_drives, _owner(request, state))
+    return {"drives": [{**d, "extent": None if d["extent"] is None else [round(float(x), 3) for x in d["extent"]]}
+                       for d in drives]}
 
 
 @router.post("/v1/drives/{drive_id}/frames", responses=DRIVE_ERRORS, summary="add one frame to a drive (multipart)")
@@ -195,7 +210,29 @@ async def drive_map(drive_id: str, request: Request,
                     state: ServiceState = Depends(get_state), store: DriveStore = Depends(get_drives)):
     box = _bbox(bbox)
     owner = _owner(request, state)
+    index = await run_in_threadpool(store.check, drive_id, owner)
+    if _etag(index["version"]) in _tags(request.headers.get("if-none-match", "")):
+        return Response(status_code=304, headers=_version_headers(index["version"]))
     return await run_in_threadpool(_read_map, store, drive_id, owner, format, box, crs)
+
+
+def _etag(version: int) -> str:
+    return f'W/"drive-{int(version)}"'
+
+
+def _tags(header: str) -> set[str]:
+    """The entity tags of an If-None-Match header, each in its weak form (the comparison
+    of RFC 9110 for If-None-Match ignores the W/ prefix)."""
+    tags = set()
+    for t in header.split(","):
+        t = t.strip()
+        if t:
+            tags.add(t if t.startswith("W/") else f"W/{t}")
+    return tags
+
+
+def _version_headers(version: int) -> dict:
+    return {"ETag": _etag(version), "X-Drive-Version": str(int(version)), "Cache-Control": "no-cache"}
 
 
 def _read_map(store: DriveStore, drive_id: str, owner: str | None, fmt: str, box, crs: str):
@@ -233,19 +270,20 @@ def _read_map(store: DriveStore, drive_id: str, owner: str | None, fmt: str, box
                              [f.token for f in frames], [f.pose for f in frames])
         version, n = index["version"], index["frames"]
         ext = index.get("extent")
+        latest = store.latest(drive_id, index) if fmt == "json" else None
     if fmt == "png":
         from .render import encode_png, render_stitched
 
         return Response(encode_png(render_stitched(sm, title=f"drive {drive_id}: {n} frames, version {version}")),
-                        media_type="image/png", headers={"X-Drive-Version": str(version)})
+                        media_type="image/png", headers=_version_headers(version))
     if fmt == "geojson":
         doc = sm.to_geojson(name=drive_id, location=location, crs=crs)
         doc["properties"] = {"drive_id": drive_id, "version": version, "frames": n}
         if box is not None:
             doc["properties"]["bbox"] = list(box)
             doc["properties"]["bbox_crs"] = "EPSG:4326" if crs == "wgs84" and location else "global metres"
-        return JSONResponse(doc)
-    return {"drive_id": drive_id, "version": version, "frames": n, "location": location,
+        return JSONResponse(doc, headers=_version_headers(version))
+    body = {"drive_id": drive_id, "version": version, "frames": n, "location": location,
             "extent": None if ext is None else [round(float(x), 3) for x in ext],
             **({} if box is None else {"bbox": list(box), "bbox_crs": "global metres"}),
             "elements": [{"type": CLASSES[e.cls], "cls": int(e.cls), "pts": np.round(e.points, 3).tolist(),
@@ -253,7 +291,9 @@ def _read_map(store: DriveStore, drive_id: str, owner: str | None, fmt: str, box
             "ego_path": [{"token": f.token, "timestamp": f.timestamp, "x": round(float(f.pose[0, 3]), 3),
                           "y": round(float(f.pose[1, 3]), 3),
                           "yaw_deg": round(float(np.degrees(np.arctan2(f.pose[1, 0], f.pose[0, 0]))), 3)}
-                         for f in frames]}
+                         for f in frames],
+            "latest": latest}
+    return JSONResponse(body, headers=_version_headers(version))
 
 
 @router.delete("/v1/drives/{drive_id}", responses=DRIVE_ERRORS, summary="close a drive and delete its map")

@@ -10,6 +10,9 @@ that grows one frame at a time. Its directory under ``--drives-dir``::
                                     the first ``index.frames`` lines count
     <drive_id>/tiles/R_C.vN.npz     a tile's observed and votes (uint16) as of version N
     <drive_id>/pieces/R_C.vN.json   a tile's traced pieces as of version N (exact floats)
+    <drive_id>/latest.vN.json       the frame applied last (version N): token, pose, its BEV
+                                    patch and its elements in global metres (what a live
+                                    viewer highlights)
 
 Writing a frame (holding the exclusive lock): the changed tiles and pieces go to NEW files
 named by the new version, the frame's line is appended, then ``index.json`` is replaced
@@ -47,10 +50,11 @@ from pathlib import Path
 
 import numpy as np
 
-from superfusion.postprocess.drive_map import DriveMap, FrameRecord, Key, Piece
+from superfusion.postprocess.drive_map import DriveMap, FrameRecord, Key, Piece, footprint
 from superfusion.runtime.errors import InputError, TooLargeError
+from superfusion.runtime.geometry import ego_xy_to_global
 from superfusion.runtime.grid import BEVGrid
-from superfusion.runtime.types import MapPrediction
+from superfusion.runtime.types import CLASSES, MapPrediction
 
 FORMAT = 1
 _ID = re.compile(r"^[A-Za-z0-9_-]{8,64}$")
@@ -186,13 +190,44 @@ class DriveStore:
         os.replace(tmp, self.root / drive_id)  # the drive appears whole
         return drive_id
 
-    def check(self, drive_id: str, owner: str | None = None) -> None:
-        """404 unless the drive is open and ``owner``'s (the committed index, no lock)."""
+    def check(self, drive_id: str, owner: str | None = None) -> dict:
+        """404 unless the drive is open and ``owner``'s; its committed index (read with no
+        lock: it is replaced whole, so this is one version, perhaps not the newest by the
+        time the caller looks)."""
         try:
             index = self._index(self._dir(drive_id))
         except FileNotFoundError:
             raise DriveError(404, "drive_id", "an open drive (POST /v1/drives)", drive_id) from None
         self._check_owner(index, owner, drive_id)
+        return index
+
+    def open_drives(self, owner: str | None = None) -> list[dict]:
+        """The open drives ``owner`` may see (its own, and those opened without a token),
+        newest activity first: {drive_id, location, version, frames, extent, created, updated}."""
+        out = []
+        for p in self.root.iterdir():
+            if not _ID.match(p.name):
+                continue
+            try:
+                index = self._index(p)
+            except (OSError, ValueError):
+                continue  # not a drive, or deleted meanwhile
+            if index.get("owner") is not None and index["owner"] != owner:
+                continue
+            out.append({k: index.get(k) for k in ("drive_id", "location", "version", "frames", "extent",
+                                                   "created", "updated")})
+        return sorted(out, key=lambda r: -float(r.get("updated") or 0.0))
+
+    def latest(self, drive_id: str, index: dict) -> dict | None:
+        """The frame ``index`` applied last (``latest.vN.json``), or None before the first
+        frame; call it inside ``reading`` (the lock keeps the file from being replaced)."""
+        v = index.get("latest")
+        if v is None:
+            return None
+        try:
+            return json.loads((self._dir(drive_id) / f"latest.v{v}.json").read_text())
+        except (OSError, ValueError):
+            return None
 
     def _index(self, d: Path) -> dict:
         return json.loads((d / "index.json").read_text())
@@ -260,6 +295,9 @@ class DriveStore:
             for p in (d / sub).iterdir():
                 if p.name not in named:
                     p.unlink(missing_ok=True)
+        for p in d.glob("latest.v*.json"):
+            if p.name != f"latest.v{index.get('latest')}.json":
+                p.unlink(missing_ok=True)
         with open(d / "frames.jsonl", "rb+") as f:
             data = f.read()
             keep = data[:index["frames_bytes"]]
@@ -329,6 +367,16 @@ class DriveStore:
                 old.append(d / "pieces" / f"{name}.v{new_pieces[name]}.json")
             new_pieces[name] = v
             c.piece_versions[name] = v
+        T = np.asarray(pred.ego_pose, float)
+        latest = {"token": pred.token, "timestamp": timestamp, "version": v,
+                  "x": round(float(T[0, 3]), 3), "y": round(float(T[1, 3]), 3),
+                  "yaw_deg": round(float(np.degrees(np.arctan2(T[1, 0], T[0, 0]))), 3),
+                  "footprint": np.round(footprint(T, self.grid), 3).tolist(),
+                  "elements": [{"type": CLASSES[e.cls], "cls": int(e.cls), "confidence_level": round(float(e.confidence), 4),
+                                "pts": np.round(ego_xy_to_global(T, e.points), 3).tolist()} for e in pred.elements]}
+        _write_atomic(d / f"latest.v{v}.json", json.dumps(latest).encode())
+        if index.get("latest") is not None:
+            old.append(d / f"latest.v{index['latest']}.json")
         rec = {"token": pred.token, "pose": np.asarray(pred.ego_pose, float).ravel().tolist(), "timestamp": timestamp}
         line = json.dumps(rec).encode() + b"\n"
         with open(d / "frames.jsonl", "r+b") as f:
@@ -336,7 +384,7 @@ class DriveStore:
             f.truncate()
             f.write(line)
         index.update(version=v, frames=len(m.frames), frames_bytes=index["frames_bytes"] + len(line),
-                     updated=time.time(), tiles=new_tiles, pieces=new_pieces,
+                     updated=time.time(), tiles=new_tiles, pieces=new_pieces, latest=v,
                      extent=None if m.extent is None else m.extent.tolist())
         _write_atomic(d / "index.json", json.dumps(index).encode())  # the commit
         c.index = index

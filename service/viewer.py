@@ -4,7 +4,12 @@ CDN, no build step) that draws vector maps in the browser.
 Two servers serve it at ``/viewer``:
 - the REST service (``superfusion serve``, ``mount_viewer(app, "service")``): upload a
   frame (camera image + LiDAR + calibration JSON), the page sends it to ``POST /v1/map/json``
-  and draws the answer on the camera image and on the BEV with the LiDAR points;
+  and draws the answer on the camera image and on the BEV with the LiDAR points. With
+  ``--drives-dir`` it also shows a drive live (``/viewer/?drive=ID``, or a drive picked in
+  its "Live drive" panel): it polls ``GET /v1/drives/ID/map`` every second with the ETag of
+  the version it has (304 until a frame changes the map) and draws the map growing in
+  global metres, the ego path, and the frame applied last (its BEV patch and its own lines
+  highlighted);
 - ``superfusion view OUT`` (``create_view_app``): a ``superfusion predict`` output folder,
   with its scene list, each frame's camera / BEV view and the stitched scene map on a
   pan / zoom canvas in global metres, under ``/api/batch/...``.
@@ -94,7 +99,9 @@ def mount_viewer(app, mode: str, extra: dict | None = None) -> None:
     """Serve the page at ``/viewer/`` (``/viewer`` redirects there) and its settings at
     ``GET /api/viewer``: {"mode": "service" | "batch", "classes": {id: {name, label,
     colour}} (the palette of every picture), "ego": {label, colour} (the ego car, path and
-    poses: a colour of its own), ...``extra``}."""
+    poses: a colour of its own), ...``extra``}; in service mode also "drives" (whether the
+    drive routes are on: the page shows its live-drive panel) and "auth" (whether a bearer
+    token is needed: the page then lists the drives only once one is entered)."""
     from fastapi.responses import RedirectResponse
 
     classes = {str(c): {"name": CLASSES[c], "label": CLASS_LABELS[c], "colour": list(CLASS_COLOURS[c])}
@@ -103,7 +110,11 @@ def mount_viewer(app, mode: str, extra: dict | None = None) -> None:
 
     @app.get("/api/viewer", include_in_schema=False)
     async def viewer_config():
-        return {"mode": mode, "classes": classes, "ego": ego, **(extra or {})}
+        cfg = {"mode": mode, "classes": classes, "ego": ego, **(extra or {})}
+        settings = getattr(app.state, "settings", None)  # (set by create_app after this call)
+        if mode == "service" and settings is not None:
+            cfg.update(drives=bool(settings.drives_dir), auth=bool(settings.tokens()))
+        return cfg
 
     @app.get("/viewer", include_in_schema=False)
     async def viewer_root():

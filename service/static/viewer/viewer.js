@@ -1,6 +1,7 @@
 // superfusion map viewer: plain JavaScript, no libraries, no build step.
 // The server tells the mode at /api/viewer: "service" (superfusion serve: upload a frame,
-// POST /v1/map/json?view=true) or "batch" (superfusion view OUT: /api/batch/...).
+// POST /v1/map/json?view=true; with --drives-dir, watch a live drive: ?drive=ID polls
+// GET /v1/drives/ID/map) or "batch" (superfusion view OUT: /api/batch/...).
 // ?demo=1 opens the bundled example.json. Every drawing is in ego metres (x forward,
 // y left) for frames and in global metres (x east, y north) for stitched scene maps.
 "use strict";
@@ -10,7 +11,7 @@ const $ = (id) => document.getElementById(id);
 const esc = (x) => String(x).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c]));
 const state = {
   mode: null, classes: {}, ego: { label: "Ego car and path", colour: [90, 220, 90] }, frame: null, image: null, scene: null,
-  show: { gt: true, lidar: true, ego: true, cls: {} }, highlight: -1,
+  show: { gt: true, lidar: true, ego: true, latest: true, cls: {} }, highlight: -1, drive: null,
   view: { cx: 0, cy: 0, zoom: 1 },
 };
 
@@ -257,6 +258,8 @@ function drawFrame() {
 }
 
 function showFrame(frame, imageUrl) {
+  stopDrive();
+  $("drive-view").hidden = true;
   state.frame = frame;
   state.highlight = -1;
   $("empty").hidden = true;
@@ -278,7 +281,14 @@ function showFrame(frame, imageUrl) {
 
 // ---- stitched scene map -------------------------------------------------------------------
 function drawScene() {
-  const m = state.scene, cv = $("scene-canvas"), g = cv.getContext("2d"), v = state.view;
+  if (state.scene) drawGlobalMap($("scene-canvas"), state.scene, state.view);
+}
+
+// a map in global metres on a pan / zoom canvas: the scene map of a predict output, or a
+// live drive (then m.latest, the frame applied last, is drawn over it: its BEV patch and its
+// own lines, thicker, on a light halo)
+function drawGlobalMap(cv, m, v) {
+  const g = cv.getContext("2d");
   const W = cv.width, H = cv.height;
   const px = ([x, y]) => [(x - v.cx) * v.zoom + W / 2, H / 2 - (y - v.cy) * v.zoom];
   g.fillStyle = "#181818";
@@ -298,23 +308,43 @@ function drawScene() {
   };
   if (state.show.gt && m.gt) for (const e of m.gt) if (visible(e)) line(e.pts, "rgba(255,255,255,0.7)", 1, [4, 3]);
   for (const e of m.elements) if (visible(e)) line(e.pts, colour(e.cls), 2);
+  const latest = m.latest && state.show.latest ? m.latest : null;
+  if (latest) {
+    g.fillStyle = "rgba(255,255,255,0.06)";
+    g.beginPath();
+    latest.footprint.forEach((p, k) => { const [a, b] = px(p); if (k) g.lineTo(a, b); else g.moveTo(a, b); });
+    g.closePath();
+    g.fill();
+    g.strokeStyle = "rgba(255,255,255,0.5)"; g.lineWidth = 1; g.setLineDash([6, 4]); g.stroke(); g.setLineDash([]);
+    for (const e of latest.elements) if (visible(e)) line(e.pts, "rgba(255,255,255,0.55)", 7);
+    for (const e of latest.elements) if (visible(e)) line(e.pts, colour(e.cls), 3.5);
+  }
   if (state.show.ego) {
     if (m.ego_path.length) line(m.ego_path, egoColour(), 2);
     g.fillStyle = egoColour();
     for (const p of m.poses) { const [a, b] = px(p.xy); g.beginPath(); g.arc(a, b, 3.5, 0, 2 * Math.PI); g.fill(); }
+    if (m.latest) {
+      // the newest pose as the ego car: a triangle pointing along its heading
+      const [a, b] = px([m.latest.x, m.latest.y]), t = -m.latest.yaw_deg * Math.PI / 180;
+      g.save(); g.translate(a, b); g.rotate(t);
+      g.beginPath(); g.moveTo(11, 0); g.lineTo(-6, 6); g.lineTo(-6, -6); g.closePath(); g.fill();
+      g.restore();
+    }
   }
   g.fillStyle = "#aaa";
   g.font = "11px sans-serif";
   g.fillText(`${step} m grid · north up · ${m.elements.length} predicted polylines` +
-    (m.gt ? ` · ${m.gt.length} GT polylines drawn` : ""), 8, H - 8);
+    (m.gt ? ` · ${m.gt.length} GT polylines drawn` : "") +
+    (latest ? ` · newest frame ${latest.token}: ${latest.elements.length} lines (highlighted)` : ""), 8, H - 8);
 }
 
-function fitScene() {
-  const b = state.scene.box, cv = $("scene-canvas");
+function fitView(cv, b) {
   state.view.cx = (b[0] + b[1]) / 2;
   state.view.cy = (b[2] + b[3]) / 2;
   state.view.zoom = 0.9 * Math.min(cv.width / Math.max(1, b[1] - b[0]), cv.height / Math.max(1, b[3] - b[2]));
 }
+
+function fitScene() { fitView($("scene-canvas"), state.scene.box); }
 
 // the stitched-map scores (evaluation.stitched.map_agreement): per class, then "all classes"
 const SCORE_COLUMNS = [
@@ -377,6 +407,8 @@ async function showScene(name) {
   setStatus(`loading the stitched map of ${name}…`);
   const m = await getJSON(`/api/batch/stitched/${encodeURIComponent(name)}`);
   state.scene = m;
+  stopDrive();
+  $("drive-view").hidden = true;
   $("empty").hidden = true;
   $("frame-view").hidden = true;
   $("scene-view").hidden = false;
@@ -393,38 +425,42 @@ async function showScene(name) {
   setStatus(`${name}: ${m.elements.length} polylines in global metres${m.location ? " (" + m.location + ")" : ""}`);
 }
 
-function sceneInteraction() {
-  const cv = $("scene-canvas");
+// drag to pan, wheel to zoom on a global-map canvas; a click (no drag) near an ego pose
+// calls onPose with it
+function mapInteraction(cv, getMap, draw, onPose, onMove) {
+  onMove = onMove || (() => {});
   let drag = null;
   const canvasXY = (ev) => {
     const r = cv.getBoundingClientRect();
     return [(ev.clientX - r.left) * cv.width / r.width, (ev.clientY - r.top) * cv.height / r.height];
   };
   cv.addEventListener("mousedown", (ev) => { drag = { xy: canvasXY(ev), cx: state.view.cx, cy: state.view.cy, moved: false }; });
-  window.addEventListener("mouseup", (ev) => {
-    if (drag && !drag.moved && state.scene) {
-      // a click: the nearest ego pose within 8 px opens its frame
+  window.addEventListener("mouseup", () => {
+    const m = getMap();
+    if (drag && !drag.moved && m && onPose) {
+      // a click: the nearest ego pose within 8 px
       const [a, b] = drag.xy, v = state.view;
       let best = null, bestD = 8;
-      for (const p of state.scene.poses) {
+      for (const p of m.poses) {
         const u = (p.xy[0] - v.cx) * v.zoom + cv.width / 2, w = cv.height / 2 - (p.xy[1] - v.cy) * v.zoom;
         const d = Math.hypot(u - a, w - b);
         if (d < bestD) { best = p; bestD = d; }
       }
-      if (best) openBatchFrame(best.token);
+      if (best) onPose(best);
     }
+    if (drag && drag.moved) onMove();
     drag = null;
   });
   cv.addEventListener("mousemove", (ev) => {
-    if (!drag || !state.scene) return;
+    if (!drag || !getMap()) return;
     const [a, b] = canvasXY(ev);
     if (Math.hypot(a - drag.xy[0], b - drag.xy[1]) > 3) drag.moved = true;
     state.view.cx = drag.cx - (a - drag.xy[0]) / state.view.zoom;
     state.view.cy = drag.cy + (b - drag.xy[1]) / state.view.zoom;
-    drawScene();
+    draw();
   });
   cv.addEventListener("wheel", (ev) => {
-    if (!state.scene) return;
+    if (!getMap()) return;
     ev.preventDefault();
     const [a, b] = canvasXY(ev), v = state.view;
     const wx = v.cx + (a - cv.width / 2) / v.zoom, wy = v.cy - (b - cv.height / 2) / v.zoom;
@@ -432,8 +468,151 @@ function sceneInteraction() {
     v.zoom = Math.min(200, Math.max(0.05, v.zoom));
     v.cx = wx - (a - cv.width / 2) / v.zoom;
     v.cy = wy + (b - cv.height / 2) / v.zoom;
-    drawScene();
+    onMove();
+    draw();
   }, { passive: false });
+}
+
+function sceneInteraction() {
+  mapInteraction($("scene-canvas"), () => state.scene, drawScene, (p) => openBatchFrame(p.token));
+  mapInteraction($("drive-canvas"), () => state.drive && state.drive.map, drawDrive,
+    (p) => setStatus(`drive ${state.drive.id}: frame ${p.token} at (${p.xy[0].toFixed(1)}, ${p.xy[1].toFixed(1)}) m`),
+    () => { if (state.drive) state.drive.moved = true; });
+}
+
+// ---- a live drive (superfusion serve --drives-dir: GET /v1/drives/{id}/map, polled) ---------
+// Every DRIVE_POLL_MS the page asks for the map with the ETag of the version it has
+// (If-None-Match); the server answers 304 until a frame changes the map, then the new
+// version: the map so far, the ego path and the newest frame, drawn over it.
+const DRIVE_POLL_MS = 1000;
+
+function driveUrl(id, suffix) { return `/v1/drives/${encodeURIComponent(id)}${suffix || ""}`; }
+
+// the json answer of GET /v1/drives/{id}/map as the map canvas draws it
+function driveMap(body) {
+  const e = body.extent || [0, 0, 1, 1];
+  return { elements: body.elements, gt: null, latest: body.latest,
+    ego_path: body.ego_path.map((p) => [p.x, p.y]),
+    poses: body.ego_path.map((p) => ({ token: p.token, xy: [p.x, p.y], yaw_deg: p.yaw_deg })),
+    box: [e[0], e[2], e[1], e[3]] };
+}
+
+function drawDrive() {
+  const d = state.drive;
+  if (d && d.map) drawGlobalMap($("drive-canvas"), d.map, state.view);
+}
+
+function stopDrive() {
+  if (!state.drive) return;
+  clearTimeout(state.drive.timer);
+  state.drive = null;
+}
+
+function fillDrive() {
+  const d = state.drive, b = d.body, L = b.latest;
+  $("drive-title").textContent = `drive ${d.id} · live · ${b.frames} frames · version ${b.version} · ` +
+    `${b.elements.length} polylines`;
+  const counts = countByClass(b.elements), newest = L ? countByClass(L.elements) : {};
+  const body = $("drive-table").querySelector("tbody");
+  body.innerHTML = "";
+  for (const id of classIds(b.elements, L ? L.elements : [])) {
+    body.insertAdjacentHTML("beforeend", `<tr data-cls="${esc(id)}"><td></td><td>${classCell(id)}</td>` +
+      `<td>${fmtCount(counts[id] || 0)}</td><td>${L ? fmtCount(newest[id] || 0) : "-"}</td></tr>`);
+  }
+  $("drive-latest").textContent = L ? `newest frame: ${L.token}` + (L.timestamp === null ? "" : ` · t = ${(L.timestamp / 1e6).toFixed(3)} s`) +
+    ` · at (${L.x.toFixed(1)}, ${L.y.toFixed(1)}) m, heading ${L.yaw_deg.toFixed(0)}°` : "no frame yet";
+  document.body.dataset.driveVersion = String(b.version);
+}
+
+// Until the view is moved (drag or wheel) each new version shows the whole drive; after
+// that, with "follow" on, the view keeps the newest pose in sight: it re-centres on it when
+// it leaves the middle 70 % of the canvas.
+function placeView() {
+  const d = state.drive, e = d.body.extent;
+  if (!d.moved && e) fitView($("drive-canvas"), [e[0] - 10, e[2] + 10, e[1] - 10, e[3] + 10]);
+  else if (d.moved) followLatest();
+}
+
+function followLatest() {
+  const d = state.drive, L = d.body.latest, cv = $("drive-canvas"), v = state.view;
+  if (!L || !$("tg-follow").checked) return;
+  const u = (L.x - v.cx) * v.zoom, w = (L.y - v.cy) * v.zoom;
+  if (Math.abs(u) > 0.35 * cv.width || Math.abs(w) > 0.35 * cv.height) { v.cx = L.x; v.cy = L.y; }
+}
+
+async function pollDrive(d) {
+  if (state.drive !== d) return;
+  let r = null, body = null;
+  try {
+    const headers = authHeaders(d.etag ? { "If-None-Match": d.etag } : {});
+    r = await fetch(driveUrl(d.id, "/map?format=json"), { headers, cache: "no-store" });
+    if (r.status !== 304) { try { body = await r.json(); } catch (e) { body = null; } }
+  } catch (e) {
+    r = null;
+  }
+  if (state.drive !== d) return; // another drive (or view) was opened meanwhile
+  const again = () => { d.timer = setTimeout(() => pollDrive(d), DRIVE_POLL_MS); };
+  if (!r) { setStatus(`drive ${d.id}: the server does not answer; trying again`, true); again(); return; }
+  if (r.status === 304) { setStatus(`drive ${d.id} · live · version ${d.body.version} · checked ${new Date().toLocaleTimeString()}`); again(); return; }
+  if (!r.ok) {
+    const msg = body && body.error ? `${body.error.field}: ${body.error.message}` : `HTTP ${r.status}`;
+    if (r.status === 401 || r.status === 404) {
+      stopDrive();
+      setStatus(`drive ${d.id}: ${msg}` + (r.status === 401 ? " (enter the bearer token above, then Watch)"
+        : " (closed, expired, or another token's)"), true);
+      return;
+    }
+    setStatus(`drive ${d.id}: ${msg}; trying again`, true);
+    again();
+    return;
+  }
+  d.etag = r.headers.get("ETag");
+  d.body = body;
+  d.map = driveMap(body);
+  placeView();
+  if ($("drive-list").childElementCount) listDrives(); // (the picker's frame counts)
+  fillDrive();
+  drawDrive();
+  setStatus(`drive ${d.id} · live · version ${body.version} · ${body.frames} frames` + (body.location ? ` (${body.location})` : ""));
+  again();
+}
+
+function watchDrive(id) {
+  id = String(id || "").trim();
+  if (!id) { setStatus("drive id: paste the drive_id POST /v1/drives returned, or pick one from the list", true); return; }
+  stopDrive();
+  state.drive = { id, etag: null, timer: null, map: null, body: null, moved: false };
+  state.view.cx = 0; state.view.cy = 0; state.view.zoom = 1;
+  $("in-drive").value = id;
+  $("empty").hidden = true;
+  $("frame-view").hidden = true;
+  $("scene-view").hidden = true;
+  $("drive-view").hidden = false;
+  $("drive-title").textContent = `drive ${id} · connecting…`;
+  const url = new URL(location.href);
+  url.searchParams.set("drive", id);
+  history.replaceState(null, "", url);
+  pollDrive(state.drive);
+}
+
+async function listDrives() {
+  const list = $("drive-list");
+  try {
+    const r = await getJSON("/v1/drives", { headers: authHeaders({}) });
+    list.innerHTML = r.drives.length ? "" : "<li class=\"dim\">no open drive</li>";
+    for (const d of r.drives) {
+      const li = document.createElement("li");
+      const a = document.createElement("a");
+      a.textContent = d.drive_id;
+      a.dataset.drive = d.drive_id;
+      a.addEventListener("click", () => watchDrive(d.drive_id));
+      li.append(a, ` · ${fmtCount(d.frames)} frames` + (d.location ? ` · ${d.location}` : ""));
+      list.appendChild(li);
+    }
+  } catch (e) {
+    list.innerHTML = "";
+    setStatus(`drives: ${e.message}`, true);
+  }
 }
 
 // ---- modes ----------------------------------------------------------------------------------
@@ -559,6 +738,7 @@ async function showDemo() {
 function redraw() {
   if (!$("frame-view").hidden) drawFrame();
   if (!$("scene-view").hidden && state.scene) drawScene();
+  if (!$("drive-view").hidden) drawDrive();
 }
 
 async function main() {
@@ -579,8 +759,17 @@ async function main() {
     $("upload-form").addEventListener("submit", (ev) => submitUpload(ev));
     $("btn-example").addEventListener("click", () => sendExample());
     setStatus(cfg.model ? `service ready · model ${cfg.model}` : "service (model loading…)");
+    if (cfg.drives) {
+      $("drives").hidden = false;
+      $("btn-watch").addEventListener("click", () => watchDrive($("in-drive").value));
+      $("in-drive").addEventListener("keydown", (ev) => { if (ev.key === "Enter") watchDrive($("in-drive").value); });
+      $("btn-drives").addEventListener("click", () => listDrives());
+      $("tg-latest").addEventListener("change", (ev) => { state.show.latest = ev.target.checked; redraw(); });
+      if (!cfg.auth) await listDrives(); // (with a token: after it is entered, "List drives")
+    }
   }
   if (params.get("demo") === "1") await showDemo();
+  else if (state.mode === "service" && params.get("drive")) watchDrive(params.get("drive"));
   else if (state.mode === "batch") await startBatch();
   document.body.dataset.ready = "1";
 }
