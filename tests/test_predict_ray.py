@@ -27,8 +27,10 @@ CHILD_LIMIT_S = 600
 
 
 def _args(sim, out, *extra, model=MODEL):
+    # onnxruntime named: the auto trial (OpenVINO compiling, timing) in every run would
+    # only slow these tests, which are about Ray's processes and files
     return ["predict", "--dataroot", str(sim), "--model", str(model), "--out", str(out), "--limit", str(LIMIT),
-            *extra]
+            "--backend", "ort", *extra]
 
 
 def _files(root: Path) -> dict[str, bytes]:
@@ -174,7 +176,7 @@ def _job_resume(sim: str, out: str) -> dict:
     seen: set[int] = set()
     ran = _watch("_collect", seen)
     s = predict_dataset(Path(sim), MODEL, Path(out), limit=LIMIT, workers=2, engine="ray", progress=False,
-                        log=lambda *_: None)
+                        log=lambda *_: None, backend="ort")
     return {"summary": (s["samples"], s["done_before"], s["failed"]), "ran": [str(t) for t in ran],
             "left": _no_ray_left(seen)}
 
@@ -232,10 +234,9 @@ def test_missing_ray_and_misplaced_address_are_clear_errors(sim_small, tmp_path,
 def test_no_ray_process_remains_after_a_failed_worker_or_ctrl_c(sim_small, tmp_path):
     bad = tmp_path / "bad.onnx"
     bad.write_bytes(b"not an onnx model")  # passes the driver's file check, fails in each actor
-    # (a named backend: with --backend auto the driver itself loads the model to choose one)
+    # (a named backend, as _args gives: with --backend auto the driver itself loads the model)
     r = _isolated(tmp_path, "_job_predict", watch="_raise_worker_error",
-                  argv=_args(sim_small, tmp_path / "a", "--engine", "ray", "--workers", "2", "--backend", "ort",
-                             model=bad))
+                  argv=_args(sim_small, tmp_path / "a", "--engine", "ray", "--workers", "2", model=bad))
     assert r["rc"] == 1
     assert "onnxruntime cannot load it" in r["err"]  # the worker's ModelError, as itself
     assert r["left"] == ""
