@@ -4,8 +4,10 @@
 - ``POST /v1/drives/{drive_id}/frames``: the parts of ``POST /v1/map`` (``calibration`` with
   ``ego_pose`` and a ``token``), optional ``timestamp`` (microseconds) -> the frame's
   elements (as ``/v1/map``) and ``drive``: {applied, version, frames, extent}. A token sent
-  again is applied once ("applied": false); frames may arrive out of order, up to the
-  reorder window behind the newest timestamp (older: 409).
+  again is applied once: it gets the answer its first send got (kept with the drive),
+  without running the network again, and ``"applied": false, "replayed": true`` (whatever
+  the parts sent again: the token names the frame, as an idempotency key). Frames may
+  arrive out of order, up to the reorder window behind the newest timestamp (older: 409).
 - ``GET /v1/drives/{drive_id}/map?format=json|geojson|png&bbox=xmin,ymin,xmax,ymax``: the
   map so far in global metres (GeoJSON: WGS84 with the drive's location, as
   ``predict --stitch`` writes it), the ego path; ``bbox`` CLIPS the elements to the box
@@ -146,13 +148,22 @@ async def drive_frame(
         assert state.slots is not None
         async with state.slots:
             frame = await run_in_threadpool(decode)
-            pred = await run_in_threadpool(pipeline.predict, frame)
+            # a token the drive has applied: its first answer, the network not run again
+            stored = await run_in_threadpool(store.answer, drive_id, frame.token, owner)
+            if stored is None:
+                pred = await run_in_threadpool(pipeline.predict, frame)
     finally:
         state.waiting -= 1
-    state.metrics.observe_stages(pred.timings_ms)
-    summary = await run_in_threadpool(store.add_frame, drive_id, pred,
-                                      None if timestamp is None else float(timestamp), owner)
-    body = to_rest(pred, getattr(pipeline.engine, "sha256", ""))
+    if stored is None:
+        state.metrics.observe_stages(pred.timings_ms)
+        body = to_rest(pred, getattr(pipeline.engine, "sha256", ""))
+        summary = await run_in_threadpool(store.add_frame, drive_id, pred,
+                                          None if timestamp is None else float(timestamp), owner, body)
+        if not summary["applied"]:  # sent twice at once: both ran, the one applied first answers both
+            stored = await run_in_threadpool(store.answer, drive_id, frame.token, owner)
+    if stored is not None:
+        body, summary = stored
+        summary["replayed"] = True
     body["drive"] = summary
     return body
 

@@ -10,6 +10,9 @@ that grows one frame at a time. Its directory under ``--drives-dir``::
                                     the first ``index.frames`` lines count
     <drive_id>/tiles/R_C.vN.npz     a tile's observed and votes (uint16) as of version N
     <drive_id>/pieces/R_C.vN.json   a tile's traced pieces as of version N (exact floats)
+    <drive_id>/answers.jsonl        each applied frame's answer (the REST body its first send
+                                    got), one a line; its frame's line says where (offset,
+                                    length); only the first ``index.answers_bytes`` count
     <drive_id>/latest.vN.json       the frame applied last (version N): token, pose, its BEV
                                     patch and its elements in global metres (what a live
                                     viewer highlights)
@@ -45,7 +48,7 @@ import threading
 import time
 from collections import OrderedDict
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -125,6 +128,8 @@ class _Cached:
     files: _Files
     index: dict
     piece_versions: dict
+    #: token -> (offset, length) of its answer in answers.jsonl
+    answers: dict = field(default_factory=dict)
 
 
 class DriveStore:
@@ -280,6 +285,8 @@ class DriveStore:
                 data = f.read(index["frames_bytes"] - c.index.get("frames_bytes", 0))
             for line in data.split(b"\n")[:index["frames"] - len(m.frames)]:
                 r = json.loads(line)
+                if r.get("answer"):
+                    c.answers[r["token"]] = (int(r["answer"][0]), int(r["answer"][1]))
                 m.frames.append(FrameRecord(r["token"], np.array(r["pose"], np.float64).reshape(4, 4), r["timestamp"]))
                 m.tokens.add(r["token"])
         m.extent = None if index["extent"] is None else np.array(index["extent"], np.float64)
@@ -305,12 +312,16 @@ class DriveStore:
                 f.seek(0)
                 f.write(keep)
                 f.truncate()
+        answers = d / "answers.jsonl"
+        if answers.exists() and answers.stat().st_size > index.get("answers_bytes", 0):
+            os.truncate(answers, index.get("answers_bytes", 0))
 
     def add_frame(self, drive_id: str, pred: MapPrediction, timestamp: float | None = None,
-                  owner: str | None = None) -> dict:
+                  owner: str | None = None, answer: dict | None = None) -> dict:
         """Apply one frame (its elements in ego metres, ``ego_pose`` set) once per token and
-        commit; returns {"applied", "version", "frames", "extent"}. A token applied before
-        changes nothing ("applied": false)."""
+        commit, with ``answer`` (the REST body sent back for it, kept for ``answer``);
+        returns {"applied", "version", "frames", "extent"}. A token applied before changes
+        nothing ("applied": false)."""
         if not pred.token:
             raise InputError("calibration.token", "a non-empty frame token (a drive applies each token once)", "''")
         if pred.ego_pose is None:
@@ -336,10 +347,28 @@ class DriveStore:
             except Exception:
                 self._cache.pop(drive_id, None)  # the copy in memory is ahead of the disk: read it again
                 raise
-            self._commit(d, c, pred, timestamp)
+            self._commit(d, c, pred, timestamp, answer)
             return self._summary(drive_id, c, applied=True)
 
-    def _commit(self, d: Path, c: _Cached, pred: MapPrediction, timestamp: float | None) -> None:
+    def answer(self, drive_id: str, token: str, owner: str | None = None) -> tuple[dict, dict] | None:
+        """What the first send of frame ``token`` was answered (its REST body) and the
+        drive's summary now ("applied": false), or None when the drive has not applied that
+        token (or applied it without keeping its answer: drives written before answers were
+        kept). A frame sent again is answered from here, without running the network."""
+        with self._locked(drive_id, exclusive=False) as d:
+            index = self._index(d)
+            self._check_owner(index, owner, drive_id)
+            c = self._sync(drive_id, d, index)
+            where = c.answers.get(token)
+            if where is None:
+                return None
+            with open(d / "answers.jsonl", "rb") as f:
+                f.seek(where[0])
+                body = json.loads(f.read(where[1]))
+            return body, self._summary(drive_id, c, applied=False)
+
+    def _commit(self, d: Path, c: _Cached, pred: MapPrediction, timestamp: float | None,
+                answer: dict | None = None) -> None:
         m = c.m
         v = m.version
         tiles, pieces = m.take_changes()
@@ -378,13 +407,25 @@ class DriveStore:
         if index.get("latest") is not None:
             old.append(d / f"latest.v{index['latest']}.json")
         rec = {"token": pred.token, "pose": np.asarray(pred.ego_pose, float).ravel().tolist(), "timestamp": timestamp}
+        answers_bytes = index.get("answers_bytes", 0)
+        if answer is not None:
+            data = json.dumps(answer).encode() + b"\n"
+            fd = os.open(d / "answers.jsonl", os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                os.ftruncate(fd, answers_bytes)  # (what a killed writer appended is not committed)
+                os.pwrite(fd, data, answers_bytes)
+            finally:
+                os.close(fd)
+            rec["answer"] = [answers_bytes, len(data)]
+            c.answers[pred.token] = (answers_bytes, len(data))
+            answers_bytes += len(data)
         line = json.dumps(rec).encode() + b"\n"
         with open(d / "frames.jsonl", "r+b") as f:
             f.seek(index["frames_bytes"])
             f.truncate()
             f.write(line)
         index.update(version=v, frames=len(m.frames), frames_bytes=index["frames_bytes"] + len(line),
-                     updated=time.time(), tiles=new_tiles, pieces=new_pieces, latest=v,
+                     answers_bytes=answers_bytes, updated=time.time(), tiles=new_tiles, pieces=new_pieces, latest=v,
                      extent=None if m.extent is None else m.extent.tolist())
         _write_atomic(d / "index.json", json.dumps(index).encode())  # the commit
         c.index = index

@@ -458,3 +458,62 @@ def test_bbox_clips_the_map_in_the_coordinates_of_the_answer(tmp_path):
     png = c.get(f"/v1/drives/{drive}/map", params={"format": "png", "bbox": q})
     assert png.status_code == 200 and png.content[:4] == b"\x89PNG"
     c.__exit__(None, None, None)
+
+
+class CountingPipeline(RoadPipeline):
+    """RoadPipeline that counts the frames it maps (the network's runs)."""
+
+    runs = 0
+
+    def predict(self, frame, prepared=None):
+        CountingPipeline.runs += 1
+        return super().predict(frame, prepared)
+
+
+def test_a_frame_sent_again_is_answered_from_the_drive_without_the_network(tmp_path):
+    """The second send of a token gets its first answer (kept on disk with the drive, so
+    also after a restart), with "applied": false, "replayed": true, and no inference; even
+    when the parts sent again differ (the token names the frame)."""
+    def client():
+        app = create_app(lambda: CountingPipeline(), Settings(max_body_bytes=4 * 2**20, drives_dir=str(tmp_path)))
+        c = TestClient(app)
+        c.__enter__()
+        for _ in range(200):
+            if c.get("/readyz").status_code == 200:
+                break
+            time.sleep(0.02)
+        return c
+
+    c = client()
+    drive = c.post("/v1/drives").json()["drive_id"]
+    first = {}
+    for tok, s in FRAMES[:3]:
+        files, data = _parts(tok, s)
+        r = c.post(f"/v1/drives/{drive}/frames", files=files, data=data)
+        assert r.status_code == 200 and r.json()["drive"]["applied"]
+        first[tok] = r.json()
+    runs = CountingPipeline.runs
+    assert runs == 3
+    files, data = _parts(FRAMES[1][0], 50.0)  # the token of frame 1, another pose
+    again = c.post(f"/v1/drives/{drive}/frames", files=files, data=data).json()
+    assert CountingPipeline.runs == runs  # the network did not run
+    assert again["drive"] == {**first[FRAMES[2][0]]["drive"], "applied": False, "replayed": True}
+    assert {k: v for k, v in again.items() if k != "drive"} == {k: v for k, v in first[FRAMES[1][0]].items() if k != "drive"}
+    c.__exit__(None, None, None)
+
+    c = client()  # a restarted server answers from the disk
+    files, data = _parts(*FRAMES[0])
+    again = c.post(f"/v1/drives/{drive}/frames", files=files, data=data).json()
+    assert CountingPipeline.runs == runs and again["drive"]["replayed"] and again["drive"]["frames"] == 3
+    assert again["elements"] == first[FRAMES[0][0]]["elements"]
+    # a bad part is still refused before the stored answer is looked up
+    files, data = _parts(*FRAMES[0])
+    files["image"] = ("cam.jpg", b"not a jpeg", "image/jpeg")
+    assert c.post(f"/v1/drives/{drive}/frames", files=files, data=data).status_code == 400
+    files, data = _parts(*FRAMES[3])
+    assert c.post(f"/v1/drives/{drive}/frames", files=files, data=data).json()["drive"]["applied"]
+    assert CountingPipeline.runs == runs + 1
+    body = c.get(f"/v1/drives/{drive}/map").json()
+    assert body["frames"] == 4
+    _same_map(body, reference(FRAMES[:4]))
+    c.__exit__(None, None, None)
