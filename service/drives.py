@@ -10,9 +10,10 @@ that grows one frame at a time. Its directory under ``--drives-dir``::
                                     the first ``index.frames`` lines count
     <drive_id>/tiles/R_C.vN.npz     a tile's observed and votes (uint16) as of version N
     <drive_id>/pieces/R_C.vN.json   a tile's traced pieces as of version N (exact floats)
-    <drive_id>/answers.jsonl        each applied frame's answer (the REST body its first send
-                                    got), one a line; its frame's line says where (offset,
-                                    length); only the first ``index.answers_bytes`` count
+    <drive_id>/answers.bin          each applied frame's answer (the REST body its first send
+                                    got) as zlib-compressed JSON (~4.5 KB a frame), one after
+                                    the other; its frame's line says where (offset, length);
+                                    only the first ``index.answers_bytes`` count
     <drive_id>/latest.vN.json       the frame applied last (version N): token, pose, its BEV
                                     patch and its elements in global metres (what a live
                                     viewer highlights)
@@ -46,6 +47,7 @@ import secrets
 import shutil
 import threading
 import time
+import zlib
 from collections import OrderedDict
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -128,7 +130,7 @@ class _Cached:
     files: _Files
     index: dict
     piece_versions: dict
-    #: token -> (offset, length) of its answer in answers.jsonl
+    #: token -> (offset, length) of its answer in answers.bin
     answers: dict = field(default_factory=dict)
 
 
@@ -312,7 +314,7 @@ class DriveStore:
                 f.seek(0)
                 f.write(keep)
                 f.truncate()
-        answers = d / "answers.jsonl"
+        answers = d / "answers.bin"
         if answers.exists() and answers.stat().st_size > index.get("answers_bytes", 0):
             os.truncate(answers, index.get("answers_bytes", 0))
 
@@ -362,9 +364,9 @@ class DriveStore:
             where = c.answers.get(token)
             if where is None:
                 return None
-            with open(d / "answers.jsonl", "rb") as f:
+            with open(d / "answers.bin", "rb") as f:
                 f.seek(where[0])
-                body = json.loads(f.read(where[1]))
+                body = json.loads(zlib.decompress(f.read(where[1])))
             return body, self._summary(drive_id, c, applied=False)
 
     def _commit(self, d: Path, c: _Cached, pred: MapPrediction, timestamp: float | None,
@@ -409,8 +411,8 @@ class DriveStore:
         rec = {"token": pred.token, "pose": np.asarray(pred.ego_pose, float).ravel().tolist(), "timestamp": timestamp}
         answers_bytes = index.get("answers_bytes", 0)
         if answer is not None:
-            data = json.dumps(answer).encode() + b"\n"
-            fd = os.open(d / "answers.jsonl", os.O_RDWR | os.O_CREAT, 0o644)
+            data = zlib.compress(json.dumps(answer).encode(), 1)
+            fd = os.open(d / "answers.bin", os.O_RDWR | os.O_CREAT, 0o644)
             try:
                 os.ftruncate(fd, answers_bytes)  # (what a killed writer appended is not committed)
                 os.pwrite(fd, data, answers_bytes)
