@@ -7,6 +7,7 @@ frame's pose)."""
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 
 import httpx
 import numpy as np
@@ -21,17 +22,20 @@ from superfusion.service.settings import Settings
 from superfusion.service.viewer import STATIC
 
 
-def _ready(c: TestClient) -> TestClient:
-    for _ in range(200):
-        if c.get("/readyz").status_code == 200:
-            break
-        time.sleep(0.02)
-    return c
+@contextmanager
+def _ready(app):
+    """A TestClient of ``app`` once its model has loaded (the lifespan runs on entering)."""
+    with TestClient(app) as c:
+        for _ in range(200):
+            if c.get("/readyz").status_code == 200:
+                break
+            time.sleep(0.02)
+        yield c
 
 
 def test_the_page_polls_a_live_drive_and_the_map_answers_each_new_version(tmp_path):
     app = create_app(lambda: RoadPipeline(), Settings(max_body_bytes=4 * 2**20, drives_dir=str(tmp_path)))
-    with _ready(TestClient(app)) as c:
+    with _ready(app) as c:
         cfg = c.get("/api/viewer").json()
         assert cfg["mode"] == "service" and cfg["drives"] is True and cfg["auth"] is False
         page = c.get("/viewer/").text
@@ -77,12 +81,12 @@ def test_the_page_polls_a_live_drive_and_the_map_answers_each_new_version(tmp_pa
 
     # with a token the page's settings say so (and stay open); the drive list needs the token
     app = create_app(lambda: RoadPipeline(), Settings(api_token="s3cret", drives_dir=str(tmp_path / "auth")))
-    with _ready(TestClient(app)) as c:
+    with _ready(app) as c:
         assert c.get("/api/viewer").json()["auth"] is True
         assert c.get("/v1/drives").status_code == 401
         assert c.get("/v1/drives", headers={"Authorization": "Bearer s3cret"}).json() == {"drives": []}
     # without a drives directory the panel stays hidden
-    with _ready(TestClient(create_app(lambda: RoadPipeline(), Settings(drives_dir=None)))) as c:
+    with _ready(create_app(lambda: RoadPipeline(), Settings(drives_dir=None))) as c:
         assert c.get("/api/viewer").json()["drives"] is False
 
 
