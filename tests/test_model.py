@@ -1,6 +1,8 @@
 """The network: presets and switches build and run forward + backward with the expected
 shapes, gradients reach every enabled module, batching is per-sample, a tiny model
 overfits a few toy scenes, and supervising the depth head raises its accuracy."""
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -267,12 +269,18 @@ def test_small_preset_forward_backward():
 
 @pytest.mark.slow
 def test_paper_preset_forward_backward_with_the_published_shapes():
-    """ResNet-101 dilated at 704x256, 600x200 BEV, batch 1, one training step's forward
-    and backward: shapes, and gradients reach every module (a few minutes on 1 core)."""
+    """ResNet-101 dilated at 704x256, 600x200 BEV, batch 1: the published shapes (a forward
+    without gradients); then one training step's forward and backward at the paper's
+    widths on half the image and BEV sizes: gradients reach every module (a backward at
+    full size only took minutes more on one core, with the same graph)."""
     torch.manual_seed(0)
     cfg = preset("paper")
-    model = build_model(cfg).train()
+    model = build_model(cfg).eval()
     assert model.camera.trunk.channels[-1] == 2048 and model.camera.trunk.strides == [4, 8, 8, 8]
+    with torch.no_grad():
+        _check_shapes(cfg, model(**_batch(cfg, [0], n_points=20000)[0]), 1)
+    cfg = dataclasses.replace(cfg, image_size=(352, 128), resolution=0.3)
+    model = build_model(cfg).train()
     x, y = _batch(cfg, [0], n_points=20000)
     out = model(**x)
     _check_shapes(cfg, out, 1)
