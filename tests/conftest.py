@@ -90,3 +90,19 @@ def index_path(request, monkeypatch):
         monkeypatch.delenv(kernels.ENV, raising=False)
         assert kernels.available(), "the test install has numba (the `fast` extra)"
     return request.param
+
+
+def wait_ready(client, timeout_s: float = 120.0) -> None:
+    """Poll ``GET /readyz`` of a TestClient until the model has loaded; fail with its last
+    answer if it is not ready within ``timeout_s`` (a load error would otherwise surface
+    as a confusing 503 in the test's first request)."""
+    import time
+
+    t0 = time.monotonic()
+    while True:
+        r = client.get("/readyz")
+        if r.status_code == 200:
+            return
+        if time.monotonic() > t0 + timeout_s:
+            pytest.fail(f"the service was not ready within {timeout_s:g} s: {r.status_code} {r.text[:500]}")
+        time.sleep(0.02)

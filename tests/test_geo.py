@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import shapely
+from conftest import wait_ready
 
 from superfusion.runtime.errors import InputError
 from superfusion.runtime.geo import MAP_ORIGINS, from_wgs84, to_wgs84
@@ -97,7 +98,6 @@ def test_real_frames_land_in_their_city(tmp_path):
 
 
 def test_service_geojson_is_wgs84_with_a_location_and_local_without():
-    import time
 
     from fastapi.testclient import TestClient
     from test_service import FakePipeline, _post
@@ -106,10 +106,7 @@ def test_service_geojson_is_wgs84_with_a_location_and_local_without():
     from superfusion.service.settings import Settings
 
     with TestClient(create_app(lambda: FakePipeline(), Settings())) as c:
-        for _ in range(100):
-            if c.get("/readyz").status_code == 200:
-                break
-            time.sleep(0.02)
+        wait_ready(c)
         geo = _post(c, format="geojson", location="boston-seaport").json()
         local = _post(c, format="geojson").json()
         bad = _post(c, format="geojson", location="atlantis")

@@ -10,6 +10,7 @@ import time
 import cv2
 import numpy as np
 import pytest
+from conftest import wait_ready
 from fastapi.testclient import TestClient
 
 from superfusion.runtime.grid import BEVGrid
@@ -114,10 +115,7 @@ class _ZeroEngine:
 def client():
     app = create_app(lambda: MapPipeline(_ZeroEngine()), Settings())
     with TestClient(app) as c:
-        for _ in range(200):
-            if c.get("/readyz").status_code == 200:
-                break
-            time.sleep(0.02)
+        wait_ready(c)
         yield c
 
 

@@ -17,8 +17,7 @@ from torch import nn
 from superfusion.cli.main import main
 from superfusion.export.backbones import ResNet
 from superfusion.export.model import build_model, count_parameters
-from superfusion.export.public import (AbsWeightBatchNorm, PackedAttention, pool_with_argmax, positional_encoding, unpool,
-                                      up_to)
+from superfusion.export.public import AbsWeightBatchNorm, PackedAttention, pool_with_argmax, positional_encoding, unpool, up_to
 from superfusion.export.public_import import (
     DEAD_PREFIXES,
     convert_state_dict,

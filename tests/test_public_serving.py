@@ -12,10 +12,10 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import time
 
 import pytest
 import torch
+from conftest import wait_ready
 from fastapi.testclient import TestClient
 
 from superfusion.cli.main import main
@@ -81,10 +81,7 @@ def test_serve_answers_a_frame_with_the_imported_model(imported_onnx, sim_small)
              "points": ("lidar.pcd.bin", r.path(lidar).read_bytes(), "application/octet-stream")}
     app = create_app(lambda: MapPipeline(Engine(path, backend="ort")), Settings())
     with TestClient(app) as c:
-        for _ in range(400):
-            if c.get("/readyz").status_code == 200:
-                break
-            time.sleep(0.05)
+        wait_ready(c)
         resp = c.post("/v1/map", files=files, data={"calibration": json.dumps(calib)})
         assert resp.status_code == 200, resp.text
         body = resp.json()

@@ -4,11 +4,11 @@ them and say what they lack instead of crashing. Skipped only where that folder 
 (it is present under CI)."""
 import json
 import os
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import wait_ready
 
 from superfusion.cli.batch import predict_dataset
 from superfusion.datasets.nuscenes import NuScenesReader
@@ -61,10 +61,7 @@ def test_engine_and_service_on_a_real_frame(reader):
     calib = {**reader.calibration(tok).to_dict(), "ego_pose": reader.ego_pose(lidar).tolist(), "token": tok}
     app = create_app(lambda: MapPipeline(engine), Settings())
     with TestClient(app) as c:
-        for _ in range(200):
-            if c.get("/readyz").status_code == 200:
-                break
-            time.sleep(0.05)
+        wait_ready(c)
         r = c.post("/v1/map", files={"image": ("cam.jpg", reader.path(cam).read_bytes(), "image/jpeg"),
                                      "points": ("k.pcd.bin", reader.path(lidar).read_bytes(), "application/octet-stream")},
                    data={"calibration": json.dumps(calib)})

@@ -10,11 +10,11 @@ import shutil
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import wait_ready
 from fastapi.testclient import TestClient
 
 from superfusion.cli.main import main
@@ -79,10 +79,7 @@ def test_the_service_maps_the_request_sent_as_curl_sends_it(request_dir, sim_sma
              for field, name in _curl_parts(out / "curl.sh")]
     app = create_app(lambda: MapPipeline(Engine(BUNDLED, backend="ort")), Settings())
     with TestClient(app) as c:
-        for _ in range(600):
-            if c.get("/readyz").status_code == 200:
-                break
-            time.sleep(0.05)
+        wait_ready(c)
         r = c.post("/v1/map", files=files)
     assert r.status_code == 200, r.text
     body = r.json()

@@ -8,6 +8,7 @@ import time
 import cv2
 import numpy as np
 import pytest
+from conftest import wait_ready
 from fastapi.testclient import TestClient
 
 from superfusion.runtime.errors import InputError
@@ -47,10 +48,7 @@ def client():
     app = create_app(lambda: FakePipeline(), Settings(max_body_bytes=4 * 2**20, max_points=200_000),
                      model_info=lambda: {"preset": "fake"})
     with TestClient(app) as c:
-        for _ in range(100):
-            if c.get("/readyz").status_code == 200:
-                break
-            time.sleep(0.02)
+        wait_ready(c)
         yield c
 
 
@@ -285,10 +283,7 @@ def test_metrics_are_labelled_by_route_and_auth_is_case_insensitive(monkeypatch)
     monkeypatch.setenv("SUPERFUSION_API_TOKEN", "s3cret")
     app = create_app(lambda: FakePipeline(), Settings())
     with TestClient(app) as c:
-        for _ in range(100):
-            if c.get("/readyz").status_code == 200:
-                break
-            time.sleep(0.02)
+        wait_ready(c)
         for k in range(300):
             assert c.get(f"/no/such/path/{k}").status_code in (401, 404)
         assert c.get("/metrics").status_code == 401  # metrics need the token when auth is on
@@ -353,10 +348,7 @@ def test_healthz_answers_while_requests_decode_and_infer(monkeypatch):
     monkeypatch.setattr(routes, "decode_image", slow_decode)
     app = create_app(lambda: FakePipeline(), Settings(max_concurrency=1, max_queue=0))
     with TestClient(app) as c:
-        for _ in range(100):
-            if c.get("/readyz").status_code == 200:
-                break
-            time.sleep(0.02)
+        wait_ready(c)
         results = []
         t = threading.Thread(target=lambda: results.append(_post(c).status_code))
         t.start()
@@ -407,10 +399,7 @@ def test_errors_inside_the_app_are_counted_and_the_server_uses_the_limited_h11_p
 
     app = create_app(lambda: Broken(), Settings())
     with TestClient(app, raise_server_exceptions=False) as c:
-        for _ in range(100):
-            if c.get("/readyz").status_code == 200:
-                break
-            time.sleep(0.02)
+        wait_ready(c)
         files = {"image": ("cam.jpg", _jpeg(), "image/jpeg"), "points": ("l.pcd.bin", _pcd(), "x")}
         r = c.post("/v1/map", files=files, data={"calibration": json.dumps(EXAMPLE_CALIBRATION)})
         assert r.status_code == 500

@@ -20,6 +20,7 @@ import httpx
 import numpy as np
 import pytest
 import schemathesis  # a dev dependency: the fuzz tests always run
+from conftest import wait_ready
 from hypothesis import HealthCheck, settings
 from test_service import FakePipeline
 
@@ -272,10 +273,7 @@ def test_mutated_requests_through_testclient():
     from fastapi.testclient import TestClient
 
     with TestClient(_app()) as c:
-        for _ in range(100):
-            if c.get("/readyz").status_code == 200:
-                break
-            time.sleep(0.02)
+        wait_ready(c)
 
         def send(kw):
             r = c.request(**kw)
@@ -386,10 +384,7 @@ def test_hostile_requests_on_the_drive_routes_get_4xx(tmp_path):
     jpg, pts = _valid_parts()
     statuses: collections.Counter = collections.Counter()
     with TestClient(app) as c:
-        for _ in range(100):
-            if c.get("/readyz").status_code == 200:
-                break
-            time.sleep(0.02)
+        wait_ready(c)
         drive = c.post("/v1/drives").json()["drive_id"]
         t_end = time.time() + TIME_LIMIT_S
         n = 0
