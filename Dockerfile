@@ -33,5 +33,5 @@ ENV SUPERFUSION_MODEL=/app/models/superfusion-long.onnx
 EXPOSE 8000
 HEALTHCHECK --interval=30s --timeout=5s --start-period=30s --retries=3 \
   CMD python -c "import urllib.request, sys; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=4).status == 200 else 1)"
-# without SUPERFUSION_API_TOKEN the image serves with auth OFF (and logs a warning saying so)
-CMD ["sh", "-c", "superfusion serve --model \"$SUPERFUSION_MODEL\" --host 0.0.0.0 --port 8000 --workers ${WORKERS:-1} --threads ${THREADS:-2} $([ -z \"$SUPERFUSION_API_TOKEN\" ] && echo --allow-no-auth)"]
+# without SUPERFUSION_API_TOKEN (or _TOKENS, _TOKENS_FILE) the image serves with auth OFF (and logs a warning saying so)
+CMD ["sh", "-c", "superfusion serve --model \"$SUPERFUSION_MODEL\" --host 0.0.0.0 --port 8000 --workers ${WORKERS:-1} --threads ${THREADS:-2} $([ -z \"$SUPERFUSION_API_TOKEN$SUPERFUSION_API_TOKENS$SUPERFUSION_API_TOKENS_FILE\" ] && echo --allow-no-auth)"]

@@ -64,13 +64,20 @@ def run(args) -> int:
 
     if not os.path.isfile(args.model):
         raise ModelError(f"--model: no such file {args.model!r}")
-    token = os.environ.get("SUPERFUSION_API_TOKEN")
+    from superfusion.service.settings import tokens_from_env
+
+    try:  # any of the three token variables turns auth on (a tokens file that cannot be read: an error)
+        token = os.environ.get("SUPERFUSION_API_TOKEN") or bool(tokens_from_env())
+    except ValueError as e:
+        raise InputError("SUPERFUSION_API_TOKENS_FILE", "a readable file of bearer tokens, one a line", str(e)) from None
     if not token and not _loopback(args.host):
         if not args.allow_no_auth:
-            raise InputError("--host", "a loopback address, or SUPERFUSION_API_TOKEN set, or --allow-no-auth",
+            raise InputError("--host", "a loopback address, or SUPERFUSION_API_TOKEN (or _TOKENS, _TOKENS_FILE) "
+                             "set, or --allow-no-auth",
                              f"{args.host} without a token (anyone who reaches it could use the service)")
         print("WARNING: superfusion serve listens on {0} WITHOUT authentication (--allow-no-auth); set "
-              "SUPERFUSION_API_TOKEN to require a bearer token".format(args.host), flush=True)
+              "SUPERFUSION_API_TOKEN (or SUPERFUSION_API_TOKENS / SUPERFUSION_API_TOKENS_FILE) to require a "
+              "bearer token".format(args.host), flush=True)
     import uvicorn
 
     os.environ["SUPERFUSION_MODEL"] = os.path.abspath(args.model)

@@ -33,7 +33,7 @@ from .viewer import mount_viewer
 
 def _declare_bearer_auth(app: FastAPI) -> None:
     """The OpenAPI document declares the bearer scheme on every route but the probes (it
-    is enforced only when SUPERFUSION_API_TOKEN is set)."""
+    is enforced only when SUPERFUSION_API_TOKEN, _TOKENS or _TOKENS_FILE is set)."""
     from fastapi.openapi.utils import get_openapi
 
     def openapi():
@@ -42,7 +42,7 @@ def _declare_bearer_auth(app: FastAPI) -> None:
         schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
         schema.setdefault("components", {})["securitySchemes"] = {
             "bearer": {"type": "http", "scheme": "bearer",
-                       "description": "required when the server has SUPERFUSION_API_TOKEN set"}}
+                       "description": "required when the server has SUPERFUSION_API_TOKEN (or _TOKENS, _TOKENS_FILE) set"}}
         for path, ops in schema.get("paths", {}).items():
             if path in ("/healthz", "/readyz"):
                 continue

@@ -325,6 +325,22 @@ def test_serve_refuses_a_public_address_without_a_token(monkeypatch, tmp_path, c
     model.write_bytes(b"x")
     assert main(["serve", "--model", str(model), "--host", "0.0.0.0"]) != 0
     assert "--allow-no-auth" in capsys.readouterr().err
+    # a tokens file named but missing is an error naming it, never auth off
+    monkeypatch.setenv("SUPERFUSION_API_TOKENS_FILE", str(tmp_path / "none.txt"))
+    assert main(["serve", "--model", str(model), "--host", "0.0.0.0"]) != 0
+    assert "SUPERFUSION_API_TOKENS_FILE" in capsys.readouterr().err
+    # any of the token variables is auth on: serve goes on to uvicorn
+    monkeypatch.delenv("SUPERFUSION_API_TOKENS_FILE")
+    monkeypatch.setenv("SUPERFUSION_API_TOKENS", "a-client,another-client")
+    import os
+
+    import uvicorn
+
+    started = []
+    monkeypatch.setattr(uvicorn, "run", lambda *a, **k: started.append(k["host"]))
+    monkeypatch.setattr(os, "environ", dict(os.environ))  # serve hands its flags to the workers here
+    assert main(["serve", "--model", str(model), "--host", "0.0.0.0"]) == 0
+    assert started == ["0.0.0.0"] and "WITHOUT authentication" not in capsys.readouterr().out
 
 
 def test_openapi_declares_the_bearer_scheme(client):
