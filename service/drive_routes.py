@@ -46,7 +46,7 @@ from superfusion.runtime.geo import MAP_ORIGINS, from_wgs84, to_wgs84
 from superfusion.runtime.types import CLASSES, MapElement
 
 from .drives import DriveError, DriveLimits, DriveStore, owner_of
-from .inputs import build_frame, decode_image, decode_points, parse_calibration
+from .inputs import MultipartFrame
 from .middleware import bearer_token
 from .pipeline import MapPipeline
 from .schemas import ERROR_RESPONSES, EXAMPLE_CALIBRATION, error_body
@@ -126,22 +126,16 @@ async def drive_frame(
     settings = state.settings
     owner = _owner(request, state)
     await run_in_threadpool(store.check, drive_id, owner)  # 404 before any decoding for an unknown drive
-    image_bytes, points_bytes = await image.read(), await points.read()
-    calib_text: str | bytes = calibration if isinstance(calibration, str) else await calibration.read()
-    sweep_parts = [(await s.read(), s.filename) for s in sweeps]
+    parts = await MultipartFrame.read(image, points, calibration, sweeps)
 
-    def decode():
-        warns: list[str] = []
-        img = decode_image(image_bytes, max_pixels=settings.max_image_pixels, warnings=warns)
-        pts = decode_points(points_bytes, points.filename, max_points=settings.max_points)
-        meta = parse_calibration(calib_text, (img.shape[1], img.shape[0]))
+    def placed(meta: dict) -> None:
         if meta["ego_pose"] is None:
             raise InputError("calibration.ego_pose", "the frame's ego -> global pose (a drive places frames by it)")
         if not meta["token"]:
             raise InputError("calibration.token", "a non-empty frame token (a drive applies each token once)", "''")
-        sw = [decode_points(data, name, field=f"sweeps[{i}]", max_points=settings.max_points)
-              for i, (data, name) in enumerate(sweep_parts)]
-        return build_frame(img, pts, meta, sw, max_points=settings.max_points, warnings=warns)
+
+    def decode():
+        return parts.decode(settings.max_image_pixels, settings.max_points, check_meta=placed)
 
     state.waiting += 1
     try:

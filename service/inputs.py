@@ -249,3 +249,34 @@ def build_frame(image: np.ndarray, points: np.ndarray, meta: dict, sweep_points:
     return Frame(image=image, points=np.ascontiguousarray(points, dtype=np.float32), calibration=calib,
                  points_frame=frame_name, ego_pose=meta["ego_pose"], token=meta["token"],
                  sweeps=len(meta["sweeps"]), warnings=list(warnings)).validate()
+
+
+class MultipartFrame:
+    """A frame's multipart parts, read (``await MultipartFrame.read(...)``) in the event loop
+    and decoded (``decode``) in a worker thread: the parts of ``POST /v1/map`` and
+    ``POST /v1/drives/{id}/frames`` (image, points, calibration as text or file, sweeps)."""
+
+    def __init__(self, image: bytes, points: bytes, points_name: str | None, calibration: str | bytes,
+                 sweeps: list[tuple[bytes, str | None]]):
+        self.image, self.points, self.points_name = image, points, points_name
+        self.calibration, self.sweeps = calibration, sweeps
+
+    @classmethod
+    async def read(cls, image, points, calibration, sweeps) -> "MultipartFrame":
+        """From starlette UploadFiles (``calibration`` may be the form's text)."""
+        calib = calibration if isinstance(calibration, str) else await calibration.read()
+        return cls(await image.read(), await points.read(), points.filename, calib,
+                   [(await s.read(), s.filename) for s in sweeps])
+
+    def decode(self, max_image_pixels: int, max_points: int, check_meta=None) -> Frame:
+        """The ``Frame``, with its warnings; ``check_meta(meta)`` may refuse the parsed
+        calibration (an InputError) before the sweeps are decoded."""
+        warns: list[str] = []
+        img = decode_image(self.image, max_pixels=max_image_pixels, warnings=warns)
+        pts = decode_points(self.points, self.points_name, max_points=max_points)
+        meta = parse_calibration(self.calibration, (img.shape[1], img.shape[0]))
+        if check_meta is not None:
+            check_meta(meta)
+        sw = [decode_points(data, name, field=f"sweeps[{i}]", max_points=max_points)
+              for i, (data, name) in enumerate(self.sweeps)]
+        return build_frame(img, pts, meta, sw, max_points=max_points, warnings=warns)

@@ -14,7 +14,7 @@ from superfusion.postprocess.formats import to_geojson, to_rest
 from superfusion.runtime.errors import InputError
 from superfusion.runtime.geo import MAP_ORIGINS
 
-from .inputs import build_frame, decode_image, decode_points, parse_calibration
+from .inputs import MultipartFrame, build_frame, decode_image, decode_points, parse_calibration
 from .pipeline import MapPipeline
 from .schemas import ERROR_RESPONSES, EXAMPLE_CALIBRATION, MapJSONRequest, MapResponse
 from .state import ServiceState, get_pipeline, get_state
@@ -107,18 +107,10 @@ async def map_multipart(
 ):
     state.admit()  # refuse early, before reading the parts
     settings = state.settings
-    image_bytes, points_bytes = await image.read(), await points.read()
-    calib_text: str | bytes = calibration if isinstance(calibration, str) else await calibration.read()
-    sweep_parts = [(await s.read(), s.filename) for s in sweeps]
+    parts = await MultipartFrame.read(image, points, calibration, sweeps)
 
     def decode():
-        warns: list[str] = []
-        img = decode_image(image_bytes, max_pixels=settings.max_image_pixels, warnings=warns)
-        pts = decode_points(points_bytes, points.filename, max_points=settings.max_points)
-        meta = parse_calibration(calib_text, (img.shape[1], img.shape[0]))
-        sw = [decode_points(data, name, field=f"sweeps[{i}]", max_points=settings.max_points)
-              for i, (data, name) in enumerate(sweep_parts)]
-        return build_frame(img, pts, meta, sw, max_points=settings.max_points, warnings=warns)
+        return parts.decode(settings.max_image_pixels, settings.max_points)
 
     return await run_frame(state, pipeline, decode, format, render, location, crs, view)
 

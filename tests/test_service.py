@@ -353,15 +353,15 @@ def test_openapi_declares_the_bearer_scheme(client):
 def test_healthz_answers_while_requests_decode_and_infer(monkeypatch):
     import threading
 
-    import superfusion.service.routes as routes
+    import superfusion.service.inputs as inputs
 
-    real_decode = routes.decode_image
+    real_decode = inputs.decode_image
 
     def slow_decode(*a, **k):  # a heavy decode (an image bomb's worth of CPU) in the worker thread
         time.sleep(1.0)
         return real_decode(*a, **k)
 
-    monkeypatch.setattr(routes, "decode_image", slow_decode)
+    monkeypatch.setattr(inputs, "decode_image", slow_decode)  # (multipart parts decode there)
     app = create_app(lambda: FakePipeline(), Settings(max_concurrency=1, max_queue=0))
     with TestClient(app) as c:
         wait_ready(c)

@@ -252,10 +252,10 @@ def test_decoding_takes_a_concurrency_slot(monkeypatch):
     """At most ``max_concurrency`` decodes run at once: a costly image waits for a slot."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from superfusion.service import routes
+    from superfusion.service import inputs
 
     running, peak, lock = [0], [0], threading.Lock()
-    real = routes.decode_image
+    real = inputs.decode_image
 
     def slow_decode(*args, **kwargs):
         with lock:
@@ -266,7 +266,7 @@ def test_decoding_takes_a_concurrency_slot(monkeypatch):
             running[0] -= 1
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(routes, "decode_image", slow_decode)
+    monkeypatch.setattr(inputs, "decode_image", slow_decode)  # (multipart parts decode there)
     app = create_app(lambda: FakePipeline(), Settings(max_concurrency=1, max_queue=8))
     with LiveServer(app) as live:
         files = {"image": ("cam.jpg", _jpeg(), "image/jpeg"), "points": ("l.pcd.bin", _pcd(), "x")}
