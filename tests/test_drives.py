@@ -17,6 +17,7 @@ from pathlib import Path
 import cv2
 import httpx
 import numpy as np
+from conftest import wait_ready
 from fastapi.testclient import TestClient
 from test_stitch import GRID, START, U, _global_map
 
@@ -106,10 +107,7 @@ def _client(tmp_path, **settings):
     app = create_app(lambda: RoadPipeline(), Settings(max_body_bytes=4 * 2**20, drives_dir=str(tmp_path), **settings))
     c = TestClient(app)
     c.__enter__()
-    for _ in range(200):
-        if c.get("/readyz").status_code == 200:
-            break
-        time.sleep(0.02)
+    wait_ready(c)
     return c
 
 
@@ -206,10 +204,7 @@ def test_limits_window_expiry_and_tokens(tmp_path, monkeypatch):
     # without a drives directory the routes say so
     app = create_app(lambda: RoadPipeline(), Settings(drives_dir=None))
     with TestClient(app) as off:
-        for _ in range(200):
-            if off.get("/readyz").status_code == 200:
-                break
-            time.sleep(0.02)
+        wait_ready(off)
         r = off.post("/v1/drives")
         assert r.status_code == 404 and r.json()["error"]["field"] == "drives_dir"
 
@@ -478,10 +473,7 @@ def test_a_frame_sent_again_is_answered_from_the_drive_without_the_network(tmp_p
         app = create_app(lambda: CountingPipeline(), Settings(max_body_bytes=4 * 2**20, drives_dir=str(tmp_path)))
         c = TestClient(app)
         c.__enter__()
-        for _ in range(200):
-            if c.get("/readyz").status_code == 200:
-                break
-            time.sleep(0.02)
+        wait_ready(c)
         return c
 
     c = client()

@@ -6,12 +6,12 @@ while frames arrive. The stand-in pipeline is test_drives' (the test road seen f
 frame's pose)."""
 from __future__ import annotations
 
-import time
 from contextlib import contextmanager
 
 import httpx
 import numpy as np
 import pytest
+from conftest import wait_ready
 from fastapi.testclient import TestClient
 from test_drives import FRAMES, RoadPipeline, Server, _parts
 from test_viewer import _chromium, _colour_pixels, _drawn_pixels
@@ -26,10 +26,7 @@ from superfusion.service.viewer import STATIC
 def _ready(app):
     """A TestClient of ``app`` once its model has loaded (the lifespan runs on entering)."""
     with TestClient(app) as c:
-        for _ in range(200):
-            if c.get("/readyz").status_code == 200:
-                break
-            time.sleep(0.02)
+        wait_ready(c)
         yield c
 
 
