@@ -95,6 +95,20 @@ def from_submission(obj: dict) -> list[MapPrediction]:
     return out
 
 
+def rest_element(e: MapElement, points=None) -> dict:
+    """One element as the REST answers write it: class name and id, ``points`` (default its
+    own) rounded to 1 mm, confidence to 4 digits."""
+    pts = np.asarray(e.points if points is None else points, dtype=np.float64)
+    return {"type": CLASSES[e.cls], "cls": int(e.cls), "pts": np.round(pts, 3).tolist(),
+            "confidence_level": round(float(e.confidence), 4)}
+
+
+def yaw_deg(T) -> float:
+    """The heading of a 4x4 pose in degrees (about +z, from +x), rounded to 1e-3."""
+    T = np.asarray(T, float)
+    return round(float(np.degrees(np.arctan2(T[1, 0], T[0, 0]))), 3)
+
+
 def to_rest(pred: MapPrediction, model_sha256: str = "", png: bytes | None = None) -> dict:
     """The REST response body of one frame (see the module docstring)."""
     import base64
@@ -103,8 +117,7 @@ def to_rest(pred: MapPrediction, model_sha256: str = "", png: bytes | None = Non
     elements = []
     for e in pred.elements:
         pts = np.asarray(e.points, dtype=np.float64)
-        item = {"type": CLASSES[e.cls], "cls": int(e.cls), "pts": np.round(pts, 3).tolist(),
-                "confidence_level": round(float(e.confidence), 4)}
+        item = rest_element(e)
         if T is not None:
             item["pts_global"] = np.round(ego_xy_to_global(T, pts), 3).tolist()
         elements.append(item)

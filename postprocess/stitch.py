@@ -37,7 +37,7 @@ from superfusion.runtime.types import MapElement, MapPrediction
 
 # (footprint and DEFAULT_RESOLUTION_M are re-exported: this module has always had them)
 from .drive_map import DEFAULT_RESOLUTION_M, DriveMap, check_pose, footprint  # noqa: F401
-from .formats import coordinate_writer
+from .formats import coordinate_writer, yaw_deg
 
 #: (on the noisy-drive test, ped crossings F1 90 % at 0.5 m, 99-100 % at 0.3-0.15 m:
 #: why the merged raster defaults to DEFAULT_RESOLUTION_M when the model's grid is coarser)
@@ -79,7 +79,7 @@ class StitchedMap:
             feats.append({"type": "Feature",
                           "geometry": {"type": "Point", "coordinates": pts(T[:2, 3])[0]},
                           "properties": {"kind": "ego_pose", "scene": name, "sample_token": tok,
-                                         "yaw_deg": round(float(np.degrees(np.arctan2(T[1, 0], T[0, 0]))), 3), **tag}})
+                                         "yaw_deg": yaw_deg(T), **tag}})
         return {"type": "FeatureCollection", "features": feats}
 
 

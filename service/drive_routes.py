@@ -40,10 +40,10 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, Response
 
 from superfusion.postprocess.drive_map import clip_polyline
-from superfusion.postprocess.formats import to_rest
+from superfusion.postprocess.formats import rest_element, to_rest, yaw_deg
 from superfusion.runtime.errors import InputError, TooLargeError
 from superfusion.runtime.geo import MAP_ORIGINS, from_wgs84, to_wgs84
-from superfusion.runtime.types import CLASSES, MapElement
+from superfusion.runtime.types import MapElement
 
 from .drives import DriveError, DriveLimits, DriveStore, owner_of
 from .inputs import MultipartFrame
@@ -291,12 +291,9 @@ def _read_map(store: DriveStore, drive_id: str, owner: str | None, fmt: str, box
     body = {"drive_id": drive_id, "version": version, "frames": n, "location": location,
             "extent": None if ext is None else [round(float(x), 3) for x in ext],
             **({} if box is None else {"bbox": list(box), "bbox_crs": "global metres"}),
-            "elements": [{"type": CLASSES[e.cls], "cls": int(e.cls), "pts": np.round(e.points, 3).tolist(),
-                          "confidence_level": round(float(e.confidence), 4)} for e in elements],
+            "elements": [rest_element(e) for e in elements],
             "ego_path": [{"token": f.token, "timestamp": f.timestamp, "x": round(float(f.pose[0, 3]), 3),
-                          "y": round(float(f.pose[1, 3]), 3),
-                          "yaw_deg": round(float(np.degrees(np.arctan2(f.pose[1, 0], f.pose[0, 0]))), 3)}
-                         for f in frames],
+                          "y": round(float(f.pose[1, 3]), 3), "yaw_deg": yaw_deg(f.pose)} for f in frames],
             "latest": latest}
     return JSONResponse(body, headers=_version_headers(version))
 

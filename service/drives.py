@@ -56,10 +56,12 @@ from pathlib import Path
 import numpy as np
 
 from superfusion.postprocess.drive_map import DriveMap, FrameRecord, Key, Piece, footprint
+from superfusion.postprocess.formats import rest_element, yaw_deg
 from superfusion.runtime.errors import InputError, TooLargeError
+from superfusion.runtime.files import write_atomic
 from superfusion.runtime.geometry import ego_xy_to_global
 from superfusion.runtime.grid import BEVGrid
-from superfusion.runtime.types import CLASSES, MapPrediction
+from superfusion.runtime.types import MapPrediction
 
 FORMAT = 1
 _ID = re.compile(r"^[A-Za-z0-9_-]{8,64}$")
@@ -100,13 +102,6 @@ def _key_name(key: Key) -> str:
 def _name_key(name: str) -> Key:
     r, c = name.split("_")
     return int(r), int(c)
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
 
 
 class _Files:
@@ -193,7 +188,7 @@ class DriveStore:
         index = {"format": FORMAT, "drive_id": drive_id, "version": 0, "frames": 0, "frames_bytes": 0, "location": location,
                  "owner": owner, "created": now, "updated": now, "extent": None, "tiles": {}, "pieces": {},
                  "params": {k: v for k, v in self.map_params.items()}}
-        _write_atomic(tmp / "index.json", json.dumps(index).encode())
+        write_atomic(tmp / "index.json", json.dumps(index).encode(), fsync=False)
         os.replace(tmp, self.root / drive_id)  # the drive appears whole
         return drive_id
 
@@ -381,7 +376,7 @@ class DriveStore:
         for key in sorted(tiles):
             o, votes = m.tiles[key]
             buf = _npz_bytes(observed=o, votes=votes)
-            _write_atomic(d / "tiles" / f"{_key_name(key)}.v{v}.npz", buf)
+            write_atomic(d / "tiles" / f"{_key_name(key)}.v{v}.npz", buf, fsync=False)
             name = _key_name(key)
             if name in new_tiles:
                 old.append(d / "tiles" / f"{name}.v{new_tiles[name]}.npz")
@@ -393,7 +388,7 @@ class DriveStore:
             doc = {"hash": m.mask_hash.get(key), "pieces": [
                 {"cls": p.cls, "points": p.points.tolist(), "ends": [None if e is None else list(e) for e in p.ends],
                  "share_sum": p.share_sum, "share_n": p.share_n} for p in m.pieces.get(key, [])]}
-            _write_atomic(d / "pieces" / f"{name}.v{v}.json", json.dumps(doc).encode())
+            write_atomic(d / "pieces" / f"{name}.v{v}.json", json.dumps(doc).encode(), fsync=False)
             if name in new_pieces:
                 old.append(d / "pieces" / f"{name}.v{new_pieces[name]}.json")
             new_pieces[name] = v
@@ -401,11 +396,9 @@ class DriveStore:
         T = np.asarray(pred.ego_pose, float)
         latest = {"token": pred.token, "timestamp": timestamp, "version": v,
                   "x": round(float(T[0, 3]), 3), "y": round(float(T[1, 3]), 3),
-                  "yaw_deg": round(float(np.degrees(np.arctan2(T[1, 0], T[0, 0]))), 3),
-                  "footprint": np.round(footprint(T, self.grid), 3).tolist(),
-                  "elements": [{"type": CLASSES[e.cls], "cls": int(e.cls), "confidence_level": round(float(e.confidence), 4),
-                                "pts": np.round(ego_xy_to_global(T, e.points), 3).tolist()} for e in pred.elements]}
-        _write_atomic(d / f"latest.v{v}.json", json.dumps(latest).encode())
+                  "yaw_deg": yaw_deg(T), "footprint": np.round(footprint(T, self.grid), 3).tolist(),
+                  "elements": [rest_element(e, ego_xy_to_global(T, e.points)) for e in pred.elements]}
+        write_atomic(d / f"latest.v{v}.json", json.dumps(latest).encode(), fsync=False)
         if index.get("latest") is not None:
             old.append(d / f"latest.v{index['latest']}.json")
         rec = {"token": pred.token, "pose": np.asarray(pred.ego_pose, float).ravel().tolist(), "timestamp": timestamp}
@@ -429,7 +422,7 @@ class DriveStore:
         index.update(version=v, frames=len(m.frames), frames_bytes=index["frames_bytes"] + len(line),
                      answers_bytes=answers_bytes, updated=time.time(), tiles=new_tiles, pieces=new_pieces, latest=v,
                      extent=None if m.extent is None else m.extent.tolist())
-        _write_atomic(d / "index.json", json.dumps(index).encode())  # the commit
+        write_atomic(d / "index.json", json.dumps(index).encode(), fsync=False)  # the commit
         c.index = index
         for p in old:
             p.unlink(missing_ok=True)
