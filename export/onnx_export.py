@@ -119,12 +119,18 @@ def parity(model: SuperFusion, path: str | Path, feeds: list[dict[str, np.ndarra
             report["bit_identical"] &= bool(same)
             with torch.no_grad():
                 ref = model(**{k: torch.from_numpy(v) for k, v in feed.items()})
-            for name, got in zip(names, runs[0]):
-                err = float(np.abs(got - ref[name].numpy()).max())
-                report["max_abs_err"][name] = max(err, report["max_abs_err"].get(name, 0.0))
-            agree = float((runs[0][0].argmax(1) == ref["semantic"].numpy().argmax(1)).mean())
-            report["argmax_agreement"] = min(report["argmax_agreement"], agree)
+            _fold(report, dict(zip(names, runs[0])), {k: v.numpy() for k, v in ref.items()})
     return report
+
+
+def _fold(report: dict, got: dict[str, np.ndarray], ref: dict[str, np.ndarray]) -> None:
+    """Add one comparison of ``got`` against ``ref`` (per output) to ``report``: the worst
+    max abs error per output and the worst semantic argmax agreement so far."""
+    for name, a in got.items():
+        err = float(np.abs(a - ref[name]).max())
+        report["max_abs_err"][name] = max(err, report["max_abs_err"].get(name, 0.0))
+    agree = float((got["semantic"].argmax(1) == ref["semantic"].argmax(1)).mean())
+    report["argmax_agreement"] = min(report["argmax_agreement"], agree)
 
 
 def torch_envelope(model: SuperFusion, feeds: list[dict[str, np.ndarray]], threads: int = 2) -> dict:
@@ -143,12 +149,7 @@ def torch_envelope(model: SuperFusion, feeds: list[dict[str, np.ndarray]], threa
                 torch.set_num_threads(t)
                 with torch.no_grad():
                     outs.append({k: v.numpy() for k, v in model(**{k: torch.from_numpy(v) for k, v in feed.items()}).items()})
-            a, b = outs
-            for name in a:
-                err = float(np.abs(a[name] - b[name]).max())
-                report["max_abs_err"][name] = max(err, report["max_abs_err"].get(name, 0.0))
-            agree = float((a["semantic"].argmax(1) == b["semantic"].argmax(1)).mean())
-            report["argmax_agreement"] = min(report["argmax_agreement"], agree)
+            _fold(report, outs[1], outs[0])
     finally:
         torch.set_num_threads(before)
     return report
