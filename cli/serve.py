@@ -86,18 +86,18 @@ def run(args) -> int:
     if args.backend_cache is not None:
         os.environ["SUPERFUSION_CACHE_DIR"] = args.backend_cache  # (read by runtime.engine.backend_cache_dir)
     os.environ["SUPERFUSION_MAX_CONCURRENCY"] = str(args.max_concurrency)
-    if getattr(args, "drives_dir", None):
+    if args.drives_dir:
         os.makedirs(args.drives_dir, exist_ok=True)
         os.environ["SUPERFUSION_DRIVES_DIR"] = os.path.abspath(args.drives_dir)
     limits = {"--max-header-bytes": ("SUPERFUSION_MAX_HEADER_BYTES", args.max_header_bytes),
               "--header-timeout": ("SUPERFUSION_HEADER_TIMEOUT_S", args.header_timeout),
               "--body-min-rate": ("SUPERFUSION_BODY_MIN_BYTES_PER_S", args.body_min_rate),
               "--max-connections": ("SUPERFUSION_MAX_CONNECTIONS", args.max_connections),
-              "--drive-max-open": ("SUPERFUSION_DRIVE_MAX_OPEN", getattr(args, "drive_max_open", None)),
-              "--drive-max-frames": ("SUPERFUSION_DRIVE_MAX_FRAMES", getattr(args, "drive_max_frames", None)),
-              "--drive-max-tiles": ("SUPERFUSION_DRIVE_MAX_TILES", getattr(args, "drive_max_tiles", None)),
-              "--drive-idle": ("SUPERFUSION_DRIVE_IDLE_S", getattr(args, "drive_idle", None)),
-              "--drive-reorder-window": ("SUPERFUSION_DRIVE_REORDER_WINDOW_S", getattr(args, "drive_reorder_window", None))}
+              "--drive-max-open": ("SUPERFUSION_DRIVE_MAX_OPEN", args.drive_max_open),
+              "--drive-max-frames": ("SUPERFUSION_DRIVE_MAX_FRAMES", args.drive_max_frames),
+              "--drive-max-tiles": ("SUPERFUSION_DRIVE_MAX_TILES", args.drive_max_tiles),
+              "--drive-idle": ("SUPERFUSION_DRIVE_IDLE_S", args.drive_idle),
+              "--drive-reorder-window": ("SUPERFUSION_DRIVE_REORDER_WINDOW_S", args.drive_reorder_window)}
     for flag, (name, value) in limits.items():
         if value is not None:
             if value <= 0:

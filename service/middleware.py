@@ -119,9 +119,9 @@ def bearer_ok(header: str, token: str | tuple[str, ...] | list[str]) -> bool:
     """Whether an Authorization header carries ``token`` (or one of several tokens) in the
     Bearer scheme (the scheme name is case-insensitive, RFC 7235). Every token is compared,
     each in constant time, so the time taken does not tell which one nearly matched."""
-    scheme, _, given = header.strip().partition(" ")
+    scheme = header.strip().partition(" ")[0]
     tokens = (token,) if isinstance(token, str) else tuple(token)
-    g = given.strip().encode()
+    g = bearer_token(header).encode()
     found = False
     for t in tokens:
         found = hmac.compare_digest(g, t.encode()) | found
