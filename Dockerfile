@@ -1,6 +1,8 @@
-# The serving image: runtime + postprocess + service, the OpenVINO backend (about 180 MB;
-# `--backend auto` serves on it where it agrees with onnxruntime) and the compiled
-# preprocessing kernels (numba, about 210 MB), no torch.
+# The serving image: the service (runtime + postprocess + service at run time), the OpenVINO
+# backend (about 180 MB; `--backend auto` serves on it where it agrees with onnxruntime) and
+# the compiled preprocessing kernels (numba, about 210 MB), no torch. Every package folder is
+# copied because the one distribution installs them all; without the train extra the
+# training code is never imported.
 #   docker build -t superfusion .
 #   docker run -p 8000:8000 superfusion
 FROM python:3.11-slim
@@ -15,13 +17,14 @@ COPY datasets datasets
 COPY evaluation evaluation
 COPY export export
 COPY service service
+COPY jobs jobs
 COPY cli cli
 # `fast`: the compiled preprocessing kernels, compiled here once into a cache folder that the
 # server's user owns (below), so that its processes only load them
 ENV NUMBA_CACHE_DIR=/app/.numba-cache
 # exact versions from the lock file (constraints.txt), the build backend included
 RUN pip install -c constraints.txt pip && pip install -c constraints.txt --build-constraint constraints.txt ".[serve,openvino,fast]" && pip check && python -c "import sys, superfusion.service.main; assert 'torch' not in sys.modules" \
- && python -c "from superfusion.runtime import kernels; assert kernels.available(); kernels.warm()"
+ && python -c "from superfusion.runtime import kernels; from superfusion.runtime.engine import warm_kernels; assert kernels.available(); warm_kernels()"
 
 COPY models models
 RUN useradd --create-home --uid 10001 superfusion && mkdir -p /app/.backend-cache && chown -R superfusion /app

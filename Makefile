@@ -5,6 +5,9 @@ DEMO_VENV := .venv-demo
 DEMO_OUT ?= demo_out
 # extra pytest arguments, e.g. make test PYTEST_ARGS="-k service -x"
 PYTEST_ARGS ?=
+# test processes (pytest-xdist), one per core by default; whole files go to one process, so
+# a file's module fixtures are built once; PYTEST_WORKERS=0 runs the suite in this process
+PYTEST_WORKERS ?= auto
 # every install takes its exact versions from the lock file (`make lock` refreshes it);
 # --build-constraint holds the build backend (setuptools) to it too
 LOCK := constraints.txt
@@ -16,7 +19,7 @@ PIP_LOCKED = pip install -q -c $(LOCK) --build-constraint $(LOCK)
 $(TEST_VENV)/.stamp: pyproject.toml $(LOCK)
 	test -x $(TEST_VENV)/bin/python || $(PYTHON) -m venv $(TEST_VENV)
 	$(TEST_VENV)/bin/pip install -q -c $(LOCK) pip
-	$(TEST_VENV)/bin/$(PIP_LOCKED) "torch==2.13.0" -e ".[train,serve,dev,ray,openvino,fast]"
+	$(TEST_VENV)/bin/$(PIP_LOCKED) "torch==2.13.0" -e ".[train,serve,dev,ray,openvino,fast,imagenet]"
 	touch $@
 
 # the demo path: the runtime and the service (serve, view), no torch
@@ -44,7 +47,7 @@ browser:
 	  (echo "make test: the viewer test needs Chromium: apt-get install chromium" >&2; false)
 
 test: lint browser
-	$(TEST_VENV)/bin/python -m pytest -q $(PYTEST_ARGS)
+	$(TEST_VENV)/bin/python -m pytest -q -n $(PYTEST_WORKERS) --dist loadfile $(PYTEST_ARGS)
 
 demo: $(DEMO_VENV)/.stamp
 	$(DEMO_VENV)/bin/superfusion demo --out $(DEMO_OUT)

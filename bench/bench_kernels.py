@@ -26,8 +26,8 @@ from _results import write_results  # bench/_results.py (this folder is on the p
 _FIRST_CALL = """
 import time
 t0 = time.perf_counter()
-from superfusion.runtime import kernels
-kernels.warm()
+from superfusion.runtime.engine import warm_kernels
+warm_kernels()
 print(time.perf_counter() - t0)
 """
 
@@ -69,7 +69,7 @@ def main() -> int:
 
     from superfusion.datasets.nuscenes import NuScenesReader
     from superfusion.runtime import kernels
-    from superfusion.runtime.engine import Engine
+    from superfusion.runtime.engine import Engine, warm_kernels
     from superfusion.runtime.frustum import frustum_index
     from superfusion.runtime.pillars import pillarize
     from superfusion.runtime.preprocess import network_image, one_thread_numpy_blas, points_in_ego, sparse_depth_image
@@ -84,7 +84,7 @@ def main() -> int:
     cfg = eng.config
     reader = NuScenesReader(args.dataroot, args.version)
     frames = [reader.frame(t, sweeps=eng.sweeps) for t in reader.sample_tokens()[:args.frames]]
-    kernels.warm()
+    warm_kernels()
     ms: dict[tuple[str, str], list[float]] = {}
     for r in range(args.rounds):
         for f in frames:

@@ -21,9 +21,9 @@ import sys
 import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import numpy as np
+from _results import write_results  # bench/_results.py (this folder is on the path)
 
 
 def frames_and_parts(dataroot: str, n: int):
@@ -91,9 +91,9 @@ def main() -> int:
     import httpx
 
     from superfusion.postprocess.formats import to_rest
+    from superfusion.postprocess.pipeline import MapPipeline
     from superfusion.service.inputs import build_frame, decode_image, decode_points, parse_calibration
     from superfusion.service.main import service_engine, wait_until_ready
-    from superfusion.service.pipeline import MapPipeline
 
     cv2.setNumThreads(1)  # as the service's app (service.main.app_from_env): the same code path
     data = args.dataroot
@@ -149,9 +149,7 @@ def main() -> int:
     finally:
         proc.terminate()
         proc.wait(timeout=30)
-    results["loadavg_end"] = os.getloadavg()
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(results, indent=1))
+    write_results(args.out, results)
     print(f"backend {results['backend']}, {args.threads} thread(s), {args.rounds} alternating rounds of "
           f"{args.requests} requests")
     print("| path | concurrency | p50 ms | p99 ms | frames/s |\n|---|---|---|---|---|")

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import json
 import os
 import platform
 import sys
@@ -30,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _results import write_results  # noqa: E402
 from bench_service import frames_and_parts, start_serve  # noqa: E402
 
 SAMPLE_S = 30.0
@@ -177,13 +177,12 @@ def main() -> int:
                        data={"calibration": calib})
         for conc in concs:
             res["phases"][str(conc)] = soak(base, items, conc, args.minutes * 60, proc.pid)
-            Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-            Path(args.out).write_text(json.dumps(res, indent=1))  # kept after each phase
+            write_results(args.out, res, say=False)  # kept after each phase
     finally:
         proc.terminate()
         proc.wait(timeout=30)
     res["finished_utc"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-    Path(args.out).write_text(json.dumps(res, indent=1))
+    write_results(args.out, res)
     print(f"{args.model}, backend ort, 1 thread, serve --max-concurrency {args.max_concurrency}, "
           f"{args.minutes:g} min per concurrency, {os.cpu_count()} cores")
     print("| concurrency | requests | errors | p50 ms | p95 ms | p99 ms | req/s | RSS start / end / max MiB "

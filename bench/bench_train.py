@@ -18,13 +18,13 @@ curves follow each other (the same steps, the same data). JSON to ``bench/result
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from _results import write_results  # bench/_results.py (this folder is on the path)
 
 
 def _load() -> list[float]:
@@ -128,8 +128,7 @@ def main(argv=None) -> int:
         res["presets"][name] = run_preset(name, args.dataroot, args.samples, args.steps, args.batch_size,
                                           Path(args.cache), lambda s: print(s, file=sys.stderr, flush=True))
     res["load_after"] = _load()
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(res, indent=1))
+    write_results(args.json, res)
     print("| preset | arm | network s/step | x vs landed | whole step s | x vs landed | loss first -> last 5 |")
     print("|---|---|---:|---:|---:|---:|---|")
     for name, r in res["presets"].items():

@@ -8,7 +8,6 @@ Writes bench/results/vectorize.json. Measures only; asserts nothing.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import time
@@ -19,6 +18,7 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
+from _results import write_results  # noqa: E402  (bench/_results.py: this folder is on the path)
 
 from superfusion.evaluation.synthetic import LAYOUTS, noisy_outputs, perfect_outputs  # noqa: E402
 from superfusion.postprocess.vectorize import vectorize  # noqa: E402
@@ -120,8 +120,7 @@ def main() -> None:
                       "python": platform.python_version(), "threads": 1,
                       "load_avg_before": load_before, "load_avg_after": os.getloadavg(),
                       "note": "wall times include waiting for a shared CPU; cpu_* is this process's CPU time"}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(res, indent=2))
+    write_results(args.out, res, indent=2)
     for r in ("0.15", "0.3"):
         b = res[r]
         t = b["typical_frame"]

@@ -32,7 +32,7 @@ import numpy as np  # noqa: E402
 from _results import write_results  # noqa: E402
 
 from superfusion.postprocess.drive_map import DriveMap  # noqa: E402
-from superfusion.runtime.grid import BEVGrid  # noqa: E402
+from superfusion.runtime.grid import X_RANGE, Y_RANGE, BEVGrid  # noqa: E402
 from superfusion.runtime.types import MapElement, MapPrediction  # noqa: E402
 
 
@@ -73,7 +73,7 @@ class Road:
         els = []
         for cls, line in self.lines:
             xy = (line[i0:i1] - T[:2, 3]) @ T[:2, :2]
-            xy = xy[(xy[:, 0] >= 0) & (xy[:, 0] < 90) & (xy[:, 1] >= -15) & (xy[:, 1] < 15)]
+            xy = xy[(xy[:, 0] >= X_RANGE[0]) & (xy[:, 0] < X_RANGE[1]) & (xy[:, 1] >= Y_RANGE[0]) & (xy[:, 1] < Y_RANGE[1])]
             if len(xy) >= 4:
                 els.append(MapElement(cls, xy[1:-1] + [0.0, rng.normal(0, 0.15)], 0.9))
         x0, y0 = rng.uniform(10, 80), rng.uniform(-12, 12)

@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _results import write_results  # noqa: E402
 from bench_service import frames_and_parts, start_serve  # noqa: E402
 
 
@@ -135,8 +136,7 @@ def main() -> int:
            "healthz_worst_ms": 1000 * max(health) if health else None, "rss_samples": rss,
            "loadavg": os.getloadavg()}
     res["passed"] = not bad and res["rss_growth_pct"] <= 10.0
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(res, indent=1))
+    write_results(args.out, res, say=False)
     print(json.dumps({k: v for k, v in res.items() if k != "rss_samples"}, indent=1))
     return 0 if res["passed"] else 1
 

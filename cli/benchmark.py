@@ -7,30 +7,15 @@
     superfusion benchmark score ... --world stress_calibration    # the same on a stress world
     superfusion benchmark report --runs runs/bench                # docs/results.md tables + docs/results/fidelity.json
 
-A definition names its worlds (``superfusion simulate`` seeds and flags), the splits
-(scene lists of a world), one training recipe for every arm and the arms (variants) and
-seeds of the study. ``train`` runs that recipe for one arm into ``<runs>/<variant>-s<seed>``
-(``--time-limit-min`` and ``--resume`` carry a run across sessions). ``score`` takes a
-FINISHED run's last checkpoint (no selection), exports it (fp32 ONNX), maps the held-out
-TEST world with it and evaluates the maps and the network (``evaluate --model``: IoU with
-both sensors, without camera, without LiDAR) into ``<run>/test/``; without ``--variant``
-it scores every finished, unscored run. ``score --world W`` scores on another world of the
-definition instead, into ``<run>/<W>/`` (the model exported for the test world is reused);
-without ``--variant`` on a stress world it scores the full model and the ablation of the
-module that world stresses (``evaluation.fidelity.STRESS_CLAIMS``: BEV alignment under a
-2-degree calibration error, the depth prior at dusk). ``report`` gathers the scored runs
-into the paper's tables (``evaluation.fidelity``) between the markers of
-``docs/results.md`` and into ``docs/results/fidelity.json``, the stress worlds as tables
-of their own; every run's numbers are kept in ``docs/results/runs.json``, so the tables
-outlive the checkpoints (a run lost with its machine still counts, a new seed adds to it).
+What each action does, and what a definition holds: ``superfusion.jobs.benchmark``.
+--train-args adds train flags to an arm (a factor of a study; give it its own --runs).
 """
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
+import shlex
 
-DEFAULT_DEF = "benchmarks/sim-v2.json"
+from superfusion.jobs.benchmark import DEFAULT_DEF
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -44,296 +29,41 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, help="train / score: the seed (train default: 0)")
     p.add_argument("--threads", type=int, default=1, help="score: onnxruntime threads")
     p.add_argument("--world", default=None, help="score: the world to score on (default: the test split's world)")
-    p.add_argument("--results", default="docs/results.md", help="report: the Markdown file whose tables it rewrites")
+    p.add_argument("--results", default=None,
+                   help="report: the Markdown file whose tables it rewrites (default: the definition's own; "
+                        "docs/results.md for sim-v2)")
     p.add_argument("--time-limit-min", type=float, default=None)
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--train-args", default="",
+                   help="train: more `superfusion train` flags after the recipe's, one quoted string (a factor of "
+                        "a study, e.g. \"--camera-trunk efficientnet-lite0\"; use its own --runs folder)")
     p.add_argument("--no-progress", action="store_true")
 
 
-def load_definition(path: str | Path | None = None) -> dict:
-    """The benchmark definition (JSON), from ``path`` or the repository's default."""
-    from superfusion.runtime.errors import InputError
-
-    if path is None:
-        here = Path(__file__).resolve().parents[1] / DEFAULT_DEF
-        path = here if here.is_file() else Path(DEFAULT_DEF)
-    path = Path(path)
-    if not path.is_file():
-        raise InputError("--def", "a benchmark definition JSON file", str(path))
-    d = json.loads(path.read_text())
-    for key in ("name", "worlds", "splits", "recipe", "arms"):
-        if key not in d:
-            raise InputError(f"{path}: {key}", "a benchmark definition entry", "missing")
-    d["_path"] = str(path)
-    return d
-
-
-def world_root(root: str | Path, name: str) -> Path:
-    return Path(root) / name
-
-
-def build(d: dict, root: str | Path, worlds: list[str] | None = None, workers: int = 2, log=print,
-          progress: bool = True) -> list[str]:
-    """Simulate the worlds of a definition under ``root``; a world whose stamp matches its
-    definition is kept. Returns the names simulated now."""
-    from superfusion.datasets.sim.simulate import simulate
-    from superfusion.runtime.errors import InputError
-    from superfusion.runtime.files import write_atomic
-
-    names = worlds or list(d["worlds"])
-    done = []
-    for name in names:
-        if name not in d["worlds"]:
-            raise InputError("--worlds", f"names among {sorted(d['worlds'])}", name)
-        w = d["worlds"][name]
-        out = world_root(root, name)
-        stamp = out / "benchmark-world.json"
-        want = {"benchmark": d["name"], "world": name, **w}
-        if stamp.is_file() and json.loads(stamp.read_text()) == want and (out / "v1.0-mini" / "sample.json").is_file():
-            log(f"{name}: up to date in {out}")
-            continue
-        kw = _simulate_kwargs(w.get("args", []))
-        log(f"{name}: simulating {w['scenes']} scenes x {w['samples']} key frames, seed {w['seed']} {kw} -> {out}")
-        simulate(out, n_scenes=int(w["scenes"]), n_samples=int(w["samples"]), seed=int(w["seed"]), workers=workers,
-                 physics=int(w.get("physics", 1)), progress=progress, **kw)
-        write_atomic(stamp, json.dumps(want, indent=1))
-        done.append(name)
-    return done
-
-
-def _simulate_kwargs(args: list[str]) -> dict:
-    """The ``simulate`` keyword arguments of a world's extra command-line flags."""
-    from superfusion.runtime.errors import InputError
-
-    known = {"--calib-error-deg": ("calib_error_deg", float), "--calib-error-m": ("calib_error_m", float),
-             "--weather": ("weather", str), "--sweeps": ("sweeps_per_sample", int)}
-    kw, i = {}, 0
-    while i < len(args):
-        if args[i] not in known or i + 1 >= len(args):
-            raise InputError("world args", f"pairs of {sorted(known)}", " ".join(args))
-        name, typ = known[args[i]]
-        kw[name] = typ(args[i + 1])
-        i += 2
-    return kw
-
-
-def train_argv(d: dict, root: str | Path, runs: str | Path, variant: str, seed: int,
-               time_limit_min: float | None = None, resume: bool = False, progress: bool = True) -> list[str]:
-    """The ``superfusion train`` arguments of one arm and seed."""
-    r, tr, va = d["recipe"], d["splits"]["train"], d["splits"]["val"]
-    if tr["world"] != va["world"]:
-        from superfusion.runtime.errors import InputError
-
-        raise InputError("splits", "train and val in one world (one dataroot)", f"{tr['world']} / {va['world']}")
-    argv = ["train", "--preset", r["preset"], "--variant", variant, "--recipe", r.get("recipe", "default"),
-            "--precision", r.get("precision", "auto"), "--dataroot", str(world_root(root, tr["world"])),
-            "--train-scenes", *tr["scenes"], "--val-scenes", *va["scenes"], "--val-stride", str(va.get("stride", 1)),
-            "--epochs", str(r["epochs"]), "--batch-size", str(r["batch_size"]), "--workers", str(r.get("workers", 2)),
-            "--threads", str(r.get("threads", 1)), "--seed", str(seed), "--checkpoint-every", "100",
-            "--cache-dir", str(Path(runs) / "cache"),  # one sample cache for every arm (its key covers the settings)
-            "--out", str(Path(runs) / f"{variant}-s{seed}")]
-    if time_limit_min:
-        argv += ["--time-limit-min", str(time_limit_min)]
-    if resume:
-        argv.append("--resume")
-    if not progress:
-        argv.append("--no-progress")
-    return argv
-
-
-def finished(d: dict, runs: str | Path, variant: str, seed: int) -> bool:
-    return (Path(runs) / f"{variant}-s{seed}" / f"val_epoch_{int(d['recipe']['epochs'])}.json").is_file()
-
-
-#: the backend every run is scored with (``superfusion predict --backend``)
-SCORE_BACKEND = "ort"
-
-
-def score(d: dict, root: str | Path, runs: str | Path, variant: str, seed: int, threads: int = 1,
-          log=print, world: str | None = None, progress: bool = True) -> Path:
-    """Score one finished run on the TEST world, or on ``world`` (see the module docstring);
-    returns the results.json path. A run scored after its last checkpoint was written is
-    not redone."""
-    from superfusion.runtime.errors import InputError
-
-    from .batch import predict_dataset
-    from .evaluate import evaluate_predictions
-    from .main import main
-
-    run = Path(runs) / f"{variant}-s{seed}"
-    if not finished(d, runs, variant, seed):
-        raise InputError("--variant/--seed", f"a finished run (val_epoch_{d['recipe']['epochs']}.json in {run})",
-                         "a run that has not finished")
-    test_world = d["splits"]["test"]["world"]
-    world = world or test_world
-    other = world != test_world  # a stress world: checked, scored beside the test world's scores
-    if other and world not in d.get("worlds", {}):
-        raise InputError("--world", f"one of the definition's worlds {sorted(d.get('worlds', {}))}", repr(world))
-    out = run / (world if other else "test")
-    results = out / "eval" / "results.json"
-    ckpt = run / "checkpoint.pt"
-    if results.is_file() and results.stat().st_mtime > ckpt.stat().st_mtime:
-        log(f"{run.name}: scored already ({results})")
-        return results
-    test = world_root(root, world)
-    if other and not (test / "benchmark-world.json").is_file():
-        raise InputError("--world", f"a built world (superfusion benchmark build --worlds {world})", str(test))
-    model = out / "model.onnx"
-    exported = run / "test" / "model.onnx"  # the test world's export of the same checkpoint
-    if other and exported.is_file() and exported.stat().st_mtime > ckpt.stat().st_mtime:
-        model = exported
-    else:
-        log(f"{run.name}: exporting the last checkpoint -> {model}")
-        if main(["export", "--checkpoint", str(ckpt), "--out", str(model), "--no-parity"]) != 0:
-            raise InputError("export", "a checkpoint that exports", str(ckpt))
-    # onnxruntime fp32, as the modality check: the scores must not depend on which backend
-    # `auto` finds on the scoring machine (OpenVINO bf16 where AMX is, another elsewhere)
-    predict_dataset(test, model, out / "pred", threads=threads, progress=False, log=log, backend=SCORE_BACKEND)
-    evaluate_predictions(out / "pred" / "predictions.json", test, out=out / "eval", model=model, threads=threads, log=log,
-                         progress=progress)
-    return results
-
-
-def arms(d: dict) -> list[tuple[str, str, int]]:
-    """(table, variant, seed) of every arm of the study."""
-    return [(t, v, int(s)) for t in TABLES for v in d["arms"].get(t, []) for s in d["arms"]["seeds"]]
-
-
-def report(d: dict, runs: str | Path, results_md: str | Path = "docs/results.md", log=print) -> dict:
-    """Gather every scored run into the tables: rewrites the part of ``results_md`` between
-    its table markers (the prose around them stays) and writes ``fidelity.json`` beside it
-    in ``results/``. The runs' numbers are kept in ``results/runs.json`` too (one record per
-    arm, seed and world, ``store_records``), and the records there whose runs are not in
-    ``runs`` any more count as before: the tables never depend on checkpoints surviving."""
-    import subprocess
-
-    from superfusion.evaluation.fidelity import from_entries, markdown, merge_records
-    from superfusion.runtime.errors import InputError
-    from superfusion.runtime.files import write_atomic
-
-    md_path = Path(results_md)
-    text = md_path.read_text() if md_path.is_file() else f"# Results on {d['name']}\n\n{TABLES_BEGIN}\n{TABLES_END}\n"
-    if TABLES_BEGIN not in text or TABLES_END not in text:
-        raise InputError("--results", f"a Markdown file with the markers {TABLES_BEGIN} and {TABLES_END}", str(md_path))
-    store = md_path.parent / "results" / "runs.json"
-    records = store_records(d, runs, json.loads(store.read_text())["worlds"] if store.is_file() else {}, log)
-    test_world = d["splits"]["test"]["world"]
-    tables: dict[str, dict] = {t: {} for t in TABLES}
-    stress: dict[str, dict] = {}
-    for table, variant in dict.fromkeys((t, v) for t, v, _ in arms(d)):
-        for world, by_variant in records.items():
-            recs = by_variant.get(variant)
-            if not recs:
-                continue
-            target = tables[table] if world == test_world else stress.setdefault(world, {})
-            target[variant] = merge_records(recs)
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                                cwd=Path(__file__).resolve().parent, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        commit = "unknown"
-    f = from_entries(tables["table1"], tables["table4"], benchmark=f"{Path(d['_path']).as_posix()} @ {commit}",
-                     stress=stress, t5=tables["table5"])
-    head, rest = text.split(TABLES_BEGIN, 1)
-    _, tail = rest.split(TABLES_END, 1)
-    n = sum(len(e["seeds"]) for t in tables.values() for e in t.values())
-    n_stress = sum(len(e["seeds"]) for t in stress.values() for e in t.values())
-    write_atomic(md_path, f"{head}{TABLES_BEGIN}\n<!-- {n} scored runs"
-                          f"{f' (+ {n_stress} on stress worlds)' if n_stress else ''}, {f['benchmark']}; regenerate with "
-                          f"`superfusion benchmark report` -->\n\n{markdown(f)}\n{TABLES_END}{tail}")
-    write_atomic(store, json.dumps({"about": RECORDS_ABOUT, "worlds": records}, indent=1, sort_keys=True))
-    write_atomic(md_path.parent / "results" / "fidelity.json", json.dumps(f, indent=1, sort_keys=True))
-    log(f"report: {n} scored runs -> {md_path} and {md_path.parent / 'results' / 'fidelity.json'}")
-    return f
-
-
-RECORDS_ABOUT = ("superfusion benchmark report: every scored run's numbers (evaluation.fidelity.run_numbers, "
-                 "percent), {world: {variant: [record]}}; a record is one seed ({seeds: [s], numbers}) or an "
-                 "aggregate carried from an earlier report whose per-seed numbers are gone ({seeds, entry}); "
-                 "source says where it came from")
-
-
-def store_records(d: dict, runs: str | Path, kept: dict, log=print) -> dict:
-    """The records of ``results/runs.json`` ``kept`` updated with the scored runs found in
-    ``runs``: a run's seed not recorded yet is added; one recorded on its own (or carried as
-    a one-seed aggregate) is replaced by the run (the log says by how much its numbers
-    moved); one inside a carried aggregate of several seeds stays there, and the run is
-    logged as a reproduction check of it (how many of its cells equal one end of the
-    aggregate's range)."""
-    from superfusion.evaluation.fidelity import ends_matched, max_change, run_numbers
-
-    out = {w: {v: [dict(r) for r in recs] for v, recs in by.items()} for w, by in kept.items()}
-    test_world = d["splits"]["test"]["world"]
-    for _, variant, seed in arms(d):
-        for world in (test_world, *stress_worlds(d)):
-            p = Path(runs) / f"{variant}-s{seed}" / ("test" if world == test_world else world) / "eval" / "results.json"
-            if not p.is_file():
-                continue
-            fresh = {"seeds": [seed], "numbers": run_numbers(json.loads(p.read_text())),
-                     "source": f"{p.as_posix()}, scored {_date(p)}"}
-            recs = out.setdefault(world, {}).setdefault(variant, [])
-            old = next((r for r in recs if seed in r["seeds"]), None)
-            name = f"{variant}-s{seed} on {world}"
-            if old is None:
-                recs.append(fresh)
-            elif "numbers" in old or len(old["seeds"]) == 1:  # a one-seed aggregate is that seed's record
-                moved = max_change(old.get("numbers") or old["entry"], fresh["numbers"])
-                if moved:
-                    log(f"report: {name} replaces its record; numbers moved by up to {moved:.2f} points")
-                recs[recs.index(old)] = fresh
-            else:
-                same, total = ends_matched(old["entry"], fresh["numbers"])
-                log(f"report: {name} checked against the carried aggregate of seeds {old['seeds']}: "
-                    f"{same} of {total} cells equal an end of its range")
-    return out
-
-
-def _date(p: Path) -> str:
-    import datetime
-
-    return datetime.datetime.fromtimestamp(p.stat().st_mtime, datetime.timezone.utc).strftime("%Y-%m-%d")
-
-
-def stress_worlds(d: dict) -> list[str]:
-    """The definition's worlds that are neither the training nor the test world."""
-    used = {d["splits"][k]["world"] for k in ("train", "val", "test") if k in d["splits"]}
-    return [w for w in d.get("worlds", {}) if w not in used]
-
-
-#: the definition's lists of arms: Table I (methods), IV (ablations), V (module alternatives)
-TABLES = ("table1", "table4", "table5")
-TABLES_BEGIN = "<!-- tables: superfusion benchmark report -->"
-TABLES_END = "<!-- end of tables -->"
-
-
 def run(args) -> int:
-    d = load_definition(args.definition)
-    if args.action == "score":
-        from superfusion.evaluation.fidelity import STRESS_CLAIMS
+    from superfusion.jobs import benchmark as bm
 
-        # on a stress world, by default the full model and the ablation that world stresses
-        wanted = {"superfusion", STRESS_CLAIMS[args.world][0]} if args.world in STRESS_CLAIMS else None
-        todo = ([(args.variant, args.seed if args.seed is not None else 0)] if args.variant
-                else [(v, s) for _, v, s in arms(d) if finished(d, args.runs, v, s) and (wanted is None or v in wanted)])
+    d = bm.load_definition(args.definition)
+    if args.action == "score":
+        todo = bm.score_todo(d, args.runs, args.variant, args.seed, args.world)
         for variant, seed in todo:
-            score(d, args.root, args.runs, variant, seed, args.threads, world=args.world, progress=not args.no_progress)
+            bm.score(d, args.root, args.runs, variant, seed, args.threads, world=args.world,
+                     progress=not args.no_progress)
         if not todo:
             print("score: no finished run yet")
         return 0
     if args.action == "report":
-        report(d, args.runs, args.results)
+        bm.report(d, args.runs, args.results)
         return 0
     if args.action == "build":
-        build(d, args.root, args.worlds, args.workers, progress=not args.no_progress)
+        bm.build(d, args.root, args.worlds, args.workers, progress=not args.no_progress)
         return 0
     if args.action == "commands":
-        for table in TABLES:
-            for variant in d["arms"].get(table, []):
-                for seed in d["arms"]["seeds"]:
-                    print("superfusion " + " ".join(train_argv(d, args.root, args.runs, variant, seed)))
+        for argv in bm.train_commands(d, args.root, args.runs):
+            print("superfusion " + " ".join(argv))
         return 0
     from .main import main
 
-    return main(train_argv(d, args.root, args.runs, args.variant or "superfusion",
-                           args.seed if args.seed is not None else 0, args.time_limit_min, args.resume,
-                           not args.no_progress))
+    return main(bm.train_argv(d, args.root, args.runs, args.variant or "superfusion",
+                              args.seed if args.seed is not None else 0, args.time_limit_min, args.resume,
+                              not args.no_progress, shlex.split(args.train_args)))

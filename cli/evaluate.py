@@ -2,16 +2,20 @@
 
 Prints paper-style Markdown tables (IoU and AP of three protocols per distance interval,
 planning success), writes results.json, report.md and iou_vs_distance.png to ``--out``.
-Definitions of every number: docs/metrics.md.
+Definitions of every number: docs/metrics.md. The run itself is
+``superfusion.jobs.evaluate.evaluate_predictions``.
+
+With ``--unlabelled`` (a dataset without a ground-truth map, e.g. a real drive with no map
+expansion) it scores nothing: it runs ``--model`` on the frames with both sensors, without
+camera and without LiDAR and counts what it draws (``jobs.evaluate.evaluate_unlabelled``).
 """
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--pred", required=True, help="predictions.json in the submission layout")
+    p.add_argument("--pred", default=None, help="predictions.json in the submission layout (required unless --unlabelled)")
     p.add_argument("--dataroot", required=True, help="nuScenes-format dataset folder (ground truth)")
     p.add_argument("--version", default="v1.0-mini")
     p.add_argument("--out", default=None, help="output folder (default: <pred folder>/eval)")
@@ -24,57 +28,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="also run this .onnx model's modality check on the same frames: network IoU with both "
                         "sensors, without camera, without LiDAR (evaluation.modality)")
     p.add_argument("--threads", type=int, default=1, help="onnxruntime threads for --model")
+    p.add_argument("--unlabelled", action="store_true",
+                   help="the dataset has no ground-truth map: count what --model draws per class and interval, the "
+                        "predicted crossings per frame and the share of its output kept without each sensor, and "
+                        "draw a contact sheet (no --pred; evaluation.unlabelled)")
+    p.add_argument("--sheet-frames", type=int, default=4, help="with --unlabelled: frames in the contact sheet")
 
 
 def run(args) -> int:
+    from superfusion.jobs.evaluate import evaluate_predictions, evaluate_unlabelled
+    from superfusion.runtime.errors import InputError
+
+    if args.unlabelled:
+        if not args.model:
+            raise InputError("--model", "the .onnx model to run on the unlabelled frames", "none")
+        if args.pred:
+            raise InputError("--pred", "no predictions file with --unlabelled (there is no map to score it against)",
+                             args.pred)
+        evaluate_unlabelled(args.model, args.dataroot, version=args.version, out=args.out, limit=args.limit,
+                            threads=args.threads, sheet_frames=args.sheet_frames)
+        return 0
+    if not args.pred:
+        raise InputError("--pred", "a predictions.json (or --unlabelled with --model)", "none")
+
     evaluate_predictions(args.pred, args.dataroot, version=args.version, out=args.out, resolution=args.resolution,
                          planning=not args.no_planning, goals=args.goals, seed=args.seed, limit=args.limit,
                          model=args.model, threads=args.threads)
     return 0
-
-
-def evaluate_predictions(pred: str | Path, dataroot: str | Path, version: str = "v1.0-mini",
-                         out: str | Path | None = None, resolution: float = 0.15, planning: bool = True,
-                         goals: int = 5, seed: int = 0, limit: int | None = None, model: str | Path | None = None,
-                         threads: int = 1, log=print, progress: bool = True) -> dict:
-    """Score a predictions.json (submission layout) against a dataset's map: IoU, AP (three
-    protocols), planning, and with ``model`` the modality check; writes results.json,
-    report.md and iou_vs_distance.png to ``out`` (default: <pred folder>/eval) and returns
-    the results."""
-    from superfusion.datasets.nuscenes import NuScenesReader
-    from superfusion.evaluation.report import evaluate_split, markdown_tables, write_report
-    from superfusion.postprocess.formats import from_submission, read_json
-    from superfusion.runtime.errors import InputError
-    from superfusion.runtime.grid import BEVGrid
-
-    pred_path = Path(pred)
-    if not pred_path.is_file():
-        raise InputError("--pred", "an existing predictions.json", str(pred_path))
-    if resolution <= 0 or resolution > 1.5:
-        raise InputError("--resolution", "a cell size in (0, 1.5] metres", str(resolution))
-    submission = read_json(pred_path)
-    preds = from_submission(submission)
-    if limit is not None:
-        preds = preds[:limit]
-    reader = NuScenesReader(dataroot, version)
-    results = evaluate_split(preds, reader.map_elements, BEVGrid(resolution), planning=planning, n_goals=goals,
-                             seed=seed, progress=progress,
-                             public_gt_of=getattr(reader, "map_elements_public", None))
-    results.update(pred=str(pred_path), dataroot=str(dataroot), version=version)
-    meta = submission.get("meta", {})
-    if meta.get("ablate"):
-        results["ablate"] = meta["ablate"]
-        log(f"note: these predictions were made without the {meta['ablate']} (predict --ablate)")
-    if model:
-        from superfusion.evaluation import modality
-        from superfusion.runtime.engine import Engine
-
-        engine = Engine(model, threads=threads)
-        res = modality.modality_check(engine, reader, [p.token for p in preds], progress=progress)
-        res["verdict"] = modality.verdict(res, engine.config.use_camera, engine.config.use_lidar)
-        results["modality"] = res
-    out_dir = Path(out) if out else pred_path.parent / "eval"
-    paths = write_report(results, out_dir)
-    log(markdown_tables(results))
-    log(f"wrote {paths['json']}, {paths['markdown']}, {paths['plot']}")
-    return results

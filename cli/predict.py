@@ -1,6 +1,6 @@
 """``superfusion predict``: batch offline map generation over a nuScenes-format dataset.
 
-The work is ``superfusion.cli.batch.predict_dataset`` (its docstring lists the outputs);
+The work is ``superfusion.jobs.batch.predict_dataset`` (its docstring lists the outputs);
 this module only parses the flags.
 """
 from __future__ import annotations
@@ -9,6 +9,8 @@ import argparse
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from superfusion.runtime.registry import cli_choices
+
     p.add_argument("--dataroot", required=True, help="nuScenes-format dataset folder")
     p.add_argument("--version", default="v1.0-mini")
     p.add_argument("--model", required=True, help="the .onnx model")
@@ -19,7 +21,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=1,
                    help="workers, one model each: processes (--engine local) or Ray actors (--engine ray)")
     p.add_argument("--threads", type=int, default=1, help="onnxruntime threads per worker")
-    p.add_argument("--backend", choices=("ort", "openvino", "openvino-bf16", "auto"), default="auto",
+    p.add_argument("--backend", choices=cli_choices("predict"), default="auto",
                    help="inference backend (openvino*: pip install 'superfusion[openvino]'); auto (default): "
                         "the fastest of onnxruntime and OpenVINO's (where it is installed) whose argmax agrees "
                         "with onnxruntime's on the dataset's first frames (int8 >= 98 %% of the cells, float "
@@ -57,9 +59,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
+    from superfusion.jobs.batch import predict_dataset
     from superfusion.runtime.errors import InputError
-
-    from .batch import predict_dataset
 
     if args.allow_failures < 0:
         raise InputError("--allow-failures", "a count of samples, 0 or more", str(args.allow_failures))

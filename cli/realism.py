@@ -17,7 +17,8 @@ lies within the band around that interval reads "FAIL (within the real noise)".
 
 Computes the LiDAR, camera and terrain statistics of ``superfusion.evaluation.realism``
 on both dataroots, prints the table (with sim / real and a verdict per row) and writes
-``realism.md``, ``realism.json``, ``realism_bev.png`` and ``realism_camera.jpg`` to --out.
+``realism.md``, ``realism.json``, ``realism_bev.png`` and ``realism_camera.jpg`` to --out
+(the work: ``superfusion.jobs.realism``).
 """
 from __future__ import annotations
 
@@ -40,31 +41,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    import json
-    from pathlib import Path
+    from superfusion.evaluation.realism import SCENE_MIN_FRAMES
+    from superfusion.jobs.realism import compare_datasets, write_comparison
 
-    from superfusion.evaluation import realism
-    from superfusion.runtime.errors import InputError
-    from superfusion.runtime.files import write_atomic
-    from superfusion.runtime.jsonable import jsonable
-
-    sims = list(args.sim)
-    names = args.names or (["simulated"] if len(sims) == 1 else [Path(x).name for x in sims])
-    if len(names) != len(sims):
-        raise InputError("--names", f"{len(sims)} names, one per --sim dataroot", " ".join(names))
-    real = realism.dataset_stats(args.real, args.version, args.frames, progress=True, intervals=True)
-    stats = [realism.dataset_stats(x, args.version, args.frames, progress=True, weather=args.sim_weather,
-                                   per_scene=args.per_scene) for x in sims]
-    scenes = [sc for st in stats for sc in st.pop("scene_summaries", [])]
-    tables = [(n, realism.compare(real, st)) for n, st in zip(names, stats)]
-    if len(sims) == 1:
-        table = realism.markdown(tables[0][1])
-    else:
-        table = realism.markdown_multi(tables)
+    c = compare_datasets(args.real, args.sim, args.names, version=args.version, frames=args.frames,
+                         sim_weather=args.sim_weather, per_scene=args.per_scene)
+    real, stats, names, sims, tables, scenes = c["real"], c["stats"], c["names"], c["sims"], c["tables"], c["scenes"]
     print(f"real: {real['frames']} frames of {args.real}; " + "; ".join(
         f"{n}: {st['frames']} frames of {x}" for n, st, x in zip(names, stats, sims))
         + (f" (only its {', '.join(args.sim_weather)} scenes)" if args.sim_weather else "") + "\n")
-    print(table)
+    print(c["table"])
     for n, st in zip(names, stats):
         rs, ss = real.get("scene_seconds", float("nan")), st.get("scene_seconds", float("nan"))
         if rs == rs and ss == ss and not 0.5 <= ss / max(rs, 1e-9) <= 2.0:
@@ -78,30 +64,13 @@ def run(args) -> int:
               + (f"; off: {fails}" if fails else "")
               + (f"; of these within the band around the real value's 90 % interval (one real scene's noise): {noise}"
                  if noise else ""))
-    scene_rows = realism.scene_table(real, scenes) if args.per_scene else None
-    scene_md = realism.scene_markdown(scene_rows, len(scenes)) if scene_rows is not None else ""
-    if scene_rows is not None:
-        print(f"\nthe real scene among the {len(scenes)} simulated scenes, each on its own:\n\n{scene_md}")
-        short = [f"{sc['scene']} ({sc['frames']})" for sc in scenes if sc["frames"] < realism.SCENE_MIN_FRAMES]
+    if c["scene_rows"] is not None:
+        print(f"\nthe real scene among the {len(scenes)} simulated scenes, each on its own:\n\n{c['scene_md']}")
+        short = [f"{sc['scene']} ({sc['frames']})" for sc in scenes if sc["frames"] < SCENE_MIN_FRAMES]
         if short:
-            print(f"\nnote: {len(short)} scenes have fewer than {realism.SCENE_MIN_FRAMES} of the compared key "
+            print(f"\nnote: {len(short)} scenes have fewer than {SCENE_MIN_FRAMES} of the compared key "
                   f"frames, so no spreads of their own: {', '.join(short[:5])}{' ...' if len(short) > 5 else ''}")
     if args.out:
-        out = Path(args.out)
-        write_atomic(out / "realism.md", table + "\n", fsync=False)
-        doc = {"real": real, "sim": stats[-1], "rows": tables[-1][1]}
-        if len(sims) > 1:
-            doc["sims"] = [{"name": n, "dataroot": str(x), "stats": st, "rows": rows}
-                           for (n, rows), st, x in zip(tables, stats, sims)]
-        if scene_rows is not None:
-            doc["scene_table"] = {"scenes": scenes, "rows": scene_rows}
-            write_atomic(out / "realism_scenes.md", scene_md + "\n", fsync=False)
-        write_atomic(out / "realism.json", json.dumps(jsonable(doc), indent=1), fsync=False)
-        pics = realism.pictures(args.real, sims[-1], out, args.version)
-        if scene_rows is not None:
-            import cv2
-
-            ok, buf = cv2.imencode(".png", realism.scene_picture(scene_rows, scenes))
-            pics["scenes"] = write_atomic(out / "realism_scenes.png", buf.tobytes(), fsync=False)
-        print(f"wrote {out / 'realism.md'}, {out / 'realism.json'}, " + ", ".join(str(p) for p in pics.values()))
+        written = write_comparison(c, args.real, args.out, args.version)
+        print("wrote " + ", ".join(str(p) for p in written))
     return 0

@@ -6,12 +6,14 @@ import os
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from superfusion.runtime.registry import cli_choices
+
     p.add_argument("--model", required=True, help="path of the .onnx model")
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--workers", type=int, default=1, help="worker processes (each loads the model)")
     p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads per inference")
-    p.add_argument("--backend", choices=("auto", "ort", "openvino", "openvino-bf16"), default="auto",
+    p.add_argument("--backend", choices=cli_choices("serve"), default="auto",
                    help="inference backend; auto (default): the fastest of onnxruntime and OpenVINO's (where "
                         "it is installed) whose argmax agrees with onnxruntime's on the bundled example frame, "
                         "timed on this CPU; the choice is cached (--backend-cache), GET /v1/model says it")

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from superfusion.runtime.errors import InputError
+from superfusion.runtime.grid import INTERVAL_PAIRS_M
 from superfusion.runtime.preprocess import project_to_image
 
 #: depth-target constructions: "lidar" (per cell in 3D, the default) and "ipbasic" (the paper's)
@@ -299,7 +300,7 @@ def lidar_depth_target(points_ego: np.ndarray, K: np.ndarray, cam_to_ego: np.nda
 
 
 def target_accuracy(target: np.ndarray, truth_depth: np.ndarray, dmin: float = 2.0, dmax: float = 90.0,
-                    step: float = 1.0, bands=((0.0, 30.0), (30.0, 60.0), (60.0, 90.0))) -> dict:
+                    step: float = 1.0, bands=INTERVAL_PAIRS_M) -> dict:
     """How well depth classes (h_f, w_f) (-1 ignored, n_bins invalid) match the true depth
     (h_f, w_f) metres (0 or NaN = unknown, e.g. sky) per band of true depth.
 

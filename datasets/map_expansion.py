@@ -32,17 +32,19 @@ from shapely.geometry import LinearRing, LineString, MultiLineString, MultiPolyg
 from shapely.ops import linemerge, unary_union
 
 from superfusion.runtime.errors import DatasetError
+from superfusion.runtime.grid import PATCH, X_RANGE, Y_RANGE
 from superfusion.runtime.polyline import resample_every
 from superfusion.runtime.types import CLASS_IDS, MapElement
 
-#: Default ego patch (xmin, xmax, ymin, ymax) in metres.
-DEFAULT_PATCH = (0.0, 90.0, -15.0, 15.0)
+#: Default ego patch (xmin, xmax, ymin, ymax) in metres: the BEV extent (``runtime.grid.PATCH``).
+DEFAULT_PATCH = PATCH
 #: HDMapNet shrinks the patch by this much before clipping boundaries (metres).
 BOUNDARY_MARGIN_M = 0.2
 #: Resampling step along every element (metres).
 SAMPLE_STEP_M = 1.0
-#: The authors' released evaluation: patch length (x) and width (y), centred on the ego (metres).
-PUBLIC_PATCH_M = (180.0, 30.0)
+#: The authors' released evaluation: patch length (x) and width (y), centred on the ego
+#: (metres): 180 x 30 m, twice the extent ahead by its width (as ``evaluation.public_ap``).
+PUBLIC_PATCH_M = (2.0 * X_RANGE[1], Y_RANGE[1] - Y_RANGE[0])
 
 _REQUIRED_KEYS = ("node", "line", "polygon")
 _DIVIDER_LAYERS = ("road_divider", "lane_divider")

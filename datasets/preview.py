@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from superfusion.runtime.grid import BEVGrid, to_picture
+from superfusion.runtime.grid import INTERVALS_M, BEVGrid, to_picture
 from superfusion.runtime.preprocess import points_in_ego, project_to_image, resize_intrinsics
 from superfusion.runtime.types import CLASS_COLOURS, LINE_CLASSES, Frame, MapElement
 from superfusion.runtime.types import CLASS_LABELS as _LABELS
@@ -107,9 +107,10 @@ def gt_bev_panel(elements: list[MapElement], grid: BEVGrid) -> np.ndarray:
 
 
 def _distance_marks(panel: np.ndarray, grid: BEVGrid) -> None:
-    """Thin lines and labels at 30 m and 60 m ahead on a forward-up BEV picture (in place)."""
+    """Thin lines and labels at the inner interval edges (30 m and 60 m ahead) on a
+    forward-up BEV picture (in place)."""
     h = panel.shape[0]
-    for x in (30.0, 60.0):
+    for x in INTERVALS_M[1:-1]:
         if grid.xmin < x < grid.xmax:
             r = int(round(h * (grid.xmax - x) / (grid.xmax - grid.xmin)))
             panel[r, ::4] = (120, 120, 120)

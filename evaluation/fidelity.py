@@ -19,8 +19,16 @@ from __future__ import annotations
 
 import math
 
+from superfusion.runtime.types import CLASS_IDS
+
+#: the paper's distance intervals and classes, the columns of its tables (data about the
+#: paper, not the project's extent or class table: a run on another extent or with more
+#: classes is compared on these cells only)
 INTERVALS = ("0-30", "30-60", "60-90", "all")
 CLASS_NAMES = ("divider", "ped_crossing", "boundary")
+if not set(CLASS_NAMES) <= set(CLASS_IDS):
+    raise ImportError(f"evaluation.fidelity: the paper's classes {CLASS_NAMES} are not all in the class table "
+                      f"{tuple(CLASS_IDS)}")
 
 #: the paper's rows for our variants: Table I (IoU), Table II (AP, the public protocol),
 #: Table IV (average IoU of the ablations), Table V (average IoU of the module
@@ -64,14 +72,14 @@ def _paper_table(rows: dict) -> dict:
         for interval, vals in zip(INTERVALS, per_interval):
             for c, x in zip(CLASS_NAMES, vals):
                 cells[c][interval] = x
-            cells["mean"][interval] = round(sum(vals) / 3, 2)
+            cells["mean"][interval] = round(sum(vals) / len(vals), 2)
         out[v] = cells
     return out
 
 
 def _average_rows(rows: dict) -> dict:
     """{variant: (divider, ped, boundary)} -> {variant: {class: IoU, "mean": IoU}}."""
-    return {v: {**dict(zip(CLASS_NAMES, vals)), "mean": round(sum(vals) / 3, 2)} for v, vals in rows.items()}
+    return {v: {**dict(zip(CLASS_NAMES, vals)), "mean": round(sum(vals) / len(vals), 2)} for v, vals in rows.items()}
 
 
 PAPER = {"table1_iou": _paper_table(_T1), "table1_ap": _paper_table(_T2),
@@ -454,8 +462,7 @@ def _paper_average_table(rows: dict, names: dict) -> list[str]:
     """The paper's average-IoU rows (Tables IV and V) in italics, named by ``names``."""
     lines = ["", "| paper (average IoU) | divider | ped | boundary | mean |", "|---|---:|---:|---:|---:|"]
     for v, row in rows.items():
-        lines.append(f"| *{names.get(v, v)}* | *{row['divider']:.1f}* | *{row['ped_crossing']:.1f}* | "
-                     f"*{row['boundary']:.1f}* | *{row['mean']:.1f}* |")
+        lines.append(f"| *{names.get(v, v)}* | " + " | ".join(f"*{row[c]:.1f}*" for c in (*CLASS_NAMES, "mean")) + " |")
     return lines
 
 

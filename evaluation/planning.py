@@ -31,10 +31,10 @@ import numpy as np
 from shapely.geometry import LineString, MultiLineString
 
 from superfusion.datasets.rasterize import draw_polylines
-from superfusion.runtime.grid import BEVGrid
-from superfusion.runtime.types import MapElement
+from superfusion.runtime.grid import INTERVALS_M, X_RANGE, BEVGrid
+from superfusion.runtime.types import CLASS_IDS, MapElement
 
-BOUNDARY = 3
+BOUNDARY = CLASS_IDS["boundary"]
 
 
 @dataclass(frozen=True)
@@ -91,7 +91,7 @@ def drivable_mask(gt_elements: list[MapElement], grid: BEVGrid, start=(0.5, 0.0)
 
 
 def sample_goals(gt_elements: list[MapElement], grid: BEVGrid, n_goals: int, seed: int = 0,
-                 x_range=(30.0, 90.0), goal_clearance_m: float = 2.0) -> np.ndarray:
+                 x_range=(INTERVALS_M[1], X_RANGE[1]), goal_clearance_m: float = 2.0) -> np.ndarray:
     """(n, 2) goals in ego metres (fewer if fewer cells qualify), see the module doc."""
     free = drivable_mask(gt_elements, grid)
     clear = clearance_map(gt_elements, grid)

@@ -46,17 +46,22 @@ import shapely
 from shapely.geometry import LineString, box
 
 from superfusion.runtime.errors import ConfigError
+from superfusion.runtime.grid import INTERVALS_M, X_RANGE, Y_RANGE
 from superfusion.runtime.types import LINE_CLASSES, MapElement
 
-#: their patch (metres): x from -90 to 90, y from -15 to 15, centred on the ego
-XBOUND, YBOUND = (-90.0, 90.0), (-15.0, 15.0)
+from .iou import interval_names
+
+#: their patch (metres): x from -90 to 90, y from -15 to 15, centred on the ego -- derived
+#: from the BEV extent (their xbound is [-x_max, x_max], of which the front half is scored)
+XBOUND, YBOUND = (-X_RANGE[1], X_RANGE[1]), Y_RANGE
 #: their OpenCV ``thickness`` argument (7 px lines on OpenCV 4.5 - 5.x)
 THICKNESS = 5
 #: ``torch.linspace(0.1, 1, 10)`` in float32, as their code builds its recall levels
 #: (tests/test_public_ap.py checks these against torch)
 RECALL_LEVELS_F32 = np.array([0.1, 0.19999999, 0.29999998, 0.39999998, 0.49999997, 0.6, 0.70000005, 0.8,
                               0.9, 1.0], dtype=np.float32)
-INTERVALS = ("0-30", "30-60", "60-90")
+#: "0-30", "30-60", "60-90": equal parts of the canvas' front half, as their code cuts it
+INTERVALS = tuple(interval_names(INTERVALS_M)[:-1])
 _PAD = 300  # their confidence list is padded with -1 to this length
 
 
@@ -177,10 +182,11 @@ class PublicAP:
         authors' centred patch (``MapExpansion.elements_public``)."""
         pmap, conf = public_canvases(pred_elements, self.resolution)
         gmap, _ = public_canvases(gt_elements, self.resolution)
-        split = pmap.shape[2] // 3
+        n = len(INTERVALS)
+        split = pmap.shape[2] // n
         frame = {}
         for k, name in enumerate(INTERVALS):
-            cols = slice(k * split, (k + 1) * split if k < 2 else pmap.shape[2])
+            cols = slice(k * split, (k + 1) * split if k < n - 1 else pmap.shape[2])
             aps = np.zeros((len(LINE_CLASSES), len(self.thresholds)), np.float32)
             cnt = np.zeros(len(LINE_CLASSES), np.float32)
             for c in range(len(LINE_CLASSES)):

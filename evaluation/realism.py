@@ -29,6 +29,10 @@ import numpy as np
 
 from superfusion.runtime.geometry import transform_points
 
+#: the camera road bands of the marking-contrast rows (metres ahead). Like the LiDAR rows'
+#: 60-90 m and 50-90 m, these are the realism table's own measurement ranges, named in its
+#: rows and in the real reference values (docs/realism.md), not the BEV extent: a model on
+#: another extent leaves them as they are
 BANDS_M = ((10.0, 30.0), (30.0, 60.0), (60.0, 90.0))
 RANGE_BINS_M = tuple(range(0, 110, 10))
 SCENE_MIN_FRAMES = 5  # a scene's within-scene spread needs this many of the compared frames
@@ -70,6 +74,7 @@ ROWS = (
     Row("intensity_p99", "intensity p99"),
     Row("intensity_max", "intensity max"),
     Row("intensity_integer", "intensities are integers 0-255", "flag"),
+    Row("road_cell_spread", "road intensity spread within a 0.5 m cell (median std of log(1 + i), x 3-30 m)"),
     Row("jpeg_quality", "CAM_FRONT JPEG quality (IJG estimate)", "jpeg"),
     Row("saturation", "mean HSV saturation (0-255)"),
     Row("noise_sigma", "noise sigma (Immerkaer, grey levels)"),
@@ -161,6 +166,29 @@ def marking_contrast(grey: np.ndarray, mask: np.ndarray) -> float:
     return float(np.percentile(grey[mask], 98) - np.percentile(grey[mask], 50))
 
 
+GROUND_Z_M = 0.25  # |z| under this in the ego frame: a return from the ground
+ROAD_AHEAD_M = (3.0, 30.0, 8.0)  # the road ahead the intensity rows read: x from, x to, |y| under
+
+
+def road_ahead(ego: np.ndarray) -> np.ndarray:
+    """Mask of the ground returns (``GROUND_Z_M``, ego frame) on the road ahead (``ROAD_AHEAD_M``)."""
+    x0, x1, half = ROAD_AHEAD_M
+    return (np.abs(ego[:, 2]) < GROUND_Z_M) & (ego[:, 0] > x0) & (ego[:, 0] < x1) & (np.abs(ego[:, 1]) < half)
+
+
+def cell_spreads(ego: np.ndarray, inten: np.ndarray, cell: float = 0.5) -> np.ndarray:
+    """How much the intensity of the ground varies within a ``cell`` cell: the returns of
+    ``road_ahead`` binned into cells; per cell with 3+ returns the standard deviation of
+    log(1 + intensity)."""
+    x0, _, half = ROAD_AHEAD_M
+    g = road_ahead(ego)
+    key = ((ego[g, 0] - x0) / cell).astype(np.int64) * 1000 + ((ego[g, 1] + half) / cell).astype(np.int64)
+    order = np.argsort(key, kind="stable")
+    key, v = key[order], np.log1p(np.asarray(inten, np.float64)[g][order])
+    _, start, count = np.unique(key, return_index=True, return_counts=True)
+    return np.array([v[a:a + n].std() for a, n in zip(start, count) if n >= 3])
+
+
 def frame_stats(reader, token: str) -> dict:
     """Every per-frame statistic of one sample (see the module docstring)."""
     from superfusion.datasets.nuscenes import load_pcd_bin
@@ -175,7 +203,7 @@ def frame_stats(reader, token: str) -> dict:
     ego = transform_points(reader.sensor_to_ego(lidar), v[:, :3].astype(np.float64))
     x, y, z = ego[:, 0], ego[:, 1], ego[:, 2]
     out["lidar_far_60_90"] = int(((x >= 60) & (x < 90) & (np.abs(y) < 15)).sum())
-    ground = np.abs(z) < 0.25
+    ground = np.abs(z) < GROUND_Z_M
     out["ground_30_50"] = int((ground & (x >= 30) & (x < 50) & (np.abs(y) < 15)).sum())
     out["ground_50_90"] = int((ground & (x >= 50) & (x < 90) & (np.abs(y) < 15)).sum())
     out["pitch_deg"], out["roll_deg"] = ground_plane(ego)
@@ -185,6 +213,8 @@ def frame_stats(reader, token: str) -> dict:
     out["intensity_max"] = float(inten.max()) if len(inten) else float("nan")
     out["intensity_integer"] = bool(len(inten) and np.all(inten == np.round(inten)) and inten.min() >= 0
                                     and inten.max() <= 255)
+    spreads = cell_spreads(ego, inten)
+    out["road_cell_spread"] = float(np.median(spreads)) if len(spreads) else float("nan")
     r = np.hypot(x, y)
     out["range_hist"] = np.histogram(r, bins=RANGE_BINS_M)[0].tolist()
     rings = raw[:, 4].astype(np.int64) if raw.shape[1] > 4 else np.zeros(len(raw), np.int64)

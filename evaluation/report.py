@@ -18,7 +18,7 @@ import numpy as np
 from superfusion.datasets.rasterize import rasterize
 from superfusion.postprocess.formats import write_json
 from superfusion.runtime.files import write_atomic
-from superfusion.runtime.grid import BEVGrid
+from superfusion.runtime.grid import X_RANGE, BEVGrid
 from superfusion.runtime.jsonable import jsonable
 from superfusion.runtime.types import CLASS_LABELS, CLASSES, LINE_CLASSES, MapElement, MapPrediction, class_colour_bgr
 
@@ -124,7 +124,7 @@ def iou_plot(iou: dict, size=(640, 420)) -> np.ndarray:
     x0, x1, y0, y1 = 70, W - 160, 30, H - 60
     ivs = [k for k in iou["mean"] if k != "all"]
     cx = [np.mean([float(v) for v in k.split("-")]) for k in ivs]
-    xmax = max(float(ivs[-1].split("-")[1]), 1.0) if ivs else 90.0
+    xmax = max(float(ivs[-1].split("-")[1]), 1.0) if ivs else X_RANGE[1]
     px = lambda d: int(round(x0 + (x1 - x0) * d / xmax))
     py = lambda v: int(round(y1 - (y1 - y0) * v))
     grey, black = (200, 200, 200), (0, 0, 0)

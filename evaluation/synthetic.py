@@ -14,12 +14,13 @@ from shapely.geometry import LineString, MultiLineString, box
 from shapely.ops import linemerge, unary_union
 
 from superfusion.datasets.rasterize import direction_two_hot, rasterize
-from superfusion.runtime.grid import BEVGrid
+from superfusion.runtime.grid import X_RANGE, Y_RANGE, BEVGrid
 from superfusion.runtime.polyline import length, resample
 from superfusion.runtime.types import EMBEDDING_DIM, MapElement
 
-_PATCH = box(0.0, -15.0, 90.0, 15.0)
-_INNER = box(0.2, -14.8, 89.8, 14.8)  # HDMapNet clips to the patch shrunk by 0.2 m
+_PATCH = box(X_RANGE[0], Y_RANGE[0], X_RANGE[1], Y_RANGE[1])
+# HDMapNet clips to the patch shrunk by 0.2 m
+_INNER = box(X_RANGE[0] + 0.2, Y_RANGE[0] + 0.2, X_RANGE[1] - 0.2, Y_RANGE[1] - 0.2)
 
 
 def _lines(geom) -> list[np.ndarray]:

@@ -22,7 +22,11 @@ Geometric augmentations change the WORLD, never one sensor alone:
   camera pose rotate; image and depth target are unchanged (the camera still sees the
   same scene). Needs map elements read from a patch larger than the grid.
 
-Photometric jitter (brightness, contrast, saturation) touches the image only. The sparse
+Photometric jitter (brightness, contrast, saturation) touches the image only; the LiDAR
+intensity perturbation (off unless asked for) touches the points' intensity only: a gain
+per frame and a spatially correlated multiplicative noise over the ego ground plane, so that
+no class can rest on the intensity's level or its texture alone (issue 33: a model trained on
+the simulator drew crossings on real frames from the LiDAR intensity alone). The sparse
 depth channel and the frustum indices are NOT stored here: they are recomputed from the
 augmented points and calibration (``export.inputs.network_inputs``), so they can never
 disagree with the geometry.
@@ -52,6 +56,10 @@ class AugmentConfig:
     brightness: float = 0.2  # multiplicative, uniform in [1 - b, 1 + b]
     contrast: float = 0.2
     saturation: float = 0.2
+    # LiDAR intensity (0 = off; off draws nothing, so runs without it are unchanged)
+    intensity_gain: float = 0.0  # per-frame gain exp(u), u uniform in [-g, g]
+    intensity_texture: float = 0.0  # std of the log-intensity noise field
+    intensity_texture_m: float = 1.0  # its correlation length: node spacing of the field (metres)
 
 
 def _copy(sample: dict) -> dict:
@@ -129,6 +137,36 @@ def photometric(image: np.ndarray, rng: np.random.Generator, brightness: float =
     return np.clip(x + 0.5, 0, 255).astype(np.uint8)
 
 
+def perturb_intensity(points: np.ndarray, rng: np.random.Generator, gain: float = 0.0, texture: float = 0.0,
+                      texture_m: float = 1.0) -> np.ndarray:
+    """A copy of ``points`` (N, >=4, ego frame) whose intensity (column 3) is multiplied by a
+    frame gain exp(u), u ~ U[-gain, gain], and by exp(texture * f(x, y)), f a unit normal
+    field on a lattice of ``texture_m`` metres (random phase) read bilinearly at each point,
+    so nearby points share their factor; rounded and clipped to the integer 0-255 scale of
+    nuScenes. Nothing is drawn for a term that is 0."""
+    if texture_m <= 0:
+        raise InputError("intensity_texture_m", "a correlation length > 0 metres", str(texture_m))
+    out = points.copy()
+    if len(out) == 0 or (gain <= 0 and texture <= 0):
+        return out
+    log_factor = np.zeros(len(out))
+    if gain > 0:
+        log_factor += rng.uniform(-gain, gain)
+    if texture > 0:
+        u = out[:, 0] / texture_m + rng.uniform(0, 1)
+        v = out[:, 1] / texture_m + rng.uniform(0, 1)
+        i0, j0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+        lo_i, lo_j = int(i0.min()), int(j0.min())
+        field = rng.standard_normal((int(i0.max()) - lo_i + 2, int(j0.max()) - lo_j + 2))
+        a, b = i0 - lo_i, j0 - lo_j
+        fu, fv = u - i0, v - j0
+        f = (field[a, b] * (1 - fu) * (1 - fv) + field[a + 1, b] * fu * (1 - fv)
+             + field[a, b + 1] * (1 - fu) * fv + field[a + 1, b + 1] * fu * fv)
+        log_factor += texture * f
+    out[:, 3] = np.clip(np.round(out[:, 3] * np.exp(log_factor)), 0, 255)
+    return out
+
+
 def augment(sample: dict, rng: np.random.Generator, cfg: AugmentConfig | None = None) -> dict:
     """A randomly augmented copy of ``sample`` (mirror, yaw, photometric per ``cfg``).
 
@@ -142,6 +180,9 @@ def augment(sample: dict, rng: np.random.Generator, cfg: AugmentConfig | None = 
     if yaw != 0.0:
         out = rotate_yaw(out, yaw)
     out["image"] = photometric(out["image"], rng, cfg.brightness, cfg.contrast, cfg.saturation)
+    if cfg.intensity_gain > 0 or cfg.intensity_texture > 0:
+        out["points"] = perturb_intensity(out["points"], rng, cfg.intensity_gain, cfg.intensity_texture,
+                                          cfg.intensity_texture_m)
     out["mirrored"] = bool(do_mirror) ^ bool(sample.get("mirrored", False))
     out["yaw"] = float(yaw) + float(sample.get("yaw", 0.0))
     return out

@@ -17,7 +17,7 @@ from torch import Tensor, nn
 from superfusion.runtime.config import ModelConfig
 from superfusion.runtime.errors import ConfigError
 
-from .backbones import ASPP, ResNet, conv_bn_relu
+from .backbones import ASPP, EfficientNetLite0, ResNet, conv_bn_relu
 from .pooling import lift_splat
 
 
@@ -43,6 +43,22 @@ class MLPView(nn.Module):
         return F.interpolate(bev, size=self.size, mode="bilinear", align_corners=False)
 
 
+def make_trunk(cfg: ModelConfig, in_channels: int) -> ResNet | EfficientNetLite0:
+    """The camera trunk ``cfg.camera_backbone`` names: a ResNet (``camera_width``,
+    ``camera_dilated``) or EfficientNet-Lite0 (fixed widths), each with ``.strides``,
+    ``.channels`` and a forward returning the stage outputs at strides 4, 8, 16, 32. An
+    EfficientNet-Lite0 built inside ``export.imagenet.imagenet_init()`` (training from
+    scratch) takes the ImageNet weights of the ``imagenet`` extra."""
+    if cfg.camera_backbone == "efficientnet-lite0":
+        from .imagenet import init_active, load_efficientnet_lite0
+
+        trunk = EfficientNetLite0(in_channels)
+        if init_active():
+            load_efficientnet_lite0(trunk)
+        return trunk
+    return ResNet(cfg.camera_backbone, in_channels, cfg.camera_width, cfg.camera_dilated)
+
+
 class CameraBranch(nn.Module):
     """image (B, 3, h, w) normalised, sparse depth (B, 1, h, w) metres ->
     (camera BEV (B, C_F, H, W), depth logits (B, D + 1, h_f, w_f) or None with the MLP
@@ -65,7 +81,7 @@ class CameraBranch(nn.Module):
         self.rgb_encoder = conv_bn_relu(3, c_enc, 3) if encoders else None
         self.depth_encoder = conv_bn_relu(1, c_enc, 3) if encoders else None
         c_in = 2 * c_enc if encoders else 4 if cfg.depth_prior else 3
-        self.trunk = ResNet(cfg.camera_backbone, c_in, cfg.camera_width, cfg.camera_dilated)
+        self.trunk = make_trunk(cfg, c_in)
         if cfg.feature_stride not in self.trunk.strides:
             raise ConfigError(f"feature_stride: expected one of the trunk's strides {self.trunk.strides}, "
                               f"got {cfg.feature_stride}")

@@ -224,15 +224,28 @@ class Collate:
         return to_tensors(arrays), targets, meta
 
 
-def _worker_init(base_seed: int):
-    def init(worker_id: int) -> None:
+#: how DataLoader workers start: from a clean server process, not a fork of the trainer.
+#: A fork copies the parent's locks as its other threads held them at that instant (the
+#: OpenMP pool, onnxruntime's, a logger's); a worker forked while one was held waits for it
+#: for ever, and the training with it (seen in the test suite, which runs many models in one
+#: process before a training test).
+WORKER_CONTEXT = "forkserver"
+
+
+class _WorkerInit:
+    """A DataLoader worker's set-up: one thread, its own seeds (a class, not a closure, so
+    that it pickles into a worker that does not share the parent's memory)."""
+
+    def __init__(self, base_seed: int):
+        self.base_seed = int(base_seed)
+
+    def __call__(self, worker_id: int) -> None:
         torch.set_num_threads(1)
         one_thread_numpy_blas()  # the sample's (N, 3) x (3, 3) products gain nothing from BLAS threads
-        s = (base_seed + 7919 * (worker_id + 1)) % (2 ** 32)
+        s = (self.base_seed + 7919 * (worker_id + 1)) % (2 ** 32)
         np.random.seed(s)
         random.seed(s)
         torch.manual_seed(s)
-    return init
 
 
 def epoch_order(n: int, seed: int, epoch: int, shuffle: bool = True) -> np.ndarray:
@@ -254,8 +267,8 @@ def make_loader(dataset: MapDataset, batch_size: int, epoch: int, shuffle: bool,
     kw: dict[str, Any] = {}
     if workers > 0:
         rank = shard.rank if shard is not None else 0
-        kw = dict(num_workers=workers, worker_init_fn=_worker_init(seed + 1000 * epoch + 7919 * rank),
-                  multiprocessing_context="fork", prefetch_factor=2)
+        kw = dict(num_workers=workers, worker_init_fn=_WorkerInit(seed + 1000 * epoch + 7919 * rank),
+                  multiprocessing_context=WORKER_CONTEXT, prefetch_factor=2)
     if shard is not None:
         from .distributed import shard_batches
 
@@ -289,7 +302,7 @@ def build_cache(dataset: MapDataset, workers: int = 0, progress: bool = True) ->
     todo = dataset.missing()
     if not todo:
         return 0
-    kw: dict[str, Any] = (dict(num_workers=workers, multiprocessing_context="fork", worker_init_fn=_worker_init(0))
+    kw: dict[str, Any] = (dict(num_workers=workers, multiprocessing_context=WORKER_CONTEXT, worker_init_fn=_WorkerInit(0))
                           if workers > 0 else {})
     loader = DataLoader(_Builder(dataset, todo), batch_size=None, shuffle=False, **kw)
     for _ in tqdm(loader, total=len(todo), desc=f"cache {dataset.folder.name}", unit="sample", disable=not progress):

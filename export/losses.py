@@ -1,6 +1,6 @@
 """Training losses (paper weights: depth 1, segmentation 1, instance 1, direction 0.2).
 
-- Segmentation: softmax cross-entropy over the 4 classes (the paper's choice;
+- Segmentation: softmax cross-entropy over the classes, background included (the paper's choice;
   ``seg_loss="bce"`` gives the public code's BCE-with-logits on the one-hot with
   pos_weight 2.13 instead).
 - Instance embedding: discriminative loss (De Brabandere et al.) with delta_v 0.5,
@@ -31,10 +31,9 @@ class LossConfig:
     direction_weight: float = 0.2
     seg_loss: str = "ce"  # "ce" (paper) or "bce" (public code, pos_weight 2.13)
     bce_pos_weight: float = 2.13
-    # per-class weights of the CE loss (background, divider, ped_crossing, boundary);
-    # None = unweighted as the paper. Ped crossings cover ~1.7 % of the BEV pixels of the
-    # simulated set (dividers 11 %, boundaries 12 %): unweighted, the small model never
-    # predicted them in 400 steps.
+    # per-class weights of the CE loss, one per class of runtime.types.CLASSES (background
+    # first); None = unweighted as the paper. The default recipe's are the class table's
+    # (runtime.types.CLASS_LOSS_WEIGHTS: rare ped crossings weigh more).
     seg_class_weights: tuple[float, ...] | None = None
     delta_v: float = 0.5
     delta_d: float = 3.0

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from superfusion.runtime.config import METADATA_KEY
+from superfusion.runtime.config import METADATA_KEY, POOLING_KEY
 
 from .inputs import network_inputs
 from .model import OUTPUTS, ExportWrapper, SuperFusion
@@ -26,8 +26,6 @@ from .pooling import POOLINGS, pooling_mode
 from .toy import toy_sample
 
 OPSET = 18
-#: metadata key of a non-default pooling (absent: "segment-sum", the files exported before it)
-POOLING_KEY = "superfusion.pooling"
 
 
 def example_inputs(cfg) -> dict[str, np.ndarray]:
@@ -38,6 +36,21 @@ def example_inputs(cfg) -> dict[str, np.ndarray]:
 
 def output_names(cfg) -> list[str]:
     return [k for k in OUTPUTS if k != "depth" or cfg.use_camera]
+
+
+def drop_stale_external_data(path: str | Path) -> None:
+    """torch's exporter writes weights to ``<out>.data``; ``export_onnx`` re-saves the
+    model self-contained, so that file is a stale copy (291 MiB for `paper`): delete it
+    when the saved graph references no external data."""
+    import onnx
+    from onnx.external_data_helper import uses_external_data
+
+    path = Path(path)
+    side = path.with_name(path.name + ".data")
+    if side.is_file():
+        proto = onnx.load(str(path), load_external_data=False)
+        if not any(uses_external_data(t) for t in proto.graph.initializer):
+            side.unlink()
 
 
 def export_onnx(model: SuperFusion, path: str | Path, example: dict[str, np.ndarray] | None = None,

@@ -26,13 +26,13 @@ from typing import Iterable
 
 import numpy as np
 
+from superfusion.runtime.config import QUANT_KEY
 from superfusion.runtime.errors import InputError, ModelError
 
 QUANTIZED_OPS = ("Conv", "MatMul", "Gemm")
 FP32_SCOPES = ("model.align", "model.lidar.pointnet")
 #: op types that must never be quantised (checked on the result)
 FP32_OPS = ("ScatterND", "ScatterElements", "GridSample", "CumSum", "Gather", "GatherND", "GatherElements")
-QUANT_KEY = "superfusion.quantization"
 
 
 def node_scopes(node) -> list[str]:

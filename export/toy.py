@@ -14,10 +14,15 @@ import numpy as np
 from superfusion.datasets.rasterize import DEFAULT_LINE_WIDTH_M, GTRasters, rasterize
 from superfusion.runtime.config import ModelConfig
 from superfusion.runtime.geometry import CAM_AXES, euler_to_rot, make_transform
-from superfusion.runtime.types import MapElement
+from superfusion.runtime.grid import X_RANGE, Y_RANGE
+from superfusion.runtime.types import CLASS_IDS, CLASSES, LINE_CLASSES, MapElement
 
-_COLOURS = {1: (255, 255, 255), 2: (255, 230, 0), 3: (200, 60, 60)}
-_INTENSITY = {1: 0.9, 2: 0.7, 3: 0.5}
+_DIVIDER, _CROSSING, _BOUNDARY = CLASS_IDS["divider"], CLASS_IDS["ped_crossing"], CLASS_IDS["boundary"]
+#: the toy road's paint and LiDAR intensity per class it draws (scene looks, not the
+#: pictures' palette); a class the toy road does not draw keeps the road's look
+_COLOURS = {_DIVIDER: (255, 255, 255), _CROSSING: (255, 230, 0), _BOUNDARY: (200, 60, 60)}
+_INTENSITY = {_DIVIDER: 0.9, _CROSSING: 0.7, _BOUNDARY: 0.5}
+_ROAD_INTENSITY = 0.1
 
 
 @dataclass
@@ -47,33 +52,33 @@ def toy_camera(config: ModelConfig, rng: np.random.Generator | None = None, hfov
 
 def toy_elements(rng: np.random.Generator) -> list[MapElement]:
     """Two road boundaries, one or two dividers, sometimes a ped crossing."""
-    x = np.linspace(0.0, 90.0, 46)
+    x = np.linspace(X_RANGE[0], X_RANGE[1], 46)
     bend = rng.uniform(-0.002, 0.002)
     off = rng.uniform(-3, 3)
     half = rng.uniform(5.5, 9.0)
     centre = off + bend * x ** 2
-    els = [MapElement(3, np.c_[x, centre - half]), MapElement(3, np.c_[x, centre + half])]
+    els = [MapElement(_BOUNDARY, np.c_[x, centre - half]), MapElement(_BOUNDARY, np.c_[x, centre + half])]
     for k in range(rng.integers(1, 3)):
         y = centre + (0.0 if k == 0 else rng.choice([-1, 1]) * half / 2)
-        els.append(MapElement(1, np.c_[x, y]))
+        els.append(MapElement(_DIVIDER, np.c_[x, y]))
     if rng.random() < 0.6:
         xc = rng.uniform(15, 75)
         c = off + bend * xc ** 2
         for dx in (0.0, 3.0):
-            els.append(MapElement(2, np.array([[xc + dx, c - half], [xc + dx, c + half]])))
+            els.append(MapElement(_CROSSING, np.array([[xc + dx, c - half], [xc + dx, c + half]])))
     return els
 
 
 def _texture(elements, res: float = 0.1):
-    """A (300, 900, 3) ego-frame ground texture at ``res`` m and a class-id map."""
-    H, W = int(30 / res), int(90 / res)
+    """A (300, 900, 3) ego-frame ground texture of the BEV extent at ``res`` m and a class-id map."""
+    H, W = int((Y_RANGE[1] - Y_RANGE[0]) / res), int((X_RANGE[1] - X_RANGE[0]) / res)
     tex = np.full((H, W, 3), 60, np.uint8)
     cls = np.zeros((H, W), np.uint8)
-    for cid in (1, 2, 3):
+    for cid in LINE_CLASSES:
         for e in elements:
-            if e.cls != cid:
+            if e.cls != cid or cid not in _COLOURS:
                 continue
-            uv = np.round(np.c_[e.points[:, 0] / res, (e.points[:, 1] + 15) / res]).astype(np.int32)
+            uv = np.round(np.c_[(e.points[:, 0] - X_RANGE[0]) / res, (e.points[:, 1] - Y_RANGE[0]) / res]).astype(np.int32)
             cv2.polylines(tex, [uv], False, _COLOURS[cid], 4)
             cv2.polylines(cls, [uv], False, cid, 4)
     return tex, cls, res
@@ -88,13 +93,13 @@ def toy_sample(config: ModelConfig, seed: int, n_points: int = 20000, jitter_cam
     K, T = toy_camera(config, rng if jitter_camera else None)
     tex, cls, res = _texture(els)
     # LiDAR: ground points denser near the car, intensity / height by the class below
-    x = 90.0 * rng.random(n_points) ** 1.5
-    y = rng.uniform(-15, 15, n_points)
-    j = np.clip((x / res).astype(int), 0, tex.shape[1] - 1)
-    i = np.clip(((y + 15) / res).astype(int), 0, tex.shape[0] - 1)
+    x = X_RANGE[0] + (X_RANGE[1] - X_RANGE[0]) * rng.random(n_points) ** 1.5
+    y = rng.uniform(Y_RANGE[0], Y_RANGE[1], n_points)
+    j = np.clip(((x - X_RANGE[0]) / res).astype(int), 0, tex.shape[1] - 1)
+    i = np.clip(((y - Y_RANGE[0]) / res).astype(int), 0, tex.shape[0] - 1)
     c = cls[i, j]
-    inten = np.choose(c, [0.1, _INTENSITY[1], _INTENSITY[2], _INTENSITY[3]]) + rng.normal(0, 0.02, n_points)
-    z = np.where(c == 3, 0.15, 0.0) + rng.normal(0, 0.02, n_points)
+    inten = np.choose(c, [_INTENSITY.get(k, _ROAD_INTENSITY) for k in range(len(CLASSES))]) + rng.normal(0, 0.02, n_points)
+    z = np.where(c == _BOUNDARY, 0.15, 0.0) + rng.normal(0, 0.02, n_points)  # kerbs stand 15 cm proud
     points = np.c_[x, y, z, inten, np.zeros(n_points)].astype(np.float32)
     # camera: ray-cast every pixel onto the ground plane z = 0
     w, h = config.image_size
@@ -106,12 +111,12 @@ def toy_sample(config: ModelConfig, seed: int, n_points: int = 20000, jitter_cam
     ground = (rays[..., 2] < -1e-6) & (s > 0)
     gx = T[0, 3] + s * rays[..., 0]
     gy = T[1, 3] + s * rays[..., 1]
-    inside = ground & (gx >= 0) & (gx < 90) & (gy >= -15) & (gy < 15)
+    inside = ground & (gx >= X_RANGE[0]) & (gx < X_RANGE[1]) & (gy >= Y_RANGE[0]) & (gy < Y_RANGE[1])
     img = np.empty((h, w, 3), np.uint8)
     img[:] = (120, 170, 230)  # sky
     img[ground] = (90, 90, 90)
-    ti = np.clip(np.nan_to_num((gy + 15) / res).astype(int), 0, tex.shape[0] - 1)
-    tj = np.clip(np.nan_to_num(gx / res).astype(int), 0, tex.shape[1] - 1)
+    ti = np.clip(np.nan_to_num((gy - Y_RANGE[0]) / res).astype(int), 0, tex.shape[0] - 1)
+    tj = np.clip(np.nan_to_num((gx - X_RANGE[0]) / res).astype(int), 0, tex.shape[1] - 1)
     img[inside] = tex[ti[inside], tj[inside]]
     img = np.clip(img.astype(np.int16) + rng.integers(-8, 9, img.shape), 0, 255).astype(np.uint8)
     # depth target at the feature resolution: depth along the optical axis of the ground hit

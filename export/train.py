@@ -41,7 +41,7 @@ import random
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -50,6 +50,7 @@ from superfusion.runtime.config import ModelConfig
 from superfusion.runtime.errors import ConfigError, ModelError
 from superfusion.runtime.files import atomic_path
 from superfusion.runtime.jsonable import jsonable
+from superfusion.runtime.types import CLASS_LOSS_WEIGHTS
 
 from . import distributed as ddp
 from .augment import AugmentConfig
@@ -113,9 +114,8 @@ class TrainConfig:
         return asdict(self)
 
 
-#: CE weights (background, divider, ped_crossing, boundary) of the default recipe: ped
-#: crossings cover ~1.7 % of the simulated BEV pixels, and unweighted runs never predicted one
-DEFAULT_CLASS_WEIGHTS = (1.0, 2.0, 4.0, 2.0)
+#: CE weights of the default recipe, one per class (runtime.types.CLASS_TABLE says why)
+DEFAULT_CLASS_WEIGHTS = CLASS_LOSS_WEIGHTS
 
 #: Named recipes: the TrainConfig fields each one sets (explicit flags override them).
 RECIPES = {
@@ -217,13 +217,21 @@ def load_checkpoint(path: str | Path, map_location: "str | torch.device" = "cpu"
         raise ModelError(f"checkpoint {path} is not readable: {e}") from None
 
 
+def trained_model(path: str | Path, map_location="cpu"):
+    """(model in eval mode, the checkpoint dict) from a checkpoint written by ``fit`` (or
+    ``import-checkpoint``); a ModelError when it lacks the config or the weights."""
+    ck = load_checkpoint(path, map_location)
+    if "config" not in ck or "model" not in ck:
+        raise ModelError(f"checkpoint {path}: expected 'config' and 'model' entries, found {sorted(ck)}")
+    model = build_model(ModelConfig.from_json(ck["config"]))
+    model.load_state_dict(ck["model"])
+    return model.eval(), ck
+
+
 def model_from_checkpoint(path: str | Path, map_location="cpu"):
     """(model in eval mode, ModelConfig) from a checkpoint written by ``fit``."""
-    ck = load_checkpoint(path, map_location)
-    cfg = ModelConfig.from_json(ck["config"])
-    model = build_model(cfg)
-    model.load_state_dict(ck["model"])
-    return model.eval(), cfg
+    model, _ = trained_model(path, map_location)
+    return model, model.cfg
 
 
 def markdown_iou(result: dict) -> str:
@@ -447,15 +455,98 @@ def fit(model_cfg: ModelConfig, train_set: MapDataset, val_set: MapDataset | Non
         ddp.teardown(info)
 
 
+@dataclass
+class _Run:
+    """One training run as ``_fit`` carries it from step to step: its fixed parts (the
+    configurations, this process, the output folder) and its moving ones (the network,
+    the optimiser, the global step, the best validation mean IoU so far)."""
+
+    model_cfg: ModelConfig
+    cfg: TrainConfig
+    info: Any  # distributed.DistInfo: this process's rank in the run
+    device: torch.device
+    log: Callable[..., None]
+    out: Path
+    prec: Precision
+    model: Any
+    opt: Any
+    criterion: Any
+    net: Any = None  # the model, or its DistributedDataParallel wrapper
+    step: int = 0
+    best: float = -1.0
+    t0: float = 0.0
+    steps_per_epoch: int = 0
+
+    @property
+    def main(self) -> bool:
+        return bool(self.info.main)
+
+    @property
+    def ck_path(self) -> Path:
+        return self.out / "checkpoint.pt"
+
+    def checkpoint(self, epoch: int, step_in_epoch: int) -> dict:
+        return {"model": self.model.state_dict(), "optimizer": self.opt.state_dict(), "epoch": epoch,
+                "step": self.step, "step_in_epoch": step_in_epoch, "rng": rng_state(),
+                "config": self.model_cfg.to_json(), "train_config": jsonable(self.cfg.to_dict()), "best": self.best,
+                "precision": self.prec.name}
+
+    def on_main(self, fn, *args) -> Callable[[], None]:
+        """``fn(*args)`` on rank 0, nothing elsewhere (for ``distributed.together``)."""
+        return lambda: fn(*args) if self.main else None
+
+    def save(self, epoch: int, step_in_epoch: int) -> None:
+        """The resumable checkpoint written by rank 0, the others waiting for it."""
+        state = self.checkpoint(epoch, step_in_epoch)
+        ddp.together(self.on_main(save_atomic, state, self.ck_path), self.info, f"checkpoint at step {self.step}")
+
+
 def _fit(model_cfg, train_set, val_set, out: Path, cfg: TrainConfig, make_metrics, resume: bool, log, device,
          info, backend) -> dict:
-    from tqdm import tqdm
-
-    main = info.main
-    if not main:
+    if not info.main:
         log = _silent
-    ck_path = out / "checkpoint.pt"
+    run = _start_run(model_cfg, out, cfg, log, device, info)
+    start_epoch, skip = _resume(run) if resume else (0, 0)
+    run.net = _parallel(run, backend)
+    # the cache first (all workers busy with it, one progress bar), then the epochs
+    run.t0 = time.time()
+    _fill_cache(run, train_set, val_set)
+    run.steps_per_epoch = -(-len(train_set) // cfg.batch_size)
+    summary = {"out": str(out), "epochs": cfg.epochs, "steps_per_epoch": run.steps_per_epoch, "device": str(device),
+               "precision": run.prec.name}
+    if run.prec.name == "bf16" and not bf16_supported(device):
+        log("warning: this CPU has no bf16 matrix units (AMX / AVX512-BF16): bf16 autocast is emulated here, "
+            "about 10x slower than fp32 (bench/bench_train.py: 39.5 vs 4.2 s a long-preset step on a 2-core "
+            "AMD EPYC)")
+    log(f"precision {run.prec.name}" + (" (autocast, channels-last)" if run.prec.name == "bf16" else "")
+        + f", {cfg.optimizer} lr {cfg.lr}, schedule {cfg.schedule}, batch {cfg.batch_size}")
+    last_val = None
+    for epoch in range(start_epoch, cfg.epochs):
+        t_epoch = time.time()
+        train_terms, k_in_epoch, stopped, timed_out = _train_epoch(run, train_set, epoch, skip)
+        skip = 0
+        partial = stopped and k_in_epoch < run.steps_per_epoch
+        if partial and not timed_out:  # --max-steps: checkpoint only (a time limit validates too)
+            run.save(epoch, k_in_epoch)
+            log(f"stopped at step {run.step}; resumable checkpoint {run.ck_path}")
+            summary.update(stopped_at_step=run.step, train=train_terms)
+            break
+        record = {"epoch": epoch + 1, "partial": partial, "step": run.step, "lr": run.opt.param_groups[0]["lr"],
+                  "train": train_terms, "train_time_s": time.time() - t_epoch}
+        last_val, is_best = _close_epoch(run, epoch, record, train_set, val_set, make_metrics, t_epoch, last_val)
+        state = run.checkpoint(epoch, k_in_epoch) if partial else run.checkpoint(epoch + 1, 0)
+        ddp.together(run.on_main(_write_epoch, out, record, state, is_best), info, f"writing epoch {epoch + 1}")
+        if stopped:
+            summary.update(stopped_at_step=run.step)
+            break
+    summary.update(step=run.step, best_mean_iou=run.best if run.best >= 0 else None, last_val=last_val,
+                   wall_s=time.time() - run.t0)
+    return summary
 
+
+def _start_run(model_cfg, out: Path, cfg: TrainConfig, log, device, info) -> _Run:
+    """The seeded network (BatchNorm synchronised across processes when data-parallel, in
+    the run's precision), its optimiser and the loss."""
     prec = Precision(resolve_precision(cfg.precision, device), device)
     seed_everything(cfg.seed)
     model = build_model(model_cfg).to(device)
@@ -468,150 +559,141 @@ def _fit(model_cfg, train_set, val_set, out: Path, cfg: TrainConfig, make_metric
         opt = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum, dampening=cfg.dampening,
                               weight_decay=cfg.weight_decay)
     criterion = SuperFusionLoss(cfg.loss, depth_supervision=model_cfg.depth_supervision)
-    start_epoch, step, skip, best = 0, 0, 0, -1.0
-    if resume:
-        if not ck_path.is_file():
-            raise ModelError(f"--resume: no checkpoint at {ck_path}")
-        ck = load_checkpoint(ck_path, device)
-        saved = ModelConfig.from_json(ck["config"])
-        if saved.to_dict() != model_cfg.to_dict():
-            raise ConfigError(f"--resume: {ck_path} was trained with another model config "
-                              f"({saved.preset}/{saved.variant}); use a new --out")
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        if ck.get("precision", prec.name) != prec.name:  # (checkpoints before this field: not checked)
-            raise ConfigError(f"--resume: {ck_path} was trained in {ck['precision']}, this run would train in "
-                              f"{prec.name} (--precision {cfg.precision} on this machine); pass --precision "
-                              f"{ck['precision']} to continue the same run")
-        start_epoch, step, skip, best = ck["epoch"], ck["step"], ck["step_in_epoch"], ck.get("best", -1.0)
-        set_rng_state(ck["rng"])
-        log(f"resumed from {ck_path}: epoch {start_epoch + 1}, step {step} ({skip} steps into the epoch)")
+    return _Run(model_cfg, cfg, info, device, log, out, prec, model, opt, criterion)
 
-    net = model
-    if info.enabled:
-        from torch.nn.parallel import DistributedDataParallel
 
-        net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
-        per = -(-cfg.batch_size // info.world)
-        log(f"data-parallel: {info.world} processes ({backend}), global batch {cfg.batch_size} "
+def _resume(run: _Run) -> tuple[int, int]:
+    """The run's network, optimiser, step, best IoU and random state from its checkpoint
+    (which must be of the same model config and precision); returns the epoch to start and
+    the steps of it already done."""
+    ck_path, prec, cfg = run.ck_path, run.prec, run.cfg
+    if not ck_path.is_file():
+        raise ModelError(f"--resume: no checkpoint at {ck_path}")
+    ck = load_checkpoint(ck_path, run.device)
+    saved = ModelConfig.from_json(ck["config"])
+    if saved.to_dict() != run.model_cfg.to_dict():
+        raise ConfigError(f"--resume: {ck_path} was trained with another model config "
+                          f"({saved.preset}/{saved.variant}); use a new --out")
+    run.model.load_state_dict(ck["model"])
+    run.opt.load_state_dict(ck["optimizer"])
+    if ck.get("precision", prec.name) != prec.name:  # (checkpoints before this field: not checked)
+        raise ConfigError(f"--resume: {ck_path} was trained in {ck['precision']}, this run would train in "
+                          f"{prec.name} (--precision {cfg.precision} on this machine); pass --precision "
+                          f"{ck['precision']} to continue the same run")
+    start_epoch, run.step, skip, run.best = ck["epoch"], ck["step"], ck["step_in_epoch"], ck.get("best", -1.0)
+    set_rng_state(ck["rng"])
+    run.log(f"resumed from {ck_path}: epoch {start_epoch + 1}, step {run.step} ({skip} steps into the epoch)")
+    return start_epoch, skip
+
+
+def _parallel(run: _Run, backend):
+    """The network the steps call: the model itself, or wrapped for data-parallel training."""
+    info, cfg = run.info, run.cfg
+    if not info.enabled:
+        return run.model
+    from torch.nn.parallel import DistributedDataParallel
+
+    net = DistributedDataParallel(run.model, device_ids=[run.device.index] if run.device.type == "cuda" else None)
+    per = -(-cfg.batch_size // info.world)
+    run.log(f"data-parallel: {info.world} processes ({backend}), global batch {cfg.batch_size} "
             f"(up to {per} per process), learning rate {cfg.lr} for that global batch (no scaling: "
             "the steps are those of one process on the same batch); BatchNorm synchronised")
+    return net
 
-    # the cache first (all workers busy with it, one progress bar), then the epochs
-    t0 = time.time()
+
+def _fill_cache(run: _Run, train_set, val_set) -> None:
+    """The sample cache built on rank 0 (all workers busy with it, one progress bar) while
+    the other processes wait."""
+    cfg = run.cfg
 
     def fill_cache() -> None:
         for ds in (train_set, val_set):
-            if main and ds is not None and cfg.prebuild_cache:
+            if run.main and ds is not None and cfg.prebuild_cache:
                 built = build_cache(ds, cfg.workers, cfg.progress)
                 if built:
-                    log(f"cached {built} samples in {ds.folder} ({time.time() - t0:.0f} s)")
+                    run.log(f"cached {built} samples in {ds.folder} ({time.time() - run.t0:.0f} s)")
 
-    ddp.together(fill_cache, info, "building the sample cache")  # the others wait for rank 0 here
+    ddp.together(fill_cache, run.info, "building the sample cache")  # the others wait for rank 0 here
 
-    steps_per_epoch = -(-len(train_set) // cfg.batch_size)
-    summary = {"out": str(out), "epochs": cfg.epochs, "steps_per_epoch": steps_per_epoch, "device": str(device),
-               "precision": prec.name}
-    if prec.name == "bf16" and not bf16_supported(device):
-        log("warning: this CPU has no bf16 matrix units (AMX / AVX512-BF16): bf16 autocast is emulated here, "
-            "about 10x slower than fp32 (bench/bench_train.py: 39.5 vs 4.2 s a long-preset step on a 2-core "
-            "AMD EPYC)")
-    log(f"precision {prec.name}" + (" (autocast, channels-last)" if prec.name == "bf16" else "")
-        + f", {cfg.optimizer} lr {cfg.lr}, schedule {cfg.schedule}, batch {cfg.batch_size}")
-    last_val = None
 
-    def checkpoint(epoch: int, step_in_epoch: int) -> dict:
-        return {"model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch, "step": step,
-                "step_in_epoch": step_in_epoch, "rng": rng_state(), "config": model_cfg.to_json(),
-                "train_config": jsonable(cfg.to_dict()), "best": best, "precision": prec.name}
+def _train_epoch(run: _Run, train_set, epoch: int, skip: int) -> tuple[dict[str, float], int, bool, bool]:
+    """The steps of one epoch (from step ``skip`` of it), stopping at --max-steps or the time
+    limit, with the periodic resumable checkpoints; returns the mean loss terms, the steps of
+    the epoch done, whether the run stopped early and whether by the time limit."""
+    from tqdm import tqdm
 
-    def on_main(fn, *args) -> Callable[[], None]:
-        """``fn(*args)`` on rank 0, nothing elsewhere (for ``distributed.together``)."""
-        return lambda: fn(*args) if main else None
-
+    cfg, info, opt, prec = run.cfg, run.info, run.opt, run.prec
+    run.model.train()
+    loader = make_loader(train_set, cfg.batch_size, epoch, True, cfg.workers, cfg.seed, skip_batches=skip,
+                         shard=info)
+    sums: dict[str, float] = {}
+    n = 0
+    bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", total=run.steps_per_epoch, initial=skip,
+               disable=not (cfg.progress and run.main), dynamic_ncols=True)
+    k_in_epoch = skip
     stopped = timed_out = False
-    for epoch in range(start_epoch, cfg.epochs):
-        model.train()
-        t_epoch = time.time()
-        loader = make_loader(train_set, cfg.batch_size, epoch, True, cfg.workers, cfg.seed, skip_batches=skip,
-                             shard=info)
-        sums: dict[str, float] = {}
-        n = 0
-        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", total=steps_per_epoch, initial=skip,
-                   disable=not (cfg.progress and main), dynamic_ncols=True)
-        k_in_epoch = skip
-        for inputs, targets, meta in bar:
-            for g in opt.param_groups:
-                g["lr"] = cfg.lr * lr_factor(cfg.schedule, step, steps_per_epoch * cfg.epochs, cfg.warmup_steps)
-            with prec:
-                outputs = net(**prec.inputs(inputs))
-            total, terms = criterion(prec.outputs(outputs), _to(targets, device))
-            opt.zero_grad(set_to_none=True)
-            terms = ddp.mean_terms(terms, info)
-            if ddp.all_finite(total, info):
-                total.backward()
-                gnorm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
-                opt.step()
-            else:
-                gnorm = float("nan")
-                log(f"warning: non-finite loss at step {step} ({terms}); step skipped")
-            terms["total"] = float(total.detach())
-            for name, v in terms.items():
-                sums[name] = sums.get(name, 0.0) + v
-            n += 1
-            step += 1
-            k_in_epoch += 1
-            bar.set_postfix({k: f"{v:.3f}" for k, v in terms.items()} | {"gn": f"{gnorm:.2f}"}, refresh=False)
-            if cfg.max_steps is not None and step >= cfg.max_steps:
-                stopped = True
-                break
-            if cfg.time_limit_s and ddp.any_rank(time.time() - t0 > cfg.time_limit_s, info):
-                log(f"time limit of {cfg.time_limit_s:.0f} s reached at step {step}")
-                stopped = timed_out = True
-                break
-            if cfg.checkpoint_every and step % cfg.checkpoint_every == 0 and k_in_epoch < steps_per_epoch:
-                state = checkpoint(epoch, k_in_epoch)
-                ddp.together(on_main(save_atomic, state, ck_path), info, f"checkpoint at step {step}")
-        bar.close()
-        train_terms = {k: v / max(n, 1) for k, v in sums.items()}
-        skip = 0
-        partial = stopped and k_in_epoch < steps_per_epoch
-        if partial and not timed_out:  # --max-steps: checkpoint only (a time limit validates too)
-            state = checkpoint(epoch, k_in_epoch)
-            ddp.together(on_main(save_atomic, state, ck_path), info, f"checkpoint at step {step}")
-            log(f"stopped at step {step}; resumable checkpoint {ck_path}")
-            summary.update(stopped_at_step=step, train=train_terms)
+    for inputs, targets, meta in bar:
+        for g in opt.param_groups:
+            g["lr"] = cfg.lr * lr_factor(cfg.schedule, run.step, run.steps_per_epoch * cfg.epochs, cfg.warmup_steps)
+        with prec:
+            outputs = run.net(**prec.inputs(inputs))
+        total, terms = run.criterion(prec.outputs(outputs), _to(targets, run.device))
+        opt.zero_grad(set_to_none=True)
+        terms = ddp.mean_terms(terms, info)
+        if ddp.all_finite(total, info):
+            total.backward()
+            gnorm = float(torch.nn.utils.clip_grad_norm_(run.model.parameters(), cfg.grad_clip))
+            opt.step()
+        else:
+            gnorm = float("nan")
+            run.log(f"warning: non-finite loss at step {run.step} ({terms}); step skipped")
+        terms["total"] = float(total.detach())
+        for name, v in terms.items():
+            sums[name] = sums.get(name, 0.0) + v
+        n += 1
+        run.step += 1
+        k_in_epoch += 1
+        bar.set_postfix({k: f"{v:.3f}" for k, v in terms.items()} | {"gn": f"{gnorm:.2f}"}, refresh=False)
+        if cfg.max_steps is not None and run.step >= cfg.max_steps:
+            stopped = True
             break
-        record = {"epoch": epoch + 1, "partial": partial, "step": step, "lr": opt.param_groups[0]["lr"],
-                  "train": train_terms, "train_time_s": time.time() - t_epoch}
-        if cfg.bn_recalibrate > 0:  # every rank (synchronised BatchNorm), on its shards
-            rl = make_loader(train_set, cfg.batch_size, epoch, True, cfg.workers, cfg.seed, shard=info)
-            t_bn = time.time()
-            used = recalibrate_bn(model, rl, cfg.bn_recalibrate, device, prec)
-            record["bn_recalibrated_batches"] = used
-            log(f"BatchNorm statistics re-estimated over {used} train batches ({time.time() - t_bn:.0f} s)")
-        if val_set is not None:  # every rank, on its part (no rank waits alone in a collective)
-            last_val = validate(model, val_set, criterion, device, make_metrics, cfg, prec, info)
-            record["val"] = last_val
-            if "iou" in last_val:
-                log(f"epoch {epoch + 1} validation IoU (%), {last_val['samples']} samples:\n"
-                    + markdown_iou(last_val["iou"]))
-                miou = last_val["iou"].get("mean", {}).get("all", float("nan"))
-                record["mean_iou_all"] = miou
-        record["time_s"] = time.time() - t_epoch
-        log(f"epoch {epoch + 1}: train " + ", ".join(f"{k} {v:.4f}" for k, v in train_terms.items())
-            + (f"; val total {last_val['loss']['total']:.4f}" if last_val else "")
-            + f" ({record['time_s']:.0f} s)")
-        miou = record.get("mean_iou_all")
-        miou = float("nan") if miou is None else float(miou)
-        is_best = math.isfinite(miou) and miou > best
-        if is_best:
-            best = float(miou)
-        state = checkpoint(epoch, k_in_epoch) if partial else checkpoint(epoch + 1, 0)
-        ddp.together(on_main(_write_epoch, out, record, state, is_best), info, f"writing epoch {epoch + 1}")
-        if stopped:
-            summary.update(stopped_at_step=step)
+        if cfg.time_limit_s and ddp.any_rank(time.time() - run.t0 > cfg.time_limit_s, info):
+            run.log(f"time limit of {cfg.time_limit_s:.0f} s reached at step {run.step}")
+            stopped = timed_out = True
             break
-    summary.update(step=step, best_mean_iou=best if best >= 0 else None, last_val=last_val,
-                   wall_s=time.time() - t0)
-    return summary
+        if cfg.checkpoint_every and run.step % cfg.checkpoint_every == 0 and k_in_epoch < run.steps_per_epoch:
+            run.save(epoch, k_in_epoch)
+    bar.close()
+    return {k: v / max(n, 1) for k, v in sums.items()}, k_in_epoch, stopped, timed_out
+
+
+def _close_epoch(run: _Run, epoch: int, record: dict, train_set, val_set, make_metrics, t_epoch: float,
+                 last_val: dict | None) -> tuple[dict | None, bool]:
+    """The end of an epoch: BatchNorm re-estimated (when asked), validation and the time into
+    ``record``, the log line, the best IoU so far; returns the latest validation and whether
+    this epoch is the best."""
+    cfg, device, prec, info, log = run.cfg, run.device, run.prec, run.info, run.log
+    if cfg.bn_recalibrate > 0:  # every rank (synchronised BatchNorm), on its shards
+        rl = make_loader(train_set, cfg.batch_size, epoch, True, cfg.workers, cfg.seed, shard=info)
+        t_bn = time.time()
+        used = recalibrate_bn(run.model, rl, cfg.bn_recalibrate, device, prec)
+        record["bn_recalibrated_batches"] = used
+        log(f"BatchNorm statistics re-estimated over {used} train batches ({time.time() - t_bn:.0f} s)")
+    if val_set is not None:  # every rank, on its part (no rank waits alone in a collective)
+        last_val = validate(run.model, val_set, run.criterion, device, make_metrics, cfg, prec, info)
+        record["val"] = last_val
+        if "iou" in last_val:
+            log(f"epoch {epoch + 1} validation IoU (%), {last_val['samples']} samples:\n"
+                + markdown_iou(last_val["iou"]))
+            miou = last_val["iou"].get("mean", {}).get("all", float("nan"))
+            record["mean_iou_all"] = miou
+    record["time_s"] = time.time() - t_epoch
+    log(f"epoch {epoch + 1}: train " + ", ".join(f"{k} {v:.4f}" for k, v in record["train"].items())
+        + (f"; val total {last_val['loss']['total']:.4f}" if last_val else "")
+        + f" ({record['time_s']:.0f} s)")
+    miou = record.get("mean_iou_all")
+    miou = float("nan") if miou is None else float(miou)
+    is_best = math.isfinite(miou) and miou > run.best
+    if is_best:
+        run.best = float(miou)
+    return last_val, is_best

@@ -4,7 +4,7 @@ Submission layout (one file for a whole split)::
 
     {"meta": {"use_camera": true, "use_lidar": true, "use_radar": false,
               "use_external": false, "vector": true, "frame": "ego",
-              "classes": ["divider", "ped_crossing", "boundary"],
+              "classes": ["divider", "ped_crossing", "boundary"],   # CLASSES[1:]
               "ego_poses": {token: 4x4 ego -> global, ...}},      # when known
      "results": {token: [{"pts": [[x, y], ...], "pts_num": K,
                           "type": 0 | 1 | 2, "confidence_level": c}, ...]}}
@@ -37,6 +37,9 @@ from superfusion.runtime.geometry import ego_xy_to_global
 from superfusion.runtime.types import CLASSES, MapElement, MapPrediction
 
 SUBMISSION_CLASSES = CLASSES[1:]  # submission "type" k = class id k + 1
+#: the valid submission types, for error messages: "0 (divider), 1 (ped_crossing) or 2 (boundary)"
+_TYPES_TEXT = (", ".join(f"{k} ({n})" for k, n in enumerate(SUBMISSION_CLASSES[:-1]))
+               + f" or {len(SUBMISSION_CLASSES) - 1} ({SUBMISSION_CLASSES[-1]})")
 
 
 def submission_meta(use_camera: bool = True, use_lidar: bool = True, **extra) -> dict:
@@ -84,9 +87,10 @@ def from_submission(obj: dict) -> list[MapPrediction]:
                 cls = int(v["type"]) + 1
                 conf = float(v.get("confidence_level", 1.0))
             except (KeyError, TypeError, ValueError) as e:
-                raise InputError(where, '{"pts": [[x, y], ...], "type": 0..2, "confidence_level": c}', str(e)) from None
+                raise InputError(where, '{"pts": [[x, y], ...], "type": 0..%d, "confidence_level": c}'
+                                 % (len(SUBMISSION_CLASSES) - 1), str(e)) from None
             if not 1 <= cls < len(CLASSES):
-                raise InputError(f"{where}.type", "0 (divider), 1 (ped_crossing) or 2 (boundary)", str(cls - 1))
+                raise InputError(f"{where}.type", _TYPES_TEXT, str(cls - 1))
             if not np.all(np.isfinite(pts)):
                 raise InputError(f"{where}.pts", "finite coordinates", "NaN or inf")
             els.append(MapElement(cls, pts, conf))

@@ -1,12 +1,15 @@
 """Inference backends behind ``runtime.engine.Engine``: one ``.onnx`` file, one interface.
 
-A backend reads the model file, exposes ``name``, ``metadata`` (the ONNX file's custom
-metadata, where ``superfusion.config`` lives), ``input_names``, ``output_names`` and
-``run(inputs) -> {output name: array}`` (batched, float32).
+A backend reads the model file and satisfies ``Backend``: ``name``, ``precision``,
+``precision_in_effect``, ``metadata`` (the ONNX file's custom metadata, where
+``superfusion.config`` lives), ``input_names``, ``output_names`` and
+``run(inputs) -> {output name: array}`` (batched, float32). ``runtime.registry`` names
+each one, says which extra it needs and builds it; its module is imported here only when
+a backend is built (the registry checks it first and names the extra when it is missing).
 
 - ``OrtBackend``: onnxruntime, the reference (fp32, bit-identical on any thread count).
 - ``OpenVinoBackend``: OpenVINO's CPU plugin on the same ``.onnx`` (the optional extra
-  ``pip install superfusion[openvino]``), precision ``fp32`` or ``bf16`` (the CPU
+  ``pip install 'superfusion[openvino]'``), precision ``fp32`` or ``bf16`` (the CPU
   plugin's inference-precision hint: convolutions and matrix products in bf16, on AMX /
   AVX-512-BF16 units where the CPU has them). The point and frustum counts are dynamic
   dimensions of the exported graph, so one compiled model takes every frame.
@@ -28,16 +31,30 @@ from __future__ import annotations
 import queue
 import threading
 from pathlib import Path
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
 from .errors import ModelError
 
-#: backend names ``Engine`` accepts
-BACKENDS = ("ort", "openvino", "auto")
-#: precisions ``Engine`` accepts (None: the backend's default, fp32)
-PRECISIONS = (None, "fp32", "bf16")
-INSTALL_HINT = "pip install superfusion[openvino]"
+
+@runtime_checkable
+class Backend(Protocol):
+    """What ``runtime.engine.Engine`` uses of a backend. ``name``: what it is running as
+    (a ``runtime.registry.BACKENDS`` name: "ort", "openvino-int8", ...); ``precision``: what
+    was asked ("fp32" / "bf16"), ``precision_in_effect``: what the runtime does (a CPU
+    without bf16 units runs fp32 whatever was asked); ``metadata``: the ONNX file's custom
+    metadata; ``run``: batched outputs by name, float32, for inputs by name. ``run`` must
+    give the same outputs for the same inputs, run to run and at any thread count."""
+
+    name: str
+    precision: str
+    precision_in_effect: str
+    metadata: dict[str, str]
+    input_names: list[str]
+    output_names: list[str]
+
+    def run(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]: ...
 
 
 class OrtBackend:
@@ -46,6 +63,7 @@ class OrtBackend:
 
     name = "ort"
     precision = "fp32"
+    precision_in_effect = "fp32"
 
     def __init__(self, path: Path, threads: int = 1, graph_optimization: str = "all",
                  optimized_cache: str | Path | None = None, providers: list[str] | None = None):
@@ -85,16 +103,6 @@ class OrtBackend:
     def run(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         outs = self.session.run(self.output_names, inputs)
         return {name: np.asarray(v) for name, v in zip(self.output_names, outs)}
-
-
-def import_openvino(backend: str = "openvino"):
-    """The ``openvino`` module, or a ModelError naming ``backend`` and the install command."""
-    try:
-        import openvino
-    except ImportError:
-        raise ModelError(f"backend={backend!r}: the openvino package is not installed; "
-                         f"{INSTALL_HINT}") from None
-    return openvino
 
 
 def _constant(output) -> list | None:
@@ -171,10 +179,11 @@ def _shared_core(ov):
         return _CORE
 
 
-def read_openvino_model(path: Path, backend: str = "openvino"):
+def read_openvino_model(path: Path):
     """(core, model, facts) of a SuperFusion ``.onnx`` read by OpenVINO, its segment sums
     rewritten; facts: metadata, quantized (int8 QDQ nodes), rewrites."""
-    ov = import_openvino(backend)
+    import openvino as ov
+
     core = _shared_core(ov)
     try:
         model = core.read_model(str(path))

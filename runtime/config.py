@@ -38,13 +38,17 @@ import json
 from dataclasses import dataclass, field
 
 from .errors import ConfigError
-from .grid import DEFAULT_LINE_WIDTH_M, BEVGrid
+from .grid import DEFAULT_LINE_WIDTH_M, X_RANGE, Y_RANGE, BEVGrid
 from .types import CLASSES, EMBEDDING_DIM, NUM_DIRECTIONS
 
 CONFIG_VERSION = 1
 
 #: ONNX metadata key holding ``ModelConfig.to_json()`` (see ``ModelConfig.from_metadata``).
 METADATA_KEY = "superfusion.config"
+#: metadata key of a non-default pooling (absent: "segment-sum", the files exported before it)
+POOLING_KEY = "superfusion.pooling"
+#: metadata key an int8 export carries (its quantisation settings)
+QUANT_KEY = "superfusion.quantization"
 
 #: Columns of the per-point LiDAR features built by ``runtime.pillars`` (15).
 POINT_FEATURES = (
@@ -67,7 +71,9 @@ ARCHITECTURES = ("project", "public")
 #: ``preprocessing``: this project's input conventions, or the authors' (docs/public-model.md)
 PREPROCESSINGS = ("project", "public")
 
-_BACKBONES = {"resnet18", "resnet34", "resnet50", "resnet101"}
+_BACKBONES = {"resnet18", "resnet34", "resnet50", "resnet101", "efficientnet-lite0"}
+#: presets that may use the EfficientNet-Lite0 trunk (ImageNet weights, the ``imagenet`` extra)
+_LITE_PRESETS = ("small", "long", "tiny")
 
 
 @dataclass
@@ -82,8 +88,8 @@ class ModelConfig:
     variant: str = "superfusion"
     # BEV grid (ego frame, docs/design.md): x forward, y left, one z bin over z_range
     resolution: float = 0.5
-    x_range: tuple[float, float] = (0.0, 90.0)
-    y_range: tuple[float, float] = (-15.0, 15.0)
+    x_range: tuple[float, float] = X_RANGE
+    y_range: tuple[float, float] = Y_RANGE
     z_range: tuple[float, float] = (-10.0, 10.0)
     # camera branch
     image_size: tuple[int, int] = (352, 128)
@@ -232,6 +238,15 @@ class ModelConfig:
                               "without depth_supervision, depth_prior, bev_alignment and lidar_prediction")
         if self.camera_backbone not in _BACKBONES:
             raise ConfigError(f"camera_backbone: expected one of {sorted(_BACKBONES)}, got {self.camera_backbone!r}")
+        if self.camera_backbone == "efficientnet-lite0":
+            if self.preset not in _LITE_PRESETS:
+                raise ConfigError(f"camera_backbone: 'efficientnet-lite0' is a trunk of the CPU presets "
+                                  f"{_LITE_PRESETS}, got preset {self.preset!r}")
+            if self.camera_dilated:
+                raise ConfigError("camera_dilated: the 'efficientnet-lite0' trunk has no dilated form, expected False")
+            if self.depth_prior and self.depth_prior_input != "channel":
+                raise ConfigError(f"depth_prior_input: the 'efficientnet-lite0' trunk's pretrained stem reads the RGB "
+                                  f"image (+ the depth channel), expected 'channel', got {self.depth_prior_input!r}")
         if self.depth_head not in ("aspp", "conv"):
             raise ConfigError(f"depth_head: expected 'aspp' or 'conv', got {self.depth_head!r}")
         if self.feature_stride not in (4, 8, 16):

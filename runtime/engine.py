@@ -4,10 +4,12 @@ The model's whole configuration comes from the file's metadata (key
 ``superfusion.config``, a ``ModelConfig`` JSON, ``runtime.config.METADATA_KEY``), so any
 exported preset or variant runs without code changes. Preprocessing is the training code path (``runtime.inputs``);
 per-calibration pooling indices are cached (``runtime.frustum.FrustumCache``). The network
-runs on one of the backends of ``runtime.backends`` (onnxruntime by default, OpenVINO).
+runs on one of the backends that ``runtime.registry`` names (onnxruntime by default, OpenVINO).
 
-``backend="auto"`` (``Engine._auto``) takes the fastest backend whose semantic argmax agrees
-with onnxruntime's on the trial frames, and keeps that choice with its timings in a small
+``backend="auto"``: the model is loaded on onnxruntime, then ``choose_backend`` runs the
+trial (the fastest backend whose semantic argmax agrees with onnxruntime's on the trial
+frames, ``runtime.registry``'s rule) and the engine switches to its choice; that choice is
+kept with its timings in a small
 JSON file per model and machine (``auto_cache``: a folder, ``backend_cache_dir`` names the
 user's), so that a second load skips the trial: the file's name hashes the model file's
 sha256, the CPU's model name, the onnxruntime and openvino versions, the thread count and
@@ -28,14 +30,14 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from . import public
-from .backends import BACKENDS, PRECISIONS, OpenVinoBackend, OrtBackend, read_openvino_model
+from . import kernels, public, registry
+from .backends import Backend, read_openvino_model
 from .config import METADATA_KEY, ModelConfig
-from .errors import ModelError
+from .errors import InputError, ModelError
 from .files import write_atomic
 from .frustum import FrustumCache
 from .inputs import network_inputs
-from .preprocess import network_image, one_thread_numpy_blas, points_in_ego
+from .preprocess import camera_inputs, network_image, one_thread_numpy_blas, points_in_ego
 from .types import Frame
 
 
@@ -47,17 +49,17 @@ def file_sha256(path: str | Path) -> str:
     return h.hexdigest()
 
 
-#: ``backend="auto"`` picks OpenVINO only when its semantic argmax agrees with
-#: onnxruntime's on at least this share of the trial frames' BEV cells
-AUTO_MIN_AGREEMENT = 0.99
-#: the same for an int8 (QDQ) model, whose int8 kernels round differently in the two
-#: runtimes: on the bundled model they agree on 99.2-99.4 % of the cells, each agrees with
-#: the fp32 network on 98.6 %, and the held-out vector IoU of the two differs by 0.02
-#: points (docs in bench/README.md), so the bar is the fp32-vs-int8 agreement, not 0.99
-AUTO_MIN_AGREEMENT_INT8 = 0.98
+#: ``backend="auto"`` picks another backend only when its semantic argmax agrees with
+#: onnxruntime's on at least this share of the trial frames' BEV cells; an int8 (QDQ) model:
+#: ``AUTO_MIN_AGREEMENT_INT8`` (``runtime.registry.MIN_AGREEMENT`` says why)
+AUTO_MIN_AGREEMENT = registry.MIN_AGREEMENT["fp32"]
+AUTO_MIN_AGREEMENT_INT8 = registry.MIN_AGREEMENT["int8"]
 #: the order in which ``auto`` breaks a tie between candidates with the same median time
-#: (it takes the fastest candidate that agrees: ``choose_auto``)
-AUTO_PREFERENCE = ("openvino-int8", "openvino-bf16", "openvino-fp32", "ort")
+#: (it takes the fastest candidate that agrees: ``choose_auto``): openvino-int8,
+#: openvino-bf16, openvino-fp32, ort (each ``BackendSpec.auto`` rank)
+AUTO_PREFERENCE = registry.auto_preference()
+#: the precisions ``Engine`` accepts (None: the backend's own)
+ENGINE_PRECISIONS = (None, "fp32", "bf16")
 #: ``auto`` times each candidate that agrees on at least this many runs (more passes over
 #: the trial frames when there are few of them: the service's trial has one frame)
 AUTO_MIN_TIMED_RUNS = 5
@@ -73,19 +75,20 @@ class Engine:
     """One SuperFusion model behind one interface (``prepare`` -> ``run`` -> ``infer``).
 
     backend: "ort" (onnxruntime, the default and the reference), "openvino" (the optional
-    extra ``superfusion[openvino]``, ``runtime.backends``) or "auto": a short trial at load
-    (``auto_trial_rounds`` interleaved passes over ``auto_frames`` - frames, or a function of
-    the ModelConfig returning them - by default three seeded synthetic frames; the first pass
-    warms up and measures the agreement; at least ``AUTO_MIN_TIMED_RUNS`` timed runs per
-    candidate, ``auto_timed_passes``) that takes the FASTEST (lowest median time per
-    frame; ties by ``AUTO_PREFERENCE``) of onnxruntime, OpenVINO fp32 and OpenVINO bf16
-    whose semantic argmax agrees with onnxruntime's on >= ``AUTO_MIN_AGREEMENT`` of the
-    cells (an int8 model: OpenVINO's int8 kernels, >= ``AUTO_MIN_AGREEMENT_INT8``);
-    onnxruntime when openvino is not installed. Only the candidates that agree are timed.
-    ``auto_trial`` records what it measured and chose, ``from_cache`` whether it was read
-    from ``auto_cache`` (a folder; None: no cache), where a choice is kept per model file,
-    CPU, runtime versions and thread count (module docstring) and read back on the next
-    load instead of running the trial again.
+    extra ``superfusion[openvino]``) at ``precision``, any other ``runtime.registry``
+    name ("openvino-bf16", ...), or "auto": the model is loaded on onnxruntime, then a
+    short trial (``choose_backend``: ``auto_trial_rounds`` interleaved passes over
+    ``auto_frames`` - frames, or a function of the ModelConfig returning them - by default
+    three seeded synthetic frames; the first pass warms up and measures the agreement; at
+    least ``AUTO_MIN_TIMED_RUNS`` timed runs per candidate, ``auto_timed_passes``) takes
+    the FASTEST (lowest median time per frame; ties by ``AUTO_PREFERENCE``) of onnxruntime,
+    OpenVINO fp32 and OpenVINO bf16 whose semantic argmax agrees with onnxruntime's on >=
+    ``AUTO_MIN_AGREEMENT`` of the cells (an int8 model: OpenVINO's int8 kernels, >=
+    ``AUTO_MIN_AGREEMENT_INT8``); onnxruntime when openvino is not installed. Only the
+    candidates that agree are timed. ``auto_trial`` records what it measured and chose,
+    ``from_cache`` whether it was read from ``auto_cache`` (a folder; None: no cache),
+    where a choice is kept per model file, CPU, runtime versions and thread count (module
+    docstring) and read back on the next load instead of running the trial again.
     precision: None / "fp32", or "bf16" (OpenVINO only).
     threads: intra-op threads (onnxruntime's results are identical for any count: the graph
     has no racy scatter). optimized_cache (onnxruntime): a path where it saves the
@@ -97,14 +100,7 @@ class Engine:
                  auto_frames: "list[Frame] | Callable[[ModelConfig], list[Frame] | None] | None" = None,
                  auto_trial_rounds: int = 3, auto_cache: str | Path | None = None):
         path = Path(path)
-        if backend not in BACKENDS:
-            raise ModelError(f"backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
-        if precision not in PRECISIONS:
-            raise ModelError(f"precision: expected None, 'fp32' or 'bf16', got {precision!r}")
-        if backend == "ort" and precision == "bf16":
-            raise ModelError("precision: the ort backend runs fp32 only; bf16 needs backend='openvino'")
-        if backend == "auto" and precision is not None:
-            raise ModelError(f"precision: backend='auto' chooses the precision itself; got {precision!r}")
+        name = resolve_backend(backend, precision)
         if not path.is_file():
             raise ModelError(f"model: no such file {str(path)!r}")
         self.path = path
@@ -112,37 +108,40 @@ class Engine:
         self.threads = int(threads)
         one_thread_numpy_blas()
         self.auto_trial: dict | None = None
+        # what onnxruntime takes (registry.create passes each backend its own)
+        options = {"graph_optimization": graph_optimization, "optimized_cache": optimized_cache,
+                   "providers": providers}
+        if name != "auto":
+            self._use(registry.create(name, path, self.threads, **options))
+            return
+        self._load_auto(options, auto_frames, auto_trial_rounds, auto_cache)
+        log.info(describe_auto(self.auto_trial or {}))
+
+    def _load_auto(self, options: dict, frames, rounds: int, auto_cache: str | Path | None) -> None:
+        """``backend="auto"``: the choice kept in ``auto_cache`` for this model, CPU and
+        runtimes, else the model on the reference backend and ``choose_backend``'s trial
+        (written back to the cache)."""
         cache_file = key = None
-        if backend == "auto" and auto_cache is not None and str(auto_cache) != "off":  # "off": as --backend-cache
-            key = auto_cache_key(self.sha256, self.threads, graph_optimization, providers)
+        if auto_cache is not None and str(auto_cache) != "off":  # "off": as --backend-cache
+            key = auto_cache_key(self.sha256, self.threads, options["graph_optimization"], options["providers"])
             cache_file = Path(auto_cache) / auto_cache_name(key)
         # one process measures, the others (serve / predict workers starting together) wait
         # for its choice instead of timing the backends against each other on the same cores
         with _locked(cache_file):
             cached = read_auto_cache(cache_file, key) if cache_file is not None and key is not None else None
-            impl = self._cached_backend(cached["chosen"], graph_optimization, optimized_cache,
-                                        providers) if cached else None
-            if impl is None:
-                cached = None
-                if backend == "openvino":
-                    impl = OpenVinoBackend(path, threads, precision or "fp32")
-                else:
-                    impl = OrtBackend(path, threads, graph_optimization, optimized_cache, providers)
-            self._use(impl)
-            if backend == "auto":
-                if cached is not None:
-                    self.auto_trial = {**cached, "from_cache": True, "cache_file": str(cache_file)}
-                else:
-                    trial = self._auto(auto_frames, auto_trial_rounds)
-                    # (nothing to keep where there was nothing to measure: openvino missing)
-                    written = (cache_file is not None and key is not None and bool(trial["candidates"])
-                               and write_auto_cache(cache_file, key, trial))
-                    self.auto_trial = {**trial, "from_cache": False,
-                                       "cache_file": str(cache_file) if written else None}
-        if self.auto_trial is not None:
-            log.info(describe_auto(self.auto_trial))
+            impl = self._cached_backend(cached["chosen"], options) if cached else None
+            if cached is not None and impl is not None:
+                self._use(impl)
+                self.auto_trial = {**cached, "from_cache": True, "cache_file": str(cache_file)}
+                return
+            self._use(registry.create(registry.reference().name, self.path, self.threads, **options))
+            trial, self._impl = choose_backend(self, frames, rounds)
+            # (nothing to keep where there was nothing to measure: openvino missing)
+            written = (cache_file is not None and key is not None and bool(trial["candidates"])
+                       and write_auto_cache(cache_file, key, trial))
+            self.auto_trial = {**trial, "from_cache": False, "cache_file": str(cache_file) if written else None}
 
-    def _use(self, impl: "OrtBackend | OpenVinoBackend") -> None:
+    def _use(self, impl: Backend) -> None:
         """Run the model on ``impl``: its configuration from the file's metadata, checked."""
         path = self.path
         self.metadata: dict[str, str] = dict(impl.metadata)
@@ -155,15 +154,12 @@ class Engine:
         self.frustums = FrustumCache(self.config)
         self._impl = impl
 
-    def _cached_backend(self, name: str, graph_optimization: str, optimized_cache, providers
-                        ) -> "OrtBackend | OpenVinoBackend | None":
+    def _cached_backend(self, name: str, options: dict) -> Backend | None:
         """The backend a cached ``auto`` choice names, or None (logged) where it cannot be
         built as it was measured (then the trial runs again)."""
         try:
-            if name == "ort":
-                return OrtBackend(self.path, self.threads, graph_optimization, optimized_cache, providers)
-            b = OpenVinoBackend(self.path, self.threads, "bf16" if name == "openvino-bf16" else "fp32")
-        except ModelError as e:
+            b = registry.create(name, self.path, self.threads, **options)
+        except (ModelError, InputError) as e:  # (InputError: MissingExtraError, an extra gone since)
             log.warning("backend auto: the cached choice %s cannot be loaded (%s); measuring again", name, e)
             return None
         if b.name != name or b.precision_in_effect != b.precision:
@@ -189,62 +185,6 @@ class Engine:
     @property
     def output_names(self) -> list[str]:
         return self._impl.output_names
-
-    def _auto(self, frames: "list[Frame] | Callable[[ModelConfig], list[Frame] | None] | None", rounds: int) -> dict:
-        """Time and compare the candidates on the trial frames; switch to the chosen one."""
-        ref = self._impl
-        trial: dict = {"min_agreement": AUTO_MIN_AGREEMENT, "rounds": int(rounds), "candidates": {}, "skipped": {}}
-        try:
-            loaded = read_openvino_model(self.path, backend="auto")
-        except ModelError as e:
-            trial.update(chosen=ref.name, skipped={"openvino": str(e)})
-            return trial
-        candidates: list = []
-        quantized = bool(loaded[2]["quantized"])
-        bar = AUTO_MIN_AGREEMENT_INT8 if quantized else AUTO_MIN_AGREEMENT
-        trial["min_agreement"] = bar
-        if quantized:  # its QDQ nodes run as OpenVINO int8 kernels, the rest at the fp32 hint
-            candidates.append(OpenVinoBackend(self.path, self.threads, "fp32", loaded=loaded))
-        else:
-            for precision in ("fp32", "bf16"):
-                cand = OpenVinoBackend(self.path, self.threads, precision, loaded=loaded)
-                if cand.precision_in_effect != precision:
-                    trial["skipped"][cand.name] = f"this CPU runs it as {cand.precision_in_effect}"
-                    continue
-                candidates.append(cand)
-        if not candidates:
-            trial["chosen"] = ref.name
-            return trial
-        # frames, or a function of the configuration returning them (e.g. with its LiDAR sweeps)
-        given: list[Frame] | None = frames(self.config) if callable(frames) else frames
-        synthetic = not given
-        feeds = [self.prepare(f) for f in (given or synthetic_frames(self.config, 3))]
-        if synthetic:
-            self.frustums = FrustumCache(self.config)  # drop the synthetic rigs
-        backends = [ref, *candidates]
-        trial.update(frames=len(feeds), synthetic_frames=synthetic, cpu=cpu_model(),
-                     measured_at=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
-        agree: dict[str, list[float]] = {b.name: [] for b in candidates}
-        for feed in feeds:  # warm-up pass, which also gives the agreement
-            a = _timed_run(ref, feed)[0]["semantic"].argmax(1)
-            for b in candidates:
-                agree[b.name].append(float((_timed_run(b, feed)[0]["semantic"].argmax(1) == a).mean()))
-        agreement = {ref.name: 1.0, **{n: float(np.mean(v)) for n, v in agree.items()}}
-        timed = [b for b in backends if agreement[b.name] >= bar]
-        ms: dict[str, list[float]] = {b.name: [] for b in timed}
-        if len(timed) > 1:  # (one that agrees: nothing to choose between)
-            step = 0
-            for _ in range(auto_timed_passes(rounds, len(feeds))):
-                for feed in feeds:  # interleaved, each frame on every candidate, in turns
-                    for b in (timed if step % 2 == 0 else timed[::-1]):
-                        ms[b.name].append(_timed_run(b, feed)[1])
-                    step += 1
-        for b in backends:
-            trial["candidates"][b.name] = {"median_ms": float(np.median(ms[b.name])) if ms.get(b.name) else None,
-                                           "argmax_agreement": agreement[b.name]}
-        trial["chosen"] = choose_auto(trial["candidates"], bar)
-        self._impl = next(b for b in backends if b.name == trial["chosen"])
-        return trial
 
     @property
     def grid(self):
@@ -326,6 +266,115 @@ def synthetic_frames(config: ModelConfig, n: int = 3, seed: int = 0) -> list[Fra
         image = np.clip(image + rng.normal(0, 12, image.shape), 0, 255).astype(np.uint8)
         out.append(_synthetic_frame(w, h, image, rng, points=int(rng.integers(2000, 6000))))
     return out
+
+
+def resolve_backend(backend: str, precision: str | None = None) -> str:
+    """``Engine``'s (backend, precision) -> a ``runtime.registry`` name, or "auto".
+    backend: "auto", a registry name, or "openvino" (at ``precision``, fp32 by default:
+    "openvino-fp32" / "openvino-bf16"); ``precision`` None, "fp32" or "bf16", which a
+    registry name must run at; a ModelError naming the bad value otherwise."""
+    names = ("ort", "openvino", "auto", *(n for n in registry.BACKENDS if n != "ort"))
+    if backend not in names:
+        raise ModelError(f"backend: expected one of {', '.join(names)}, got {backend!r}")
+    if precision not in ENGINE_PRECISIONS:
+        raise ModelError(f"precision: expected None, 'fp32' or 'bf16', got {precision!r}")
+    if backend == "auto":
+        if precision is not None:
+            raise ModelError(f"precision: backend='auto' chooses the precision itself; got {precision!r}")
+        return "auto"
+    if backend == "openvino":
+        return f"openvino-{precision or 'fp32'}"
+    spec = registry.BACKENDS[backend]
+    if precision is not None and precision != spec.precision:
+        at = [n for n, s in registry.BACKENDS.items() if s.precision == precision]
+        raise ModelError(f"precision: the {backend} backend runs {spec.precision} only; {precision} runs on "
+                         f"{', '.join(at)}")
+    return backend
+
+
+def choose_backend(engine: Engine, frames: "list[Frame] | Callable[[ModelConfig], list[Frame] | None] | None" = None,
+                   rounds: int = 3) -> tuple[dict, Backend]:
+    """``auto``'s trial on a loaded ``engine`` (running on the reference, onnxruntime):
+    (what it measured and chose, the chosen backend); the engine itself is not switched.
+
+    The candidates are the registry's for the file's kind (``registry.auto_candidates``:
+    OpenVINO reads the graph and says whether it holds int8 QDQ nodes; one that runs at
+    another precision than asked on this CPU is skipped). Each runs the trial frames once
+    beside onnxruntime (a warm-up pass that also gives the semantic argmax agreement);
+    those agreeing on >= the kind's ``registry.MIN_AGREEMENT`` are timed over
+    ``auto_timed_passes`` interleaved passes, and ``choose_auto`` takes the fastest.
+    ``frames``: the trial frames, or a function of the configuration returning them
+    (None / empty: three seeded synthetic frames, whose rigs are then dropped from the
+    engine's frustum cache)."""
+    ref = engine._impl
+    trial: dict = {"min_agreement": AUTO_MIN_AGREEMENT, "rounds": int(rounds), "candidates": {}, "skipped": {}}
+    float_kind = registry.auto_candidates(quantized=False)
+    try:  # (every candidate is an OpenVINO one: its reading of the file tells the kind)
+        for spec in float_kind:
+            registry.require(spec.name)
+        loaded = read_openvino_model(engine.path)
+    except (ModelError, InputError) as e:  # (InputError: MissingExtraError)
+        trial.update(chosen=ref.name, skipped={"openvino": str(e)})
+        return trial, ref
+    quantized = bool(loaded[2]["quantized"])
+    bar = AUTO_MIN_AGREEMENT_INT8 if quantized else AUTO_MIN_AGREEMENT
+    trial["min_agreement"] = bar
+    candidates: list[Backend] = []
+    for spec in registry.auto_candidates(quantized):
+        cand = registry.create(spec.name, engine.path, engine.threads, loaded=loaded)
+        if cand.precision_in_effect != cand.precision:
+            trial["skipped"][cand.name] = f"this CPU runs it as {cand.precision_in_effect}"
+            continue
+        candidates.append(cand)
+    if not candidates:
+        trial["chosen"] = ref.name
+        return trial, ref
+    # frames, or a function of the configuration returning them (e.g. with its LiDAR sweeps)
+    given: list[Frame] | None = frames(engine.config) if callable(frames) else frames
+    synthetic = not given
+    feeds = [engine.prepare(f) for f in (given or synthetic_frames(engine.config, 3))]
+    if synthetic:
+        engine.frustums = FrustumCache(engine.config)  # drop the synthetic rigs
+    backends = [ref, *candidates]
+    trial.update(frames=len(feeds), synthetic_frames=synthetic, cpu=cpu_model(),
+                 measured_at=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+    agree: dict[str, list[float]] = {b.name: [] for b in candidates}
+    for feed in feeds:  # warm-up pass, which also gives the agreement
+        a = _timed_run(ref, feed)[0]["semantic"].argmax(1)
+        for b in candidates:
+            agree[b.name].append(float((_timed_run(b, feed)[0]["semantic"].argmax(1) == a).mean()))
+    agreement = {ref.name: 1.0, **{n: float(np.mean(v)) for n, v in agree.items()}}
+    timed = [b for b in backends if agreement[b.name] >= bar]
+    ms: dict[str, list[float]] = {b.name: [] for b in timed}
+    if len(timed) > 1:  # (one that agrees: nothing to choose between)
+        step = 0
+        for _ in range(auto_timed_passes(rounds, len(feeds))):
+            for feed in feeds:  # interleaved, each frame on every candidate, in turns
+                for b in (timed if step % 2 == 0 else timed[::-1]):
+                    ms[b.name].append(_timed_run(b, feed)[1])
+                step += 1
+    for b in backends:
+        trial["candidates"][b.name] = {"median_ms": float(np.median(ms[b.name])) if ms.get(b.name) else None,
+                                       "argmax_agreement": agreement[b.name]}
+    trial["chosen"] = choose_auto(trial["candidates"], bar)
+    return trial, next(b for b in backends if b.name == trial["chosen"])
+
+
+def warm_kernels() -> None:
+    """Compile (or load from numba's cache) every ``runtime.kernels`` kernel for the types
+    the pipeline passes, by preprocessing one synthetic frame; a no-op without numba. (It
+    lives here, beside the synthetic frames, so that ``runtime.kernels``, which the
+    preprocessing imports, imports none of the preprocessing.)"""
+    if not kernels.available():
+        return
+    from .config import preset
+
+    config = preset("tiny")
+    frame = synthetic_frames(config, 1)[0]
+    image, K, _ = camera_inputs(frame, config.image_size, config.image_crop)
+    pts = points_in_ego(frame)
+    network_inputs([(image, K, frame.calibration.cam_to_ego, pts)], config)
+    network_inputs([(image, K, frame.calibration.cam_to_ego, pts.astype(np.float64))], config)
 
 
 def auto_timed_passes(rounds: int, frames: int) -> int:
@@ -492,13 +541,6 @@ def _locked(path: Path | None) -> Iterator[None]:
         except OSError:
             pass
         yield  # (closing the file releases the lock)
-
-
-def split_backend(spec: str) -> tuple[str, str | None]:
-    """A backend as the command line names it ("auto", "ort", "openvino", "openvino-bf16")
-    -> ``Engine``'s (backend, precision)."""
-    backend, _, precision = spec.partition("-")
-    return backend, precision or None
 
 
 def default_threads() -> int:

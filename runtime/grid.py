@@ -1,6 +1,9 @@
-"""The BEV grid (conventions: docs/design.md).
+"""The BEV grid (conventions: docs/design.md), and the one source of the BEV extent.
 
-x forward in [0, 90) m, y left in [-15, 15) m, square cells of ``resolution`` metres.
+By default x forward in [0, 90) m, y left in [-15, 15) m (``X_RANGE``, ``Y_RANGE``), square
+cells of ``resolution`` metres; the distance intervals (``INTERVALS_M``) cut x into 30 m
+ranges. Every default extent of the project (the grid, ModelConfig, the GT patch, the
+evaluation's intervals and bands, the authors' centred AP patch) is read from here.
 Rasters are (C, H, W): row i covers y = ymin + (i + 0.5) r, column j covers
 x = xmin + (j + 0.5) r. "Pixel coordinates" (u, v) are continuous with pixel (j, i)'s
 centre at (u, v) = (j, i) -- the convention OpenCV drawing functions use.
@@ -11,17 +14,38 @@ from dataclasses import dataclass
 
 import numpy as np
 
+#: The BEV extent (ego metres): x forward, y left -- the paper's 90 m x 30 m patch ahead.
+X_RANGE = (0.0, 90.0)
+Y_RANGE = (-15.0, 15.0)
+#: the same extent as the (xmin, xmax, ymin, ymax) patch the map readers take
+PATCH = (X_RANGE[0], X_RANGE[1], Y_RANGE[0], Y_RANGE[1])
+#: length of one distance interval along x (metres): the paper reports 0-30, 30-60, 60-90 m
+INTERVAL_STEP_M = 30.0
+
+
+def interval_edges(x_range: tuple[float, float] = X_RANGE, step: float = INTERVAL_STEP_M) -> tuple[float, ...]:
+    """Edges along x of the distance intervals: ``x_range`` cut every ``step`` metres
+    (the last interval ends at the far edge, shorter where ``step`` does not divide it)."""
+    lo, hi = float(x_range[0]), float(x_range[1])
+    if not (hi > lo and step > 0):
+        raise ValueError(f"x_range / step: expected hi > lo and step > 0, got {x_range} / {step}")
+    n = max(1, int(np.ceil((hi - lo) / step - 1e-9)))
+    return tuple(min(lo + k * step, hi) for k in range(n)) + (hi,)
+
+
 #: Distance interval edges along x (metres): [0, 30), [30, 60), [60, 90).
-INTERVALS_M = (0.0, 30.0, 60.0, 90.0)
+INTERVALS_M = interval_edges()
+#: ``INTERVALS_M`` as (start, end) pairs
+INTERVAL_PAIRS_M = tuple(zip(INTERVALS_M[:-1], INTERVALS_M[1:]))
 
 
 @dataclass(frozen=True)
 class BEVGrid:
     resolution: float = 0.15
-    xmin: float = 0.0
-    xmax: float = 90.0
-    ymin: float = -15.0
-    ymax: float = 15.0
+    xmin: float = X_RANGE[0]
+    xmax: float = X_RANGE[1]
+    ymin: float = Y_RANGE[0]
+    ymax: float = Y_RANGE[1]
 
     @property
     def W(self) -> int:
@@ -70,7 +94,7 @@ class BEVGrid:
         return row, col
 
     def interval_slices(self, edges=INTERVALS_M) -> list[slice]:
-        """Column slices of the distance intervals (default thirds of 0-90 m)."""
+        """Column slices of the distance intervals (default ``INTERVALS_M``)."""
         cols = [int(round((e - self.xmin) / self.resolution)) for e in edges]
         return [slice(a, b) for a, b in zip(cols[:-1], cols[1:])]
 

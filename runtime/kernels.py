@@ -16,6 +16,8 @@ to time both). numba is imported and the kernels compiled on first use; the comp
 is cached beside this file (numba's ``cache=True``, or numba's user cache folder where
 this one is read-only), so only the first process after an install pays the compilation
 (6-13 s here, bench/bench_kernels.py) and later ones 1.2-2.5 s to import numba and load it.
+``runtime.engine.warm_kernels`` compiles them all at once on a synthetic frame (it is
+there, not here: this module imports none of the preprocessing that uses it).
 """
 from __future__ import annotations
 
@@ -51,24 +53,6 @@ def compiled() -> SimpleNamespace:
             _COMPILED = SimpleNamespace(**{f.__name__: jit(f) for f in (
                 segments, pillar_cells, pillar_features, frustum_cells, image_candidates, nearest_depth)})
         return _COMPILED
-
-
-def warm() -> None:
-    """Compile (or load from the cache) every kernel for the types the pipeline passes, by
-    preprocessing one synthetic frame; a no-op without numba."""
-    if not available():
-        return
-    from .config import preset
-    from .engine import synthetic_frames
-    from .inputs import network_inputs
-    from .preprocess import camera_inputs, points_in_ego
-
-    config = preset("tiny")
-    frame = synthetic_frames(config, 1)[0]
-    image, K, _ = camera_inputs(frame, config.image_size, config.image_crop)
-    pts = points_in_ego(frame)
-    network_inputs([(image, K, frame.calibration.cam_to_ego, pts)], config)
-    network_inputs([(image, K, frame.calibration.cam_to_ego, pts.astype(np.float64))], config)
 
 
 def segments(cell, n_cells):

@@ -12,15 +12,40 @@ import numpy as np
 
 from .errors import CalibrationError, InputError
 
-#: Class ids (0 is background): the one class table of the project.
-CLASSES = ("background", "divider", "ped_crossing", "boundary")
+
+@dataclass(frozen=True)
+class ClassSpec:
+    """One row of the class table: what every part of the project needs to know of a class."""
+
+    name: str  #: machine name: files, the REST API, HDMapNet's vector classes
+    label: str  #: name for people (tables, legends)
+    colour: tuple[int, int, int]  #: RGB in every picture (``class_colour_bgr`` for OpenCV)
+    loss_weight: float  #: CE weight of the default training recipe (rare classes weigh more)
+
+
+#: The one class table of the project: row i is class id i (0 is background); the map
+#: element classes follow in raster draw order (a later class wins where lines overlap).
+#: Ped crossings cover ~1.7 % of the simulated BEV pixels (dividers 11 %, boundaries 12 %):
+#: unweighted, the small model never predicted one in 400 steps, hence their weight.
+CLASS_TABLE = (
+    ClassSpec("background", "Background", (0, 0, 0), 1.0),
+    ClassSpec("divider", "Divider", (255, 190, 40), 2.0),
+    ClassSpec("ped_crossing", "Ped crossing", (60, 170, 255), 4.0),
+    ClassSpec("boundary", "Boundary", (255, 70, 70), 2.0),
+)
+#: Class names by id (0 is background).
+CLASSES = tuple(c.name for c in CLASS_TABLE)
 CLASS_IDS = {name: i for i, name in enumerate(CLASSES)}
 #: the map element classes (every class but background), in id order = raster draw order
 LINE_CLASSES = tuple(range(1, len(CLASSES)))
+#: their names, in the same order (the REST API's element types, the tables' columns)
+LINE_CLASS_NAMES = tuple(CLASSES[c] for c in LINE_CLASSES)
 #: names for people (tables, legends)
-CLASS_LABELS = {1: "Divider", 2: "Ped crossing", 3: "Boundary"}
+CLASS_LABELS = {c: CLASS_TABLE[c].label for c in LINE_CLASSES}
 #: one palette for every picture (RGB; ``class_colour_bgr`` for OpenCV drawing)
-CLASS_COLOURS = {1: (255, 190, 40), 2: (60, 170, 255), 3: (255, 70, 70)}
+CLASS_COLOURS = {c: CLASS_TABLE[c].colour for c in LINE_CLASSES}
+#: per-class CE weights (background first) of the default training recipe
+CLASS_LOSS_WEIGHTS = tuple(c.loss_weight for c in CLASS_TABLE)
 #: the ego car and its path in the same pictures (RGB): green, far from every class colour
 EGO_COLOUR = (90, 220, 90)
 NUM_DIRECTIONS = 36
@@ -157,7 +182,7 @@ class Frame:
 
 @dataclass
 class MapElement:
-    """One vector map element: ``cls`` (1 divider, 2 ped_crossing, 3 boundary), a polyline
+    """One vector map element: ``cls`` (a class id of ``CLASS_TABLE``, not 0), a polyline
     ``points`` (K, 2) in ego metres ordered along the line, and a confidence in [0, 1]."""
 
     cls: int

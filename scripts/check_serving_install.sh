@@ -13,7 +13,7 @@ python3 -m venv "$VENV"
 # the Dockerfile's install: exact versions from the lock file
 "$VENV/bin/pip" install -q -c constraints.txt pip
 "$VENV/bin/pip" install -q -c constraints.txt --build-constraint constraints.txt ".[serve,openvino,fast]"
-"$VENV/bin/python" -c "from superfusion.runtime import kernels; assert kernels.available(); kernels.warm()"
+"$VENV/bin/python" -c "from superfusion.runtime import kernels; from superfusion.runtime.engine import warm_kernels; assert kernels.available(); warm_kernels()"
 "$VENV/bin/pip" check
 if "$VENV/bin/python" -c "import torch" 2>/dev/null; then echo "FAIL: torch is installed"; exit 1; fi
 echo "serving install: ok, no torch ($(du -sh "$VENV" | cut -f1))"

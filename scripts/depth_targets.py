@@ -5,7 +5,7 @@
 For every preset, the depth targets of every ``--stride``-th sample of D are built both
 ways (``ipbasic``: the paper's IP-Basic completion + block minimum; ``lidar``: the
 project's per-cell construction, ``datasets.depth.lidar_depth_target``) and compared with
-the true depth at the feature cells' centre rays (``datasets.depth_check``). Prints a
+the true depth at the feature cells' centre rays (``scripts/depth_check.py``). Prints a
 Markdown table per preset and writes the numbers as JSON (``--json``).
 """
 from __future__ import annotations
@@ -24,7 +24,8 @@ def main(argv=None) -> int:
     ap.add_argument("--stride", type=int, default=3, help="every k-th sample")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    from superfusion.datasets.depth_check import markdown, measure
+    from depth_check import markdown, measure  # scripts/depth_check.py, beside this script
+
     from superfusion.datasets.nuscenes import NuScenesReader
     from superfusion.runtime.config import preset
 

@@ -12,7 +12,7 @@ VENV=$(mktemp -d /tmp/sf-lock-venv.XXXX)
 trap 'rm -rf "$VENV"' EXIT
 "$PY" -m venv "$VENV"
 "$VENV/bin/pip" install -q --upgrade pip setuptools
-"$VENV/bin/pip" install -q "torch==2.13.0" ".[train,serve,dev,ray,openvino,fast]"
+"$VENV/bin/pip" install -q "torch==2.13.0" ".[train,serve,dev,ray,openvino,fast,imagenet]"
 {
   echo "# The exact versions the test suite passes with: a pip constraints file, used as"
   echo "#   pip install -c constraints.txt --build-constraint constraints.txt ..."

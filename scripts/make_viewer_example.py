@@ -43,9 +43,9 @@ def main(argv=None) -> int:
 
     from superfusion.datasets.nuscenes import NuScenesReader
     from superfusion.datasets.sim.simulate import simulate
+    from superfusion.postprocess.pipeline import MapPipeline
     from superfusion.runtime.engine import Engine
     from superfusion.service.app import create_app
-    from superfusion.service.pipeline import MapPipeline
     from superfusion.service.viewer import element_dicts
 
     engine = Engine(args.model, threads=2)

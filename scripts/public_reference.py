@@ -421,125 +421,197 @@ class PoolTap:
                 "points": int(kept.sum())}
 
 
+def _small_sizes() -> tuple[int, int, int, int]:
+    """(image height, image width, BEV rows along y, BEV columns along x) of ``SMALL_CONF``
+    (their model's x range starts at 0: ``XBOUND_NOTE``)."""
+    fh, fw = SMALL_CONF["image_size"]
+    ny = round((SMALL_CONF["ybound"][1] - SMALL_CONF["ybound"][0]) / SMALL_CONF["ybound"][2])
+    nx = round((SMALL_CONF["xbound"][1] - 0.0) / SMALL_CONF["xbound"][2])
+    return fh, fw, ny, nx
+
+
+def _small_model(code: Path, standins: Path, seed: int, tmp: Path) -> tuple[Any, Any, str | None, list]:
+    """(their modules, their model in eval mode, the code's commit, the weight layout): their
+    whole model at ``SMALL_CONF`` with its positional encodings remade at those sizes by
+    their own ``positionalencoding2d``, on seeded weights."""
+    tree, commit = _tree(code.resolve(), tmp)
+    theirs = import_theirs(tree, standins.resolve())
+    model = build_model(theirs, SMALL_CONF)
+    fh, fw, ny, nx = _small_sizes()
+    model.lidar_pred.pe_lidar = theirs.positionalencoding2d(256, ny // 4, nx // 4)
+    model.lidar_pred.pe_img = theirs.positionalencoding2d(256, fh // 8, fw // 8)
+    layout = load_seeded(model, seed=seed)
+    model.eval()
+    return theirs, model, commit, layout
+
+
+def _generated_input(store: dict[str, Any], name: str, shape: tuple[int, ...]) -> Any:
+    """The seeded random input ``name`` as a tensor; its seed, float64 sum and shape go into
+    ``store``."""
+    import torch
+
+    a = generated(name, shape)
+    store[f"{name}/seed"] = np.int64(SEEDS[name])
+    store[f"{name}/sum"] = np.float64(a.astype(np.float64).sum())
+    store[f"{name}/shape"] = np.asarray(shape, dtype=np.int64)
+    return torch.from_numpy(a)
+
+
+def _frame_inputs(dataroot: Path, theirs: Any, store: dict[str, Any]) -> tuple[dict, int, dict[str, Any]]:
+    """(the first key frame, its pillar points, the inputs of the camera and pillar cases):
+    a random image with that frame's CAM_FRONT calibration and the depth image their code
+    makes from its key sweep; its first ``PILLAR_POINTS`` points padded to ``PILLAR_CAP``
+    with their mask; its ego pose. The small inputs go into ``store`` outright."""
+    import torch
+
+    fh, fw, _, _ = _small_sizes()
+    frame = key_frame(Tables(dataroot), theirs, 0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        _, post_rot, post_tran = theirs.img_transform(
+            _open_image(dataroot / frame["camera_file"]), (fw / IMAGE_W, fh / IMAGE_H), (fw, fh))
+    depth = depth_image(theirs, frame["points"], frame["rots"], frame["trans"], frame["intrins"], (fh, fw))
+    pts = theirs.pad_or_trim_to_np(frame["points"].T[:PILLAR_POINTS], [PILLAR_CAP, 5]).astype("float32")
+    n_real = min(PILLAR_POINTS, frame["points"].shape[1])
+    mask = np.ones(PILLAR_CAP, dtype=np.float32)
+    mask[n_real:] = 0.0
+    car_trans, ypr = _ego_pose(Tables(dataroot), frame["rec"])
+
+    b = lambda t: t.reshape(1, 1, *t.shape)  # noqa: E731 - batch 1, camera 1
+    cam_in = {"img": _generated_input(store, "camera/img", (1, 1, 3, fh, fw)), "rots": b(frame["rots"]),
+              "trans": frame["trans"].reshape(1, 1, 3), "intrins": b(frame["intrins"]),
+              "post_rots": b(post_rot), "post_trans": post_tran.reshape(1, 1, 3),
+              "projected_depth": torch.from_numpy(depth)[None]}
+    for k in ("rots", "trans", "intrins", "post_rots", "post_trans", "projected_depth"):
+        store[f"camera/{k}"] = cam_in[k].numpy()
+    store["pillars/points"] = pts[:n_real]
+    store["pillars/cap"] = np.int64(PILLAR_CAP)
+    store["e2e/car_trans"] = car_trans.numpy()
+    store["e2e/yaw_pitch_roll"] = ypr.numpy()
+    inputs = {"camera": cam_in, "points": torch.from_numpy(pts)[None], "mask": torch.from_numpy(mask)[None],
+              "car_trans": car_trans, "ypr": ypr}
+    return frame, n_real, inputs
+
+
+def _calibrate(model: Any, inputs: dict[str, Any], store: dict[str, Any]) -> None:
+    """Running statistics from one training-mode pass over a batch of two e2e frames (the
+    frame's inputs, the second with another random image); stored in the fixture."""
+    import torch
+
+    fh, fw, _, _ = _small_sizes()
+    cam_in, points_t, mask_t = inputs["camera"], inputs["points"], inputs["mask"]
+    c2 = {k: torch.cat([v, v]) for k, v in cam_in.items()}
+    c2["img"] = torch.cat([cam_in["img"], torch.from_numpy(generated("calib/img", (1, 1, 3, fh, fw)))])
+    stats = calibrate_norms(model, lambda: model(
+        c2["img"], c2["trans"], c2["rots"], c2["intrins"], c2["post_trans"], c2["post_rots"],
+        torch.cat([points_t, points_t]), torch.cat([mask_t, mask_t]), torch.cat([inputs["car_trans"][None]] * 2),
+        torch.cat([inputs["ypr"][None]] * 2), None, c2["projected_depth"]))
+    for name, v in stats.items():
+        store[f"stats/{name}"] = v
+
+
+def _run_cases(model: Any, tap: PoolTap, inputs: dict[str, Any],
+               store: dict[str, Any]) -> tuple[dict[str, tuple[Any, tuple[str, ...]]], dict[str, float], dict]:
+    """(outputs and their names per case, seconds per case, the camera pooling's drift): the
+    six cases on the one model object, without autograd; their random inputs go into
+    ``store``."""
+    import torch
+
+    fh, fw, ny, nx = _small_sizes()
+    c, points_t, mask_t = inputs["camera"], inputs["points"], inputs["mask"]
+    car_trans, ypr = inputs["car_trans"], inputs["ypr"]
+    cases: dict[str, tuple[Any, tuple[str, ...]]] = {}
+    times: dict[str, float] = {}
+    with torch.no_grad():
+        def run(name: str, outputs: tuple[str, ...], fn: Any) -> None:
+            t = time.perf_counter()
+            out = fn()
+            times[name] = time.perf_counter() - t
+            cases[name] = (out if isinstance(out, tuple) else (out,), outputs)
+
+        run("camera", ("topdown", "depth", "image_features_out"),
+            lambda: model.lss(c["img"], c["rots"], c["trans"], c["intrins"], c["post_rots"], c["post_trans"],
+                              None, c["projected_depth"]))
+        drift = tap.drift()
+        run("pillars", ("bev", "neck"), lambda: model.pp(points_t.clone(), mask_t.clone()))
+        lp_x = _generated_input(store, "lidar_pred/x", (1, 128, ny, nx))
+        lp_img = _generated_input(store, "lidar_pred/img", (1, 2048, fh // 8, fw // 8))
+        run("lidar_pred", ("out",), lambda: model.lidar_pred(lp_x, lp_img))
+        al_cam = _generated_input(store, "align/cam", (1, 64, ny, nx))
+        al_lidar = _generated_input(store, "align/lidar", (1, 128, ny, nx))
+        run("align", ("out",), lambda: model.fuser_AlignFA(al_cam, al_lidar))
+        dec_x = _generated_input(store, "decoder/x", (1, 192, ny, nx))
+        run("decoder", ("semantic", "embedding", "direction"), lambda: model.bevencode(dec_x))
+        run("e2e", ("semantic", "embedding", "direction", "depth"),
+            lambda: model(c["img"], c["trans"], c["rots"], c["intrins"], c["post_trans"], c["post_rots"],
+                          points_t.clone(), mask_t.clone(), car_trans[None], ypr[None], None,
+                          c["projected_depth"]))
+    return cases, times, drift
+
+
+def _store_outputs(cases: dict[str, tuple[Any, tuple[str, ...]]],
+                   store: dict[str, Any]) -> list[tuple[str, str, tuple[int, ...], float]]:
+    """Each case's outputs sampled into ``store`` (``sample_output``); the rows (case,
+    output, shape, mean |x|) of the printed table."""
+    rows = []
+    for case, (outs, names) in cases.items():
+        if len(outs) != len(names):
+            raise RuntimeError(f"{case}: {len(outs)} outputs, expected {names}")
+        for name, t in zip(names, outs):
+            s = sample_output(t)
+            for k, v in s.items():
+                store[f"{case}/{name}/{k}"] = v
+            rows.append((case, name, tuple(int(d) for d in s["shape"]), float(s["absmean"])))
+    return rows
+
+
+def _modules_meta(commit: str | None, seed: int, frame: dict, n_real: int, cases: dict, drift: dict,
+                  times: dict[str, float], t_build: float, run_s: float) -> str:
+    """The fixture's ``meta`` (a JSON string): where it comes from, the versions, the
+    configuration, the frame, the seeds, the outputs per case and the run's numbers."""
+    import torch
+
+    fh, fw, ny, nx = _small_sizes()
+    return json.dumps({
+        "source": "haomo-ai/SuperFusion, run by scripts/public_reference.py modules",
+        "commit": commit, "torch": torch.__version__, "torchvision": importlib.import_module("torchvision").__version__,
+        "numpy": np.__version__, "threads": 2, "weight_seed": seed, "derived_buffers": list(DERIVED),
+        "data_conf": SMALL_CONF, "xbound_used": XBOUND_NOTE,
+        "model_args": {"instance_seg": True, "embedded_dim": 16, "direction_pred": True, "angle_class": 36,
+                       "downsample": 4, "use_depth_enc": False, "pretrained": False, "add_depth_channel": True},
+        "positional_encodings": {"pe_lidar": [256, ny // 4, nx // 4], "pe_img": [256, fh // 8, fw // 8]},
+        "frame": {"sample_token": frame["rec"]["token"], "camera": frame["camera_file"],
+                  "lidar": frame["lidar_file"], "sweeps": 1, "min_distance": 2.2,
+                  "sweep_points": int(frame["points"].shape[1]), "pillar_points": n_real,
+                  "pillar_cap": PILLAR_CAP},
+        "seeds": SEEDS, "sample": {"seed": SAMPLE_SEED, "count": SAMPLE_COUNT},
+        "outputs": {case: list(names) for case, (_, names) in cases.items()},
+        "notes": {"pillars/neck": "their block3 output on the (x, y) grid: (1, 256, W/4, H/4), not transposed",
+                  "e2e": "inputs of camera (img, calibration, projected_depth) and pillars (points, mask); "
+                         "depth_enc None"},
+        "pool_drift": drift, "case_s": times, "build_s": t_build, "run_s": run_s,
+    }, sort_keys=True)
+
+
 def run_modules(args: argparse.Namespace) -> int:
+    """Mode ``modules``: their small model's six cases -> the fixture ``args.out`` (see the
+    module's docstring); prints one row per output and the run's numbers."""
     import torch
 
     t0 = time.perf_counter()
     torch.set_num_threads(2)
     with tempfile.TemporaryDirectory() as td:
-        tree, commit = _tree(args.code.resolve(), Path(td))
-        theirs = import_theirs(tree, args.standins.resolve())
-        model = build_model(theirs, SMALL_CONF)
-        fh, fw = SMALL_CONF["image_size"]
-        ny = round((SMALL_CONF["ybound"][1] - SMALL_CONF["ybound"][0]) / SMALL_CONF["ybound"][2])
-        nx = round((SMALL_CONF["xbound"][1] - 0.0) / SMALL_CONF["xbound"][2])
-        model.lidar_pred.pe_lidar = theirs.positionalencoding2d(256, ny // 4, nx // 4)
-        model.lidar_pred.pe_img = theirs.positionalencoding2d(256, fh // 8, fw // 8)
-        layout = load_seeded(model, seed=args.seed)
-        model.eval()
+        theirs, model, commit, layout = _small_model(args.code, args.standins, args.seed, Path(td))
         tap = PoolTap(model.lss)
         t_build = time.perf_counter() - t0
-
-        frame = key_frame(Tables(args.dataroot), theirs, 0)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            _, post_rot, post_tran = theirs.img_transform(
-                _open_image(args.dataroot / frame["camera_file"]), (fw / IMAGE_W, fh / IMAGE_H), (fw, fh))
-        depth = depth_image(theirs, frame["points"], frame["rots"], frame["trans"], frame["intrins"], (fh, fw))
-        pts = theirs.pad_or_trim_to_np(frame["points"].T[:PILLAR_POINTS], [PILLAR_CAP, 5]).astype("float32")
-        n_real = min(PILLAR_POINTS, frame["points"].shape[1])
-        mask = np.ones(PILLAR_CAP, dtype=np.float32)
-        mask[n_real:] = 0.0
-        car_trans, ypr = _ego_pose(Tables(args.dataroot), frame["rec"])
-
         store: dict[str, Any] = {}
-
-        def make(name: str, shape: tuple[int, ...]) -> Any:
-            a = generated(name, shape)
-            store[f"{name}/seed"] = np.int64(SEEDS[name])
-            store[f"{name}/sum"] = np.float64(a.astype(np.float64).sum())
-            store[f"{name}/shape"] = np.asarray(shape, dtype=np.int64)
-            return torch.from_numpy(a)
-
-        b = lambda t: t.reshape(1, 1, *t.shape)  # noqa: E731 - batch 1, camera 1
-        cam_in = {"img": make("camera/img", (1, 1, 3, fh, fw)), "rots": b(frame["rots"]),
-                  "trans": frame["trans"].reshape(1, 1, 3), "intrins": b(frame["intrins"]),
-                  "post_rots": b(post_rot), "post_trans": post_tran.reshape(1, 1, 3),
-                  "projected_depth": torch.from_numpy(depth)[None]}
-        for k in ("rots", "trans", "intrins", "post_rots", "post_trans", "projected_depth"):
-            store[f"camera/{k}"] = cam_in[k].numpy()
-        store["pillars/points"] = pts[:n_real]
-        store["pillars/cap"] = np.int64(PILLAR_CAP)
-        store["e2e/car_trans"] = car_trans.numpy()
-        store["e2e/yaw_pitch_roll"] = ypr.numpy()
-        points_t, mask_t = torch.from_numpy(pts)[None], torch.from_numpy(mask)[None]
-
-        # running statistics from one training-mode pass over a batch of two e2e frames (the
-        # frame's inputs, the second with another random image); stored in the fixture
-        c2 = {k: torch.cat([v, v]) for k, v in cam_in.items()}
-        c2["img"] = torch.cat([cam_in["img"], torch.from_numpy(generated("calib/img", (1, 1, 3, fh, fw)))])
-        stats = calibrate_norms(model, lambda: model(
-            c2["img"], c2["trans"], c2["rots"], c2["intrins"], c2["post_trans"], c2["post_rots"],
-            torch.cat([points_t, points_t]), torch.cat([mask_t, mask_t]), torch.cat([car_trans[None]] * 2),
-            torch.cat([ypr[None]] * 2), None, c2["projected_depth"]))
-        for name, v in stats.items():
-            store[f"stats/{name}"] = v
-
-        cases: dict[str, tuple[Any, tuple[str, ...]]] = {}
-        times: dict[str, float] = {}
-        with torch.no_grad():
-            def run(name: str, outputs: tuple[str, ...], fn: Any) -> None:
-                t = time.perf_counter()
-                out = fn()
-                times[name] = time.perf_counter() - t
-                cases[name] = (out if isinstance(out, tuple) else (out,), outputs)
-
-            c = cam_in
-            run("camera", ("topdown", "depth", "image_features_out"),
-                lambda: model.lss(c["img"], c["rots"], c["trans"], c["intrins"], c["post_rots"], c["post_trans"],
-                                  None, c["projected_depth"]))
-            drift = tap.drift()
-            run("pillars", ("bev", "neck"), lambda: model.pp(points_t.clone(), mask_t.clone()))
-            lp_x, lp_img = make("lidar_pred/x", (1, 128, ny, nx)), make("lidar_pred/img", (1, 2048, fh // 8, fw // 8))
-            run("lidar_pred", ("out",), lambda: model.lidar_pred(lp_x, lp_img))
-            al_cam, al_lidar = make("align/cam", (1, 64, ny, nx)), make("align/lidar", (1, 128, ny, nx))
-            run("align", ("out",), lambda: model.fuser_AlignFA(al_cam, al_lidar))
-            dec_x = make("decoder/x", (1, 192, ny, nx))
-            run("decoder", ("semantic", "embedding", "direction"), lambda: model.bevencode(dec_x))
-            run("e2e", ("semantic", "embedding", "direction", "depth"),
-                lambda: model(c["img"], c["trans"], c["rots"], c["intrins"], c["post_trans"], c["post_rots"],
-                              points_t.clone(), mask_t.clone(), car_trans[None], ypr[None], None,
-                              c["projected_depth"]))
-
-        rows = []
-        for case, (outs, names) in cases.items():
-            if len(outs) != len(names):
-                raise RuntimeError(f"{case}: {len(outs)} outputs, expected {names}")
-            for name, t in zip(names, outs):
-                s = sample_output(t)
-                for k, v in s.items():
-                    store[f"{case}/{name}/{k}"] = v
-                rows.append((case, name, tuple(int(d) for d in s["shape"]), float(s["absmean"])))
+        frame, n_real, inputs = _frame_inputs(args.dataroot, theirs, store)
+        _calibrate(model, inputs, store)
+        cases, times, drift = _run_cases(model, tap, inputs, store)
+        rows = _store_outputs(cases, store)
         run_s = time.perf_counter() - t0
-        store["meta"] = np.asarray(json.dumps({
-            "source": "haomo-ai/SuperFusion, run by scripts/public_reference.py modules",
-            "commit": commit, "torch": torch.__version__, "torchvision": importlib.import_module("torchvision").__version__,
-            "numpy": np.__version__, "threads": 2, "weight_seed": args.seed, "derived_buffers": list(DERIVED),
-            "data_conf": SMALL_CONF, "xbound_used": XBOUND_NOTE,
-            "model_args": {"instance_seg": True, "embedded_dim": 16, "direction_pred": True, "angle_class": 36,
-                           "downsample": 4, "use_depth_enc": False, "pretrained": False, "add_depth_channel": True},
-            "positional_encodings": {"pe_lidar": [256, ny // 4, nx // 4], "pe_img": [256, fh // 8, fw // 8]},
-            "frame": {"sample_token": frame["rec"]["token"], "camera": frame["camera_file"],
-                      "lidar": frame["lidar_file"], "sweeps": 1, "min_distance": 2.2,
-                      "sweep_points": int(frame["points"].shape[1]), "pillar_points": n_real,
-                      "pillar_cap": PILLAR_CAP},
-            "seeds": SEEDS, "sample": {"seed": SAMPLE_SEED, "count": SAMPLE_COUNT},
-            "outputs": {case: list(names) for case, (_, names) in cases.items()},
-            "notes": {"pillars/neck": "their block3 output on the (x, y) grid: (1, 256, W/4, H/4), not transposed",
-                      "e2e": "inputs of camera (img, calibration, projected_depth) and pillars (points, mask); "
-                             "depth_enc None"},
-            "pool_drift": drift, "case_s": times, "build_s": t_build, "run_s": run_s,
-        }, sort_keys=True))
+        store["meta"] = np.asarray(_modules_meta(commit, args.seed, frame, n_real, cases, drift, times, t_build,
+                                                 run_s))
         store["layout"] = np.asarray(json.dumps([[n, list(s), d] for n, s, d in layout]))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(args.out, **store)

@@ -3,8 +3,9 @@ a frame's vector map; health, readiness, model metadata and Prometheus metrics b
 
 Layout (FastAPI's "bigger applications"): ``schemas`` (request / response models),
 ``middleware`` (body limit, auth, metrics, error handlers), ``state`` (what an instance
-holds, and the ``Depends`` that hand it to the routes), ``routes`` (an ``APIRouter``),
-and ``create_app`` here, which wires them together. The map viewer's page is served at
+holds, and the ``Depends`` that hand it to the routes), ``routes`` (the probes' router and
+the ``/v1`` map routes', thin: they read the parts and call ``map_request``), and
+``create_app`` here, which wires them together under one ``/v1`` router. The map viewer's page is served at
 ``/viewer/`` (``viewer``). The drive routes (``/v1/drives``: one global map that grows
 frame by frame, durable under ``Settings.drives_dir``) are ``drive_routes``.
 
@@ -17,14 +18,15 @@ from __future__ import annotations
 from contextlib import asynccontextmanager
 from typing import Callable
 
-from fastapi import FastAPI
+from fastapi import APIRouter, FastAPI
 
-from .drive_routes import add_drive_error_handler
+from superfusion.postprocess.pipeline import MapPipeline
+
+from .drive_routes import DRIVES_PREFIX, add_drive_error_handler
 from .drive_routes import router as drive_router
 from .metrics import Metrics
 from .middleware import AuthAndMetrics, BodyLimit, add_error_handlers
-from .pipeline import MapPipeline
-from .routes import router
+from .routes import V1_PREFIX, router, v1_router
 from .schemas import EXAMPLE_CALIBRATION  # noqa: F401 - re-exported for clients and tests
 from .settings import Settings
 from .state import ServiceState
@@ -73,8 +75,12 @@ def create_app(pipeline_factory: Callable[[], MapPipeline], settings: Settings |
     app.add_middleware(AuthAndMetrics, settings=settings, metrics=state.metrics)  # outside BodyLimit
     add_error_handlers(app)
     add_drive_error_handler(app)
-    app.include_router(router)
-    app.include_router(drive_router)  # /v1/drives (service.drive_routes; on with Settings.drives_dir)
+    app.include_router(router)  # /healthz, /readyz, /metrics
+    v1 = APIRouter(prefix=V1_PREFIX)
+    v1.include_router(v1_router)  # /v1/model, /v1/map, /v1/map/json
+    # /v1/drives (service.drive_routes; on with Settings.drives_dir)
+    v1.include_router(drive_router, prefix=DRIVES_PREFIX, tags=["drives"])
+    app.include_router(v1)
     mount_viewer(app, "service")
     _declare_bearer_auth(app)
     app.state.service = state

@@ -41,6 +41,7 @@ from fastapi.responses import JSONResponse, Response
 
 from superfusion.postprocess.drive_map import clip_polyline
 from superfusion.postprocess.formats import rest_element, to_rest, yaw_deg
+from superfusion.postprocess.pipeline import MapPipeline
 from superfusion.runtime.errors import InputError, TooLargeError
 from superfusion.runtime.geo import MAP_ORIGINS, from_wgs84, to_wgs84
 from superfusion.runtime.types import MapElement
@@ -48,11 +49,12 @@ from superfusion.runtime.types import MapElement
 from .drives import DriveError, DriveLimits, DriveStore, owner_of
 from .inputs import MultipartFrame
 from .middleware import bearer_token
-from .pipeline import MapPipeline
 from .schemas import ERROR_RESPONSES, EXAMPLE_CALIBRATION, error_body
 from .state import ServiceState, get_pipeline, get_state
 
+#: the drive routes: ``create_app`` includes them under ``/v1`` + ``DRIVES_PREFIX``
 router = APIRouter()
+DRIVES_PREFIX = "/drives"
 
 DRIVE_ERRORS = {**ERROR_RESPONSES, **{code: ERROR_RESPONSES[400] for code in (404, 409, 429)}}
 LOCATIONS = "^(" + "|".join(sorted(MAP_ORIGINS)) + ")$"
@@ -86,7 +88,7 @@ def _owner(request: Request, state: ServiceState) -> str | None:
     return owner_of(bearer_token(request.headers.get("authorization", "")))
 
 
-@router.post("/v1/drives", responses=DRIVE_ERRORS, summary="open a drive: a global map that grows frame by frame")
+@router.post("", responses=DRIVE_ERRORS, summary="open a drive: a global map that grows frame by frame")
 async def create_drive(request: Request,
                        location: str | None = Query(None, pattern=LOCATIONS, description="the nuScenes map location "
                                                     "of the frames' global frame (GeoJSON in WGS84 with it)"),
@@ -101,7 +103,7 @@ async def create_drive(request: Request,
     return {"drive_id": drive_id, "location": location}
 
 
-@router.get("/v1/drives", responses=DRIVE_ERRORS, summary="the open drives of this token")
+@router.get("", responses=DRIVE_ERRORS, summary="the open drives of this token")
 async def list_drives(request: Request, state: ServiceState = Depends(get_state),
                       store: DriveStore = Depends(get_drives)):
     drives = await run_in_threadpool(store.open_drives, _owner(request, state))
@@ -109,7 +111,7 @@ async def list_drives(request: Request, state: ServiceState = Depends(get_state)
                        for d in drives]}
 
 
-@router.post("/v1/drives/{drive_id}/frames", responses=DRIVE_ERRORS, summary="add one frame to a drive (multipart)")
+@router.post("/{drive_id}/frames", responses=DRIVE_ERRORS, summary="add one frame to a drive (multipart)")
 async def drive_frame(
     drive_id: str, request: Request,
     image: UploadFile = File(..., description="CAM_FRONT image, JPEG or PNG"),
@@ -137,18 +139,14 @@ async def drive_frame(
     def decode():
         return parts.decode(settings.max_image_pixels, settings.max_points, check_meta=placed)
 
-    state.waiting += 1
-    try:
-        assert state.slots is not None
-        async with state.slots:
-            frame = await run_in_threadpool(decode)
-            # a token the drive has applied: its first answer, the network not run again
-            stored = await run_in_threadpool(store.answer, drive_id, frame.token, owner)
-            if stored is None:
-                pred = await run_in_threadpool(pipeline.predict, frame)
-    finally:
-        state.waiting -= 1
-    if stored is None:
+    def work():
+        frame = decode()
+        # a token the drive has applied: its first answer, the network not run again
+        stored = store.answer(drive_id, frame.token, owner)
+        return frame, stored, (pipeline.predict(frame) if stored is None else None)
+
+    frame, stored, pred = await state.held(work)
+    if pred is not None:
         state.metrics.observe_stages(pred.timings_ms)
         body = to_rest(pred, getattr(pipeline.engine, "sha256", ""))
         summary = await run_in_threadpool(store.add_frame, drive_id, pred,
@@ -207,7 +205,7 @@ def clip_elements(elements: list[MapElement], box: tuple[float, float, float, fl
     return out
 
 
-@router.get("/v1/drives/{drive_id}/map", responses=DRIVE_ERRORS, summary="a drive's map so far")
+@router.get("/{drive_id}/map", responses=DRIVE_ERRORS, summary="a drive's map so far")
 async def drive_map(drive_id: str, request: Request,
                     format: str = Query("json", pattern="^(json|geojson|png)$"),
                     bbox: str | None = Query(None, description=BBOX_HELP),
@@ -277,7 +275,7 @@ def _read_map(store: DriveStore, drive_id: str, owner: str | None, fmt: str, box
         ext = index.get("extent")
         latest = store.latest(drive_id, index) if fmt == "json" else None
     if fmt == "png":
-        from .render import encode_png, render_stitched
+        from superfusion.postprocess.render import encode_png, render_stitched
 
         return Response(encode_png(render_stitched(sm, title=f"drive {drive_id}: {n} frames, version {version}")),
                         media_type="image/png", headers=_version_headers(version))
@@ -298,7 +296,7 @@ def _read_map(store: DriveStore, drive_id: str, owner: str | None, fmt: str, box
     return JSONResponse(body, headers=_version_headers(version))
 
 
-@router.delete("/v1/drives/{drive_id}", responses=DRIVE_ERRORS, summary="close a drive and delete its map")
+@router.delete("/{drive_id}", responses=DRIVE_ERRORS, summary="close a drive and delete its map")
 async def delete_drive(drive_id: str, request: Request, state: ServiceState = Depends(get_state),
                        store: DriveStore = Depends(get_drives)):
     await run_in_threadpool(store.delete, drive_id, _owner(request, state))

@@ -5,6 +5,8 @@ turns it into a 4xx. Nothing here imports fastapi, so batch jobs can reuse it.
 """
 from __future__ import annotations
 
+import base64
+import binascii
 import io
 import json
 from collections.abc import Sequence
@@ -280,3 +282,24 @@ class MultipartFrame:
         sw = [decode_points(data, name, field=f"sweeps[{i}]", max_points=max_points)
               for i, (data, name) in enumerate(self.sweeps)]
         return build_frame(img, pts, meta, sw, max_points=max_points, warnings=warns)
+
+
+def json_frame(req, max_image_pixels: int = MAX_IMAGE_PIXELS, max_points: int = MAX_POINTS) -> Frame:
+    """The frame of a ``POST /v1/map/json`` body (``service.schemas.MapJSONRequest``: base64
+    image, points and sweeps, the calibration as JSON); each bad buffer an ``InputError``
+    naming its field."""
+    warns: list[str] = []
+    img = decode_image(_b64(req.image_b64, "image_b64"), "image_b64", max_image_pixels, warnings=warns)
+    name = "points.npy" if req.points_format == "npy" else "points.pcd.bin"
+    pts = decode_points(_b64(req.points_b64, "points_b64"), name, "points_b64", max_points)
+    meta = parse_calibration(req.calibration, (img.shape[1], img.shape[0]))
+    sw = [decode_points(_b64(s, f"sweeps_b64[{i}]"), name, f"sweeps_b64[{i}]", max_points)
+          for i, s in enumerate(req.sweeps_b64)]
+    return build_frame(img, pts, meta, sw, max_points=max_points, warnings=warns)
+
+
+def _b64(s: str, field: str) -> bytes:
+    try:
+        return base64.b64decode(s, validate=True)
+    except (binascii.Error, ValueError):
+        raise InputError(field, "base64 text", "characters outside the base64 alphabet") from None

@@ -8,8 +8,9 @@ import time
 import urllib.error
 import urllib.request
 
+from superfusion.postprocess.pipeline import MapPipeline
+
 from .app import create_app
-from .pipeline import MapPipeline
 from .settings import Settings
 
 
@@ -18,13 +19,12 @@ def service_engine(path: str, threads: int, backend: str, backend_cache: str | N
     on the viewer's bundled example frame (a real frame, not noise), and its choice is kept
     in ``backend_cache`` (``runtime.engine.backend_cache_dir``: a folder, "off", or None for
     the default)."""
-    from superfusion.runtime.engine import Engine, backend_cache_dir, split_backend
+    from superfusion.runtime.engine import Engine, backend_cache_dir
 
     from .viewer import example_frame
 
-    name, precision = split_backend(backend)
-    auto = name == "auto"
-    return Engine(path, threads=threads, backend=name, precision=precision,
+    auto = backend == "auto"
+    return Engine(path, threads=threads, backend=backend,
                   auto_frames=(lambda config: [example_frame()]) if auto else None,
                   auto_cache=backend_cache_dir(backend_cache) if auto else None)
 

@@ -87,11 +87,19 @@ def route_label(request: Request) -> str:
     """The route TEMPLATE a request matched (e.g. "/v1/map"), or "unmatched": metrics are
     labelled by it, so that arbitrary client paths cannot grow the label set. Before the
     app has routed the request (a 401 from the auth check) the template is looked up, also
-    inside included routers (FastAPI keeps those in a route without ``.path``)."""
-    route = request.scope.get("route")
-    if route is not None and getattr(route, "path", None):
-        return route.path
-    return _template(request.app.router.routes, request.scope) or UNMATCHED
+    inside included routers (FastAPI keeps those in a route without ``.path``). The lookup
+    comes first also after routing: the matched route's own ``.path`` lacks the prefixes of
+    the routers it was included through (``/v1``, ``/v1/drives``)."""
+    scope = request.scope
+    # the request as it came in: routing through an included router rewrites the scope
+    # (its root_path / route) for the router's own routes
+    found = _template(request.app.router.routes, {"type": scope["type"], "path": scope["path"],
+                                                  "method": scope.get("method", "GET"), "root_path": "",
+                                                  "app_root_path": ""})
+    if found is not None:
+        return found
+    route = scope.get("route")
+    return route.path if route is not None and getattr(route, "path", None) else UNMATCHED
 
 
 def _template(routes, scope) -> str | None:
@@ -106,11 +114,11 @@ def _template(routes, scope) -> str | None:
             path = scope["path"]
             sub = {**scope, "path": path[len(prefix):] if prefix and path.startswith(prefix) else path}
             found = _template(inner.routes, sub)
-            if found:
+            if found is not None:  # "" too: a route at its router's prefix itself (GET /v1/drives)
                 return prefix + found if prefix and not found.startswith(prefix) else found
             continue
         match, _ = r.matches(scope)
-        if match != Match.NONE and getattr(r, "path", None):  # PARTIAL: the route, another method
+        if match != Match.NONE and getattr(r, "path", None) is not None:  # PARTIAL: the route, another method
             return r.path
     return None
 

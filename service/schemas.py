@@ -1,9 +1,16 @@
 """The REST API's request and response models (pydantic), and the error body shape."""
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, Field
+
+from superfusion.runtime.types import LINE_CLASS_NAMES, LINE_CLASSES
+
+if TYPE_CHECKING:
+    ClassName = str
+else:  # the map element classes of runtime.types' table, as the OpenAPI enum of ``ElementOut.type``
+    ClassName = Literal[LINE_CLASS_NAMES]
 
 EXAMPLE_CALIBRATION = {
     "intrinsics": [[1266.4, 0.0, 816.3], [0.0, 1266.4, 491.5], [0.0, 0.0, 1.0]],
@@ -15,8 +22,8 @@ EXAMPLE_CALIBRATION = {
 
 
 class ElementOut(BaseModel):
-    type: Literal["divider", "ped_crossing", "boundary"]
-    cls: int = Field(description="class id: 1 divider, 2 ped_crossing, 3 boundary")
+    type: ClassName
+    cls: int = Field(description="class id: " + ", ".join(f"{c} {LINE_CLASS_NAMES[k]}" for k, c in enumerate(LINE_CLASSES)))
     pts: list[list[float]] = Field(description="polyline [[x, y], ...] in ego metres, ordered along the line")
     pts_global: list[list[float]] | None = Field(None, description="the polyline in global metres (when ego_pose is given)")
     confidence_level: float

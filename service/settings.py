@@ -6,6 +6,9 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 
+from superfusion.runtime.errors import InputError
+from superfusion.runtime.registry import cli_choices
+
 
 def _env_int(name: str, default: int) -> int:
     v = os.environ.get(name)
@@ -16,7 +19,8 @@ def _env_int(name: str, default: int) -> int:
 class Settings:
     model_path: str = ""
     threads: int = 1                  # onnxruntime intra-op threads per inference
-    backend: str = "auto"             # engine backend: auto, ort, openvino, openvino-bf16
+    #: engine backend, as ``superfusion serve --backend`` spells it (runtime.registry.cli_choices("serve"))
+    backend: str = "auto"
     #: where auto keeps its choice: a folder, "off", or None: runtime.engine.backend_cache_dir's default
     backend_cache: str | None = None
     max_concurrency: int = 2          # inferences running at once
@@ -43,6 +47,11 @@ class Settings:
     drive_idle_s: float = field(default_factory=lambda: _env_float("SUPERFUSION_DRIVE_IDLE_S", 3600.0))
     #: frames this much older than a drive's newest timestamp are refused (409)
     drive_reorder_window_s: float = field(default_factory=lambda: _env_float("SUPERFUSION_DRIVE_REORDER_WINDOW_S", 30.0))
+
+    def __post_init__(self) -> None:
+        if self.backend not in cli_choices("serve"):
+            raise InputError("backend (SUPERFUSION_BACKEND)", f"one of {', '.join(cli_choices('serve'))}",
+                             repr(self.backend))
 
     def tokens(self) -> tuple[str, ...]:
         """Every accepted bearer token (``api_token`` first), without repeats; empty: auth off."""

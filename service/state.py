@@ -7,14 +7,18 @@ import asyncio
 import logging
 import threading
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, TypeVar
 
 from fastapi import Depends, Request
+from fastapi.concurrency import run_in_threadpool
+
+from superfusion.postprocess.pipeline import MapPipeline
 
 from .metrics import Metrics
 from .middleware import Busy, NotReady
-from .pipeline import MapPipeline
 from .settings import Settings
+
+T = TypeVar("T")
 
 
 @dataclass
@@ -45,6 +49,18 @@ class ServiceState:
         """Refuse (503) before any heavy work when the queue is full."""
         if self.waiting >= self.settings.max_queue + self.settings.max_concurrency:
             raise Busy()
+
+    async def held(self, work: Callable[[], T]) -> T:
+        """``work()`` in a worker thread (never on the event loop, so /healthz answers whatever
+        the requests carry) while holding one of the ``max_concurrency`` slots, counted as
+        waiting (``admit``'s queue) until it is done."""
+        self.waiting += 1
+        try:
+            assert self.slots is not None
+            async with self.slots:
+                return await run_in_threadpool(work)
+        finally:
+            self.waiting -= 1
 
 
 def get_state(request: Request) -> ServiceState:

@@ -125,7 +125,7 @@ def mount_viewer(app, mode: str, extra: dict | None = None) -> None:
 
 class FrameSource(Protocol):
     """What ``superfusion view`` reads from the dataset a predict run mapped (the camera
-    file, the frame's sensors and calibration, the GT map); ``cli/view.py`` implements it
+    file, the frame's sensors and calibration, the GT map); ``jobs/view.py`` implements it
     over the nuScenes reader."""
 
     def camera(self, token: str) -> tuple[bytes, str]: ...
@@ -137,7 +137,7 @@ class FrameSource(Protocol):
 
 class BatchOutput:
     """A ``superfusion predict`` output folder, read-only: its samples, scenes, stitched
-    maps and scores (the layout of ``cli/batch.py``)."""
+    maps and scores (the layout of ``jobs/batch.py``)."""
 
     def __init__(self, out: str | Path):
         self.out = Path(out)

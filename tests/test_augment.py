@@ -137,3 +137,43 @@ def test_photometric_jitter_touches_only_the_image_and_is_seeded(sample):
     assert off is sample
     with pytest.raises(ValueError, match="image"):
         photometric(np.zeros((4, 4), np.uint8), np.random.default_rng(0))
+
+
+def test_intensity_perturbation_touches_only_the_intensity_is_seeded_and_smooth_in_space(sample):
+    from superfusion.export.augment import perturb_intensity
+
+    cfg = AugmentConfig(mirror_prob=0.0, intensity_gain=0.5, intensity_texture=0.8, intensity_texture_m=1.0)
+    a = augment(sample, np.random.default_rng(7), cfg)
+    b = augment(sample, np.random.default_rng(7), cfg)
+    assert np.array_equal(a["points"], b["points"])  # one rng state, one result
+    p, q = sample["points"], a["points"]
+    assert np.array_equal(p[:, [0, 1, 2, 4]], q[:, [0, 1, 2, 4]])  # geometry and time untouched
+    assert not np.array_equal(p[:, 3], q[:, 3])
+    assert np.array_equal(q[:, 3], np.round(q[:, 3])) and q[:, 3].min() >= 0 and q[:, 3].max() <= 255
+    for k in ("image", "K", "cam_to_ego", "depth_target"):  # the image is jittered as without it
+        assert np.array_equal(a[k], augment(sample, np.random.default_rng(7), AugmentConfig(mirror_prob=0.0))[k])
+    # the texture: points close together share their factor, far apart they do not
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-40, 40, (4000, 2))
+    pts = np.column_stack([xy, np.zeros(4000), np.full(4000, 100.0), np.zeros(4000)]).astype(np.float32)
+    near = pts.copy()
+    near[:, 0] += 0.05
+    far = pts.copy()
+    far[:, 0] += 7.0
+    both = perturb_intensity(np.concatenate([pts, near, far]), np.random.default_rng(3), texture=0.5)[:, 3]
+    f0, f1, f2 = np.log(np.maximum(both[:4000], 1)), np.log(np.maximum(both[4000:8000], 1)), np.log(
+        np.maximum(both[8000:], 1))
+    assert np.corrcoef(f0, f1)[0, 1] > 0.9 and abs(np.corrcoef(f0, f2)[0, 1]) < 0.1
+    # off draws nothing: the same rng state afterwards, the same points
+    r = np.random.default_rng(9)
+    assert np.array_equal(perturb_intensity(p, r), p) and r.random() == np.random.default_rng(9).random()
+    with pytest.raises(Exception, match="intensity_texture_m"):
+        perturb_intensity(p, rng, texture=0.5, texture_m=0.0)
+
+
+def test_train_refuses_a_negative_intensity_perturbation(tmp_path, capsys):
+    from superfusion.cli.main import main
+
+    assert main(["train", "--preset", "tiny", "--dataroot", str(tmp_path), "--out", str(tmp_path / "o"),
+                 "--intensity-gain", "-1"]) != 0
+    assert "--intensity-gain" in capsys.readouterr().err

@@ -17,8 +17,8 @@ import pytest
 from test_engine import _frame
 
 from superfusion.postprocess.formats import to_submission
+from superfusion.postprocess.pipeline import MapPipeline
 from superfusion.runtime import engine as engine_mod
-from superfusion.runtime.backends import INSTALL_HINT
 from superfusion.runtime.engine import (
     AUTO_MIN_AGREEMENT,
     AUTO_MIN_AGREEMENT_INT8,
@@ -33,9 +33,9 @@ from superfusion.runtime.engine import (
     cpu_model,
     describe_auto,
 )
-from superfusion.runtime.errors import ModelError
+from superfusion.runtime.errors import MissingExtraError, ModelError
+from superfusion.runtime.registry import BACKENDS
 from superfusion.runtime.types import Frame
-from superfusion.service.pipeline import MapPipeline
 
 BUNDLED = Path(__file__).resolve().parents[1] / "models" / "superfusion-long.onnx"
 HEADS = ("semantic", "embedding", "direction")
@@ -125,6 +125,23 @@ def test_auto_takes_the_fastest_backend_that_agrees(tiny_onnx, frames):
     synthetic = Engine(path, backend="auto", auto_trial_rounds=2)  # no frames given: seeded synthetic ones
     assert synthetic.auto_trial is not None and synthetic.auto_trial["synthetic_frames"]
     assert not synthetic.frustums._store  # the synthetic rigs are not kept in the cache
+
+
+def test_loading_and_choosing_are_separate_steps(tiny_onnx, frames, monkeypatch):
+    """``choose_backend`` runs the trial on an engine loaded on onnxruntime and returns its
+    choice without switching the engine; ``Engine(backend="auto")`` is the two in a row."""
+    from superfusion.runtime.engine import choose_backend
+
+    _, path = tiny_onnx
+    _fake_clock(monkeypatch, {"ort": 30.0, "openvino-fp32": 20.0, "openvino-bf16": 25.0})
+    eng = Engine(path)
+    assert eng.backend == "ort" and eng.auto_trial is None
+    trial, chosen = choose_backend(eng, frames[:2], rounds=2)
+    assert chosen.name == trial["chosen"] == "openvino-fp32" and eng.backend == "ort"
+    auto = Engine(path, backend="auto", auto_frames=frames[:2], auto_trial_rounds=2)
+    assert auto.auto_trial is not None and auto.backend == "openvino-fp32"
+    assert {k: v for k, v in auto.auto_trial.items() if k not in ("from_cache", "cache_file", "measured_at")} == \
+        {k: v for k, v in trial.items() if k != "measured_at"}
 
 
 def _fake_clock(monkeypatch, ms: dict, disagree=()):
@@ -326,21 +343,26 @@ def test_auto_runs_an_int8_model_on_the_fastest_agreeing_backend(sim_small):
 def test_missing_openvino_names_the_backend_and_the_extra(tiny_onnx, monkeypatch):
     _, path = tiny_onnx
     monkeypatch.setitem(sys.modules, "openvino", None)  # `import openvino` raises ImportError
-    with pytest.raises(ModelError, match=r"backend='openvino'.*pip install superfusion\[openvino\]"):
+    with pytest.raises(MissingExtraError, match=r"backend 'openvino-fp32' needs the 'openvino' extra .*"
+                                                r"pip install 'superfusion\[openvino\]'"):
         Engine(path, backend="openvino")
     eng = Engine(path, backend="auto")  # auto falls back to onnxruntime and says why
     assert eng.backend == "ort" and eng.auto_trial is not None
-    assert INSTALL_HINT in eng.auto_trial["skipped"]["openvino"]
+    install = BACKENDS["openvino-fp32"].install_command()
+    assert install == "pip install 'superfusion[openvino]'" and install in eng.auto_trial["skipped"]["openvino"]
 
 
 def test_bad_backend_and_precision_are_named(tiny_onnx):
     _, path = tiny_onnx
-    with pytest.raises(ModelError, match=r"backend: expected one of ort, openvino, auto, got 'tensorrt'"):
+    with pytest.raises(ModelError, match=r"backend: expected one of ort, openvino, auto, openvino-fp32, "
+                                         r"openvino-bf16, ort-int8, openvino-int8, got 'tensorrt'"):
         Engine(path, backend="tensorrt")
     with pytest.raises(ModelError, match=r"precision: expected None, 'fp32' or 'bf16', got 'int4'"):
         Engine(path, backend="openvino", precision="int4")
-    with pytest.raises(ModelError, match="ort backend runs fp32 only"):
+    with pytest.raises(ModelError, match="ort backend runs fp32 only; bf16 runs on openvino-bf16"):
         Engine(path, precision="bf16")
+    with pytest.raises(ModelError, match="openvino-bf16 backend runs bf16 only"):
+        Engine(path, backend="openvino-bf16", precision="fp32")
     with pytest.raises(ModelError, match="auto' chooses the precision"):
         Engine(path, backend="auto", precision="fp32")
     with pytest.raises(ModelError, match="no such file"):
@@ -391,7 +413,6 @@ def test_predict_backend_cache_flag(tiny_onnx, sim_small, tmp_path, capsys):
 def test_predict_with_workers_chooses_once_for_all_of_them(tiny_onnx, sim_small, tmp_path, capsys):
     """``--workers 2 --backend auto``: the choice is made once, in the driver, and every worker
     runs it, so the files are those of a one-process run on the chosen backend."""
-    from superfusion.cli.batch import _BACKEND_SPEC
     from superfusion.cli.main import main
 
     _, path = tiny_onnx
@@ -401,7 +422,7 @@ def test_predict_with_workers_chooses_once_for_all_of_them(tiny_onnx, sim_small,
     said = [m for m in capsys.readouterr().out.splitlines() if m.startswith("predict: inference on")]
     assert len(said) == 1 and "; backend auto: " in said[0]
     chosen = said[0].split(";")[0].removeprefix("predict: inference on ")
-    assert main([*args, "--out", str(tmp_path / "w1"), "--backend", _BACKEND_SPEC[chosen]]) == 0
+    assert main([*args, "--out", str(tmp_path / "w1"), "--backend", BACKENDS[chosen].cli]) == 0
     assert capsys.readouterr().out.count(f"predict: inference on {chosen}") == 1
     files = [{p.name: p.read_bytes() for p in sorted((tmp_path / w / "samples").glob("*.json"))} for w in ("w2", "w1")]
     assert len(files[0]) == 3 and files[0] == files[1]

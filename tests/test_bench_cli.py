@@ -81,11 +81,7 @@ def test_bench_names_the_bad_flag(flags, message, tiny_onnx, sim_small, capsys):
 def test_bench_times_a_compare_model_on_every_backend(tiny_onnx, sim_small, tmp_path, capsys):
     """``--compare-model``: the scatter-add export of the same weights beside the default one,
     on each fp32 / bf16 backend, rows labelled by pooling (by file name when not unique)."""
-    from superfusion.cli.bench import POOLING_KEY
-    from superfusion.export.onnx_export import POOLING_KEY as EXPORT_KEY
     from superfusion.export.onnx_export import export_onnx
-
-    assert POOLING_KEY == EXPORT_KEY
     model, path = tiny_onnx
     scatter = tmp_path / "tiny-scatter.onnx"
     export_onnx(model, scatter, pooling="scatter-add")
@@ -216,7 +212,7 @@ def test_bench_int8_model_speedup_is_against_fp32_onnxruntime(tiny_onnx, tiny_in
 def test_bench_caps_the_fraction_of_peak_and_says_so(tiny_onnx, sim_small, tmp_path, capsys, monkeypatch):
     """A CPU faster than the peak model (here: a model of a 1 MHz core) reads 100 %, never
     more: the uncapped ratio and the flag are in the JSON, the cap is said in the output."""
-    from superfusion.cli import bench as bench_cli
+    from superfusion.jobs import bench as bench_cli
 
     real = bench_cli.cpu_peak()
     slow = {**real, "ghz": 1e-3, **bench_cli.peak_model(set(), 1e-3)}
@@ -234,7 +230,7 @@ def test_bench_caps_the_fraction_of_peak_and_says_so(tiny_onnx, sim_small, tmp_p
 def test_peak_model_per_precision():
     """FLOPs per cycle and core by unit: int8 on AVX2 (vpmaddubsw) is 4 x its fp32 FMA peak;
     VNNI and AMX more; no bf16 unit: bf16 runs at the fp32 peak."""
-    from superfusion.cli.bench import peak_model
+    from superfusion.jobs.bench import peak_model
 
     avx2 = peak_model({"avx", "avx2", "fma"}, 2.0)["flops_per_cycle_per_core"]
     assert avx2 == {"fp32": 32, "bf16": 32, "int8": 128}
@@ -250,7 +246,7 @@ def test_peak_fraction_of_the_issue_case_is_below_one():
     """The reported case: the bundled int8 model (11.81 G effective FLOPs, 11.56 G of them in
     int8 nodes) at 93 ms = 127 GFLOP/s on one AVX2 core at 2.45 GHz read 1.62 against the
     fp32 peak (78 GFLOP/s); with its int8 nodes at the int8 peak it is 0.43."""
-    from superfusion.cli.bench import peak_fraction, peak_model
+    from superfusion.jobs.bench import peak_fraction, peak_model
 
     peaks = peak_model({"avx2", "fma"}, 2.45)["peak_gflops_per_core"]
     f = peak_fraction({"int8": 11.56e9, "float": 0.25e9}, 0.093, peaks, threads=1)
@@ -262,3 +258,26 @@ def test_peak_fraction_of_the_issue_case_is_below_one():
     assert fp32["fraction_of_peak_raw"] == pytest.approx(1.62, abs=0.01)
     # threads beyond the cores add no peak
     assert peak_fraction({"float": 1e9}, 0.1, peaks, threads=8, cores=2)["peak_gflops"] == pytest.approx(2 * 78.4)
+
+
+def test_graph_flops_counts_what_torchs_flop_counter_counts(tiny_onnx, sim_small):
+    """The one FLOP counter (``jobs.bench.graph_flops``: ONNX shape inference on the frame's
+    input shapes) gives the same effective FLOPs as torch's ``FlopCounterMode`` running the
+    network on the same inputs (the cross-check the removed bench/bench_inference.py made)."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from superfusion.datasets.nuscenes import NuScenesReader
+    from superfusion.jobs.bench import graph_flops
+    from superfusion.runtime.engine import Engine
+
+    model, path = tiny_onnx
+    eng = Engine(path, threads=1)
+    reader = NuScenesReader(sim_small, "v1.0-mini")
+    feed = eng.prepare(reader.frame(reader.sample_tokens()[0], sweeps=eng.sweeps, skip_missing_sweeps=True,
+                                    **eng.frame_options))
+    counted = graph_flops(path, feed)
+    assert counted is not None and counted["nodes_without_shapes"] == 0
+    with torch.no_grad(), FlopCounterMode(display=False) as fc:
+        model(**{k: torch.from_numpy(v) for k, v in feed.items()})
+    assert counted["flops"] == pytest.approx(fc.get_total_flops(), rel=1e-3)

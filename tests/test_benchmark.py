@@ -1,10 +1,12 @@
-"""`superfusion benchmark`: the definition, building its worlds, and the train commands."""
+"""`superfusion benchmark`: the definitions, building their worlds, the train commands and
+where each definition's report goes."""
 import json
+from pathlib import Path
 
 import pytest
 
-from superfusion.cli.benchmark import build, load_definition, train_argv
 from superfusion.cli.main import build_parser, main
+from superfusion.jobs.benchmark import build, load_definition, results_paths, train_argv
 from superfusion.runtime.errors import InputError
 
 
@@ -24,6 +26,11 @@ def test_the_repository_definition_is_complete_and_keeps_test_apart():
     assert args.preset == d["recipe"]["preset"] and args.variant == "lidar_only" and args.seed == 1
     assert args.out.endswith("lidar_only-s1") and args.resume and args.time_limit_min == 30
     assert args.train_scenes == d["splits"]["train"]["scenes"]
+    # a study's factor: more train flags after the recipe's, a repeated flag taking its later value
+    argv = train_argv(d, "R", "RUNS", "camera_only", 0, extra=["--camera-trunk", "efficientnet-lite0",
+                                                               "--dataroot", "other/trainval"])
+    args = build_parser().parse_args(argv)
+    assert args.camera_trunk == "efficientnet-lite0" and args.dataroot == "other/trainval"
 
 
 def test_build_simulates_once_and_names_bad_worlds(tmp_path, capsys):
@@ -60,3 +67,32 @@ def test_commands_lists_every_arm_and_seed(capsys):
     assert n_arms == 15 and len(lines) == n_arms * len(d["arms"]["seeds"])
     assert any("--variant depth_encoder_bin" in line for line in lines)
     assert all(line.startswith("superfusion train --preset long") for line in lines)
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_sim_v3_is_sim_v2_on_the_newest_physics_in_fp32():
+    v2, v3 = (load_definition(REPO / "benchmarks" / f"sim-v{k}.json") for k in (2, 3))
+    from superfusion.datasets.sim.physics import PHYSICS
+
+    assert {w["physics"] for w in v3["worlds"].values()} == {PHYSICS}
+    assert {w["physics"] for w in v2["worlds"].values()} == {2}  # sim-v2 stays as it was
+    # same worlds (seeds, sizes, stress flags), splits, arms and recipe but for the precision
+    strip = lambda ws: {k: {**w, "physics": None} for k, w in ws.items()}  # noqa: E731
+    assert strip(v2["worlds"]) == strip(v3["worlds"])
+    assert v2["splits"] == v3["splits"] and v2["arms"] == v3["arms"]
+    assert {**v2["recipe"], "precision": None, "note": None} == {**v3["recipe"], "precision": None, "note": None}
+    assert v3["recipe"]["precision"] == "fp32"
+    test_seed = v3["worlds"][v3["splits"]["test"]["world"]]["seed"]
+    assert test_seed != v3["worlds"][v3["splits"]["train"]["world"]]["seed"]  # the held-out world
+
+
+def test_each_definition_reports_into_its_own_files(tmp_path):
+    v2, v3 = (load_definition(REPO / "benchmarks" / f"sim-v{k}.json") for k in (2, 3))
+    assert results_paths(v2) == (Path("docs/results.md"), Path("docs/results"))
+    md3, folder3 = results_paths(v3)
+    assert md3 != Path("docs/results.md") and folder3 != Path("docs/results")
+    assert results_paths(v2, tmp_path / "r.md") == (tmp_path / "r.md", tmp_path / "results")
+    assert results_paths(v3, tmp_path / "r.md") == (tmp_path / "r.md", folder3)  # the runs never mix
+    assert json.loads((REPO / "docs" / "results" / "runs.json").read_text())["worlds"]  # sim-v2's records stay

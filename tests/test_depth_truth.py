@@ -1,12 +1,21 @@
-"""The simulator's true depth images, and the depth targets measured against them."""
+"""The simulator's true depth images, and the depth targets measured against them
+(scripts/depth_check.py, the research helper of scripts/depth_targets.py)."""
+import importlib.util
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from superfusion.datasets.depth_check import markdown, measure, truth_at_centres
 from superfusion.datasets.nuscenes import NuScenesReader
 from superfusion.datasets.sim.depth import depth_path, depth_size, read_depth, write_depth
 from superfusion.runtime.config import preset
 from superfusion.runtime.errors import DatasetError
+
+_SPEC = importlib.util.spec_from_file_location("depth_check", Path(__file__).parents[1] / "scripts" / "depth_check.py")
+assert _SPEC is not None and _SPEC.loader is not None
+depth_check = importlib.util.module_from_spec(_SPEC)
+_SPEC.loader.exec_module(depth_check)
+markdown, measure, truth_at_centres = depth_check.markdown, depth_check.measure, depth_check.truth_at_centres
 
 
 @pytest.fixture(scope="module")

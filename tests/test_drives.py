@@ -21,12 +21,12 @@ from conftest import wait_ready
 from fastapi.testclient import TestClient
 from test_stitch import GRID, START, U, _global_map
 
+from superfusion.postprocess.pipeline import MapPipeline
 from superfusion.postprocess.stitch import stitch
 from superfusion.runtime.types import MapElement, MapPrediction
 from superfusion.service.app import EXAMPLE_CALIBRATION, create_app
 from superfusion.service.drives import DriveLimits, DriveStore
 from superfusion.service.inputs import parse_pose
-from superfusion.service.pipeline import MapPipeline
 from superfusion.service.settings import Settings
 
 ROAD = _global_map()

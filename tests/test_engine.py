@@ -91,3 +91,22 @@ def test_optimised_model_cache_is_written_then_reused(tiny_onnx, tmp_path):
     feed = first.prepare(_frame(first.config))
     a, b = first.run(feed), second.run(feed)
     assert all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_kernels_import_none_of_the_preprocessing_and_warm_compiles_them():
+    """runtime.kernels is imported by the preprocessing (pillars, frustum, preprocess): it
+    must import none of it back (it imports no project module at all); the warm-up that
+    preprocesses a synthetic frame lives in the engine."""
+    import ast
+    from pathlib import Path
+
+    from superfusion.runtime import kernels
+    from superfusion.runtime.engine import warm_kernels
+
+    tree = ast.parse(Path(kernels.__file__).read_text(encoding="utf-8"))
+    local = [n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and (n.level or 0) > 0]
+    absolute = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+    absolute += [n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and not n.level]
+    assert local == [] and not [m for m in absolute if m.startswith("superfusion")]
+    warm_kernels()
+    assert kernels._COMPILED is not None  # (the test install has numba)

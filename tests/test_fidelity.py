@@ -129,8 +129,8 @@ def test_score_and_report_end_to_end(tmp_path, sim_small, capfd):
 
     import torch
 
-    from superfusion.cli.benchmark import TABLES_BEGIN, TABLES_END, report, score
     from superfusion.export.model import build_model
+    from superfusion.jobs.benchmark import TABLES_BEGIN, TABLES_END, report, score
     from superfusion.runtime.config import preset
     from superfusion.runtime.errors import InputError
 
@@ -230,8 +230,8 @@ def test_store_records_adds_replaces_and_checks_runs(tmp_path):
     """The records the report keeps: a new seed is added, a seed recorded on its own is
     replaced by its run (the log says how far its numbers moved), a seed inside a carried
     aggregate stays there and its run is checked against the aggregate's range."""
-    from superfusion.cli.benchmark import store_records
     from superfusion.evaluation.fidelity import run_numbers, variant_entry
+    from superfusion.jobs.benchmark import store_records
 
     d = {"splits": {"test": {"world": "test"}}, "worlds": {"test": {}},
          "arms": {"table1": ["superfusion", "lidar_only", "bevfusion"], "table4": [], "seeds": [0, 1]}}

@@ -50,8 +50,8 @@ def _map_area(dataroot, location):
 
 
 def test_predict_writes_geojson_that_gdal_places_inside_the_map(sim_small, tiny_onnx, tmp_path):
-    from superfusion.cli.batch import predict_dataset
     from superfusion.datasets.nuscenes import NuScenesReader
+    from superfusion.jobs.batch import predict_dataset
 
     _, model = tiny_onnx
     out = tmp_path / "out"
@@ -82,8 +82,8 @@ def test_predict_writes_geojson_that_gdal_places_inside_the_map(sim_small, tiny_
 
 @pytest.mark.skipif(not (REAL / "v1.0-mini" / "sample.json").is_file(), reason="../shared/real-nuscenes absent")
 def test_real_frames_land_in_their_city(tmp_path):
-    from superfusion.cli.batch import predict_dataset
     from superfusion.datasets.nuscenes import NuScenesReader
+    from superfusion.jobs.batch import predict_dataset
 
     model = Path(__file__).resolve().parents[1] / "models" / "superfusion-long.onnx"
     predict_dataset(REAL, model, tmp_path / "out", limit=2, progress=False, log=lambda *_: None)

@@ -13,11 +13,11 @@ import pytest
 from conftest import wait_ready
 from fastapi.testclient import TestClient
 
+from superfusion.postprocess.pipeline import MapPipeline
 from superfusion.runtime.grid import BEVGrid
 from superfusion.runtime.images import image_warnings, jpeg_integrity
 from superfusion.service.app import EXAMPLE_CALIBRATION, create_app
 from superfusion.service.inputs import decode_image
-from superfusion.service.pipeline import MapPipeline
 from superfusion.service.settings import Settings
 
 
@@ -141,8 +141,8 @@ def test_rest_response_carries_the_image_warning(client):
 
 
 def test_predict_sample_json_carries_the_image_warning(sim_small, tiny_onnx, tmp_path):
-    from superfusion.cli.batch import predict_dataset, safe_name
     from superfusion.datasets.nuscenes import NuScenesReader, load_image
+    from superfusion.jobs.batch import predict_dataset, safe_name
 
     _, model = tiny_onnx
     data = tmp_path / "data"

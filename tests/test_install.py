@@ -62,7 +62,27 @@ def test_make_passes_pytest_arguments_and_the_demo_venv_has_the_service():
     dry = subprocess.run(["make", "-n", "-C", str(ROOT), "test", "PYTEST_ARGS=-x -k some_test"],
                          capture_output=True, text=True, timeout=60)
     assert dry.returncode == 0, dry.stderr
-    assert "-m pytest -q -x -k some_test" in dry.stdout
+    assert "-m pytest -q -n auto --dist loadfile -x -k some_test" in dry.stdout  # one process per core
+    serial = subprocess.run(["make", "-n", "-C", str(ROOT), "test", "PYTEST_WORKERS=0"],
+                            capture_output=True, text=True, timeout=60)
+    assert "-m pytest -q -n 0 --dist loadfile" in serial.stdout
     make = (ROOT / "Makefile").read_text()
     demo_install = [ln for ln in make.splitlines() if "$(DEMO_VENV)/bin/$(PIP_LOCKED)" in ln]
     assert len(demo_install) == 1 and '-e ".[serve]"' in demo_install[0]  # serve and view run in the demo venv
+
+
+def test_the_install_checks_python_lines_run():
+    """The `python -c` checks of the Dockerfile and scripts/check_serving_install.sh run on
+    this tree (a renamed function there would only fail at docker build time)."""
+    import subprocess
+    import sys
+
+    snippets = []
+    for script in ("Dockerfile", "scripts/check_serving_install.sh"):
+        snippets += [(script, m) for m in re.findall(r'python"? -c "([^"]+)"', (ROOT / script).read_text())
+                     # not the check that must fail (no torch) nor the HEALTHCHECK (it asks a live server)
+                     if m != "import torch" and "urlopen" not in m]
+    assert len(snippets) >= 3
+    for script, code in snippets:
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, f"{script}: python -c {code!r}: {r.stderr[-2000:]}"

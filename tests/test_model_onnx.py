@@ -113,7 +113,7 @@ def test_parity_helper_reports_exact_runs(tiny_onnx):
 
 @pytest.mark.parametrize("variant", ["hdmapnet_fusion", "bevfusion", "align_dynamic", "depth_encoder_bin"])
 def test_baselines_and_module_alternatives_export_and_run_exactly(variant, tmp_path):
-    from superfusion.cli.export import toy_feeds
+    from superfusion.jobs.export import toy_feeds
 
     cfg = preset("tiny", variant)
     torch.manual_seed(1)

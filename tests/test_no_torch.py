@@ -1,8 +1,8 @@
-"""The serving path must not need torch: importing its components loads no torch."""
+"""The serving path and the offline jobs must not need torch: importing their components loads no torch."""
 import subprocess
 import sys
 
-MODULES = ["runtime", "postprocess", "service", "datasets", "datasets.sim", "evaluation", "cli.main", "cli.batch"]
+MODULES = ["runtime", "postprocess", "service", "datasets", "datasets.sim", "evaluation", "cli.main", "jobs"]
 
 
 def test_torch_free_components_do_not_import_torch():

@@ -60,8 +60,8 @@ def scatter_onnx(tmp_path_factory, tiny_onnx):
 def feeds(scatter_onnx, sim_small):
     """Network inputs: toy frames (three rigs, 20k and 0 points) and simulated frames
     through the engine's preprocessing with 1, 1000 and 100k points."""
-    from superfusion.cli.export import toy_feeds
     from superfusion.datasets.nuscenes import NuScenesReader
+    from superfusion.jobs.export import toy_feeds
     from superfusion.runtime.engine import Engine
     from superfusion.runtime.types import Frame
 

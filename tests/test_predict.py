@@ -66,8 +66,8 @@ def test_predict_survives_broken_inputs_and_outputs(sim_small, tiny_onnx, tmp_pa
     is redone, stale temporaries are removed, and names cannot escape --out."""
     import shutil
 
-    from superfusion.cli.batch import predict_dataset, safe_name
     from superfusion.datasets.nuscenes import NuScenesReader
+    from superfusion.jobs.batch import predict_dataset, safe_name
 
     _, model = tiny_onnx
     data = tmp_path / "data"
@@ -101,7 +101,7 @@ def test_reading_ahead_writes_what_one_frame_at_a_time_writes(sim_small, tiny_on
     """One worker reads and preprocesses the next sample in a thread while the current one's
     network runs; the files are those of the plain one-after-the-other loop, and every
     frame's stages are timed."""
-    from superfusion.cli import batch
+    from superfusion.jobs import batch
 
     _, model = tiny_onnx
     fast = batch.predict_dataset(sim_small, model, tmp_path / "ahead", progress=False, log=lambda *a: None)

@@ -72,11 +72,11 @@ def _ray_descendants() -> set[int]:
 
 
 def _watch(name: str, seen: set[int], then=None) -> list:
-    """Note the Ray processes alive when the driver calls ``cli.batch.<name>`` (mid-run);
+    """Note the Ray processes alive when the driver calls ``jobs.batch.<name>`` (mid-run);
     returns the list of the first arguments of those calls (the sample token). ``then``
     replaces the call (after the note) where given. Only in a child process: nothing puts
     the function back."""
-    import superfusion.cli.batch as batch
+    import superfusion.jobs.batch as batch
 
     fn = getattr(batch, name)
     calls = []
@@ -154,7 +154,7 @@ def _isolated(tmp_path: Path, job: str, **kwargs) -> dict:
 # --- the jobs, each in a child process (module-level, so that spawn can find them) ------
 
 def _job_predict(argv: list[str], watch: str, interrupt: bool = False) -> dict:
-    """``main(argv)`` with Ray processes noted at each ``cli.batch.<watch>`` call (a Ctrl-C
+    """``main(argv)`` with Ray processes noted at each ``jobs.batch.<watch>`` call (a Ctrl-C
     there instead of the call where ``interrupt``): rc, stdout, stderr, the watched calls and
     what ``_no_ray_left`` finds."""
     seen: set[int] = set()
@@ -171,7 +171,7 @@ def _job_predict(argv: list[str], watch: str, interrupt: bool = False) -> dict:
 
 
 def _job_resume(sim: str, out: str) -> dict:
-    from superfusion.cli.batch import predict_dataset
+    from superfusion.jobs.batch import predict_dataset
 
     seen: set[int] = set()
     ran = _watch("_collect", seen)

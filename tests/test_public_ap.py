@@ -50,7 +50,7 @@ def test_recall_levels_are_torch_float32_linspace():
 
 def test_every_cell_equals_the_authors_code(world, tmp_path):
     """`superfusion evaluate`'s public protocol and the per-frame values, to 1e-6."""
-    from superfusion.cli.evaluate import evaluate_predictions
+    from superfusion.jobs.evaluate import evaluate_predictions
     from superfusion.postprocess.formats import from_submission
 
     name, ref, root, pred = world

@@ -21,10 +21,10 @@ from fastapi.testclient import TestClient
 from superfusion.cli.main import main
 from superfusion.datasets.nuscenes import NuScenesReader
 from superfusion.export.public_import import import_checkpoint, their_random_state_dict
+from superfusion.postprocess.pipeline import MapPipeline
 from superfusion.runtime.config import preset
 from superfusion.runtime.engine import Engine
 from superfusion.service.app import create_app
-from superfusion.service.pipeline import MapPipeline
 from superfusion.service.settings import Settings
 
 

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from conftest import wait_ready
 
-from superfusion.cli.batch import predict_dataset
 from superfusion.datasets.nuscenes import NuScenesReader
+from superfusion.jobs.batch import predict_dataset
 from superfusion.runtime.engine import Engine
 from superfusion.runtime.errors import DatasetError
 
@@ -48,8 +48,8 @@ def test_reader_reads_real_key_frames_and_drops_no_return_firings(reader):
 def test_engine_and_service_on_a_real_frame(reader):
     from fastapi.testclient import TestClient
 
+    from superfusion.postprocess.pipeline import MapPipeline
     from superfusion.service.app import create_app
-    from superfusion.service.pipeline import MapPipeline
     from superfusion.service.settings import Settings
 
     engine = Engine(MODEL, threads=2)

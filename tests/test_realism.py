@@ -12,6 +12,7 @@ from superfusion.evaluation.realism import (
     SCENE_MIN_FRAMES,
     Row,
     bootstrap_intervals,
+    cell_spreads,
     compare,
     ground_plane,
     jpeg_quality,
@@ -244,3 +245,23 @@ def test_simulated_scenes_can_be_matched_to_the_real_scenes_weather(sim_small, c
                  "--frames", "1"]) != 0
     err = capsys.readouterr().err
     assert "--sim-weather" in err and other in err
+
+
+def test_road_cell_spread_is_the_noise_within_a_cell_of_the_ground():
+    """The `road_cell_spread` row's measure: per 0.5 m cell of the ground ahead (|z| < 0.25 m,
+    x 3-30 m, |y| < 8 m) with 3+ returns, the std of log(1 + intensity); returns off the ground
+    or out of that box do not count."""
+    rng = np.random.default_rng(0)
+    n = 20000
+    ego = np.c_[rng.uniform(3, 30, n), rng.uniform(-8, 8, n), rng.normal(0, 0.05, n)]
+    patch = np.floor(ego[:, 0] / 0.5) * 7 + np.floor(ego[:, 1] / 0.5)
+    calm = 5 + (patch % 11)  # one intensity per cell, varied between cells
+    assert len(cell_spreads(ego, calm)) > 1000 and np.all(cell_spreads(ego, calm) < 1e-12)
+    noisy = np.round(calm * np.exp(rng.normal(0, 0.55, n)))
+    assert 0.3 < np.median(cell_spreads(ego, noisy)) < 0.6
+    off = ego.copy()
+    off[:, 2] += 1.0  # the same returns a metre up: none is ground
+    assert len(cell_spreads(off, noisy)) == 0
+    far = ego.copy()
+    far[:, 0] += 40
+    assert len(cell_spreads(far, noisy)) == 0

@@ -18,14 +18,14 @@ from conftest import wait_ready
 from fastapi.testclient import TestClient
 
 from superfusion.cli.main import main
-from superfusion.cli.request import DEFAULT_SWEEPS, curl_line, model_sweeps, write_request
 from superfusion.datasets.nuscenes import NuScenesReader
+from superfusion.jobs.request import DEFAULT_SWEEPS, curl_line, model_sweeps, write_request
+from superfusion.postprocess.pipeline import MapPipeline
 from superfusion.runtime.engine import Engine
 from superfusion.runtime.errors import InputError
 from superfusion.service.app import create_app
 from superfusion.service.inputs import build_frame, decode_image, decode_points, parse_calibration
 from superfusion.service.main import wait_until_ready
-from superfusion.service.pipeline import MapPipeline
 from superfusion.service.settings import Settings
 
 BUNDLED = Path(__file__).resolve().parents[1] / "models" / "superfusion-long.onnx"

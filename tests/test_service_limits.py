@@ -17,12 +17,12 @@ from fastapi.testclient import TestClient
 from test_service import FakePipeline, _jpeg, _pcd, _post
 from test_service_fuzz import LiveServer as _LiveServer
 
+from superfusion.postprocess.pipeline import MapPipeline
 from superfusion.runtime.errors import InputError, TooLargeError
 from superfusion.runtime.grid import BEVGrid
 from superfusion.runtime.images import MAX_JPEG_SCANS, check_image_data
 from superfusion.service.app import EXAMPLE_CALIBRATION, create_app
 from superfusion.service.inputs import decode_image
-from superfusion.service.pipeline import MapPipeline
 from superfusion.service.settings import Settings, TransportLimits
 from superfusion.service.transport import LimitedH11Protocol
 

@@ -13,10 +13,10 @@ import pytest
 from fastapi.testclient import TestClient
 
 from superfusion.datasets.nuscenes import NuScenesReader
+from superfusion.postprocess.pipeline import MapPipeline
 from superfusion.runtime.engine import Engine
 from superfusion.service.app import create_app
 from superfusion.service.main import wait_until_ready
-from superfusion.service.pipeline import MapPipeline
 from superfusion.service.settings import Settings
 
 

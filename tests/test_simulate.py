@@ -22,7 +22,11 @@ def sim(tmp_path_factory):
     from superfusion.datasets.sim.simulate import simulate
 
     root = tmp_path_factory.mktemp("sim")
-    summary = simulate(root, VERSION, n_scenes=2, n_samples=3, seed=3, sweeps_per_sample=3, progress=False)
+    # physics 10: physics 11's geometry and draws exactly (tests/test_simulate_physics.py), with
+    # paint still told from the road by the LiDAR intensity alone, as the frames-right test
+    # below needs (11's road texture makes some pavement patches as bright as worn paint)
+    summary = simulate(root, VERSION, n_scenes=2, n_samples=3, seed=3, sweeps_per_sample=3, progress=False,
+                       physics=10)
     tables = {t: json.loads((root / VERSION / f"{t}.json").read_text()) for t in TABLES}
     truth = json.loads((root / "sim" / VERSION / "truth.json").read_text())
     return root, summary, tables, truth

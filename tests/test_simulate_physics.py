@@ -44,9 +44,9 @@ def hilly():
 
 
 def test_new_datasets_use_the_newest_physics_and_benchmarks_pin_theirs():
-    from superfusion.cli.demo import BUNDLED_PHYSICS
+    from superfusion.jobs.demo import BUNDLED_PHYSICS
 
-    assert PHYSICS == max(PHYSICS_MODELS) == 10
+    assert PHYSICS == max(PHYSICS_MODELS) == 11
     # the demo drive is made with the physics the bundled model was trained on
     model_card = (Path(__file__).resolve().parents[1] / "models" / "README.md").read_text()
     assert BUNDLED_PHYSICS == 2 and "sim-v2" in model_card
@@ -523,3 +523,38 @@ def test_physics_10_divided_carriageways_fall_to_their_outer_edges():
     a = Terrain.for_physics(plain, np.random.default_rng(11), P9).z
     b = Terrain.for_physics(plain, np.random.default_rng(11), P10).z
     assert np.array_equal(a, b)
+
+
+def test_physics_11_moves_the_road_intensity_noise_from_the_return_into_the_world(hilly):
+    """Physics 11 keeps physics 10 but for the calibrated LiDAR's intensity: each return's own
+    log-normal noise falls from 0.55 to 0.05, and the ground's returns take a factor fixed in
+    the world (a 1.5 m lattice of normal values, log-sigma 0.7), the same in every sweep. The
+    same points, rings and random draws; within a 0.5 m cell the road's intensity spread falls
+    to about the real scene's (0.083, docs/realism.md) from physics 10's 0.45, while the
+    spread over the whole road stays."""
+    from superfusion.datasets.sim.lidar import ground_texture
+    from superfusion.evaluation.realism import cell_spreads
+
+    P10, P11 = PHYSICS_MODELS[10], PHYSICS_MODELS[11]
+    assert _changed_fields(P10, P11) == ["lidar_ground_texture", "lidar_ground_texture_m", "lidar_return_noise",
+                                         "version"]
+    w, ground = hilly
+    (p10, st10), _ = _sweep(w, ground, physics=P10)
+    (p11, st11), _ = _sweep(w, ground, physics=P11)
+    assert np.array_equal(p10[:, [0, 1, 2, 4]], p11[:, [0, 1, 2, 4]]) and np.array_equal(st10["ground"], st11["ground"])
+    ego = transform_points(rig.lidar_to_ego(), p10[:, :3].astype(np.float64))
+    s10, s11 = cell_spreads(ego, p10[:, 3]), cell_spreads(ego, p11[:, 3])
+    assert len(s10) > 200 and np.median(s10) > 0.35 and np.median(s11) < 0.15
+    g = st10["ground"] & (np.abs(ego[:, 0]) < 30) & (np.abs(ego[:, 1]) < 15)
+    q10, q11 = np.percentile(p10[g, 3], [10, 90]), np.percentile(p11[g, 3], [10, 90])
+    assert 0.5 < (q11[1] - q11[0]) / (q10[1] - q10[0]) < 2.0  # the road as a whole as varied
+    # the texture belongs to the world: the same value wherever and whenever a point lands there
+    x, y = np.array([3.2, 3.2, -40.7]), np.array([1.1, 1.1, 250.3])
+    a = ground_texture(w.seed, x, y, 1.5)
+    assert a[0] == a[1] and np.array_equal(a, ground_texture(w.seed, x, y, 1.5))
+    assert not np.array_equal(a, ground_texture(w.seed + 1, x, y, 1.5))
+    many = ground_texture(w.seed, *np.random.default_rng(0).uniform(-500, 500, (2, 20000)), 1.5)
+    assert abs(many.mean()) < 0.05 and 0.6 < many.std() < 0.75  # bilinear between unit normals
+    # physics 10 unchanged: its sweep does not depend on the new fields' code path
+    (again, _), _ = _sweep(w, ground, physics=P10)
+    assert np.array_equal(again, p10)

@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from superfusion.postprocess.pipeline import MapPipeline
 from superfusion.runtime.engine import Engine, file_sha256
 from superfusion.runtime.types import CLASS_COLOURS, EGO_COLOUR
 from superfusion.service.app import create_app
 from superfusion.service.main import wait_until_ready
-from superfusion.service.pipeline import MapPipeline
 from superfusion.service.settings import Settings
 from superfusion.service.viewer import STATIC
 
@@ -41,7 +41,7 @@ def bundled_engine():
 @pytest.fixture(scope="module")
 def predicted(sim_small, tmp_path_factory):
     """A predict output (with stitched maps) of the small simulated drive, bundled model."""
-    from superfusion.cli.batch import predict_dataset
+    from superfusion.jobs.batch import predict_dataset
 
     out = tmp_path_factory.mktemp("viewer_out") / "maps"
     predict_dataset(sim_small, BUNDLED, out, stitch=True, progress=False, log=lambda *a: None)

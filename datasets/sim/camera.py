@@ -14,7 +14,8 @@ import cv2
 import numpy as np
 import shapely
 
-from .ground import ASPHALT, BUILDING, CURB, GRASS, MEDIAN, SIDEWALK, building_corners, draw_ground
+from .ground import ASPHALT, BUILDING, CURB, GRASS, MEDIAN, SIDEWALK, draw_ground
+from .shapes import building_corners
 from .world import World
 
 _SS = 2  # vertical supersampling of the ground
@@ -165,86 +166,130 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
     """Render the camera with pose ``T_world_cam`` (camera OpenCV axes -> scene-local) at
     scene time ``t`` s. Returns an (H, W, 3) uint8 RGB image. ``physics``
     (``physics.Physics``; None = version 1) selects the ground (plane or terrain) and the
-    camera's processing."""
+    camera's processing. Painted in layers: sky, ground, vertical objects far to near,
+    then the exposure, optics and noise."""
     isp = physics is not None and physics.camera_isp
     W, H = size
     T_cw = np.linalg.inv(T_world_cam)
-    cam = T_world_cam[:3, 3]
-    Rwc = T_world_cam[:3, :3]
-    Kinv = np.linalg.inv(K)
-
     # per-pixel ray directions (world) are linear in (u, v): d = M @ (u, v, 1)
-    M = (Rwc @ Kinv).astype(np.float32)
-    us = np.arange(W, dtype=np.float32) + 0.5
+    M = (T_world_cam[:3, :3] @ np.linalg.inv(K)).astype(np.float32)
+    img, dzc = _sky(look, M, W, H)
+    if world.terrain is not None:
+        _terrain_ground(world, look, K, T_world_cam, t, tex, img, isp,
+                        curb_scale=physics.curb_albedo_scale if physics is not None else 1.0)
+    else:
+        rows_ground = np.nonzero((cv2.resize(dzc, (W, H), interpolation=cv2.INTER_LINEAR) < -1e-4).any(1))[0]
+        if len(rows_ground):
+            _flat_ground(world, look, K, T_world_cam, t, tex, img, M, int(rows_ground[0]))
+    prims, canopies = _vertical_objects(world, look, K, T_cw, t, (W, H), physics)
+    _draw_objects(img, prims, canopies, look, K, (W, H), rng)
+    return _expose(img, look, rng, physics if isp else None)
 
-    def rays(vs):
-        d = [M[i, 0] * us[None, :] + M[i, 1] * vs[:, None] + M[i, 2] for i in range(3)]
-        return d[0], d[1], d[2]
 
-    # sky over the whole image: coloured on a coarse grid (it is smooth), then resized
+def _sky(look: Look, M: np.ndarray, W: int, H: int) -> tuple[np.ndarray, np.ndarray]:
+    """The sky over the whole image, coloured on a coarse grid (it is smooth) and resized;
+    also the coarse grid's upward ray component (< 0 where a ray meets the ground)."""
     dxc, dyc, dzc = rays_coarse(M, W, H)
     el = dzc / np.sqrt(dxc * dxc + dyc * dyc + dzc * dzc)  # > 0 looking up
     sk = (np.clip(el / 0.35, 0, 1) ** 0.7)[..., None]
     sky = look.sky_horizon.astype(np.float32) * (1 - sk) + look.sky_top.astype(np.float32) * sk
-    img = cv2.resize(sky, (W, H), interpolation=cv2.INTER_LINEAR)
-    if world.terrain is not None:
-        _terrain_ground(world, look, K, T_world_cam, t, tex, img, isp,
-                        curb_scale=physics.curb_albedo_scale if physics is not None else 1.0)
-        rows_ground = np.zeros(0, int)
-    else:
-        rows_ground = np.nonzero((cv2.resize(dzc, (W, H), interpolation=cv2.INTER_LINEAR) < -1e-4).any(1))[0]
-    if len(rows_ground):
-        v0 = max(int(rows_ground[0]) - 8, 0)
-        # ground distance per pixel at 1x (for haze and the ground mask)
-        dx, dy, dz = rays(np.arange(v0, H, dtype=np.float32) + 0.5)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            tg = np.where(dz < -1e-6, np.float32(cam[2]) / -dz, np.inf).astype(np.float32)
-        dist = tg * np.sqrt(dx * dx + dy * dy + dz * dz)
-        fwd = Rwc[:, 2].copy()
-        fwd[2] = 0
-        fwd /= np.linalg.norm(fwd) + 1e-12
-        left = np.array([-fwd[1], fwd[0], 0.0])
-        # forward ground distance of each supersampled row (centre column)
-        vs = v0 + (np.arange((H - v0) * _SS, dtype=np.float32) + 0.5) / _SS
-        c = W // 2
-        dcol = M @ np.stack([np.full_like(vs, c + 0.5), vs, np.ones_like(vs)])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            tcol = np.where(dcol[2] < -1e-6, cam[2] / -dcol[2], np.inf)
-        f_row = tcol * (dcol[0] * fwd[0] + dcol[1] * fwd[1])
-        Hg = _ground_homography(K, T_cw)
-        S = np.array([[1.0, 0, 0], [0, _SS, -v0 * _SS], [0, 0, 1]])  # image px -> band px
-        Hs = len(vs)
-        mat = np.full((Hs, W), GRASS, np.uint8)
-        paint = np.zeros((Hs, W, 3), np.uint8)  # white, yellow, shadow coverage
-        shadows = shadow_polygons(world, look, t, cam[:2])
-        lo_f = _TIERS[0][0]
-        for k, (f0, f1, hw, res, res_l) in enumerate(_TIERS):
-            hi_f = f1 - 2.0 if k < len(_TIERS) - 1 else f1
-            band = np.nonzero(np.isfinite(f_row) & (f_row >= lo_f) & (f_row < hi_f))[0]
-            lo_f = hi_f
-            if not len(band):
-                continue
-            r0, r1 = int(band[0]), int(band[-1]) + 1
-            A, m_r, w_r, y_r, s_r = _tier_rasters(world, (f0, f1, hw, res, res_l), cam, fwd, left, shadows)
-            Hk = np.array([[1.0, 0, 0], [0, 1, -r0], [0, 0, 1]]) @ S @ Hg @ np.linalg.inv(np.vstack([A, [0, 0, 1]]))
-            mat[r0:r1] = cv2.warpPerspective(m_r, Hk, (W, r1 - r0), flags=cv2.INTER_NEAREST, borderValue=GRASS)
-            paint[r0:r1] = cv2.warpPerspective(np.dstack([w_r, y_r, s_r]), Hk, (W, r1 - r0), flags=cv2.INTER_LINEAR)
-        Ht = S @ Hg @ np.linalg.inv(np.vstack([tex.A, [0, 0, 1]]))
-        tw = cv2.warpPerspective(tex.img, Ht, (W, Hs), flags=cv2.INTER_LINEAR, borderValue=(1.0, 1.0, 0))
-        lut = _ALBEDO.copy()
-        if not world.median_grass:
-            lut[MEDIAN] = _ALBEDO[SIDEWALK] * 0.9
-        light = look.ambient + look.sun * max(look.sun_dir[2], 0.0)
-        col = lut[np.minimum(mat, 7)] * (tw[..., :1] * np.float32(light))
-        # paint only where there is some (a few per cent of the pixels)
-        _blend_paint(col, paint, tw, look, light, _WHITE, _YELLOW)
-        col = col.reshape(H - v0, _SS, W, 3).mean(1)
-        hz = (1.0 - np.exp(-np.minimum(dist, 1e6) / np.float32(look.visibility)))[..., None]
-        col += (look.haze.astype(np.float32) - col) * hz
-        isg = np.isfinite(tg)[..., None]
-        img[v0:] = np.where(isg, col, img[v0:])
+    return cv2.resize(sky, (W, H), interpolation=cv2.INTER_LINEAR), dzc
 
-    # --- vertical objects, far to near ---
+
+def _flat_ground(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarray, t: float, tex: TextureMap,
+                 img: np.ndarray, M: np.ndarray, first_row: int) -> None:
+    """The flat ground (version 1 worlds) painted into ``img`` from image row ``first_row``
+    (the first that sees it) down: the materials and the paint of each distance tier warped
+    onto supersampled rows, textured, lit, averaged and hazed."""
+    H, W = img.shape[:2]
+    T_cw = np.linalg.inv(T_world_cam)
+    cam = T_world_cam[:3, 3]
+    Rwc = T_world_cam[:3, :3]
+    us = np.arange(W, dtype=np.float32) + 0.5
+    v0 = max(first_row - 8, 0)
+    # ground distance per pixel at 1x (for haze and the ground mask)
+    vs1 = np.arange(v0, H, dtype=np.float32) + 0.5
+    dx, dy, dz = (M[i, 0] * us[None, :] + M[i, 1] * vs1[:, None] + M[i, 2] for i in range(3))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tg = np.where(dz < -1e-6, np.float32(cam[2]) / -dz, np.inf).astype(np.float32)
+    dist = tg * np.sqrt(dx * dx + dy * dy + dz * dz)
+    fwd = Rwc[:, 2].copy()
+    fwd[2] = 0
+    fwd /= np.linalg.norm(fwd) + 1e-12
+    left = np.array([-fwd[1], fwd[0], 0.0])
+    # forward ground distance of each supersampled row (centre column)
+    vs = v0 + (np.arange((H - v0) * _SS, dtype=np.float32) + 0.5) / _SS
+    c = W // 2
+    dcol = M @ np.stack([np.full_like(vs, c + 0.5), vs, np.ones_like(vs)])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tcol = np.where(dcol[2] < -1e-6, cam[2] / -dcol[2], np.inf)
+    f_row = tcol * (dcol[0] * fwd[0] + dcol[1] * fwd[1])
+    Hg = _ground_homography(K, T_cw)
+    S = np.array([[1.0, 0, 0], [0, _SS, -v0 * _SS], [0, 0, 1]])  # image px -> band px
+    Hs = len(vs)
+    mat = np.full((Hs, W), GRASS, np.uint8)
+    paint = np.zeros((Hs, W, 3), np.uint8)  # white, yellow, shadow coverage
+    shadows = shadow_polygons(world, look, t, cam[:2])
+    lo_f = _TIERS[0][0]
+    for k, (f0, f1, hw, res, res_l) in enumerate(_TIERS):
+        hi_f = f1 - 2.0 if k < len(_TIERS) - 1 else f1
+        band = np.nonzero(np.isfinite(f_row) & (f_row >= lo_f) & (f_row < hi_f))[0]
+        lo_f = hi_f
+        if not len(band):
+            continue
+        r0, r1 = int(band[0]), int(band[-1]) + 1
+        A, m_r, w_r, y_r, s_r = _tier_rasters(world, (f0, f1, hw, res, res_l), cam, fwd, left, shadows)
+        Hk = np.array([[1.0, 0, 0], [0, 1, -r0], [0, 0, 1]]) @ S @ Hg @ np.linalg.inv(np.vstack([A, [0, 0, 1]]))
+        mat[r0:r1] = cv2.warpPerspective(m_r, Hk, (W, r1 - r0), flags=cv2.INTER_NEAREST, borderValue=GRASS)
+        paint[r0:r1] = cv2.warpPerspective(np.dstack([w_r, y_r, s_r]), Hk, (W, r1 - r0), flags=cv2.INTER_LINEAR)
+    Ht = S @ Hg @ np.linalg.inv(np.vstack([tex.A, [0, 0, 1]]))
+    tw = cv2.warpPerspective(tex.img, Ht, (W, Hs), flags=cv2.INTER_LINEAR, borderValue=(1.0, 1.0, 0))
+    lut = _ALBEDO.copy()
+    if not world.median_grass:
+        lut[MEDIAN] = _ALBEDO[SIDEWALK] * 0.9
+    light = look.ambient + look.sun * max(look.sun_dir[2], 0.0)
+    col = lut[np.minimum(mat, 7)] * (tw[..., :1] * np.float32(light))
+    # paint only where there is some (a few per cent of the pixels)
+    _blend_paint(col, paint, tw, look, light, _WHITE, _YELLOW)
+    col = col.reshape(H - v0, _SS, W, 3).mean(1)
+    hz = (1.0 - np.exp(-np.minimum(dist, 1e6) / np.float32(look.visibility)))[..., None]
+    col += (look.haze.astype(np.float32) - col) * hz
+    isg = np.isfinite(tg)[..., None]
+    img[v0:] = np.where(isg, col, img[v0:])
+
+
+def _vehicle_parts(vb: np.ndarray, vc: np.ndarray, physics) -> tuple[list, list, list]:
+    """Each vehicle as boxes (dark underbody, body, cab; lamps with the vehicle_lights
+    physics): the boxes, colours and kinds groups."""
+    clear = 0.32  # ground clearance; the dark box below stands for wheels and shadow
+    under = vb.copy()
+    under[:, 4] *= 0.84
+    under[:, 5] *= 0.94
+    under[:, 6] = clear + 0.02
+    lower = vb.copy()
+    lower[:, 2] = vb[:, 2] + clear
+    lower[:, 6] = vb[:, 6] * 0.58 - clear
+    cab = vb.copy()
+    cab[:, 2] = vb[:, 2] + vb[:, 6] * 0.58
+    cab[:, 6] = vb[:, 6] * 0.42
+    cab[:, 4] = vb[:, 4] * 0.62
+    cab[:, 5] = vb[:, 5] * 0.9
+    groups = [under, lower, cab]
+    cols = [np.full_like(vc, 22.0), vc, vc * 0.3 + 18]
+    kinds = [np.zeros(len(vb))] * 3
+    if physics is not None and physics.vehicle_lights:
+        lb, lc, lit = vehicle_lights(vb, clear)
+        groups.append(lb)
+        cols.append(lc)
+        kinds.append(np.where(lit, 2, 0))  # lamps (kind 2) are lit, not shaded by the sun
+    return groups, cols, kinds
+
+
+def _vertical_objects(world: World, look: Look, K: np.ndarray, T_cw: np.ndarray, t: float, size: tuple[int, int],
+                      physics) -> tuple[list, list]:
+    """The shaded box faces of buildings, hedges, vehicles, poles and tree trunks (depth,
+    polygon (K, 3) camera coords, colour 0-1, kind: 0 plain, 1 building, 2 lamp) and the
+    tree canopies in front of the camera (depth, centre in camera coords, radius)."""
     sun_cam = T_cw[:3, :3] @ look.sun_dir
     groups, cols, kinds = [], [], []
     if len(world.buildings):
@@ -257,27 +302,10 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
         kinds.append(np.zeros(len(world.hedges)))
     vb, vc = world.vehicle_boxes(t)
     if len(vb):
-        clear = 0.32  # ground clearance; the dark box below stands for wheels and shadow
-        under = vb.copy()
-        under[:, 4] *= 0.84
-        under[:, 5] *= 0.94
-        under[:, 6] = clear + 0.02
-        lower = vb.copy()
-        lower[:, 2] = vb[:, 2] + clear
-        lower[:, 6] = vb[:, 6] * 0.58 - clear
-        cab = vb.copy()
-        cab[:, 2] = vb[:, 2] + vb[:, 6] * 0.58
-        cab[:, 6] = vb[:, 6] * 0.42
-        cab[:, 4] = vb[:, 4] * 0.62
-        cab[:, 5] = vb[:, 5] * 0.9
-        groups += [under, lower, cab]
-        cols += [np.full_like(vc, 22.0), vc, vc * 0.3 + 18]
-        kinds += [np.zeros(len(vb))] * 3
-        if physics is not None and physics.vehicle_lights:
-            lb, lc, lit = vehicle_lights(vb, clear)
-            groups.append(lb)
-            cols.append(lc)
-            kinds.append(np.where(lit, 2, 0))  # lamps (kind 2) are lit, not shaded by the sun
+        g, c, k = _vehicle_parts(vb, vc, physics)
+        groups += g
+        cols += c
+        kinds += k
     if len(world.poles):
         pl = world.poles
         base = world.object_base(pl[:, 0], pl[:, 1])
@@ -292,15 +320,23 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
                                        2 * tr[:, 2], tr[:, 3] + tr[:, 4] * 0.3]))
         cols.append(np.tile([80.0, 60.0, 45.0], (len(tr), 1)))
         kinds.append(np.zeros(len(tr)))
-    prims = []  # (depth, polygon (K, 3) camera coords, colour 0-1, kind: 0 plain, 1 building, 2 lamp)
+    prims = []
     if groups:
-        prims = _box_faces(np.vstack(groups), np.vstack(cols), np.concatenate(kinds), T_cw, K, (W, H), look, sun_cam)
+        prims = _box_faces(np.vstack(groups), np.vstack(cols), np.concatenate(kinds), T_cw, K, size, look, sun_cam)
     canopies = []
     if len(tr):
         c3 = np.column_stack([tr[:, 0], tr[:, 1], tb + tr[:, 3] + tr[:, 4] * 0.7])
         cc = c3 @ T_cw[:3, :3].T + T_cw[:3, 3]
         for c_, r_ in zip(cc[cc[:, 2] > tr[:, 4] + 0.3], tr[cc[:, 2] > tr[:, 4] + 0.3, 4]):
             canopies.append((float(np.linalg.norm(c_)) - 0.6 * r_, c_, r_))
+    return prims, canopies
+
+
+def _draw_objects(img: np.ndarray, prims: list, canopies: list, look: Look, K: np.ndarray, size: tuple[int, int],
+                  rng: np.random.Generator) -> None:
+    """The faces (buildings with windows) and canopies drawn into ``img`` far to near, hazed
+    with their distance; each canopy drawn takes a random shade from ``rng``."""
+    W, H = size
     order = sorted([(p[0], 0, i) for i, p in enumerate(prims)] + [(c[0], 1, i) for i, c in enumerate(canopies)],
                    reverse=True)
     sh = 3
@@ -334,12 +370,15 @@ def render_camera(world: World, look: Look, K: np.ndarray, T_world_cam: np.ndarr
                 cv2.ellipse(img, (int(u * 8), int(v * 8)), (int(rad * 8), int(rad * 8 * 0.9)), 0, 0, 360,
                             g.tolist(), -1, cv2.LINE_AA, 3)
 
-    # --- exposure, optics, noise ---
+
+def _expose(img: np.ndarray, look: Look, rng: np.random.Generator, isp_physics=None) -> np.ndarray:
+    """Exposure (with auto-exposure jitter), vignette, then the camera's processing
+    (``isp_physics``: the physics whose ISP runs) or the version-1 gamma, blur and noise."""
+    H, W = img.shape[:2]
     img *= (look.exposure * rng.uniform(0.97, 1.03) * _vignette(W, H))[..., None]  # auto-exposure jitter
-    if isp:
-        assert physics is not None
-        return _process(img, look, rng, physics.isp_sharpen, physics.isp_sharpen_sigma, physics.isp_noise_scale,
-                        physics.isp_saturation)
+    if isp_physics is not None:
+        p = isp_physics
+        return _process(img, look, rng, p.isp_sharpen, p.isp_sharpen_sigma, p.isp_noise_scale, p.isp_saturation)
     img8 = cv2.LUT(np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8), _GAMMA)
     img8 = cv2.GaussianBlur(img8, (0, 0), 0.7)
     bank = _noise_bank()

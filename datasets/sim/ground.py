@@ -10,7 +10,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .world import World, as_polygons
+from .shapes import as_polygons, building_corners
+from .world import World
 
 # material ids
 GRASS, ASPHALT, SIDEWALK, MEDIAN, CURB, BUILDING = 0, 1, 2, 3, 4, 5
@@ -95,17 +96,6 @@ def draw_ground(world: World, A: np.ndarray, shape: tuple[int, int], buildings: 
 
 def _as_list(geom) -> list:
     return as_polygons(geom)
-
-
-def building_corners(b: np.ndarray) -> np.ndarray:
-    """Footprint corners (B, 4, 2) of boxes [cx, cy, yaw, length, width, ...]."""
-    c, s = np.cos(b[:, 2]), np.sin(b[:, 2])
-    hl, hw = b[:, 3] / 2, b[:, 4] / 2
-    lx = np.stack([hl, -hl, -hl, hl], 1)
-    ly = np.stack([hw, hw, -hw, -hw], 1)
-    x = b[:, 0:1] + lx * c[:, None] - ly * s[:, None]
-    y = b[:, 1:2] + lx * s[:, None] + ly * c[:, None]
-    return np.stack([x, y], -1)
 
 
 class GroundMap:

@@ -250,7 +250,8 @@ def cast_sweep(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: f
     (``physics.Physics``; None = version 1) selects the sensor model."""
     if physics is not None and physics.lidar_calibrated:
         return _cast_sweep_v2(world, ground, T_world_sensor, t, rng, physics.ground_graze_width,
-                              physics.ground_graze_centre, physics.lidar_intensity_gain)
+                              physics.ground_graze_centre, physics.lidar_intensity_gain, physics.lidar_return_noise,
+                              physics.lidar_ground_texture, physics.lidar_ground_texture_m)
     R, O = T_world_sensor[:3, :3], T_world_sensor[:3, 3]
     D = _DIRS @ R.T  # (B, A, 3) world directions
     dz = D[..., 2]
@@ -325,13 +326,39 @@ def _incidence_cos(objs: list, oid: np.ndarray, O: np.ndarray, D: np.ndarray, tb
     return out
 
 
+def ground_texture(seed: int, x: np.ndarray, y: np.ndarray, lattice_m: float) -> np.ndarray:
+    """A unit-normal field over the world's ground, fixed by ``seed``: independent normal
+    values on the nodes of a ``lattice_m`` grid (from a hash of the node and the seed, so no
+    state and the same value in every sweep and frame), bilinear between them."""
+    u, v = np.asarray(x, np.float64) / lattice_m, np.asarray(y, np.float64) / lattice_m
+    i0, j0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+    fu, fv = u - i0, v - j0
+
+    def node(i, j):
+        with np.errstate(over="ignore"):
+            h = (i.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)) ^ (j.astype(np.uint64) * np.uint64(0xC2B2AE3D27D4EB4F))
+            h ^= np.uint64(int(seed) * 0x165667B1 % 2 ** 64)
+            for shift, mul in ((30, 0xBF58476D1CE4E5B9), (27, 0x94D049BB133111EB)):  # splitmix64's finaliser
+                h = (h ^ (h >> np.uint64(shift))) * np.uint64(mul)
+            h ^= h >> np.uint64(31)
+        a = ((h >> np.uint64(11)).astype(np.float64) + 0.5) / 2.0 ** 53  # (0, 1)
+        b = ((h & np.uint64(0x1FFFFF)).astype(np.float64) + 0.5) / 2.0 ** 21
+        return np.sqrt(-2 * np.log(a)) * np.cos(2 * np.pi * b)  # Box-Muller
+
+    return (node(i0, j0) * (1 - fu) * (1 - fv) + node(i0 + 1, j0) * fu * (1 - fv)
+            + node(i0, j0 + 1) * (1 - fu) * fv + node(i0 + 1, j0 + 1) * fu * fv)
+
+
 def _cast_sweep_v2(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: float,
                    rng: np.random.Generator, graze_width: float, graze_centre: float,
-                   intensity_gain: float = 1.0) -> tuple[np.ndarray, dict]:
+                   intensity_gain: float = 1.0, return_noise: float = 0.55, texture: float = 0.0,
+                   texture_m: float = 1.0) -> tuple[np.ndarray, dict]:
     """``cast_sweep`` with the physics-2 sensor: every firing stored (no-returns and mount
     hits as points within 1 m, as real files hold them), detection by reflectivity,
     incidence and range, integer intensities with retro-reflectors (``intensity_gain``
-    scales the diffuse returns' intensities, not the retro-reflectors')."""
+    scales the diffuse returns' intensities, not the retro-reflectors'). Each return's
+    intensity has its own log-normal noise (``return_noise``); ground returns also take
+    ``ground_texture``'s factor exp(``texture`` f) where they land (physics 11)."""
     R, O = T_world_sensor[:3, :3], T_world_sensor[:3, 3]
     D = _DIRS @ R.T
     tbest, mat, paint, oid, objs = _cast(world, ground, O, D, t)
@@ -369,7 +396,11 @@ def _cast_sweep_v2(world: World, ground: GroundMap, T_world_sensor: np.ndarray, 
     pc = paint[bi, ai] / 255.0
     med = med * (1 - pc) + _PAINT_MEDIAN * pc
     cosi = np.where(is_ground[bi, ai], cos_g[bi, ai] ** 0.15, 0.55 + 0.45 * cos_o[bi, ai])
-    inten = med * cosi * np.exp(rng.normal(0.0, 0.55, len(m))) * intensity_gain  # (x 1.0 is exact)
+    inten = med * cosi * np.exp(rng.normal(0.0, return_noise, len(m))) * intensity_gain  # (x 1.0 is exact)
+    if texture > 0:  # no draws from rng: older versions stay bit for bit
+        g = np.nonzero(is_ground[bi, ai])[0]
+        hit = O + tbest[bi[g], ai[g]][:, None] * D[bi[g], ai[g]]
+        inten[g] *= np.exp(texture * ground_texture(world.seed, hit[:, 0], hit[:, 1], texture_m))
     for k, share in _RETRO.items():
         sel = np.nonzero((m == k) & (rng.random(len(m)) < share))[0]
         inten[sel] = rng.uniform(120.0, 255.0, len(sel))

@@ -18,7 +18,8 @@ import shapely.errors
 from shapely.affinity import translate
 from shapely.geometry import Polygon
 
-from .world import World, as_polygons
+from .shapes import as_polygons
+from .world import World
 
 MAP_VERSION = "1.3"
 BASEMAP_RES = 0.1  # metres per pixel of the basemap PNG (the devkit's default)

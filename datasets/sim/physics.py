@@ -1,61 +1,11 @@
 """Versions of the simulator's sensor and terrain model.
 
 A benchmark pins the version it was built with, so it can be rebuilt bit for bit after
-the simulator grows. Version 1 is the first simulator (flat world, returns-only LiDAR with
-float intensities, a clean camera saved at JPEG quality 90); version 2 is calibrated
-against real nuScenes with ``superfusion realism`` (docs/realism.md): terrain with grades,
-crown and undulation; a LiDAR that stores every firing as the real files do, loses the
-lowest beams to its own mount, detects surfaces by reflectivity, incidence and range, and
-reports integer 0-255 intensities; a camera with sensor noise before its processing, lens
-blur, lower saturation, worn paint and JPEG quality 80. Version 3 keeps version 2 and
-corrects the rows it still missed on held-out worlds: a smooth carriageway (the verges'
-roughness reached metres onto the road and shook the car's pitch and roll by 1-2 degrees
-from one key frame to the next), gentler grades, cross-fall and roll sway, ground detected a
-little more often at grazing incidence (the real sensor keeps about one ground return at
-50-90 m a sweep), and a camera whose far road is as contrasted as the real one: less haze
-at range and vehicles with lights and number plates (in real images the bright details of cars ahead dominate the far road).
-Version 4 keeps version 3 and adds traffic: about 1.5 more moving vehicles per lane and
-100 m of the main road and a queue of one or two cars ahead of the one the ego follows
-(``world.extra_traffic``), since the far road of real images is full of cars.
-Version 5 keeps version 4 and processes the camera image as a real image processor does:
-it denoises (half the noise of physics 2 is left), then sharpens the luminance (an unsharp
-mask, amount 1.0 at sigma 1.5 px) and keeps less colour (0.42 instead of 0.5), and the haze
-is thinner (0.2 of physics 2's density); the far road's thin markings and cars were too
-faint (their contrast 0.6 x real) and the image too flat. Its LiDAR reports the diffuse
-returns' intensities 1.2 x brighter (they were ~0.84 x real on the calibration world).
-Version 6 keeps version 5 with weathered kerbs: their albedo in the camera is 0.7 x (0.46
-instead of 0.66, brighter than the paint before); in the real images the brightest pixels
-of the road 10-30 m ahead are paint and car lights, in physics 5's they were the kerb's
-bright strip (that band's contrast was 1.3-1.6 x real on every world).
-Version 7 keeps version 6 with a LiDAR whose written calibration is 5 x more accurate than
-the cameras' (0.05-0.1 deg, 0.5-1 cm: the LiDAR is the rig's reference; the cameras keep their
-0.25-0.5 deg error, so the fusion's misalignment stays) and fewer ground returns at the
-shallowest grazing angles (the sigmoid's width 0.3 instead of 0.5 deg). The LiDAR's 0.25-0.5
-deg error of physics 2-6 tilted the whole sweep: at 80 m it moved the ground by 0.35-0.7 m,
-out of the real sensor's far-ground band in most frames, and it added its own pitch and roll to
-the terrain's.
-Version 8 keeps version 7 with a car that pitches more on its suspension: the pitch sway's
-amplitudes 3 x (0.09-0.3 deg per term) at twice the frequencies (0.3-1.2 Hz, the body's
-pitch modes; same random draws), and ground returns that thin out from a steeper grazing
-angle (half detected at 3.1 instead of 2.4 deg, the sigmoid's width 0.55). In the real scene
-the near ground's pitch changes by a median 0.27 deg from one key frame to the next, in
-physics 7's 20-second scenes by 0.08-0.16; and where the real sweep's ground ring at 30-50 m
-lies 0.2-0.5 m off the ego frame's ground in about half the frames (the car's pitch), the
-physics-7 ring stayed on it and was detected more often: twice the real ground returns there.
-Version 9 keeps version 8 with a car that rolls less with the road's edge and more on its
-suspension: the verges' roughness reaches 0.8 instead of 1.0 m onto the road (Gaussian
-sigma), the cross-fall is 0.7 x physics 8's and the roll sway's amplitudes 2 x (same random
-draws). In physics 8 the car's roll came mostly from the rough verge under its kerb-side
-wheels, so a scene's roll spread depended on how close its drive ran to the road's edge:
-0.46-1.86 deg between scenes, and a world of three scenes fell out of the real band
-(1.10 deg) on one side or the other.
-Version 10 keeps version 9 with divided roads whose carriageways each fall from the median
-to their outer edge (one cross-fall across the carriageway, the usual design of a divided
-road) instead of being crowned in their middle. With the crown in the middle, a car in the
-inner lane had it on its right and one in the outer lane on its left, so the ground plane
-ahead rolled one way or the other by lane, and worlds of ten scenes spread their roll over
-all frames to 1.5-1.6 x the real scene's on three of six fresh worlds; the within-scene
-roll is unchanged.
+the simulator grows: each version is the previous one with a few ``Physics`` fields
+changed (``_next``), and nothing of an older version ever changes. Version 1 is the first
+simulator; version 2 on are calibrated against real nuScenes with ``superfusion realism``.
+What each version changes, why, and the measurements behind it: docs/realism.md
+("Physics versions", then one section per version).
 """
 from __future__ import annotations
 
@@ -95,6 +45,9 @@ class Physics:
     cross_fall_scale: float = 1.0  # scales the cross-fall again (on top of roll_scale)
     roll_sway_scale: float = 1.0  # scales the car's roll sway again (on top of roll_scale)
     outward_fall: bool = False  # a divided road's carriageways fall to their outer edges (else: crowned mid-carriageway)
+    lidar_return_noise: float = 0.55  # log-sigma of each calibrated-LiDAR return's own intensity noise
+    lidar_ground_texture: float = 0.0  # log-sigma of a ground-intensity factor fixed in the world (0: none)
+    lidar_ground_texture_m: float = 1.0  # the lattice (m) that factor is drawn on, bilinear between its nodes
 
 
 def _next(prev: Physics, **changes) -> Physics:
@@ -114,7 +67,8 @@ _P7 = _next(_P6, ground_graze_width=0.3, lidar_calib_scale=0.2)
 _P8 = _next(_P7, ground_graze_width=0.55, ground_graze_centre=3.1, pitch_sway_scale=3.0, pitch_sway_freq_scale=2.0)
 _P9 = _next(_P8, verge_blur_m=0.8, cross_fall_scale=0.7, roll_sway_scale=2.0)
 _P10 = _next(_P9, outward_fall=True)
-PHYSICS_MODELS = {p.version: p for p in (_P1, _P2, _P3, _P4, _P5, _P6, _P7, _P8, _P9, _P10)}
+_P11 = _next(_P10, lidar_return_noise=0.05, lidar_ground_texture=0.7, lidar_ground_texture_m=1.5)
+PHYSICS_MODELS = {p.version: p for p in (_P1, _P2, _P3, _P4, _P5, _P6, _P7, _P8, _P9, _P10, _P11)}
 PHYSICS_VERSIONS = tuple(sorted(PHYSICS_MODELS))
 #: the default for new datasets
 PHYSICS = max(PHYSICS_VERSIONS)

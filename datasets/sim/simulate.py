@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
 from typing import Any
@@ -85,20 +85,9 @@ def _drive_length(n_samples: int, sweeps_per_sample: int) -> float:
     return 15.0 * duration + 5.0
 
 
-def simulate(dataroot: str | Path, version: str = "v1.0-mini", n_scenes: int = 10, n_samples: int = 40,
-             seed: int = 0, sweeps_per_sample: int = 10, calib_error_deg: float = 0.5,
-             calib_error_m: float = 0.05, all_cameras: bool = False, weather: str = "random",
-             progress: bool = True, image_size: tuple[int, int] = rig.IMAGE_SIZE, workers: int = 1,
-             true_depth: bool = True, physics: int = PHYSICS) -> dict:
-    """Write ``n_scenes`` scenes of ``n_samples`` key frames under ``dataroot`` in nuScenes
-    format (tables in ``dataroot/version``). Deterministic for ``seed`` (whatever ``workers``).
-    Returns a summary: counts, points per sweep, share of ground returns beyond 30 m,
-    timings in seconds (summed over workers). ``image_size`` (width, height) other than
-    1600x900 scales the intrinsics (tests only); ``workers`` > 1 renders scenes in that
-    many processes. ``true_depth`` also writes each camera image's true depth beside the
-    dataset (``sim.depth``: ``sim/<version>/depth/``), for checking depth targets.
-    ``physics`` selects the sensor and terrain model (``PHYSICS_VERSIONS``), so that a
-    benchmark defined on one model can be rebuilt bit for bit after the simulator grows."""
+def _check_args(n_scenes: int, n_samples: int, sweeps_per_sample: int, calib_error_deg: float,
+                calib_error_m: float, weather: str, workers: int, physics: int) -> None:
+    """Raise ``InputError`` naming the first argument of ``simulate`` out of its range."""
     if physics not in PHYSICS_VERSIONS:
         raise InputError("physics", f"one of {PHYSICS_VERSIONS}", repr(physics))
     if n_scenes < 1:
@@ -114,17 +103,16 @@ def simulate(dataroot: str | Path, version: str = "v1.0-mini", n_scenes: int = 1
         raise InputError("calib_error", "non-negative degrees and metres", f"{calib_error_deg}, {calib_error_m}")
     if workers < 1:
         raise InputError("workers", "at least 1", str(workers))
-    dataroot = Path(dataroot)
-    channels = list(rig.CAMERAS) if all_cameras else ["CAM_FRONT"]
-    t_start = time.perf_counter()
-    plan = scene_plan(n_scenes, seed)  # scene names, and so every token, carry the seed
-    t0_us = world_t0_us(seed)
 
-    # worlds and maps first (cheap, sequential: a scene's place in its map depends on the others)
+
+def _place_worlds(plan: list, seed: int, n_samples: int, sweeps_per_sample: int,
+                  job_args: dict) -> tuple[dict[str, MapBuilder], list[_SceneJob]]:
+    """Each scene's world and its place in its location's map, in plan order (cheap and
+    sequential: a scene's place in its map depends on the others). ``job_args`` are the
+    ``_SceneJob`` fields common to all scenes."""
     maps: dict[str, MapBuilder] = {}
     cursors: dict[str, float] = {}
     jobs = []
-    t0 = time.perf_counter()
     for si, (name, location, _split) in enumerate(plan):
         s_seed = _scene_seed(seed, si)
         world = generate_world(s_seed, drive_length=_drive_length(n_samples, sweeps_per_sample))
@@ -135,16 +123,18 @@ def simulate(dataroot: str | Path, version: str = "v1.0-mini", n_scenes: int = 1
         mb = maps.setdefault(location, MapBuilder(location))
         mb.add_world(world)
         mb.canvas = [cursors[location], max(mb.canvas[1], world.origin[1] + y1 + 150.0)]
-        jobs.append(_SceneJob(si, name, location, s_seed, world.origin, dataroot, version, n_samples,
-                              sweeps_per_sample, calib_error_deg, calib_error_m, channels, weather,
-                              tuple(image_size), bool(true_depth), int(physics), t0_us))
-    t_maps = time.perf_counter() - t0
+        jobs.append(_SceneJob(si, name, location, s_seed, world.origin, **job_args))
+    return maps, jobs
 
+
+def _render_scenes(jobs: list[_SceneJob], workers: int, progress: bool, n_samples: int) -> list[Any]:
+    """Every scene's ``_render_scene`` result, in job order: in this process, or in
+    ``workers`` spawned processes."""
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=n_scenes * n_samples, desc="simulate", unit="sample")
+        bar = tqdm(total=len(jobs) * n_samples, desc="simulate", unit="sample")
     results: list[Any] = [None] * len(jobs)
     if workers == 1:
         for job in jobs:
@@ -161,8 +151,12 @@ def simulate(dataroot: str | Path, version: str = "v1.0-mini", n_scenes: int = 1
                     bar.update(n_samples)
     if bar is not None:
         bar.close()
+    return results
 
-    t1 = time.perf_counter()
+
+def _write_tables(dataroot: Path, version: str, seed: int, physics: int, channels: list,
+                  jobs: list[_SceneJob], results: list[Any], maps: dict[str, MapBuilder]) -> None:
+    """The scenes' records merged into the 13 tables, the maps, and ``truth.json``."""
     tables = Tables(version)
     for ch in ["LIDAR_TOP"] + channels:
         tables.sensor(ch)
@@ -182,6 +176,40 @@ def simulate(dataroot: str | Path, version: str = "v1.0-mini", n_scenes: int = 1
     tdir = dataroot / "sim" / version
     tdir.mkdir(parents=True, exist_ok=True)
     (tdir / "truth.json").write_text(json.dumps(truth, indent=1))
+
+
+def simulate(dataroot: str | Path, version: str = "v1.0-mini", n_scenes: int = 10, n_samples: int = 40,
+             seed: int = 0, sweeps_per_sample: int = 10, calib_error_deg: float = 0.5,
+             calib_error_m: float = 0.05, all_cameras: bool = False, weather: str = "random",
+             progress: bool = True, image_size: tuple[int, int] = rig.IMAGE_SIZE, workers: int = 1,
+             true_depth: bool = True, physics: int = PHYSICS) -> dict:
+    """Write ``n_scenes`` scenes of ``n_samples`` key frames under ``dataroot`` in nuScenes
+    format (tables in ``dataroot/version``). Deterministic for ``seed`` (whatever ``workers``).
+    Returns a summary: counts, points per sweep, share of ground returns beyond 30 m,
+    timings in seconds (summed over workers). ``image_size`` (width, height) other than
+    1600x900 scales the intrinsics (tests only); ``workers`` > 1 renders scenes in that
+    many processes. ``true_depth`` also writes each camera image's true depth beside the
+    dataset (``sim.depth``: ``sim/<version>/depth/``), for checking depth targets.
+    ``physics`` selects the sensor and terrain model (``PHYSICS_VERSIONS``), so that a
+    benchmark defined on one model can be rebuilt bit for bit after the simulator grows."""
+    _check_args(n_scenes, n_samples, sweeps_per_sample, calib_error_deg, calib_error_m, weather, workers, physics)
+    dataroot = Path(dataroot)
+    channels = list(rig.CAMERAS) if all_cameras else ["CAM_FRONT"]
+    t_start = time.perf_counter()
+    plan = scene_plan(n_scenes, seed)  # scene names, and so every token, carry the seed
+    t0_us = world_t0_us(seed)
+
+    # worlds and maps first, then the sensors scene by scene
+    t0 = time.perf_counter()
+    maps, jobs = _place_worlds(plan, seed, n_samples, sweeps_per_sample, dict(
+        dataroot=dataroot, version=version, n_samples=n_samples, sweeps_per_sample=sweeps_per_sample,
+        calib_error_deg=calib_error_deg, calib_error_m=calib_error_m, channels=channels, weather=weather,
+        image_size=tuple(image_size), true_depth=bool(true_depth), physics=int(physics), t0_us=t0_us))
+    t_maps = time.perf_counter() - t0
+    results = _render_scenes(jobs, workers, progress, n_samples)
+
+    t1 = time.perf_counter()
+    _write_tables(dataroot, version, seed, physics, channels, jobs, results, maps)
     t_write = time.perf_counter() - t1
     n_points = [n for r in results for n in r["n_points"]]
     far_share = [f for r in results for f in r["far_share"]]
@@ -198,12 +226,45 @@ def simulate(dataroot: str | Path, version: str = "v1.0-mini", n_scenes: int = 1
     }
 
 
-def _render_scene(job: _SceneJob, bar=None) -> dict:
-    """Render one scene's sensor files and build its table records (runs in a worker)."""
-    t0 = time.perf_counter()
-    name, version, n_samples, sps = job.name, job.version, job.n_samples, job.sweeps_per_sample
-    sweep_dt = SAMPLE_DT / sps
-    world = generate_world(job.seed, drive_length=_drive_length(n_samples, sps))
+@dataclass
+class _Scene:
+    """One scene being rendered: its world and sensors, the one random stream the sweeps
+    and images draw from (``rng``, in rendering order), the table records so far and the
+    time spent per stage."""
+
+    job: _SceneJob
+    world: Any
+    phys: Any
+    rng: np.random.Generator
+    ground: GroundMap
+    tex: TextureMap
+    look: Any
+    tables: Tables
+    true_rig: dict
+    written: dict
+    Ks: dict
+    cs_tok: dict
+    base_us: int
+    logfile: str
+    log_tok: str
+    scene_tok: str
+    ann: AnnotationBuilder
+    t_world: float
+    n_points: list = field(default_factory=list)
+    far_share: list = field(default_factory=list)
+    samples: list = field(default_factory=list)
+    lidar_sd: list = field(default_factory=list)
+    cam_sd: dict = field(default_factory=dict)
+    t_lidar: float = 0.0
+    t_cam: float = 0.0
+    t_depth: float = 0.0
+
+
+def _scene_world(job: _SceneJob) -> tuple[Any, Any, np.random.Generator, GroundMap, TextureMap, Any]:
+    """(world, physics model, the scene's main random stream, ground map, texture, look):
+    the world with its physics' terrain, clutter and extra traffic, each from its own stream,
+    and the weather drawn first from the main stream."""
+    world = generate_world(job.seed, drive_length=_drive_length(job.n_samples, job.sweeps_per_sample))
     world.origin = np.asarray(job.origin, dtype=np.float64)
     phys = PHYSICS_MODELS[job.physics]
     if phys.terrain:  # own streams: the terrain and the clutter leave the rest of the world as it was
@@ -218,117 +279,156 @@ def _render_scene(job: _SceneJob, bar=None) -> dict:
     tex = TextureMap(world, np.random.default_rng(job.seed + 3))  # own stream: texture changes leave the rest
     look = make_look(str(rng.choice(WEATHERS, p=WEATHER_P)) if job.weather == "random" else job.weather, rng)
     look = replace(look, visibility=look.visibility / phys.haze_scale)
-    t_world = time.perf_counter() - t0
-    t_lidar = t_cam = t_depth = 0.0
-    tables = Tables(version)
-    dataroot, channels, image_size = job.dataroot, job.channels, job.image_size
+    return world, phys, rng, ground, tex, look
 
-    # rig: truth for rendering, perturbed for the tables
+
+def _scene_rig(job: _SceneJob, phys: Any, tables: Tables) -> tuple[dict, dict, dict, dict]:
+    """(true sensor -> ego, written (perturbed) sensor -> ego, intrinsics, calibrated_sensor
+    tokens): the truth renders, the perturbed calibration goes into the tables."""
     true_rig = {"LIDAR_TOP": rig.lidar_to_ego()}
-    for ch in channels:
+    for ch in job.channels:
         true_rig[ch] = rig.camera_to_ego(ch)
     calib_rng = np.random.default_rng(job.seed + 2)
     written = {ch: rig.perturb(T, calib_rng, job.calib_error_deg, job.calib_error_m,
                                phys.lidar_calib_scale if ch == "LIDAR_TOP" else 1.0)
                for ch, T in true_rig.items()}
-    sx, sy = image_size[0] / rig.IMAGE_SIZE[0], image_size[1] / rig.IMAGE_SIZE[1]
+    sx, sy = job.image_size[0] / rig.IMAGE_SIZE[0], job.image_size[1] / rig.IMAGE_SIZE[1]
     Ks = {}
-    for ch in channels:
+    for ch in job.channels:
         K = rig.intrinsics(ch).copy()
         K[0] *= sx
         K[1] *= sy
         Ks[ch] = K
-    cs_tok = {ch: tables.calibrated_sensor(name, ch, written[ch], Ks.get(ch)) for ch in true_rig}
+    cs_tok = {ch: tables.calibrated_sensor(job.name, ch, written[ch], Ks.get(ch)) for ch in true_rig}
+    return true_rig, written, Ks, cs_tok
 
-    si, location = job.index, job.location
-    vehicle = "n008" if location.startswith("boston") else "n015"
-    base_us = job.t0_us + si * SCENE_SPACING_US
+
+def _start_scene(job: _SceneJob) -> _Scene:
+    """World, rig, log and scene tokens of one scene, before its first sample."""
+    t0 = time.perf_counter()
+    world, phys, rng, ground, tex, look = _scene_world(job)
+    t_world = time.perf_counter() - t0
+    tables = Tables(job.version)
+    true_rig, written, Ks, cs_tok = _scene_rig(job, phys, tables)
+    vehicle = "n008" if job.location.startswith("boston") else "n015"
+    base_us = job.t0_us + job.index * SCENE_SPACING_US
     start = datetime.fromtimestamp(base_us / 1e6, LOG_TZ)
     date = start.strftime("%Y-%m-%d")
     logfile = f"{vehicle}-{start.strftime('%Y-%m-%d-%H-%M-%S')}+0800"
-    log_tok = make_token("log", version, name)
-    tables.log(log_tok, logfile, vehicle, date, location)
-    scene_tok = make_token("scene", version, name)
+    log_tok = make_token("log", job.version, job.name)
+    tables.log(log_tok, logfile, vehicle, date, job.location)
+    scene_tok = make_token("scene", job.version, job.name)
+    return _Scene(job, world, phys, rng, ground, tex, look, tables, true_rig, written, Ks, cs_tok, base_us,
+                  logfile, log_tok, scene_tok, AnnotationBuilder(job.version, job.name, world), t_world,
+                  cam_sd={ch: [] for ch in job.channels})
 
-    n_points, far_share = [], []
-    samples, lidar_sd, cam_sd = [], [], {ch: [] for ch in channels}
-    ann = AnnotationBuilder(version, name, world)
-    for k in range(n_samples):
-        t_key = (sps - 1) * sweep_dt + k * SAMPLE_DT
-        ts_key = base_us + int(round(t_key * 1e6))
-        s_tok = make_token("sample", version, name, k)
-        samples.append({"token": s_tok, "timestamp": ts_key, "scene_token": scene_tok})
-        for j in range(sps - 1, -1, -1):  # the sweeps before the key frame, then it
-            t = t_key - j * sweep_dt
-            ts = base_us + int(round(t * 1e6))
-            key = j == 0
-            sd_tok = make_token("sample_data", version, name, "LIDAR_TOP", ts)
-            fname = f"{'samples' if key else 'sweeps'}/LIDAR_TOP/{logfile}__LIDAR_TOP__{ts}.pcd.bin"
-            T_ego = _ego_matrix(world, t)
+
+def _lidar_sweeps(sc: _Scene, s_tok: str, t_key: float) -> None:
+    """A sample's LiDAR sweeps (those before the key frame, then it): the point files,
+    ego poses and sample_data records; the key frame's points annotate the boxes."""
+    job, world = sc.job, sc.world
+    sps = job.sweeps_per_sample
+    sweep_dt = SAMPLE_DT / sps
+    for j in range(sps - 1, -1, -1):
+        t = t_key - j * sweep_dt
+        ts = sc.base_us + int(round(t * 1e6))
+        key = j == 0
+        sd_tok = make_token("sample_data", job.version, job.name, "LIDAR_TOP", ts)
+        fname = f"{'samples' if key else 'sweeps'}/LIDAR_TOP/{sc.logfile}__LIDAR_TOP__{ts}.pcd.bin"
+        T_ego = _ego_matrix(world, t)
+        t1 = time.perf_counter()
+        T_lidar = T_ego @ sc.true_rig["LIDAR_TOP"]
+        pts, st = cast_sweep(world, sc.ground, T_lidar, t, sc.rng, physics=sc.phys)
+        sc.t_lidar += time.perf_counter() - t1
+        if key:
+            p_world = pts[:, :3].astype(np.float64) @ T_lidar[:3, :3].T + T_lidar[:3, 3]
+            sc.ann.add_key_frame(s_tok, t, T_ego[:2, 3].copy(), p_world)
+        out = job.dataroot / fname
+        out.parent.mkdir(parents=True, exist_ok=True)
+        pts.astype(np.float32).tofile(out)
+        sc.n_points.append(len(pts))
+        g = st["ground"]
+        if g.any():
+            sc.far_share.append(float((np.hypot(pts[g, 0], pts[g, 1]) > 30.0).mean()))
+        sc.tables.ego_pose(sd_tok, _global(T_ego, world.origin), ts)
+        sc.lidar_sd.append({"token": sd_tok, "sample_token": s_tok, "ego_pose_token": sd_tok,
+                            "calibrated_sensor_token": sc.cs_tok["LIDAR_TOP"], "timestamp": ts,
+                            "fileformat": "pcd", "is_key_frame": key, "height": 0, "width": 0,
+                            "filename": fname})
+
+
+def _camera_images(sc: _Scene, s_tok: str, t_key: float) -> None:
+    """A sample's camera images (``CAMERA_LAG_S`` after the LiDAR key frame), their true
+    depth when asked, ego poses and sample_data records."""
+    job, world, image_size = sc.job, sc.world, sc.job.image_size
+    for ch in job.channels:
+        t = t_key + CAMERA_LAG_S
+        ts = sc.base_us + int(round(t * 1e6))
+        sd_tok = make_token("sample_data", job.version, job.name, ch, ts)
+        fname = f"samples/{ch}/{sc.logfile}__{ch}__{ts}.jpg"
+        T_ego = _ego_matrix(world, t)
+        t1 = time.perf_counter()
+        img = render_camera(world, sc.look, sc.Ks[ch], T_ego @ sc.true_rig[ch], t, sc.rng, sc.tex, image_size,
+                            physics=sc.phys)
+        sc.t_cam += time.perf_counter() - t1
+        if job.true_depth:
             t1 = time.perf_counter()
-            T_lidar = T_ego @ true_rig["LIDAR_TOP"]
-            pts, st = cast_sweep(world, ground, T_lidar, t, rng, physics=phys)
-            t_lidar += time.perf_counter() - t1
-            if key:
-                p_world = pts[:, :3].astype(np.float64) @ T_lidar[:3, :3].T + T_lidar[:3, 3]
-                ann.add_key_frame(s_tok, t, T_ego[:2, 3].copy(), p_world)
-            out = dataroot / fname
-            out.parent.mkdir(parents=True, exist_ok=True)
-            pts.astype(np.float32).tofile(out)
-            n_points.append(len(pts))
-            g = st["ground"]
-            if g.any():
-                far_share.append(float((np.hypot(pts[g, 0], pts[g, 1]) > 30.0).mean()))
-            tables.ego_pose(sd_tok, _global(T_ego, world.origin), ts)
-            lidar_sd.append({"token": sd_tok, "sample_token": s_tok, "ego_pose_token": sd_tok,
-                             "calibrated_sensor_token": cs_tok["LIDAR_TOP"], "timestamp": ts,
-                             "fileformat": "pcd", "is_key_frame": key, "height": 0, "width": 0,
-                             "filename": fname})
-        for ch in channels:
-            t = t_key + CAMERA_LAG_S
-            ts = base_us + int(round(t * 1e6))
-            sd_tok = make_token("sample_data", version, name, ch, ts)
-            fname = f"samples/{ch}/{logfile}__{ch}__{ts}.jpg"
-            T_ego = _ego_matrix(world, t)
-            t1 = time.perf_counter()
-            img = render_camera(world, look, Ks[ch], T_ego @ true_rig[ch], t, rng, tex, image_size, physics=phys)
-            t_cam += time.perf_counter() - t1
-            if job.true_depth:
-                t1 = time.perf_counter()
-                dsize = depth_size(image_size)
-                depth = render_depth(world, ground, depth_intrinsics(Ks[ch], image_size), T_ego @ true_rig[ch], t,
-                                     dsize)
-                write_depth(depth_path(dataroot, version, fname), depth)
-                t_depth += time.perf_counter() - t1
-            out = dataroot / fname
-            out.parent.mkdir(parents=True, exist_ok=True)
-            _, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, phys.jpeg_quality])
-            out.write_bytes(buf.tobytes())
-            tables.ego_pose(sd_tok, _global(T_ego, world.origin), ts)
-            cam_sd[ch].append({"token": sd_tok, "sample_token": s_tok, "ego_pose_token": sd_tok,
-                               "calibrated_sensor_token": cs_tok[ch], "timestamp": ts, "fileformat": "jpg",
-                               "is_key_frame": True, "height": image_size[1], "width": image_size[0],
-                               "filename": fname})
+            dsize = depth_size(image_size)
+            depth = render_depth(world, sc.ground, depth_intrinsics(sc.Ks[ch], image_size), T_ego @ sc.true_rig[ch],
+                                 t, dsize)
+            write_depth(depth_path(job.dataroot, job.version, fname), depth)
+            sc.t_depth += time.perf_counter() - t1
+        out = job.dataroot / fname
+        out.parent.mkdir(parents=True, exist_ok=True)
+        _, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, sc.phys.jpeg_quality])
+        out.write_bytes(buf.tobytes())
+        sc.tables.ego_pose(sd_tok, _global(T_ego, world.origin), ts)
+        sc.cam_sd[ch].append({"token": sd_tok, "sample_token": s_tok, "ego_pose_token": sd_tok,
+                              "calibrated_sensor_token": sc.cs_tok[ch], "timestamp": ts, "fileformat": "jpg",
+                              "is_key_frame": True, "height": image_size[1], "width": image_size[0],
+                              "filename": fname})
+
+
+def _finish_scene(sc: _Scene) -> dict:
+    """The scene's records chained and gathered into its tables, its truth, and its counts
+    and timings (``_render_scene``'s result)."""
+    job, tables, channels, samples = sc.job, sc.tables, sc.job.channels, sc.samples
+    link_chain(samples)
+    link_chain(sc.lidar_sd)
+    for ch in channels:
+        link_chain(sc.cam_sd[ch])
+    tables.t["instance"], tables.t["sample_annotation"] = sc.ann.records()
+    tables.t["sample"] += samples
+    tables.t["sample_data"] += sc.lidar_sd + [r for ch in channels for r in sc.cam_sd[ch]]
+    tables.t["scene"].append({"token": sc.scene_tok, "log_token": sc.log_tok, "nbr_samples": job.n_samples,
+                              "first_sample_token": samples[0]["token"], "last_sample_token": samples[-1]["token"],
+                              "name": job.name, "description": f"simulated, {sc.look.name}, seed {job.seed}"})
+    truth = {
+        "seed": job.seed, "location": job.location, "origin": sc.world.origin.tolist(), "weather": sc.look.name,
+        "true_sensor_to_ego": {ch: T.tolist() for ch, T in sc.true_rig.items()},
+        "written_sensor_to_ego": {ch: T.tolist() for ch, T in sc.written.items()},
+        "intrinsics": {ch: K.tolist() for ch, K in sc.Ks.items()},
+    }
+    return {"tables": tables.t, "truth": truth, "n_points": sc.n_points, "far_share": sc.far_share,
+            "t_world": sc.t_world, "t_lidar": sc.t_lidar, "t_cam": sc.t_cam, "t_depth": sc.t_depth}
+
+
+def _render_scene(job: _SceneJob, bar=None) -> dict:
+    """Render one scene's sensor files and build its table records (runs in a worker).
+    Per sample the LiDAR sweeps, then the cameras, all drawing from the scene's one stream
+    in that order."""
+    sc = _start_scene(job)
+    sps = job.sweeps_per_sample
+    for k in range(job.n_samples):
+        t_key = (sps - 1) * (SAMPLE_DT / sps) + k * SAMPLE_DT
+        ts_key = sc.base_us + int(round(t_key * 1e6))
+        s_tok = make_token("sample", job.version, job.name, k)
+        sc.samples.append({"token": s_tok, "timestamp": ts_key, "scene_token": sc.scene_tok})
+        _lidar_sweeps(sc, s_tok, t_key)
+        _camera_images(sc, s_tok, t_key)
         if bar is not None:
             bar.update(1)
-    link_chain(samples)
-    link_chain(lidar_sd)
-    for ch in channels:
-        link_chain(cam_sd[ch])
-    tables.t["instance"], tables.t["sample_annotation"] = ann.records()
-    tables.t["sample"] += samples
-    tables.t["sample_data"] += lidar_sd + [r for ch in channels for r in cam_sd[ch]]
-    tables.t["scene"].append({"token": scene_tok, "log_token": log_tok, "nbr_samples": n_samples,
-                              "first_sample_token": samples[0]["token"], "last_sample_token": samples[-1]["token"],
-                              "name": name, "description": f"simulated, {look.name}, seed {job.seed}"})
-    truth = {
-        "seed": job.seed, "location": location, "origin": world.origin.tolist(), "weather": look.name,
-        "true_sensor_to_ego": {ch: T.tolist() for ch, T in true_rig.items()},
-        "written_sensor_to_ego": {ch: T.tolist() for ch, T in written.items()},
-        "intrinsics": {ch: K.tolist() for ch, K in Ks.items()},
-    }
-    return {"tables": tables.t, "truth": truth, "n_points": n_points, "far_share": far_share,
-            "t_world": t_world, "t_lidar": t_lidar, "t_cam": t_cam, "t_depth": t_depth}
+    return _finish_scene(sc)
 
 
 def _ego_matrix(world, t: float) -> np.ndarray:

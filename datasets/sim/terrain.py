@@ -22,7 +22,8 @@ import numpy as np
 from superfusion.runtime.geometry import euler_to_rot, make_transform
 
 from .ground import _px, _rings
-from .world import World, as_polygons
+from .shapes import as_polygons
+from .world import World
 
 if TYPE_CHECKING:
     from .physics import Physics

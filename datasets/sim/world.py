@@ -16,8 +16,10 @@ from typing import Any
 
 import numpy as np
 import shapely
-from shapely.geometry import LineString, MultiPolygon, Polygon
+from shapely.geometry import LineString, Polygon
 from shapely.ops import unary_union
+
+from .shapes import as_polygons, building_corners
 
 #: Sampling step of centrelines (metres).
 STEP = 0.5
@@ -581,23 +583,10 @@ def _vehicles(rng: np.random.Generator, main: Road, roads: list[Road], ego_s0: f
     return ego_lane, ego_speed, vehicles
 
 
-def as_polygons(geom) -> list[Polygon]:
-    """The polygons of a (Multi)Polygon / GeometryCollection."""
-    if geom.is_empty:
-        return []
-    if isinstance(geom, Polygon):
-        return [geom]
-    if isinstance(geom, MultiPolygon):
-        return list(geom.geoms)
-    return [g for g in getattr(geom, "geoms", []) if isinstance(g, Polygon)]
-
-
 def clutter_hedges(world: World, rng: np.random.Generator) -> np.ndarray:
     """Hedges and bushes just outside the sidewalks, with gaps (physics 2's verge clutter):
     rows (H, 6) [x, y, yaw, length, width, height]. Drawn from their own stream, so the
     rest of the world is the same with or without them."""
-    from .ground import building_corners
-
     busy = unary_union(as_polygons(world.drivable) + as_polygons(world.sidewalks)).buffer(0.15)
     shapely.prepare(busy)
     out = []

@@ -7,9 +7,9 @@ import numpy as np
 from superfusion.runtime.grid import BEVGrid
 from superfusion.runtime.polyline import densify
 from superfusion.runtime.preprocess import points_in_ego, project_to_image
-from superfusion.runtime.types import EGO_COLOUR, LINE_CLASSES, Frame, MapElement, class_colour_bgr
+from superfusion.runtime.types import CLASS_LABELS, EGO_COLOUR, LINE_CLASSES, Frame, MapElement, class_colour_bgr
 
-#: BGR colours per class (divider, ped_crossing, boundary).
+#: BGR colours per line class (runtime.types.CLASS_TABLE).
 COLORS_BGR = {c: class_colour_bgr(c) for c in LINE_CLASSES}
 EGO_BGR = EGO_COLOUR[::-1]
 
@@ -98,9 +98,9 @@ def render_stitched(stitched, gt: list[MapElement] | None = None, max_side: int 
         u, v = (to_px(np.asarray(T, float)[None, :2, 3])[0] // 16).tolist()
         cv2.circle(img, (u, v), 2, EGO_BGR, -1, cv2.LINE_AA)
     y = 16
-    for text, colour in [(title, (220, 220, 220)), ("divider", COLORS_BGR[1]), ("ped crossing", COLORS_BGR[2]),
-                         ("boundary", COLORS_BGR[3]), ("GT" if gt else "", (235, 235, 235)),
-                         ("ego", EGO_BGR)]:
+    legend = [(title, (220, 220, 220)), *((CLASS_LABELS[c].lower(), COLORS_BGR[c]) for c in LINE_CLASSES),
+              ("GT" if gt else "", (235, 235, 235)), ("ego", EGO_BGR)]
+    for text, colour in legend:
         if text:
             cv2.putText(img, text, (6, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
             y += 16

@@ -1,6 +1,7 @@
 """Depth targets measured against the simulator's true depth (``datasets.sim.depth``).
 
-For each sample the depth target is built as training builds it (``gt.sample_targets``)
+A research helper of ``scripts/depth_targets.py`` (and tests/test_depth_truth.py), not
+part of the library. For each sample the depth target is built as training builds it (``gt.sample_targets``)
 and compared, feature cell by feature cell, with the true depth of the camera pixel at
 the cell's centre (the pixel whose ray the lift uses). See ``depth.target_accuracy``
 for the statistics. Only simulated dataroots have the true depth images.
@@ -9,13 +10,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from superfusion.datasets.depth import target_accuracy
+from superfusion.datasets.sim.depth import depth_intrinsics, depth_path, read_depth
 from superfusion.runtime.errors import DatasetError
 from superfusion.runtime.frustum import centre_rays
+from superfusion.runtime.grid import INTERVAL_PAIRS_M
 
-from .depth import target_accuracy
-from .sim.depth import depth_intrinsics, depth_path, read_depth
-
-BANDS = ((0.0, 30.0), (30.0, 60.0), (60.0, 90.0))
+#: bands of true depth (metres): the distance intervals the map is scored on
+BANDS = INTERVAL_PAIRS_M
 
 
 def truth_at_centres(reader, sample_token: str, K_input: np.ndarray, image_size: tuple[int, int],
@@ -48,9 +50,8 @@ def measure(reader, tokens: list[str], image_size: tuple[int, int], feature_stri
     """{method: {band: statistics}} over ``tokens`` (cells of all frames pooled)."""
     from tqdm import tqdm
 
+    from superfusion.datasets.gt import sample_targets
     from superfusion.runtime.grid import BEVGrid
-
-    from .gt import sample_targets
 
     targets = {m: [] for m in methods}
     truths = []

@@ -25,9 +25,9 @@ Engines (where the per-frame work runs; the files are the same, byte for byte):
          and have superfusion installed.
 The driver (this process) always writes the aggregate files from the sample files.
 
-This lives in ``cli`` because it joins the reader (datasets), the pipeline (service),
-stitching (postprocess) and the stitched-map scores (evaluation), and only ``cli`` may
-import them all (docs/design.md).
+This is a job (``superfusion.jobs``): it joins the reader (datasets), the frame pipeline
+and the renderers (postprocess), stitching (postprocess) and the stitched-map scores
+(evaluation), and it never imports the web service (docs/design.md).
 """
 from __future__ import annotations
 
@@ -40,6 +40,7 @@ import time
 import traceback
 from pathlib import Path
 
+from superfusion.runtime import registry
 from superfusion.runtime.files import safe_name, write_atomic
 
 _STATE: dict = {}
@@ -58,9 +59,7 @@ def _engine(reader, model, threads, backend="auto", trial_tokens=(), backend_cac
     """The run's engine: ``backend`` as the command line names it; ``auto``'s trial runs on
     the samples ``trial_tokens`` (read only when the trial runs: not when its choice comes
     from ``backend_cache``, a folder or None for no cache)."""
-    from superfusion.runtime.engine import Engine, split_backend
-
-    backend, precision = split_backend(backend)
+    from superfusion.runtime.engine import Engine
 
     def trial_frames(config):
         from superfusion.runtime.errors import DatasetError
@@ -76,7 +75,7 @@ def _engine(reader, model, threads, backend="auto", trial_tokens=(), backend_cac
                 pass
         return frames or None
 
-    return Engine(model, threads=threads, backend=backend, precision=precision,
+    return Engine(model, threads=threads, backend=backend,
                   auto_frames=trial_frames if backend == "auto" else None,
                   auto_cache=backend_cache if backend == "auto" else None)
 
@@ -84,7 +83,7 @@ def _engine(reader, model, threads, backend="auto", trial_tokens=(), backend_cac
 def _init(dataroot, version, model, threads, render, out, ablate=None, backend="auto", trial_tokens=(),
           backend_cache=None):
     from superfusion.datasets.nuscenes import NuScenesReader
-    from superfusion.service.pipeline import MapPipeline
+    from superfusion.postprocess.pipeline import MapPipeline
 
     reader = NuScenesReader(dataroot, version)
     engine = _engine(reader, model, threads, backend, trial_tokens, backend_cache)
@@ -92,9 +91,6 @@ def _init(dataroot, version, model, threads, render, out, ablate=None, backend="
                   render=render, out=Path(out), ablate=ablate)
 
 
-#: the command line's name of each backend ``auto`` may choose (what the workers are given)
-_BACKEND_SPEC = {"ort": "ort", "openvino-fp32": "openvino", "openvino-int8": "openvino",
-                 "openvino-bf16": "openvino-bf16"}
 
 
 def _backend_line(engine) -> str:
@@ -175,14 +171,15 @@ def _work_one(token: str, read=None) -> tuple[dict, list[str]]:
     if _STATE["render"]:
         import cv2
 
-        from superfusion.service.render import encode_png, render_bev, render_camera
+        from superfusion.postprocess.render import encode_png, render_bev, render_camera
 
         try:
             gt = reader.map_elements(token)
         except DatasetError:  # no map expansion (e.g. real sensor data without maps): no GT overlay
             gt = None
         cam = render_camera(frame, pred.elements, width=800)
-        bev = render_bev(pred.elements, pipeline.grid, scale=int(cam.shape[0] / 90) or 1, frame=frame, gt=gt)
+        ahead_scale = int(cam.shape[0] / (pipeline.grid.xmax - pipeline.grid.xmin)) or 1  # px per metre
+        bev = render_bev(pred.elements, pipeline.grid, scale=ahead_scale, frame=frame, gt=gt)
         h = max(cam.shape[0], bev.shape[0])
         pad = lambda im: cv2.copyMakeBorder(im, 0, h - im.shape[0], 0, 0, cv2.BORDER_CONSTANT)
         write_atomic(out / "render" / f"{safe_name(token)}.png", encode_png(cv2.hconcat([pad(cam), pad(bev)])))
@@ -210,8 +207,6 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
     made once, here, and every worker runs the backend chosen (one backend per run). Returns
     {"samples", "done_before", "frames_per_s", "median_ms" (per stage), "scenes", "stitch_scores"
     (with ``stitch``)}."""
-    from tqdm import tqdm
-
     from superfusion.datasets.nuscenes import NuScenesReader
     from superfusion.postprocess.formats import check_crs
     from superfusion.runtime.errors import InputError, ModelError
@@ -228,6 +223,38 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
     tokens = reader.sample_tokens(split=split, scenes=scenes)
     if limit is not None:
         tokens = tokens[:limit]
+    todo = _resume(out, tokens, ablate, log)
+    from superfusion.runtime.engine import backend_cache_dir
+
+    cache = backend_cache_dir(backend_cache)
+    trial_tokens = tuple(tokens[:AUTO_TRIAL_FRAMES])
+    if todo and backend == "auto" and (engine == "ray" or workers > 1):
+        # the workers must not each choose (by their own timings, against each other)
+        chooser = _engine(reader, os.path.abspath(model), threads, backend, trial_tokens, cache)
+        log(_backend_line(chooser))
+        backend = registry.get(chooser.backend).cli  # the command line's name, what the workers are given
+        del chooser
+    # absolute paths: a Ray worker does not run in this process's working directory
+    init = (os.path.abspath(dataroot), version, os.path.abspath(model), threads, render, os.path.abspath(out),
+            ablate, backend, trial_tokens, None if cache is None else str(cache))
+    timings, warned, failed, wall = _run_samples(engine, todo, init, workers, address, progress, log)
+    done = [t for t in tokens if t not in failed]
+    by_scene = write_outputs(out, done, str(dataroot), version, str(model), ablate, crs, failed)
+    summary: dict = {"samples": len(tokens), "done_before": len(tokens) - len(todo), "scenes": sorted(by_scene),
+                     "warnings": warned, "failed": failed}
+    if stitch:
+        summary["stitch_scores"] = write_stitched(out, by_scene, reader, stitch_resolution, stitch_min_share, log,
+                                                  crs=crs)
+    if timings:
+        summary.update(_speed(timings, wall, log))
+    log(f"wrote {out / 'predictions.json'} and {out / 'geojson'}/")
+    return summary
+
+
+def _resume(out: Path, tokens: list[str], ablate: str | None, log) -> list[str]:
+    """The samples of ``tokens`` still to map into ``out``: what an interrupted run left
+    half-written (temporary files, corrupt sample files) is removed first, and an ``out``
+    written with another ``ablate`` refused."""
     check_ablation(out, ablate)
     stale = remove_stale_temporaries(out)
     if stale:
@@ -239,19 +266,16 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
     if ablate:
         log(f"predict: --ablate {ablate}: every frame without its {ablate} "
             f"({'an all-black image' if ablate == 'camera' else 'no LiDAR points'})")
-    from superfusion.runtime.engine import backend_cache_dir
+    return todo
 
-    cache = backend_cache_dir(backend_cache)
-    trial_tokens = tuple(tokens[:AUTO_TRIAL_FRAMES])
-    if todo and backend == "auto" and (engine == "ray" or workers > 1):
-        # the workers must not each choose (by their own timings, against each other)
-        chooser = _engine(reader, os.path.abspath(model), threads, backend, trial_tokens, cache)
-        log(_backend_line(chooser))
-        backend = _BACKEND_SPEC[chooser.backend]
-        del chooser
-    # absolute paths: a Ray worker does not run in this process's working directory
-    init = (os.path.abspath(dataroot), version, os.path.abspath(model), threads, render, os.path.abspath(out),
-            ablate, backend, trial_tokens, None if cache is None else str(cache))
+
+def _run_samples(engine: str, todo: list[str], init: tuple, workers: int, address: str | None, progress: bool,
+                 log) -> tuple[list[dict], dict[str, int], dict[str, str], float]:
+    """Map the samples of ``todo`` on the chosen engine (``_results``), with a progress bar;
+    returns (the timings of each mapped sample, {warning: frames}, {failed token: why} in
+    ``todo``'s order, wall seconds), having logged the warnings and the failures."""
+    from tqdm import tqdm
+
     timings: list[dict] = []
     warned: dict[str, int] = {}
     failed: dict[str, str] = {}
@@ -267,23 +291,18 @@ def predict_dataset(dataroot: str | Path, model: str | Path, out: str | Path, ve
         log(f"predict: warning on {n} of {len(todo)} frames: {w}")
     for tok, err in failed.items():
         log(f"predict: skipped sample {tok}: {err}")
-    done = [t for t in tokens if t not in failed]
-    by_scene = write_outputs(out, done, str(dataroot), version, str(model), ablate, crs, failed)
-    summary: dict = {"samples": len(tokens), "done_before": len(tokens) - len(todo), "scenes": sorted(by_scene),
-                     "warnings": warned, "failed": failed}
-    if stitch:
-        summary["stitch_scores"] = write_stitched(out, by_scene, reader, stitch_resolution, stitch_min_share, log,
-                                                  crs=crs)
-    if timings:
-        import numpy as np
+    return timings, warned, failed, wall
 
-        stages = sorted({k for t in timings for k in t})
-        med = {k: float(np.median([t[k] for t in timings if k in t])) for k in stages}
-        summary.update(median_ms=med, frames_per_s=len(timings) / wall)
-        log("median ms per stage: " + ", ".join(f"{k} {v:.1f}" for k, v in med.items() if "." not in k))
-        log(f"{len(timings)} frames in {wall:.1f} s ({len(timings) / wall:.2f} frames/s)")
-    log(f"wrote {out / 'predictions.json'} and {out / 'geojson'}/")
-    return summary
+
+def _speed(timings: list[dict], wall: float, log) -> dict:
+    """{"median_ms" (per stage), "frames_per_s"} of the mapped samples, logged in two lines."""
+    import numpy as np
+
+    stages = sorted({k for t in timings for k in t})
+    med = {k: float(np.median([t[k] for t in timings if k in t])) for k in stages}
+    log("median ms per stage: " + ", ".join(f"{k} {v:.1f}" for k, v in med.items() if "." not in k))
+    log(f"{len(timings)} frames in {wall:.1f} s ({len(timings) / wall:.2f} frames/s)")
+    return {"median_ms": med, "frames_per_s": len(timings) / wall}
 
 
 ENGINES = ("local", "ray")
@@ -559,10 +578,10 @@ def write_stitched(out: Path, scenes: dict[str, list], reader, resolution: float
     import numpy as np
 
     from superfusion.evaluation.stitched import agreement_table, map_agreement
+    from superfusion.postprocess.render import encode_png, render_stitched
     from superfusion.postprocess.stitch import stitch
     from superfusion.runtime.errors import DatasetError
     from superfusion.runtime.grid import BEVGrid
-    from superfusion.service.render import encode_png, render_stitched
 
     scores = {}
     for scene, frames in sorted(scenes.items()):

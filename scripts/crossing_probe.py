@@ -1,0 +1,220 @@
+"""What makes a model predict pedestrian crossings on a dataset: the crossing cells of its
+raster output (argmax) with both sensors, without the camera, without the LiDAR, and with
+the LiDAR intensity changed (set to 0, to the frame's median, halved, doubled; the road's
+returns alone or the others alone set to their median; each laser's gain removed), on every
+``--stride``-th key frame; and a picture of the near field (0-45 m, forward up) per chosen
+frame: the ground points' intensity in grey, the predicted crossings in blue, boundaries
+in red; and how smooth the road's intensity is in space (``ground_intensity_correlation``)
+and within a 0.5 m cell (``ground_cell_spread``).
+
+    python scripts/crossing_probe.py --model models/superfusion-long.onnx \
+        --dataroot ../shared/real-nuscenes [--stride 4] [--picture out.jpg --frames 0,8,13,20,30]
+
+A research probe for issue 33 (crossings predicted on real frames where none are painted);
+it prints a JSON line of counts and writes no other file.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+
+import numpy as np
+
+INTENSITY_VARIANTS = ("as_read", "zero", "median", "half", "double", "ground_median", "above_ground_median")
+GROUND_Z = (-2.4, -1.3)  # sensor-frame heights of the road under a roof LiDAR (metres)
+
+
+def rings_of(reader, token: str, sweeps: int, min_distance: float) -> np.ndarray:
+    """The laser (ring) index of each point ``reader.points`` returns for ``token``: the
+    files' fifth column, read in the same order with the same filter."""
+    from superfusion.datasets.nuscenes import load_pcd_bin
+
+    out = []
+    for k, sd in enumerate(reader.lidar_sweeps(token, sweeps)):
+        path = reader.path(sd)
+        if k > 0 and not path.is_file():
+            continue
+        raw = load_pcd_bin(path)
+        if min_distance > 0:
+            raw = raw[~((np.abs(raw[:, 0]) < min_distance) & (np.abs(raw[:, 1]) < min_distance))]
+        out.append(raw[:, 4].astype(np.int64))
+    return np.concatenate(out)
+
+
+def laser_gains(reader, tokens) -> dict:
+    """Each laser's gain on the road as the key sweeps show it: the median intensity of its
+    ground returns ahead (x 4-40 m, |y| < 4 m, ``GROUND_Z``) over ``tokens``, divided by the
+    median of its two neighbours on each side (so the fall with range, which neighbours
+    share, cancels). Returns ring -> {"median", "gain", "points"} for rings with 200+ points."""
+    from superfusion.datasets.nuscenes import load_pcd_bin
+
+    per: dict[int, list[np.ndarray]] = {}
+    for tok in tokens:
+        raw = load_pcd_bin(reader.path(reader.key_sample_data(tok, "LIDAR_TOP")))
+        x, y, z, it, ring = raw.T
+        m = (x > 4) & (x < 40) & (np.abs(y) < 4) & (z > GROUND_Z[0]) & (z < GROUND_Z[1])
+        for r in np.unique(ring[m]).astype(int):
+            per.setdefault(int(r), []).append(it[m & (ring == r)])
+    med = {r: float(np.median(np.concatenate(v))) for r, v in per.items() if sum(map(len, v)) >= 200}
+    rings = sorted(med)
+    out = {}
+    for i, r in enumerate(rings):
+        nb = [med[q] for q in rings[max(0, i - 2):i] + rings[i + 1:i + 3]]
+        out[r] = {"median": med[r], "gain": round(med[r] / max(float(np.median(nb)), 1.0), 3),
+                  "points": sum(map(len, per[r]))}
+    return out
+
+
+def with_intensity(frame, kind: str, divide_by: np.ndarray | None = None):
+    """``frame`` with its LiDAR intensity (column 3) changed as ``kind`` says
+    (``"laser_gain_removed"``: divided by ``divide_by``, each point's laser gain)."""
+    from superfusion.evaluation.realism import GROUND_Z_M
+
+    p = frame.points.copy()
+    if kind == "laser_gain_removed":
+        assert divide_by is not None
+        p[:, 3] = np.clip(np.round(p[:, 3] / divide_by), 0, 255)
+    elif kind == "zero":
+        p[:, 3] = 0
+    elif kind == "median":
+        p[:, 3] = np.median(p[:, 3]) if len(p) else 0
+    elif kind in ("ground_median", "above_ground_median"):  # one part flattened, the other as read
+        ground = np.abs(p[:, 2]) < GROUND_Z_M
+        part = ground if kind == "ground_median" else ~ground
+        if part.any():
+            p[part, 3] = np.median(p[part, 3])
+    elif kind == "half":
+        p[:, 3] = p[:, 3] * 0.5
+    elif kind == "double":
+        p[:, 3] = np.clip(p[:, 3] * 2, 0, 255)
+    return dataclasses.replace(frame, points=p)
+
+
+def ground_intensity_correlation(frames, cell: float = 0.5, lags=(1, 2, 4)) -> dict[str, float]:
+    """How smooth the road's LiDAR intensity is in space: the returns of
+    ``evaluation.realism.road_ahead`` binned into ``cell`` cells, the mean log(1 + intensity)
+    of cells with 3+ points, minus each range row's median (the range falloff), correlated
+    with the cell ``lag`` cells away (along x and y pooled); the mean over frames per lag in metres."""
+    from superfusion.evaluation.realism import ROAD_AHEAD_M, road_ahead
+
+    x0, x1, half = ROAD_AHEAD_M
+    out: dict[int, list[float]] = {lag: [] for lag in lags}
+    H, W = int(round((x1 - x0) / cell)), int(round(2 * half / cell))
+    for f in frames:
+        p = f.points[road_ahead(f.points)]
+        i, j = ((p[:, 0] - x0) / cell).astype(int), ((p[:, 1] + half) / cell).astype(int)
+        s, n = np.zeros((H, W)), np.zeros((H, W))
+        np.add.at(s, (i, j), np.log1p(p[:, 3]))
+        np.add.at(n, (i, j), 1)
+        v = np.where(n >= 3, s / np.maximum(n, 1), np.nan)
+        rows = ~np.all(np.isnan(v), axis=1)
+        v[rows] -= np.nanmedian(v[rows], axis=1, keepdims=True)
+        for lag in lags:
+            for a, b in ((v[:-lag], v[lag:]), (v[:, :-lag], v[:, lag:])):
+                k = ~np.isnan(a) & ~np.isnan(b)
+                if k.sum() > 30:
+                    out[lag].append(float(np.corrcoef(a[k], b[k])[0, 1]))
+    return {f"{lag * cell:g} m": round(float(np.mean(c)), 3) for lag, c in out.items() if c}
+
+
+def ground_cell_spread(frames, cell: float = 0.5) -> dict[str, float]:
+    """How much the road's intensity varies WITHIN a ``cell`` cell
+    (``evaluation.realism.cell_spreads``: per cell the standard deviation of log(1 +
+    intensity) of its ground returns), pooled over the cells of all ``frames``: the median,
+    the 90th percentile, and the cells counted."""
+    from superfusion.evaluation.realism import cell_spreads
+
+    a = np.concatenate([cell_spreads(f.points[:, :3], f.points[:, 3], cell) for f in frames] or [np.zeros(0)])
+    if not len(a):
+        return {"cells": 0}
+    return {"cells": int(len(a)), "median": round(float(np.median(a)), 3), "p90": round(float(np.percentile(a, 90)), 3)}
+
+
+def near_field_picture(frame, sem: np.ndarray, grid, crossing: int, boundary: int, metres: float = 45.0):
+    """BGR picture of x in [0, metres) (forward up) at 0.125 m: ground points' intensity in
+    grey (x4), the predicted crossings in blue and boundaries in red over it."""
+    import cv2
+
+    px = 0.125
+    H, W = int(round((grid.xmax - grid.xmin) / px)), int(round((grid.ymax - grid.ymin) / px))
+    p = frame.points[frame.points[:, 2] < 0.5]
+    u = ((grid.ymax - p[:, 1]) / px).astype(int)
+    v = ((grid.xmax - p[:, 0]) / px).astype(int)
+    k = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    canvas = np.zeros((H, W), np.float32)
+    np.maximum.at(canvas, (v[k], u[k]), p[k, 3])
+    img = cv2.cvtColor(np.clip(canvas * 4, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR)
+    up = np.flipud(np.fliplr(sem.T))  # rows: x from far to near; columns: y from left to right
+    over = img.copy()
+    for cls, colour in ((crossing, (255, 120, 0)), (boundary, (0, 0, 200))):
+        mask = cv2.resize((up == cls).astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0
+        over[mask] = colour
+    img = cv2.addWeighted(img, 0.6, over, 0.4, 0)
+    return img[H - int(round(metres / px)):]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", required=True)
+    ap.add_argument("--dataroot", required=True)
+    ap.add_argument("--version", default="v1.0-mini")
+    ap.add_argument("--stride", type=int, default=4, help="every n-th key frame")
+    ap.add_argument("--picture", default=None, help="write the near-field pictures here (.jpg / .png)")
+    ap.add_argument("--frames", default="0,8,13,20,30", help="key frame indices of the picture")
+    args = ap.parse_args(argv)
+
+    from superfusion.datasets.nuscenes import DEFAULT_MIN_DISTANCE, NuScenesReader
+    from superfusion.runtime.engine import Engine
+    from superfusion.runtime.preprocess import ablate
+    from superfusion.runtime.types import CLASSES
+
+    crossing, boundary = CLASSES.index("ped_crossing"), CLASSES.index("boundary")
+    reader = NuScenesReader(args.dataroot, args.version)
+    engine = Engine(args.model, threads=1)
+    tokens = reader.sample_tokens()
+
+    def read(tok):
+        return reader.frame(tok, sweeps=engine.sweeps, skip_missing_sweeps=True, **engine.frame_options)
+
+    def crossing_cells(frame) -> int:
+        return int((engine.infer(frame)[0]["semantic"].argmax(0) == crossing).sum())
+
+    gains = laser_gains(reader, tokens)
+    counts = {k: 0 for k in ("both", "no_camera", "no_lidar", *(f"intensity_{v}" for v in INTENSITY_VARIANTS[1:]),
+                             "intensity_laser_gain_removed")}
+    picked = tokens[::args.stride]
+    for tok in picked:
+        f = read(tok)
+        ring = rings_of(reader, tok, engine.sweeps, engine.frame_options.get("min_distance", DEFAULT_MIN_DISTANCE))
+        assert len(ring) == len(f.points), (len(ring), len(f.points))
+        table = np.ones(int(ring.max()) + 1 if len(ring) else 1)
+        for r, g in gains.items():
+            if r < len(table):
+                table[r] = g["gain"]
+        counts["intensity_laser_gain_removed"] += crossing_cells(with_intensity(f, "laser_gain_removed", table[ring]))
+        counts["both"] += crossing_cells(f)
+        counts["no_camera"] += crossing_cells(ablate(f, "camera"))
+        counts["no_lidar"] += crossing_cells(ablate(f, "lidar"))
+        for kind in INTENSITY_VARIANTS[1:]:
+            counts[f"intensity_{kind}"] += crossing_cells(with_intensity(f, kind))
+    correlation = ground_intensity_correlation(reader.frame(t, sweeps=0, skip_missing_sweeps=True)
+                                               for t in tokens[::3])
+    spread = ground_cell_spread(reader.frame(t, sweeps=0, skip_missing_sweeps=True) for t in tokens[::3])
+    print(json.dumps({"frames": len(picked), "crossing_cells": counts,
+                      "ground_intensity_correlation": correlation, "ground_cell_spread": spread,
+                      "laser_gains": {r: g["gain"] for r, g in gains.items()}}))
+    if args.picture:
+        import cv2
+
+        tiles = []
+        for i in (int(s) for s in args.frames.split(",")):
+            f = read(tokens[i])
+            tiles.append(near_field_picture(f, engine.infer(f)[0]["semantic"].argmax(0), engine.grid,
+                                            crossing, boundary))
+        cv2.imwrite(args.picture, np.concatenate(tiles, axis=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
