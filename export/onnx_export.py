@@ -147,22 +147,29 @@ def _fold(report: dict, got: dict[str, np.ndarray], ref: dict[str, np.ndarray]) 
 
 
 def torch_envelope(model: SuperFusion, feeds: list[dict[str, np.ndarray]], threads: int = 2) -> dict:
-    """How far torch's own outputs move between 1 and ``threads`` intra-op threads on
-    ``feeds`` (the same report keys as ``parity``): the floating-point noise of the network
-    itself. For a network whose outputs are discontinuous in its inputs (the public
-    architecture's max-unpooling: a window's near-tied maximum jumps a pixel on an ulp),
-    an exported graph cannot agree with torch better than torch agrees with itself."""
+    """How far torch's own outputs move on ``feeds`` (the same report keys as ``parity``)
+    when only its rounding changes: at ``threads`` intra-op threads instead of 1, and with its
+    oneDNN kernels switched off (its own convolution code, which sums in another order, as
+    another library's kernels do). That is the floating-point noise of the network itself.
+    For a network whose outputs are discontinuous in its inputs (the public architecture's
+    max-unpooling: a near-tied window's maximum jumps a pixel on an ulp), an exported graph
+    cannot agree with torch better than torch agrees with itself. Threads alone can miss it:
+    on an AVX-512 EPYC, one toy frame's semantic output moved 1.6e-2 with the oneDNN kernels
+    off (and as far under onnxruntime) and 5e-5 between thread counts."""
     model = model.eval()
     before = torch.get_num_threads()
-    report = {"max_abs_err": {}, "argmax_agreement": 1.0, "threads": [1, threads]}
+    report = {"max_abs_err": {}, "argmax_agreement": 1.0, "threads": [1, threads], "kernels": ["onednn", "native"]}
+
+    def run(feed, n: int, onednn: bool = True) -> dict[str, np.ndarray]:
+        torch.set_num_threads(n)
+        with torch.no_grad(), torch.backends.mkldnn.flags(enabled=onednn):
+            return {k: v.numpy() for k, v in model(**{k: torch.from_numpy(v) for k, v in feed.items()}).items()}
+
     try:
         for feed in feeds:
-            outs = []
-            for t in (1, threads):
-                torch.set_num_threads(t)
-                with torch.no_grad():
-                    outs.append({k: v.numpy() for k, v in model(**{k: torch.from_numpy(v) for k, v in feed.items()}).items()})
-            _fold(report, outs[1], outs[0])
+            ref = run(feed, 1)
+            _fold(report, run(feed, threads), ref)
+            _fold(report, run(feed, 1, onednn=False), ref)
     finally:
         torch.set_num_threads(before)
     return report

@@ -6,7 +6,7 @@ from __future__ import annotations
 PARITY_TOL = 1e-4
 PARITY_AGREEMENT = 0.999
 #: with torch's own envelope (``onnx_export.torch_envelope``): the exported graph may fall this
-#: far below torch's 1-vs-N-thread argmax agreement, and its errors may reach twice torch's
+#: far below torch's own argmax agreement, and its errors may reach twice torch's
 ENVELOPE_MARGIN = 0.01
 
 
@@ -19,7 +19,7 @@ def parity_line(rep: dict, threads, n_frames: int) -> str:
 
 def parity_ok(rep: dict, tol: float, envelope: dict | None = None) -> bool:
     """Pass: bit-identical repeats, every error <= ``tol``, argmax agreement >= 99.9 %; with
-    ``envelope`` (torch against itself at 1 and N threads), the error and agreement bounds
+    ``envelope`` (torch against itself: 1 vs N threads, oneDNN kernels on vs off), the error and agreement bounds
     widen to what torch's own noise reaches (twice its error; its agreement less
     ``ENVELOPE_MARGIN``), never tighter than without."""
     tol_ok = max(rep["max_abs_err"].values()) <= tol
@@ -33,5 +33,6 @@ def parity_ok(rep: dict, tol: float, envelope: dict | None = None) -> bool:
 
 def envelope_line(env: dict) -> str:
     errs = ", ".join(f"{k} {v:.2e}" for k, v in env["max_abs_err"].items())
-    return (f"torch against itself (threads {env['threads'][0]} vs {env['threads'][1]}): max abs err {errs}; "
+    return (f"torch against itself (threads {env['threads'][0]} vs {env['threads'][1]}, oneDNN kernels on vs off): "
+            f"max abs err {errs}; "
             f"argmax agreement {100 * env['argmax_agreement']:.3f} %")

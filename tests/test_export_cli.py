@@ -111,6 +111,24 @@ def test_parity_verdict_and_line():
     assert "threads 1 vs 2" in envelope_line(env) and "98.400 %" in envelope_line(env)
 
 
+
+def test_torch_envelope_covers_the_other_kernels_not_only_threads():
+    """A network whose output moves only when torch's oneDNN kernels are off (as a near-tied
+    max-unpooling window moves under another library's convolutions) widens the envelope by
+    that much; thread counts alone would not see it."""
+    from superfusion.export.onnx_export import torch_envelope
+
+    class Kernels(torch.nn.Module):
+        def forward(self, x):
+            jump = 0.0 if torch.backends.mkldnn.is_available() and torch._C._get_mkldnn_enabled() else 0.25
+            sem = torch.stack([x, x + jump], dim=1)  # the jump flips the argmax of every cell
+            return {"semantic": sem, "depth": x * 2}
+
+    env = torch_envelope(Kernels(), [{"x": torch.zeros(1, 4, 4).numpy()}], threads=2)
+    assert env["max_abs_err"] == {"semantic": 0.25, "depth": 0.0}
+    assert env["argmax_agreement"] == 0.0
+    assert "oneDNN kernels on vs off" in envelope_line(env)
+
 def test_metadata_helpers_without_checkpoint():
     assert training_data(None) == "none (random weights)"
     meta = export_metadata(None, extra={"superfusion.note": 1})

@@ -9,20 +9,27 @@ Here the same weights go through ``import-checkpoint``'s conversion into this pr
 network, the same inputs through this project's runtime (``preprocessing="public"``), and
 every output is compared at the fixture's sampled elements.
 
-Tolerances (``TOL``): 1e-4 absolute where the operations are the same (the float32
-accumulation order of convolutions differs between the two builds; the trunk's layer4, of
-values up to ~1,200 with these weights, 1e-3); the camera BEV 1e-3, because their
-cumulative-sum pooling sums in float32 (measured drift from a float64 sum: 4.5e-4 here) and
-this project in float64 (with the fixture's calibrated statistics the drift is 3e-5).
+This project's side runs in float64, the fixture's float32 values are compared with
+the float64 forward of the same weights. The tolerances (``TOL``) are then the fixture's own
+float32 rounding, which does not depend on the CPU that runs the test. A float32 forward
+here would agree with the fixture to 1e-4 only on a CPU whose convolution kernels round as
+the fixture's CPU did. That is what this file's earlier float32 comparison measured on the
+AVX2 EPYC that made the fixture: 0 on the pillar BEV and the prediction block, 7.4e-5 at most
+on the heads. On an AVX-512 EPYC (Zen 4), oneDNN's other kernels put the camera depth
+1.2e-3 and the heads 2e-2 from the fixture, and the float64 forward is as far.
 
-The LiDAR branch is the authors' float32 arithmetic bit for bit on the CPU that made the
-fixture (pillar sums in point order, the backbone on their transposed grid), so the
-prediction block's max-unpooling makes their choices and everything after it matches to
-1e-4 (measured here: 0 on the pillar BEV and the prediction block, 7.4e-5 at most on the
-heads). Max-unpooling is discontinuous where a window's two largest entries are nearly tied;
-on another CPU (other convolution kernels, ~1e-6 apart) such a window can move its value a
-pixel, so the outputs after it are held to ``TOL`` on ``WITHIN`` of their elements and the
-semantic argmax to 99.5 %.
+Measured against the float64 forward, the fixture's rounding reaches these maxima:
+- camera depth logits 1.7e-3, and the trunk's layer4 output 1.5e-3 (values up to ~1,200
+  with these weights);
+- camera BEV 1.4e-3: their cumulative-sum pooling sums in float32;
+- pillar BEV 2.1e-5, prediction block 1.2e-5, alignment 4.0e-5, decoder heads 1.5e-4
+  (values ~10);
+- whole network: depth 1.7e-3 and heads 2.4e-2 (p99 7.6e-3), with the semantic argmax equal
+  on 99.90 % of the cells, because the camera's rounding reaches every head through the
+  fusion.
+
+``TOL`` is about three times these values. A wrong operation (a resize, a normalisation,
+a transposed grid, a missed bias) moves the outputs by 1e-1 or more.
 
 The seeded weights come with BatchNorm running statistics from one training-mode pass of
 their model (``calibrate_norms`` in the script, stored in the fixture): with statistics
@@ -52,15 +59,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 #: the fixture's configuration (scripts/public_reference.py SMALL)
 SMALL = dict(resolution=0.625, image_size=(176, 64), max_points=16384)
-#: absolute tolerance per case (see the module docstring)
-TOL = {"camera": 1e-4, "camera_bev": 1e-3, "pillars": 1e-5, "lidar_pred": 1e-4, "align": 1e-4, "decoder": 1e-4,
-       "e2e": 1e-4}
-
-
-#: the fraction of elements held to ``TOL`` after the prediction block's max-unpooling (1.0 on
-#: the CPU that made the fixture, where those outputs are exact; another CPU's convolutions
-#: round ~1e-6 apart, which can move a near-tied window's value)
-WITHIN = 0.99
+#: absolute tolerance per case, float64 forward against the fixture (module docstring), and
+#: for the whole network's heads the 99th percentile too
+TOL = {"camera": 5e-3, "camera_bev": 4e-3, "trunk": 5e-3, "pillars": 6e-5, "lidar_pred": 4e-5, "align": 1.2e-4,
+       "decoder": 5e-4, "e2e_depth": 5e-3, "e2e": 7e-2}
+E2E_P99 = 2.5e-2
 
 
 @pytest.fixture(scope="module")
@@ -86,34 +89,42 @@ def model(ref, small_cfg):
     m = build_model(small_cfg)
     m.load_state_dict(convert_state_dict(theirs, small_cfg), strict=True)
     torch.set_num_threads(2)
-    return m.eval()
+    return m.double().eval()
+
+
+def _f64(t: torch.Tensor) -> torch.Tensor:
+    """A float tensor in float64 (the forward's precision here: module docstring); indices
+    as they are."""
+    return t.double() if t.is_floating_point() else t
 
 
 def _input(ref, case: str, name: str) -> torch.Tensor:
     """A stored input, or one regenerated from its seed (checked against the stored sum)."""
     key = f"{case}/{name}"
     if key in ref:
-        return torch.from_numpy(np.ascontiguousarray(ref[key]))
+        return _f64(torch.from_numpy(np.ascontiguousarray(ref[key])))
     shape = tuple(int(d) for d in ref[f"{key}/shape"])
     x = np.random.default_rng(int(ref[f"{key}/seed"])).standard_normal(shape, dtype=np.float32)
     assert float(x.astype(np.float64).sum()) == float(ref[f"{key}/sum"]), \
         f"{key}: numpy's generator no longer gives the fixture's input"
-    return torch.from_numpy(x)
+    return _f64(torch.from_numpy(x))
 
 
-def _check(ref, case: str, name: str, got: torch.Tensor | np.ndarray, tol: float, within: float = 1.0) -> float:
-    """Max abs error at the fixture's sampled elements <= ``tol``; with ``within`` < 1, that
-    fraction of them (for what follows the max-unpooling on another CPU: module docstring)."""
+def _check(ref, case: str, name: str, got: torch.Tensor | np.ndarray, tol: float, p99: float | None = None) -> float:
+    """Max abs error at the fixture's sampled elements <= ``tol`` (and their 99th percentile
+    <= ``p99`` where given); the mean magnitude as the fixture's."""
     got = got.detach().numpy() if isinstance(got, torch.Tensor) else np.asarray(got)
     base = f"{case}/{name}"
     assert tuple(got.shape) == tuple(int(d) for d in ref[f"{base}/shape"]), (base, got.shape)
     idx, want = ref[f"{base}/idx"], ref[f"{base}/values"]
     errs = np.abs(got.reshape(-1)[idx] - want)
     err = float(errs.max())
-    if within < 1.0:
-        frac = float((errs <= tol).mean())
-        assert frac >= within, f"{base}: {frac:.4%} of the elements within {tol:.3g} (expected >= {within:.2%})"
-        return err
+    assert err <= tol, f"{base}: max abs error {err:.3g} > {tol:.3g} (mean |x| {float(ref[f'{base}/absmean']):.3g})"
+    if p99 is not None:
+        q = float(np.percentile(errs, 99))
+        assert q <= p99, f"{base}: 99th percentile of the abs error {q:.3g} > {p99:.3g}"
+    assert abs(float(np.abs(got).astype(np.float64).mean()) - float(ref[f"{base}/absmean"])) <= 10 * tol
+    return err
     assert err <= tol, f"{base}: max abs error {err:.3g} > {tol:.3g} (mean |x| {float(ref[f'{base}/absmean']):.3g})"
     assert abs(float(np.abs(got).astype(np.float64).mean()) - float(ref[f"{base}/absmean"])) <= 10 * tol
     return err
@@ -135,7 +146,7 @@ def _lidar_inputs(ref, cfg):
     from superfusion.runtime.pillars import pillarize
 
     pi = pillarize(ref["pillars/points"], cfg)
-    return [torch.from_numpy(a) for a in (pi.features, pi.bounds, pi.cell_map)]
+    return [_f64(torch.from_numpy(a)) for a in (pi.features, pi.bounds, pi.cell_map)]
 
 
 def _camera_inputs(ref, cfg):
@@ -143,7 +154,7 @@ def _camera_inputs(ref, cfg):
 
     K, T, src = _camera_geometry(ref, cfg)
     fr = frustum_index(K, T, cfg, src)
-    return [torch.from_numpy(a) for a in (fr.depth_index, fr.feature_index, fr.bounds, fr.cell_map)]
+    return [_f64(torch.from_numpy(a)) for a in (fr.depth_index, fr.feature_index, fr.bounds, fr.cell_map)]
 
 
 @torch.no_grad()
@@ -157,7 +168,7 @@ def test_camera_branch(ref, model, small_cfg):
     _check(ref, "camera", "depth", logits, TOL["camera"])
     _check(ref, "camera", "topdown", bev, TOL["camera_bev"])
     deep = model.camera.trunk(torch.cat([img, depth], dim=1))[-1]
-    _check(ref, "camera", "image_features_out", deep, TOL["camera"] * 10)
+    _check(ref, "camera", "image_features_out", deep, TOL["trunk"])
 
 
 @torch.no_grad()
@@ -170,7 +181,7 @@ def test_pillars(ref, model, small_cfg):
 @torch.no_grad()
 def test_lidar_prediction(ref, model):
     x, img = _input(ref, "lidar_pred", "x"), _input(ref, "lidar_pred", "img")
-    _check(ref, "lidar_pred", "out", model.prediction(x, model.camera.tokens(img)), TOL["lidar_pred"], WITHIN)
+    _check(ref, "lidar_pred", "out", model.prediction(x, model.camera.tokens(img)), TOL["lidar_pred"])
 
 
 @torch.no_grad()
@@ -189,15 +200,14 @@ def test_decoder(ref, model):
 @torch.no_grad()
 def test_end_to_end(ref, model, small_cfg):
     """The whole network on the real frame's inputs through this project's runtime: every
-    head within the modules' tolerance (the camera BEV's float64 sums, 3e-5 from their
-    float32 ones here, are the only difference that reaches the heads: the LiDAR branch is
-    their float32 arithmetic bit for bit, see ``PublicPillars``), the semantic argmax equal."""
+    head within the fixture's own float32 rounding (module docstring: the camera trunk's
+    reaches every head through the fusion), the semantic argmax equal on 99.5 % of cells."""
     img = _input(ref, "camera", "img")[:, 0]
     depth = _input(ref, "camera", "projected_depth")
     out = model(img, depth, *_lidar_inputs(ref, small_cfg), *_camera_inputs(ref, small_cfg))
-    _check(ref, "e2e", "depth", out["depth"], TOL["e2e"])
+    _check(ref, "e2e", "depth", out["depth"], TOL["e2e_depth"])
     for name in ("semantic", "embedding", "direction"):
-        _check(ref, "e2e", name, out[name], TOL["e2e"], WITHIN)
+        _check(ref, "e2e", name, out[name], TOL["e2e"], E2E_P99)
     theirs = ref["e2e/semantic/values"].reshape(tuple(int(d) for d in ref["e2e/semantic/shape"]))
     assert float((out["semantic"].numpy().argmax(1) == theirs.argmax(1)).mean()) >= 0.995
 
@@ -240,7 +250,7 @@ def test_full_size_against_their_code(tmp_path):
     dataset code; ours: the reader and the runtime in public mode). The inputs must be the
     same arrays, every head within the stated tolerance, the argmax agreement >= 99.9 %;
     then the exported ONNX by the export's rule for this network at 1 and 2 threads
-    (bit-identical repeats, within torch's own 1-vs-2-thread noise: ``parity_ok``)."""
+    (bit-identical repeats, within torch's own noise: ``parity_ok``)."""
     from superfusion.cli.main import main
     from superfusion.datasets.nuscenes import NuScenesReader, frame_options
     from superfusion.export.onnx_export import export_onnx, parity, torch_envelope

@@ -54,7 +54,8 @@ def test_export_writes_the_public_conventions_into_the_file(imported_onnx):
     assert engine.frame_options == {"preprocessing": "public", "min_distance": 2.2}
     assert json.loads(engine.metadata["superfusion.training_data"])["imported_from"] == "superfusion-public"
     assert report["parity"]["pass"], report["parity"]
-    # judged against torch's own 1-vs-2-thread noise too (none on these frames at this size)
+    # judged against torch's own noise too (1 vs 2 threads, oneDNN kernels on vs off): the
+    # semantic argmax does not move on these frames at this size
     assert report["parity"]["torch_envelope"]["argmax_agreement"] == 1.0
     # the toy frame without points is reported, not judged (every unpooling window a tie)
     assert list(report["parity"]["not_judged"]) == ["toy-1/0pts"]
