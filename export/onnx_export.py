@@ -160,16 +160,21 @@ def torch_envelope(model: SuperFusion, feeds: list[dict[str, np.ndarray]], threa
     before = torch.get_num_threads()
     report = {"max_abs_err": {}, "argmax_agreement": 1.0, "threads": [1, threads], "kernels": ["onednn", "native"]}
 
-    def run(feed, n: int, onednn: bool = True) -> dict[str, np.ndarray]:
+    onednn = torch.backends.mkldnn.enabled
+
+    def run(feed, n: int, use_onednn: bool = True) -> dict[str, np.ndarray]:
+        # only this switch: mkldnn.flags() would also reset its deterministic and TF32 flags
         torch.set_num_threads(n)
-        with torch.no_grad(), torch.backends.mkldnn.flags(enabled=onednn):
+        torch.backends.mkldnn.enabled = use_onednn
+        with torch.no_grad():
             return {k: v.numpy() for k, v in model(**{k: torch.from_numpy(v) for k, v in feed.items()}).items()}
 
     try:
         for feed in feeds:
             ref = run(feed, 1)
             _fold(report, run(feed, threads), ref)
-            _fold(report, run(feed, 1, onednn=False), ref)
+            _fold(report, run(feed, 1, use_onednn=False), ref)
     finally:
         torch.set_num_threads(before)
+        torch.backends.mkldnn.enabled = onednn
     return report

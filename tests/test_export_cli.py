@@ -120,7 +120,7 @@ def test_torch_envelope_covers_the_other_kernels_not_only_threads():
 
     class Kernels(torch.nn.Module):
         def forward(self, x):
-            jump = 0.0 if torch.backends.mkldnn.is_available() and torch._C._get_mkldnn_enabled() else 0.25
+            jump = 0.0 if torch.backends.mkldnn.enabled else 0.25
             sem = torch.stack([x, x + jump], dim=1)  # the jump flips the argmax of every cell
             return {"semantic": sem, "depth": x * 2}
 
@@ -128,6 +128,7 @@ def test_torch_envelope_covers_the_other_kernels_not_only_threads():
     assert env["max_abs_err"] == {"semantic": 0.25, "depth": 0.0}
     assert env["argmax_agreement"] == 0.0
     assert "oneDNN kernels on vs off" in envelope_line(env)
+    assert torch.backends.mkldnn.enabled  # switched back on
 
 def test_metadata_helpers_without_checkpoint():
     assert training_data(None) == "none (random weights)"
