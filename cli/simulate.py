@@ -5,6 +5,8 @@ import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from superfusion.datasets.sim.physics import PHYSICS, PHYSICS_VERSIONS  # a table of versions, no simulator
+
     parser.add_argument("--dataroot", required=True, help="output folder (nuScenes layout)")
     parser.add_argument("--version", default="v1.0-mini", help="table folder name (default v1.0-mini)")
     parser.add_argument("--scenes", type=int, default=10, help="number of scenes (default 10)")
@@ -22,7 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preview", action="store_true", help="write preview pictures to DATAROOT/preview")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--physics", type=int, default=None,
-                        help="sensor / terrain model version (default: the newest; benchmarks pin one)")
+                        help=f"sensor / terrain model version (default {PHYSICS}; {max(PHYSICS_VERSIONS)} is on trial; "
+                             "benchmarks pin one)")
     parser.add_argument("--no-true-depth", action="store_true",
                         help="do not write the cameras' true depth images (sim/<version>/depth/)")
 

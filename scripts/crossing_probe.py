@@ -5,10 +5,13 @@ returns alone or the others alone set to their median; each laser's gain removed
 ``--stride``-th key frame; and a picture of the near field (0-45 m, forward up) per chosen
 frame: the ground points' intensity in grey, the predicted crossings in blue, boundaries
 in red; and how smooth the road's intensity is in space (``ground_intensity_correlation``)
-and within a 0.5 m cell (``ground_cell_spread``).
+and within a 0.5 m cell (``ground_cell_spread``); every class's cells under the intensity
+changes (``class_cells``); with ``--sides-from`` a simulated dataroot, the LiDAR beyond a
+few metres to the sides swapped between real and simulated key frames (``lateral_swap``).
 
     python scripts/crossing_probe.py --model models/superfusion-long.onnx \
-        --dataroot ../shared/real-nuscenes [--stride 4] [--picture out.jpg --frames 0,8,13,20,30]
+        --dataroot ../shared/real-nuscenes [--stride 4] [--picture out.jpg --frames 0,8,13,20,30] \
+        [--sides-from SIMULATED_DATAROOT --half-width 4]
 
 A research probe for issue 33 (crossings predicted on real frames where none are painted);
 it prints a JSON line of counts and writes no other file.
@@ -154,6 +157,32 @@ def near_field_picture(frame, sem: np.ndarray, grid, crossing: int, boundary: in
     return img[H - int(round(metres / px)):]
 
 
+def lateral_swap(infer_cells, frames, others, half_width: float = 4.0) -> dict[str, int]:
+    """Which part of the LiDAR sweep draws the crossings: crossing cells (``infer_cells(frame,
+    points)``) over pairs of frames (``frames`` and ``others``, e.g. real and simulated key
+    sweeps), with the points beyond ``half_width`` metres to either side (|y| in the ego frame)
+    swapped between the two, and with them removed. ``ground`` / ``above``: only the other
+    frame's ground returns (|z| < ``GROUND_Z_M``) or only the rest are brought in."""
+    from superfusion.evaluation.realism import GROUND_Z_M
+
+    out = dict.fromkeys(("as_read", "other_as_read", "own_centre_other_sides", "other_centre_own_sides",
+                         "own_centre_only", "other_centre_only", "other_centre_own_ground_sides",
+                         "other_centre_own_above_sides"), 0)
+    for f, g in zip(frames, others):
+        a, b = f.points, g.points
+        ca, cb = np.abs(a[:, 1]) <= half_width, np.abs(b[:, 1]) <= half_width
+        ground = np.abs(a[:, 2]) < GROUND_Z_M
+        out["as_read"] += infer_cells(f, a)
+        out["other_as_read"] += infer_cells(g, b)
+        out["own_centre_other_sides"] += infer_cells(f, np.concatenate([a[ca], b[~cb]]))
+        out["other_centre_own_sides"] += infer_cells(g, np.concatenate([b[cb], a[~ca]]))
+        out["own_centre_only"] += infer_cells(f, a[ca])
+        out["other_centre_only"] += infer_cells(g, b[cb])
+        out["other_centre_own_ground_sides"] += infer_cells(g, np.concatenate([b[cb], a[~ca & ground]]))
+        out["other_centre_own_above_sides"] += infer_cells(g, np.concatenate([b[cb], a[~ca & ~ground]]))
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", required=True)
@@ -162,6 +191,14 @@ def main(argv=None) -> int:
     ap.add_argument("--stride", type=int, default=4, help="every n-th key frame")
     ap.add_argument("--picture", default=None, help="write the near-field pictures here (.jpg / .png)")
     ap.add_argument("--frames", default="0,8,13,20,30", help="key frame indices of the picture")
+    ap.add_argument("--sides-from", default=None,
+                    help="a simulated dataroot: also swap the LiDAR beyond --half-width m to the sides between "
+                         "its key frames and these (``lateral_swap``)")
+    ap.add_argument("--half-width", type=float, default=4.0)
+    ap.add_argument("--sides-picture", default=None,
+                    help="with --sides-from: write the near field of the first --frames pair here, as read and "
+                         "with the sides swapped (real, real centre + simulated sides, simulated, simulated "
+                         "centre + real sides)")
     args = ap.parse_args(argv)
 
     from superfusion.datasets.nuscenes import DEFAULT_MIN_DISTANCE, NuScenesReader
@@ -177,13 +214,19 @@ def main(argv=None) -> int:
     def read(tok):
         return reader.frame(tok, sweeps=engine.sweeps, skip_missing_sweeps=True, **engine.frame_options)
 
+    def class_cells(frame) -> np.ndarray:
+        """Cells of each class (CLASSES order, background first) in the argmax raster."""
+        return np.bincount(engine.infer(frame)[0]["semantic"].argmax(0).ravel(), minlength=len(CLASSES))
+
     def crossing_cells(frame) -> int:
-        return int((engine.infer(frame)[0]["semantic"].argmax(0) == crossing).sum())
+        return int(class_cells(frame)[crossing])
 
     gains = laser_gains(reader, tokens)
     counts = {k: 0 for k in ("both", "no_camera", "no_lidar", *(f"intensity_{v}" for v in INTENSITY_VARIANTS[1:]),
                              "intensity_laser_gain_removed")}
     picked = tokens[::args.stride]
+    # every class's cells too: a change that only turns crossings into another class is no cue removed
+    classes = {k: np.zeros(len(CLASSES), np.int64) for k in ("both", *(f"intensity_{v}" for v in INTENSITY_VARIANTS[1:]))}
     for tok in picked:
         f = read(tok)
         ring = rings_of(reader, tok, engine.sweeps, engine.frame_options.get("min_distance", DEFAULT_MIN_DISTANCE))
@@ -196,12 +239,41 @@ def main(argv=None) -> int:
         counts["both"] += crossing_cells(f)
         counts["no_camera"] += crossing_cells(ablate(f, "camera"))
         counts["no_lidar"] += crossing_cells(ablate(f, "lidar"))
+        classes["both"] += class_cells(f)
         for kind in INTENSITY_VARIANTS[1:]:
-            counts[f"intensity_{kind}"] += crossing_cells(with_intensity(f, kind))
+            cells = class_cells(with_intensity(f, kind))
+            classes[f"intensity_{kind}"] += cells
+            counts[f"intensity_{kind}"] += int(cells[crossing])
     correlation = ground_intensity_correlation(reader.frame(t, sweeps=0, skip_missing_sweeps=True)
                                                for t in tokens[::3])
     spread = ground_cell_spread(reader.frame(t, sweeps=0, skip_missing_sweeps=True) for t in tokens[::3])
+    swap = None
+    if args.sides_from:
+        other = NuScenesReader(args.sides_from, args.version)
+        others = [other.frame(t, sweeps=0, skip_missing_sweeps=True, **engine.frame_options)
+                  for t in other.sample_tokens()[::max(1, len(other.sample_tokens()) // len(picked))]][:len(picked)]
+
+        def infer_cells(frame, points) -> int:
+            return crossing_cells(dataclasses.replace(frame, points=points))
+
+        swap = {"half_width_m": args.half_width, "frames": len(others),
+                **lateral_swap(infer_cells, [read(t) for t in picked[:len(others)]], others, args.half_width)}
+        if args.sides_picture:
+            import cv2
+
+            i = int(args.frames.split(",")[0])
+            f, g = read(tokens[i]), others[min(i // args.stride, len(others) - 1)]
+            ca, cb = np.abs(f.points[:, 1]) <= args.half_width, np.abs(g.points[:, 1]) <= args.half_width
+            tiles = []
+            for fr, pts in ((f, f.points), (f, np.concatenate([f.points[ca], g.points[~cb]])),
+                            (g, g.points), (g, np.concatenate([g.points[cb], f.points[~ca]]))):
+                fr = dataclasses.replace(fr, points=pts)
+                tiles.append(near_field_picture(fr, engine.infer(fr)[0]["semantic"].argmax(0), engine.grid,
+                                                crossing, boundary))
+            cv2.imwrite(args.sides_picture, np.concatenate(tiles, axis=1))
     print(json.dumps({"frames": len(picked), "crossing_cells": counts,
+                      "class_cells": {k: dict(zip(CLASSES, map(int, v))) for k, v in classes.items()},
+                      "lateral_swap": swap,
                       "ground_intensity_correlation": correlation, "ground_cell_spread": spread,
                       "laser_gains": {r: g["gain"] for r, g in gains.items()}}))
     if args.picture:

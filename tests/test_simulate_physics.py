@@ -23,7 +23,7 @@ from superfusion.datasets.sim.lidar import MOUNT_BLOCKED, N_AZIMUTH, N_BEAMS, ca
 from superfusion.datasets.sim.physics import PHYSICS, PHYSICS_MODELS, Physics
 from superfusion.datasets.sim.simulate import _ego_matrix, simulate
 from superfusion.datasets.sim.terrain import Terrain
-from superfusion.datasets.sim.world import clutter_hedges, extra_traffic, generate_world
+from superfusion.datasets.sim.world import add_open_lots, clutter_hedges, extra_traffic, generate_world
 from superfusion.runtime.geometry import invert_transform, transform_points
 
 P2 = PHYSICS_MODELS[2]
@@ -46,7 +46,7 @@ def hilly():
 def test_new_datasets_use_the_newest_physics_and_benchmarks_pin_theirs():
     from superfusion.jobs.demo import BUNDLED_PHYSICS
 
-    assert PHYSICS == max(PHYSICS_MODELS) == 11
+    assert PHYSICS == 11 and max(PHYSICS_MODELS) == 12  # physics 12 is on trial (datasets/sim/physics.py)
     # the demo drive is made with the physics the bundled model was trained on
     model_card = (Path(__file__).resolve().parents[1] / "models" / "README.md").read_text()
     assert BUNDLED_PHYSICS == 2 and "sim-v2" in model_card
@@ -558,3 +558,58 @@ def test_physics_11_moves_the_road_intensity_noise_from_the_return_into_the_worl
     # physics 10 unchanged: its sweep does not depend on the new fields' code path
     (again, _), _ = _sweep(w, ground, physics=P10)
     assert np.array_equal(again, p10)
+
+
+def test_physics_12_opens_paved_lots_at_road_level_beside_the_road_and_leaves_the_map_alone():
+    """Physics 12 keeps physics 11 and turns about a third of the roadside frontage into open
+    paved lots with parked cars (the real scene's LiDAR sees flat ground far to the sides,
+    where the simulator had buildings and verges). A lot holds no building, tree or pole,
+    touches no road or sidewalk, lies at road level (the LiDAR's ground there is asphalt, not
+    raised by the kerb), its cars stand still on it; the map (every element the GT is drawn
+    from) and the rest of the world stay as they were, and physics 11 draws no lot."""
+    import shapely
+    from shapely.ops import unary_union
+
+    from superfusion.datasets.sim.ground import ASPHALT
+    from superfusion.datasets.sim.shapes import as_polygons, building_corners
+    from superfusion.datasets.sim.simulate import _SceneJob, _scene_world
+
+    P11, P12 = PHYSICS_MODELS[11], PHYSICS_MODELS[12]
+    assert _changed_fields(P11, P12) == ["open_lot_share", "version"] and P11.open_lot_share == 0
+    for seed in (7, 21):
+        w, plain = generate_world(seed, 150.0), generate_world(seed, 150.0)
+        vehicles = list(w.vehicles)
+        add_open_lots(w, np.random.default_rng(np.random.SeedSequence([seed, 10])), P12.open_lot_share)
+        assert len(w.lots) >= 3 and sum(lot.area for lot in w.lots) > 2000
+        area = unary_union(w.lots)
+        road = unary_union(as_polygons(w.drivable) + as_polygons(w.sidewalks))
+        assert area.intersection(road).area < 1.0
+        assert not any(area.intersects(shapely.Polygon(c)) for c in building_corners(w.buildings))
+        assert not shapely.contains_xy(area, w.trees[:, 0], w.trees[:, 1]).any()
+        assert not shapely.contains_xy(area, w.poles[:, 0], w.poles[:, 1]).any()
+        parked = w.vehicles[len(vehicles):]
+        assert w.vehicles[:len(vehicles)] == vehicles and len(parked) >= 10 and all(v.v == 0 for v in parked)
+        boxes, _ = w.vehicle_boxes(0.0)
+        assert shapely.contains_xy(area, boxes[len(vehicles):, 0], boxes[len(vehicles):, 1]).all()
+        # the map is the world's own: same crossings, lanes, dividers and road segments
+        assert [p.wkb for p in w.ped_crossings] == [p.wkb for p in plain.ped_crossings]
+        assert [ln.wkb for ln in w.lane_dividers + w.road_dividers] == [ln.wkb for ln in plain.lane_dividers
+                                                                        + plain.road_dividers]
+        assert w.drivable.equals(plain.drivable) and len(w.road_segments) == len(plain.road_segments)
+        ground = GroundMap(w)
+        pts = np.array([lot.representative_point().coords[0] for lot in w.lots])
+        assert (ground.lookup(pts[:, 0], pts[:, 1])[0] == ASPHALT).all()  # road level: not raised by the kerb
+    # through the simulator: physics 11 has no lot, physics 12 does, and its LiDAR sees the lots' flat ground
+    job = dict(index=0, name="scene-0001", location="boston-seaport", seed=31, origin=np.zeros(2), dataroot=Path("."),
+               version="v1.0-mini", n_samples=2, sweeps_per_sample=1, calib_error_deg=0.0, calib_error_m=0.0,
+               channels=["CAM_FRONT"], weather="clear", image_size=(1600, 900))
+    w11 = _scene_world(_SceneJob(**job, physics=11))[0]
+    w12, phys, _rng, ground, _tex, _look = _scene_world(_SceneJob(**job, physics=12))
+    assert w11.lots == [] and len(w12.lots) >= 3
+    T = _ego_matrix(w12, 1.0) @ rig.lidar_to_ego()
+    pts, st = cast_sweep(w12, ground, T, 1.0, np.random.default_rng(3), physics=phys)
+    world_pts = transform_points(T, pts[:, :3].astype(np.float64))
+    on_lot = shapely.contains_xy(unary_union(w12.lots), world_pts[:, 0], world_pts[:, 1]) & st["ground"]
+    assert on_lot.sum() > 50
+    lot_z = world_pts[on_lot, 2] - w12.ground_z(world_pts[on_lot, 0], world_pts[on_lot, 1])
+    assert np.abs(np.median(lot_z)) < 0.05  # at road level, not the kerb's height above it

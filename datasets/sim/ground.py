@@ -70,6 +70,7 @@ def draw_ground(world: World, A: np.ndarray, shape: tuple[int, int], buildings: 
         return holes
 
     fill(_as_list(world.sidewalks), SIDEWALK)
+    fill(list(world.lots), ASPHALT)  # open lots at road level (physics 12)
     holes = fill(_as_list(world.drivable), ASPHALT)
     if holes:
         cv2.fillPoly(mat, [_px(A, h) for h in holes], SIDEWALK, cv2.LINE_8, _SHIFT)

@@ -48,6 +48,9 @@ class Physics:
     lidar_return_noise: float = 0.55  # log-sigma of each calibrated-LiDAR return's own intensity noise
     lidar_ground_texture: float = 0.0  # log-sigma of a ground-intensity factor fixed in the world (0: none)
     lidar_ground_texture_m: float = 1.0  # the lattice (m) that factor is drawn on, bilinear between its nodes
+    #: share of the roadside frontage that is an open paved lot at road level (car parks, forecourts;
+    #: ``world.open_lots``) instead of buildings and verge; no map element is drawn on a lot
+    open_lot_share: float = 0.0
 
 
 def _next(prev: Physics, **changes) -> Physics:
@@ -68,7 +71,9 @@ _P8 = _next(_P7, ground_graze_width=0.55, ground_graze_centre=3.1, pitch_sway_sc
 _P9 = _next(_P8, verge_blur_m=0.8, cross_fall_scale=0.7, roll_sway_scale=2.0)
 _P10 = _next(_P9, outward_fall=True)
 _P11 = _next(_P10, lidar_return_noise=0.05, lidar_ground_texture=0.7, lidar_ground_texture_m=1.5)
-PHYSICS_MODELS = {p.version: p for p in (_P1, _P2, _P3, _P4, _P5, _P6, _P7, _P8, _P9, _P10, _P11)}
+_P12 = _next(_P11, open_lot_share=0.35)
+PHYSICS_MODELS = {p.version: p for p in (_P1, _P2, _P3, _P4, _P5, _P6, _P7, _P8, _P9, _P10, _P11, _P12)}
 PHYSICS_VERSIONS = tuple(sorted(PHYSICS_MODELS))
-#: the default for new datasets
-PHYSICS = max(PHYSICS_VERSIONS)
+#: the default for new datasets. Physics 12 (open lots) is on trial: it becomes the default once
+#: a model trained on it is checked on the real scene (docs/realism.md, "Physics 12")
+PHYSICS = 11

@@ -33,7 +33,7 @@ from .physics import PHYSICS, PHYSICS_MODELS, PHYSICS_VERSIONS  # PHYSICS_VERSIO
 from .scenes import scene_plan
 from .tables import Tables, link_chain
 from .terrain import Terrain
-from .world import clutter_hedges, extra_traffic, generate_world
+from .world import add_open_lots, clutter_hedges, extra_traffic, generate_world
 
 SAMPLE_DT = 0.5  # s between key frames (2 Hz)
 WEATHERS = ("clear", "overcast", "dusk")
@@ -267,6 +267,8 @@ def _scene_world(job: _SceneJob) -> tuple[Any, Any, np.random.Generator, GroundM
     world = generate_world(job.seed, drive_length=_drive_length(job.n_samples, job.sweeps_per_sample))
     world.origin = np.asarray(job.origin, dtype=np.float64)
     phys = PHYSICS_MODELS[job.physics]
+    if phys.open_lot_share > 0:  # own stream, before the terrain and the clutter, which avoid the lots
+        add_open_lots(world, np.random.default_rng(np.random.SeedSequence([job.seed, 10])), phys.open_lot_share)
     if phys.terrain:  # own streams: the terrain and the clutter leave the rest of the world as it was
         world.terrain = Terrain.for_physics(world, np.random.default_rng(np.random.SeedSequence([job.seed, 7])), phys)
     if phys.clutter:

@@ -71,6 +71,8 @@ class Terrain:
         A = np.array([[1 / res, 0, -self.x0 / res], [0, 1 / res, -self.y0 / res]])
         ext, _holes = _rings(as_polygons(world.drivable))  # the road's outline (islands stay road level)
         cv2.fillPoly(road, [_px(A, e) for e in ext], 1, cv2.LINE_8, 3)
+        if world.lots:  # open paved lots are as smooth as the road (physics 12)
+            cv2.fillPoly(road, [_px(A, e) for e in _rings(world.lots)[0]], 1, cv2.LINE_8, 3)
         off = cv2.GaussianBlur(1.0 - road.astype(np.float32), (0, 0), verge_blur_m / res)
         rough = float(rng.uniform(0.06, 0.18)) * _smooth_noise(rng, (H, W), 3.0 / res)
         z += off * rough

@@ -165,6 +165,7 @@ class World:
     median_grass: bool = True
     terrain: Any = None  # terrain.Terrain (physics 2) or None: the plane z = 0
     hedges: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))  # (H, 6) x, y, yaw, l, w, h (physics 2)
+    lots: list = field(default_factory=list)  # open paved lots at road level (Polygon; physics 12, add_open_lots)
 
     def ground_z(self, x, y) -> np.ndarray:
         """Road-level ground height at scene-local points (0 on the flat world)."""
@@ -587,7 +588,7 @@ def clutter_hedges(world: World, rng: np.random.Generator) -> np.ndarray:
     """Hedges and bushes just outside the sidewalks, with gaps (physics 2's verge clutter):
     rows (H, 6) [x, y, yaw, length, width, height]. Drawn from their own stream, so the
     rest of the world is the same with or without them."""
-    busy = unary_union(as_polygons(world.drivable) + as_polygons(world.sidewalks)).buffer(0.15)
+    busy = unary_union(as_polygons(world.drivable) + as_polygons(world.sidewalks) + list(world.lots)).buffer(0.15)
     shapely.prepare(busy)
     out = []
     for r in world.roads:
@@ -614,6 +615,65 @@ def clutter_hedges(world: World, rng: np.random.Generator) -> np.ndarray:
             keep[i] = not near.any()
         hedges = hedges[keep]
     return hedges
+
+
+def add_open_lots(world: World, rng: np.random.Generator, share: float) -> None:
+    """Open paved lots behind the sidewalks (physics 12): car parks and forecourts at road
+    level, with parked cars, where the frontage would otherwise hold buildings and a verge.
+    Each side of every road is cut into stretches of 20-70 m; a stretch becomes a lot 12-40 m
+    deep with probability ``share``. Buildings, trees and poles on a lot go; cars stand on it
+    in rows parallel to the road. A lot is no map element (so no GT), and real roads have many
+    (the real scene's LiDAR sees flat ground far to the sides: docs/realism.md, "Physics 12").
+    Drawn from its own stream and applied before the terrain and the clutter, so a world
+    without lots is the same as before."""
+    keep_out = unary_union(as_polygons(world.drivable) + as_polygons(world.sidewalks) + list(world.medians))
+    keep_out = keep_out.buffer(0.05)
+    lots, cars = [], []
+    for ri, r in enumerate(world.roads):
+        for side in (-1, 1):
+            edge = r.right_edge if side < 0 else r.left_edge
+            s_cur = float(r.s[0]) + float(rng.uniform(0, 20))
+            while s_cur < r.s[-1]:
+                length = float(rng.uniform(20, 70))
+                depth = float(rng.uniform(12, 40))
+                if rng.random() < share:
+                    d0, d1 = sorted((edge, edge + side * (1.0 + depth)))
+                    lot = r.strip(d0, d1, s_cur, s_cur + length).difference(keep_out)
+                    lot_polys = [g for g in as_polygons(lot) if g.area > 50.0]
+                    lots += lot_polys
+                    if lot_polys:  # rows of parked cars, parallel to the road
+                        inner = edge + side * 9.0  # past the sidewalk (<= 4 m) and a drive aisle
+                        for d in np.arange(inner, edge + side * (depth - 2.0), side * 6.0):
+                            for s_car in np.arange(s_cur + 2.5, s_cur + length - 2.5, float(rng.uniform(5.5, 8.0))):
+                                if rng.random() < 0.3:
+                                    cars.append((ri, float(d), float(s_car), 1 if rng.random() < 0.5 else -1,
+                                                 _vehicle_size(rng, 0.05), _vehicle_color(rng)))
+                s_cur += length
+    if not lots:
+        return
+    area = unary_union(lots)
+    world.lots = as_polygons(area)  # disjoint: the rasters fill several rings even-odd, so overlaps would cancel
+    x0, y0, x1, y1 = area.bounds
+    bx0, by0, bx1, by1 = world.bounds
+    world.bounds = (min(bx0, x0), min(by0, y0), max(bx1, x1), max(by1, y1))
+    shapely.prepare(area)
+    if len(world.buildings):
+        feet = [Polygon(c) for c in building_corners(world.buildings)]
+        keep = ~np.array([area.intersects(f) for f in feet])
+        world.buildings, world.building_colors = world.buildings[keep], world.building_colors[keep]
+    if len(world.trees):
+        world.trees = world.trees[~shapely.contains_xy(area.buffer(1.0), world.trees[:, 0], world.trees[:, 1])]
+    if len(world.poles):
+        world.poles = world.poles[~shapely.contains_xy(area, world.poles[:, 0], world.poles[:, 1])]
+    inside = area.buffer(-1.2)
+    shapely.prepare(inside)
+    for ri, d, s_car, sign, size, colour in cars:
+        road = world.roads[ri]
+        if not road.s[0] + 2 < s_car < road.s[-1] - 2:
+            continue
+        x, y, _h = road.pose_at(s_car, d)
+        if inside.contains(shapely.Point(x, y)):
+            world.vehicles.append(Vehicle(ri, d, s_car, 0.0, sign, size, colour))
 
 
 def extra_traffic(world: World, rng: np.random.Generator, per_100m: float) -> list:
