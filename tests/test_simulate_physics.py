@@ -572,7 +572,7 @@ def test_physics_12_opens_paved_lots_at_road_level_beside_the_road_and_leaves_th
 
     from superfusion.datasets.sim.ground import ASPHALT
     from superfusion.datasets.sim.shapes import as_polygons, building_corners
-    from superfusion.datasets.sim.simulate import _SceneJob, _scene_world
+    from superfusion.datasets.sim.simulate import _scene_world, _SceneJob
 
     P11, P12 = PHYSICS_MODELS[11], PHYSICS_MODELS[12]
     assert _changed_fields(P11, P12) == ["open_lot_share", "version"] and P11.open_lot_share == 0
