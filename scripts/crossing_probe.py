@@ -165,7 +165,7 @@ def lateral_swap(infer_cells, frames, others, half_width: float = 4.0) -> dict[s
     frame's ground returns (|z| < ``GROUND_Z_M``) or only the rest are brought in."""
     from superfusion.evaluation.realism import GROUND_Z_M
 
-    out = dict.fromkeys(("as_read", "other_as_read", "own_centre_other_sides", "other_centre_own_sides",
+    out: dict[str, int] = dict.fromkeys(("as_read", "other_as_read", "own_centre_other_sides", "other_centre_own_sides",
                          "own_centre_only", "other_centre_only", "other_centre_own_ground_sides",
                          "other_centre_own_above_sides"), 0)
     for f, g in zip(frames, others):
@@ -184,7 +184,7 @@ def lateral_swap(infer_cells, frames, others, half_width: float = 4.0) -> dict[s
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     ap.add_argument("--model", required=True)
     ap.add_argument("--dataroot", required=True)
     ap.add_argument("--version", default="v1.0-mini")
