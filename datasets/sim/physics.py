@@ -74,6 +74,7 @@ _P11 = _next(_P10, lidar_return_noise=0.05, lidar_ground_texture=0.7, lidar_grou
 _P12 = _next(_P11, open_lot_share=0.35)
 PHYSICS_MODELS = {p.version: p for p in (_P1, _P2, _P3, _P4, _P5, _P6, _P7, _P8, _P9, _P10, _P11, _P12)}
 PHYSICS_VERSIONS = tuple(sorted(PHYSICS_MODELS))
-#: the default for new datasets. Physics 12 (open lots) is on trial: it becomes the default once
-#: a model trained on it is checked on the real scene (docs/realism.md, "Physics 12")
+#: the default for new datasets. Physics 12 (open lots) stays on trial: trained on, it did not
+#: take the real scene's false crossings outside the seed spread (docs/realism.md, "What
+#: physics 12 changes")
 PHYSICS = 11
