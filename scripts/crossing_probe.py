@@ -157,17 +157,23 @@ def near_field_picture(frame, sem: np.ndarray, grid, crossing: int, boundary: in
     return img[H - int(round(metres / px)):]
 
 
-def lateral_swap(infer_cells, frames, others, half_width: float = 4.0) -> dict[str, int]:
+def lateral_swap(infer_cells, frames, others, half_width: float = 4.0, seed: int = 0) -> dict[str, int]:
     """Which part of the LiDAR sweep draws the crossings: crossing cells (``infer_cells(frame,
     points)``) over pairs of frames (``frames`` and ``others``, e.g. real and simulated key
     sweeps), with the points beyond ``half_width`` metres to either side (|y| in the ego frame)
     swapped between the two, and with them removed. ``ground`` / ``above``: only the other
-    frame's ground returns (|z| < ``GROUND_Z_M``) or only the rest are brought in."""
+    frame's ground returns (|z| < ``GROUND_Z_M``) or only the rest are brought in. The other
+    frame's side ground is also brought in changed (``side_ground_variants``): ``flat``, each
+    side's heights set to that side's median (no unevenness); ``jitter``, every point moved
+    by N(0, 0.5 m) in x and y (no ring arcs); ``sparse``, every second point (half the
+    density); ``dark``, intensity 0; ``other_intensity``, each intensity replaced by the
+    other frame's side-ground intensity of the same rank (its distribution, this arrangement)."""
     from superfusion.evaluation.realism import GROUND_Z_M
 
     out: dict[str, int] = dict.fromkeys(("as_read", "other_as_read", "own_centre_other_sides", "other_centre_own_sides",
                          "own_centre_only", "other_centre_only", "other_centre_own_ground_sides",
                          "other_centre_own_above_sides"), 0)
+    rng = np.random.default_rng(seed)
     for f, g in zip(frames, others):
         a, b = f.points, g.points
         ca, cb = np.abs(a[:, 1]) <= half_width, np.abs(b[:, 1]) <= half_width
@@ -180,6 +186,37 @@ def lateral_swap(infer_cells, frames, others, half_width: float = 4.0) -> dict[s
         out["other_centre_only"] += infer_cells(g, b[cb])
         out["other_centre_own_ground_sides"] += infer_cells(g, np.concatenate([b[cb], a[~ca & ground]]))
         out["other_centre_own_above_sides"] += infer_cells(g, np.concatenate([b[cb], a[~ca & ~ground]]))
+        other_ground = np.abs(b[:, 2]) < GROUND_Z_M
+        for name, side in side_ground_variants(a[~ca & ground], rng, b[~cb & other_ground]).items():
+            out[f"other_centre_own_ground_sides_{name}"] = (out.get(f"other_centre_own_ground_sides_{name}", 0)
+                                                          + infer_cells(g, np.concatenate([b[cb], side])))
+    return out
+
+
+def side_ground_variants(side: np.ndarray, rng: np.random.Generator,
+                         other: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The side ground points ``side`` (x, y, z, intensity, ...) changed one way each:
+    ``flat`` (each side's z set to its median), ``jitter`` (x and y moved by N(0, 0.5 m)),
+    ``sparse`` (every second point), ``dark`` (intensity 0) and, given ``other`` (another
+    frame's side ground), ``other_intensity``: each intensity replaced by the value of the
+    same rank among ``other``'s (quantile matching: ``other``'s distribution, ``side``'s
+    arrangement)."""
+    flat = side.copy()
+    for left in (True, False):
+        m = (flat[:, 1] > 0) == left
+        if m.any():
+            flat[m, 2] = np.median(flat[m, 2])
+    jitter = side.copy()
+    jitter[:, :2] += rng.normal(0.0, 0.5, (len(side), 2)).astype(side.dtype)
+    dark = side.copy()
+    dark[:, 3] = 0
+    out = {"flat": flat, "jitter": jitter, "sparse": side[::2], "dark": dark}
+    if other is not None and len(other) and len(side):
+        matched = side.copy()
+        rank = np.argsort(np.argsort(side[:, 3], kind="stable"), kind="stable")
+        q = (rank + 0.5) / len(side)
+        matched[:, 3] = np.quantile(other[:, 3], q).astype(side.dtype)
+        out["other_intensity"] = matched
     return out
 
 

@@ -81,3 +81,41 @@ def test_cell_spread_measures_the_noise_within_a_cell(reader):
     q[:, 3] = np.round(q[:, 3] * np.exp(rng.normal(0, 0.5, len(q))))
     noisy = probe.ground_cell_spread([dataclasses.replace(f, points=q)])
     assert noisy["cells"] == flat["cells"] and 0.25 < noisy["median"] < 0.6
+
+
+def test_lateral_swap_moves_the_sides_and_changes_only_the_side_ground_it_names(reader):
+    toks = reader.sample_tokens()
+    real, sim = reader.frame(toks[0], sweeps=0), reader.frame(toks[3], sweeps=0)
+    seen: dict[str, np.ndarray] = {}
+    calls: list[np.ndarray] = []
+
+    def infer_cells(frame, points) -> int:
+        calls.append(points)
+        return len(points)
+
+    out = probe.lateral_swap(infer_cells, [real], [sim], half_width=4.0)
+    a, b = real.points, sim.points
+    ca, cb = np.abs(a[:, 1]) <= 4, np.abs(b[:, 1]) <= 4
+    side = a[~ca & (np.abs(a[:, 2]) < GROUND_Z_M)]
+    assert out["as_read"] == len(a) and out["other_as_read"] == len(b)
+    assert out["other_centre_own_sides"] == cb.sum() + (~ca).sum()
+    assert out["own_centre_only"] == ca.sum() and len(side) > 50
+    for name, pts in zip(("flat", "jitter", "sparse", "dark", "other_intensity"), calls[-5:]):
+        seen[name] = pts[cb.sum():]  # the other frame's centre first, then the changed side ground
+        assert np.array_equal(pts[:cb.sum()], b[cb])
+    assert out["other_centre_own_ground_sides_sparse"] == cb.sum() + len(side[::2])
+    flat, jit = seen["flat"], seen["jitter"]
+    for left in (True, False):  # flat: one height a side, x / y / intensity untouched
+        m = side[:, 1] > 0 if left else side[:, 1] <= 0
+        assert np.ptp(flat[m, 2]) == 0 and np.array_equal(flat[:, [0, 1, 3]], side[:, [0, 1, 3]])
+    moved = np.hypot(*(jit[:, :2] - side[:, :2]).T)  # jitter: x / y only, by about 0.5 m a coordinate
+    assert np.array_equal(jit[:, 2:], side[:, 2:]) and 0.4 < np.median(moved) < 0.8
+    assert np.all(seen["dark"][:, 3] == 0) and np.array_equal(seen["dark"][:, :3], side[:, :3])
+    # other_intensity: the other side ground's intensity values, in this side's rank order
+    m = seen["other_intensity"]
+    other = b[~cb & (np.abs(b[:, 2]) < GROUND_Z_M)]
+    assert np.array_equal(m[:, :3], side[:, :3])
+    assert m[:, 3].min() >= other[:, 3].min() and m[:, 3].max() <= other[:, 3].max()
+    order = np.argsort(side[:, 3], kind="stable")
+    assert np.all(np.diff(m[order, 3]) >= 0)
+    assert abs(np.median(m[:, 3]) - np.median(other[:, 3])) <= 1.0
