@@ -7,7 +7,9 @@ frame: the ground points' intensity in grey, the predicted crossings in blue, bo
 in red; and how smooth the road's intensity is in space (``ground_intensity_correlation``)
 and within a 0.5 m cell (``ground_cell_spread``); every class's cells under the intensity
 changes (``class_cells``); with ``--sides-from`` a simulated dataroot, the LiDAR beyond a
-few metres to the sides swapped between real and simulated key frames (``lateral_swap``).
+few metres to the sides swapped between real and simulated key frames (``lateral_swap``),
+and the real side ground brought in flattened, jittered, thinned, dark or with the simulated
+side ground's intensities (``side_ground_variants``).
 
     python scripts/crossing_probe.py --model models/superfusion-long.onnx \
         --dataroot ../shared/real-nuscenes [--stride 4] [--picture out.jpg --frames 0,8,13,20,30] \
