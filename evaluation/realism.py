@@ -75,6 +75,8 @@ ROWS = (
     Row("intensity_max", "intensity max"),
     Row("intensity_integer", "intensities are integers 0-255", "flag"),
     Row("road_cell_spread", "road intensity spread within a 0.5 m cell (median std of log(1 + i), x 3-30 m)"),
+    Row("side_ground_intensity_4_8", "intensity median of the ground beside the road, |y| 4-8 m (x 3-30 m)"),
+    Row("side_ground_intensity_8_16", "intensity median of the ground beside the road, |y| 8-16 m (x 3-30 m)"),
     Row("jpeg_quality", "CAM_FRONT JPEG quality (IJG estimate)", "jpeg"),
     Row("saturation", "mean HSV saturation (0-255)"),
     Row("noise_sigma", "noise sigma (Immerkaer, grey levels)"),
@@ -176,6 +178,28 @@ def road_ahead(ego: np.ndarray) -> np.ndarray:
     return (np.abs(ego[:, 2]) < GROUND_Z_M) & (ego[:, 0] > x0) & (ego[:, 0] < x1) & (np.abs(ego[:, 1]) < half)
 
 
+SIDE_BANDS_M = ((4.0, 8.0), (8.0, 16.0))  # |y| bands of the ground beside the road ahead (x as ROAD_AHEAD_M)
+SIDE_MIN_RETURNS = 20  # a frame with fewer ground returns in a band has no value for it
+
+
+def side_ground_intensity(ego: np.ndarray, inten: np.ndarray) -> dict[str, float]:
+    """The median intensity of the ground returns (``GROUND_Z_M``) beside the road ahead,
+    per |y| band of ``SIDE_BANDS_M`` (x as ``ROAD_AHEAD_M``): {"side_ground_intensity_4_8":
+    ..., ...}; NaN for a band with under ``SIDE_MIN_RETURNS`` returns. The real scene's
+    ground is brighter than its road next to the road and much darker beyond 8 m; a network
+    trained on the simulator draws crossings from that ground (docs/realism.md, "What
+    physics 12 changes")."""
+    x0, x1, _ = ROAD_AHEAD_M
+    g = (np.abs(ego[:, 2]) < GROUND_Z_M) & (ego[:, 0] > x0) & (ego[:, 0] < x1)
+    ay = np.abs(ego[:, 1])
+    out = {}
+    for lo, hi in SIDE_BANDS_M:
+        m = g & (ay > lo) & (ay <= hi)
+        out[f"side_ground_intensity_{lo:.0f}_{hi:.0f}"] = (float(np.median(np.asarray(inten)[m]))
+                                                          if m.sum() >= SIDE_MIN_RETURNS else float("nan"))
+    return out
+
+
 def cell_spreads(ego: np.ndarray, inten: np.ndarray, cell: float = 0.5) -> np.ndarray:
     """How much the intensity of the ground varies within a ``cell`` cell: the returns of
     ``road_ahead`` binned into cells; per cell with 3+ returns the standard deviation of
@@ -215,6 +239,7 @@ def frame_stats(reader, token: str) -> dict:
                                     and inten.max() <= 255)
     spreads = cell_spreads(ego, inten)
     out["road_cell_spread"] = float(np.median(spreads)) if len(spreads) else float("nan")
+    out.update(side_ground_intensity(ego, inten))
     r = np.hypot(x, y)
     out["range_hist"] = np.histogram(r, bins=RANGE_BINS_M)[0].tolist()
     rings = raw[:, 4].astype(np.int64) if raw.shape[1] > 4 else np.zeros(len(raw), np.int64)

@@ -21,6 +21,7 @@ from superfusion.evaluation.realism import (
     scene_picture,
     scene_spreads,
     scene_table,
+    side_ground_intensity,
     verdict,
     within_noise,
 )
@@ -265,3 +266,24 @@ def test_road_cell_spread_is_the_noise_within_a_cell_of_the_ground():
     far = ego.copy()
     far[:, 0] += 40
     assert len(cell_spreads(far, noisy)) == 0
+
+
+def test_side_ground_rows_read_the_ground_beside_the_road_only():
+    rng = np.random.default_rng(0)
+    n = 400
+    x = rng.uniform(3.5, 29.5, n)
+    bands = {"road": (0.0, 3.9, 7.0), "near": (4.1, 7.9, 12.0), "far": (8.1, 15.9, 4.0), "beyond": (16.1, 30.0, 50.0)}
+    pts, inten = [], []
+    for lo, hi, val in bands.values():
+        y = rng.uniform(lo, hi, n) * rng.choice([-1, 1], n)
+        pts.append(np.c_[x, y, rng.uniform(-0.2, 0.2, n)])
+        inten.append(np.full(n, val))
+    # a wall beside the road (above the ground) and returns behind the car do not count
+    pts += [np.c_[x, np.full(n, 6.0), np.full(n, 1.5)], np.c_[-x, np.full(n, 6.0), np.zeros(n)]]
+    inten += [np.full(n, 99.0), np.full(n, 99.0)]
+    out = side_ground_intensity(np.concatenate(pts), np.concatenate(inten))
+    assert out == {"side_ground_intensity_4_8": 12.0, "side_ground_intensity_8_16": 4.0}
+    assert {r.key for r in ROWS} >= set(out)
+    # too few returns in a band: no value for it, not a median of three points
+    few = side_ground_intensity(np.array([[10.0, 5.0, 0.0]] * 3), np.full(3, 9.0))
+    assert np.isnan(few["side_ground_intensity_4_8"]) and np.isnan(few["side_ground_intensity_8_16"])
