@@ -8,7 +8,7 @@ in red; and how smooth the road's intensity is in space (``ground_intensity_corr
 and within a 0.5 m cell (``ground_cell_spread``); every class's cells under the intensity
 changes (``class_cells``); with ``--sides-from`` a simulated dataroot, the LiDAR beyond a
 few metres to the sides swapped between real and simulated key frames (``lateral_swap``),
-and the real side ground brought in flattened, jittered, thinned, dark or with the simulated
+and the real side ground brought in flattened, jittered, thinned, dark, shuffled or with the simulated
 side ground's intensities (``side_ground_variants``).
 
     python scripts/crossing_probe.py --model models/superfusion-long.onnx \
@@ -168,8 +168,9 @@ def lateral_swap(infer_cells, frames, others, half_width: float = 4.0, seed: int
     frame's side ground is also brought in changed (``side_ground_variants``): ``flat``, each
     side's heights set to that side's median (no unevenness); ``jitter``, every point moved
     by N(0, 0.5 m) in x and y (no ring arcs); ``sparse``, every second point (half the
-    density); ``dark``, intensity 0; ``other_intensity``, each intensity replaced by the
-    other frame's side-ground intensity of the same rank (its distribution, this arrangement)."""
+    density); ``dark``, intensity 0; ``shuffled``, the intensities permuted among the
+    points; ``other_intensity``, each intensity replaced by the other frame's side-ground
+    intensity of the same rank (its distribution, this arrangement)."""
     from superfusion.evaluation.realism import GROUND_Z_M
 
     out: dict[str, int] = dict.fromkeys(("as_read", "other_as_read", "own_centre_other_sides", "other_centre_own_sides",
@@ -199,7 +200,8 @@ def side_ground_variants(side: np.ndarray, rng: np.random.Generator,
                          other: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The side ground points ``side`` (x, y, z, intensity, ...) changed one way each:
     ``flat`` (each side's z set to its median), ``jitter`` (x and y moved by N(0, 0.5 m)),
-    ``sparse`` (every second point), ``dark`` (intensity 0) and, given ``other`` (another
+    ``sparse`` (every second point), ``dark`` (intensity 0), ``shuffled`` (the intensities
+    permuted among the points: this distribution, no arrangement) and, given ``other`` (another
     frame's side ground), ``other_intensity``: each intensity replaced by the value of the
     same rank among ``other``'s (quantile matching: ``other``'s distribution, ``side``'s
     arrangement)."""
@@ -212,7 +214,9 @@ def side_ground_variants(side: np.ndarray, rng: np.random.Generator,
     jitter[:, :2] += rng.normal(0.0, 0.5, (len(side), 2)).astype(side.dtype)
     dark = side.copy()
     dark[:, 3] = 0
-    out = {"flat": flat, "jitter": jitter, "sparse": side[::2], "dark": dark}
+    shuffled = side.copy()
+    shuffled[:, 3] = rng.permutation(side[:, 3])
+    out = {"flat": flat, "jitter": jitter, "sparse": side[::2], "dark": dark, "shuffled": shuffled}
     if other is not None and len(other) and len(side):
         matched = side.copy()
         rank = np.argsort(np.argsort(side[:, 3], kind="stable"), kind="stable")

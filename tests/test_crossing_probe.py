@@ -100,7 +100,7 @@ def test_lateral_swap_moves_the_sides_and_changes_only_the_side_ground_it_names(
     assert out["as_read"] == len(a) and out["other_as_read"] == len(b)
     assert out["other_centre_own_sides"] == cb.sum() + (~ca).sum()
     assert out["own_centre_only"] == ca.sum() and len(side) > 50
-    for name, pts in zip(("flat", "jitter", "sparse", "dark", "other_intensity"), calls[-5:]):
+    for name, pts in zip(("flat", "jitter", "sparse", "dark", "shuffled", "other_intensity"), calls[-6:]):
         seen[name] = pts[cb.sum():]  # the other frame's centre first, then the changed side ground
         assert np.array_equal(pts[:cb.sum()], b[cb])
     assert out["other_centre_own_ground_sides_sparse"] == cb.sum() + len(side[::2])
@@ -111,6 +111,9 @@ def test_lateral_swap_moves_the_sides_and_changes_only_the_side_ground_it_names(
     moved = np.hypot(*(jit[:, :2] - side[:, :2]).T)  # jitter: x / y only, by about 0.5 m a coordinate
     assert np.array_equal(jit[:, 2:], side[:, 2:]) and 0.4 < np.median(moved) < 0.8
     assert np.all(seen["dark"][:, 3] == 0) and np.array_equal(seen["dark"][:, :3], side[:, :3])
+    sh = seen["shuffled"]  # the same intensities on the same points, in another order
+    assert np.array_equal(sh[:, :3], side[:, :3]) and np.array_equal(np.sort(sh[:, 3]), np.sort(side[:, 3]))
+    assert not np.array_equal(sh[:, 3], side[:, 3])
     # other_intensity: the other side ground's intensity values, in this side's rank order
     m = seen["other_intensity"]
     other = b[~cb & (np.abs(b[:, 2]) < GROUND_Z_M)]
