@@ -77,6 +77,8 @@ ROWS = (
     Row("road_cell_spread", "road intensity spread within a 0.5 m cell (median std of log(1 + i), x 3-30 m)"),
     Row("side_ground_intensity_4_8", "intensity median of the ground beside the road, |y| 4-8 m (x 3-30 m)"),
     Row("side_ground_intensity_8_16", "intensity median of the ground beside the road, |y| 8-16 m (x 3-30 m)"),
+    Row("side_bright_arcs_2m", "share of the bright (>= 30) ground returns beside the road (|y| 4-16 m, x 3-30 m) "
+        "in arcs along their ring 2 m or longer"),
     Row("jpeg_quality", "CAM_FRONT JPEG quality (IJG estimate)", "jpeg"),
     Row("saturation", "mean HSV saturation (0-255)"),
     Row("noise_sigma", "noise sigma (Immerkaer, grey levels)"),
@@ -180,6 +182,9 @@ def road_ahead(ego: np.ndarray) -> np.ndarray:
 
 SIDE_BANDS_M = ((4.0, 8.0), (8.0, 16.0))  # |y| bands of the ground beside the road ahead (x as ROAD_AHEAD_M)
 SIDE_MIN_RETURNS = 20  # a frame with fewer ground returns in a band has no value for it
+ARC_BAND_M = (4.0, 16.0)  # |y| of the side ground whose bright arcs ``side_bright_arcs`` measures
+ARC_BRIGHT = 30  # intensity from which a ground return counts as bright
+ARC_MIN_M = 2.0  # a run of bright returns along a ring this long (end to end) is an arc
 
 
 def side_ground_intensity(ego: np.ndarray, inten: np.ndarray) -> dict[str, float]:
@@ -198,6 +203,34 @@ def side_ground_intensity(ego: np.ndarray, inten: np.ndarray) -> dict[str, float
         out[f"side_ground_intensity_{lo:.0f}_{hi:.0f}"] = (float(np.median(np.asarray(inten)[m]))
                                                           if m.sum() >= SIDE_MIN_RETURNS else float("nan"))
     return out
+
+
+def side_bright_arcs(ego: np.ndarray, inten: np.ndarray, ring: np.ndarray, azimuth: np.ndarray) -> float:
+    """How much of the bright ground beside the road lies in long arcs: of the ground returns
+    (``GROUND_Z_M``) at x as ``ROAD_AHEAD_M`` and |y| in ``ARC_BAND_M`` with intensity
+    ``ARC_BRIGHT`` or more, the share in runs of consecutive bright returns along their ring
+    (ordered by the sensor ``azimuth``; any darker return of the band ends a run) whose ends
+    lie ``ARC_MIN_M`` or more apart. NaN under ``SIDE_MIN_RETURNS`` bright returns. Real
+    sidewalks return whole arcs bright, ring after ring, like a zebra crossing's bars in a
+    sweep; physics 11's bright side ground is patchy (docs/realism.md, "What physics 13
+    changes")."""
+    x0, x1, _ = ROAD_AHEAD_M
+    lo, hi = ARC_BAND_M
+    ay = np.abs(ego[:, 1])
+    m = (np.abs(ego[:, 2]) < GROUND_Z_M) & (ego[:, 0] > x0) & (ego[:, 0] < x1) & (ay > lo) & (ay <= hi)
+    idx = np.nonzero(m)[0]
+    idx = idx[np.lexsort((np.asarray(azimuth)[idx], np.asarray(ring)[idx]))]
+    bright = np.asarray(inten)[idx] >= ARC_BRIGHT
+    n_bright = int(bright.sum())
+    if n_bright < SIDE_MIN_RETURNS:
+        return float("nan")
+    r = np.asarray(ring)[idx]
+    joined = np.r_[False, bright[1:] & bright[:-1] & (r[1:] == r[:-1])]  # continues the run before it
+    first = np.nonzero(bright & ~joined)[0]
+    last = np.nonzero(bright & ~np.r_[joined[1:], False])[0]
+    length = np.linalg.norm(ego[idx[last], :2] - ego[idx[first], :2], axis=1)
+    sizes = last - first + 1
+    return float(sizes[length >= ARC_MIN_M].sum() / n_bright)
 
 
 def cell_spreads(ego: np.ndarray, inten: np.ndarray, cell: float = 0.5) -> np.ndarray:
@@ -240,9 +273,10 @@ def frame_stats(reader, token: str) -> dict:
     spreads = cell_spreads(ego, inten)
     out["road_cell_spread"] = float(np.median(spreads)) if len(spreads) else float("nan")
     out.update(side_ground_intensity(ego, inten))
+    rings = raw[:, 4].astype(np.int64) if raw.shape[1] > 4 else np.zeros(len(raw), np.int64)
+    out["side_bright_arcs_2m"] = side_bright_arcs(ego, inten, rings[valid], np.arctan2(v[:, 1], v[:, 0]))
     r = np.hypot(x, y)
     out["range_hist"] = np.histogram(r, bins=RANGE_BINS_M)[0].tolist()
-    rings = raw[:, 4].astype(np.int64) if raw.shape[1] > 4 else np.zeros(len(raw), np.int64)
     out["ring_counts"] = np.bincount(np.clip(rings, 0, 63)[valid], minlength=32)[:32].tolist()
     out["intensity_hist"] = np.histogram(np.clip(inten, 0, 255), bins=32, range=(0, 256))[0].tolist()
     # camera

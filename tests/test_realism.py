@@ -21,6 +21,7 @@ from superfusion.evaluation.realism import (
     scene_picture,
     scene_spreads,
     scene_table,
+    side_bright_arcs,
     side_ground_intensity,
     verdict,
     within_noise,
@@ -287,3 +288,33 @@ def test_side_ground_rows_read_the_ground_beside_the_road_only():
     # too few returns in a band: no value for it, not a median of three points
     few = side_ground_intensity(np.array([[10.0, 5.0, 0.0]] * 3), np.full(3, 9.0))
     assert np.isnan(few["side_ground_intensity_4_8"]) and np.isnan(few["side_ground_intensity_8_16"])
+
+
+def test_side_bright_arcs_counts_the_bright_side_ground_in_long_runs_along_a_ring():
+    """Ring 0 holds a bright 3 m arc beside the road, ring 1 bright returns one by one between
+    dark ones, ring 2 a bright 1 m arc: only ring 0's returns are in arcs of 2 m or more. Returns
+    on the road, above the ground or behind the car do not count, and a dark return ends a run."""
+    rows, inten, ring = [], [], []
+
+    def arc(k, y, x0, x1, n, values):
+        x = np.linspace(x0, x1, n)
+        rows.append(np.c_[x, np.full(n, y), np.zeros(n)])
+        inten.append(np.asarray(values, float))
+        ring.append(np.full(n, k))
+
+    arc(0, 6.0, 10.0, 13.0, 31, [40] * 31)  # 3 m bright: 31 returns in one arc
+    arc(1, 9.0, 10.0, 13.0, 31, [40 if i % 2 else 5 for i in range(31)])  # 15 bright, none in a run
+    arc(2, -5.0, 20.0, 21.0, 11, [50] * 11)  # 1 m bright: too short
+    arc(3, 2.0, 10.0, 14.0, 41, [90] * 41)  # on the road: not counted
+    rows.append(np.c_[np.linspace(10, 14, 20), np.full(20, 6.0), np.full(20, 1.5)])  # a wall
+    inten.append(np.full(20, 99.0))
+    ring.append(np.full(20, 4))
+    ego, it, rg = np.concatenate(rows), np.concatenate(inten), np.concatenate(ring)
+    az = np.arctan2(ego[:, 1], ego[:, 0])
+    assert side_bright_arcs(ego, it, rg, az) == pytest.approx(31 / (31 + 15 + 11))
+    # the same returns in any order give the same share (runs follow the ring and the azimuth)
+    perm = np.random.default_rng(0).permutation(len(it))
+    assert side_bright_arcs(ego[perm], it[perm], rg[perm], az[perm]) == pytest.approx(31 / 57)
+    # too few bright returns: no value
+    assert np.isnan(side_bright_arcs(ego[:5], it[:5], rg[:5], az[:5]))
+    assert "side_bright_arcs_2m" in {r.key for r in ROWS}

@@ -46,7 +46,7 @@ def hilly():
 def test_new_datasets_use_the_newest_physics_and_benchmarks_pin_theirs():
     from superfusion.jobs.demo import BUNDLED_PHYSICS
 
-    assert PHYSICS == 11 and max(PHYSICS_MODELS) == 12  # physics 12 is on trial (datasets/sim/physics.py)
+    assert PHYSICS == 11 and max(PHYSICS_MODELS) == 13  # physics 12 and 13 are on trial (datasets/sim/physics.py)
     # the demo drive is made with the physics the bundled model was trained on
     model_card = (Path(__file__).resolve().parents[1] / "models" / "README.md").read_text()
     assert BUNDLED_PHYSICS == 2 and "sim-v2" in model_card
@@ -613,3 +613,39 @@ def test_physics_12_opens_paved_lots_at_road_level_beside_the_road_and_leaves_th
     assert on_lot.sum() > 50
     lot_z = world_pts[on_lot, 2] - w12.ground_z(world_pts[on_lot, 0], world_pts[on_lot, 1])
     assert np.abs(np.median(lot_z)) < 0.05  # at road level, not the kerb's height above it
+
+
+def test_physics_13_brightens_the_side_ground_in_long_stretches_and_leaves_the_road_alone(hilly):
+    """Physics 13 is physics 11 (no lots) with a second intensity factor fixed in the world on
+    the ground off the carriageway (an 8 m lattice, log-sigma 0.9) and sidewalks 1.3 x brighter:
+    real sidewalks return whole ring arcs bright. The same points, rings and ground mask as
+    physics 11; the road's returns keep their intensities; the bright side ground beside the
+    road lies in arcs 2 m or longer (``side_bright_arcs``) much more often than on physics 11."""
+    from superfusion.datasets.sim.ground import ASPHALT
+    from superfusion.evaluation.realism import side_bright_arcs
+
+    P11, P12, P13 = PHYSICS_MODELS[11], PHYSICS_MODELS[12], PHYSICS_MODELS[13]
+    assert _changed_fields(P11, P13) == ["lidar_side_texture", "lidar_side_texture_m", "lidar_sidewalk_gain",
+                                         "version"]
+    assert P13.open_lot_share == 0 < P12.open_lot_share
+    w, ground = hilly
+    arcs = {}
+    for t in (1.0, 6.0, 11.0):
+        (p11, st11), T = _sweep(w, ground, t=t, physics=P11)
+        (p13, st13), _ = _sweep(w, ground, t=t, physics=P13)
+        assert np.array_equal(p11[:, [0, 1, 2, 4]], p13[:, [0, 1, 2, 4]]) and np.array_equal(st11["ground"], st13["ground"])
+        world_pts = transform_points(T, p11[:, :3].astype(np.float64))
+        mat, cover = ground.lookup(world_pts[:, 0], world_pts[:, 1])
+        road = st11["ground"] & (mat == ASPHALT)
+        assert road.sum() > 1000 and np.mean(p11[road, 3] == p13[road, 3]) > 0.95  # the rest: hits at the kerbs
+        side = st11["ground"] & (mat != ASPHALT) & (cover == 0)
+        assert side.sum() > 200 and np.mean(p11[side, 3] != p13[side, 3]) > 0.5
+        ego = transform_points(rig.lidar_to_ego(), p11[:, :3].astype(np.float64))
+        az = np.arctan2(p11[:, 1], p11[:, 0])
+        for v, p in ((11, p11), (13, p13)):
+            arcs.setdefault(v, []).append(side_bright_arcs(ego, p[:, 3], p[:, 4].astype(np.int64), az))
+    assert np.nanmean(arcs[13]) > np.nanmean(arcs[11]) + 0.1, arcs
+    # physics 11 unchanged by the new fields' code path
+    (again, _), _ = _sweep(w, ground, t=1.0, physics=P11)
+    (p11, _), _ = _sweep(w, ground, t=1.0, physics=P11)
+    assert np.array_equal(again, p11)

@@ -51,6 +51,13 @@ class Physics:
     #: share of the roadside frontage that is an open paved lot at road level (car parks, forecourts;
     #: ``world.open_lots``) instead of buildings and verge; no map element is drawn on a lot
     open_lot_share: float = 0.0
+    #: log-sigma of a second ground-intensity factor fixed in the world, on the ground off the
+    #: carriageway only (sidewalks, verges, medians, kerbs; not the road, not paint), on a
+    #: coarser lattice: whole slabs and stretches of sidewalk bright or dark (0: none)
+    lidar_side_texture: float = 0.0
+    lidar_side_texture_m: float = 6.0  # the lattice (m) of that factor
+    lidar_sidewalk_gain: float = 1.0  # scales the sidewalks' diffuse intensity median (LiDAR; the camera's unchanged)
+    lidar_grass_gain: float = 1.0  # scales the grass verges' diffuse intensity median (LiDAR)
 
 
 def _next(prev: Physics, **changes) -> Physics:
@@ -72,7 +79,10 @@ _P9 = _next(_P8, verge_blur_m=0.8, cross_fall_scale=0.7, roll_sway_scale=2.0)
 _P10 = _next(_P9, outward_fall=True)
 _P11 = _next(_P10, lidar_return_noise=0.05, lidar_ground_texture=0.7, lidar_ground_texture_m=1.5)
 _P12 = _next(_P11, open_lot_share=0.35)
-PHYSICS_MODELS = {p.version: p for p in (_P1, _P2, _P3, _P4, _P5, _P6, _P7, _P8, _P9, _P10, _P11, _P12)}
+#: physics 11 (no lots) with the ground beside the road bright in long stretches, as real sidewalks
+#: return whole ring arcs bright (the realism row ``side_bright_arcs_2m``)
+_P13 = _next(_P12, open_lot_share=0.0, lidar_side_texture=0.9, lidar_side_texture_m=8.0, lidar_sidewalk_gain=1.3)
+PHYSICS_MODELS = {p.version: p for p in (_P1, _P2, _P3, _P4, _P5, _P6, _P7, _P8, _P9, _P10, _P11, _P12, _P13)}
 PHYSICS_VERSIONS = tuple(sorted(PHYSICS_MODELS))
 #: the default for new datasets. Physics 12 (open lots) stays on trial: trained on, it did not
 #: take the real scene's false crossings outside the seed spread (docs/realism.md, "What
