@@ -5,7 +5,7 @@ import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from superfusion.datasets.sim.physics import PHYSICS, PHYSICS_VERSIONS  # a table of versions, no simulator
+    from superfusion.datasets.sim.physics import PHYSICS  # a table of versions, no simulator
 
     parser.add_argument("--dataroot", required=True, help="output folder (nuScenes layout)")
     parser.add_argument("--version", default="v1.0-mini", help="table folder name (default v1.0-mini)")
@@ -24,7 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preview", action="store_true", help="write preview pictures to DATAROOT/preview")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--physics", type=int, default=None,
-                        help=f"sensor / terrain model version (default {PHYSICS}; 12 and {max(PHYSICS_VERSIONS)} are on trial; "
+                        help=f"sensor / terrain model version (default {PHYSICS}; 12 is on trial; "
                              "benchmarks pin one)")
     parser.add_argument("--no-true-depth", action="store_true",
                         help="do not write the cameras' true depth images (sim/<version>/depth/)")

@@ -72,11 +72,13 @@ def test_commands_lists_every_arm_and_seed(capsys):
 REPO = Path(__file__).resolve().parents[1]
 
 
-def test_sim_v3_is_sim_v2_on_the_newest_physics_in_fp32():
+def test_sim_v3_is_sim_v2_on_physics_11_in_fp32():
+    """sim-v3 pins physics 11, the default when it was defined; new datasets have moved on
+    (physics 13) and the benchmark rebuilds as it was."""
     v2, v3 = (load_definition(REPO / "benchmarks" / f"sim-v{k}.json") for k in (2, 3))
-    from superfusion.datasets.sim.physics import PHYSICS
+    from superfusion.datasets.sim.physics import PHYSICS, PHYSICS_MODELS
 
-    assert {w["physics"] for w in v3["worlds"].values()} == {PHYSICS}
+    assert {w["physics"] for w in v3["worlds"].values()} == {11} and 11 in PHYSICS_MODELS and PHYSICS > 11
     assert {w["physics"] for w in v2["worlds"].values()} == {2}  # sim-v2 stays as it was
     # same worlds (seeds, sizes, stress flags), splits, arms and recipe but for the precision
     strip = lambda ws: {k: {**w, "physics": None} for k, w in ws.items()}  # noqa: E731

@@ -46,7 +46,7 @@ def hilly():
 def test_new_datasets_use_the_newest_physics_and_benchmarks_pin_theirs():
     from superfusion.jobs.demo import BUNDLED_PHYSICS
 
-    assert PHYSICS == 11 and max(PHYSICS_MODELS) == 13  # physics 12 and 13 are on trial (datasets/sim/physics.py)
+    assert PHYSICS == 13 and max(PHYSICS_MODELS) == 13  # physics 12 stays on trial (datasets/sim/physics.py)
     # the demo drive is made with the physics the bundled model was trained on
     model_card = (Path(__file__).resolve().parents[1] / "models" / "README.md").read_text()
     assert BUNDLED_PHYSICS == 2 and "sim-v2" in model_card
