@@ -84,8 +84,8 @@ _P12 = _next(_P11, open_lot_share=0.35)
 _P13 = _next(_P12, open_lot_share=0.0, lidar_side_texture=0.9, lidar_side_texture_m=8.0, lidar_sidewalk_gain=1.3)
 PHYSICS_MODELS = {p.version: p for p in (_P1, _P2, _P3, _P4, _P5, _P6, _P7, _P8, _P9, _P10, _P11, _P12, _P13)}
 PHYSICS_VERSIONS = tuple(sorted(PHYSICS_MODELS))
-#: the default for new datasets: physics 13 (bright side ground in long stretches) took about a third
-#: of the real scene's false crossings off lidar_only models over two seeds, at no measured cost on
+#: the default for new datasets: physics 13 (bright side ground in long stretches) took 28 %
+#: of the real scene's false crossings off lidar_only models over three seeds, at no measured cost on
 #: sim-v3's test world. Physics 12 (open lots) stays on trial: trained on, it did not take
 #: them off outside the seed spread (docs/realism.md, "What physics 12 changes", "What physics
 #: 13 changes")
