@@ -174,10 +174,15 @@ GROUND_Z_M = 0.25  # |z| under this in the ego frame: a return from the ground
 ROAD_AHEAD_M = (3.0, 30.0, 8.0)  # the road ahead the intensity rows read: x from, x to, |y| under
 
 
+def ground_ahead(ego: np.ndarray) -> np.ndarray:
+    """Mask of the ground returns (``GROUND_Z_M``, ego frame) at the x of ``ROAD_AHEAD_M``, any |y|."""
+    x0, x1, _ = ROAD_AHEAD_M
+    return (np.abs(ego[:, 2]) < GROUND_Z_M) & (ego[:, 0] > x0) & (ego[:, 0] < x1)
+
+
 def road_ahead(ego: np.ndarray) -> np.ndarray:
     """Mask of the ground returns (``GROUND_Z_M``, ego frame) on the road ahead (``ROAD_AHEAD_M``)."""
-    x0, x1, half = ROAD_AHEAD_M
-    return (np.abs(ego[:, 2]) < GROUND_Z_M) & (ego[:, 0] > x0) & (ego[:, 0] < x1) & (np.abs(ego[:, 1]) < half)
+    return ground_ahead(ego) & (np.abs(ego[:, 1]) < ROAD_AHEAD_M[2])
 
 
 SIDE_BANDS_M = ((4.0, 8.0), (8.0, 16.0))  # |y| bands of the ground beside the road ahead (x as ROAD_AHEAD_M)
@@ -194,8 +199,7 @@ def side_ground_intensity(ego: np.ndarray, inten: np.ndarray) -> dict[str, float
     ground is brighter than its road next to the road and much darker beyond 8 m; a network
     trained on the simulator draws crossings from that ground (docs/realism.md, "What
     physics 12 changes")."""
-    x0, x1, _ = ROAD_AHEAD_M
-    g = (np.abs(ego[:, 2]) < GROUND_Z_M) & (ego[:, 0] > x0) & (ego[:, 0] < x1)
+    g = ground_ahead(ego)
     ay = np.abs(ego[:, 1])
     out = {}
     for lo, hi in SIDE_BANDS_M:
@@ -214,10 +218,9 @@ def side_bright_arcs(ego: np.ndarray, inten: np.ndarray, ring: np.ndarray, azimu
     sidewalks return whole arcs bright, ring after ring, like a zebra crossing's bars in a
     sweep; physics 11's bright side ground is patchy (docs/realism.md, "What physics 13
     changes")."""
-    x0, x1, _ = ROAD_AHEAD_M
     lo, hi = ARC_BAND_M
     ay = np.abs(ego[:, 1])
-    m = (np.abs(ego[:, 2]) < GROUND_Z_M) & (ego[:, 0] > x0) & (ego[:, 0] < x1) & (ay > lo) & (ay <= hi)
+    m = ground_ahead(ego) & (ay > lo) & (ay <= hi)
     idx = np.nonzero(m)[0]
     idx = idx[np.lexsort((np.asarray(azimuth)[idx], np.asarray(ring)[idx]))]
     bright = np.asarray(inten)[idx] >= ARC_BRIGHT

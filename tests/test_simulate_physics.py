@@ -629,9 +629,10 @@ def test_physics_13_brightens_the_side_ground_in_long_stretches_and_leaves_the_r
                                          "version"]
     assert P13.open_lot_share == 0 < P12.open_lot_share
     w, ground = hilly
-    arcs = {}
+    arcs, first = {}, None
     for t in (1.0, 6.0, 11.0):
         (p11, st11), T = _sweep(w, ground, t=t, physics=P11)
+        first = p11 if first is None else first
         (p13, st13), _ = _sweep(w, ground, t=t, physics=P13)
         assert np.array_equal(p11[:, [0, 1, 2, 4]], p13[:, [0, 1, 2, 4]]) and np.array_equal(st11["ground"], st13["ground"])
         world_pts = transform_points(T, p11[:, :3].astype(np.float64))
@@ -647,5 +648,4 @@ def test_physics_13_brightens_the_side_ground_in_long_stretches_and_leaves_the_r
     assert np.nanmean(arcs[13]) > np.nanmean(arcs[11]) + 0.1, arcs
     # physics 11 unchanged by the new fields' code path
     (again, _), _ = _sweep(w, ground, t=1.0, physics=P11)
-    (p11, _), _ = _sweep(w, ground, t=1.0, physics=P11)
-    assert np.array_equal(again, p11)
+    assert np.array_equal(again, first)

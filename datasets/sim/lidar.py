@@ -253,7 +253,7 @@ def cast_sweep(world: World, ground: GroundMap, T_world_sensor: np.ndarray, t: f
                               physics.ground_graze_centre, physics.lidar_intensity_gain, physics.lidar_return_noise,
                               physics.lidar_ground_texture, physics.lidar_ground_texture_m,
                               physics.lidar_side_texture, physics.lidar_side_texture_m,
-                              physics.lidar_sidewalk_gain, physics.lidar_grass_gain)
+                              physics.lidar_sidewalk_gain)
     R, O = T_world_sensor[:3, :3], T_world_sensor[:3, 3]
     D = _DIRS @ R.T  # (B, A, 3) world directions
     dz = D[..., 2]
@@ -355,7 +355,7 @@ def _cast_sweep_v2(world: World, ground: GroundMap, T_world_sensor: np.ndarray, 
                    rng: np.random.Generator, graze_width: float, graze_centre: float,
                    intensity_gain: float = 1.0, return_noise: float = 0.55, texture: float = 0.0,
                    texture_m: float = 1.0, side_texture: float = 0.0, side_texture_m: float = 6.0,
-                   sidewalk_gain: float = 1.0, grass_gain: float = 1.0) -> tuple[np.ndarray, dict]:
+                   sidewalk_gain: float = 1.0) -> tuple[np.ndarray, dict]:
     """``cast_sweep`` with the physics-2 sensor: every firing stored (no-returns and mount
     hits as points within 1 m, as real files hold them), detection by reflectivity,
     incidence and range, integer intensities with retro-reflectors (``intensity_gain``
@@ -363,8 +363,7 @@ def _cast_sweep_v2(world: World, ground: GroundMap, T_world_sensor: np.ndarray, 
     intensity has its own log-normal noise (``return_noise``); ground returns also take
     ``ground_texture``'s factor exp(``texture`` f) where they land (physics 11); returns from
     the ground off the carriageway another, exp(``side_texture`` f2) on a ``side_texture_m``
-    lattice, and the sidewalks' and grass verges' medians scale by ``sidewalk_gain`` and
-    ``grass_gain`` (physics 13)."""
+    lattice, and the sidewalks' median scales by ``sidewalk_gain`` (physics 13)."""
     R, O = T_world_sensor[:3, :3], T_world_sensor[:3, 3]
     D = _DIRS @ R.T
     tbest, mat, paint, oid, objs = _cast(world, ground, O, D, t)
@@ -398,19 +397,20 @@ def _cast_sweep_v2(world: World, ground: GroundMap, T_world_sensor: np.ndarray, 
     m = mat[bi, ai]
     med = np.zeros(len(m))
     for k, (_, mu) in _REFLECT.items():
-        med[m == k] = mu * (sidewalk_gain if k == SIDEWALK else grass_gain if k == GRASS else 1.0)
+        med[m == k] = mu * (sidewalk_gain if k == SIDEWALK else 1.0)
     pc = paint[bi, ai] / 255.0
     med = med * (1 - pc) + _PAINT_MEDIAN * pc
     cosi = np.where(is_ground[bi, ai], cos_g[bi, ai] ** 0.15, 0.55 + 0.45 * cos_o[bi, ai])
     inten = med * cosi * np.exp(rng.normal(0.0, return_noise, len(m))) * intensity_gain  # (x 1.0 is exact)
-    if texture > 0:  # no draws from rng: older versions stay bit for bit
+    if texture > 0 or side_texture > 0:  # no draws from rng: older versions stay bit for bit
         g = np.nonzero(is_ground[bi, ai])[0]
         hit = O + tbest[bi[g], ai[g]][:, None] * D[bi[g], ai[g]]
-        inten[g] *= np.exp(texture * ground_texture(world.seed, hit[:, 0], hit[:, 1], texture_m))
-    if side_texture > 0:  # no draws from rng either; its own field (another seed), off the road only
-        g = np.nonzero(is_ground[bi, ai] & (m != ASPHALT) & (pc < 0.5))[0]
-        hit = O + tbest[bi[g], ai[g]][:, None] * D[bi[g], ai[g]]
-        inten[g] *= np.exp(side_texture * ground_texture(world.seed + 7919, hit[:, 0], hit[:, 1], side_texture_m))
+        if texture > 0:
+            inten[g] *= np.exp(texture * ground_texture(world.seed, hit[:, 0], hit[:, 1], texture_m))
+        if side_texture > 0:  # its own field (another seed), off the road and the paint only
+            s = (m[g] != ASPHALT) & (pc[g] < 0.5)
+            inten[g[s]] *= np.exp(side_texture * ground_texture(world.seed + 7919, hit[s, 0], hit[s, 1],
+                                                                side_texture_m))
     for k, share in _RETRO.items():
         sel = np.nonzero((m == k) & (rng.random(len(m)) < share))[0]
         inten[sel] = rng.uniform(120.0, 255.0, len(sel))

@@ -57,7 +57,6 @@ class Physics:
     lidar_side_texture: float = 0.0
     lidar_side_texture_m: float = 6.0  # the lattice (m) of that factor
     lidar_sidewalk_gain: float = 1.0  # scales the sidewalks' diffuse intensity median (LiDAR; the camera's unchanged)
-    lidar_grass_gain: float = 1.0  # scales the grass verges' diffuse intensity median (LiDAR)
 
 
 def _next(prev: Physics, **changes) -> Physics:
