@@ -506,7 +506,8 @@ def markdown(f: dict) -> str:
                        f"{g('lidar', '0-30')} | {g('lidar', '60-90')} | {g('lidar', 'all')} |")
     for world, arms in f.get("stress", {}).items():
         what = STRESS_CLAIMS.get(world)
-        out += ["", f"### Stress world `{world}`: network IoU (%)" + (f", {what[2]}" if what else ""), ""]
+        kind = "Stress world" if what else "World"  # another held-out world (sim-v4: sim-v3's test world)
+        out += ["", f"### {kind} `{world}`: network IoU (%)" + (f", {what[2]}" if what else ""), ""]
         out += _table(arms, "iou", None, {v: v for v in arms})
     out += ["", "### The paper's claims on this benchmark", "", "| claim | verdict | detail |", "|---|---|---|"]
     for c in f["claims"]:

@@ -127,6 +127,8 @@ def train_argv(d: dict, root: str | Path, runs: str | Path, variant: str, seed: 
             "--threads", str(r.get("threads", 1)), "--seed", str(seed), "--checkpoint-every", "100",
             "--cache-dir", str(Path(runs) / "cache"),  # one sample cache for every arm (its key covers the settings)
             "--out", str(Path(runs) / f"{variant}-s{seed}")]
+    if r.get("camera_trunk"):  # the recipe's camera trunk, for every arm (a lidar_only config only names it)
+        argv += ["--camera-trunk", str(r["camera_trunk"])]
     if time_limit_min:
         argv += ["--time-limit-min", str(time_limit_min)]
     if resume:

@@ -90,6 +90,28 @@ def test_sim_v3_is_sim_v2_on_physics_11_in_fp32():
     assert test_seed != v3["worlds"][v3["splits"]["train"]["world"]]["seed"]  # the held-out world
 
 
+def test_sim_v4_is_sim_v3_with_the_chosen_physics_and_camera_trunk():
+    """sim-v4 is sim-v3 with what the factor study chose: physics 13 worlds and the ImageNet
+    camera trunk in the recipe, so every arm's train command carries it; sim-v3's own test
+    world is one of its worlds, bit for bit, so the two benchmarks compare."""
+    v3, v4 = (load_definition(REPO / "benchmarks" / f"sim-v{k}.json") for k in (3, 4))
+    extra = v4["worlds"].pop("test_physics11")
+    assert extra == v3["worlds"]["test"]  # seed, size and physics 11
+    assert {w["physics"] for w in v4["worlds"].values()} == {13}
+    strip = lambda ws: {k: {**w, "physics": None} for k, w in ws.items()}  # noqa: E731
+    assert strip(v3["worlds"]) == strip(v4["worlds"])
+    assert v4["splits"].pop("test_physics11") == {"world": "test_physics11"}
+    assert v3["splits"] == v4["splits"] and v3["arms"] == v4["arms"]
+    assert {k: v for k, v in v4["recipe"].items() if k not in ("note", "camera_trunk")} == \
+        {k: v for k, v in v3["recipe"].items() if k != "note"}
+    assert results_paths(v4)[1] not in (results_paths(v3)[1], Path("docs/results"))  # the runs never mix
+    for variant in ("superfusion", "lidar_only"):
+        args = build_parser().parse_args(train_argv(v4, "R", "RUNS", variant, 0))
+        assert args.camera_trunk == "efficientnet-lite0"
+    args = build_parser().parse_args(train_argv(v3, "R", "RUNS", "superfusion", 0))
+    assert args.camera_trunk is None  # sim-v3's recipe: the preset's trunk
+
+
 def test_each_definition_reports_into_its_own_files(tmp_path):
     v2, v3 = (load_definition(REPO / "benchmarks" / f"sim-v{k}.json") for k in (2, 3))
     assert results_paths(v2) == (Path("docs/results.md"), Path("docs/results"))
