@@ -17,7 +17,8 @@ into the paper's tables (``evaluation.fidelity``) between the markers of the def
 Markdown file (``results_paths``: docs/results.md for sim-v2) and into ``fidelity.json`` of
 its results folder, the stress worlds as tables of their own; every run's numbers are kept
 in that folder's ``runs.json``, so the tables outlive the checkpoints (a run lost with its
-machine still counts, a new seed adds to it).
+machine still counts, a new seed adds to it; a run of an arm with a seed beyond the
+definition's, ``<variant>-s<N>`` in the runs folder, counts as its seeds do).
 """
 from __future__ import annotations
 
@@ -204,6 +205,19 @@ def score_todo(d: dict, runs: str | Path, variant: str | None = None, seed: int 
     return [(v, s) for _, v, s in arms(d) if finished(d, runs, v, s) and (wanted is None or v in wanted)]
 
 
+def extra_seeds(d: dict, runs: str | Path) -> list[tuple[str, str, int]]:
+    """(table, variant, seed) of the runs in ``runs`` of the study's arms with a seed beyond
+    the definition's (a third seed where two are within the noise): they count in the
+    tables as the definition's seeds do."""
+    found = []
+    for table, variant, _ in dict.fromkeys((t, v, 0) for t, v, _ in arms(d)):
+        for p in sorted(Path(runs).glob(f"{variant}-s*")):
+            tail = p.name[len(variant) + 2:]
+            if tail.isdigit() and int(tail) not in d["arms"]["seeds"]:
+                found.append((table, variant, int(tail)))
+    return found
+
+
 def train_commands(d: dict, root: str | Path, runs: str | Path) -> list[list[str]]:
     """The ``superfusion train`` arguments of every arm and seed of the study, in table order."""
     return [train_argv(d, root, runs, variant, seed) for table in TABLES for variant in d["arms"].get(table, [])
@@ -282,7 +296,7 @@ def store_records(d: dict, runs: str | Path, kept: dict, log=print) -> dict:
 
     out = {w: {v: [dict(r) for r in recs] for v, recs in by.items()} for w, by in kept.items()}
     test_world = d["splits"]["test"]["world"]
-    for _, variant, seed in arms(d):
+    for variant, seed in dict.fromkeys((v, s) for _, v, s in arms(d) + extra_seeds(d, runs)):
         for world in (test_world, *stress_worlds(d)):
             p = Path(runs) / f"{variant}-s{seed}" / ("test" if world == test_world else world) / "eval" / "results.json"
             if not p.is_file():

@@ -237,7 +237,8 @@ def test_store_records_adds_replaces_and_checks_runs(tmp_path):
          "arms": {"table1": ["superfusion", "lidar_only", "bevfusion"], "table4": [], "seeds": [0, 1]}}
     runs = tmp_path / "runs"
     fresh = {("superfusion", 0): fake_results(flat(0.30)), ("superfusion", 1): fake_results(flat(0.32)),
-             ("lidar_only", 0): fake_results(flat(0.28)), ("bevfusion", 0): fake_results(flat(0.21))}
+             ("lidar_only", 0): fake_results(flat(0.28)), ("bevfusion", 0): fake_results(flat(0.21)),
+             ("superfusion", 2): fake_results(flat(0.31))}  # a seed beyond the definition's counts too
     for (v, s), r in fresh.items():
         p = runs / f"{v}-s{s}" / "test" / "eval" / "results.json"
         p.parent.mkdir(parents=True)
@@ -251,7 +252,7 @@ def test_store_records_adds_replaces_and_checks_runs(tmp_path):
     logs: list[str] = []
     out = store_records(d, runs, kept, log=logs.append)
     sf = {r["seeds"][0]: r for r in out["test"]["superfusion"]}
-    assert set(sf) == {0, 1} and sf[0]["numbers"] == run_numbers(fresh[("superfusion", 0)])
+    assert set(sf) == {0, 1, 2} and sf[0]["numbers"] == run_numbers(fresh[("superfusion", 0)])
     assert sf[0]["source"].endswith(", scored " + sf[0]["source"].rsplit(" ", 1)[1])
     assert any("superfusion-s0 on test replaces its record; numbers moved by up to 1.00 points" in m for m in logs)
     assert out["test"]["lidar_only"] == kept["test"]["lidar_only"]  # the aggregate stays
@@ -264,3 +265,5 @@ def test_store_records_adds_replaces_and_checks_runs(tmp_path):
     n, total = (int(x) for x in check[0].split(": ")[-1].split(" cells")[0].split(" of "))
     assert n == total > 0  # the run is one end of the aggregate's range in every cell
     assert kept["test"]["superfusion"][0]["source"] == "old"  # the input is not modified
+    (runs / "superfusion-s2b").mkdir()  # not a seed's folder
+    assert {r["seeds"][0] for r in store_records(d, runs, {})["test"]["superfusion"]} == {0, 1, 2}
