@@ -10,7 +10,7 @@ from superfusion.datasets.nuscenes import NuScenesReader
 from superfusion.export.augment import AugmentConfig
 from superfusion.export.data import MapDataset, build_cache, load_sample, make_loader
 from superfusion.export.train import TrainConfig, fit, load_checkpoint, markdown_iou, model_from_checkpoint
-from superfusion.runtime.config import preset
+from superfusion.runtime.config import ModelConfig, preset
 from superfusion.runtime.errors import ConfigError, ModelError
 
 
@@ -118,6 +118,23 @@ def test_batches_do_not_depend_on_workers_and_cache_round_trips(simroot, cache_r
     b2 = next(iter(make_loader(train, 2, epoch=2, shuffle=True, workers=0, seed=3)))
     assert any(not torch.equal(b0[0][k], b2[0][k]) for k in ("image", "point_features")) or \
         b0[2]["tokens"] != b2[2]["tokens"]
+
+
+def test_image_size_flag_sets_the_network_input_and_names_bad_values(simroot, cache_root, tmp_path, capsys):
+    """``--image-size WxH``: the model (and its checkpoint's config, which the export and the
+    runtime read) takes that input size; a malformed or indivisible size is refused by name."""
+    out = tmp_path / "run"
+    base = ["train", "--preset", "tiny", "--dataroot", str(simroot), "--out", str(out), "--epochs", "1",
+            "--batch-size", "2", "--workers", "0", "--cache-dir", str(cache_root), "--no-progress", "--max-steps", "1",
+            "--bn-recalibrate", "0", "--precision", "fp32"]
+    assert main(base + ["--image-size", "128x96"]) == 0
+    cfg = ModelConfig.from_json(load_checkpoint(out / "checkpoint.pt")["config"])
+    assert cfg.image_size == (128, 96) and cfg.preset == "tiny"
+    for bad, why in (("128", "WIDTHxHEIGHT"), ("128x-4", "WIDTHxHEIGHT"), ("130x96", "divisible")):
+        capsys.readouterr()
+        assert main(base + ["--image-size", bad, "--out", str(tmp_path / bad)]) == 1
+        err = capsys.readouterr().err
+        assert "--image-size" in err and why in err and not (tmp_path / bad).exists()
 
 
 def test_settings_are_checked():
