@@ -32,15 +32,6 @@ def _size(text: str) -> tuple[int, int]:
     return int(w), int(h)
 
 
-def _cpu() -> str:
-    try:
-        return next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
-    except (OSError, StopIteration):
-        import platform
-
-        return platform.processor() or "unknown"
-
-
 def far_rows(cfg, K: np.ndarray, height_m: float) -> float:
     """Image rows of flat ground 30-90 m ahead in the network input of ``cfg``."""
     from superfusion.runtime.preprocess import network_image
@@ -73,6 +64,7 @@ def main(argv=None) -> int:
     from superfusion.export.model import build_model
     from superfusion.export.train import _to, recipe
     from superfusion.runtime.config import preset
+    from superfusion.runtime.engine import cpu_model
 
     torch.set_num_threads(args.threads)
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
@@ -122,7 +114,7 @@ def main(argv=None) -> int:
                 a["model"](**inputs)
                 a["infer"].append(time.perf_counter() - t0)
     skip = 2  # warm-up left out of the medians
-    res = {"cpu": _cpu(), "load_before": load_before, "load_after": list(os.getloadavg()), "threads": args.threads,
+    res = {"cpu": cpu_model(), "load_before": load_before, "load_after": list(os.getloadavg()), "threads": args.threads,
            "torch": torch.__version__, "batch_size": args.batch_size, "steps": args.steps, "arms": {}}
     first = {}
     for name, a in arms.items():

@@ -205,16 +205,16 @@ def score_todo(d: dict, runs: str | Path, variant: str | None = None, seed: int 
     return [(v, s) for _, v, s in arms(d) if finished(d, runs, v, s) and (wanted is None or v in wanted)]
 
 
-def extra_seeds(d: dict, runs: str | Path) -> list[tuple[str, str, int]]:
-    """(table, variant, seed) of the runs in ``runs`` of the study's arms with a seed beyond
-    the definition's (a third seed where two are within the noise): they count in the
-    tables as the definition's seeds do."""
+def extra_seeds(d: dict, runs: str | Path) -> list[tuple[str, int]]:
+    """(variant, seed) of the runs in ``runs`` of the study's arms with a seed beyond the
+    definition's (a third seed where two are within the noise): they count in the tables
+    as the definition's seeds do."""
     found = []
-    for table, variant, _ in dict.fromkeys((t, v, 0) for t, v, _ in arms(d)):
+    for variant in dict.fromkeys(v for _, v, _ in arms(d)):
         for p in sorted(Path(runs).glob(f"{variant}-s*")):
             tail = p.name[len(variant) + 2:]
             if tail.isdigit() and int(tail) not in d["arms"]["seeds"]:
-                found.append((table, variant, int(tail)))
+                found.append((variant, int(tail)))
     return found
 
 
@@ -296,7 +296,7 @@ def store_records(d: dict, runs: str | Path, kept: dict, log=print) -> dict:
 
     out = {w: {v: [dict(r) for r in recs] for v, recs in by.items()} for w, by in kept.items()}
     test_world = d["splits"]["test"]["world"]
-    for variant, seed in dict.fromkeys((v, s) for _, v, s in arms(d) + extra_seeds(d, runs)):
+    for variant, seed in dict.fromkeys([(v, s) for _, v, s in arms(d)] + extra_seeds(d, runs)):
         for world in (test_world, *stress_worlds(d)):
             p = Path(runs) / f"{variant}-s{seed}" / ("test" if world == test_world else world) / "eval" / "results.json"
             if not p.is_file():
