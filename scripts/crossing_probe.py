@@ -226,6 +226,153 @@ def side_ground_variants(side: np.ndarray, rng: np.random.Generator,
     return out
 
 
+CAMERA_VARIANTS = ("blur4", "blur12", "gray", "half_contrast", "denoised")
+#: the image bands of the occlusion probe: ground distance ahead (metres) of their lower and upper
+#: rows; "above" is everything above the row of the ground 90 m ahead (sky, buildings, far cars)
+CAMERA_BANDS = (("0-15 m", 0.0, 15.0), ("15-30 m", 15.0, 30.0), ("30-60 m", 30.0, 60.0),
+                ("60-90 m", 60.0, 90.0), ("above", 90.0, None))
+
+
+def camera_variants(image: np.ndarray, other: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The RGB ``image`` changed one way each, at its own size: ``blur4`` / ``blur12`` (Gaussian,
+    sigma 4 and 12 px: the fine texture gone, then the small structures too), ``gray`` (the
+    luminance in all three channels), ``half_contrast`` (every pixel halfway to the image mean),
+    ``denoised`` (a 7 px median filter: grain and fine texture gone, edges kept); given ``other``
+    (another camera's image, e.g. a simulated one): ``other_colours``, each channel's values
+    replaced by ``other``'s of the same rank (quantile matching: its distribution, this
+    picture), and ``other_image``, ``other`` itself resized to this size."""
+    import cv2
+
+    img = image.astype(np.float32)
+    out = {"blur4": cv2.GaussianBlur(image, (0, 0), 4), "blur12": cv2.GaussianBlur(image, (0, 0), 12)}
+    lum = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    out["gray"] = np.repeat(lum[:, :, None], 3, axis=2)
+    out["half_contrast"] = np.clip(0.5 * (img + img.mean(axis=(0, 1))), 0, 255).round().astype(np.uint8)
+    out["denoised"] = cv2.medianBlur(image, 7)
+    if other is not None:
+        matched = np.empty_like(image)
+        for c in range(3):
+            v = image[:, :, c].ravel()
+            rank = np.empty(len(v), np.int64)
+            rank[np.argsort(v, kind="stable")] = np.arange(len(v))
+            pool = np.sort(other[:, :, c].ravel())  # the value of the same rank (nearest), not interpolated
+            matched[:, :, c] = pool[(2 * rank + 1) * len(pool) // (2 * len(v))].reshape(image.shape[:2])
+        out["other_colours"] = matched
+        out["other_image"] = cv2.resize(other, (image.shape[1], image.shape[0]), interpolation=cv2.INTER_AREA)
+    return out
+
+
+def ground_row(calibration, distance_m: float) -> float:
+    """The image row (pixels, from the top) of the ground (ego z = 0) ``distance_m`` ahead of the
+    ego origin, straight ahead."""
+    from superfusion.runtime.preprocess import project_to_image
+
+    uv, depth = project_to_image(np.array([[distance_m, 0.0, 0.0]]), calibration.intrinsics, calibration.cam_to_ego)
+    return float(uv[0, 1]) if depth[0] > 0 else -np.inf
+
+
+def camera_tiles(calibration, shape: tuple[int, ...], columns: int = 3) -> list[tuple[str, slice, slice]]:
+    """The occlusion probe's tiles of an image of ``shape``: each of ``CAMERA_BANDS`` (rows
+    between the ground rows of its two distances; "above", rows above 90 m's) cut into
+    ``columns`` equal columns, named "<band> <left|centre|right>" (three columns) or
+    "<band> c<k>"; bands outside the image are left out."""
+    H, W = shape[:2]
+    names = ("left", "centre", "right") if columns == 3 else tuple(f"c{k}" for k in range(columns))
+    out = []
+    for band, near, far in CAMERA_BANDS:
+        bottom = H if near == 0 else ground_row(calibration, near)
+        top = 0.0 if far is None else ground_row(calibration, far)
+        if far is None:
+            bottom = ground_row(calibration, near)
+        r0, r1 = int(np.clip(round(top), 0, H)), int(np.clip(round(bottom), 0, H))
+        if r1 - r0 < 2:
+            continue
+        for k, name in enumerate(names):
+            out.append((f"{band} {name}", slice(r0, r1), slice(k * W // columns, (k + 1) * W // columns)))
+    return out
+
+
+def occluded(image: np.ndarray, rows: slice, cols: slice, sigma: float = 25.0) -> np.ndarray:
+    """``image`` with one tile replaced by its heavy blur (Gaussian, ``sigma`` px, of the whole
+    image): the tile keeps its colours and its light, and loses its structure."""
+    import cv2
+
+    out = image.copy()
+    out[rows, cols] = cv2.GaussianBlur(image, (0, 0), sigma)[rows, cols]
+    return out
+
+
+def tile_crossings(class_cells, frame, columns: int = 3) -> dict[str, int]:
+    """Crossing cells of ``frame`` (``class_cells``, the argmax raster's count per class) with each
+    of ``camera_tiles`` occluded in turn."""
+    import dataclasses
+
+    from superfusion.runtime.types import CLASSES
+
+    crossing = CLASSES.index("ped_crossing")
+    return {name: int(class_cells(dataclasses.replace(frame, image=occluded(frame.image, rows, cols)))[crossing])
+            for name, rows, cols in camera_tiles(frame.calibration, frame.image.shape, columns)}
+
+
+def camera_probe(class_cells, frames, others=None, columns: int = 3) -> dict:
+    """What in the image draws the crossings: over ``frames``, the cells of each class
+    (``class_cells(frame)``, the argmax raster) with the image as read and with each of
+    ``camera_variants`` (``others``: a simulated image per frame, for ``other_colours`` and
+    ``other_image``), and the crossing cells with each of ``camera_tiles`` occluded (its
+    structure blurred away), so the drop per tile says where in the picture the cue lies."""
+    import dataclasses
+
+    from superfusion.runtime.types import CLASSES
+
+    crossing = CLASSES.index("ped_crossing")
+    cells: dict[str, np.ndarray] = {}
+    tiles: dict[str, int] = {}
+    for k, f in enumerate(frames):
+        other = None if others is None else others[k].image
+        variants = {"as_read": f.image, **camera_variants(f.image, other)}
+        for name, img in variants.items():
+            cells[name] = cells.get(name, 0) + class_cells(dataclasses.replace(f, image=img))
+        for name, n in tile_crossings(class_cells, f, columns).items():
+            tiles[name] = tiles.get(name, 0) + n
+    return {"frames": len(frames),
+            "crossing_cells": {k: int(v[crossing]) for k, v in cells.items()},
+            "class_cells": {k: dict(zip(CLASSES, map(int, v))) for k, v in cells.items()},
+            "tile_occluded_crossing_cells": tiles}
+
+
+def camera_picture(frame, sem: np.ndarray, grid, crossing: int, tiles: dict[str, int] | None = None,
+                   base: int | None = None, width: int = 800) -> np.ndarray:
+    """BGR camera view ``width`` px wide: the centres of the predicted crossing cells (``sem``,
+    the argmax raster on ``grid``) projected onto the ground (ego z = 0) as blue dots, and, given
+    ``tiles`` (crossing cells with each of ``camera_tiles`` occluded) and ``base`` (as read), each
+    tile shaded red by the share of the crossing cells its occlusion removed."""
+    import cv2
+
+    from superfusion.runtime.preprocess import project_to_image
+
+    img = cv2.cvtColor(frame.image, cv2.COLOR_RGB2BGR)
+    if tiles and base:
+        over = img.copy()
+        for name, rows, cols in camera_tiles(frame.calibration, img.shape):
+            share = float(np.clip((base - tiles.get(name, base)) / base, 0, 1))
+            over[rows, cols] = (over[rows, cols] * (1 - share) + np.array([0, 0, 255]) * share).astype(np.uint8)
+            cv2.rectangle(over, (cols.start, rows.start), (cols.stop - 1, rows.stop - 1), (255, 255, 255), 1)
+            cv2.putText(over, f"{100 * share:.0f}%", (cols.start + 6, max(rows.start + 28, 28)),
+                        cv2.FONT_HERSHEY_SIMPLEX, 0.9, (255, 255, 255), 2)
+        img = cv2.addWeighted(img, 0.6, over, 0.4, 0)
+    rows, cols = np.nonzero(sem == crossing)  # sem is (H, W): rows along y, columns along x
+    if len(rows):
+        xy = grid.pixel_to_ego(np.stack([cols, rows], 1))
+        uv, depth = project_to_image(np.c_[xy, np.zeros(len(xy))], frame.calibration.intrinsics,
+                                     frame.calibration.cam_to_ego)
+        H, W = img.shape[:2]
+        for (u, v), d in zip(uv, depth):
+            if d > 1 and 0 <= u < W and 0 <= v < H:
+                cv2.circle(img, (int(u), int(v)), 3, (255, 120, 0), -1)
+    s = width / img.shape[1]
+    return cv2.resize(img, (width, int(round(img.shape[0] * s))), interpolation=cv2.INTER_AREA)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     ap.add_argument("--model", required=True)
@@ -242,7 +389,17 @@ def main(argv=None) -> int:
                     help="with --sides-from: write the near field of the first --frames pair here, as read and "
                          "with the sides swapped (real, real centre + simulated sides, simulated, simulated "
                          "centre + real sides)")
+    ap.add_argument("--camera", action="store_true",
+                    help="also probe the image (``camera_probe``: blur, grey, contrast, median filter, and with "
+                         "--sides-from the simulated frames' colours and images; each image tile occluded)")
+    ap.add_argument("--camera-picture", default=None,
+                    help="with --camera: write the camera views of --frames here, crossing cells projected onto "
+                         "the ground and each tile shaded by the share of them its occlusion removes")
+    ap.add_argument("--camera-only", action="store_true",
+                    help="with --camera: leave the LiDAR probe out (its keys are empty or null)")
     args = ap.parse_args(argv)
+    if args.camera_only and not args.camera:
+        ap.error("--camera-only needs --camera")
 
     from superfusion.datasets.nuscenes import DEFAULT_MIN_DISTANCE, NuScenesReader
     from superfusion.runtime.engine import Engine
@@ -264,61 +421,87 @@ def main(argv=None) -> int:
     def crossing_cells(frame) -> int:
         return int(class_cells(frame)[crossing])
 
-    gains = laser_gains(reader, tokens)
-    counts = {k: 0 for k in ("both", "no_camera", "no_lidar", *(f"intensity_{v}" for v in INTENSITY_VARIANTS[1:]),
-                             "intensity_laser_gain_removed")}
     picked = tokens[::args.stride]
-    # every class's cells too: a change that only turns crossings into another class is no cue removed
-    classes = {k: np.zeros(len(CLASSES), np.int64) for k in ("both", *(f"intensity_{v}" for v in INTENSITY_VARIANTS[1:]))}
-    for tok in picked:
-        f = read(tok)
-        ring = rings_of(reader, tok, engine.sweeps, engine.frame_options.get("min_distance", DEFAULT_MIN_DISTANCE))
-        assert len(ring) == len(f.points), (len(ring), len(f.points))
-        table = np.ones(int(ring.max()) + 1 if len(ring) else 1)
-        for r, g in gains.items():
-            if r < len(table):
-                table[r] = g["gain"]
-        counts["intensity_laser_gain_removed"] += crossing_cells(with_intensity(f, "laser_gain_removed", table[ring]))
-        counts["both"] += crossing_cells(f)
-        counts["no_camera"] += crossing_cells(ablate(f, "camera"))
-        counts["no_lidar"] += crossing_cells(ablate(f, "lidar"))
-        classes["both"] += class_cells(f)
-        for kind in INTENSITY_VARIANTS[1:]:
-            cells = class_cells(with_intensity(f, kind))
-            classes[f"intensity_{kind}"] += cells
-            counts[f"intensity_{kind}"] += int(cells[crossing])
-    correlation = ground_intensity_correlation(reader.frame(t, sweeps=0, skip_missing_sweeps=True)
-                                               for t in tokens[::3])
-    spread = ground_cell_spread(reader.frame(t, sweeps=0, skip_missing_sweeps=True) for t in tokens[::3])
-    swap = None
-    if args.sides_from:
-        other = NuScenesReader(args.sides_from, args.version)
-        others = [other.frame(t, sweeps=0, skip_missing_sweeps=True, **engine.frame_options)
-                  for t in other.sample_tokens()[::max(1, len(other.sample_tokens()) // len(picked))]][:len(picked)]
+    counts: dict = {}
+    classes: dict = {}
+    correlation = spread = swap = gains = None
+    if not args.camera_only:
+        gains = laser_gains(reader, tokens)
+        counts = {k: 0 for k in ("both", "no_camera", "no_lidar", *(f"intensity_{v}" for v in INTENSITY_VARIANTS[1:]),
+                                 "intensity_laser_gain_removed")}
+        # every class's cells too: a change that only turns crossings into another class is no cue removed
+        classes = {k: np.zeros(len(CLASSES), np.int64) for k in ("both", *(f"intensity_{v}" for v in INTENSITY_VARIANTS[1:]))}
+        for tok in picked:
+            f = read(tok)
+            ring = rings_of(reader, tok, engine.sweeps, engine.frame_options.get("min_distance", DEFAULT_MIN_DISTANCE))
+            assert len(ring) == len(f.points), (len(ring), len(f.points))
+            table = np.ones(int(ring.max()) + 1 if len(ring) else 1)
+            for r, g in gains.items():
+                if r < len(table):
+                    table[r] = g["gain"]
+            counts["intensity_laser_gain_removed"] += crossing_cells(with_intensity(f, "laser_gain_removed", table[ring]))
+            counts["both"] += crossing_cells(f)
+            counts["no_camera"] += crossing_cells(ablate(f, "camera"))
+            counts["no_lidar"] += crossing_cells(ablate(f, "lidar"))
+            classes["both"] += class_cells(f)
+            for kind in INTENSITY_VARIANTS[1:]:
+                cells = class_cells(with_intensity(f, kind))
+                classes[f"intensity_{kind}"] += cells
+                counts[f"intensity_{kind}"] += int(cells[crossing])
+        correlation = ground_intensity_correlation(reader.frame(t, sweeps=0, skip_missing_sweeps=True)
+                                                   for t in tokens[::3])
+        spread = ground_cell_spread(reader.frame(t, sweeps=0, skip_missing_sweeps=True) for t in tokens[::3])
+        swap = None
+        if args.sides_from:
+            other = NuScenesReader(args.sides_from, args.version)
+            others = [other.frame(t, sweeps=0, skip_missing_sweeps=True, **engine.frame_options)
+                      for t in other.sample_tokens()[::max(1, len(other.sample_tokens()) // len(picked))]][:len(picked)]
 
-        def infer_cells(frame, points) -> int:
-            return crossing_cells(dataclasses.replace(frame, points=points))
+            def infer_cells(frame, points) -> int:
+                return crossing_cells(dataclasses.replace(frame, points=points))
 
-        swap = {"half_width_m": args.half_width, "frames": len(others),
-                **lateral_swap(infer_cells, [read(t) for t in picked[:len(others)]], others, args.half_width)}
-        if args.sides_picture:
+            swap = {"half_width_m": args.half_width, "frames": len(others),
+                    **lateral_swap(infer_cells, [read(t) for t in picked[:len(others)]], others, args.half_width)}
+            if args.sides_picture:
+                import cv2
+
+                i = int(args.frames.split(",")[0])
+                f, g = read(tokens[i]), others[min(i // args.stride, len(others) - 1)]
+                ca, cb = np.abs(f.points[:, 1]) <= args.half_width, np.abs(g.points[:, 1]) <= args.half_width
+                tiles = []
+                for fr, pts in ((f, f.points), (f, np.concatenate([f.points[ca], g.points[~cb]])),
+                                (g, g.points), (g, np.concatenate([g.points[cb], f.points[~ca]]))):
+                    fr = dataclasses.replace(fr, points=pts)
+                    tiles.append(near_field_picture(fr, engine.infer(fr)[0]["semantic"].argmax(0), engine.grid,
+                                                    crossing, boundary))
+                cv2.imwrite(args.sides_picture, np.concatenate(tiles, axis=1))
+    camera = None
+    if args.camera:
+        sims = None
+        if args.sides_from:
+            sim_reader = NuScenesReader(args.sides_from, args.version)
+            st = sim_reader.sample_tokens()
+            sims = [sim_reader.frame(t, sweeps=0, skip_missing_sweeps=True)
+                    for t in st[::max(1, len(st) // len(picked))]][:len(picked)]
+        real = [read(t) for t in picked]
+        if sims is not None:
+            real = real[:len(sims)]
+        camera = camera_probe(class_cells, real, sims)
+        if args.camera_picture:
             import cv2
 
-            i = int(args.frames.split(",")[0])
-            f, g = read(tokens[i]), others[min(i // args.stride, len(others) - 1)]
-            ca, cb = np.abs(f.points[:, 1]) <= args.half_width, np.abs(g.points[:, 1]) <= args.half_width
             tiles = []
-            for fr, pts in ((f, f.points), (f, np.concatenate([f.points[ca], g.points[~cb]])),
-                            (g, g.points), (g, np.concatenate([g.points[cb], f.points[~ca]]))):
-                fr = dataclasses.replace(fr, points=pts)
-                tiles.append(near_field_picture(fr, engine.infer(fr)[0]["semantic"].argmax(0), engine.grid,
-                                                crossing, boundary))
-            cv2.imwrite(args.sides_picture, np.concatenate(tiles, axis=1))
-    print(json.dumps({"frames": len(picked), "crossing_cells": counts,
+            for i in (int(s) for s in args.frames.split(",")):
+                f = read(tokens[i])
+                sem = engine.infer(f)[0]["semantic"].argmax(0)
+                tiles.append(camera_picture(f, sem, engine.grid, crossing, tile_crossings(class_cells, f),
+                                            int((sem == crossing).sum())))
+            cv2.imwrite(args.camera_picture, np.concatenate(tiles, axis=0))
+    print(json.dumps({"frames": len(picked), "crossing_cells": counts, "camera": camera,
                       "class_cells": {k: dict(zip(CLASSES, map(int, v))) for k, v in classes.items()},
                       "lateral_swap": swap,
                       "ground_intensity_correlation": correlation, "ground_cell_spread": spread,
-                      "laser_gains": {r: g["gain"] for r, g in gains.items()}}))
+                      "laser_gains": None if gains is None else {r: g["gain"] for r, g in gains.items()}}))
     if args.picture:
         import cv2
 

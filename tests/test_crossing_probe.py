@@ -122,3 +122,73 @@ def test_lateral_swap_moves_the_sides_and_changes_only_the_side_ground_it_names(
     order = np.argsort(side[:, 3], kind="stable")
     assert np.all(np.diff(m[order, 3]) >= 0)
     assert abs(np.median(m[:, 3]) - np.median(other[:, 3])) <= 1.0
+
+
+def test_camera_variants_keep_the_image_size_and_change_what_they_say(reader):
+    f, g = reader.frame(reader.sample_tokens()[0], sweeps=0), reader.frame(reader.sample_tokens()[3], sweeps=0)
+    img = f.image
+    other = np.ascontiguousarray(g.image[::2, ::2])  # another size: other_image is resized to this one's
+    out = probe.camera_variants(img, other)
+    assert set(out) == {*probe.CAMERA_VARIANTS, "other_colours", "other_image"}
+    for name, v in out.items():
+        assert v.shape == img.shape and v.dtype == np.uint8, name
+    gray = out["gray"]
+    assert np.array_equal(gray[:, :, 0], gray[:, :, 1]) and np.array_equal(gray[:, :, 1], gray[:, :, 2])
+    assert 0.45 < out["half_contrast"].std() / img.std() < 0.55
+    assert out["blur12"].std() < out["blur4"].std() < img.std()
+    matched = out["other_colours"]  # other's values per channel, in this picture's rank order
+    for c in range(3):
+        assert abs(np.median(matched[:, :, c]) - np.median(other[:, :, c])) <= 1
+        order = np.argsort(img[:, :, c].ravel(), kind="stable")
+        assert np.all(np.diff(matched[:, :, c].ravel()[order].astype(int)) >= 0)
+    assert "other_colours" not in probe.camera_variants(img)
+
+
+def test_camera_tiles_follow_the_ground_rows(reader):
+    f = reader.frame(reader.sample_tokens()[0], sweeps=0)
+    rows = [probe.ground_row(f.calibration, d) for d in (5.0, 15.0, 30.0, 60.0, 90.0)]
+    assert np.all(np.diff(rows) < 0)  # farther ground lies higher in the picture
+    tiles = probe.camera_tiles(f.calibration, f.image.shape)
+    H, W = f.image.shape[:2]
+    names = [t[0] for t in tiles]
+    assert names[:3] == ["0-15 m left", "0-15 m centre", "0-15 m right"] and names[-1] == "above right"
+    covered = np.zeros((H, W), int)
+    for _, r, c in tiles:
+        covered[r, c] += 1
+    assert covered.max() == 1  # no pixel in two tiles
+    top_of_ground = int(round(rows[-1]))
+    assert covered[top_of_ground:].min() == 1 and covered[:top_of_ground].min() == 1  # every pixel in one
+
+
+def test_the_occlusion_probe_finds_the_tile_that_draws_the_crossings(reader):
+    """A stand-in model whose crossing cells are the bright pixels of one patch of road: the
+    tile holding that patch, occluded, takes them all; the others take none."""
+    from superfusion.runtime.grid import BEVGrid
+    from superfusion.runtime.types import CLASSES
+
+    f = reader.frame(reader.sample_tokens()[0], sweeps=0)
+    crossing = CLASSES.index("ped_crossing")
+    tiles = {name: (r, c) for name, r, c in probe.camera_tiles(f.calibration, f.image.shape)}
+    r, c = tiles["15-30 m centre"]
+    img = f.image.copy()
+    v, u = (r.start + r.stop) // 2, (c.start + c.stop) // 2
+    img[v - 3:v + 3, u - 60:u + 60] = 255  # a thin bright bar across the road: a crossing to this model
+    f.image = img
+    rows, cols = slice(v - 3, v + 3), slice(u - 60, u + 60)
+
+    def class_cells(frame) -> np.ndarray:
+        out = np.zeros(len(CLASSES), np.int64)
+        out[crossing] = int((frame.image[rows, cols] > 250).all(axis=2).sum())
+        return out
+
+    got = probe.camera_probe(class_cells, [f])
+    base = got["crossing_cells"]["as_read"]
+    assert base == 720 and got["crossing_cells"]["blur12"] == 0
+    drops = {k: base - n for k, n in got["tile_occluded_crossing_cells"].items()}
+    assert drops.pop("15-30 m centre") == base and set(drops.values()) == {0}
+    sem = np.zeros(BEVGrid(0.5).shape, np.int64)
+    sem[20:40, 40:60] = crossing  # 20-30 m ahead, |y| < 5 m: drawn onto the road in blue
+    picture = probe.camera_picture(f, sem, BEVGrid(0.5), crossing, got["tile_occluded_crossing_cells"], base)
+    assert picture.shape[1] == 800 and picture.dtype == np.uint8
+    blue = (picture[:, :, 0] > 200) & (picture[:, :, 2] < 60)
+    assert blue.sum() > 100
