@@ -23,6 +23,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--image-size", default=None, metavar="WxH",
                    help="network input width x height in pixels (default: the preset's, long 352x224); more rows "
                         "give the far road more camera features (docs/training.md)")
+    p.add_argument("--horizon-blur", type=float, default=None, metavar="SIGMA",
+                   help="blur the image rows above the far end of the map (the ground x_range[1] ahead) with this "
+                        "Gaussian sigma in network-input pixels, in training and inference alike (travels in the "
+                        "model's config; default 0: off): the camera cannot read the map off the view above the road")
     p.add_argument("--dataroot", required=True, help="nuScenes-format dataset folder")
     p.add_argument("--version", default="v1.0-mini")
     g = p.add_mutually_exclusive_group()
@@ -130,6 +134,10 @@ def run(args) -> int:
     trunk = {"camera_backbone": args.camera_trunk} if args.camera_trunk else {}
     if args.image_size is not None:
         trunk["image_size"] = parse_image_size(args.image_size)
+    if args.horizon_blur is not None:
+        if not args.horizon_blur >= 0:
+            raise InputError("--horizon-blur", "a blur sigma >= 0 pixels (0: off)", str(args.horizon_blur))
+        trunk["horizon_blur"] = float(args.horizon_blur)
     try:
         model_cfg = preset(args.preset, args.variant, **trunk)
     except ConfigError as e:

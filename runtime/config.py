@@ -96,6 +96,11 @@ class ModelConfig:
     # rows kept of the source image before the resize, as fractions of its height (top,
     # bottom); (0, 1) = the whole image (the paper: no crop)
     image_crop: tuple[float, float] = (0.0, 1.0)
+    # Gaussian sigma (network-input pixels) of a blur over the image rows above the ground
+    # x_range[1] ahead (sky, buildings, far traffic: runtime.preprocess.blur_above_ground_row),
+    # in training and inference alike; 0 = off. Keeps the camera branch from reading ground
+    # classes off the view above the road (docs/realism.md, "What the camera reads as crossings")
+    horizon_blur: float = 0.0
     feature_stride: int = 8
     token_stride: int = 32  # image tokens (attention K/V) from the trunk stage at this stride
     camera_backbone: str = "resnet18"
@@ -257,6 +262,10 @@ class ModelConfig:
                 raise ConfigError(f"{name}: expected {want} (runtime.types), got {getattr(self, name)}")
         if self.token_stride not in (8, 16, 32):
             raise ConfigError(f"token_stride: expected 8, 16 or 32, got {self.token_stride}")
+        if not (self.horizon_blur >= 0.0):
+            raise ConfigError(f"horizon_blur: expected a blur sigma >= 0 pixels (0: off), got {self.horizon_blur}")
+        if self.preprocessing == "public" and self.horizon_blur:
+            raise ConfigError(f"horizon_blur: the public preprocessing has none, expected 0, got {self.horizon_blur}")
         top, bottom = self.image_crop
         if not (0.0 <= top < bottom <= 1.0):
             raise ConfigError(f"image_crop: expected (top, bottom) fractions with 0 <= top < bottom <= 1, "

@@ -6,7 +6,9 @@ parity checks and the ONNX engine (``runtime.engine``). A sample is (image uint8
 (4, 4), points (N, 5) [x, y, z, intensity, dt] in the ego frame). With
 ``config.preprocessing == "public"`` the depth channel, the frustum and the pillars follow
 the authors' conventions (``runtime.public``); the image and K must then come from
-``network_image(..., preprocessing="public")``.
+``network_image(..., preprocessing="public")``. With ``config.horizon_blur`` the rows above the
+far end of the map are blurred here (``preprocess.blur_above_ground_row``), so training and
+inference see the same image.
 """
 from __future__ import annotations
 
@@ -17,7 +19,7 @@ from .config import ModelConfig
 from .errors import InputError
 from .frustum import FrustumCache, batch_frustum, frustum_index
 from .pillars import batch_pillars, pillarize
-from .preprocess import normalize_image, sparse_depth_image
+from .preprocess import blur_above_ground_row, normalize_image, sparse_depth_image
 
 
 def network_inputs(samples, config: ModelConfig, cache: FrustumCache | None = None) -> dict[str, np.ndarray]:
@@ -33,6 +35,8 @@ def network_inputs(samples, config: ModelConfig, cache: FrustumCache | None = No
         if image.shape[:2] != (h, w):
             raise InputError("image", f"(h, w) = {(h, w)} (resize with runtime.preprocess.camera_inputs)",
                              str(image.shape[:2]))
+        if config.horizon_blur:
+            image = blur_above_ground_row(image, K, cam_to_ego, config.x_range[1], config.horizon_blur)
         images.append(normalize_image(image))
         depths.append(depth_image(points, K, cam_to_ego, (w, h))[None])
         fr.append(cache(K, cam_to_ego, source_size) if cache is not None

@@ -88,6 +88,29 @@ def network_image(image: np.ndarray, K: np.ndarray, size: tuple[int, int],
     return resize_image(image, size), resize_intrinsics(K, src, size)
 
 
+def ground_row(K: np.ndarray, cam_to_ego: np.ndarray, distance_m: float) -> float:
+    """The image row (pixels from the top, for intrinsics ``K``) of the ground (ego z = 0)
+    ``distance_m`` straight ahead of the ego origin; -inf when that point is behind the camera."""
+    uv, depth = project_to_image(np.array([[float(distance_m), 0.0, 0.0]]), K, cam_to_ego)
+    return float(uv[0, 1]) if depth[0] > 0 else -np.inf
+
+
+def blur_above_ground_row(image: np.ndarray, K: np.ndarray, cam_to_ego: np.ndarray, distance_m: float,
+                          sigma: float) -> np.ndarray:
+    """``image`` (h, w, 3) uint8 with the rows above ``ground_row(K, cam_to_ego, distance_m)``
+    replaced by the Gaussian blur (``sigma`` pixels) of the whole image: what lies above the
+    far end of the map (sky, buildings, far traffic) keeps its colours and light and loses
+    its structure. ``sigma`` 0 (or a row at the top) returns ``image`` itself."""
+    if sigma <= 0:
+        return image
+    cut = int(np.clip(np.ceil(ground_row(K, cam_to_ego, distance_m)), 0, image.shape[0]))
+    if cut == 0:
+        return image
+    out = image.copy()
+    out[:cut] = cv2.GaussianBlur(image, (0, 0), float(sigma))[:cut]
+    return out
+
+
 def _normalize_lut() -> np.ndarray:
     """(1, 256, 3) float32: the normalised value of each uint8 level per channel, computed
     with the same float32 operations as the formula, so a lookup equals it bit for bit."""

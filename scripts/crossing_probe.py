@@ -302,6 +302,26 @@ def occluded(image: np.ndarray, rows: slice, cols: slice, sigma: float = 25.0) -
     return out
 
 
+def horizon_variants(frame, other: np.ndarray | None = None, distance_m: float = 90.0) -> dict[str, np.ndarray]:
+    """The image of ``frame`` cut at the row of the ground ``distance_m`` ahead (``ground_row``):
+    ``above_blurred``, everything above it (sky, buildings, far traffic) heavily blurred
+    (``occluded``: its colours and light kept, its structure gone), and given ``other`` (another
+    camera's image, resized to this size): ``above_from_other``, the rows above the cut taken
+    from ``other``, and ``below_from_other``, the rows below it."""
+    import cv2
+
+    img = frame.image
+    H, W = img.shape[:2]
+    cut = int(np.clip(round(ground_row(frame.calibration, distance_m)), 0, H))
+    out = {"above_blurred": occluded(img, slice(0, cut), slice(0, W))}
+    if other is not None:
+        o = cv2.resize(other, (W, H), interpolation=cv2.INTER_AREA)
+        above, below = img.copy(), img.copy()
+        above[:cut], below[cut:] = o[:cut], o[cut:]
+        out["above_from_other"], out["below_from_other"] = above, below
+    return out
+
+
 def tile_crossings(class_cells, frame, columns: int = 3) -> dict[str, int]:
     """Crossing cells of ``frame`` (``class_cells``, the argmax raster's count per class) with each
     of ``camera_tiles`` occluded in turn."""
@@ -317,9 +337,9 @@ def tile_crossings(class_cells, frame, columns: int = 3) -> dict[str, int]:
 def camera_probe(class_cells, frames, others=None, columns: int = 3) -> dict:
     """What in the image draws the crossings: over ``frames``, the cells of each class
     (``class_cells(frame)``, the argmax raster) with the image as read and with each of
-    ``camera_variants`` (``others``: a simulated image per frame, for ``other_colours`` and
-    ``other_image``), and the crossing cells with each of ``camera_tiles`` occluded (its
-    structure blurred away), so the drop per tile says where in the picture the cue lies."""
+    ``camera_variants`` and ``horizon_variants`` (``others``: a simulated frame per frame, for
+    ``other_colours``, ``other_image`` and the halves from it), and the crossing cells with each
+    of ``camera_tiles`` occluded (its structure blurred away), so the drop per tile says where in the picture the cue lies."""
     import dataclasses
 
     from superfusion.runtime.types import CLASSES
@@ -329,7 +349,7 @@ def camera_probe(class_cells, frames, others=None, columns: int = 3) -> dict:
     tiles: dict[str, int] = {}
     for k, f in enumerate(frames):
         other = None if others is None else others[k].image
-        variants = {"as_read": f.image, **camera_variants(f.image, other)}
+        variants = {"as_read": f.image, **camera_variants(f.image, other), **horizon_variants(f, other)}
         for name, img in variants.items():
             cells[name] = cells.get(name, 0) + class_cells(dataclasses.replace(f, image=img))
         for name, n in tile_crossings(class_cells, f, columns).items():

@@ -192,3 +192,17 @@ def test_the_occlusion_probe_finds_the_tile_that_draws_the_crossings(reader):
     assert picture.shape[1] == 800 and picture.dtype == np.uint8
     blue = (picture[:, :, 0] > 200) & (picture[:, :, 2] < 60)
     assert blue.sum() > 100
+
+
+def test_horizon_variants_change_one_side_of_the_cut_only(reader):
+    f, g = reader.frame(reader.sample_tokens()[0], sweeps=0), reader.frame(reader.sample_tokens()[3], sweeps=0)
+    cut = int(round(probe.ground_row(f.calibration, 90.0)))
+    assert 0 < cut < f.image.shape[0]
+    out = probe.horizon_variants(f, g.image)
+    assert set(out) == {"above_blurred", "above_from_other", "below_from_other"}
+    img, other = f.image, g.image
+    blurred, above, below = out["above_blurred"], out["above_from_other"], out["below_from_other"]
+    assert np.array_equal(blurred[cut:], img[cut:]) and not np.array_equal(blurred[:cut], img[:cut])
+    assert np.array_equal(above[:cut], other[:cut]) and np.array_equal(above[cut:], img[cut:])
+    assert np.array_equal(below[cut:], other[cut:]) and np.array_equal(below[:cut], img[:cut])
+    assert set(probe.horizon_variants(f)) == {"above_blurred"}

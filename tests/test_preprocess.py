@@ -186,3 +186,34 @@ def test_compiled_kernels_give_the_numpy_paths_inputs_on_simulated_frames(sim_sm
                     assert fast[k].dtype == plain[k].dtype and fast[k].shape == plain[k].shape, k
                     assert fast[k].tobytes() == plain[k].tobytes(), k
                 assert len(plain["point_features"]) > 1000
+
+
+def test_horizon_blur_touches_only_the_rows_above_the_far_end_of_the_map():
+    """``ModelConfig.horizon_blur``: the network's image, through the one preprocessing path of
+    training and inference, is blurred above the row of the ground 90 m ahead and left as it
+    was below; 0 changes nothing, a negative sigma is refused by name, and it survives the
+    config's round trip (so an exported model carries it to the runtime)."""
+    import cv2
+
+    from superfusion.runtime.config import ConfigError, ModelConfig, preset
+    from superfusion.runtime.inputs import network_inputs
+    from superfusion.runtime.preprocess import blur_above_ground_row, ground_row, network_image
+
+    K0, T = _camera()
+    rng = np.random.default_rng(3)
+    source = cv2.resize(rng.integers(0, 256, (90, 160, 3), dtype=np.uint8), IMAGE_SIZE, interpolation=cv2.INTER_NEAREST)
+    plain = preset("long")
+    blurred = preset("long", horizon_blur=6.0)
+    image, K = network_image(source, K0, plain.image_size, plain.image_crop)
+    cut = int(np.ceil(ground_row(K, T, plain.x_range[1])))
+    assert 5 < cut < plain.image_size[1] // 3  # the top of the long crop lies above the far end of the map
+    points = np.zeros((0, 5), np.float32)
+    a = network_inputs([(image, K, T, points)], plain)["image"][0]
+    b = network_inputs([(image, K, T, points)], blurred)["image"][0]
+    assert np.array_equal(a[:, cut:], b[:, cut:]) and not np.allclose(a[:, :cut], b[:, :cut])
+    assert np.array_equal(b, normalize_image(blur_above_ground_row(image, K, T, 90.0, 6.0)))
+    assert np.array_equal(b[:, :cut], normalize_image(cv2.GaussianBlur(image, (0, 0), 6.0))[:, :cut])
+    assert blur_above_ground_row(image, K, T, 90.0, 0.0) is image
+    assert ModelConfig.from_json(blurred.to_json()).horizon_blur == 6.0
+    with pytest.raises(ConfigError, match="horizon_blur"):
+        preset("long", horizon_blur=-1.0)

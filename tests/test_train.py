@@ -137,6 +137,21 @@ def test_image_size_flag_sets_the_network_input_and_names_bad_values(simroot, ca
         assert "--image-size" in err and why in err and not (tmp_path / bad).exists()
 
 
+def test_horizon_blur_flag_travels_in_the_checkpoint_and_names_bad_values(simroot, cache_root, tmp_path, capsys):
+    """``--horizon-blur SIGMA`` lands in the checkpoint's config (which the export and the runtime
+    read, so inference blurs as training did); a negative sigma is refused by the flag's name."""
+    out = tmp_path / "run"
+    base = ["train", "--preset", "tiny", "--dataroot", str(simroot), "--out", str(out), "--epochs", "1",
+            "--batch-size", "2", "--workers", "0", "--cache-dir", str(cache_root), "--no-progress", "--max-steps", "1",
+            "--bn-recalibrate", "0", "--precision", "fp32"]
+    assert main(base + ["--horizon-blur", "4"]) == 0
+    assert ModelConfig.from_json(load_checkpoint(out / "checkpoint.pt")["config"]).horizon_blur == 4.0
+    capsys.readouterr()
+    assert main(base + ["--horizon-blur", "-1", "--out", str(tmp_path / "bad")]) == 1
+    err = capsys.readouterr().err
+    assert "--horizon-blur" in err and ">= 0" in err and not (tmp_path / "bad").exists()
+
+
 def test_settings_are_checked():
     with pytest.raises(ConfigError, match="schedule"):
         TrainConfig(schedule="linear").validate()
