@@ -263,12 +263,11 @@ def camera_variants(image: np.ndarray, other: np.ndarray | None = None) -> dict[
 
 
 def ground_row(calibration, distance_m: float) -> float:
-    """The image row (pixels, from the top) of the ground (ego z = 0) ``distance_m`` ahead of the
-    ego origin, straight ahead."""
-    from superfusion.runtime.preprocess import project_to_image
+    """The image row of the ground ``distance_m`` straight ahead (``runtime.preprocess.ground_row``)
+    for a frame's ``calibration``."""
+    from superfusion.runtime.preprocess import ground_row as row
 
-    uv, depth = project_to_image(np.array([[distance_m, 0.0, 0.0]]), calibration.intrinsics, calibration.cam_to_ego)
-    return float(uv[0, 1]) if depth[0] > 0 else -np.inf
+    return row(calibration.intrinsics, calibration.cam_to_ego, distance_m)
 
 
 def camera_tiles(calibration, shape: tuple[int, ...], columns: int = 3) -> list[tuple[str, slice, slice]]:
@@ -305,15 +304,18 @@ def occluded(image: np.ndarray, rows: slice, cols: slice, sigma: float = 25.0) -
 def horizon_variants(frame, other: np.ndarray | None = None, distance_m: float = 90.0) -> dict[str, np.ndarray]:
     """The image of ``frame`` cut at the row of the ground ``distance_m`` ahead (``ground_row``):
     ``above_blurred``, everything above it (sky, buildings, far traffic) heavily blurred
-    (``occluded``: its colours and light kept, its structure gone), and given ``other`` (another
+    (``runtime.preprocess.blur_above_ground_row``, sigma 25 px: what ``ModelConfig.horizon_blur``
+    does to the network's image, at the camera's size), and given ``other`` (another
     camera's image, resized to this size): ``above_from_other``, the rows above the cut taken
     from ``other``, and ``below_from_other``, the rows below it."""
     import cv2
 
-    img = frame.image
+    from superfusion.runtime.preprocess import blur_above_ground_row
+
+    img, cal = frame.image, frame.calibration
     H, W = img.shape[:2]
-    cut = int(np.clip(round(ground_row(frame.calibration, distance_m)), 0, H))
-    out = {"above_blurred": occluded(img, slice(0, cut), slice(0, W))}
+    cut = int(np.clip(np.ceil(ground_row(cal, distance_m)), 0, H))
+    out = {"above_blurred": blur_above_ground_row(img, cal.intrinsics, cal.cam_to_ego, distance_m, 25.0)}
     if other is not None:
         o = cv2.resize(other, (W, H), interpolation=cv2.INTER_AREA)
         above, below = img.copy(), img.copy()

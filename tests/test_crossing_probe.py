@@ -196,7 +196,7 @@ def test_the_occlusion_probe_finds_the_tile_that_draws_the_crossings(reader):
 
 def test_horizon_variants_change_one_side_of_the_cut_only(reader):
     f, g = reader.frame(reader.sample_tokens()[0], sweeps=0), reader.frame(reader.sample_tokens()[3], sweeps=0)
-    cut = int(round(probe.ground_row(f.calibration, 90.0)))
+    cut = int(np.ceil(probe.ground_row(f.calibration, 90.0)))
     assert 0 < cut < f.image.shape[0]
     out = probe.horizon_variants(f, g.image)
     assert set(out) == {"above_blurred", "above_from_other", "below_from_other"}
