@@ -324,6 +324,36 @@ def horizon_variants(frame, other: np.ndarray | None = None, distance_m: float =
     return out
 
 
+def upward_rows(K: np.ndarray, cam_to_ego: np.ndarray, config) -> np.ndarray:
+    """(D * h_f * w_f,) bool over the frustum points (``runtime.frustum`` order): those on image
+    rows whose centre rays point upward (above the horizon), at every depth."""
+    from superfusion.runtime.frustum import frustum_points_ego
+
+    P = frustum_points_ego(K, cam_to_ego, config)  # (D, h_f, w_f, 3)
+    up = P[-1, :, :, 2] > P[0, :, :, 2]
+    return np.broadcast_to(up[None], P.shape[:3]).reshape(-1)
+
+
+def lift_without(inputs: dict[str, np.ndarray], drop: np.ndarray) -> dict[str, np.ndarray]:
+    """The network inputs of one frame with the frustum points ``drop`` (bool over the depth
+    probabilities' flat index) left out of the lift: their features reach no BEV cell. The
+    other points keep their cells and their order (``runtime.frustum``'s contract)."""
+    di, fi = inputs["frustum_depth_index"], inputs["frustum_feature_index"]
+    bounds, cell_map = inputs["frustum_bounds"], inputs["frustum_cell_map"]
+    n_seg = len(bounds) - 1
+    cell_of_seg = np.empty(n_seg, np.int64)
+    used = np.flatnonzero(cell_map < n_seg)
+    cell_of_seg[cell_map[used]] = used
+    cell = np.repeat(cell_of_seg, np.diff(bounds))
+    keep = ~drop[di]
+    di, fi, cell = di[keep], fi[keep], cell[keep]
+    starts = np.flatnonzero(np.r_[True, cell[1:] != cell[:-1]]) if len(cell) else np.zeros(0, np.int64)
+    new_map = np.full(len(cell_map), len(starts), np.int64)
+    new_map[cell[starts]] = np.arange(len(starts))
+    return {**inputs, "frustum_depth_index": di, "frustum_feature_index": fi,
+            "frustum_bounds": np.r_[starts, len(cell)].astype(np.int64), "frustum_cell_map": new_map}
+
+
 def tile_crossings(class_cells, frame, columns: int = 3) -> dict[str, int]:
     """Crossing cells of ``frame`` (``class_cells``, the argmax raster's count per class) with each
     of ``camera_tiles`` occluded in turn."""
@@ -509,6 +539,16 @@ def main(argv=None) -> int:
         if sims is not None:
             real = real[:len(sims)]
         camera = camera_probe(class_cells, real, sims)
+        from superfusion.runtime.preprocess import network_image
+
+        lifted = 0  # the view above the horizon kept in the image and out of the lift
+        for f in real:
+            inputs = engine.prepare(f)
+            _, K = network_image(f.image, f.calibration.intrinsics, engine.config.image_size,
+                                 engine.config.image_crop, engine.config.preprocessing)
+            sem = engine.run(lift_without(inputs, upward_rows(K, f.calibration.cam_to_ego, engine.config)))["semantic"]
+            lifted += int((sem[0].argmax(0) == crossing).sum())
+        camera["crossing_cells"]["upward_rows_not_lifted"] = lifted
         if args.camera_picture:
             import cv2
 

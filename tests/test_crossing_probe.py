@@ -206,3 +206,38 @@ def test_horizon_variants_change_one_side_of_the_cut_only(reader):
     assert np.array_equal(above[:cut], other[:cut]) and np.array_equal(above[cut:], img[cut:])
     assert np.array_equal(below[cut:], other[cut:]) and np.array_equal(below[:cut], img[:cut])
     assert set(probe.horizon_variants(f)) == {"above_blurred"}
+
+
+def test_lift_without_leaves_out_exactly_the_dropped_frustum_points(sim_small):
+    """``lift_without``: the kept points keep their cells and order, the dropped ones reach no cell,
+    and dropping nothing gives the same arrays; ``upward_rows`` marks whole image rows, the top ones."""
+    from superfusion.datasets.nuscenes import NuScenesReader
+    from superfusion.runtime.config import preset
+    from superfusion.runtime.inputs import network_inputs
+    from superfusion.runtime.preprocess import network_image
+
+    cfg = preset("long")
+    f = NuScenesReader(sim_small).frame(NuScenesReader(sim_small).sample_tokens()[0], sweeps=0)
+    image, K = network_image(f.image, f.calibration.intrinsics, cfg.image_size, cfg.image_crop)
+    T = f.calibration.cam_to_ego
+    inputs = network_inputs([(image, K, T, np.zeros((0, 5), np.float32))], cfg)
+
+    def cells(x):  # each lifted point's BEV cell
+        n = len(x["frustum_bounds"]) - 1
+        of_seg = np.empty(n, np.int64)
+        used = np.flatnonzero(x["frustum_cell_map"] < n)
+        of_seg[x["frustum_cell_map"][used]] = used
+        return dict(zip(x["frustum_depth_index"].tolist(), np.repeat(of_seg, np.diff(x["frustum_bounds"])).tolist()))
+
+    same = probe.lift_without(inputs, np.zeros(cfg.n_depth_bins * cfg.feature_size[0] * cfg.feature_size[1], bool))
+    for k in ("frustum_depth_index", "frustum_feature_index", "frustum_bounds", "frustum_cell_map"):
+        assert np.array_equal(same[k], inputs[k]), k
+    up = probe.upward_rows(K, T, cfg)
+    rows = up.reshape(cfg.n_depth_bins, *cfg.feature_size)[0].all(axis=1)
+    assert rows[0] and not rows[-1] and np.all(np.diff(rows.astype(int)) <= 0)  # the top rows, then none
+    out = probe.lift_without(inputs, up)
+    before, after = cells(inputs), cells(out)
+    assert set(after) == {d for d in before if not up[d]} and len(after) < len(before)
+    assert all(after[d] == before[d] for d in after)
+    hw = cfg.feature_size[0] * cfg.feature_size[1]
+    assert np.array_equal(out["frustum_feature_index"], out["frustum_depth_index"] % hw)
