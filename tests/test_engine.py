@@ -110,3 +110,26 @@ def test_kernels_import_none_of_the_preprocessing_and_warm_compiles_them():
     assert local == [] and not [m for m in absolute if m.startswith("superfusion")]
     warm_kernels()
     assert kernels._COMPILED is not None  # (the test install has numba)
+
+
+def test_a_model_trained_with_horizon_blur_is_served_with_it(tiny_onnx, tmp_path):
+    """``horizon_blur`` travels in the exported file's config, and the engine's image input is
+    then blurred above the far end of the map and equal below it to a plain model's."""
+    from superfusion.export.model import build_model
+    from superfusion.export.onnx_export import export_onnx
+    from superfusion.runtime.config import preset
+    from superfusion.runtime.preprocess import ground_row, network_image
+
+    _, plain_path = tiny_onnx
+    torch.manual_seed(0)
+    path = tmp_path / "blur.onnx"
+    export_onnx(build_model(preset("tiny", horizon_blur=3.0)).eval(), path)
+    plain, blurred = Engine(plain_path), Engine(path)
+    assert blurred.config.horizon_blur == 3.0 and plain.config.horizon_blur == 0.0
+    f = _frame(plain.config)
+    a, b = plain.prepare(f)["image"][0], blurred.prepare(f)["image"][0]
+    cfg = plain.config
+    _, K = network_image(f.image, f.calibration.intrinsics, cfg.image_size, cfg.image_crop)
+    cut = int(np.ceil(ground_row(K, f.calibration.cam_to_ego, cfg.x_range[1])))
+    assert 0 < cut < cfg.image_size[1]
+    assert np.array_equal(a[:, cut:], b[:, cut:]) and not np.allclose(a[:, :cut], b[:, :cut])
