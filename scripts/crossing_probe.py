@@ -281,8 +281,6 @@ def camera_tiles(calibration, shape: tuple[int, ...], columns: int = 3) -> list[
     for band, near, far in CAMERA_BANDS:
         bottom = H if near == 0 else ground_row(calibration, near)
         top = 0.0 if far is None else ground_row(calibration, far)
-        if far is None:
-            bottom = ground_row(calibration, near)
         r0, r1 = int(np.clip(round(top), 0, H)), int(np.clip(round(bottom), 0, H))
         if r1 - r0 < 2:
             continue
@@ -291,13 +289,19 @@ def camera_tiles(calibration, shape: tuple[int, ...], columns: int = 3) -> list[
     return out
 
 
-def occluded(image: np.ndarray, rows: slice, cols: slice, sigma: float = 25.0) -> np.ndarray:
-    """``image`` with one tile replaced by its heavy blur (Gaussian, ``sigma`` px, of the whole
-    image): the tile keeps its colours and its light, and loses its structure."""
+OCCLUSION_SIGMA = 25.0  # px of the camera image: the blur that takes a tile's structure away
+
+
+def occluded(image: np.ndarray, rows: slice, cols: slice, blurred: np.ndarray | None = None) -> np.ndarray:
+    """``image`` with one tile replaced by its heavy blur (``blurred``: the whole image's Gaussian
+    blur, sigma ``OCCLUSION_SIGMA``, computed here when not given): the tile keeps its colours and
+    its light, and loses its structure."""
     import cv2
 
+    if blurred is None:
+        blurred = cv2.GaussianBlur(image, (0, 0), OCCLUSION_SIGMA)
     out = image.copy()
-    out[rows, cols] = cv2.GaussianBlur(image, (0, 0), sigma)[rows, cols]
+    out[rows, cols] = blurred[rows, cols]
     return out
 
 
@@ -315,7 +319,7 @@ def horizon_variants(frame, other: np.ndarray | None = None, distance_m: float =
     img, cal = frame.image, frame.calibration
     H, W = img.shape[:2]
     cut = int(np.clip(np.ceil(ground_row(cal, distance_m)), 0, H))
-    out = {"above_blurred": blur_above_ground_row(img, cal.intrinsics, cal.cam_to_ego, distance_m, 25.0)}
+    out = {"above_blurred": blur_above_ground_row(img, cal.intrinsics, cal.cam_to_ego, distance_m, OCCLUSION_SIGMA)}
     if other is not None:
         o = cv2.resize(other, (W, H), interpolation=cv2.INTER_AREA)
         above, below = img.copy(), img.copy()
@@ -359,10 +363,13 @@ def tile_crossings(class_cells, frame, columns: int = 3) -> dict[str, int]:
     of ``camera_tiles`` occluded in turn."""
     import dataclasses
 
+    import cv2
+
     from superfusion.runtime.types import CLASSES
 
     crossing = CLASSES.index("ped_crossing")
-    return {name: int(class_cells(dataclasses.replace(frame, image=occluded(frame.image, rows, cols)))[crossing])
+    blurred = cv2.GaussianBlur(frame.image, (0, 0), OCCLUSION_SIGMA)  # once for every tile
+    return {name: int(class_cells(dataclasses.replace(frame, image=occluded(frame.image, rows, cols, blurred)))[crossing])
             for name, rows, cols in camera_tiles(frame.calibration, frame.image.shape, columns)}
 
 
@@ -423,6 +430,13 @@ def camera_picture(frame, sem: np.ndarray, grid, crossing: int, tiles: dict[str,
                 cv2.circle(img, (int(u), int(v)), 3, (255, 120, 0), -1)
     s = width / img.shape[1]
     return cv2.resize(img, (width, int(round(img.shape[0] * s))), interpolation=cv2.INTER_AREA)
+
+
+def spaced_frames(reader, n: int, **options) -> list:
+    """Up to ``n`` key frames of ``reader`` spread evenly over its samples (key sweep only)."""
+    tokens = reader.sample_tokens()
+    return [reader.frame(t, sweeps=0, skip_missing_sweeps=True, **options)
+            for t in tokens[::max(1, len(tokens) // n)]][:n]
 
 
 def main(argv=None) -> int:
@@ -505,9 +519,7 @@ def main(argv=None) -> int:
         spread = ground_cell_spread(reader.frame(t, sweeps=0, skip_missing_sweeps=True) for t in tokens[::3])
         swap = None
         if args.sides_from:
-            other = NuScenesReader(args.sides_from, args.version)
-            others = [other.frame(t, sweeps=0, skip_missing_sweeps=True, **engine.frame_options)
-                      for t in other.sample_tokens()[::max(1, len(other.sample_tokens()) // len(picked))]][:len(picked)]
+            others = spaced_frames(NuScenesReader(args.sides_from, args.version), len(picked), **engine.frame_options)
 
             def infer_cells(frame, points) -> int:
                 return crossing_cells(dataclasses.replace(frame, points=points))
@@ -529,12 +541,7 @@ def main(argv=None) -> int:
                 cv2.imwrite(args.sides_picture, np.concatenate(tiles, axis=1))
     camera = None
     if args.camera:
-        sims = None
-        if args.sides_from:
-            sim_reader = NuScenesReader(args.sides_from, args.version)
-            st = sim_reader.sample_tokens()
-            sims = [sim_reader.frame(t, sweeps=0, skip_missing_sweeps=True)
-                    for t in st[::max(1, len(st) // len(picked))]][:len(picked)]
+        sims = spaced_frames(NuScenesReader(args.sides_from, args.version), len(picked)) if args.sides_from else None
         real = [read(t) for t in picked]
         if sims is not None:
             real = real[:len(sims)]
