@@ -31,6 +31,10 @@ def test_the_repository_definition_is_complete_and_keeps_test_apart():
                                                                "--dataroot", "other/trainval"])
     args = build_parser().parse_args(argv)
     assert args.camera_trunk == "efficientnet-lite0" and args.dataroot == "other/trainval"
+    # the recipe's horizon blur reaches every arm's train command; none without it
+    assert build_parser().parse_args(argv).horizon_blur is None
+    blurred = {**d, "recipe": {**d["recipe"], "horizon_blur": 6}}
+    assert build_parser().parse_args(train_argv(blurred, "R", "RUNS", "superfusion", 0)).horizon_blur == 6
 
 
 def test_build_simulates_once_and_names_bad_worlds(tmp_path, capsys):
