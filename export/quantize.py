@@ -11,7 +11,13 @@ the heads, i.e. nearly all of the arithmetic. What stays in fp32, untouched:
 - the nodes of the module scopes ``FP32_SCOPES``: the BEV alignment (its flow convs
   produce the sampling offsets of GridSample, i.e. geometry) and the PointNet of the
   pillars (its inputs are raw coordinates in metres up to 90 m, which an int8 scale
-  would cut to ~0.7 m steps).
+  would cut to ~0.7 m steps);
+- the camera trunk's stem (``model.camera.trunk.stem``, one conv): its input is the image
+  (about -2 to 2.6 after normalisation) stacked with the sparse depth prior in metres (0
+  to ~100), and one activation scale over both leaves the image about ten int8 steps. On
+  sim-v4's superfusion arm (ImageNet trunk) quantising it cost 2.7 points of mean IoU on
+  16 held-out frames (argmax agreement with fp32 91 %); with it kept fp32 the int8 model
+  is within a point of fp32 (+0.8, agreement 96 %) at the same 7.0 MiB (docs/training.md, "int8 export").
 
 Activation ranges are calibrated (MinMax) on real network inputs: pass feeds built by
 ``runtime.engine.Engine.prepare`` from simulated frames (``engine_feeds``). The fp32
@@ -30,7 +36,7 @@ from superfusion.runtime.config import QUANT_KEY
 from superfusion.runtime.errors import InputError, ModelError
 
 QUANTIZED_OPS = ("Conv", "MatMul", "Gemm")
-FP32_SCOPES = ("model.align", "model.lidar.pointnet")
+FP32_SCOPES = ("model.align", "model.lidar.pointnet", "model.camera.trunk.stem")
 #: op types that must never be quantised (checked on the result)
 FP32_OPS = ("ScatterND", "ScatterElements", "GridSample", "CumSum", "Gather", "GatherND", "GatherElements")
 

@@ -71,6 +71,8 @@ def test_pooling_warp_and_geometry_stay_fp32(int8_model, tiny_onnx):
     # the alignment flow (GridSample's offsets) and the PointNet keep fp32 weights
     kept = set(fp32_nodes(src))
     assert len(kept) >= 3
+    # the camera trunk's stem (image and depth in metres in one tensor) keeps fp32 weights too
+    assert fp32_nodes(src, ["model.camera.trunk.stem"]) and set(fp32_nodes(src, ["model.camera.trunk.stem"])) <= kept
     dq_out = {o for n in q.graph.node if n.op_type == "DequantizeLinear" for o in n.output}
     by_name = {n.name: n for n in q.graph.node}
     for name in kept:
