@@ -52,6 +52,19 @@ def test_export_cli_exits_0_and_prints_the_parity_line(exported):
     assert sum(n.startswith("sim-") for n in par["frames"]) == 2
 
 
+def test_a_model_past_the_plain_bound_is_judged_against_torchs_own_noise(exported, tmp_path):
+    """Past the plain bound (here an impossible --tol), the export measures torch against
+    itself and judges by that envelope; within it (the fixture's run) there is none."""
+    from superfusion.jobs.export import export_model
+
+    assert exported["report"]["parity"]["torch_envelope"] is None
+    rep = export_model(tmp_path / "m.onnx", checkpoint=str(exported["out"].parent / "best.pt"), threads=2,
+                       tol=1e-30, log=lambda *a: None)["parity"]
+    env = rep["torch_envelope"]
+    assert env is not None and env["kernels"] == ["onednn", "native"] and set(env["max_abs_err"]) == set(rep["max_abs_err"])
+    assert rep["pass"] == parity_ok(rep, 1e-30, env)
+
+
 def test_exported_metadata_rebuilds_config_and_records_provenance(exported):
     meta = read_metadata(exported["out"])
     assert ModelConfig.from_metadata(meta) == exported["cfg"]
