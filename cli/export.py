@@ -50,8 +50,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pooling", choices=("segment-sum", "scatter-add"), default="segment-sum",
                    help="BEV pooling in the graph: race-free float64 prefix segment sums (default) or "
                         "ScatterElements(reduction=add), float32, for runtimes that fuse scatters")
-    p.add_argument("--quantize", choices=("none", "int8"), default="none",
-                   help="int8: also write <out stem>.int8.onnx (static QDQ S8S8, needs --calib-dataroot)")
+    p.add_argument("--quantize", choices=("none", "int8", "fp16-weights"), default="none",
+                   help="int8: also write <out stem>.int8.onnx (static QDQ S8S8, needs --calib-dataroot); "
+                        "fp16-weights: also write <out stem>.fp16w.onnx, the weights stored in float16 and "
+                        "computed in float32 (half the file, fp32 speed; compared with fp32 on held-out "
+                        "frames of --calib-dataroot when given)")
     p.add_argument("--int8-activations", choices=("int8", "uint8"), default="int8",
                    help="activation type of the int8 model: int8 (S8S8) or uint8 (U8S8, faster on VNNI CPUs)")
     p.add_argument("--calib-dataroot", default=None, help="nuScenes-format (e.g. simulated) dataset for "

@@ -10,7 +10,9 @@ that ``export_onnx`` writes itself):
   (the checkpoint's training settings, epoch / step, best validation IoU, and any
   dataset fields it records), or a sentence such as "none (random weights)";
 - ``superfusion.exported_at``: UTC time of the export, ISO 8601;
-- ``superfusion.quantization``: only on quantised models (see ``export.quantize``).
+- ``superfusion.quantization``: only on quantised models (see ``export.quantize``);
+- ``superfusion.weight_storage``: only on models whose weights are stored in float16
+  (``export.quantize.half_weights``; float32 arithmetic, not quantised).
 
 No torch here: the checkpoint is passed in already loaded (a dict).
 """

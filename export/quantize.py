@@ -17,7 +17,11 @@ the heads, i.e. nearly all of the arithmetic. What stays in fp32, untouched:
   to ~100), and one activation scale over both leaves the image about ten int8 steps. On
   sim-v4's superfusion arm (ImageNet trunk) quantising it cost 2.7 points of mean IoU on
   16 held-out frames (argmax agreement with fp32 91 %); with it kept fp32 the int8 model
-  is within a point of fp32 (+0.8, agreement 96 %) at the same 7.0 MiB (docs/training.md, "int8 export").
+  is within a point of fp32 (+0.8, agreement 96 %) at the same 7.0 MiB (docs/training.md, "int8 export");
+- the LiDAR trunk's first block (``model.lidar.block1``): its input is the pillar grid the
+  fp32 PointNet writes, unbounded features with empty cells at zero. On the same arm trained
+  with the horizon blur, quantising it cost 15.5 points (argmax agreement 76 %); kept fp32,
+  1.2 points (94 %), +0.1 MiB.
 
 Activation ranges are calibrated (MinMax) on real network inputs: pass feeds built by
 ``runtime.engine.Engine.prepare`` from simulated frames (``engine_feeds``). The fp32
@@ -133,6 +137,53 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, feeds: list[dict[
     if bad:
         raise ModelError(f"int8 model {str(out_path)!r}: fp32-only node(s) fed by DequantizeLinear: {bad}")
     summary.update(fp32_bytes=fp32_path.stat().st_size, int8_bytes=out_path.stat().st_size)
+    return summary
+
+
+#: metadata key of a model whose weights are stored in float16 (``half_weights``); its
+#: arithmetic is float32, so it is not a quantised model (no ``QUANT_KEY``)
+WEIGHTS_KEY = "superfusion.weight_storage"
+#: initializers smaller than this stay float32 (biases, norms: no size to save)
+HALF_MIN_ELEMENTS = 256
+
+
+def half_weights(fp32_path: str | Path, out_path: str | Path, min_elements: int = HALF_MIN_ELEMENTS) -> dict:
+    """Write ``fp32_path`` with its float32 weight tensors stored as float16, each read back
+    by a ``Cast`` to float32 at the top of the graph: every op still computes in float32,
+    and onnxruntime folds the casts into float32 constants when it loads the model, so the
+    file is about half the size at the fp32 model's speed. The arithmetic changes only by
+    the weights' rounding to 11 significant bits (about 5e-4 relative). Tensors with fewer
+    than ``min_elements`` values, or any value float16 cannot hold, stay float32.
+    Returns a summary: tensors converted and kept, the file sizes in bytes."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    fp32_path, out_path = Path(fp32_path), Path(out_path)
+    m = onnx.load(str(fp32_path))
+    g = m.graph
+    casts, kept = [], 0
+    fmax = float(np.finfo(np.float16).max)
+    for init in list(g.initializer):
+        if init.data_type != TensorProto.FLOAT:
+            continue
+        a = numpy_helper.to_array(init)
+        if a.size < min_elements or not np.isfinite(a).all() or float(np.abs(a).max()) >= fmax:
+            kept += 1
+            continue
+        half = numpy_helper.from_array(a.astype(np.float16), init.name + "__fp16")
+        g.initializer.remove(init)
+        g.initializer.append(half)
+        casts.append(helper.make_node("Cast", [half.name], [init.name], to=TensorProto.FLOAT,
+                                      name=init.name + "__to_fp32"))
+    for c in reversed(casts):
+        g.node.insert(0, c)
+    summary = {"storage": "float16", "arithmetic": "float32", "tensors_fp16": len(casts),
+               "tensors_fp32": kept, "min_elements": min_elements}
+    m.metadata_props.add(key=WEIGHTS_KEY, value=json.dumps(summary, sort_keys=True))
+    onnx.checker.check_model(m)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    onnx.save(m, str(out_path))
+    summary.update(fp32_bytes=fp32_path.stat().st_size, fp16_bytes=out_path.stat().st_size)
     return summary
 
 

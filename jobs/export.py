@@ -179,6 +179,28 @@ def _int8(out: Path, reader, tokens: list[str], calib_frames: int, calib_scenes,
     return {"path": str(int8_path), **summary, **cmp, "note": note.strip(" ()")}
 
 
+def _fp16_weights(out: Path, reader, tokens: list[str], calib_frames: int, calib_scenes, eval_scenes,
+                  eval_frames: int, threads: int, log) -> dict:
+    """Write ``<out stem>.fp16w.onnx`` (``export.quantize.half_weights``) and, with a dataset,
+    compare it with the fp32 model on the held-out frames the int8 report would use; the
+    report's "fp16_weights" part."""
+    from superfusion.export.quantize import half_weights
+
+    path = out.with_name(out.stem + ".fp16w.onnx")
+    summary = half_weights(out, path)
+    log(f"fp16 weights -> {path} ({summary['fp16_bytes'] / 2 ** 20:.1f} MiB, fp32 "
+        f"{summary['fp32_bytes'] / 2 ** 20:.1f} MiB); {summary['tensors_fp16']} weight tensors stored in float16, "
+        f"{summary['tensors_fp32']} small ones kept; float32 arithmetic")
+    if reader is None:
+        return {"path": str(path), **summary}
+    _, held, note = _int8_frames(reader, tokens, calib_frames, calib_scenes, eval_scenes, eval_frames)
+    cmp = compare_int8(out, path, reader, held, threads=threads)
+    log(f"fp16 weights vs fp32 on {len(held)} held-out frames{note}: argmax agreement mean "
+        f"{100 * cmp['argmax_agreement_mean']:.2f} %, min {100 * cmp['argmax_agreement_min']:.2f} %; mean IoU change "
+        + ", ".join(f"{k} {100 * v:+.2f}" for k, v in cmp["iou_delta"]["mean"].items()) + " points")
+    return {"path": str(path), **summary, **cmp, "note": note.strip(" ()")}
+
+
 def export_model(out: str | Path, checkpoint: str | None = None, preset: str | None = None,
                  variant: str = "superfusion", random_init: bool = False, seed: int = 0,
                  pooling: str = "segment-sum", quantize: str = "none", int8_activations: str = "int8",
@@ -188,7 +210,8 @@ def export_model(out: str | Path, checkpoint: str | None = None, preset: str | N
                  check_parity: bool = True, log=print) -> dict:
     """Export the model to ``out``, check it and (``quantize="int8"``) quantise it; returns
     the report: the model file, its size, preset, variant and pooling, and with
-    ``check_parity`` a "parity" part (its "pass" is the verdict), with int8 an "int8" part.
+    ``check_parity`` a "parity" part (its "pass" is the verdict), with int8 an "int8" part, with
+    fp16-weights an "fp16_weights" part.
     ``tol`` (None: ``export.parity.PARITY_TOL``) is the max abs error allowed on any output."""
     if quantize == "int8" and not calib_dataroot:
         raise ConfigError("--quantize int8: needs --calib-dataroot (calibration on simulated frames)")
@@ -215,4 +238,9 @@ def export_model(out: str | Path, checkpoint: str | None = None, preset: str | N
         assert reader is not None  # checked above: int8 needs --calib-dataroot
         report["int8"] = _int8(out, reader, tokens, calib_frames, calib_scenes, eval_scenes, eval_frames,
                                threads, int8_activations, log)
+    elif quantize == "fp16-weights":
+        report["fp16_weights"] = _fp16_weights(out, reader, tokens, calib_frames, calib_scenes, eval_scenes,
+                                               eval_frames, threads, log)
+    elif quantize != "none":
+        raise ConfigError(f"--quantize: expected none, int8 or fp16-weights, got {quantize!r}")
     return report

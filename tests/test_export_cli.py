@@ -65,6 +65,18 @@ def test_a_model_past_the_plain_bound_is_judged_against_torchs_own_noise(exporte
     assert rep["pass"] == parity_ok(rep, 1e-30, env)
 
 
+def test_export_cli_fp16_weights_without_a_dataset(exported, tmp_path, capsys):
+    out = tmp_path / "m.onnx"
+    rc = main(["export", "--checkpoint", str(exported["out"].parent / "best.pt"), "--out", str(out),
+               "--quantize", "fp16-weights", "--no-parity", "--report", str(tmp_path / "r.json")])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "fp16 weights -> " in text and "float32 arithmetic" in text
+    rep = json.loads((tmp_path / "r.json").read_text())["fp16_weights"]
+    assert rep["path"].endswith("m.fp16w.onnx") and rep["fp16_bytes"] < rep["fp32_bytes"]
+    assert Engine(rep["path"], threads=1).config == exported["cfg"]
+
+
 def test_exported_metadata_rebuilds_config_and_records_provenance(exported):
     meta = read_metadata(exported["out"])
     assert ModelConfig.from_metadata(meta) == exported["cfg"]

@@ -16,9 +16,11 @@ from superfusion.datasets.nuscenes import NuScenesReader
 from superfusion.export.quantize import (
     FP32_OPS,
     QUANT_KEY,
+    WEIGHTS_KEY,
     engine_feeds,
     fp32_nodes,
     fp32_op_report,
+    half_weights,
     quantize_int8,
     quantized_fp32_ops,
 )
@@ -109,3 +111,30 @@ def test_quantize_needs_calibration_frames(tiny_onnx, tmp_path):
     with pytest.raises(InputError, match="activations"):
         quantize_int8(tiny_onnx[1], tmp_path / "x.onnx", [{}], activations="fp8")
     assert set(FP32_OPS) >= {"ScatterND", "GridSample", "CumSum"}
+
+
+def test_fp16_weights_halve_the_file_and_compute_in_fp32(tiny_onnx, sim_small, tmp_path):
+    """--quantize fp16-weights: the same graph with its weight tensors stored as float16 and
+    cast back at load; the engine reads its config, the ops are fp32's (plus the casts), and
+    the outputs are fp32's to the weights' rounding, at 1 and 2 threads alike."""
+    _, path = tiny_onnx
+    out = tmp_path / "tiny.fp16w.onnx"
+    summary = half_weights(path, out)
+    # the tiny network: 62 % (its small tensors and int64 tables stay); the long one: 54 %
+    assert summary["fp16_bytes"] < 0.7 * summary["fp32_bytes"] and summary["tensors_fp16"] > 10
+    src, half = onnx.load(str(path)), onnx.load(str(out))
+    count = lambda g: {o: sum(n.op_type == o for n in g.node) for o in {n.op_type for n in g.node}}  # noqa: E731
+    c_src, c_half = count(src.graph), count(half.graph)
+    assert c_half.pop("Cast") == c_src.pop("Cast", 0) + summary["tensors_fp16"] and c_half == c_src
+    assert sum(i.data_type == onnx.TensorProto.FLOAT16 for i in half.graph.initializer) == summary["tensors_fp16"]
+    fp32, e1, e2 = Engine(path, threads=1), Engine(out, threads=1), Engine(out, threads=2)
+    assert e1.config == fp32.config and WEIGHTS_KEY in e1.metadata and QUANT_KEY not in e1.metadata
+    reader = NuScenesReader(sim_small, "v1.0-mini")
+    for t in reader.sample_tokens()[:3]:
+        feed = fp32.prepare(reader.frame(t, sweeps=fp32.sweeps))
+        a, b, c = fp32.run(feed), e1.run(feed), e2.run(feed)
+        for k in a:
+            assert np.array_equal(b[k], c[k]), f"fp16 weights {k}: 1 and 2 threads differ"
+            scale = float(np.abs(a[k]).max()) or 1.0
+            assert float(np.abs(a[k] - b[k]).max()) < 1e-2 * scale, k
+        assert (a["semantic"].argmax(1) == b["semantic"].argmax(1)).mean() > 0.99
