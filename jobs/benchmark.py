@@ -82,7 +82,9 @@ def build(d: dict, root: str | Path, worlds: list[str] | None = None, workers: i
         out = world_root(root, name)
         stamp = out / "benchmark-world.json"
         want = {"benchmark": d["name"], "world": name, **w}
-        if stamp.is_file() and json.loads(stamp.read_text()) == want and (out / "v1.0-mini" / "sample.json").is_file():
+        # a world is its parameters: another definition naming the same ones (sim-v5's are sim-v4's) reuses it
+        same = stamp.is_file() and _world_params(json.loads(stamp.read_text())) == _world_params(want)
+        if same and (out / "v1.0-mini" / "sample.json").is_file():
             log(f"{name}: up to date in {out}")
             continue
         kw = _simulate_kwargs(w.get("args", []))
@@ -92,6 +94,11 @@ def build(d: dict, root: str | Path, worlds: list[str] | None = None, workers: i
         write_atomic(stamp, json.dumps(want, indent=1))
         done.append(name)
     return done
+
+
+def _world_params(stamp: dict) -> dict:
+    """A world stamp without the name of the benchmark that built it."""
+    return {k: v for k, v in stamp.items() if k != "benchmark"}
 
 
 def _simulate_kwargs(args: list[str]) -> dict:

@@ -46,6 +46,8 @@ def test_build_simulates_once_and_names_bad_worlds(tmp_path, capsys):
     stamp = json.loads((tmp_path / "w" / "benchmark-world.json").read_text())
     assert stamp["seed"] == 3 and stamp["benchmark"] == "t"
     assert build(d, tmp_path, workers=1, log=lambda s: None) == []  # up to date
+    # another definition with the same world parameters reuses the world
+    assert build({**d, "name": "t2"}, tmp_path, workers=1, log=lambda s: None) == []
     with pytest.raises(InputError, match="--worlds"):
         build(d, tmp_path, ["nope"], log=lambda s: None)
     d["worlds"]["w"]["args"] = ["--fog", "1"]
@@ -114,6 +116,22 @@ def test_sim_v4_is_sim_v3_with_the_chosen_physics_and_camera_trunk():
         assert args.camera_trunk == "efficientnet-lite0"
     args = build_parser().parse_args(train_argv(v3, "R", "RUNS", "superfusion", 0))
     assert args.camera_trunk is None  # sim-v3's recipe: the preset's trunk
+
+
+def test_sim_v5_is_sim_v4_with_the_horizon_blur():
+    """sim-v5 is sim-v4 with the recipe's horizon blur: the same worlds (so one data root
+    serves both), splits, arms and seeds, every arm's train command carrying the blur, and
+    its own results files."""
+    v4, v5 = (load_definition(REPO / "benchmarks" / f"sim-v{k}.json") for k in (4, 5))
+    assert v4["worlds"] == v5["worlds"] and v4["splits"] == v5["splits"] and v4["arms"] == v5["arms"]
+    assert v5["recipe"].pop("horizon_blur") == 6
+    assert {k: v for k, v in v5["recipe"].items() if k != "note"} == {k: v for k, v in v4["recipe"].items() if k != "note"}
+    assert results_paths(v5)[1] != results_paths(v4)[1]
+    v5 = load_definition(REPO / "benchmarks" / "sim-v5.json")
+    for variant in ("superfusion", "camera_only", "bevfusion"):
+        args = build_parser().parse_args(train_argv(v5, "R", "RUNS", variant, 1))
+        assert args.horizon_blur == 6 and args.camera_trunk == "efficientnet-lite0"
+    assert build_parser().parse_args(train_argv(v4, "R", "RUNS", "superfusion", 1)).horizon_blur is None
 
 
 def test_each_definition_reports_into_its_own_files(tmp_path):
