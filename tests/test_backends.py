@@ -324,20 +324,35 @@ def test_two_loads_at_once_measure_once(tiny_onnx, frames, monkeypatch, tmp_path
     assert {e.backend for e in engs} == {"openvino-fp32"}
 
 
-def test_auto_runs_an_int8_model_on_the_fastest_agreeing_backend(sim_small):
+def test_auto_runs_an_int8_model_on_the_fastest_agreeing_backend(tiny_onnx, sim_small, tmp_path):
     from superfusion.datasets.nuscenes import NuScenesReader
+    from superfusion.export.quantize import engine_feeds, quantize_int8
 
     reader = NuScenesReader(sim_small, "v1.0-mini")
-    real = [reader.frame(t, sweeps=2) for t in reader.sample_tokens()[:2]]
-    eng = Engine(BUNDLED, backend="auto", auto_frames=real, auto_trial_rounds=2)
+    frames = [reader.frame(t, sweeps=2) for t in reader.sample_tokens()[:3]]
+    int8 = tmp_path / "tiny.int8.onnx"
+    quantize_int8(tiny_onnx[1], int8, engine_feeds(Engine(tiny_onnx[1], threads=1), frames), activations="uint8")
+    eng = Engine(int8, backend="auto", auto_frames=frames[:2], auto_trial_rounds=2)
     trial = eng.auto_trial
     assert trial is not None and trial["min_agreement"] == AUTO_MIN_AGREEMENT_INT8
     assert set(trial["candidates"]) == {"ort", "openvino-int8"}  # the QDQ nodes run as OpenVINO int8
-    agree = trial["candidates"]["openvino-int8"]["argmax_agreement"]
-    assert agree > 0.97
+    assert trial["candidates"]["openvino-int8"]["argmax_agreement"] > 0.9
     assert eng.backend == choose_auto(trial["candidates"], AUTO_MIN_AGREEMENT_INT8)
-    if agree < AUTO_MIN_AGREEMENT_INT8:
-        assert eng.backend == "ort"
+
+
+def test_auto_runs_the_bundled_model_on_a_float_backend_that_agrees(sim_small):
+    """The bundled model stores its weights in float16 and computes in float32: auto tries
+    the float backends against onnxruntime at the float bar, and OpenVINO agrees."""
+    from superfusion.datasets.nuscenes import NuScenesReader
+
+    reader = NuScenesReader(sim_small, "v1.0-mini")
+    frames = [reader.frame(t, sweeps=2) for t in reader.sample_tokens()[:2]]
+    eng = Engine(BUNDLED, backend="auto", auto_frames=frames, auto_trial_rounds=2)
+    trial = eng.auto_trial
+    assert trial is not None and trial["min_agreement"] == AUTO_MIN_AGREEMENT
+    assert {"ort", "openvino-fp32"} <= set(trial["candidates"]) and "openvino-int8" not in trial["candidates"]
+    assert trial["candidates"]["openvino-fp32"]["argmax_agreement"] > 0.99
+    assert eng.backend == choose_auto(trial["candidates"], AUTO_MIN_AGREEMENT)
 
 
 def test_missing_openvino_names_the_backend_and_the_extra(tiny_onnx, monkeypatch):
