@@ -40,7 +40,7 @@ from superfusion.runtime.config import QUANT_KEY
 from superfusion.runtime.errors import InputError, ModelError
 
 QUANTIZED_OPS = ("Conv", "MatMul", "Gemm")
-FP32_SCOPES = ("model.align", "model.lidar.pointnet", "model.camera.trunk.stem")
+FP32_SCOPES = ("model.align", "model.lidar.pointnet", "model.camera.trunk.stem", "model.lidar.block1")
 #: op types that must never be quantised (checked on the result)
 FP32_OPS = ("ScatterND", "ScatterElements", "GridSample", "CumSum", "Gather", "GatherND", "GatherElements")
 

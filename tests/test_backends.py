@@ -336,7 +336,7 @@ def test_auto_runs_an_int8_model_on_the_fastest_agreeing_backend(tiny_onnx, sim_
     trial = eng.auto_trial
     assert trial is not None and trial["min_agreement"] == AUTO_MIN_AGREEMENT_INT8
     assert set(trial["candidates"]) == {"ort", "openvino-int8"}  # the QDQ nodes run as OpenVINO int8
-    assert trial["candidates"]["openvino-int8"]["argmax_agreement"] > 0.9
+    assert trial["candidates"]["openvino-int8"]["argmax_agreement"] > 0.97
     assert eng.backend == choose_auto(trial["candidates"], AUTO_MIN_AGREEMENT_INT8)
 
 

@@ -32,7 +32,7 @@ def test_the_repository_definition_is_complete_and_keeps_test_apart():
     args = build_parser().parse_args(argv)
     assert args.camera_trunk == "efficientnet-lite0" and args.dataroot == "other/trainval"
     # the recipe's horizon blur reaches every arm's train command; none without it
-    assert build_parser().parse_args(argv).horizon_blur is None
+    assert args.horizon_blur is None
     blurred = {**d, "recipe": {**d["recipe"], "horizon_blur": 6}}
     assert build_parser().parse_args(train_argv(blurred, "R", "RUNS", "superfusion", 0)).horizon_blur == 6
 
@@ -124,10 +124,10 @@ def test_sim_v5_is_sim_v4_with_the_horizon_blur():
     its own results files."""
     v4, v5 = (load_definition(REPO / "benchmarks" / f"sim-v{k}.json") for k in (4, 5))
     assert v4["worlds"] == v5["worlds"] and v4["splits"] == v5["splits"] and v4["arms"] == v5["arms"]
-    assert v5["recipe"].pop("horizon_blur") == 6
-    assert {k: v for k, v in v5["recipe"].items() if k != "note"} == {k: v for k, v in v4["recipe"].items() if k != "note"}
+    assert v5["recipe"]["horizon_blur"] == 6
+    assert {k: v for k, v in v5["recipe"].items() if k not in ("note", "horizon_blur")} == \
+        {k: v for k, v in v4["recipe"].items() if k != "note"}
     assert results_paths(v5)[1] != results_paths(v4)[1]
-    v5 = load_definition(REPO / "benchmarks" / "sim-v5.json")
     for variant in ("superfusion", "camera_only", "bevfusion"):
         args = build_parser().parse_args(train_argv(v5, "R", "RUNS", variant, 1))
         assert args.horizon_blur == 6 and args.camera_trunk == "efficientnet-lite0"

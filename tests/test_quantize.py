@@ -73,8 +73,10 @@ def test_pooling_warp_and_geometry_stay_fp32(int8_model, tiny_onnx):
     # the alignment flow (GridSample's offsets) and the PointNet keep fp32 weights
     kept = set(fp32_nodes(src))
     assert len(kept) >= 3
-    # the camera trunk's stem (image and depth in metres in one tensor) keeps fp32 weights too
-    assert fp32_nodes(src, ["model.camera.trunk.stem"]) and set(fp32_nodes(src, ["model.camera.trunk.stem"])) <= kept
+    # the camera trunk's stem (image and depth in metres in one tensor) and the LiDAR trunk's
+    # first block (the PointNet's unbounded pillar grid) keep fp32 weights too
+    for scope in ("model.camera.trunk.stem", "model.lidar.block1"):
+        assert fp32_nodes(src, [scope]) and set(fp32_nodes(src, [scope])) <= kept, scope
     dq_out = {o for n in q.graph.node if n.op_type == "DequantizeLinear" for o in n.output}
     by_name = {n.name: n for n in q.graph.node}
     for name in kept:
