@@ -23,6 +23,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--image-size", default=None, metavar="WxH",
                    help="network input width x height in pixels (default: the preset's, long 352x224); more rows "
                         "give the far road more camera features (docs/training.md)")
+    p.add_argument("--image-crop", type=float, nargs=2, default=None, metavar=("TOP", "BOTTOM"),
+                   help="rows of the source image kept before the resize, as fractions of its height (default: "
+                        "the preset's, long 0.445 0.875); a tighter band gives the far road more rows at the same "
+                        "cost, e.g. 0.5 0.75 (docs/training.md)")
     p.add_argument("--horizon-blur", type=float, default=None, metavar="SIGMA",
                    help="blur the image rows above the far end of the map (the ground x_range[1] ahead) with this "
                         "Gaussian sigma in network-input pixels, in training and inference alike (travels in the "
@@ -134,6 +138,12 @@ def run(args) -> int:
     trunk = {"camera_backbone": args.camera_trunk} if args.camera_trunk else {}
     if args.image_size is not None:
         trunk["image_size"] = parse_image_size(args.image_size)
+    if args.image_crop is not None:
+        top, bottom = args.image_crop
+        if not 0.0 <= top < bottom <= 1.0:
+            raise InputError("--image-crop", "TOP BOTTOM fractions of the image height with 0 <= TOP < BOTTOM <= 1",
+                             f"{top} {bottom}")
+        trunk["image_crop"] = (float(top), float(bottom))
     if args.horizon_blur is not None:
         if not args.horizon_blur >= 0:
             raise InputError("--horizon-blur", "a blur sigma >= 0 pixels (0: off)", str(args.horizon_blur))
@@ -141,6 +151,9 @@ def run(args) -> int:
     try:
         model_cfg = preset(args.preset, args.variant, **trunk)
     except ConfigError as e:
+        if "image_crop" in trunk and str(e).startswith("image_crop"):
+            raise InputError("--image-crop", "a crop the preset's preprocessing accepts",
+                             f"{args.image_crop[0]} {args.image_crop[1]} ({e})") from e
         if "image_size" not in trunk:
             raise
         raise InputError("--image-size", "WxH divisible by the camera trunk's stride", f"{args.image_size} ({e})") from e

@@ -75,13 +75,19 @@ def test_long_preset_sees_the_far_road_in_rows_and_tokens():
     img = np.zeros((900, 1600, 3), np.uint8)
     K = np.array([[1266.4, 0, 816.3], [0, 1266.4, 491.5], [0, 0, 1.0]])
     rows = {}
-    for name, c in (("long", cfg), ("small", small)):
+    far = preset("long", image_crop=(0.5, 0.75))  # the factor study's far band (docs/training.md)
+    for name, c in (("long", cfg), ("small", small), ("far", far)):
         out, Kn = network_image(img, K, c.image_size, c.image_crop)
         assert out.shape == (c.image_size[1], c.image_size[0], 3)
         v = lambda d: Kn[1, 1] * 1.5 / d + Kn[1, 2]  # noqa: E731 - image row of flat ground d m ahead
         rows[name] = v(30.0) - v(90.0)
     assert rows["long"] >= 12 and rows["long"] / cfg.feature_stride >= 3
     assert rows["small"] < 7
+    # the band from 2 degrees above the horizon down to the ground about 10 m ahead: 1.7x the far
+    # rows of the long crop at the same input size (so the same cost), losing the nearer ground
+    assert 1.65 < rows["far"] / rows["long"] < 1.8 and far.image_size == cfg.image_size
+    _, Kf = network_image(img, K, far.image_size, far.image_crop)
+    assert 9.5 < Kf[1, 1] * 1.5 / (far.image_size[1] - Kf[1, 2]) < 11.5  # the ground in the bottom row
     assert cfg.token_size == (14, 22) and small.token_size == (4, 11)
     # the crop keeps the ray geometry: a pixel's ray is the same before and after
     _, Kn = network_image(img, K, cfg.image_size, cfg.image_crop)

@@ -137,6 +137,31 @@ def test_image_size_flag_sets_the_network_input_and_names_bad_values(simroot, ca
         assert "--image-size" in err and why in err and not (tmp_path / bad).exists()
 
 
+def test_image_crop_flag_travels_in_the_checkpoint_and_names_bad_values(simroot, cache_root, tmp_path, capsys):
+    """``--image-crop TOP BOTTOM`` lands in the checkpoint's config (so export, predict and the
+    service crop as training did); the training samples are cut from that band; a reversed or
+    out-of-range band, or a crop the public preprocessing cannot take, is refused by name."""
+    from superfusion.export.data import CacheSpec
+
+    out = tmp_path / "run"
+    base = ["train", "--preset", "tiny", "--dataroot", str(simroot), "--out", str(out), "--epochs", "1",
+            "--batch-size", "2", "--workers", "0", "--cache-dir", str(cache_root), "--no-progress", "--max-steps", "1",
+            "--bn-recalibrate", "0", "--precision", "fp32"]
+    assert main(base + ["--image-crop", "0.25", "0.75"]) == 0
+    cfg = ModelConfig.from_json(load_checkpoint(out / "checkpoint.pt")["config"])
+    assert cfg.image_crop == (0.25, 0.75) and cfg.preset == "tiny"
+    assert CacheSpec.from_config(cfg).key() != CacheSpec.from_config(preset("tiny")).key()  # its own samples
+    for bad, why in ((["0.8", "0.5"], "TOP < BOTTOM"), (["-0.1", "0.5"], "0 <= TOP"), (["0.2", "1.5"], "<= 1")):
+        capsys.readouterr()
+        assert main(base + ["--image-crop", *bad, "--out", str(tmp_path / "bad")]) == 1
+        err = capsys.readouterr().err
+        assert "--image-crop" in err and why in err and not (tmp_path / "bad").exists()
+    capsys.readouterr()
+    assert main(base + ["--preset", "public", "--image-crop", "0.2", "0.8", "--out", str(tmp_path / "pub")]) == 1
+    err = capsys.readouterr().err
+    assert "--image-crop" in err and "public" in err and not (tmp_path / "pub").exists()
+
+
 def test_horizon_blur_flag_travels_in_the_checkpoint_and_names_bad_values(simroot, cache_root, tmp_path, capsys):
     """``--horizon-blur SIGMA`` lands in the checkpoint's config (which the export and the runtime
     read, so inference blurs as training did); a negative sigma is refused by the flag's name."""
