@@ -137,6 +137,8 @@ def train_argv(d: dict, root: str | Path, runs: str | Path, variant: str, seed: 
             "--out", str(Path(runs) / f"{variant}-s{seed}")]
     if r.get("camera_trunk"):  # the recipe's camera trunk, for every arm (a lidar_only config only names it)
         argv += ["--camera-trunk", str(r["camera_trunk"])]
+    if r.get("image_crop"):  # the band of the source image kept before the resize (docs/training.md)
+        argv += ["--image-crop", *(str(float(x)) for x in r["image_crop"])]
     if r.get("horizon_blur"):  # the image rows above the far end of the map blurred (docs/training.md)
         argv += ["--horizon-blur", str(r["horizon_blur"])]
     if time_limit_min:

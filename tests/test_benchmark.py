@@ -35,6 +35,10 @@ def test_the_repository_definition_is_complete_and_keeps_test_apart():
     assert args.horizon_blur is None
     blurred = {**d, "recipe": {**d["recipe"], "horizon_blur": 6}}
     assert build_parser().parse_args(train_argv(blurred, "R", "RUNS", "superfusion", 0)).horizon_blur == 6
+    # and so does its image crop
+    assert args.image_crop is None
+    cropped = {**d, "recipe": {**d["recipe"], "image_crop": [0.5, 0.75]}}
+    assert build_parser().parse_args(train_argv(cropped, "R", "RUNS", "camera_only", 0)).image_crop == [0.5, 0.75]
 
 
 def test_build_simulates_once_and_names_bad_worlds(tmp_path, capsys):
