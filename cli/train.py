@@ -68,10 +68,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="torch threads in the main process (1: on a shared 2-core machine 2 threads ran 3x slower)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
+    p.add_argument("--init-from", default=None, metavar="CHECKPOINT",
+                   help="fine-tune: start from this checkpoint's weights (same preset, variant and model settings) "
+                        "with a fresh optimiser and schedule; --resume of the new run continues it")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"))
     p.add_argument("--augment", action=argparse.BooleanOptionalAction, default=True,
                    help="mirror + photometric jitter (+ --yaw-deg) on the training samples")
     p.add_argument("--yaw-deg", type=float, default=0.0, help="max random ego yaw (degrees) when augmenting")
+    p.add_argument("--white-balance", type=float, default=0.0, metavar="W",
+                   help="when augmenting: each colour channel of the image times exp(u), u uniform in [-W, W] "
+                        "per channel (0: off); the simulator's asphalt is colourless, real roads are not "
+                        "(docs/realism.md)")
     p.add_argument("--intensity-gain", type=float, default=0.0,
                    help="when augmenting: LiDAR intensity times exp(u), u uniform in [-G, G] per frame (0: off)")
     p.add_argument("--intensity-texture", type=float, default=0.0,
@@ -127,13 +134,14 @@ def run(args) -> int:
     # SIGTERM -> SystemExit, so the DataLoader shuts its worker processes down (a bare
     # SIGTERM leaves them orphaned, still reading the cache)
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
-    for flag in ("intensity_gain", "intensity_texture"):
+    for flag in ("intensity_gain", "intensity_texture", "white_balance"):
         if getattr(args, flag) < 0:
             raise InputError("--" + flag.replace("_", "-"), "a value >= 0 (0: off)", str(getattr(args, flag)))
     if args.intensity_texture_m <= 0:
         raise InputError("--intensity-texture-m", "a correlation length > 0 metres", str(args.intensity_texture_m))
     aug = AugmentConfig(enabled=bool(args.augment), yaw_deg=float(args.yaw_deg),
-                        intensity_gain=float(args.intensity_gain), intensity_texture=float(args.intensity_texture),
+                        white_balance=float(args.white_balance), intensity_gain=float(args.intensity_gain),
+                        intensity_texture=float(args.intensity_texture),
                         intensity_texture_m=float(args.intensity_texture_m))
     trunk = {"camera_backbone": args.camera_trunk} if args.camera_trunk else {}
     if args.image_size is not None:
@@ -157,6 +165,8 @@ def run(args) -> int:
         if "image_size" not in trunk:
             raise
         raise InputError("--image-size", "WxH divisible by the camera trunk's stride", f"{args.image_size} ({e})") from e
+    if args.init_from and not Path(args.init_from).is_file():  # before the cache is built
+        raise InputError("--init-from", "a checkpoint file (a run's checkpoint.pt or best.pt)", args.init_from)
     imagenet = model_cfg.use_camera and model_cfg.camera_backbone == "efficientnet-lite0"
     if imagenet and not args.resume:
         from superfusion.export.imagenet import weights_file
@@ -195,16 +205,17 @@ def run(args) -> int:
                  seed=args.seed, device=args.device, max_steps=args.max_steps, checkpoint_every=args.checkpoint_every,
                  time_limit_s=args.time_limit_min * 60 if args.time_limit_min else None, threads=args.threads,
                  progress=not args.no_progress, augment=aug, prebuild_cache=not args.lazy_cache,
-                 precision=args.precision, **chosen)
+                 precision=args.precision, init_from=args.init_from, **chosen)
     model_cfg.extra = {"dataroot": str(args.dataroot), "version": args.version,
                        "train_samples": len(train_tokens), "val_samples": len(val_tokens),
-                       **({"camera_init": "imagenet"} if imagenet else {})}
+                       **({"camera_init": "imagenet"} if imagenet and not args.init_from else {}),
+                       **({"init_from": str(args.init_from)} if args.init_from else {})}
     print(f"train: {len(train_tokens)} samples, val: {len(val_tokens)} samples, preset {args.preset}/{args.variant}, "
           f"out {out}")
     from superfusion.export.imagenet import imagenet_init
 
     # from scratch, an EfficientNet-Lite0 trunk takes the ImageNet weights; --resume: the checkpoint's
-    with imagenet_init(imagenet and not args.resume):
+    with imagenet_init(imagenet and not args.resume and not args.init_from):
         summary = fit(model_cfg, train_set, val_set, out, cfg, make_metrics=lambda: IoUAccumulator(model_cfg.grid),
                       resume=args.resume, log=lambda s: print(s, flush=True))
     print(json.dumps({k: v for k, v in summary.items() if k != "last_val"}, default=str))

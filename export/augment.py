@@ -22,7 +22,11 @@ Geometric augmentations change the WORLD, never one sensor alone:
   camera pose rotate; image and depth target are unchanged (the camera still sees the
   same scene). Needs map elements read from a patch larger than the grid.
 
-Photometric jitter (brightness, contrast, saturation) touches the image only; the LiDAR
+Photometric jitter (brightness, contrast, saturation, and the white balance when asked for)
+touches the image only. The white balance exists because the simulator paints its asphalt
+colourless: a model trained without it read the warm grey of a real road as "no road" and
+drew next to nothing where its LiDAR alone draws the lanes (docs/realism.md, "The colour of
+the road"). The LiDAR
 intensity perturbation (off unless asked for) touches the points' intensity only: a gain
 per frame and a spatially correlated multiplicative noise over the ego ground plane, so that
 no class can rest on the intensity's level or its texture alone (issue 33: a model trained on
@@ -56,6 +60,9 @@ class AugmentConfig:
     brightness: float = 0.2  # multiplicative, uniform in [1 - b, 1 + b]
     contrast: float = 0.2
     saturation: float = 0.2
+    # the camera's white balance: each colour channel times exp(u), u uniform in [-w, w] per
+    # channel (0 = off; off draws nothing, so runs without it are unchanged)
+    white_balance: float = 0.0
     # LiDAR intensity (0 = off; off draws nothing, so runs without it are unchanged)
     intensity_gain: float = 0.0  # per-frame gain exp(u), u uniform in [-g, g]
     intensity_texture: float = 0.0  # std of the log-intensity noise field
@@ -137,6 +144,18 @@ def photometric(image: np.ndarray, rng: np.random.Generator, brightness: float =
     return np.clip(x + 0.5, 0, 255).astype(np.uint8)
 
 
+def white_balance(image: np.ndarray, rng: np.random.Generator, amount: float) -> np.ndarray:
+    """``image`` (h, w, 3) uint8 RGB with each channel multiplied by its own gain exp(u),
+    u ~ U[-amount, amount]: another white balance, as another camera or light would give
+    (a warm cast is R up and B down). ``amount`` 0 returns the image and draws nothing."""
+    if amount <= 0:
+        return image
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        raise InputError("image", "a (h, w, 3) uint8 RGB array", f"{image.dtype} {image.shape}")
+    gains = np.exp(rng.uniform(-amount, amount, 3)).astype(np.float32)
+    return np.clip(image.astype(np.float32) * gains + 0.5, 0, 255).astype(np.uint8)
+
+
 def perturb_intensity(points: np.ndarray, rng: np.random.Generator, gain: float = 0.0, texture: float = 0.0,
                       texture_m: float = 1.0) -> np.ndarray:
     """A copy of ``points`` (N, >=4, ego frame) whose intensity (column 3) is multiplied by a
@@ -180,6 +199,8 @@ def augment(sample: dict, rng: np.random.Generator, cfg: AugmentConfig | None = 
     if yaw != 0.0:
         out = rotate_yaw(out, yaw)
     out["image"] = photometric(out["image"], rng, cfg.brightness, cfg.contrast, cfg.saturation)
+    if cfg.white_balance > 0:
+        out["image"] = white_balance(out["image"], rng, cfg.white_balance)
     if cfg.intensity_gain > 0 or cfg.intensity_texture > 0:
         out["points"] = perturb_intensity(out["points"], rng, cfg.intensity_gain, cfg.intensity_texture,
                                           cfg.intensity_texture_m)

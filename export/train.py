@@ -89,6 +89,7 @@ class TrainConfig:
     precision: str = "auto"  # auto | fp32 | bf16 (autocast + channels-last)
     bn_recalibrate: int = 20  # before validation, re-estimate BatchNorm statistics over N train batches
     prebuild_cache: bool = True  # fill the sample cache before training (else: lazily, in the workers)
+    init_from: str | None = None  # start from this checkpoint's weights (fine-tuning; a fresh optimiser)
     progress: bool = True
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     loss: LossConfig = field(default_factory=lambda: LossConfig(seg_class_weights=DEFAULT_CLASS_WEIGHTS))
@@ -507,6 +508,8 @@ def _fit(model_cfg, train_set, val_set, out: Path, cfg: TrainConfig, make_metric
         log = _silent
     run = _start_run(model_cfg, out, cfg, log, device, info)
     start_epoch, skip = _resume(run) if resume else (0, 0)
+    if cfg.init_from and not resume:
+        _init_weights(run, Path(cfg.init_from))
     run.net = _parallel(run, backend)
     # the cache first (all workers busy with it, one progress bar), then the epochs
     run.t0 = time.time()
@@ -584,6 +587,23 @@ def _resume(run: _Run) -> tuple[int, int]:
     set_rng_state(ck["rng"])
     run.log(f"resumed from {ck_path}: epoch {start_epoch + 1}, step {run.step} ({skip} steps into the epoch)")
     return start_epoch, skip
+
+
+def _init_weights(run: _Run, ck_path: Path) -> None:
+    """Fine-tuning: the network's weights (and BatchNorm statistics) from another run's
+    checkpoint of the same model config; the optimiser, schedule and step start afresh."""
+    if not ck_path.is_file():
+        raise ModelError(f"--init-from: no checkpoint at {ck_path}")
+    ck = load_checkpoint(ck_path, run.device)
+    saved = ModelConfig.from_json(ck["config"])
+    a = {k: v for k, v in saved.to_dict().items() if k != "extra"}
+    b = {k: v for k, v in run.model_cfg.to_dict().items() if k != "extra"}
+    if a != b:
+        diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+        raise ConfigError(f"--init-from: {ck_path} is of another model config (differs in {', '.join(diff)}); "
+                          "expected the preset, variant and settings of this run")
+    run.model.load_state_dict(ck["model"])
+    run.log(f"weights from {ck_path} (its step {ck.get('step')}); optimiser and schedule start afresh")
 
 
 def _parallel(run: _Run, backend):

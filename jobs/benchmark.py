@@ -139,6 +139,8 @@ def train_argv(d: dict, root: str | Path, runs: str | Path, variant: str, seed: 
         argv += ["--camera-trunk", str(r["camera_trunk"])]
     if r.get("image_crop"):  # the band of the source image kept before the resize (docs/training.md)
         argv += ["--image-crop", *(str(float(x)) for x in r["image_crop"])]
+    if r.get("white_balance"):  # the white-balance jitter of the training images (export.augment)
+        argv += ["--white-balance", str(r["white_balance"])]
     if r.get("horizon_blur"):  # the image rows above the far end of the map blurred (docs/training.md)
         argv += ["--horizon-blur", str(r["horizon_blur"])]
     if time_limit_min:

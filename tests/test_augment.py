@@ -177,3 +177,40 @@ def test_train_refuses_a_negative_intensity_perturbation(tmp_path, capsys):
     assert main(["train", "--preset", "tiny", "--dataroot", str(tmp_path), "--out", str(tmp_path / "o"),
                  "--intensity-gain", "-1"]) != 0
     assert "--intensity-gain" in capsys.readouterr().err
+
+
+def test_white_balance_scales_each_channel_within_its_range_and_touches_only_the_image(sample):
+    """``white_balance``: one gain per colour channel in [exp(-w), exp(w)], drawn after the other
+    jitter (so a run without it is unchanged); the points, calibration and targets stay."""
+    from superfusion.export.augment import white_balance
+
+    img = np.full((8, 8, 3), 100, np.uint8)
+    gains = []
+    for seed in range(200):
+        out = white_balance(img, np.random.default_rng(seed), 0.15).astype(np.float64)
+        assert out.shape == img.shape
+        gains.append(out[0, 0] / 100.0)
+    g = np.array(gains)
+    assert g.min() >= np.exp(-0.15) - 0.01 and g.max() <= np.exp(0.15) + 0.01
+    assert g.std(0).min() > 0.05 and abs(np.corrcoef(g[:, 0], g[:, 2])[0, 1]) < 0.3  # the channels apart
+    # a warm cast (red up, blue down by 10 %) lies inside the range of 0.15
+    assert ((g[:, 0] > 1.05) & (g[:, 2] < 0.95)).any()
+    # off draws nothing: the same rng state afterwards, the same image
+    r = np.random.default_rng(9)
+    assert white_balance(img, r, 0.0) is img and r.random() == np.random.default_rng(9).random()
+    cfg = AugmentConfig(mirror_prob=0.0, white_balance=0.15)
+    a, b = augment(sample, np.random.default_rng(4), cfg), augment(sample, np.random.default_rng(4), cfg)
+    plain = augment(sample, np.random.default_rng(4), AugmentConfig(mirror_prob=0.0))
+    assert np.array_equal(a["image"], b["image"]) and not np.array_equal(a["image"], plain["image"])
+    for k in ("K", "cam_to_ego", "points", "depth_target"):
+        assert np.array_equal(a[k], sample[k])
+    with pytest.raises(ValueError, match="image"):
+        white_balance(np.zeros((4, 4), np.uint8), np.random.default_rng(0), 0.1)
+
+
+def test_train_refuses_a_negative_white_balance(tmp_path, capsys):
+    from superfusion.cli.main import main
+
+    assert main(["train", "--preset", "tiny", "--dataroot", str(tmp_path), "--out", str(tmp_path / "o"),
+                 "--white-balance", "-0.1"]) != 0
+    assert "--white-balance" in capsys.readouterr().err

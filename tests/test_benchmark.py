@@ -37,8 +37,9 @@ def test_the_repository_definition_is_complete_and_keeps_test_apart():
     assert build_parser().parse_args(train_argv(blurred, "R", "RUNS", "superfusion", 0)).horizon_blur == 6
     # and so does its image crop
     assert args.image_crop is None
-    cropped = {**d, "recipe": {**d["recipe"], "image_crop": [0.5, 0.75]}}
-    assert build_parser().parse_args(train_argv(cropped, "R", "RUNS", "camera_only", 0)).image_crop == [0.5, 0.75]
+    cropped = {**d, "recipe": {**d["recipe"], "image_crop": [0.5, 0.75], "white_balance": 0.15}}
+    args = build_parser().parse_args(train_argv(cropped, "R", "RUNS", "camera_only", 0))
+    assert args.image_crop == [0.5, 0.75] and args.white_balance == 0.15
 
 
 def test_build_simulates_once_and_names_bad_worlds(tmp_path, capsys):

@@ -214,3 +214,35 @@ def test_time_limit_stops_with_a_validated_resumable_checkpoint(simroot, cache_r
     assert (ck["epoch"], ck["step"], ck["step_in_epoch"]) == (0, 1, 1)
     rec = json.loads((tmp_path / "t" / "metrics.jsonl").read_text().splitlines()[-1])
     assert rec["partial"] and "iou" in rec["val"]
+
+
+def test_init_from_fine_tunes_from_another_runs_weights_and_refuses_another_config(simroot, cache_root, tmp_path,
+                                                                                   capsys):
+    """``--init-from CKPT``: the new run starts from that checkpoint's weights (a fresh optimiser,
+    step 0), records where they came from, and refuses a checkpoint of another model config or a
+    missing file by the flag's name."""
+    base = ["train", "--preset", "tiny", "--dataroot", str(simroot), "--epochs", "1", "--batch-size", "2",
+            "--workers", "0", "--cache-dir", str(cache_root), "--no-progress", "--max-steps", "1",
+            "--bn-recalibrate", "0", "--precision", "fp32", "--variant", "lidar_only"]
+    first = tmp_path / "first"
+    assert main(base + ["--out", str(first), "--seed", "1"]) == 0
+    a = load_checkpoint(first / "checkpoint.pt")
+    tuned = tmp_path / "tuned"
+    assert main(base + ["--out", str(tuned), "--seed", "2", "--init-from", str(first / "checkpoint.pt"),
+                        "--lr", "1e-12"]) == 0
+    assert "weights from" in capsys.readouterr().out
+    b = load_checkpoint(tuned / "checkpoint.pt")
+    assert b["step"] == 1 and ModelConfig.from_json(b["config"]).extra["init_from"] == str(first / "checkpoint.pt")
+    convs = [k for k, v in a["model"].items() if k.endswith(".weight") and v.ndim == 4]
+    assert convs and all(torch.allclose(a["model"][k], b["model"][k], atol=1e-8) for k in convs)
+    fresh = tmp_path / "fresh"  # the same seed without it: other weights
+    assert main(base + ["--out", str(fresh), "--seed", "2", "--lr", "1e-12"]) == 0
+    c = load_checkpoint(fresh / "checkpoint.pt")
+    assert not all(torch.allclose(a["model"][k], c["model"][k], atol=1e-8) for k in convs)
+    capsys.readouterr()
+    other = [x if x != "lidar_only" else "superfusion" for x in base]
+    assert main(other + ["--out", str(tmp_path / "bad"), "--init-from", str(first / "checkpoint.pt")]) == 1
+    err = capsys.readouterr().err
+    assert "--init-from" in err and "variant" in err
+    assert main(base + ["--out", str(tmp_path / "bad2"), "--init-from", str(tmp_path / "none.pt")]) == 1
+    assert "--init-from" in capsys.readouterr().err
