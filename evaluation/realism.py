@@ -88,6 +88,7 @@ ROWS = (
     Row("marking_contrast_10_30", "marking contrast on the road 10-30 m (p98 - p50 luminance)"),
     Row("marking_contrast_30_60", "marking contrast on the road 30-60 m"),
     Row("marking_contrast_60_90", "marking contrast on the road 60-90 m"),
+    Row("road_saturation_10_30", "colour of the road 10-30 m (median HSV saturation, 0-255)"),
 )
 
 
@@ -168,6 +169,12 @@ def road_rows(K: np.ndarray, cam_to_ego: np.ndarray, size: tuple[int, int], lo: 
 def marking_contrast(grey: np.ndarray, mask: np.ndarray) -> float:
     """p98 - p50 of the luminance inside a road band's mask (grey levels)."""
     return float(np.percentile(grey[mask], 98) - np.percentile(grey[mask], 50))
+
+
+def road_saturation(hsv: np.ndarray, mask: np.ndarray) -> float:
+    """Median HSV saturation (0-255) inside a road band's mask of an HSV image: 0 for a
+    colourless grey, about 25 for the warm grey asphalt of the real scene."""
+    return float(np.median(hsv[..., 1][mask]))
 
 
 GROUND_Z_M = 0.25  # |z| under this in the ego frame: a return from the ground
@@ -305,6 +312,8 @@ def frame_stats(reader, token: str) -> dict:
     for lo, hi in BANDS_M:
         m = road_rows(calib.intrinsics, calib.cam_to_ego, size, lo, hi)
         out[f"marking_contrast_{lo:g}_{hi:g}"] = marking_contrast(grey, m) if m is not None else float("nan")
+        if (lo, hi) == (10.0, 30.0):  # asphalt is a tinted grey, not a colourless one (docs/realism.md)
+            out["road_saturation_10_30"] = road_saturation(hsv, m) if m is not None else float("nan")
     return out
 
 

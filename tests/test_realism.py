@@ -17,6 +17,8 @@ from superfusion.evaluation.realism import (
     ground_plane,
     jpeg_quality,
     noise_sigma,
+    road_rows,
+    road_saturation,
     scene_markdown,
     scene_picture,
     scene_spreads,
@@ -318,3 +320,18 @@ def test_side_bright_arcs_counts_the_bright_side_ground_in_long_runs_along_a_rin
     # too few bright returns: no value
     assert np.isnan(side_bright_arcs(ego[:5], it[:5], rg[:5], az[:5]))
     assert "side_bright_arcs_2m" in {r.key for r in ROWS}
+
+
+def test_road_colour_row_reads_the_tint_of_the_road_band():
+    """The road's colour row: a colourless grey road reads 0, a warm grey one (the real scene's
+    asphalt, about R 142 G 136 B 129) about 23, whatever lies outside the road band."""
+    K = np.array([[1266.4, 0, 816.3], [0, 1266.4, 491.5], [0, 0, 1.0]])
+    cam_to_ego = np.array([[0, 0, 1, 1.7], [-1, 0, 0, 0], [0, -1, 0, 1.5], [0, 0, 0, 1.0]])
+    m = road_rows(K, cam_to_ego, (1600, 900), 10.0, 30.0)
+    assert m is not None and m[600:700, 700:900].any() and not m[:450].any()
+    for rgb, want in (((128, 128, 128), 0.0), ((142, 136, 129), 23.0)):
+        img = np.zeros((900, 1600, 3), np.uint8)
+        img[:] = (0, 200, 0)  # green outside the road band
+        img[m] = rgb
+        hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV)
+        assert road_saturation(hsv, m) == pytest.approx(want, abs=1.0)
