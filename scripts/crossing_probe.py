@@ -226,7 +226,10 @@ def side_ground_variants(side: np.ndarray, rng: np.random.Generator,
     return out
 
 
-CAMERA_VARIANTS = ("blur4", "blur12", "gray", "half_contrast", "denoised")
+CAMERA_VARIANTS = ("blur4", "blur12", "gray", "half_contrast", "denoised", "swap_rb", "cool", "warm")
+#: the white balances of ``camera_variants``: gains on (R, G, B). ``cool`` turns the real scene's warm
+#: grey asphalt (about 142 / 136 / 129) neutral; ``warm`` gives a colourless simulated road about that cast
+WHITE_BALANCES = {"cool": (0.905, 0.95, 1.0), "warm": (1.05, 1.0, 0.9)}
 #: the image bands of the occlusion probe: ground distance ahead (metres) of their lower and upper
 #: rows; "above" is everything above the row of the ground 90 m ahead (sky, buildings, far cars)
 CAMERA_BANDS = (("0-15 m", 0.0, 15.0), ("15-30 m", 15.0, 30.0), ("30-60 m", 30.0, 60.0),
@@ -237,7 +240,9 @@ def camera_variants(image: np.ndarray, other: np.ndarray | None = None) -> dict[
     """The RGB ``image`` changed one way each, at its own size: ``blur4`` / ``blur12`` (Gaussian,
     sigma 4 and 12 px: the fine texture gone, then the small structures too), ``gray`` (the
     luminance in all three channels), ``half_contrast`` (every pixel halfway to the image mean),
-    ``denoised`` (a 7 px median filter: grain and fine texture gone, edges kept); given ``other``
+    ``denoised`` (a 7 px median filter: grain and fine texture gone, edges kept), ``swap_rb`` (red
+    and blue exchanged), ``cool`` and ``warm`` (``WHITE_BALANCES``: the road's tint, docs/realism.md
+    "The colour of the road"); given ``other``
     (another camera's image, e.g. a simulated one): ``other_colours``, each channel's values
     replaced by ``other``'s of the same rank (quantile matching: its distribution, this
     picture), and ``other_image``, ``other`` itself resized to this size."""
@@ -249,6 +254,9 @@ def camera_variants(image: np.ndarray, other: np.ndarray | None = None) -> dict[
     out["gray"] = np.repeat(lum[:, :, None], 3, axis=2)
     out["half_contrast"] = np.clip(0.5 * (img + img.mean(axis=(0, 1))), 0, 255).round().astype(np.uint8)
     out["denoised"] = cv2.medianBlur(image, 7)
+    out["swap_rb"] = np.ascontiguousarray(image[:, :, ::-1])
+    for name, gains in WHITE_BALANCES.items():
+        out[name] = np.clip(img * np.float32(gains) + 0.5, 0, 255).astype(np.uint8)
     if other is not None:
         matched = np.empty_like(image)
         for c in range(3):
@@ -311,7 +319,8 @@ def horizon_variants(frame, other: np.ndarray | None = None, distance_m: float =
     (``runtime.preprocess.blur_above_ground_row``, sigma 25 px: what ``ModelConfig.horizon_blur``
     does to the network's image, at the camera's size), and given ``other`` (another
     camera's image, resized to this size): ``above_from_other``, the rows above the cut taken
-    from ``other``, and ``below_from_other``, the rows below it."""
+    from ``other``, and ``below_from_other``, the rows below it; ``gray_above`` and
+    ``gray_below``: the rows above or below the cut without their colour (the luminance)."""
     import cv2
 
     from superfusion.runtime.preprocess import blur_above_ground_row
@@ -320,6 +329,9 @@ def horizon_variants(frame, other: np.ndarray | None = None, distance_m: float =
     H, W = img.shape[:2]
     cut = int(np.clip(np.ceil(ground_row(cal, distance_m)), 0, H))
     out = {"above_blurred": blur_above_ground_row(img, cal.intrinsics, cal.cam_to_ego, distance_m, OCCLUSION_SIGMA)}
+    gray = np.repeat(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)[:, :, None], 3, axis=2)
+    out["gray_above"], out["gray_below"] = img.copy(), img.copy()
+    out["gray_above"][:cut], out["gray_below"][cut:] = gray[:cut], gray[cut:]
     if other is not None:
         o = cv2.resize(other, (W, H), interpolation=cv2.INTER_AREA)
         above, below = img.copy(), img.copy()
@@ -456,7 +468,8 @@ def main(argv=None) -> int:
                          "with the sides swapped (real, real centre + simulated sides, simulated, simulated "
                          "centre + real sides)")
     ap.add_argument("--camera", action="store_true",
-                    help="also probe the image (``camera_probe``: blur, grey, contrast, median filter, and with "
+                    help="also probe the image (``camera_probe``: blur, grey, contrast, median filter, colour (red and "
+                         "blue swapped, a cool and a warm white balance, grey above or below the 90 m row), and with "
                          "--sides-from the simulated frames' colours and images; each image tile occluded)")
     ap.add_argument("--camera-picture", default=None,
                     help="with --camera: write the camera views of --frames here, crossing cells projected onto "

@@ -135,6 +135,11 @@ def test_camera_variants_keep_the_image_size_and_change_what_they_say(reader):
     gray = out["gray"]
     assert np.array_equal(gray[:, :, 0], gray[:, :, 1]) and np.array_equal(gray[:, :, 1], gray[:, :, 2])
     assert 0.45 < out["half_contrast"].std() / img.std() < 0.55
+    assert np.array_equal(out["swap_rb"][:, :, 0], img[:, :, 2]) and np.array_equal(out["swap_rb"][:, :, 1], img[:, :, 1])
+    for name, gains in probe.WHITE_BALANCES.items():  # each channel times its gain
+        for c in range(3):
+            ratio = out[name][:, :, c].astype(float).mean() / max(img[:, :, c].astype(float).mean(), 1e-6)
+            assert ratio == pytest.approx(gains[c], abs=0.02), (name, c)
     assert out["blur12"].std() < out["blur4"].std() < img.std()
     matched = out["other_colours"]  # other's values per channel, in this picture's rank order
     for c in range(3):
@@ -199,13 +204,18 @@ def test_horizon_variants_change_one_side_of_the_cut_only(reader):
     cut = int(np.ceil(probe.ground_row(f.calibration, 90.0)))
     assert 0 < cut < f.image.shape[0]
     out = probe.horizon_variants(f, g.image)
-    assert set(out) == {"above_blurred", "above_from_other", "below_from_other"}
+    assert set(out) == {"above_blurred", "above_from_other", "below_from_other", "gray_above", "gray_below"}
+    for name, side in (("gray_above", slice(0, cut)), ("gray_below", slice(cut, None))):
+        v = out[name]
+        assert np.array_equal(v[side][:, :, 0], v[side][:, :, 2])  # no colour on its side
+        rest = slice(cut, None) if side.start == 0 else slice(0, cut)
+        assert np.array_equal(v[rest], f.image[rest])  # the other side as read
     img, other = f.image, g.image
     blurred, above, below = out["above_blurred"], out["above_from_other"], out["below_from_other"]
     assert np.array_equal(blurred[cut:], img[cut:]) and not np.array_equal(blurred[:cut], img[:cut])
     assert np.array_equal(above[:cut], other[:cut]) and np.array_equal(above[cut:], img[cut:])
     assert np.array_equal(below[cut:], other[cut:]) and np.array_equal(below[:cut], img[:cut])
-    assert set(probe.horizon_variants(f)) == {"above_blurred"}
+    assert set(probe.horizon_variants(f)) == {"above_blurred", "gray_above", "gray_below"}
 
 
 def test_lift_without_leaves_out_exactly_the_dropped_frustum_points(sim_small):
