@@ -33,6 +33,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "predicted crossings per frame and the share of its output kept without each sensor, and "
                         "draw a contact sheet (no --pred; evaluation.unlabelled)")
     p.add_argument("--sheet-frames", type=int, default=4, help="with --unlabelled: frames in the contact sheet")
+    p.add_argument("--crosswalks", default=None, metavar="FILE",
+                   help="with --unlabelled: per-frame judgements of whether a painted crosswalk is in view "
+                        "(JSON {\"frames\": {token: yes | no | unsure}}; docs/results/real_scene_crosswalks.json for "
+                        "the real scene in shared/): the crossings are also counted by it")
 
 
 def run(args) -> int:
@@ -46,7 +50,7 @@ def run(args) -> int:
             raise InputError("--pred", "no predictions file with --unlabelled (there is no map to score it against)",
                              args.pred)
         evaluate_unlabelled(args.model, args.dataroot, version=args.version, out=args.out, limit=args.limit,
-                            threads=args.threads, sheet_frames=args.sheet_frames)
+                            threads=args.threads, sheet_frames=args.sheet_frames, crosswalks=args.crosswalks)
         return 0
     if not args.pred:
         raise InputError("--pred", "a predictions.json (or --unlabelled with --model)", "none")

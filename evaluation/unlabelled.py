@@ -13,6 +13,12 @@ Per frame, the model runs three times (both sensors, no camera, no LiDAR:
   class with the sensor removed. A model whose 60-90 m output is unchanged without its
   camera does not draw the far road from the image.
 
+With a crosswalk file (``load_crosswalk_views``: per frame, whether a painted crosswalk is
+in view within the map - "yes", "no" or "unsure" - as a person judged it from the camera
+image), ``crosswalk_split`` tells the crossings drawn where none is painted (the frames marked
+"no") from those drawn where one is ("yes"). A drive with crosswalks in most frames should
+draw crossings; only the first kind is false for certain.
+
 ``markdown`` renders the summary; ``contact_sheet`` draws chosen frames (camera view with
 the map, the BEV with both sensors, the BEV without the camera) for people to look at.
 """
@@ -27,7 +33,51 @@ from superfusion.runtime.types import CLASSES, LINE_CLASSES
 from .iou import interval_names
 from .modality import MODES  # the runs per frame: mode -> the sensor ``ablate`` removes
 
-__all__ = ["MODES", "contact_sheet", "markdown", "unlabelled_report"]
+__all__ = ["CROSSWALK_VIEWS", "MODES", "contact_sheet", "crosswalk_split", "load_crosswalk_views", "markdown",
+           "unlabelled_report"]
+
+#: what a crosswalk file may say of a frame
+CROSSWALK_VIEWS = ("yes", "no", "unsure")
+
+
+def load_crosswalk_views(path, tokens: list[str], dataset_tokens: list[str] | None = None) -> dict[str, str]:
+    """{token: "yes" | "no" | "unsure"} for ``tokens`` from a JSON file ``{"frames": {token:
+    view}, ...}`` (other keys: notes): every one of ``tokens`` must be judged, and the file may
+    name no token outside ``dataset_tokens`` (default: ``tokens``), so a file made for another
+    drive is refused."""
+    import json
+    from pathlib import Path
+
+    from superfusion.runtime.errors import InputError
+
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        raise InputError("--crosswalks", "a readable JSON file", f"{path} ({e})") from e
+    frames = data.get("frames") if isinstance(data, dict) else None
+    if not isinstance(frames, dict):
+        raise InputError("--crosswalks", 'a JSON object with "frames": {sample token: "yes" | "no" | "unsure"}',
+                         str(path))
+    bad = sorted({str(v) for v in frames.values()} - set(CROSSWALK_VIEWS))
+    if bad:
+        raise InputError("--crosswalks", f"frame views among {CROSSWALK_VIEWS}", ", ".join(bad))
+    missing = [t for t in tokens if t not in frames]
+    extra = sorted(set(frames) - set(dataset_tokens if dataset_tokens is not None else tokens))
+    if missing or extra:
+        raise InputError("--crosswalks", "a view for every frame evaluated and no other",
+                         f"{len(missing)} frames missing, {len(extra)} tokens not in the dataset")
+    return {t: frames[t] for t in tokens}
+
+
+def crosswalk_split(records: list[dict], views: dict[str, str]) -> dict:
+    """Per view ("yes" / "no" / "unsure"): frames, predicted crossings per frame and frames with
+    at least one, over the ``records`` of ``unlabelled_report``."""
+    out = {}
+    for view in CROSSWALK_VIEWS:
+        c = [r["crossings"] for r in records if views.get(r["token"]) == view]
+        out[view] = {"frames": len(c), "crossings_per_frame": float(np.mean(c)) if c else None,
+                     "frames_with_crossings": int(sum(x > 0 for x in c))}
+    return out
 
 
 def _intervals_of(points: np.ndarray, edges) -> list[int]:
@@ -80,10 +130,12 @@ def summarise(records: list[dict], edges) -> dict:
             "kept_share": kept, "intervals": names}
 
 
-def unlabelled_report(pipeline, reader, tokens: list[str], progress: bool = False) -> dict:
+def unlabelled_report(pipeline, reader, tokens: list[str], progress: bool = False,
+                      crosswalks: dict[str, str] | None = None) -> dict:
     """{"summary": summarise(...), "frames": [frame_record, ...]} over ``tokens`` of
     ``reader``; ``pipeline`` a ``postprocess.pipeline.MapPipeline`` (its engine runs the
-    ablations)."""
+    ablations); ``crosswalks`` ({token: view}): the summary also splits the crossings by it
+    (``crosswalk_split``)."""
     from tqdm import tqdm
 
     engine = pipeline.engine
@@ -101,7 +153,10 @@ def unlabelled_report(pipeline, reader, tokens: list[str], progress: bool = Fals
                 out, _ = engine.infer(ablate(frame, sensor))
                 sem[mode] = out["semantic"].argmax(0)
         records.append(frame_record(tok, pred, sem, slices, edges))
-    return {"summary": summarise(records, edges), "frames": records}
+    summary = summarise(records, edges)
+    if crosswalks is not None:
+        summary["crossings_by_crosswalk_view"] = crosswalk_split(records, crosswalks)
+    return {"summary": summary, "frames": records}
 
 
 def _pct(v) -> str:
@@ -113,7 +168,17 @@ def markdown(summary: dict, title: str = "Frames without a ground-truth map") ->
     names = summary["intervals"]
     lines = [f"### {title}", "", f"{summary['frames']} frames; predicted pedestrian crossings: "
              f"{summary['crossings_per_frame']:.2f} per frame, in {summary['frames_with_crossings']} "
-             "of the frames.", "", "Elements per frame (an element counts in each interval it reaches):", "",
+             "of the frames.", ""]
+    split = summary.get("crossings_by_crosswalk_view")
+    if split:
+        lines += ["Predicted crossings by whether a painted crosswalk is in view (judged by a person):", "",
+                  "| crosswalk in view | frames | crossings per frame | frames with a crossing |", "|---|---:|---:|---:|"]
+        for view, row in split.items():
+            if row["frames"]:
+                lines.append(f"| {view} | {row['frames']} | {row['crossings_per_frame']:.2f} | "
+                             f"{row['frames_with_crossings']} |")
+        lines.append("")
+    lines += ["Elements per frame (an element counts in each interval it reaches):", "",
              "| class | " + " | ".join(f"{n} m" for n in names) + " | all |",
              "|---|" + "---:|" * (len(names) + 1)]
     for cls, row in summary["elements_per_frame"].items():

@@ -59,15 +59,18 @@ def evaluate_predictions(pred: str | Path, dataroot: str | Path, version: str = 
 
 def evaluate_unlabelled(model: str | Path, dataroot: str | Path, version: str = "v1.0-mini",
                         out: str | Path | None = None, limit: int | None = None, threads: int = 1,
-                        sheet_frames: int = 4, log=print, progress: bool = True) -> dict:
+                        sheet_frames: int = 4, log=print, progress: bool = True,
+                        crosswalks: str | Path | None = None) -> dict:
     """What a model draws on a dataset that has no ground-truth map (a real drive without a
     map expansion): ``evaluation.unlabelled``'s counts per class and interval, the
     crossings per frame and the share of the output kept without each sensor. Writes
     unlabelled.json, unlabelled.md and unlabelled.png (a contact sheet of ``sheet_frames``
     frames spread over the drive) to ``out`` (default: ./<dataroot name>-unlabelled) and
-    returns the report."""
+    returns the report. ``crosswalks``: a file of per-frame judgements of whether a painted
+    crosswalk is in view (``evaluation.unlabelled.load_crosswalk_views``), to tell the false
+    crossings from the ones drawn where a crosswalk is."""
     from superfusion.datasets.nuscenes import NuScenesReader
-    from superfusion.evaluation.unlabelled import contact_sheet, markdown, unlabelled_report
+    from superfusion.evaluation.unlabelled import contact_sheet, load_crosswalk_views, markdown, unlabelled_report
     from superfusion.postprocess.pipeline import MapPipeline
     from superfusion.postprocess.render import encode_png
     from superfusion.runtime.engine import Engine
@@ -81,8 +84,10 @@ def evaluate_unlabelled(model: str | Path, dataroot: str | Path, version: str = 
         raise InputError("--sheet-frames", "a frame count >= 0", str(sheet_frames))
     reader = NuScenesReader(dataroot, version)
     tokens = reader.sample_tokens()[:limit]
+    # before the model runs
+    views = load_crosswalk_views(crosswalks, tokens, reader.sample_tokens()) if crosswalks else None
     pipeline = MapPipeline(Engine(model, threads=threads))
-    report = unlabelled_report(pipeline, reader, tokens, progress=progress)
+    report = unlabelled_report(pipeline, reader, tokens, progress=progress, crosswalks=views)
     report.update(model=str(model), dataroot=str(dataroot), version=version)
     out_dir = Path(out) if out else Path(f"{Path(dataroot).resolve().name}-unlabelled")
     out_dir.mkdir(parents=True, exist_ok=True)

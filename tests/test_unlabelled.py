@@ -7,13 +7,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from superfusion.evaluation.unlabelled import frame_record, markdown, summarise
+from superfusion.evaluation.unlabelled import crosswalk_split, frame_record, load_crosswalk_views, markdown, summarise
 from superfusion.runtime.grid import INTERVALS_M, BEVGrid
 from superfusion.runtime.types import CLASSES, MapElement, MapPrediction
 
 REPO = Path(__file__).resolve().parents[1]
 REAL = Path(os.environ.get("SUPERFUSION_REAL_NUSCENES", REPO.parent / "shared" / "real-nuscenes"))
 MODEL = REPO / "models" / "superfusion-long.onnx"
+CROSSWALKS = REPO / "docs" / "results" / "real_scene_crosswalks.json"
 CROSS, BOUND = CLASSES.index("ped_crossing"), CLASSES.index("boundary")
 
 
@@ -50,10 +51,14 @@ def test_evaluate_unlabelled_on_real_frames_with_the_bundled_model(tmp_path, cap
 
     out = tmp_path / "real"
     assert main(["evaluate", "--unlabelled", "--model", str(MODEL), "--dataroot", str(REAL), "--out", str(out),
-                 "--limit", "2", "--threads", "2", "--sheet-frames", "2"]) == 0
+                 "--limit", "2", "--threads", "2", "--sheet-frames", "2", "--crosswalks", str(CROSSWALKS)]) == 0
     rep = json.loads((out / "unlabelled.json").read_text())
     s = rep["summary"]
     assert s["frames"] == 2 and len(rep["frames"]) == 2 and rep["model"] == str(MODEL)
+    # the first two key frames show the zebra crosswalk ahead
+    split = s["crossings_by_crosswalk_view"]
+    assert split["yes"]["frames"] == 2 and split["no"]["frames"] == 0
+    assert split["yes"]["crossings_per_frame"] == s["crossings_per_frame"]
     assert sum(row["all"] for row in s["elements_per_frame"].values()) > 0  # it draws something
     for mode in ("no_camera", "no_lidar"):
         assert all(v is None or 0.0 <= v <= 1.0 for v in s["kept_share"][mode].values())
@@ -73,3 +78,48 @@ def test_evaluate_says_what_each_mode_needs(capsys):
     assert "--pred" in capsys.readouterr().err
     assert main(["evaluate", "--unlabelled", "--model", str(MODEL), "--pred", "p.json", "--dataroot", "x"]) != 0
     assert "no predictions file" in capsys.readouterr().err
+
+
+def test_crossings_are_split_by_whether_a_crosswalk_is_in_view(tmp_path):
+    """``--crosswalks``: per view ("yes" / "no" / "unsure") the frames, crossings per frame and
+    frames with one; a file that misses a frame, names a frame of another drive, or says
+    something else than the three views is refused by the flag's name."""
+    import json
+
+    from superfusion.runtime.errors import InputError
+
+    recs = [{"token": "a", "crossings": 2}, {"token": "b", "crossings": 0}, {"token": "c", "crossings": 1},
+            {"token": "d", "crossings": 3}]
+    views = {"a": "yes", "b": "yes", "c": "no", "d": "unsure"}
+    split = crosswalk_split(recs, views)
+    assert split["yes"] == {"frames": 2, "crossings_per_frame": 1.0, "frames_with_crossings": 1}
+    assert split["no"] == {"frames": 1, "crossings_per_frame": 1.0, "frames_with_crossings": 1}
+    assert split["unsure"]["frames"] == 1
+    s = summarise([{**frame_record(r["token"], MapPrediction(r["token"], []),
+                                   {m: np.zeros((4, 4), int) for m in ("both", "no_camera", "no_lidar")},
+                                   [slice(0, 1), slice(1, 2), slice(2, 4)], INTERVALS_M), "crossings": r["crossings"]}
+                   for r in recs], INTERVALS_M)
+    s["crossings_by_crosswalk_view"] = split
+    assert "| no | 1 | 1.00 | 1 |" in markdown(s)
+    f = tmp_path / "cw.json"
+    f.write_text(json.dumps({"frames": views}))
+    assert load_crosswalk_views(f, ["a", "c"], ["a", "b", "c", "d"]) == {"a": "yes", "c": "no"}
+    for frames, why in (({"a": "yes"}, "missing"), ({**views, "z": "no"}, "not in the dataset"),
+                        ({**views, "a": "maybe"}, "maybe")):
+        f.write_text(json.dumps({"frames": frames}))
+        with pytest.raises(InputError, match=why) as e:
+            load_crosswalk_views(f, ["a", "b", "c", "d"])
+        assert "--crosswalks" in str(e.value)
+    f.write_text("[1, 2]")
+    with pytest.raises(InputError, match="frames"):
+        load_crosswalk_views(f, ["a"])
+
+
+@pytest.mark.skipif(not (REAL / "v1.0-mini" / "sample.json").is_file(), reason=f"no real extract at {REAL}")
+def test_the_real_scene_crosswalk_file_judges_every_key_frame():
+    from superfusion.datasets.nuscenes import NuScenesReader
+
+    tokens = NuScenesReader(REAL, "v1.0-mini").sample_tokens()
+    views = load_crosswalk_views(CROSSWALKS, tokens)
+    assert len(views) == 40 and sum(v == "yes" for v in views.values()) == 26
+    assert [views[tokens[i]] for i in (0, 10, 24, 36)] == ["yes", "no", "yes", "no"]
