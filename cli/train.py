@@ -75,6 +75,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--augment", action=argparse.BooleanOptionalAction, default=True,
                    help="mirror + photometric jitter (+ --yaw-deg) on the training samples")
     p.add_argument("--yaw-deg", type=float, default=0.0, help="max random ego yaw (degrees) when augmenting")
+    p.add_argument("--contrast", type=float, default=0.2, metavar="C",
+                   help="when augmenting: the image's contrast times a factor uniform in [1 - C, 1 + C] "
+                        "(default 0.2; real frames have about 1.35 x the simulator's luminance spread)")
     p.add_argument("--white-balance", type=float, default=0.0, metavar="W",
                    help="when augmenting: each colour channel of the image times exp(u), u uniform in [-W, W] "
                         "per channel (0: off); the simulator's asphalt is colourless, real roads are not "
@@ -134,13 +137,16 @@ def run(args) -> int:
     # SIGTERM -> SystemExit, so the DataLoader shuts its worker processes down (a bare
     # SIGTERM leaves them orphaned, still reading the cache)
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    if not 0.0 <= args.contrast < 1.0:
+        raise InputError("--contrast", "a jitter 0 <= C < 1 (the factor stays positive)", str(args.contrast))
     for flag in ("intensity_gain", "intensity_texture", "white_balance"):
         if getattr(args, flag) < 0:
             raise InputError("--" + flag.replace("_", "-"), "a value >= 0 (0: off)", str(getattr(args, flag)))
     if args.intensity_texture_m <= 0:
         raise InputError("--intensity-texture-m", "a correlation length > 0 metres", str(args.intensity_texture_m))
     aug = AugmentConfig(enabled=bool(args.augment), yaw_deg=float(args.yaw_deg),
-                        white_balance=float(args.white_balance), intensity_gain=float(args.intensity_gain),
+                        contrast=float(args.contrast), white_balance=float(args.white_balance),
+                        intensity_gain=float(args.intensity_gain),
                         intensity_texture=float(args.intensity_texture),
                         intensity_texture_m=float(args.intensity_texture_m))
     trunk = {"camera_backbone": args.camera_trunk} if args.camera_trunk else {}

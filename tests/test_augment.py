@@ -208,9 +208,10 @@ def test_white_balance_scales_each_channel_within_its_range_and_touches_only_the
         white_balance(np.zeros((4, 4), np.uint8), np.random.default_rng(0), 0.1)
 
 
-def test_train_refuses_a_negative_white_balance(tmp_path, capsys):
+def test_train_refuses_a_negative_white_balance_or_a_contrast_jitter_of_1(tmp_path, capsys):
     from superfusion.cli.main import main
 
-    assert main(["train", "--preset", "tiny", "--dataroot", str(tmp_path), "--out", str(tmp_path / "o"),
-                 "--white-balance", "-0.1"]) != 0
-    assert "--white-balance" in capsys.readouterr().err
+    for flag, bad in (("--white-balance", "-0.1"), ("--contrast", "1.0"), ("--contrast", "-0.2")):
+        assert main(["train", "--preset", "tiny", "--dataroot", str(tmp_path), "--out", str(tmp_path / "o"),
+                     flag, bad]) != 0
+        assert flag in capsys.readouterr().err
