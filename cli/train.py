@@ -166,8 +166,8 @@ def run(args) -> int:
         model_cfg = preset(args.preset, args.variant, **trunk)
     except ConfigError as e:
         if "image_crop" in trunk and str(e).startswith("image_crop"):
-            raise InputError("--image-crop", "a crop the preset's preprocessing accepts",
-                             f"{args.image_crop[0]} {args.image_crop[1]} ({e})") from e
+            top, bottom = trunk["image_crop"]
+            raise InputError("--image-crop", "a crop the preset's preprocessing accepts", f"{top} {bottom} ({e})") from e
         if "image_size" not in trunk:
             raise
         raise InputError("--image-size", "WxH divisible by the camera trunk's stride", f"{args.image_size} ({e})") from e
