@@ -150,10 +150,15 @@ def white_balance(image: np.ndarray, rng: np.random.Generator, amount: float) ->
     (a warm cast is R up and B down). ``amount`` 0 returns the image and draws nothing."""
     if amount <= 0:
         return image
+    return scale_channels(image, np.exp(rng.uniform(-amount, amount, 3)))
+
+
+def scale_channels(image: np.ndarray, gains) -> np.ndarray:
+    """``image`` (h, w, 3) uint8 RGB with channel c multiplied by ``gains[c]``, rounded and
+    clipped to 0-255: a white balance (``white_balance`` draws the gains at random)."""
     if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
         raise InputError("image", "a (h, w, 3) uint8 RGB array", f"{image.dtype} {image.shape}")
-    gains = np.exp(rng.uniform(-amount, amount, 3)).astype(np.float32)
-    return np.clip(image.astype(np.float32) * gains + 0.5, 0, 255).astype(np.uint8)
+    return np.clip(image.astype(np.float32) * np.asarray(gains, np.float32) + 0.5, 0, 255).astype(np.uint8)
 
 
 def perturb_intensity(points: np.ndarray, rng: np.random.Generator, gain: float = 0.0, texture: float = 0.0,

@@ -83,9 +83,9 @@ def evaluate_unlabelled(model: str | Path, dataroot: str | Path, version: str = 
     if sheet_frames < 0:
         raise InputError("--sheet-frames", "a frame count >= 0", str(sheet_frames))
     reader = NuScenesReader(dataroot, version)
-    tokens = reader.sample_tokens()[:limit]
-    # before the model runs
-    views = load_crosswalk_views(crosswalks, tokens, reader.sample_tokens()) if crosswalks else None
+    every = reader.sample_tokens()
+    tokens = every[:limit]
+    views = load_crosswalk_views(crosswalks, tokens, every) if crosswalks else None  # before the model runs
     pipeline = MapPipeline(Engine(model, threads=threads))
     report = unlabelled_report(pipeline, reader, tokens, progress=progress, crosswalks=views)
     report.update(model=str(model), dataroot=str(dataroot), version=version)

@@ -248,6 +248,8 @@ def camera_variants(image: np.ndarray, other: np.ndarray | None = None) -> dict[
     picture), and ``other_image``, ``other`` itself resized to this size."""
     import cv2
 
+    from superfusion.export.augment import scale_channels
+
     img = image.astype(np.float32)
     out = {"blur4": cv2.GaussianBlur(image, (0, 0), 4), "blur12": cv2.GaussianBlur(image, (0, 0), 12)}
     lum = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
@@ -256,7 +258,7 @@ def camera_variants(image: np.ndarray, other: np.ndarray | None = None) -> dict[
     out["denoised"] = cv2.medianBlur(image, 7)
     out["swap_rb"] = np.ascontiguousarray(image[:, :, ::-1])
     for name, gains in WHITE_BALANCES.items():
-        out[name] = np.clip(img * np.float32(gains) + 0.5, 0, 255).astype(np.uint8)
+        out[name] = scale_channels(image, gains)
     if other is not None:
         matched = np.empty_like(image)
         for c in range(3):
