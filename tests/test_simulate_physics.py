@@ -23,7 +23,8 @@ from superfusion.datasets.sim.lidar import MOUNT_BLOCKED, N_AZIMUTH, N_BEAMS, ca
 from superfusion.datasets.sim.physics import PHYSICS, PHYSICS_MODELS, Physics
 from superfusion.datasets.sim.simulate import _ego_matrix, simulate
 from superfusion.datasets.sim.terrain import Terrain
-from superfusion.datasets.sim.world import add_open_lots, clutter_hedges, extra_traffic, generate_world
+from superfusion.datasets.sim.world import (add_open_lots, add_road_hatching, asphalt_tint, clutter_hedges, extra_traffic,
+                                            generate_world)
 from superfusion.runtime.geometry import invert_transform, transform_points
 
 P2 = PHYSICS_MODELS[2]
@@ -46,7 +47,7 @@ def hilly():
 def test_new_datasets_use_the_newest_physics_and_benchmarks_pin_theirs():
     from superfusion.jobs.demo import BUNDLED_PHYSICS
 
-    assert PHYSICS == 13 and max(PHYSICS_MODELS) == 13  # physics 12 stays on trial (datasets/sim/physics.py)
+    assert PHYSICS == 13 and max(PHYSICS_MODELS) == 14  # physics 12 and 14 are on trial (datasets/sim/physics.py)
     # the demo drive is made with the physics the bundled model was trained on
     model_card = (Path(__file__).resolve().parents[1] / "models" / "README.md").read_text()
     assert BUNDLED_PHYSICS == 2 and "sim-v2" in model_card
@@ -649,3 +650,102 @@ def test_physics_13_brightens_the_side_ground_in_long_stretches_and_leaves_the_r
     # physics 11 unchanged by the new fields' code path
     (again, _), _ = _sweep(w, ground, t=1.0, physics=P11)
     assert np.array_equal(again, first)
+
+
+def test_physics_14_paints_hatched_islands_gores_and_arrows_that_are_no_map_element():
+    """Physics 14 paints stripes that are no crossing on the main road (the real scene's hatched
+    gore and yellow chevrons drew false crossings): hatched islands in place of a painted
+    centre line, hatched gores along the kerb, lane arrows. Each lies on the carriageway, clear
+    of the intersections and the crossings; the map (crossings, dividers, drivable area) stays
+    the world's own; the island takes the centre line's paint along its core."""
+    import shapely
+    from shapely.ops import unary_union
+
+    from superfusion.datasets.sim.world import YELLOW
+
+    P13, P14 = PHYSICS_MODELS[13], PHYSICS_MODELS[14]
+    assert _changed_fields(P13, P14) == ["asphalt_tint", "road_hatching_per_100m", "version"]
+    assert P13.road_hatching_per_100m == 0 and P13.asphalt_tint == 0
+    kinds: dict[str, int] = {}
+    for seed in (1004, 1005, 1011):  # painted centres (double yellow) with islands among them
+        w, plain = generate_world(seed, 120.0), generate_world(seed, 120.0)
+        add_road_hatching(w, np.random.default_rng(np.random.SeedSequence([seed, 11])), P14.road_hatching_per_100m)
+        assert w.hatched and plain.hatched == []
+        for kind, area in w.hatched:
+            kinds[kind] = kinds.get(kind, 0) + 1
+            assert not area.intersects(w.clip_zone.buffer(3.9)), kind  # clear of the boxes and crossings
+            assert area.difference(w.drivable.buffer(0.05)).area < 0.02 * area.area, kind
+        assert [p.wkb for p in w.ped_crossings] == [p.wkb for p in plain.ped_crossings]
+        assert [ln.wkb for ln in w.lane_dividers + w.road_dividers] == [ln.wkb for ln in plain.lane_dividers
+                                                                        + plain.road_dividers]
+        assert w.drivable.equals(plain.drivable)
+        # every new stripe lies inside its hatched area
+        n_old = sum(len(q) for q, _ in plain.paint)
+        old_c = np.concatenate([q.mean(1) for q, _ in plain.paint])
+        new_c = np.concatenate([q.mean(1) for q, _ in w.paint])
+        assert len(new_c) > n_old - 200
+        areas = unary_union([a.buffer(0.3) for _, a in w.hatched])
+        kept = {tuple(np.round(c, 6)) for c in old_c}
+        added = np.array([c for c in new_c if tuple(np.round(c, 6)) not in kept])
+        assert len(added) > 20 and shapely.contains_xy(areas, added[:, 0], added[:, 1]).mean() > 0.97
+        # the islands' cores have no centre line left
+        for kind, area in w.hatched:
+            if kind == "island":
+                core = area.buffer(-0.4)
+                yellow_old = np.concatenate([q.mean(1) for q, c in plain.paint if c == YELLOW])
+                assert shapely.contains_xy(core, yellow_old[:, 0], yellow_old[:, 1]).any()  # it was there
+                yellow_new = np.concatenate([q.mean(1) for q, c in w.paint[:2] if c == YELLOW])
+                assert not shapely.contains_xy(core, yellow_new[:, 0], yellow_new[:, 1]).any()
+    assert set(kinds) == {"island", "gore", "arrow"}, kinds
+    # a median road has no island (nothing painted in its centre to replace)
+    w = generate_world(1000, 120.0)
+    assert w.roads[0].divider == "median"
+    add_road_hatching(w, np.random.default_rng(np.random.SeedSequence([1000, 11])), 1.0)
+    assert w.hatched and all(k != "island" for k, _ in w.hatched)
+
+
+def test_physics_14_tints_the_asphalt_a_warm_grey_in_the_camera_only(hilly):
+    """Physics 14's asphalt is a warm grey (red up, blue down: the real road's RGB 142/136/129,
+    where the simulator's was colourless and a camera-trained network read the colour as a
+    veto): through the simulator its worlds draw the tint and the hatching (physics 13's
+    none); rendered, the road ahead is warmer and more saturated, the rest of the image and
+    the LiDAR unchanged."""
+    import cv2
+
+    from superfusion.datasets.sim.simulate import _scene_world, _SceneJob
+
+    P13, P14 = PHYSICS_MODELS[13], PHYSICS_MODELS[14]
+    tints = np.array([asphalt_tint(np.random.default_rng(s), P14.asphalt_tint) for s in range(50)])
+    assert (tints[:, 0] > 1.0).all() and (tints[:, 2] < 1.0).all() and (tints[:, 1] == 1.0).all()
+    assert 0.04 < (tints[:, 0] - 1).min() and (tints[:, 0] - 1).max() < 0.26
+    job = dict(index=0, name="scene-0001", location="boston-seaport", seed=1004, origin=np.zeros(2), dataroot=Path("."),
+               version="v1.0-mini", n_samples=2, sweeps_per_sample=1, calib_error_deg=0.0, calib_error_m=0.0,
+               channels=["CAM_FRONT"], weather="clear", image_size=(1600, 900))
+    w13 = _scene_world(_SceneJob(**job, physics=13))[0]
+    w14 = _scene_world(_SceneJob(**job, physics=14))[0]
+    assert np.array_equal(w13.asphalt_rgb, np.ones(3)) and w13.hatched == []
+    assert w14.asphalt_rgb[0] > 1.0 > w14.asphalt_rgb[2] and w14.hatched
+    w, ground = hilly
+    T_c = _ego_matrix(w, 2.0) @ rig.camera_to_ego("CAM_FRONT")
+    size = (800, 450)
+    K = rig.intrinsics("CAM_FRONT") * np.array([[0.5], [0.5], [1.0]])
+
+    def render(rgb):
+        w.asphalt_rgb = np.asarray(rgb, np.float64)
+        try:
+            return render_camera(w, make_look("clear", np.random.default_rng(1)), K, T_c, 2.0,
+                                 np.random.default_rng(2), TextureMap(w, np.random.default_rng(3)), size,
+                                 physics=P13).astype(np.float64)
+        finally:
+            w.asphalt_rgb = np.ones(3)
+
+    grey, warm = render(np.ones(3)), render([1.17, 1.0, 0.83])
+    road = (slice(300, 450), slice(300, 500))  # the carriageway 10-30 m ahead
+    d = (warm - grey)[road]
+    assert d[..., 0].mean() > 3 and d[..., 2].mean() < -3 and abs(d[..., 1].mean()) < 0.3 * d[..., 0].mean()
+    sat = [cv2.cvtColor(im[road].astype(np.uint8), cv2.COLOR_RGB2HSV)[..., 1].mean() for im in (grey, warm)]
+    assert sat[1] > sat[0] + 8
+    assert np.abs(warm - grey)[:150].max() < 1  # the sky and what stands above the horizon: unchanged
+    (p13, _), _ = _sweep(w, ground, physics=P13)
+    (p14, _), _ = _sweep(w, ground, physics=P14)
+    assert np.array_equal(p13, p14)  # the tint is the camera's; no hatching on this world (not added)

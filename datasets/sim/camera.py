@@ -488,6 +488,7 @@ def _terrain_ground(world: World, look: Look, K: np.ndarray, T_world_cam: np.nda
     tw = cv2.remap(tex.img, tmx, tmy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(1.0, 1.0, 0))
     lut = (_ALBEDO_ISP if isp else _ALBEDO).copy()
     lut[CURB] *= np.float32(curb_scale)  # physics 6: weathered kerbs (x 1.0 is exact: physics 2-5 unchanged)
+    lut[ASPHALT] *= world.asphalt_rgb.astype(np.float32)  # physics 14: a tinted grey (x 1.0 before)
     if not world.median_grass:
         lut[MEDIAN] = lut[SIDEWALK] * 0.9
     white, yellow = (_WHITE_ISP, _YELLOW_ISP) if isp else (_WHITE, _YELLOW)

@@ -57,6 +57,12 @@ class Physics:
     lidar_side_texture: float = 0.0
     lidar_side_texture_m: float = 6.0  # the lattice (m) of that factor
     lidar_sidewalk_gain: float = 1.0  # scales the sidewalks' diffuse intensity median (LiDAR; the camera's unchanged)
+    #: the asphalt's warmth in the camera: red up and blue down by this x U(0.3, 1.5) per scene
+    #: (``world.asphalt_tint``; 0: the colourless grey of physics 2-13)
+    asphalt_tint: float = 0.0
+    #: hatched islands, hatched gores and lane arrows on the main road, about this many each per
+    #: 100 m (``world.add_road_hatching``; no map element): stripes that are no crossing
+    road_hatching_per_100m: float = 0.0
 
 
 def _next(prev: Physics, **changes) -> Physics:
@@ -81,7 +87,11 @@ _P12 = _next(_P11, open_lot_share=0.35)
 #: physics 11 (no lots) with the ground beside the road bright in long stretches, as real sidewalks
 #: return whole ring arcs bright (the realism row ``side_bright_arcs_2m``)
 _P13 = _next(_P12, open_lot_share=0.0, lidar_side_texture=0.9, lidar_side_texture_m=8.0, lidar_sidewalk_gain=1.3)
-PHYSICS_MODELS = {p.version: p for p in (_P1, _P2, _P3, _P4, _P5, _P6, _P7, _P8, _P9, _P10, _P11, _P12, _P13)}
+#: physics 13 with the asphalt a warm grey, as the real road (the realism row ``road_saturation_10_30``),
+#: and stripes that are no crossing: hatched islands and gores, lane arrows (on trial)
+_P14 = _next(_P13, asphalt_tint=0.17, road_hatching_per_100m=1.0)
+PHYSICS_MODELS = {p.version: p for p in (_P1, _P2, _P3, _P4, _P5, _P6, _P7, _P8, _P9, _P10, _P11, _P12, _P13,
+                                         _P14)}
 PHYSICS_VERSIONS = tuple(sorted(PHYSICS_MODELS))
 #: the default for new datasets: physics 13 (bright side ground in long stretches) took 28 %
 #: of the real scene's false crossings off lidar_only models over three seeds, at no measured cost on

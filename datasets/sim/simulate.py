@@ -33,7 +33,7 @@ from .physics import PHYSICS, PHYSICS_MODELS, PHYSICS_VERSIONS  # PHYSICS_VERSIO
 from .scenes import scene_plan
 from .tables import Tables, link_chain
 from .terrain import Terrain
-from .world import add_open_lots, clutter_hedges, extra_traffic, generate_world
+from .world import add_open_lots, add_road_hatching, asphalt_tint, clutter_hedges, extra_traffic, generate_world
 
 SAMPLE_DT = 0.5  # s between key frames (2 Hz)
 WEATHERS = ("clear", "overcast", "dusk")
@@ -269,6 +269,12 @@ def _scene_world(job: _SceneJob) -> tuple[Any, Any, np.random.Generator, GroundM
     phys = PHYSICS_MODELS[job.physics]
     if phys.open_lot_share > 0:  # own stream, before the terrain and the clutter, which avoid the lots
         add_open_lots(world, np.random.default_rng(np.random.SeedSequence([job.seed, 10])), phys.open_lot_share)
+    if phys.road_hatching_per_100m > 0:  # own stream, as the lots
+        add_road_hatching(world, np.random.default_rng(np.random.SeedSequence([job.seed, 11])),
+                          phys.road_hatching_per_100m)
+    if phys.asphalt_tint > 0:
+        world.asphalt_rgb = asphalt_tint(np.random.default_rng(np.random.SeedSequence([job.seed, 12])),
+                                         phys.asphalt_tint)
     if phys.terrain:  # own streams: the terrain and the clutter leave the rest of the world as it was
         world.terrain = Terrain.for_physics(world, np.random.default_rng(np.random.SeedSequence([job.seed, 7])), phys)
     if phys.clutter:

@@ -166,6 +166,11 @@ class World:
     terrain: Any = None  # terrain.Terrain (physics 2) or None: the plane z = 0
     hedges: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))  # (H, 6) x, y, yaw, l, w, h (physics 2)
     lots: list = field(default_factory=list)  # open paved lots at road level (Polygon; physics 12, add_open_lots)
+    #: RGB factors on the asphalt's albedo in the camera (physics 14: a tinted grey, ``asphalt_tint``)
+    asphalt_rgb: np.ndarray = field(default_factory=lambda: np.ones(3))
+    #: painted areas that are no map element (physics 14, ``add_road_hatching``): (kind, Polygon),
+    #: kind "island" (hatched median), "gore" (hatched edge) or "arrow"
+    hatched: list = field(default_factory=list)
 
     def ground_z(self, x, y) -> np.ndarray:
         """Road-level ground height at scene-local points (0 on the flat world)."""
@@ -716,3 +721,180 @@ def extra_traffic(world: World, rng: np.random.Generator, per_100m: float) -> li
                 out.append(Vehicle(0, offset, float(s0), v_lane, sign, s, color()))
                 taken.append((float(s0), s[0]))
     return out
+
+
+def asphalt_tint(rng: np.random.Generator, tint: float) -> np.ndarray:
+    """RGB factors on the asphalt's albedo for one scene (physics 14): a warm grey, red up and
+    blue down by ``tint`` x U(0.3, 1.5) (linear light, before the camera's processing, which
+    keeps ``isp_saturation`` of the colour). The real scene's asphalt is RGB 142/136/129
+    (docs/realism.md, "The colour of the road"); the earlier versions' is colourless."""
+    w = tint * float(rng.uniform(0.3, 1.5))
+    return np.array([1.0 + w, 1.0, 1.0 - w])
+
+
+def _bar(p: np.ndarray, q: np.ndarray, width: float) -> np.ndarray:
+    """Quads (Q, 4, 2) of bars of ``width`` from points p (Q, 2) to q (Q, 2)."""
+    d = q - p
+    n = np.stack([-d[:, 1], d[:, 0]], 1) / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    w = width / 2
+    return np.stack([p + w * n, q + w * n, q - w * n, p - w * n], 1)
+
+
+def _xy(road: Road, s, d) -> np.ndarray:
+    """Points (K, 2) at arclengths ``s`` and offsets ``d`` (arrays of one length) of ``road``."""
+    s, d = np.broadcast_arrays(np.asarray(s, np.float64), np.asarray(d, np.float64))
+    x, y, h = road.pose_at(s).T
+    return np.stack([x - d * np.sin(h), y + d * np.cos(h)], 1)
+
+
+def _hatch(road: Road, s0: float, s1: float, d_lo, d_hi, rng: np.random.Generator, chevron: bool) -> list:
+    """The stripes of a hatched area of ``road`` between arclengths s0-s1 and the offsets
+    ``d_lo(s)`` - ``d_hi(s)`` (functions of s): parallel bars at 30-60 degrees to the road
+    every 2-4 m, or (``chevron``) V shapes pointing against the traffic, each half its own
+    quad list (the rasters fill a call's quads even-odd, so halves that touch go apart)."""
+    gap = float(rng.uniform(2.0, 4.0))
+    ang = np.deg2rad(float(rng.uniform(30.0, 60.0)))
+    width = float(rng.uniform(0.25, 0.45))
+    sk = np.arange(s0 + gap / 2, s1 - gap / 4, gap)
+    if not len(sk):
+        return []
+    lo, hi = d_lo(sk), d_hi(sk)
+    keep = hi - lo > 0.4
+    sk, lo, hi = sk[keep], lo[keep], hi[keep]
+    if not len(sk):
+        return []
+    inset = width / 2 + 0.1  # clear of the edge lines
+    lo, hi = lo + inset, hi - inset
+    run = 1.0 / np.tan(ang)
+    if not chevron:
+        return [_bar(_xy(road, sk, lo), _xy(road, sk + (hi - lo) * run, hi), width)]
+    mid = (lo + hi) / 2
+    return [_bar(_xy(road, sk, mid), _xy(road, sk + (hi - mid) * run, hi - 0.05), width),
+            _bar(_xy(road, sk, mid), _xy(road, sk + (mid - lo) * run, lo + 0.05), width)]
+
+
+def _taper(s0: float, s1: float, full: float, ramp: float):
+    """Width (m) along s of an area ``full`` m wide that narrows to nothing over ``ramp`` m at
+    both ends."""
+    def width(s):
+        s = np.asarray(s, np.float64)
+        return full * np.clip(np.minimum(s - s0, s1 - s) / ramp, 0.0, 1.0)
+    return width
+
+
+def _arrow(road: Road, s_tip: float, d: float, sign: int, turn: int) -> list:
+    """Quads of a painted lane arrow whose tip is at (``s_tip``, ``d``), pointing along the
+    road (``sign`` +1) or against it (-1): a 0.18 m shaft 4 m long and a 1 m head, bent
+    left or right (``turn`` -1 / +1; 0: straight)."""
+    sh = 0.18
+    tail, neck = s_tip - sign * 5.0, s_tip - sign * 1.2
+    shaft = _bar(_xy(road, [tail], [d]), _xy(road, [neck], [d]), sh)
+    if turn:
+        # the head sits 0.9 m to the turning side, joined by a short diagonal
+        side = -sign * turn * 0.9  # offsets grow to the left; +turn is a right turn for the driver
+        bend = _bar(_xy(road, [neck - sign * 0.8], [d]), _xy(road, [neck], [d + side]), sh)
+        base = d + side
+        pts = _xy(road, [neck, neck, s_tip, s_tip], [base - 0.5, base + 0.5, base, base])
+        return [shaft, bend, pts[None]]
+    pts = _xy(road, [neck, neck, s_tip, s_tip], [d - 0.5, d + 0.5, d, d])
+    return [shaft, pts[None]]
+
+
+def add_road_hatching(world: World, rng: np.random.Generator, per_100m: float) -> None:
+    """Painted areas that are no map element (physics 14), on the main road about
+    ``per_100m`` each per 100 m, clear of the intersections and crossings:
+
+    - hatched islands on a road with a painted centre: 1.2-3 m wide, 15-45 m long, tapered,
+      with edge lines and diagonal or chevron stripes, yellow (3 in 4) or white, in place of
+      the centre line there (the road divider stays the map's centre line);
+    - hatched gores along a kerb (or a parking strip's edge): 1.5-3.5 m wide, white, with an edge
+      line on the traffic's side;
+    - lane arrows (straight, left, right) in a lane, white.
+
+    Real roads paint stripes that are no crossing (the real scene's gore and chevrons: docs/
+    realism.md, "Trained with the white balance jittered"); worlds without them teach a
+    network that every stripe is one. Drawn from their own stream and appended to the paint,
+    so a world without them is the same as before."""
+    main = world.roads[0]
+    keep_out = world.clip_zone.buffer(4.0)
+    shapely.prepare(keep_out)
+    length = float(main.s[-1] - main.s[0])
+    kinds = ["island", "gore", "arrow"] if main.divider != "median" else ["gore", "arrow"]
+    n = int(rng.poisson(per_100m * len(kinds) * length / 100.0))  # tries; those too near others are dropped
+    quads: dict[int, list] = {WHITE: [], YELLOW: []}
+    extra: list = []  # separate fills: stripes that touch the edge lines (even-odd)
+    taken: list = []
+    centre_gone = []
+    for _ in range(n):
+        kind = str(rng.choice(kinds))
+        span = float(rng.uniform(15.0, 45.0)) if kind != "arrow" else 5.0
+        s0 = float(rng.uniform(main.s[0] + 5.0, main.s[-1] - 5.0 - span))
+        s1 = s0 + span
+        if kind == "island":
+            full = float(rng.uniform(1.2, 3.0))
+            colour = YELLOW if rng.random() < 0.75 else WHITE
+            chevron = bool(rng.random() < 0.4)
+            lo_d, hi_d = -full / 2, full / 2
+        elif kind == "gore":
+            full = float(rng.uniform(1.5, 3.5))
+            colour, chevron = WHITE, False
+            right = bool(rng.random() < 0.5)
+            edge = (main.right_edge + main.parking_w) if right else (main.left_edge - main.parking_w)
+            lo_d, hi_d = (edge, edge + full) if right else (edge - full, edge)
+        else:
+            fwd = bool(rng.random() < 0.5)
+            lane = int(rng.integers(0, main.n_fwd)) if fwd else -int(rng.integers(1, main.n_bwd + 1))
+            turn = int(rng.choice([0, 0, -1, 1]))
+            d = main.lane_offset(lane)
+            lo_d, hi_d, colour = d - 1.0, d + 1.0, WHITE
+        area = main.strip(lo_d, hi_d, s0, s1)
+        if area.is_empty or keep_out.intersects(area) or any(area.intersects(t) for t in taken):
+            continue
+        taken.append(area.buffer(2.0))
+        if kind == "arrow":
+            sign = 1 if fwd else -1
+            parts = _arrow(main, s1 if fwd else s0, d, sign, turn)
+            quads[WHITE] += parts[:1]
+            extra += [(q, WHITE) for q in parts[1:]]
+            world.hatched.append(("arrow", area))
+            continue
+        ramp = min(8.0, span / 3)
+        wid = _taper(s0, s1, full, ramp)
+        ss = np.arange(s0, s1 + 0.25, 0.5)
+        if kind == "island":
+            def d_lo(s, wid=wid):
+                return -wid(s) / 2
+
+            def d_hi(s, wid=wid):
+                return wid(s) / 2
+            for sgn in (-1, 1):
+                quads[colour].append(_quads_along(_xy(main, ss, sgn * wid(ss) / 2), LINE_W))
+            centre_gone.append(main.strip(-full / 2 - 0.05, full / 2 + 0.05, s0, s1))
+        else:
+            sgn = 1.0 if right else -1.0  # from the kerb towards the traffic
+
+            def d_lo(s, wid=wid, edge=edge, sgn=sgn):
+                return np.minimum(edge, edge + sgn * wid(s))
+
+            def d_hi(s, wid=wid, edge=edge, sgn=sgn):
+                return np.maximum(edge, edge + sgn * wid(s))
+            quads[WHITE].append(_quads_along(_xy(main, ss, edge + sgn * wid(ss)), LINE_W))
+        for q in _hatch(main, s0, s1, d_lo, d_hi, rng, chevron):
+            extra.append((q, colour))
+        world.hatched.append((kind, area))
+    if centre_gone:  # the island replaces the centre line along it
+        gone = unary_union(centre_gone)
+        shapely.prepare(gone)
+        paint = []
+        for q, colour in world.paint:
+            c = q.mean(1)
+            if colour == YELLOW:
+                q = q[~shapely.contains_xy(gone, c[:, 0], c[:, 1])]
+            if len(q):
+                paint.append((q, colour))
+        world.paint = paint
+    for colour, qs in quads.items():
+        qs = [q for q in qs if len(q)]
+        if qs:
+            world.paint.append((np.concatenate(qs), colour))
+    world.paint += [(q, c) for q, c in extra if len(q)]
