@@ -565,6 +565,14 @@ def _start_run(model_cfg, out: Path, cfg: TrainConfig, log, device, info) -> _Ru
     return _Run(model_cfg, cfg, info, device, log, out, prec, model, opt, criterion)
 
 
+def _config_diff(saved: ModelConfig, current: ModelConfig, ignore: tuple[str, ...] = ()) -> list[str]:
+    """The model-config fields (sorted) in which a checkpoint's config differs from this run's,
+    leaving out ``ignore``: what --resume and --init-from refuse a checkpoint for."""
+    a = {k: v for k, v in saved.to_dict().items() if k not in ignore}
+    b = {k: v for k, v in current.to_dict().items() if k not in ignore}
+    return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+
+
 def _resume(run: _Run) -> tuple[int, int]:
     """The run's network, optimiser, step, best IoU and random state from its checkpoint
     (which must be of the same model config and precision); returns the epoch to start and
@@ -574,9 +582,10 @@ def _resume(run: _Run) -> tuple[int, int]:
         raise ModelError(f"--resume: no checkpoint at {ck_path}")
     ck = load_checkpoint(ck_path, run.device)
     saved = ModelConfig.from_json(ck["config"])
-    if saved.to_dict() != run.model_cfg.to_dict():
+    diff = _config_diff(saved, run.model_cfg)
+    if diff:
         raise ConfigError(f"--resume: {ck_path} was trained with another model config "
-                          f"({saved.preset}/{saved.variant}); use a new --out")
+                          f"({saved.preset}/{saved.variant}, differs in {', '.join(diff)}); use a new --out")
     run.model.load_state_dict(ck["model"])
     run.opt.load_state_dict(ck["optimizer"])
     if ck.get("precision", prec.name) != prec.name:  # (checkpoints before this field: not checked)
@@ -595,11 +604,8 @@ def _init_weights(run: _Run, ck_path: Path) -> None:
     if not ck_path.is_file():
         raise ModelError(f"--init-from: no checkpoint at {ck_path}")
     ck = load_checkpoint(ck_path, run.device)
-    saved = ModelConfig.from_json(ck["config"])
-    a = {k: v for k, v in saved.to_dict().items() if k != "extra"}
-    b = {k: v for k, v in run.model_cfg.to_dict().items() if k != "extra"}
-    if a != b:
-        diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    diff = _config_diff(ModelConfig.from_json(ck["config"]), run.model_cfg, ignore=("extra",))
+    if diff:
         raise ConfigError(f"--init-from: {ck_path} is of another model config (differs in {', '.join(diff)}); "
                           "expected the preset, variant and settings of this run")
     run.model.load_state_dict(ck["model"])

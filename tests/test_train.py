@@ -87,7 +87,7 @@ def test_resume_continues_to_the_same_weights_bit_for_bit(simroot, cache_root, t
     mb = [json.loads(s) for s in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
     assert ma[-1]["val"]["loss"] == mb[-1]["val"]["loss"]
     # a different model config cannot resume this run
-    with pytest.raises(ConfigError, match="resume"):
+    with pytest.raises(ConfigError, match="resume.*differs in .*variant"):
         fit(preset("tiny", "lidar_only"), train, val, tmp_path / "b", TrainConfig(**tc), resume=True,
             log=lambda s: None)
     with pytest.raises(ModelError, match="no checkpoint"):
