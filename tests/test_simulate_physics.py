@@ -23,8 +23,14 @@ from superfusion.datasets.sim.lidar import MOUNT_BLOCKED, N_AZIMUTH, N_BEAMS, ca
 from superfusion.datasets.sim.physics import PHYSICS, PHYSICS_MODELS, Physics
 from superfusion.datasets.sim.simulate import _ego_matrix, simulate
 from superfusion.datasets.sim.terrain import Terrain
-from superfusion.datasets.sim.world import (add_open_lots, add_road_hatching, asphalt_tint, clutter_hedges, extra_traffic,
-                                            generate_world)
+from superfusion.datasets.sim.world import (
+    add_open_lots,
+    add_road_hatching,
+    asphalt_tint,
+    clutter_hedges,
+    extra_traffic,
+    generate_world,
+)
 from superfusion.runtime.geometry import invert_transform, transform_points
 
 P2 = PHYSICS_MODELS[2]

@@ -747,9 +747,9 @@ def _xy(road: Road, s, d) -> np.ndarray:
     return np.stack([x - d * np.sin(h), y + d * np.cos(h)], 1)
 
 
-def _hatch(road: Road, s0: float, s1: float, d_lo, d_hi, rng: np.random.Generator, chevron: bool) -> list:
+def _hatch(road: Road, s0: float, s1: float, bounds, rng: np.random.Generator, chevron: bool) -> list:
     """The stripes of a hatched area of ``road`` between arclengths s0-s1 and the offsets
-    ``d_lo(s)`` - ``d_hi(s)`` (functions of s): parallel bars at 30-60 degrees to the road
+    ``bounds(s)`` = (low, high) (arrays over s): parallel bars at 30-60 degrees to the road
     every 2-4 m, or (``chevron``) V shapes pointing against the traffic, each half its own
     quad list (the rasters fill a call's quads even-odd, so halves that touch go apart)."""
     gap = float(rng.uniform(2.0, 4.0))
@@ -758,7 +758,7 @@ def _hatch(road: Road, s0: float, s1: float, d_lo, d_hi, rng: np.random.Generato
     sk = np.arange(s0 + gap / 2, s1 - gap / 4, gap)
     if not len(sk):
         return []
-    lo, hi = d_lo(sk), d_hi(sk)
+    lo, hi = bounds(sk)
     keep = hi - lo > 0.4
     sk, lo, hi = sk[keep], lo[keep], hi[keep]
     if not len(sk):
@@ -816,7 +816,7 @@ def add_road_hatching(world: World, rng: np.random.Generator, per_100m: float) -
     network that every stripe is one. Drawn from their own stream and appended to the paint,
     so a world without them is the same as before."""
     main = world.roads[0]
-    keep_out = world.clip_zone.buffer(4.0)
+    keep_out = world.clip_zone.buffer(4.0)  # type: ignore[attr-defined]  (a shapely geometry)
     shapely.prepare(keep_out)
     length = float(main.s[-1] - main.s[0])
     kinds = ["island", "gore", "arrow"] if main.divider != "median" else ["gore", "arrow"]
@@ -830,58 +830,54 @@ def add_road_hatching(world: World, rng: np.random.Generator, per_100m: float) -
         span = float(rng.uniform(15.0, 45.0)) if kind != "arrow" else 5.0
         s0 = float(rng.uniform(main.s[0] + 5.0, main.s[-1] - 5.0 - span))
         s1 = s0 + span
+        # the area's offsets: the centre and width of an island; the kerb and the side the hatching grows to
+        # for a gore (+1: to the left); a lane's centre for an arrow
+        chevron, sign, turn = False, 1, 0
         if kind == "island":
             full = float(rng.uniform(1.2, 3.0))
             colour = YELLOW if rng.random() < 0.75 else WHITE
             chevron = bool(rng.random() < 0.4)
+            edge, grow = 0.0, 0.0
             lo_d, hi_d = -full / 2, full / 2
         elif kind == "gore":
             full = float(rng.uniform(1.5, 3.5))
-            colour, chevron = WHITE, False
+            colour = WHITE
             right = bool(rng.random() < 0.5)
             edge = (main.right_edge + main.parking_w) if right else (main.left_edge - main.parking_w)
+            grow = 1.0 if right else -1.0  # from the kerb towards the traffic
             lo_d, hi_d = (edge, edge + full) if right else (edge - full, edge)
         else:
-            fwd = bool(rng.random() < 0.5)
-            lane = int(rng.integers(0, main.n_fwd)) if fwd else -int(rng.integers(1, main.n_bwd + 1))
+            full, grow = 2.0, 0.0
+            sign = 1 if rng.random() < 0.5 else -1  # +1: the forward lanes, the arrow along the road
+            lane = int(rng.integers(0, main.n_fwd)) if sign > 0 else -int(rng.integers(1, main.n_bwd + 1))
             turn = int(rng.choice([0, 0, -1, 1]))
-            d = main.lane_offset(lane)
-            lo_d, hi_d, colour = d - 1.0, d + 1.0, WHITE
+            edge = main.lane_offset(lane)
+            lo_d, hi_d, colour = edge - 1.0, edge + 1.0, WHITE
         area = main.strip(lo_d, hi_d, s0, s1)
         if area.is_empty or keep_out.intersects(area) or any(area.intersects(t) for t in taken):
             continue
         taken.append(area.buffer(2.0))
+        world.hatched.append((kind, area))
         if kind == "arrow":
-            sign = 1 if fwd else -1
-            parts = _arrow(main, s1 if fwd else s0, d, sign, turn)
+            parts = _arrow(main, s1 if sign > 0 else s0, edge, sign, turn)
             quads[WHITE] += parts[:1]
             extra += [(q, WHITE) for q in parts[1:]]
-            world.hatched.append(("arrow", area))
             continue
-        ramp = min(8.0, span / 3)
-        wid = _taper(s0, s1, full, ramp)
+        wid = _taper(s0, s1, full, min(8.0, span / 3))
         ss = np.arange(s0, s1 + 0.25, 0.5)
-        if kind == "island":
-            def d_lo(s, wid=wid):
-                return -wid(s) / 2
 
-            def d_hi(s, wid=wid):
-                return wid(s) / 2
-            for sgn in (-1, 1):
-                quads[colour].append(_quads_along(_xy(main, ss, sgn * wid(ss) / 2), LINE_W))
+        def bounds(s, wid=wid, edge=edge, grow=grow, island=kind == "island"):
+            w = wid(s)
+            if island:  # centred on the road's centre line
+                return edge - w / 2, edge + w / 2
+            return np.minimum(edge, edge + grow * w), np.maximum(edge, edge + grow * w)
+        if kind == "island":
+            for side in (-1, 1):
+                quads[colour].append(_quads_along(_xy(main, ss, side * wid(ss) / 2), LINE_W))
             centre_gone.append(main.strip(-full / 2 - 0.05, full / 2 + 0.05, s0, s1))
         else:
-            sgn = 1.0 if right else -1.0  # from the kerb towards the traffic
-
-            def d_lo(s, wid=wid, edge=edge, sgn=sgn):
-                return np.minimum(edge, edge + sgn * wid(s))
-
-            def d_hi(s, wid=wid, edge=edge, sgn=sgn):
-                return np.maximum(edge, edge + sgn * wid(s))
-            quads[WHITE].append(_quads_along(_xy(main, ss, edge + sgn * wid(ss)), LINE_W))
-        for q in _hatch(main, s0, s1, d_lo, d_hi, rng, chevron):
-            extra.append((q, colour))
-        world.hatched.append((kind, area))
+            quads[WHITE].append(_quads_along(_xy(main, ss, edge + grow * wid(ss)), LINE_W))
+        extra += [(q, colour) for q in _hatch(main, s0, s1, bounds, rng, chevron)]
     if centre_gone:  # the island replaces the centre line along it
         gone = unary_union(centre_gone)
         shapely.prepare(gone)
