@@ -87,6 +87,17 @@ def cache_folder(cache_root: str | Path, spec: CacheSpec) -> Path:
     return Path(cache_root) / f"samples-{spec.key()}"
 
 
+def source_stamp(reader, token: str) -> str:
+    """A fingerprint of the files a cached sample was built from: sha1 of the key frame's
+    CAM_FRONT image and LIDAR_TOP sweep (16 hex digits). Tokens name a sample, not its data:
+    a world rebuilt in place with another simulator version keeps its tokens, so the cache
+    compares this to know a stored sample is stale."""
+    h = hashlib.sha1()
+    for channel in ("CAM_FRONT", "LIDAR_TOP"):
+        h.update(reader.path(reader.key_sample_data(token, channel)).read_bytes())
+    return h.hexdigest()[:16]
+
+
 def build_sample(reader, token: str, spec: CacheSpec, grid) -> dict:
     """Read and preprocess one sample (the expensive part) into cacheable arrays."""
     from superfusion.datasets.gt import sample_targets
@@ -112,6 +123,7 @@ def build_sample(reader, token: str, spec: CacheSpec, grid) -> dict:
         "depth_target": t["depth_target"],
         "elements": elements,
         "source_size": np.array(frame.image.shape[1::-1], np.int64),  # (W0, H0): the public frustum's
+        "source_stamp": source_stamp(reader, token),
     }
 
 
@@ -124,7 +136,8 @@ def save_sample(path: Path, s: dict) -> None:
         np.savez(f, image=s["image"], K=s["K"], cam_to_ego=s["cam_to_ego"], points=s["points"],
                  depth_target=s["depth_target"].astype(np.int16), elem_cls=np.array([e.cls for e in els], np.int64),
                  elem_len=lens, elem_pts=pts.astype(np.float64), token=np.array(s["token"]),
-                 **({"source_size": s["source_size"]} if s.get("source_size") is not None else {}))
+                 **({"source_size": s["source_size"]} if s.get("source_size") is not None else {}),
+                 **({"source_stamp": np.array(s["source_stamp"])} if s.get("source_stamp") else {}))
 
 
 def load_sample(path: Path) -> dict:
@@ -134,7 +147,14 @@ def load_sample(path: Path) -> dict:
         els = [MapElement(int(c), pts[a:b], 1.0, i + 1) for i, (c, a, b) in enumerate(zip(cls, starts[:-1], starts[1:]))]
         return {"token": str(z["token"]), "image": z["image"], "K": z["K"], "cam_to_ego": z["cam_to_ego"],
                 "points": z["points"], "depth_target": z["depth_target"].astype(np.int64), "elements": els,
-                "source_size": tuple(int(v) for v in z["source_size"]) if "source_size" in z.files else None}
+                "source_size": tuple(int(v) for v in z["source_size"]) if "source_size" in z.files else None,
+                "source_stamp": str(z["source_stamp"]) if "source_stamp" in z.files else None}
+
+
+def stored_stamp(path: Path) -> str | None:
+    """The source stamp of a cached sample file (None: written before stamps were kept)."""
+    with np.load(path) as z:
+        return str(z["source_stamp"]) if "source_stamp" in z.files else None
 
 
 class MapDataset(Dataset):
@@ -179,7 +199,10 @@ class MapDataset(Dataset):
         p = self.path(i)
         if p.is_file():
             try:
-                return load_sample(p)
+                s = load_sample(p)
+                # stale: the dataroot's files were rewritten since (stamp-less files of older caches are kept)
+                if s["source_stamp"] is None or s["source_stamp"] == source_stamp(self.reader, self.tokens[i]):
+                    return s
             except (OSError, ValueError, KeyError, EOFError):
                 pass  # a damaged file (should not happen: writes are atomic): rebuild it
         s = build_sample(self.reader, self.tokens[i], self.spec, self.config.grid)
@@ -195,7 +218,15 @@ class MapDataset(Dataset):
         return s
 
     def missing(self) -> list[int]:
-        return [i for i in range(len(self)) if not self.path(i).is_file()]
+        """The samples to build: not in the cache, or stored from files that have changed since."""
+        return [i for i in range(len(self)) if not self.path(i).is_file() or self._stale(i)]
+
+    def _stale(self, i: int) -> bool:
+        try:
+            stored = stored_stamp(self.path(i))
+        except (OSError, ValueError, KeyError, EOFError):
+            return True
+        return stored is not None and stored != source_stamp(self.reader, self.tokens[i])
 
 
 class Collate:

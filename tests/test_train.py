@@ -246,3 +246,34 @@ def test_init_from_fine_tunes_from_another_runs_weights_and_refuses_another_conf
     assert "--init-from" in err and "variant" in err
     assert main(base + ["--out", str(tmp_path / "bad2"), "--init-from", str(tmp_path / "none.pt")]) == 1
     assert "--init-from" in capsys.readouterr().err
+
+
+def test_a_world_rebuilt_in_place_is_not_read_from_a_stale_cache(tmp_path):
+    """Sample tokens name a sample, not its data: a world rebuilt at the same path with
+    another simulator version keeps its tokens (physics 13 and 14 of one seed do), so the
+    cache keeps a fingerprint of the files each sample was built from and rebuilds the ones
+    whose files changed; a file written before fingerprints were kept is still read."""
+    import numpy as np
+
+    from superfusion.datasets.sim.simulate import simulate
+    from superfusion.export.data import save_sample, source_stamp
+
+    root, cache = tmp_path / "world", tmp_path / "cache"
+    simulate(root, n_scenes=1, n_samples=2, sweeps_per_sample=2, progress=False, image_size=(480, 270), physics=13)
+    r = NuScenesReader(root)
+    tokens = r.sample_tokens()
+    ds = MapDataset(root, "v1.0-mini", tokens, preset("tiny"), cache, None, seed=0)
+    assert build_cache(ds, 0, progress=False) == len(tokens) and ds.missing() == []
+    old = load_sample(ds.path(0))
+    assert old["source_stamp"] == source_stamp(r, tokens[0])
+    simulate(root, n_scenes=1, n_samples=2, sweeps_per_sample=2, progress=False, image_size=(480, 270), physics=14)
+    r2 = NuScenesReader(root)
+    assert r2.sample_tokens() == tokens  # the same tokens, other images
+    assert ds.missing() == list(range(len(tokens)))
+    new = MapDataset(root, "v1.0-mini", tokens, preset("tiny"), cache, None, seed=0).cached(0)
+    assert not np.array_equal(new["image"], old["image"]) and new["source_stamp"] != old["source_stamp"]
+    assert load_sample(ds.path(0))["source_stamp"] == new["source_stamp"]  # written back
+    # a cache file without a fingerprint (older caches) is trusted as it is
+    legacy = {**new, "source_stamp": None, "image": np.zeros_like(new["image"])}
+    save_sample(ds.path(1), legacy)
+    assert 1 not in ds.missing() and not ds.cached(1)["image"].any()
