@@ -132,15 +132,16 @@ def save_sample(path: Path, s: dict) -> None:
     els = s["elements"]
     lens = np.array([len(e.points) for e in els], np.int64)
     pts = np.concatenate([e.points for e in els]) if els else np.zeros((0, 2))
-    extra: dict[str, np.ndarray] = {}
+    arrays: dict[str, Any] = dict(  # Any, not ndarray: pyright would match a value to savez(allow_pickle=)
+        image=s["image"], K=s["K"], cam_to_ego=s["cam_to_ego"], points=s["points"],
+        depth_target=s["depth_target"].astype(np.int16), elem_cls=np.array([e.cls for e in els], np.int64),
+        elem_len=lens, elem_pts=pts.astype(np.float64), token=np.array(s["token"]))
     if s.get("source_size") is not None:
-        extra["source_size"] = np.asarray(s["source_size"])
+        arrays["source_size"] = np.asarray(s["source_size"])
     if s.get("source_stamp"):
-        extra["source_stamp"] = np.array(s["source_stamp"])
+        arrays["source_stamp"] = np.array(s["source_stamp"])
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        np.savez(f, image=s["image"], K=s["K"], cam_to_ego=s["cam_to_ego"], points=s["points"],
-                 depth_target=s["depth_target"].astype(np.int16), elem_cls=np.array([e.cls for e in els], np.int64),
-                 elem_len=lens, elem_pts=pts.astype(np.float64), token=np.array(s["token"]), **extra)
+        np.savez(f, **arrays)
 
 
 def load_sample(path: Path) -> dict:
