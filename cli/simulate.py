@@ -24,7 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preview", action="store_true", help="write preview pictures to DATAROOT/preview")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--physics", type=int, default=None,
-                        help=f"sensor / terrain model version (default {PHYSICS}; 12 and 14 are on trial; "
+                        help=f"sensor / terrain model version (default {PHYSICS}; 12, 14 and 15 are on trial; "
                              "benchmarks pin one)")
     parser.add_argument("--no-true-depth", action="store_true",
                         help="do not write the cameras' true depth images (sim/<version>/depth/)")

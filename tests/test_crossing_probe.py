@@ -251,3 +251,38 @@ def test_lift_without_leaves_out_exactly_the_dropped_frustum_points(sim_small):
     assert all(after[d] == before[d] for d in after)
     hw = cfg.feature_size[0] * cfg.feature_size[1]
     assert np.array_equal(out["frustum_feature_index"], out["frustum_depth_index"] % hw)
+
+
+def _load_script(name: str):
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[1] / "scripts" / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_crossing_cue_sees_a_line_across_the_view_in_the_ego_frame_and_counts_physics_15_bare_junctions():
+    """scripts/crossing_cue.py: a divider 30 m ahead running across the view is "across"; the
+    same line seen with the car turned 90 degrees runs along the view and is not; a crossing
+    counts only inside the 5-90 m box ahead. On placed worlds, physics 13 shows every line
+    across with a crossing, and physics 15's bare junctions break that."""
+    from types import SimpleNamespace
+
+    from shapely.geometry import LineString, Polygon
+
+    cue = _load_script("crossing_cue")
+    line = LineString([(30.0, -10.0), (30.0, 10.0)])
+    behind = Polygon([(-20, -5), (-16, -5), (-16, 5), (-20, 5)])
+
+    def world(yaw, crossings):
+        return SimpleNamespace(ego_pose=lambda t: (0.0, 0.0, yaw), lane_dividers=[line], road_dividers=[],
+                               ped_crossings=crossings)
+
+    assert cue.frame_cues(world(0.0, [behind]), 0.0) == (False, True)
+    assert cue.frame_cues(world(np.pi / 2, []), 0.0) == (False, False)  # now x = 30 m is 30 m to the right
+    ahead = Polygon([(40, -5), (44, -5), (44, 5), (40, 5)])
+    assert cue.frame_cues(world(0.0, [ahead]), 0.0) == (True, True)
+    n13, n15 = (cue.count(seed=100, scenes=4, samples=10, physics=p) for p in (13, 15))
+    assert n13["frames"] == n15["frames"] == 40 and n13["divider_across"] == n15["divider_across"] > 0
+    assert n13["divider_across_with_crossing"] == n13["divider_across"]
+    assert n15["crossing_ahead"] < n13["crossing_ahead"]

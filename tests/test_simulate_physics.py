@@ -53,7 +53,7 @@ def hilly():
 def test_new_datasets_use_the_newest_physics_and_benchmarks_pin_theirs():
     from superfusion.jobs.demo import BUNDLED_PHYSICS
 
-    assert PHYSICS == 13 and max(PHYSICS_MODELS) == 14  # physics 12 and 14 are on trial (datasets/sim/physics.py)
+    assert PHYSICS == 13 and max(PHYSICS_MODELS) == 15  # physics 12, 14 and 15 are on trial (datasets/sim/physics.py)
     # the demo drive is made with the physics the bundled model was trained on
     model_card = (Path(__file__).resolve().parents[1] / "models" / "README.md").read_text()
     assert BUNDLED_PHYSICS == 2 and "sim-v2" in model_card
@@ -755,3 +755,66 @@ def test_physics_14_tints_the_asphalt_a_warm_grey_in_the_camera_only(hilly):
     (p13, _), _ = _sweep(w, ground, physics=P13)
     (p14, _), _ = _sweep(w, ground, physics=P14)
     assert np.array_equal(p13, p14)  # the tint is the camera's; no hatching on this world (not added)
+
+
+def test_physics_15_leaves_a_share_of_the_intersections_bare_of_zebras_in_the_paint_and_the_map():
+    """Physics 15 leaves 40 % of the intersections without zebra crossings (in physics 2-14
+    every intersection has them, so every training frame with a divider across the view shows
+    a crossing too, and the camera learns lines across as one). A bare intersection loses its
+    zebras' paint and their map polygons and nothing else; the scenes the simulator renders and
+    the map it writes agree on which ones are bare."""
+    import shapely
+    from shapely.ops import unary_union
+
+    from superfusion.datasets.sim.scenes import scene_plan
+    from superfusion.datasets.sim.simulate import _place_worlds, _scene_world
+    from superfusion.datasets.sim.world import WHITE
+
+    P14, P15 = PHYSICS_MODELS[14], PHYSICS_MODELS[15]
+    assert _changed_fields(P14, P15) == ["bare_intersection_share", "version"]
+    assert P14.bare_intersection_share == 0 and P15.bare_intersection_share == 0.4
+    n_inter = n_bare = 0
+    for seed in range(20):
+        plain, bare = generate_world(seed, 150.0), generate_world(seed, 150.0, bare_intersection_share=0.4)
+        assert [p.wkb for p in generate_world(seed, 150.0).ped_crossings] == [p.wkb for p in plain.ped_crossings]
+        kept = {p.wkb for p in bare.ped_crossings}
+        assert kept <= {p.wkb for p in plain.ped_crossings}
+        gone = [p for p in plain.ped_crossings if p.wkb not in kept]
+        for box in plain.boxes:  # an intersection keeps all of its zebras or none
+            near = [p for p in plain.ped_crossings if p.distance(box) < 8.0]
+            lost = [p for p in near if p.wkb not in kept]
+            assert lost in ([], near)
+            n_inter += bool(near)
+            n_bare += bool(near) and bool(lost)
+        assert all(min(p.distance(b) for b in plain.boxes) < 8.0 for p in gone)  # mid-block ones stay
+        # everything else as it was: lines and their gaps, stop lines, surfaces, objects, traffic
+        assert [ln.wkb for ln in bare.lane_dividers + bare.road_dividers] == [
+            ln.wkb for ln in plain.lane_dividers + plain.road_dividers]
+        assert [p.wkb for p in bare.stop_lines] == [p.wkb for p in plain.stop_lines]
+        assert bare.drivable.equals(plain.drivable) and bare.clip_zone.equals(plain.clip_zone)
+        assert np.array_equal(bare.buildings, plain.buildings) and bare.vehicles == plain.vehicles
+        # the white paint lost exactly the zebras' bars, all of them inside the lost crossings
+        white = {c: q for q, c in plain.paint}[WHITE]
+        white_b = {c: q for q, c in bare.paint}.get(WHITE, np.zeros((0, 4, 2)))
+        left = {q.tobytes() for q in white_b}
+        lost_q = np.array([q for q in white if q.tobytes() not in left]).reshape(-1, 4, 2)
+        assert len(white_b) + len(lost_q) == len(white)
+        if gone:
+            c = lost_q.mean(1)
+            assert len(c) >= 4 * len(gone) and shapely.contains_xy(unary_union(gone).buffer(0.05), c[:, 0], c[:, 1]).all()
+        else:
+            assert not len(lost_q)
+    assert n_inter >= 15 and 0.2 < n_bare / n_inter < 0.6, (n_bare, n_inter)
+    # through the simulator: the map written (the placed worlds) and the rendered scene agree
+    plan = scene_plan(3, 4)
+    args = dict(dataroot=Path("."), version="v1.0-mini", n_samples=4, sweeps_per_sample=1, calib_error_deg=0.0,
+                calib_error_m=0.0, channels=["CAM_FRONT"], weather="clear", image_size=(1600, 900), true_depth=False,
+                t0_us=0)
+    counts = {}
+    for physics in (14, 15):
+        maps, jobs = _place_worlds(plan, 4, 4, 1, dict(args, physics=physics))
+        mapped = sum(len(m.layers["ped_crossing"]) for m in maps.values())
+        rendered = sum(len(_scene_world(j)[0].ped_crossings) for j in jobs)
+        assert mapped == rendered
+        counts[physics] = mapped
+    assert counts[15] < counts[14]

@@ -63,6 +63,10 @@ class Physics:
     #: hatched islands, hatched gores and lane arrows on the main road, about this many each per
     #: 100 m (``world.add_road_hatching``; no map element): stripes that are no crossing
     road_hatching_per_100m: float = 0.0
+    #: share of the intersections without zebra crossings, painted or mapped (``world.generate_world``;
+    #: the rest as it was): in physics 2-14 every intersection has them, so every training frame whose
+    #: map shows a divider across the view also shows a crossing ahead (218 of 218 on sim-v4's trainval)
+    bare_intersection_share: float = 0.0
 
 
 def _next(prev: Physics, **changes) -> Physics:
@@ -90,8 +94,11 @@ _P13 = _next(_P12, open_lot_share=0.0, lidar_side_texture=0.9, lidar_side_textur
 #: physics 13 with the asphalt a warm grey, as the real road (the realism row ``road_saturation_10_30``),
 #: and stripes that are no crossing: hatched islands and gores, lane arrows (on trial)
 _P14 = _next(_P13, asphalt_tint=0.17, road_hatching_per_100m=1.0)
+#: physics 14 with 40 % of the intersections bare of zebras, as real junctions and roundabouts
+#: often are (the real scene's false crossings at its roundabout lie on lane lines seen across the view)
+_P15 = _next(_P14, bare_intersection_share=0.4)
 PHYSICS_MODELS = {p.version: p for p in (_P1, _P2, _P3, _P4, _P5, _P6, _P7, _P8, _P9, _P10, _P11, _P12, _P13,
-                                         _P14)}
+                                         _P14, _P15)}
 PHYSICS_VERSIONS = tuple(sorted(PHYSICS_MODELS))
 #: the default for new datasets: physics 13 (bright side ground in long stretches) took 28 %
 #: of the real scene's false crossings off lidar_only models over three seeds, at no measured cost on

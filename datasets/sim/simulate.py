@@ -115,7 +115,8 @@ def _place_worlds(plan: list, seed: int, n_samples: int, sweeps_per_sample: int,
     jobs = []
     for si, (name, location, _split) in enumerate(plan):
         s_seed = _scene_seed(seed, si)
-        world = generate_world(s_seed, drive_length=_drive_length(n_samples, sweeps_per_sample))
+        world = generate_world(s_seed, drive_length=_drive_length(n_samples, sweeps_per_sample),
+                               bare_intersection_share=PHYSICS_MODELS[job_args["physics"]].bare_intersection_share)
         x0, y0, x1, y1 = world.bounds
         cur = cursors.get(location, 0.0)
         world.origin = np.array([cur + 150.0 - x0, 150.0 - y0])
@@ -264,9 +265,10 @@ def _scene_world(job: _SceneJob) -> tuple[Any, Any, np.random.Generator, GroundM
     """(world, physics model, the scene's main random stream, ground map, texture, look):
     the world with its physics' terrain, clutter and extra traffic, each from its own stream,
     and the weather drawn first from the main stream."""
-    world = generate_world(job.seed, drive_length=_drive_length(job.n_samples, job.sweeps_per_sample))
-    world.origin = np.asarray(job.origin, dtype=np.float64)
     phys = PHYSICS_MODELS[job.physics]
+    world = generate_world(job.seed, drive_length=_drive_length(job.n_samples, job.sweeps_per_sample),
+                           bare_intersection_share=phys.bare_intersection_share)  # as _place_worlds: the map's
+    world.origin = np.asarray(job.origin, dtype=np.float64)
     if phys.open_lot_share > 0:  # own stream, before the terrain and the clutter, which avoid the lots
         add_open_lots(world, np.random.default_rng(np.random.SeedSequence([job.seed, 10])), phys.open_lot_share)
     if phys.road_hatching_per_100m > 0:  # own stream, as the lots

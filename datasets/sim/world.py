@@ -279,11 +279,14 @@ def _zebra(road: Road, s_mid: float, width: float, d0: float, d1: float):
     return poly, bars
 
 
-def generate_world(seed: int, drive_length: float) -> World:
+def generate_world(seed: int, drive_length: float, bare_intersection_share: float = 0.0) -> World:
     """A random world whose main road is long enough for ``drive_length`` metres of ego
     travel plus 90+ m of look-ahead and 50 m behind. Deterministic for ``seed``: the
-    steps below draw from one generator in this order."""
+    steps below draw from one generator in this order. With ``bare_intersection_share``
+    (physics 15) that share of the intersections has no zebra crossings, drawn from a stream
+    of its own; the rest of the world is as without it."""
     rng = np.random.default_rng(seed)
+    bare = np.random.default_rng(np.random.SeedSequence([seed, 13])) if bare_intersection_share > 0 else None
     ego_s0 = 55.0
     total = ego_s0 + drive_length + 140.0
     pieces = _pieces(rng, total)
@@ -296,7 +299,7 @@ def generate_world(seed: int, drive_length: float) -> World:
         acc += L
     main = _road(rng, center, heading, s, straights)
     curb_h = float(rng.uniform(0.10, 0.20))
-    cross_roads, marks = _intersections(rng, main, straights, ego_s0)
+    cross_roads, marks = _intersections(rng, main, straights, ego_s0, bare, bare_intersection_share)
     roads = [main] + cross_roads
     surf = _surfaces(roads, marks["boxes"], marks["crossing_polys"])
     lanes, lane_divs, road_divs, paint = _lanes_and_paint(roads, surf["box_union"], surf["clip_zone"],
@@ -321,9 +324,12 @@ def generate_world(seed: int, drive_length: float) -> World:
     )
 
 
-def _intersections(rng: np.random.Generator, main: Road, straights: list, ego_s0: float):
+def _intersections(rng: np.random.Generator, main: Road, straights: list, ego_s0: float,
+                   bare: np.random.Generator | None = None, bare_share: float = 0.0):
     """Cross roads at intersections on the main road's straights, the zebra crossings
-    around them and mid-block ones. Returns (cross roads, {"boxes", "crossings",
+    around them and mid-block ones. An intersection is bare (no zebra painted on any of its
+    arms and none in the map; everything else as it was: stop lines, the gaps in the lines)
+    with ``bare_share``, drawn from ``bare``. Returns (cross roads, {"boxes", "crossings",
     "stop_lines", "crossing_polys", "zebra_quads"})."""
     roads: list[Road] = []
     boxes, crossings, stop_lines, crossing_polys = [], [], [], []
@@ -355,13 +361,15 @@ def _intersections(rng: np.random.Generator, main: Road, straights: list, ego_s0
         box = main.strip(main.right_edge, main.left_edge, sc - hw, sc + hw)
         boxes.append(box)
         cw = float(rng.uniform(3.0, 4.0))
+        zebras = bare is None or bare.random() >= bare_share
         # crossings over the main road on both sides of the box
         for sgn in (-1, 1):
             sm = sc + sgn * (hw + 1.0 + cw / 2)
             poly, bars = _zebra(main, sm, cw, main.right_edge, main.left_edge)
-            crossings.append(poly)
-            zebra_quads.append(bars)
-            crossing_polys.append(poly.buffer(0.6))
+            if zebras:
+                crossings.append(poly)
+                zebra_quads.append(bars)
+            crossing_polys.append(poly.buffer(0.6))  # bare or not, the lines keep clear of it
             # stop line of the lanes approaching this side of the intersection
             s_stop = sm + sgn * (cw / 2 + 1.2)
             if sgn < 0:  # forward lanes approach from low s
@@ -374,8 +382,9 @@ def _intersections(rng: np.random.Generator, main: Road, straights: list, ego_s0
             sm = s_edge + sgn * (1.0 + cw / 2)
             if cross.s[0] + 5 < sm < cross.s[-1] - 5:
                 poly, bars = _zebra(cross, sm, cw, cross.right_edge, cross.left_edge)
-                crossings.append(poly)
-                zebra_quads.append(bars)
+                if zebras:
+                    crossings.append(poly)
+                    zebra_quads.append(bars)
                 crossing_polys.append(poly.buffer(0.6))
     # mid-block crossings
     for s0, s1 in straights:
