@@ -87,14 +87,19 @@ def cache_folder(cache_root: str | Path, spec: CacheSpec) -> Path:
     return Path(cache_root) / f"samples-{spec.key()}"
 
 
+def source_files(reader, token: str) -> list[Path]:
+    """The files a sample's stamp is taken of: the key frame's CAM_FRONT image and LIDAR_TOP sweep."""
+    return [reader.path(reader.key_sample_data(token, channel)) for channel in ("CAM_FRONT", "LIDAR_TOP")]
+
+
 def source_stamp(reader, token: str) -> str:
-    """A fingerprint of the files a cached sample was built from: sha1 of the key frame's
-    CAM_FRONT image and LIDAR_TOP sweep (16 hex digits). Tokens name a sample, not its data:
-    a world rebuilt in place with another simulator version keeps its tokens, so the cache
-    compares this to know a stored sample is stale."""
+    """A fingerprint of the files a cached sample was built from: sha1 of ``source_files``
+    (16 hex digits). Tokens name a sample, not its data: a world rebuilt in place with another
+    simulator version keeps its tokens, so the cache compares this to know a stored sample is
+    stale."""
     h = hashlib.sha1()
-    for channel in ("CAM_FRONT", "LIDAR_TOP"):
-        h.update(reader.path(reader.key_sample_data(token, channel)).read_bytes())
+    for path in source_files(reader, token):
+        h.update(path.read_bytes())
     return h.hexdigest()[:16]
 
 
@@ -180,6 +185,7 @@ class MapDataset(Dataset):
         self.seed = int(seed)
         self.epoch = 0
         self._reader = None
+        self._stamps: dict[int, tuple[tuple, str]] = {}  # index -> (its files' stat signature, their stamp)
 
     def __len__(self) -> int:
         return len(self.tokens)
@@ -204,8 +210,7 @@ class MapDataset(Dataset):
         if p.is_file():
             try:
                 s = load_sample(p)
-                # stale: the dataroot's files were rewritten since (stamp-less files of older caches are kept)
-                if s["source_stamp"] is None or s["source_stamp"] == source_stamp(self.reader, self.tokens[i]):
+                if self._is_current(i, s["source_stamp"]):
                     return s
             except (OSError, ValueError, KeyError, EOFError):
                 pass  # a damaged file (should not happen: writes are atomic): rebuild it
@@ -227,10 +232,23 @@ class MapDataset(Dataset):
 
     def _stale(self, i: int) -> bool:
         try:
-            stored = stored_stamp(self.path(i))
+            return not self._is_current(i, stored_stamp(self.path(i)))
         except (OSError, ValueError, KeyError, EOFError):
             return True
-        return stored is not None and stored != source_stamp(self.reader, self.tokens[i])
+
+    def _is_current(self, i: int, stored: str | None) -> bool:
+        """Whether a cached sample's stamp matches its files in the dataroot now (a file of an
+        older cache, without a stamp, is trusted). The files are hashed again only when their
+        size, modification time or inode has changed: hashing them costs about a fifth of a
+        cached read, and a training run reads every sample every epoch."""
+        if stored is None:
+            return True
+        files = source_files(self.reader, self.tokens[i])
+        sig = tuple((st.st_size, st.st_mtime_ns, st.st_ino) for st in (f.stat() for f in files))
+        known = self._stamps.get(i)
+        if known is None or known[0] != sig:
+            known = self._stamps[i] = (sig, source_stamp(self.reader, self.tokens[i]))
+        return stored == known[1]
 
 
 class Collate:

@@ -248,7 +248,7 @@ def test_init_from_fine_tunes_from_another_runs_weights_and_refuses_another_conf
     assert "--init-from" in capsys.readouterr().err
 
 
-def test_a_world_rebuilt_in_place_is_not_read_from_a_stale_cache(tmp_path):
+def test_a_world_rebuilt_in_place_is_not_read_from_a_stale_cache(tmp_path, monkeypatch):
     """Sample tokens name a sample, not its data: a world rebuilt at the same path with
     another simulator version keeps its tokens (physics 13 and 14 of one seed do), so the
     cache keeps a fingerprint of the files each sample was built from and rebuilds the ones
@@ -277,3 +277,13 @@ def test_a_world_rebuilt_in_place_is_not_read_from_a_stale_cache(tmp_path):
     legacy = {**new, "source_stamp": None, "image": np.zeros_like(new["image"])}
     save_sample(ds.path(1), legacy)
     assert 1 not in ds.missing() and not ds.cached(1)["image"].any()
+    # the files are hashed again only once they change: epochs of reads hash nothing
+    import superfusion.export.data as data_module
+
+    hashed = []
+    monkeypatch.setattr(data_module, "source_stamp", lambda reader, token: hashed.append(token) or source_stamp(reader, token))
+    fresh = MapDataset(root, "v1.0-mini", tokens, preset("tiny"), cache, None, seed=0)
+    assert fresh.missing() == [] and hashed == [tokens[0]]  # (1 holds no stamp)
+    for _ in range(3):
+        fresh.cached(0)
+    assert hashed == [tokens[0]]
