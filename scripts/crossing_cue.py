@@ -1,7 +1,7 @@
 """How often a simulated world's map shows a divider running across the view without a
 pedestrian crossing ahead: the cue that teaches a camera "lines across the view are a
 crossing" when every such frame has one. Per key frame of the placed scene worlds (the
-geometry the simulator renders and maps, no sensors), in the ego frame 5-90 m ahead and
+geometry the simulator maps and renders, no sensors), in the ego frame 5-90 m ahead and
 within 15 m to each side: is a crossing there, is a divider there whose direction is at
 least 60 degrees off the ego's heading over 4 m or more, and both.
 
@@ -14,16 +14,13 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
 import numpy as np
 import shapely
 from shapely.geometry import box
 
 from superfusion.datasets.sim.physics import PHYSICS_MODELS
-from superfusion.datasets.sim.scenes import scene_plan
-from superfusion.datasets.sim.simulate import SAMPLE_DT, _drive_length, _place_worlds
-from superfusion.datasets.sim.world import generate_world
+from superfusion.datasets.sim.simulate import SAMPLE_DT, _base_world, _scene_seed
 
 AHEAD = box(5.0, -15.0, 90.0, 15.0)  # ego frame: x forward, y left (metres)
 ACROSS_DEG = 60.0
@@ -52,15 +49,9 @@ def frame_cues(world, t: float) -> tuple[bool, bool]:
 
 
 def count(seed: int, scenes: int, samples: int, physics: int, sweeps: int = 10) -> dict:
-    plan = scene_plan(scenes, seed)
-    _maps, jobs = _place_worlds(plan, seed, samples, sweeps, dict(
-        dataroot=Path("."), version="v1.0-mini", n_samples=samples, sweeps_per_sample=sweeps, calib_error_deg=0.0,
-        calib_error_m=0.0, channels=["CAM_FRONT"], weather="clear", image_size=(1600, 900), true_depth=False,
-        physics=physics, t0_us=0))
-    share = PHYSICS_MODELS[physics].bare_intersection_share
     n = {"frames": 0, "crossing_ahead": 0, "divider_across": 0, "divider_across_with_crossing": 0}
-    for job in jobs:
-        world = generate_world(job.seed, drive_length=_drive_length(samples, sweeps), bare_intersection_share=share)
+    for si in range(scenes):  # the scenes' worlds as `superfusion simulate --seed` maps them
+        world = _base_world(_scene_seed(seed, si), samples, sweeps, PHYSICS_MODELS[physics])
         for k in range(samples):
             crossing, across = frame_cues(world, (sweeps - 1) * SAMPLE_DT / sweeps + k * SAMPLE_DT)
             n["frames"] += 1

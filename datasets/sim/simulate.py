@@ -105,6 +105,14 @@ def _check_args(n_scenes: int, n_samples: int, sweeps_per_sample: int, calib_err
         raise InputError("workers", "at least 1", str(workers))
 
 
+def _base_world(scene_seed: int, n_samples: int, sweeps_per_sample: int, phys: Any):
+    """A scene's world as its map is written and as its sensors see it, before the physics'
+    additions that are no map element (``_scene_world``): one function for both, so the map and
+    the rendered scene cannot disagree."""
+    return generate_world(scene_seed, drive_length=_drive_length(n_samples, sweeps_per_sample),
+                          bare_intersection_share=phys.bare_intersection_share)
+
+
 def _place_worlds(plan: list, seed: int, n_samples: int, sweeps_per_sample: int,
                   job_args: dict) -> tuple[dict[str, MapBuilder], list[_SceneJob]]:
     """Each scene's world and its place in its location's map, in plan order (cheap and
@@ -115,8 +123,7 @@ def _place_worlds(plan: list, seed: int, n_samples: int, sweeps_per_sample: int,
     jobs = []
     for si, (name, location, _split) in enumerate(plan):
         s_seed = _scene_seed(seed, si)
-        world = generate_world(s_seed, drive_length=_drive_length(n_samples, sweeps_per_sample),
-                               bare_intersection_share=PHYSICS_MODELS[job_args["physics"]].bare_intersection_share)
+        world = _base_world(s_seed, n_samples, sweeps_per_sample, PHYSICS_MODELS[job_args["physics"]])
         x0, y0, x1, y1 = world.bounds
         cur = cursors.get(location, 0.0)
         world.origin = np.array([cur + 150.0 - x0, 150.0 - y0])
@@ -266,8 +273,7 @@ def _scene_world(job: _SceneJob) -> tuple[Any, Any, np.random.Generator, GroundM
     the world with its physics' terrain, clutter and extra traffic, each from its own stream,
     and the weather drawn first from the main stream."""
     phys = PHYSICS_MODELS[job.physics]
-    world = generate_world(job.seed, drive_length=_drive_length(job.n_samples, job.sweeps_per_sample),
-                           bare_intersection_share=phys.bare_intersection_share)  # as _place_worlds: the map's
+    world = _base_world(job.seed, job.n_samples, job.sweeps_per_sample, phys)
     world.origin = np.asarray(job.origin, dtype=np.float64)
     if phys.open_lot_share > 0:  # own stream, before the terrain and the clutter, which avoid the lots
         add_open_lots(world, np.random.default_rng(np.random.SeedSequence([job.seed, 10])), phys.open_lot_share)
